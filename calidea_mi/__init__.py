@@ -1,0 +1,54 @@
+"""calidea_mi: spectral rendering of structural colour on curved multilayers.
+
+``import calidea_mi as cm`` gives the optics core (:class:`Stack`, :class:`Layer`, materials)
+and registers the Mitsuba plugins (``multilayer``, ``rough_multilayer``) for the active Mitsuba
+variant and every variant set afterwards.
+"""
+from __future__ import annotations
+
+import importlib.util as _ilu
+import sys as _sys
+from pathlib import Path as _Path
+
+__version__ = "0.1.0"
+
+
+def _mount_source_plugins() -> None:
+    """In a source checkout the top-level ``plugins/`` folder is ``calidea_mi.plugins`` (an
+    installed package maps it there through setuptools' ``package-dir``)."""
+    here = _Path(__file__).resolve().parent
+    if (here / "plugins").is_dir() or "calidea_mi.plugins" in _sys.modules:
+        return
+    src = here.parent / "plugins"
+    if not (src / "__init__.py").is_file():
+        return
+    spec = _ilu.spec_from_file_location("calidea_mi.plugins", src / "__init__.py",
+                                        submodule_search_locations=[str(src)])
+    module = _ilu.module_from_spec(spec)
+    _sys.modules["calidea_mi.plugins"] = module
+    globals()["plugins"] = module
+    spec.loader.exec_module(module)
+
+
+_mount_source_plugins()
+
+from ._llvm import check_llvm, llvm_problem  # noqa: E402
+from .optics import (Cauchy, ConstantIndex, Layer, Material, Response, Sellmeier,  # noqa: E402
+                     Stack, Tabulated, as_material, builtin_names, material)
+
+__all__ = ["Stack", "Layer", "Material", "ConstantIndex", "Cauchy", "Sellmeier", "Tabulated",
+           "material", "as_material", "builtin_names", "Response", "check_llvm", "llvm_problem",
+           "register_plugins"]
+
+
+def register_plugins(variant: str | None = None) -> list[str]:
+    """Register calidea_mi's Mitsuba plugins for ``variant`` (default: the active one)."""
+    from .plugins import register
+    return register(variant)
+
+
+check_llvm()  # one warning line with the fix, instead of a JIT abort at the first render
+
+from . import plugins  # noqa: E402
+
+plugins.install()

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``calidea`` CLI (see :mod:`calidea_mi.cli`)."""

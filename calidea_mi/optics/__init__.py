@@ -1,0 +1,11 @@
+"""Multilayer optics core: materials, stacks and the transfer-matrix solver.
+
+See :mod:`calidea_mi.optics.solver` for the time and sign conventions.
+"""
+from .materials import (Cauchy, ConstantIndex, Material, Sellmeier, Tabulated, as_material,
+                        builtin_names, material)
+from .solver import Response
+from .stack import Layer, Stack
+
+__all__ = ["Material", "ConstantIndex", "Cauchy", "Sellmeier", "Tabulated", "material",
+           "as_material", "builtin_names", "Layer", "Stack", "Response"]

@@ -1,0 +1,124 @@
+"""Dr.Jit evaluation of a stack: the kernel the Mitsuba plugins trace, and the NumPy-facing
+``backend="drjit"`` path of :class:`~calidea_mi.optics.Stack`.
+
+The formulation is :func:`calidea_mi.optics.solver.solve`, run on :class:`DrComplex` values, so
+it works for any Dr.Jit float type (``Float``, ``Float64``, AD or not, LLVM or CUDA) and for
+Mitsuba ``Spectrum`` arrays whose lanes are the wavelengths of one path.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+import numpy as np
+
+from .cmath import DrComplex, DrJitOps
+from .solver import Response, solve
+
+__all__ = ["stack_response", "evaluate_numpy"]
+
+TWO_PI = 2.0 * np.pi
+
+
+def _eps(nk: DrComplex) -> DrComplex:
+    return nk * nk
+
+
+def stack_response(stack, wavelength_nm, cos_theta, *, thickness_nm: Sequence | None = None,
+                   nk: dict[int, DrComplex] | None = None, transmission: bool = True,
+                   double: bool = False) -> Response:
+    """Amplitudes of ``stack`` as Dr.Jit values (fields of :class:`Response` are
+    :class:`DrComplex` for amplitudes, Dr.Jit arrays for powers).
+
+    Parameters
+    ----------
+    stack : Stack
+        Layers and media; the incident medium must be non-absorbing.
+    wavelength_nm : Dr.Jit array
+        Vacuum wavelengths [nm] (``Float``, ``Float64`` or a Mitsuba ``Spectrum``).
+    cos_theta : Dr.Jit array
+        Cosine of the incidence angle in the incident medium, clamped to [0, 1] here.
+    thickness_nm : sequence, optional
+        Per-layer thicknesses [nm] replacing the stack's (Dr.Jit values to differentiate).
+    nk : dict, optional
+        ``{layer index: DrComplex(n, k)}`` replacing those layers' indices (differentiable);
+        the keys ``"incident"`` and ``"substrate"`` replace the outer media.
+    transmission : bool
+        Also compute t and T (False skips that work, e.g. for an absorbing substrate).
+    double : bool
+        Chooses the series thresholds of the small-argument expansions (float64 inputs).
+    """
+    import drjit as dr
+
+    nk = nk or {}
+    ops = DrJitOps(double)
+    cache: dict[int, DrComplex] = {}
+
+    def eps_of(material) -> DrComplex:
+        if id(material) not in cache:
+            cache[id(material)] = _eps(material.nk_drjit(wavelength_nm))
+        return cache[id(material)]
+
+    eps_layers = [_eps(nk[i]) if i in nk else eps_of(layer.material)
+                  for i, layer in enumerate(stack.layers)]
+    d_layers = list(thickness_nm) if thickness_nm is not None else [l.thickness_nm for l in stack.layers]
+    if len(d_layers) != len(eps_layers):
+        raise ValueError(f"thickness_nm has {len(d_layers)} entries for {len(eps_layers)} layers")
+    n0 = nk["incident"].re if "incident" in nk else stack.incident.nk_drjit(wavelength_nm).re
+    eps_sub = _eps(nk["substrate"]) if "substrate" in nk else eps_of(stack.substrate)
+    cos0 = dr.clip(cos_theta, 0.0, 1.0)
+    k0 = TWO_PI / wavelength_nm
+    return solve(ops, k0, n0, cos0, eps_layers, d_layers, eps_sub, transmission)
+
+
+#: What a NumPy-facing evaluation returns: amplitudes and powers, or powers only.
+OUTPUTS = {"all": ("r_s", "r_p", "t_s", "t_p", "R_s", "R_p", "T_s", "T_p"),
+           "RT": ("R_s", "R_p", "T_s", "T_p"),
+           "R": ("R_s", "R_p")}
+
+
+@functools.lru_cache(maxsize=64)
+def _frozen_kernel(stack, double: bool, what: str):
+    """A ``dr.freeze``-recorded kernel for one (immutable) stack: replays without re-tracing."""
+    import drjit as dr
+
+    fields = OUTPUTS[what]
+
+    def kernel(wl, cos0):
+        resp = stack_response(stack, wl, cos0, double=double, transmission=(what != "R"))
+        out = []
+        for f in fields:
+            z = getattr(resp, f)
+            out += [z.re, z.im] if isinstance(z, DrComplex) else [z]
+        zero = 0.0 * wl  # literal results (e.g. an empty stack) become arrays of the input size
+        return tuple(x + zero for x in out)
+
+    return dr.freeze(kernel)
+
+
+def evaluate_numpy(stack, wl: np.ndarray, ang: np.ndarray, double: bool, what: str = "all") -> dict:
+    """NumPy in, NumPy out, through a Dr.Jit LLVM kernel in float32 or float64.
+
+    Returns ``{field: array}`` for the fields of ``OUTPUTS[what]`` (complex for amplitudes).
+    """
+    import drjit as dr
+    from .._llvm import check_llvm
+    check_llvm(strict=True)
+    from drjit.llvm import Float, Float64
+
+    shape = np.broadcast_shapes(wl.shape, ang.shape)
+    stack.incident_index(wl)  # refuses an absorbing incident medium
+    for m in {id(l.material): l.material for l in stack.layers}.values():
+        m.nk(wl)                   # range checks happen here, outside the kernel
+    stack.substrate.nk(wl)
+    dtype = np.float64 if double else np.float32
+    FloatT = Float64 if double else Float
+    cos0 = np.where(ang >= 90.0, 0.0, np.cos(np.deg2rad(ang))).astype(dtype)
+    wl_in = FloatT(np.broadcast_to(wl.astype(dtype), shape).ravel())
+    cos_in = FloatT(np.broadcast_to(cos0, shape).ravel())
+    out = iter(_frozen_kernel(stack, double, what)(wl_in, cos_in))
+    result = {}
+    for f in OUTPUTS[what]:
+        re = np.asarray(next(out)).reshape(shape)
+        result[f] = re + 1j * np.asarray(next(out)).reshape(shape) if f[0] in "rt" else re
+    return result

@@ -1,0 +1,286 @@
+"""Layers and stacks, ordered from the outside (the side the surface normal points to) inwards.
+
+>>> from calidea_mi.optics import Stack
+>>> stack = Stack.paper()                      # 12 x 90 nm, 1.56 / 1.40, air | ... | 1.56
+>>> stack.reflectance([500.0, 560.0], 15.0)    # NumPy float64; shape of the broadcast inputs
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import numbers
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .materials import Material, as_material, check_wavelengths
+from .solver import POLARIZATIONS, Response, numpy_response
+
+__all__ = ["Layer", "Stack", "check_angles"]
+
+BACKENDS = ("numpy", "drjit")
+PRECISIONS = ("single", "double")
+
+
+def check_angles(angle_deg: Any, name: str = "angle_deg") -> np.ndarray:
+    """Return ``angle_deg`` as float64, refusing values outside [0, 90] degrees or NaN."""
+    try:
+        ang = np.asarray(angle_deg, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number or an array of numbers, got {angle_deg!r}") from None
+    bad = ~((ang >= 0) & (ang <= 90))
+    if np.any(bad):
+        raise ValueError(f"{name} must be in [0, 90] degrees, got {ang[bad].flat[0]!r}")
+    return ang
+
+
+def _thickness(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"thickness_nm must be a real number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"thickness_nm must be finite and >= 0, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True, init=False)
+class Layer:
+    """One homogeneous layer: a material (or index) and a thickness [nm].
+
+    ``Layer(1.56, 90)``, ``Layer((2.0, 1.0), 50)`` (n + ik), ``Layer("chitin", 90)``.
+    """
+
+    material: Material
+    thickness_nm: float
+
+    def __init__(self, material: Any, thickness_nm: Any):
+        object.__setattr__(self, "material", as_material(material, "layer index"))
+        object.__setattr__(self, "thickness_nm", _thickness(thickness_nm))
+
+    def to_dict(self) -> dict:
+        mat = self.material
+        key = "material" if (mat.name in _builtin_set() or not mat.is_constant()) else "index"
+        value = mat.name if mat.name in _builtin_set() else mat.to_json()
+        return {key: value, "thickness_nm": self.thickness_nm}
+
+
+@functools.lru_cache(maxsize=1)
+def _builtin_set() -> frozenset:
+    from .materials import builtin_names
+    return frozenset(builtin_names())
+
+
+@dataclass(frozen=True, init=False)
+class Stack:
+    """A planar multilayer: ``incident | layers[0] | ... | layers[-1] | substrate``.
+
+    The incident medium must be non-absorbing (an incidence angle is defined there); the
+    substrate may absorb. ``Stack([], n1, n2)`` is a bare interface.
+    """
+
+    layers: tuple[Layer, ...]
+    incident: Material
+    substrate: Material
+
+    def __init__(self, layers: Iterable[Layer | Sequence | dict] = (), incident: Any = 1.0,
+                 substrate: Any = 1.0):
+        if isinstance(layers, (Layer, str, dict)):
+            raise TypeError("layers must be a sequence of Layer (or [index, thickness_nm] pairs)")
+        built = []
+        for i, layer in enumerate(layers):
+            if isinstance(layer, Layer):
+                built.append(layer)
+            elif isinstance(layer, dict):
+                built.append(_layer_from_dict(layer, f"layers[{i}]"))
+            elif isinstance(layer, (list, tuple)) and len(layer) == 2:
+                built.append(Layer(*layer))
+            else:
+                raise TypeError(f"layers[{i}] must be a Layer, a dict or an (index, thickness_nm) "
+                                f"pair, got {layer!r}")
+        object.__setattr__(self, "layers", tuple(built))
+        object.__setattr__(self, "incident", as_material(incident, "incident"))
+        object.__setattr__(self, "substrate", as_material(substrate, "substrate"))
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def periodic(cls, unit: Sequence[Layer | Sequence], repeats: int, incident: Any = 1.0,
+                 substrate: Any = 1.0, cap: Sequence[Layer | Sequence] = (),
+                 base: Sequence[Layer | Sequence] = ()) -> "Stack":
+        """``cap + unit * repeats + base`` (e.g. a Bragg mirror of ``repeats`` periods)."""
+        if isinstance(repeats, bool) or not isinstance(repeats, numbers.Integral) or repeats < 0:
+            raise ValueError(f"repeats must be an integer >= 0, got {repeats!r}")
+        return cls(list(cap) + list(unit) * int(repeats) + list(base), incident, substrate)
+
+    @classmethod
+    def paper(cls, n_layers: int = 12, thickness_nm: float = 90.0, n_high: float = 1.56,
+              n_low: float = 1.40, incident: Any = 1.0, substrate: Any = 1.56) -> "Stack":
+        """The paper's model exocuticle (Sec. V): ``n_layers`` layers of ``thickness_nm``
+        alternating ``n_high`` (chitin, on the air side) and ``n_low``, on a 1.56 substrate."""
+        if isinstance(n_layers, bool) or not isinstance(n_layers, numbers.Integral) or n_layers < 0:
+            raise ValueError(f"n_layers must be an integer >= 0, got {n_layers!r}")
+        return cls([Layer(n_high if i % 2 == 0 else n_low, thickness_nm) for i in range(n_layers)],
+                   incident, substrate)
+
+    def reversed(self) -> "Stack":
+        """The same stack seen from the substrate side."""
+        return Stack(self.layers[::-1], self.substrate, self.incident)
+
+    def __len__(self) -> int:
+        return len(self.layers)
+
+    # ------------------------------------------------------------------ JSON form
+    def to_dict(self) -> dict:
+        def medium(m: Material):
+            return m.name if m.name in _builtin_set() else m.to_json()
+        return {"incident": medium(self.incident), "substrate": medium(self.substrate),
+                "layers": [layer.to_dict() for layer in self.layers]}
+
+    @classmethod
+    def from_dict(cls, d: dict, base_dir: str | Path | None = None) -> "Stack":
+        """Read the JSON form ``{"incident": .., "substrate": .., "layers": [..], "repeat": n}``.
+
+        Each layer is ``{"index": n | [n, k] | {...}, "thickness_nm": d}`` or
+        ``{"material": name | {...}, "thickness_nm": d}``; ``"repeat"`` (optional) repeats the
+        layer list.
+        """
+        if not isinstance(d, dict):
+            raise TypeError(f"a stack must be a JSON object, got {type(d).__name__}")
+        unknown = set(d) - {"incident", "substrate", "layers", "repeat", "name", "comment"}
+        if unknown:
+            raise ValueError(f"stack: unknown key(s) {sorted(unknown)}; allowed: incident, substrate, "
+                             "layers, repeat, name, comment")
+        layers = d.get("layers", [])
+        if not isinstance(layers, list):
+            raise TypeError(f"stack: 'layers' must be a list, got {layers!r}")
+        built = [_layer_from_dict(x, f"layers[{i}]", base_dir) for i, x in enumerate(layers)]
+        repeat = d.get("repeat", 1)
+        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 0:
+            raise ValueError(f"stack: 'repeat' must be an integer >= 0, got {repeat!r}")
+        return cls(built * repeat,
+                   as_material(d.get("incident", 1.0), "incident", base_dir),
+                   as_material(d.get("substrate", 1.0), "substrate", base_dir))
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    @classmethod
+    def from_json(cls, text: str, base_dir: str | Path | None = None) -> "Stack":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"stack JSON is malformed: {e}") from None
+        return cls.from_dict(data, base_dir)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json() + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Stack":
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"stack file {str(path)!r} does not exist")
+        return cls.from_json(path.read_text(), base_dir=path.parent)
+
+    # ------------------------------------------------------------------ optics
+    def amplitudes(self, wavelength_nm: Any, angle_deg: Any, backend: str = "numpy",
+                   precision: str = "double") -> Response:
+        """Complex r_s, r_p, t_s, t_p and R_s, R_p, T_s, T_p as NumPy arrays.
+
+        Parameters
+        ----------
+        wavelength_nm : array_like
+            Vacuum wavelengths [nm], > 0.
+        angle_deg : array_like
+            Incidence angles in the incident medium [deg], in [0, 90]; broadcast against
+            ``wavelength_nm`` (e.g. shapes (401, 1) and (90,) give (401, 90)).
+        backend : {"numpy", "drjit"}
+            NumPy complex128, or Dr.Jit's LLVM back end (``precision`` "single" or "double").
+        """
+        return self._evaluate(wavelength_nm, angle_deg, backend, precision, "all")
+
+    def reflectance(self, wavelength_nm: Any, angle_deg: Any, polarization: str = "unpolarized",
+                    backend: str = "numpy", precision: str = "double") -> np.ndarray:
+        """Power reflectance R (s, p or their mean for unpolarized light); see :meth:`amplitudes`."""
+        _check_polarization(polarization)
+        return self._evaluate(wavelength_nm, angle_deg, backend, precision, "R").R(polarization)
+
+    def transmittance(self, wavelength_nm: Any, angle_deg: Any, polarization: str = "unpolarized",
+                      backend: str = "numpy", precision: str = "double") -> np.ndarray:
+        """Power transmittance T into the substrate; see :meth:`amplitudes`."""
+        _check_polarization(polarization)
+        return self._evaluate(wavelength_nm, angle_deg, backend, precision, "RT").T(polarization)
+
+    def absorptance(self, wavelength_nm: Any, angle_deg: Any, polarization: str = "unpolarized",
+                    backend: str = "numpy", precision: str = "double") -> np.ndarray:
+        """A = 1 - R - T, the power absorbed in the layers; see :meth:`amplitudes`."""
+        _check_polarization(polarization)
+        return self._evaluate(wavelength_nm, angle_deg, backend, precision, "RT").A(polarization)
+
+    def incident_index(self, wl: np.ndarray) -> np.ndarray:
+        """Real index of the incident medium at ``wl``; refuses an absorbing incident medium."""
+        n0 = self.incident.nk(wl)
+        if np.any(n0.imag != 0):
+            raise ValueError(f"incident medium {self.incident.name!r} absorbs (k > 0): an incidence "
+                             "angle is undefined there; put the absorber in a layer or the substrate")
+        return n0.real
+
+    def _evaluate(self, wavelength_nm, angle_deg, backend, precision, what) -> Response:
+        """Validate, then run one back end; ``what`` ("all", "RT", "R") skips unneeded work."""
+        wl = check_wavelengths(wavelength_nm)
+        ang = check_angles(angle_deg)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if backend == "drjit":
+            from .drjit_backend import evaluate_numpy
+            out = evaluate_numpy(self, wl, ang, double=(precision == "double"), what=what)
+            zeros = np.zeros(np.broadcast_shapes(wl.shape, ang.shape))
+            return Response(*(out.get(f, zeros) for f in Response.__dataclass_fields__))
+        if precision != "double":
+            raise ValueError("backend='numpy' computes in double precision only; "
+                             "use backend='drjit' for precision='single'")
+        shape = np.broadcast_shapes(wl.shape, ang.shape)
+        n0 = self.incident_index(wl)
+        if self.incident.is_constant():
+            n0 = n0.flat[0] if n0.size else 1.0
+        cos0 = np.where(ang >= 90.0, 0.0, np.cos(np.deg2rad(ang)))
+        cache: dict[int, Any] = {}
+
+        def eps(m: Material):
+            # a constant index stays a scalar: q then depends on the angle alone
+            if id(m) not in cache:
+                cache[id(m)] = complex(m.nk(1.0).flat[0]) ** 2 if m.is_constant() else m.nk(wl) ** 2
+            return cache[id(m)]
+
+        resp = numpy_response(2.0 * np.pi / wl, n0, cos0, [eps(l.material) for l in self.layers],
+                              [l.thickness_nm for l in self.layers], eps(self.substrate),
+                              transmission=(what != "R"))
+        return Response(*(np.broadcast_to(getattr(resp, f), shape).copy()
+                          for f in Response.__dataclass_fields__))
+
+
+def _check_polarization(polarization):
+    if polarization not in POLARIZATIONS:
+        raise ValueError(f"polarization must be one of {POLARIZATIONS}, got {polarization!r}")
+
+
+def _layer_from_dict(d: Any, where: str, base_dir=None) -> Layer:
+    if not isinstance(d, dict):
+        raise TypeError(f"{where} must be an object with 'index' or 'material' and 'thickness_nm', got {d!r}")
+    unknown = set(d) - {"index", "material", "thickness_nm", "name"}
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: index, material, thickness_nm")
+    if ("index" in d) == ("material" in d):
+        raise ValueError(f"{where} needs exactly one of 'index' or 'material', got keys {sorted(d)}")
+    if "thickness_nm" not in d:
+        raise ValueError(f"{where} needs 'thickness_nm'")
+    spec = d["index"] if "index" in d else d["material"]
+    try:
+        return Layer(as_material(spec, f"{where} index", base_dir), d["thickness_nm"])
+    except (ValueError, TypeError) as e:
+        msg = str(e)
+        raise type(e)(msg if msg.startswith(where) else f"{where}: {msg}") from None

@@ -1,0 +1,51 @@
+"""Mitsuba 3 plugins of calidea_mi (installed as ``calidea_mi.plugins``).
+
+A Python plugin class binds the Mitsuba variant that is active when it is defined, so each
+plugin module exposes ``make(mi)``, building the class for one variant module ``mi``.
+:func:`install` registers every plugin for the active variant and, through Mitsuba's variant
+callbacks, for each variant set later; :func:`register` does it for one variant on demand.
+"""
+from __future__ import annotations
+
+import importlib
+
+#: plugin name -> module (inside this package) that defines ``make(mi)``.
+PLUGINS: dict[str, str] = {}
+
+_registered: set[tuple[str, str]] = set()
+_installed = False
+
+
+def register(variant: str | None = None) -> list[str]:
+    """Register all plugins for ``variant`` (default: the active one); returns their names."""
+    import mitsuba
+
+    variant = variant or mitsuba.variant()
+    if variant is None:
+        return []
+    mi = importlib.import_module(f"mitsuba.{variant}") if variant != mitsuba.variant() else mitsuba
+    names = []
+    for name, module in PLUGINS.items():
+        if (variant, name) not in _registered:
+            cls = importlib.import_module(f"{__name__}.{module}").make(mi)
+            mi.register_bsdf(name, lambda props, cls=cls: cls(props))
+            _registered.add((variant, name))
+        names.append(name)
+    return names
+
+
+def _on_variant_change(old, new):
+    if new is not None:
+        register(new)
+
+
+def install() -> None:
+    """Register for the active variant now and for every variant set from now on (once)."""
+    global _installed
+    if _installed:
+        return
+    import mitsuba
+
+    register()
+    mitsuba.detail.add_variant_callback(_on_variant_change)
+    _installed = True
