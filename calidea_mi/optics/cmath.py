@@ -40,9 +40,12 @@ class NumpyOps:
     def expm1_ratio(x):
         """(exp(x) - 1, (exp(x) - 1) / x) with the ratio's limit 1 at x = 0, both accurate."""
         e1 = np.expm1(x)
-        zero = x == 0
-        if np.any(zero):
-            return e1, np.where(zero, 1.0, e1 / np.where(zero, 1.0, x))
+        # below |x| = 1e-5 the series 1 + x/2 + x^2/6 is exact to rounding; it also keeps
+        # subnormal x (a 1e-308 nm layer) away from an overflowing division
+        small = np.abs(x.real) + np.abs(x.imag) < 1e-5
+        if np.any(small):
+            series = 1.0 + x * (0.5 + x * (1.0 / 6.0))
+            return e1, np.where(small, series, e1 / np.where(small, 1.0, x))
         return e1, e1 / x
 
     @staticmethod
@@ -60,6 +63,10 @@ class NumpyOps:
     @staticmethod
     def is_zero(z):
         return z == 0
+
+
+def _is_drjit(x) -> bool:
+    return not isinstance(x, (int, float))
 
 
 class DrComplex:
@@ -112,9 +119,7 @@ class DrComplex:
 
     def __truediv__(self, other):
         if isinstance(other, DrComplex):
-            inv = 1.0 / (other.re * other.re + other.im * other.im)
-            return DrComplex((self.re * other.re + self.im * other.im) * inv,
-                             (self.im * other.re - self.re * other.im) * inv)
+            return self * other.reciprocal()
         if isinstance(other, complex):
             return self * (1.0 / other)
         inv = 1.0 / other
@@ -122,6 +127,18 @@ class DrComplex:
 
     def __rtruediv__(self, other):
         return DrComplex(*self._parts(other)) / self
+
+    def reciprocal(self):
+        """1 / z, scaled by max(|Re|, |Im|) so that neither tiny nor huge |z| over/underflows."""
+        import drjit as dr
+        if not _is_drjit(self.re) and not _is_drjit(self.im):
+            z = 1.0 / complex(self.re, self.im)
+            return DrComplex(z.real, z.imag)
+        scale = dr.maximum(dr.abs(self.re), dr.abs(self.im))
+        inv_scale = 1.0 / scale
+        c, d = self.re * inv_scale, self.im * inv_scale
+        inv = inv_scale / (c * c + d * d)
+        return DrComplex(c * inv, -d * inv)
 
     def conj(self):
         return DrComplex(self.re, -self.im)
@@ -146,6 +163,8 @@ class DrJitOps:
         # |a| below which expm1(a) uses its Taylor series (truncation error < 1 ulp).
         self.series_limit = 0.1 if double else 0.3
         self.series_order = 10 if double else 8
+        # |x| below which (exp(x) - 1) / x = 1 + x/2 + x^2/6 to rounding
+        self.ratio_series_limit = 1e-5 if double else 2e-3
 
     @staticmethod
     def complex(re, im=0.0):
@@ -193,10 +212,13 @@ class DrJitOps:
         s_half = dr.sin(0.5 * b)
         em1 = self._expm1_real(a)
         e1 = DrComplex(em1 * c - 2.0 * s_half * s_half, (em1 + 1.0) * s)
-        zero = (a == 0) & (b == 0)
-        safe = DrComplex(dr.select(zero, 1.0, a), b)
-        ratio = e1 / safe
-        return e1, DrComplex(dr.select(zero, 1.0, ratio.re), dr.select(zero, 0.0, ratio.im))
+        # small |x|: ratio = 1 + x/2 + x^2/6 (exact to rounding), also for x = 0 and subnormals
+        small = dr.abs(a) + dr.abs(b) < self.ratio_series_limit
+        safe = DrComplex(dr.select(small, 1.0, a), dr.select(small, 0.0, b))
+        direct = e1 / safe
+        series = (x * (1.0 / 6.0) + 0.5) * x + 1.0
+        return e1, DrComplex(dr.select(small, series.re, direct.re),
+                             dr.select(small, series.im, direct.im))
 
     @staticmethod
     def select(mask, a, b):

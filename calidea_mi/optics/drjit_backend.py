@@ -93,7 +93,11 @@ def _frozen_kernel(stack, double: bool, what: str):
         zero = 0.0 * wl  # literal results (e.g. an empty stack) become arrays of the input size
         return tuple(x + zero for x in out)
 
-    return dr.freeze(kernel)
+    # dr.freeze records kernel launches and replays them without re-tracing Python; a material
+    # with uploaded tables (Tabulated) would be a non-input variable of the recording, so such
+    # stacks are traced on every call instead.
+    media = [stack.incident, stack.substrate] + [l.material for l in stack.layers]
+    return dr.freeze(kernel) if all(m.freezable for m in media) else kernel
 
 
 def evaluate_numpy(stack, wl: np.ndarray, ang: np.ndarray, double: bool, what: str = "all") -> dict:
@@ -113,6 +117,8 @@ def evaluate_numpy(stack, wl: np.ndarray, ang: np.ndarray, double: bool, what: s
     stack.substrate.nk(wl)
     dtype = np.float64 if double else np.float32
     FloatT = Float64 if double else Float
+    for m in [stack.incident, stack.substrate] + [l.material for l in stack.layers]:
+        m.prepare_drjit(FloatT)
     cos0 = np.where(ang >= 90.0, 0.0, np.cos(np.deg2rad(ang))).astype(dtype)
     wl_in = FloatT(np.broadcast_to(wl.astype(dtype), shape).ravel())
     cos_in = FloatT(np.broadcast_to(cos0, shape).ravel())

@@ -34,7 +34,7 @@ def check_wavelengths(wavelength_nm: Any, name: str = "wavelength_nm") -> np.nda
         raise TypeError(f"{name} must be a number or an array of numbers, got {wavelength_nm!r}") from None
     bad = ~np.isfinite(wl) | (wl <= 0)
     if np.any(bad):
-        raise ValueError(f"{name} must be finite and > 0 nm, got {wl[bad].flat[0]!r}")
+        raise ValueError(f"{name} must be finite and > 0 nm, got {float(wl[bad].flat[0])!r}")
     return wl
 
 
@@ -53,6 +53,8 @@ class Material:
     name: str = "material"
     #: Wavelength range [nm] where the material is defined; ``None`` means everywhere.
     wavelength_range_nm: tuple[float, float] | None = None
+    #: Whether a ``dr.freeze``-recorded kernel may evaluate it (no uploaded tables).
+    freezable: bool = True
 
     def nk(self, wavelength_nm: Any) -> np.ndarray:
         """Complex index n + ik (complex128) at ``wavelength_nm`` [nm], broadcast shape."""
@@ -71,6 +73,10 @@ class Material:
     def is_constant(self) -> bool:
         """True when the index does not depend on wavelength."""
         return False
+
+    def prepare_drjit(self, float_type) -> None:
+        """Upload any table this material needs as ``float_type`` arrays, ahead of tracing
+        (a recorded or frozen kernel may not copy host data)."""
 
     def check_range(self, lo_nm: float, hi_nm: float, who: str = "material") -> None:
         """Raise ``ValueError`` unless the material is defined on [lo_nm, hi_nm]."""
@@ -229,6 +235,7 @@ class Tabulated(Material):
     k: np.ndarray
     name: str = "tabulated"
     source: str | None = None
+    freezable = False  # its tables are Dr.Jit variables created outside the kernel
 
     def __post_init__(self):
         wl = np.asarray(self.wavelength_nm, dtype=np.float64).ravel()
@@ -292,7 +299,7 @@ class Tabulated(Material):
             return DrComplex(Spectrum(*[c.re for c in lanes]), Spectrum(*[c.im for c in lanes]))
         Float = type(wavelength_nm)
         UInt = dr.uint32_array_t(Float)
-        table_wl, table_n, table_k = (Float(x) for x in (self.wavelength_nm, self.n, self.k))
+        table_wl, table_n, table_k = self._tables(Float)
         size = len(self.wavelength_nm)
         wl = dr.clip(wavelength_nm, float(self.wavelength_nm[0]), float(self.wavelength_nm[-1]))
         idx = UInt(dr.binary_search(0, size - 2, lambda i: dr.gather(Float, table_wl, i + 1) < wl))
@@ -303,6 +310,18 @@ class Tabulated(Material):
             return dr.lerp(dr.gather(Float, table, idx), dr.gather(Float, table, idx + 1), w)
 
         return DrComplex(lerp(table_n), lerp(table_k))
+
+    def prepare_drjit(self, float_type) -> None:
+        self._tables(float_type)
+
+    def _tables(self, Float):
+        cache = self.__dict__.setdefault("_drjit_tables", {})
+        if Float not in cache:
+            import drjit as dr
+            tables = tuple(Float(x) for x in (self.wavelength_nm, self.n, self.k))
+            dr.eval(tables)
+            cache[Float] = tables
+        return cache[Float]
 
     def to_json(self):
         if self.source:

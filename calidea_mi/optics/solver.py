@@ -107,7 +107,7 @@ def solve(ops, k0, n0, cos0, eps_layers: Sequence, d_layers: Sequence, eps_sub,
     ys = q_sub
     yp = q_sub / eps_sub
     ys_sub, yp_sub = ys, yp
-    ps = pp = 1.0
+    ps = pp = ops.complex(1.0)
     for eps, d in zip(reversed(list(eps_layers)), reversed(list(d_layers))):
         q = ops.sqrt_passive(eps - eps0 + q0sq)
         k0d = k0 * d

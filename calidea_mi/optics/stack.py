@@ -33,7 +33,7 @@ def check_angles(angle_deg: Any, name: str = "angle_deg") -> np.ndarray:
         raise TypeError(f"{name} must be a number or an array of numbers, got {angle_deg!r}") from None
     bad = ~((ang >= 0) & (ang <= 90))
     if np.any(bad):
-        raise ValueError(f"{name} must be in [0, 90] degrees, got {ang[bad].flat[0]!r}")
+        raise ValueError(f"{name} must be in [0, 90] degrees, got {float(ang[bad].flat[0])!r}")
     return ang
 
 

@@ -1,0 +1,144 @@
+"""Materials, Layer/Stack construction, the JSON form and input validation."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from calidea_mi.optics import (Cauchy, ConstantIndex, Layer, Sellmeier, Stack, Tabulated,
+                               as_material, material)
+
+
+def test_chitin_is_the_papers_value():
+    assert material("chitin").nk(550.0) == 1.56
+    assert material("Chitin").nk([400.0, 700.0]).tolist() == [1.56, 1.56]
+
+
+def test_sellmeier_catalogue_values():
+    """Schott N-BK7 n_d = 1.5168 at 587.56 nm; Malitson fused silica n = 1.4585 at 589.3 nm."""
+    assert material("bk7").nk(587.56).real == pytest.approx(1.5168, abs=1e-4)
+    assert material("fused_silica").nk(589.3).real == pytest.approx(1.4585, abs=1e-4)
+    # normal dispersion: n falls with wavelength
+    n = material("bk7").nk(np.linspace(400, 800, 9)).real
+    assert np.all(np.diff(n) < 0)
+    with pytest.raises(ValueError, match="outside the range"):
+        material("bk7").nk(250.0)
+
+
+def test_cauchy_formula():
+    m = Cauchy(1.5, 0.004, 0.0001)
+    wl = np.array([400.0, 600.0])
+    l_um = wl / 1000
+    np.testing.assert_allclose(m.nk(wl).real, 1.5 + 0.004 / l_um ** 2 + 0.0001 / l_um ** 4)
+
+
+def test_tabulated_csv_interpolates_and_refuses_outside(tmp_path):
+    p = tmp_path / "metal.csv"
+    p.write_text("wavelength_nm,n,k\n400,0.1,2.0\n500,0.2,3.0\n700,0.4,5.0\n")
+    m = Tabulated.from_csv(p)
+    np.testing.assert_allclose(m.nk([450.0, 600.0]), [0.15 + 2.5j, 0.3 + 4.0j])
+    with pytest.raises(ValueError, match="outside the range"):
+        m.nk(399.0)
+    with pytest.raises(ValueError, match="outside the range"):
+        m.nk([500.0, 701.0])
+    # a stack with this metal refuses too, naming the material
+    with pytest.raises(ValueError, match="metal"):
+        Stack([Layer(m, 20)], 1.0, 1.5).reflectance(800.0, 0.0)
+
+
+def test_tabulated_drjit_matches_numpy(tmp_path):
+    from drjit.llvm import Float
+    wl_table = np.linspace(380, 800, 15)
+    m = Tabulated(wl_table, 1.3 + 0.001 * wl_table, 0.5 * np.sin(wl_table / 50) ** 2)
+    wl = np.linspace(380, 800, 97)
+    z = m.nk_drjit(Float(wl))
+    np.testing.assert_allclose(np.asarray(z.re) + 1j * np.asarray(z.im), m.nk(wl), atol=1e-5)
+    st = Stack([Layer(m, 120), Layer(1.5, 80)], 1.0, m)
+    np.testing.assert_allclose(st.reflectance(wl, 30.0, backend="drjit", precision="double"),
+                               st.reflectance(wl, 30.0), atol=1e-12)
+
+
+def test_dispersive_stack_in_drjit_matches_numpy():
+    st = Stack([Layer("bk7", 200), Layer(Cauchy(1.9, 0.02, k=0.01), 70)], 1.0, "fused_silica")
+    wl = np.linspace(400, 800, 41)[:, None]
+    np.testing.assert_allclose(st.reflectance(wl, [0.0, 45.0], backend="drjit", precision="double"),
+                               st.reflectance(wl, [0.0, 45.0]), atol=1e-12)
+
+
+def test_json_form_of_the_issue_round_trips(tmp_path):
+    text = ('{"incident": 1.0, "substrate": 1.56, "layers": [{"index": 1.56, "thickness_nm": 90},'
+            '{"index": [2.0, 1.0], "thickness_nm": 50}, {"material": "chitin", "thickness_nm": 90}]}')
+    st = Stack.from_json(text)
+    assert [l.thickness_nm for l in st.layers] == [90, 50, 90]
+    assert st.layers[1].material.nk(500.0) == 2.0 + 1.0j
+    assert st.layers[2].material.name == "chitin"
+    p = tmp_path / "stack.json"
+    st.save(p)
+    back = Stack.load(p)
+    assert back == st
+    np.testing.assert_array_equal(back.reflectance([450.0, 550.0], 20.0), st.reflectance([450.0, 550.0], 20.0))
+    assert json.loads(back.to_json()) == json.loads(st.to_json())
+
+
+def test_json_repeat_and_dispersive_materials(tmp_path):
+    (tmp_path / "n.csv").write_text("300,1.5,0\n900,1.6,0.1\n")
+    d = {"incident": "air", "substrate": {"type": "sellmeier", "B": [1.0], "C": [0.01]},
+         "layers": [{"index": 1.56, "thickness_nm": 90}, {"material": {"type": "tabulated", "csv": "n.csv"},
+                                                           "thickness_nm": 90}], "repeat": 6}
+    (tmp_path / "s.json").write_text(json.dumps(d))
+    st = Stack.load(tmp_path / "s.json")
+    assert len(st) == 12
+    assert st.layers[3].material.nk(600.0) == pytest.approx(1.55 + 0.05j)
+    back = Stack.from_dict(json.loads(st.to_json()), base_dir=tmp_path)
+    wl = np.linspace(400, 800, 9)
+    np.testing.assert_array_equal(back.reflectance(wl, 30.0), st.reflectance(wl, 30.0))
+
+
+def test_periodic_and_paper_helpers():
+    st = Stack.periodic([Layer(1.56, 90), Layer(1.40, 90)], 6, 1.0, 1.56)
+    assert st == Stack.paper()
+    assert [l.material.n for l in st.layers[:3]] == [1.56, 1.40, 1.56]
+    rev = st.reversed()
+    assert rev.incident == st.substrate and rev.layers[0] == st.layers[-1]
+
+
+@pytest.mark.parametrize("bad,match", [
+    (lambda: Layer(1.5, -1.0), "thickness_nm must be finite and >= 0, got -1.0"),
+    (lambda: Layer(1.5, float("nan")), "thickness_nm must be finite"),
+    (lambda: Layer(1.5, float("inf")), "thickness_nm must be finite"),
+    (lambda: Layer(float("nan"), 10), "must be finite"),
+    (lambda: Layer((1.5, -0.1), 10), "k must be >= 0"),
+    (lambda: Layer((1.5, float("inf")), 10), "must be finite"),
+    (lambda: Layer("unobtainium", 10), "unknown material 'unobtainium'"),
+    (lambda: Layer(0.0, 10), "must not be 0"),
+    (lambda: Stack.paper().reflectance(0.0, 10.0), "wavelength_nm must be finite and > 0 nm, got 0.0"),
+    (lambda: Stack.paper().reflectance(-5.0, 10.0), "wavelength_nm"),
+    (lambda: Stack.paper().reflectance(500.0, float("nan")), r"angle_deg must be in \[0, 90\] degrees, got nan"),
+    (lambda: Stack.paper().reflectance(500.0, 91.0), "angle_deg"),
+    (lambda: Stack.paper().reflectance(500.0, -1.0), "angle_deg"),
+    (lambda: Stack.paper().reflectance(500.0, 10.0, polarization="x"), "polarization"),
+    (lambda: Stack.paper().reflectance(500.0, 10.0, backend="torch"), "backend"),
+    (lambda: Stack.paper().reflectance(500.0, 10.0, precision="single"), "double precision only"),
+    (lambda: Stack([], (1.5, 0.1), 1.0).reflectance(500.0, 10.0), "incident medium .* absorbs"),
+    (lambda: Stack.from_json("{not json"), "malformed"),
+    (lambda: Stack.from_dict({"layers": [{"index": 1.5}]}), "thickness_nm"),
+    (lambda: Stack.from_dict({"layers": [{"index": 1.5, "thickness_nm": 1, "colour": 2}]}), "unknown key"),
+    (lambda: Stack.from_dict({"layers": [], "substrat": 1.5}), "unknown key"),
+    (lambda: Stack.from_dict({"layers": [{"index": 1.5, "material": "chitin", "thickness_nm": 1}]}), "exactly one"),
+    (lambda: Stack.from_dict({"layers": [{"index": 1.5, "thickness_nm": -3}]}), r"layers\[0\].*thickness_nm"),
+    (lambda: as_material({"type": "plasma"}), "unknown material type"),
+    (lambda: Sellmeier((1.0,), (0.25,)), "resonance"),
+    (lambda: Stack.load("/nonexistent/stack.json"), "does not exist"),
+])
+def test_bad_input_gives_a_clear_error(bad, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        bad()
+
+
+def test_type_errors_name_the_parameter():
+    with pytest.raises(TypeError, match="thickness_nm"):
+        Layer(1.5, "90")
+    with pytest.raises(TypeError, match="index"):
+        Layer(object(), 90)
+    with pytest.raises(TypeError, match="layers"):
+        Stack(Layer(1.5, 90))
