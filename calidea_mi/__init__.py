@@ -52,3 +52,9 @@ check_llvm()  # one warning line with the fix, instead of a JIT abort at the fir
 from . import plugins  # noqa: E402
 
 plugins.install()
+
+from .spectrometer import (Detector, MeasuredSpectrum, Source, SpectralBins,  # noqa: E402
+                           flat_spectrum, paper_setup, reciprocal_spectrum)
+
+__all__ += ["Source", "Detector", "SpectralBins", "paper_setup", "MeasuredSpectrum",
+            "flat_spectrum", "reciprocal_spectrum"]

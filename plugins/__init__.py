@@ -10,7 +10,10 @@ from __future__ import annotations
 import importlib
 
 #: plugin name -> module (inside this package) that defines ``make(mi)``.
-PLUGINS: dict[str, str] = {}
+PLUGINS: dict[str, str] = {
+    "multilayer": "multilayer",
+    "rough_multilayer": "rough_multilayer",
+}
 
 _registered: set[tuple[str, str]] = set()
 _installed = False

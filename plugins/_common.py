@@ -1,0 +1,438 @@
+"""Glue shared by the multilayer BSDFs: reading the stack from Mitsuba properties, the
+differentiable parameters exposed through ``traverse``, and the per-path multilayer response
+(exact Dr.Jit recursion or precomputed table) in the variant's colour representation.
+
+Nothing here does optics: the numbers come from :mod:`calidea_mi.optics`.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from calidea_mi.optics import ConstantIndex, Layer, Stack, as_material
+from calidea_mi.optics.cmath import DrComplex
+from calidea_mi.optics.drjit_backend import stack_response
+from calidea_mi.optics.table import ResponseTable
+
+#: Parameters common to every multilayer plugin: name -> one-line description (docs + checks).
+COMMON_PARAMETERS = {
+    "stack": "path of a JSON stack file (calidea_mi.optics.Stack.save); resolved like other scene files",
+    "layer_<i>_index": "real index n of layer i (0 = outermost, on the ext_ior side)",
+    "layer_<i>_k": "extinction coefficient k of layer i (default 0)",
+    "layer_<i>_material": "built-in material name of layer i, instead of an index",
+    "layer_<i>_thickness_nm": "thickness of layer i [nm]",
+    "repeat": "repeat the inline layer list this many times (default 1)",
+    "ext_ior": "index (or built-in name) of the exterior medium, the side the normal points to "
+               "(default: the stack file's incident medium, else 1.0)",
+    "int_ior": "index (or built-in name) of the substrate (default: the stack file's substrate, else 1.56)",
+    "int_k": "extinction coefficient of the substrate (default 0); k > 0 drops the transmitted lobe",
+    "transmission": "keep the transmitted lobe (default: true unless the substrate absorbs)",
+    "method": "'table' (precomputed R(lambda, cos theta), default) or 'exact' (layer recursion per sample, differentiable)",
+    "table_step_nm": "wavelength step of the table [nm] (default 0.25)",
+    "table_cos_samples": "cos(theta) nodes of the table (default 512)",
+    "rgb_wavelengths": "RGB variants, method 'exact': quadrature wavelengths per evaluation (default 16)",
+}
+
+_LAYER_KEY = re.compile(r"^layer_(\d+)_(index|k|material|thickness_nm)$")
+
+
+#: A side's table is used only if its measured max interpolation error (any channel) is below this.
+TABLE_TOLERANCE = 1e-4
+
+
+class PluginError(ValueError):
+    """A bad plugin parameter; the message names the plugin, the parameter and the value."""
+
+
+def _get(props, key):
+    props.mark_queried(key) if hasattr(props, "mark_queried") else None
+    return props[key]
+
+
+def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
+    """Read and validate a multilayer description from Mitsuba ``Properties``.
+
+    Returns a dict with ``stack`` (Stack), ``transmission`` (bool), ``method``, table settings,
+    ``rgb_wavelengths`` and the values of ``allowed_extra`` keys that were given.
+    """
+    keys = list(props.keys())
+    fixed = {k for k in COMMON_PARAMETERS if "<i>" not in k} | set(allowed_extra)
+    for key in keys:
+        if key not in fixed and not _LAYER_KEY.match(key):
+            allowed = ", ".join(sorted(COMMON_PARAMETERS) + sorted(allowed_extra))
+            raise PluginError(f"{plugin}: unknown parameter '{key}' (allowed: {allowed})")
+
+    def number(key, default=None, minimum=None, integer=False):
+        if key not in keys:
+            return default
+        value = _get(props, key)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not ok or (integer and not float(value).is_integer()) or not np.isfinite(float(value)):
+            kind = "an integer" if integer else "a finite number"
+            raise PluginError(f"{plugin}: parameter '{key}' must be {kind}, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise PluginError(f"{plugin}: parameter '{key}' must be >= {minimum}, got {value!r}")
+        return int(value) if integer else float(value)
+
+    def medium(key, default):
+        if key not in keys:
+            return default
+        value = _get(props, key)
+        try:
+            return as_material(value, key)
+        except (ValueError, TypeError) as e:
+            raise PluginError(f"{plugin}: parameter '{key}': {e}") from None
+
+    # --- layers: from a file, or inline
+    layer_keys = {}
+    for key in keys:
+        m = _LAYER_KEY.match(key)
+        if m:
+            layer_keys.setdefault(int(m.group(1)), {})[m.group(2)] = key
+    file_stack = None
+    if "stack" in keys:
+        if layer_keys:
+            raise PluginError(f"{plugin}: give either 'stack' (a file) or inline layer_<i>_* parameters, not both")
+        path = _get(props, "stack")
+        if not isinstance(path, str):
+            raise PluginError(f"{plugin}: parameter 'stack' must be a file path string, got {path!r}")
+        resolved = _resolve(path)
+        try:
+            file_stack = Stack.load(resolved)
+        except (ValueError, TypeError) as e:
+            raise PluginError(f"{plugin}: parameter 'stack' ({path}): {e}") from None
+        layers = list(file_stack.layers)
+    else:
+        layers = []
+        if layer_keys and sorted(layer_keys) != list(range(len(layer_keys))):
+            raise PluginError(f"{plugin}: layers must be numbered 0..{len(layer_keys) - 1} without gaps, "
+                              f"got {sorted(layer_keys)}")
+        for i in range(len(layer_keys)):
+            spec = layer_keys[i]
+            if ("index" in spec) == ("material" in spec):
+                raise PluginError(f"{plugin}: layer {i} needs exactly one of 'layer_{i}_index' or "
+                                  f"'layer_{i}_material'")
+            if "thickness_nm" not in spec:
+                raise PluginError(f"{plugin}: layer {i} needs 'layer_{i}_thickness_nm'")
+            thickness = number(spec["thickness_nm"], minimum=0.0)
+            if "material" in spec:
+                if "k" in spec:
+                    raise PluginError(f"{plugin}: 'layer_{i}_k' goes with 'layer_{i}_index', not a material name")
+                mat = medium(spec["material"], None)
+            else:
+                n = number(spec["index"], minimum=0.0)
+                k = number(spec["k"], 0.0, minimum=0.0) if "k" in spec else 0.0
+                try:
+                    mat = ConstantIndex(n, k)
+                except ValueError as e:
+                    raise PluginError(f"{plugin}: layer {i}: {e}") from None
+            layers.append(Layer(mat, thickness))
+    repeat = number("repeat", 1, minimum=0, integer=True)
+    if repeat != 1 and file_stack is not None:
+        raise PluginError(f"{plugin}: 'repeat' applies to inline layers; put the repetition in the stack file")
+    layers = layers * repeat
+
+    ext = medium("ext_ior", file_stack.incident if file_stack else ConstantIndex(1.0, name="air"))
+    sub = medium("int_ior", file_stack.substrate if file_stack else ConstantIndex(1.56, name="chitin"))
+    int_k = number("int_k", None, minimum=0.0)
+    if int_k is not None:
+        if not sub.is_constant():
+            raise PluginError(f"{plugin}: 'int_k' needs a constant int_ior, got {sub.name!r}")
+        sub = ConstantIndex(sub.n, int_k)
+    for key, m in (("ext_ior", ext), ("int_ior", sub)):
+        if not m.is_constant():
+            raise PluginError(f"{plugin}: parameter '{key}' must be non-dispersive (one refraction direction "
+                              f"per path), got material {m.name!r}; put dispersive media in the layers")
+    if ext.k != 0:
+        raise PluginError(f"{plugin}: parameter 'ext_ior' must not absorb (k = {ext.k})")
+    stack = Stack(layers, ext, sub)
+
+    absorbing = sub.k > 0
+    transmission = not absorbing
+    if "transmission" in keys:
+        transmission = _get(props, "transmission")
+        if not isinstance(transmission, bool):
+            raise PluginError(f"{plugin}: parameter 'transmission' must be a boolean, got {transmission!r}")
+        if transmission and absorbing:
+            raise PluginError(f"{plugin}: 'transmission' cannot be true with an absorbing substrate "
+                              f"(int_k = {sub.k}): refraction into an absorber is not a ray")
+    method = _get(props, "method") if "method" in keys else "table"
+    if method not in ("table", "exact"):
+        raise PluginError(f"{plugin}: parameter 'method' must be 'table' or 'exact', got {method!r}")
+    for m in [l.material for l in layers]:
+        try:
+            m.check_range(360.0, 830.0, who=plugin)
+        except ValueError as e:
+            raise PluginError(f"{plugin}: {e} (Mitsuba samples 360-830 nm)") from None
+    cfg = dict(stack=stack, transmission=bool(transmission), method=method,
+               table_step_nm=number("table_step_nm", 0.25, minimum=1e-3),
+               table_cos_samples=number("table_cos_samples", 512, minimum=2, integer=True),
+               rgb_wavelengths=number("rgb_wavelengths", 16, minimum=2, integer=True))
+    for key in allowed_extra:
+        if key in keys:
+            cfg[key] = _get(props, key)
+    return cfg
+
+
+def _resolve(path: str) -> Path:
+    try:
+        import mitsuba as mi
+        resolved = Path(str(mi.file_resolver().resolve(path)))
+    except Exception:  # no Mitsuba thread (plain Python use)
+        resolved = Path(path)
+    return resolved
+
+
+def rgb_channel_weights(wavelengths_nm: np.ndarray, mono: bool = False) -> np.ndarray:
+    """Weights w[c, j] turning a reflectance sampled at ``wavelengths_nm`` into linear sRGB (or
+    luminance Y if ``mono``) under D65: channel = sum_j w[c, j] R(lambda_j), with R = 1 giving 1.
+
+    Riemann weights of D65 x the sRGB colour-matching functions (CIE 1931 2-degree CMFs mapped
+    through colour-science's XYZ -> sRGB matrix).
+    """
+    import colour
+    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
+    d65 = colour.SDS_ILLUMINANTS["D65"]
+    wl = np.asarray(wavelengths_nm, dtype=np.float64)
+    xyz = np.stack([np.interp(wl, cmfs.wavelengths, cmfs.values[:, i], left=0, right=0) for i in range(3)])
+    s = np.interp(wl, d65.wavelengths, d65.values, left=0, right=0)
+    step = np.gradient(wl) if len(wl) > 1 else np.ones(1)
+    weights_xyz = xyz * s * step
+    if mono:
+        w = weights_xyz[1:2]
+    else:
+        w = colour.RGB_COLOURSPACES["sRGB"].matrix_XYZ_to_RGB @ weights_xyz
+    return w / w.sum(axis=1, keepdims=True)
+
+
+class LayerResponse:
+    """The multilayer response for one BSDF instance, in the active variant's representation.
+
+    ``evaluate(wavelengths, cos_abs, front)`` returns per-path channel values:
+    ``(R, T)`` (unpolarized spectral, RGB or mono) or the eight polarized channels of
+    :data:`calidea_mi.optics.table.CHANNELS` (each an ``UnpolarizedSpectrum``), for light hitting
+    the front (``front`` True: from ext_ior) or the back (from the substrate).
+    """
+
+    def __init__(self, mi, plugin: str, cfg: dict):
+        self.mi = mi
+        self.plugin = plugin
+        self.stack: Stack = cfg["stack"]
+        self.transmission: bool = cfg["transmission"]
+        self.method: str = cfg["method"]
+        self.table_step_nm = cfg["table_step_nm"]
+        self.table_cos_samples = cfg["table_cos_samples"]
+        self.polarized = bool(mi.is_polarized)
+        self.spectral = bool(mi.is_spectral)
+        self.rgb = bool(mi.is_rgb)
+        self.mono = bool(mi.is_monochromatic)
+        self.mode = "polarized" if self.polarized else "unpolarized"
+        self.scalar = mi.variant().startswith("scalar")
+        if self.scalar and self.method == "table":
+            self.method = "exact"  # scalar variants trace one path at a time: no gathers
+        if not self.spectral:
+            self.rgb_wl = np.linspace(380.0, 780.0, cfg["rgb_wavelengths"])
+            self.rgb_w = rgb_channel_weights(self.rgb_wl, mono=self.mono)
+        self._init_parameters()
+        self._build_tables()
+
+    # ------------------------------------------------------------ parameters (traverse)
+    def _init_parameters(self):
+        Float = self.mi.Float
+        self.thickness = [Float(l.thickness_nm) for l in self.stack.layers]
+        self.index_n, self.index_k = {}, {}
+        for i, layer in enumerate(self.stack.layers):
+            if isinstance(layer.material, ConstantIndex):
+                self.index_n[i] = Float(layer.material.n)
+                self.index_k[i] = Float(layer.material.k)
+
+    def traverse(self, cb):
+        flags = self.mi.ParamFlags
+        diff = flags.Differentiable if self.method == "exact" else flags.NonDifferentiable
+        for i, d in enumerate(self.thickness):
+            cb.put(f"layer_{i}_thickness_nm", d, diff)
+        for i in self.index_n:
+            cb.put(f"layer_{i}_index", self.index_n[i], diff)
+            cb.put(f"layer_{i}_k", self.index_k[i], diff)
+
+    def parameters_changed(self, keys=()):
+        """Rebuild the Python-side stack (and tables) from the traversed values."""
+        layers = []
+        for i, layer in enumerate(self.stack.layers):
+            d = float(self.thickness[i][0] if not self.scalar else self.thickness[i])
+            mat = layer.material
+            if i in self.index_n:
+                n = float(self.index_n[i][0] if not self.scalar else self.index_n[i])
+                k = float(self.index_k[i][0] if not self.scalar else self.index_k[i])
+                try:
+                    mat = ConstantIndex(n, k)
+                except ValueError as e:
+                    raise PluginError(f"{self.plugin}: layer {i}: {e}") from None
+            try:
+                layers.append(Layer(mat, d))
+            except ValueError as e:
+                raise PluginError(f"{self.plugin}: layer {i}: {e}") from None
+        self.stack = Stack(layers, self.stack.incident, self.stack.substrate)
+        self._build_tables()
+
+    # ------------------------------------------------------------ tables
+    def _build_tables(self):
+        self.tables = None
+        self.table_errors = []
+        if self.method != "table":
+            for m in [self.stack.incident, self.stack.substrate] + [l.material for l in self.stack.layers]:
+                m.prepare_drjit(self.mi.Float)
+            return
+        sides = [self.stack] + ([self.stack.reversed()] if self.transmission else [])
+        for m in [self.stack.incident, self.stack.substrate] + [l.material for l in self.stack.layers]:
+            m.prepare_drjit(self.mi.Float)  # the exact path may serve a side whose table is too coarse
+        if self.spectral:
+            self.tables = []
+            self.table_errors = []
+            for s in sides:
+                table = ResponseTable(s, (360.0, 830.0), self.table_step_nm, self.table_cos_samples, self.mode)
+                err = max(table.max_error(n_probe=4096).values())
+                self.table_errors.append(err)
+                if err > TABLE_TOLERANCE:
+                    # e.g. the substrate side, where R has a sqrt kink at the critical angle:
+                    # interpolation would be off by more than the bound, so this side stays exact
+                    self.tables.append(None)
+                    continue
+                table.prepare_drjit(self.mi.Float)
+                self.tables.append(table)
+        else:
+            # RGB / mono: integrate the spectrum per channel once, on a fine grid: a table in cos only
+            wl = np.arange(360.0, 830.0 + 1e-9, 1.0)
+            w = rgb_channel_weights(wl, mono=self.mono)
+            cos = np.linspace(0.0, 1.0, self.table_cos_samples)
+            self.tables = []
+            for s in sides:
+                resp = s.amplitudes(wl[:, None], np.degrees(np.arccos(cos)))
+                R = 0.5 * (resp.R_s + resp.R_p)
+                T = 0.5 * (resp.T_s + resp.T_p)
+                chans = np.concatenate([w @ R, w @ T])          # (2 * n_channels, n_cos)
+                flat = self.mi.Float(chans.T.astype(np.float32).ravel())
+                import drjit as dr
+                dr.eval(flat)
+                self.tables.append((flat, chans.shape[0]))
+
+    # ------------------------------------------------------------ evaluation
+    def _exact(self, stack_side, reverse: bool, wl, cos_abs, want_t: bool):
+        n_layers = len(self.thickness)
+        order = list(range(n_layers))[::-1] if reverse else list(range(n_layers))
+        thickness = [self.thickness[i] for i in order]
+        nk = {j: DrComplex(self.index_n[i], self.index_k[i]) for j, i in enumerate(order) if i in self.index_n}
+        return stack_response(stack_side, wl, cos_abs, thickness_nm=thickness, nk=nk, transmission=want_t,
+                              double=False)
+
+    def _side(self, side: int, wl, cos_abs):
+        """Channels for one side (0 front, 1 back) as a list of arrays shaped like ``wl``."""
+        mi = self.mi
+        if self.method == "table" and self.spectral and self.tables[side] is not None:
+            return self.tables[side].lookup_drjit(wl, cos_abs)
+        if self.method == "table" and not self.spectral:
+            return self._rgb_table(side, cos_abs)
+        stack_side = self.stack if side == 0 else self.stack.reversed()
+        resp = self._exact(stack_side, side == 1, wl, cos_abs, self.transmission)
+        if self.mode == "unpolarized":
+            return [0.5 * (resp.R_s + resp.R_p), 0.5 * (resp.T_s + resp.T_p)]
+        rr = resp.r_s.conj() * resp.r_p
+        tt = resp.t_s.conj() * resp.t_p
+        ts2 = resp.t_s.re * resp.t_s.re + resp.t_s.im * resp.t_s.im
+        tp2 = resp.t_p.re * resp.t_p.re + resp.t_p.im * resp.t_p.im
+        import drjit as dr
+        prod = ts2 * tp2
+        f = dr.select(prod > 0, dr.safe_sqrt(resp.T_s * resp.T_p / dr.select(prod > 0, prod, 1.0)), 0.0)
+        return [resp.R_s, resp.R_p, rr.re, rr.im, resp.T_s, resp.T_p, tt.re * f, tt.im * f]
+
+    def _rgb_table(self, side, cos_abs):
+        import drjit as dr
+        mi = self.mi
+        flat, n_ch = self.tables[side]
+        n_cos = self.table_cos_samples
+        t = dr.clip(cos_abs, 0.0, 1.0) * (n_cos - 1)
+        j = dr.minimum(mi.UInt32(t), n_cos - 2)
+        w = t - mi.Float(j)
+        vals = []
+        for c in range(n_ch):
+            v0 = dr.gather(mi.Float, flat, j * n_ch + c)
+            v1 = dr.gather(mi.Float, flat, (j + 1) * n_ch + c)
+            vals.append(dr.lerp(v0, v1, w))
+        half = n_ch // 2
+        Color = mi.UnpolarizedSpectrum
+        return [Color(*vals[:half]), Color(*vals[half:])]
+
+    def evaluate(self, wavelengths, cos_abs, front):
+        """Channel values (``UnpolarizedSpectrum`` each) for hits on the front or back side."""
+        import drjit as dr
+        U = self.mi.UnpolarizedSpectrum
+        if not self.spectral and self.method == "exact":
+            return self._rgb_exact(cos_abs, front)
+        wl = wavelengths if self.spectral else None
+        # literal or per-ray results (e.g. a stack without dispersion) become one value per lane
+        front_vals = [U(v) for v in self._side(0, wl, cos_abs)]
+        if not self.transmission:
+            # no transmitted lobe: nothing is ever inside; a back-side hit is absorbed
+            return [dr.select(front, v, 0.0) for v in front_vals]
+        back_vals = [U(v) for v in self._side(1, wl, cos_abs)]
+        return [dr.select(front, a, b) for a, b in zip(front_vals, back_vals)]
+
+    def _rgb_exact(self, cos_abs, front):
+        """RGB / mono with the exact recursion: quadrature over ``rgb_wavelengths`` points."""
+        import drjit as dr
+        mi = self.mi
+        n_ch = self.rgb_w.shape[0]
+        acc_R = [0.0] * n_ch
+        acc_T = [0.0] * n_ch
+        for j, lam in enumerate(self.rgb_wl):
+            wl = mi.Float(float(lam)) + 0.0 * cos_abs
+            R, T = self._side(0, wl, cos_abs)
+            if self.transmission:
+                Rb, Tb = self._side(1, wl, cos_abs)
+                R, T = dr.select(front, R, Rb), dr.select(front, T, Tb)
+            else:
+                R, T = dr.select(front, R, 0.0), dr.select(front, T, 0.0)
+            for c in range(n_ch):
+                acc_R[c] = acc_R[c] + float(self.rgb_w[c, j]) * R
+                acc_T[c] = acc_T[c] + float(self.rgb_w[c, j]) * T
+        Color = mi.UnpolarizedSpectrum
+        return [Color(*acc_R), Color(*acc_T)]
+
+    def describe(self) -> str:
+        s = self.stack
+        layers = ", ".join(f"{l.material.name}/{l.thickness_nm:g}nm" for l in s.layers[:6])
+        more = f", ... ({len(s.layers)} layers)" if len(s.layers) > 6 else ""
+        return (f"  ext_ior = {s.incident.name}, int_ior = {s.substrate.name},\n"
+                f"  layers = [{layers}{more}],\n  transmission = {self.transmission}, method = {self.method}")
+
+
+def mueller_from_channels(mi, a2, b2, re, im):
+    """Mueller matrix in Mitsuba's convention from |a_s|^2, |a_p|^2 and a_s* a_p (re, im) of the
+    solver (calidea's amplitudes are the complex conjugates of Mitsuba's, whose phases follow
+    exp(+i omega t): Mitsuba's sin(delta) is -Im(conj(r_s) r_p))."""
+    U = mi.UnpolarizedSpectrum
+    a = 0.5 * (a2 + b2)
+    b = 0.5 * (a2 - b2)
+    c_cos = U(re)
+    c_sin = U(-im)
+    z = U(0.0)
+    return mi.Spectrum(a, b, z, z,
+                       b, a, z, z,
+                       z, z, c_cos, -c_sin,
+                       z, z, c_sin, c_cos)
+
+
+def rotate_to_stokes_frames(mi, weight, wo_hat, wi_hat):
+    """Rotate a Mueller matrix expressed in s/p axes of the plane of incidence (normal +z of the
+    local frame) into the implicit Stokes bases of ``-wo_hat`` and ``wi_hat``, as dielectric.cpp."""
+    import drjit as dr
+    n = mi.Vector3f(0, 0, 1)
+    s_in = dr.cross(n, -wo_hat)
+    s_out = dr.cross(n, wi_hat)
+    collinear = dr.all(s_in == mi.Vector3f(0))
+    s_in = dr.select(collinear, mi.Vector3f(1, 0, 0), dr.normalize(s_in))
+    s_out = dr.select(collinear, mi.Vector3f(1, 0, 0), dr.normalize(s_out))
+    return mi.mueller.rotate_mueller_basis(weight, -wo_hat, s_in, mi.mueller.stokes_basis(-wo_hat),
+                                           wi_hat, s_out, mi.mueller.stokes_basis(wi_hat))

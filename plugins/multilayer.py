@@ -1,0 +1,149 @@
+"""``multilayer``: a smooth planar multilayer (thin-film stack) on a substrate, as a Mitsuba BSDF.
+
+Delta reflection and delta transmission (refraction into the substrate), like the built-in
+``dielectric``, with the reflectance and transmittance of the whole stack from
+:mod:`calidea_mi.optics` at each spectral sample. Hit from the back (inside the substrate), the
+stack is seen reversed. One lobe is chosen per path with probability p = mean over the path's
+wavelengths of R; each wavelength is weighted R / p (or T / (1 - p), times eta^2 in radiance
+transport). Polarized variants return the Mueller matrices of r_s, r_p (t_s, t_p) rotated into
+Mitsuba's Stokes frames as ``dielectric.cpp`` does; RGB / mono variants integrate the spectrum
+over each channel's response (D65 x sRGB colour-matching functions), never one wavelength per
+channel.
+
+XML parameters
+--------------
+=========================  ========  ==============================================================
+``stack``                  string    JSON stack file (``calidea_mi.optics.Stack.save``)
+``layer_<i>_index``        float     index n of layer i, 0 = outermost (on the ``ext_ior`` side)
+``layer_<i>_k``            float     extinction coefficient of layer i (default 0)
+``layer_<i>_material``     string    built-in material name instead of an index
+``layer_<i>_thickness_nm`` float     thickness of layer i [nm]
+``repeat``                 integer   repeats the inline layer list (default 1)
+``ext_ior``                float|str exterior medium (default: the file's incident medium, else 1.0)
+``int_ior``                float|str substrate (default: the file's substrate, else 1.56, chitin)
+``int_k``                  float     substrate extinction; k > 0 drops the transmitted lobe
+``transmission``           boolean   keep the transmitted lobe (default: unless the substrate absorbs)
+``method``                 string    ``table`` (default, precomputed, max error 1e-4 in R) or ``exact``
+``table_step_nm``          float     table wavelength step [nm] (default 0.25)
+``table_cos_samples``      integer   table cos(theta) nodes (default 512)
+``rgb_wavelengths``        integer   RGB/mono with ``exact``: quadrature points (default 16)
+=========================  ========  ==============================================================
+
+Example (the paper's 12-layer chitin mirror)::
+
+    <bsdf type="multilayer">
+        <float name="layer_0_index" value="1.56"/>
+        <float name="layer_0_thickness_nm" value="90"/>
+        <float name="layer_1_index" value="1.40"/>
+        <float name="layer_1_thickness_nm" value="90"/>
+        <integer name="repeat" value="6"/>
+        <float name="int_ior" value="1.56"/>
+    </bsdf>
+
+``traverse`` exposes ``layer_<i>_thickness_nm``, ``layer_<i>_index`` and ``layer_<i>_k``
+(differentiable with ``method="exact"``; with ``table`` an update rebuilds the table).
+"""
+from __future__ import annotations
+
+from ._common import LayerResponse, mueller_from_channels, parse_stack, rotate_to_stokes_frames
+
+PLUGIN = "multilayer"
+
+
+def make(mi):
+    """The ``multilayer`` BSDF class for variant module ``mi``."""
+    import drjit as dr
+
+    class MultilayerBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            cfg = parse_stack(PLUGIN, props, {})
+            self.response = LayerResponse(mi, PLUGIN, cfg)
+            reflection = mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+            components = [reflection]
+            if cfg["transmission"]:
+                components.append(mi.BSDFFlags.DeltaTransmission | mi.BSDFFlags.FrontSide
+                                  | mi.BSDFFlags.BackSide | mi.BSDFFlags.NonSymmetric)
+            self.m_components = components
+            flags = components[0]
+            for c in components[1:]:
+                flags = flags | c
+            self.m_flags = flags
+
+        # ------------------------------------------------------------------ sampling
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            resp = self.response
+            cos_i = mi.Frame3f.cos_theta(si.wi)
+            front = cos_i >= 0
+            cos_abs = dr.abs(cos_i)
+            eta = resp.stack.substrate.n / resp.stack.incident.n
+            _, cos_t, eta_it, eta_ti = mi.fresnel(cos_i, mi.Float(eta))
+
+            has_r = ctx.is_enabled(mi.BSDFFlags.DeltaReflection, 0)
+            has_t = resp.transmission and ctx.is_enabled(mi.BSDFFlags.DeltaTransmission, 1)
+            chans = resp.evaluate(si.wavelengths, cos_abs, front)
+            if resp.polarized:
+                R_s, R_p, rr_re, rr_im, T_s, T_p, tt_re, tt_im = chans
+                R = 0.5 * (R_s + R_p)
+                T = 0.5 * (T_s + T_p)
+            else:
+                R, T = chans
+
+            bs = dr.zeros(mi.BSDFSample3f)
+            if has_r and has_t:
+                p_r = dr.detach(dr.mean(R))  # one lobe choice per path, for all its wavelengths
+                p_r = dr.clip(p_r, 0.0, 1.0)
+                # a lobe of zero probability is never chosen: keep 1 - p_r > 0 where chosen
+                selected_r = (sample1 <= p_r) & (p_r > 0) & active
+                selected_r |= (p_r >= 1) & active
+                bs.pdf = dr.select(selected_r, p_r, 1.0 - p_r)
+            elif has_r or has_t:
+                selected_r = mi.Bool(has_r) & active
+                bs.pdf = mi.Float(1.0)
+            else:
+                return bs, dr.zeros(mi.Spectrum)
+            selected_t = ~selected_r & active
+
+            bs.sampled_component = dr.select(selected_r, mi.UInt32(0), mi.UInt32(1))
+            bs.sampled_type = dr.select(selected_r, mi.UInt32(+mi.BSDFFlags.DeltaReflection),
+                                        mi.UInt32(+mi.BSDFFlags.DeltaTransmission))
+            bs.wo = dr.select(selected_r, mi.reflect(si.wi), mi.refract(si.wi, cos_t, eta_ti))
+            bs.eta = dr.select(selected_r, 1.0, eta_it)
+
+            pdf = dr.select(bs.pdf > 0, bs.pdf, 1.0)
+            radiance = ctx.mode == mi.TransportMode.Radiance
+            t_factor = dr.square(eta_ti) if radiance else 1.0
+            if resp.polarized:
+                wo_hat = bs.wo if radiance else si.wi
+                wi_hat = si.wi if radiance else bs.wo
+                M_r = mueller_from_channels(mi, R_s, R_p, rr_re, rr_im)
+                M_t = mueller_from_channels(mi, T_s, T_p, tt_re, tt_im)
+                weight = dr.select(selected_r, M_r, M_t * t_factor) * (1.0 / pdf)
+                weight = rotate_to_stokes_frames(mi, weight, wo_hat, wi_hat)
+            else:
+                weight = dr.select(selected_r, R, T * t_factor) / pdf
+            ok = active & (bs.pdf > 0)
+            bs.pdf = dr.select(ok, bs.pdf, 0.0)
+            return bs, dr.select(ok, weight, dr.zeros(mi.Spectrum))
+
+        def eval(self, ctx, si, wo, active=True):
+            return dr.zeros(mi.Spectrum)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return mi.Float(0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return dr.zeros(mi.Spectrum), mi.Float(0.0)
+
+        # ------------------------------------------------------------------ parameters
+        def traverse(self, cb):
+            self.response.traverse(cb)
+
+        def parameters_changed(self, keys=()):
+            self.response.parameters_changed(keys)
+
+        def to_string(self):
+            return f"MultilayerBSDF[\n{self.response.describe()}\n]"
+
+    MultilayerBSDF.__name__ = MultilayerBSDF.__qualname__ = "MultilayerBSDF"
+    return MultilayerBSDF
