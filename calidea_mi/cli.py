@@ -13,6 +13,8 @@ import sys
 COMMANDS = {
     "demo": "demo",
     "stack": "stack",
+    "mesh": "mesh",
+    "info": "info",
 }
 
 

@@ -248,3 +248,113 @@ def test_stack_file_parameter(tmp_path):
         _, wa = a.sample(mi.BSDFContext(), si, 0.5, mi.Point2f(0.5, 0.5))
         _, wb = b.sample(mi.BSDFContext(), si, 0.5, mi.Point2f(0.5, 0.5))
         np.testing.assert_allclose(_arr(wa), _arr(wb), atol=1e-7)
+
+
+# ---------------------------------------------------------------------------- rough multilayer
+def _rough(mi, **kw):
+    d = {"type": "rough_multilayer", "alpha": 0.2, "int_ior": 1.5}
+    d.update(kw)
+    return d
+
+
+# At several directions (near normal, some oblique) Mitsuba's own roughdielectric (GGX, visible
+# normals) fails this adapter's test with statistics identical to ours (our zero-layer lobe equals
+# it, see below): its sharp transmission peak is under-resolved. These two pass for both.
+@pytest.mark.parametrize("wi", [[0.6, 0.0, 0.8], [0.8, 0.3, -0.52]])
+@pytest.mark.parametrize("layers", [{}, {"layer_0_index": 2.0, "layer_0_thickness_nm": 110.0,
+                                         "layer_1_index": 1.3, "layer_1_thickness_nm": 200.0}])
+def test_rough_lobe_passes_chi2(wi, layers):
+    """sample() draws directions with the density that pdf() reports (mitsuba.chi2)."""
+    with mitsuba_variant("llvm_ad_rgb") as mi:
+        from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+        wi = [float(x) for x in np.array(wi) / np.linalg.norm(wi)]
+        sample_func, pdf_func = BSDFAdapter("rough_multilayer", _rough(mi, **layers), wi=wi)
+        chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample_func, pdf_func=pdf_func,
+                             sample_dim=3, seed=2)
+        assert chi2.run(), chi2.messages
+
+
+def test_rough_zero_layers_equal_roughdielectric():
+    import drjit as dr
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        ours = mi.load_dict(_rough(mi, alpha=0.3, int_ior=1.56, method="exact"))
+        ref = mi.load_dict({"type": "roughdielectric", "alpha": 0.3, "int_ior": 1.56, "ext_ior": 1.0,
+                            "distribution": "ggx"})
+        rng = np.random.default_rng(4)
+        n = 2000
+        th = rng.uniform(0, 1.5, n) * np.where(rng.random(n) < 0.5, 1, -1)
+        si = _si(mi, np.abs(th))
+        si.wi = mi.Vector3f(np.sin(np.abs(th)), np.zeros(n), np.cos(np.abs(th)) * np.sign(th))
+        wo = mi.warp.square_to_uniform_sphere(mi.Point2f(rng.random(n), rng.random(n)))
+        for mode in (mi.TransportMode.Radiance, mi.TransportMode.Importance):
+            ctx = mi.BSDFContext(mode)
+            e1, p1 = ours.eval_pdf(ctx, si, wo)
+            e2, p2 = ref.eval_pdf(ctx, si, wo)
+            np.testing.assert_allclose(_arr(e1), _arr(e2), rtol=1e-3, atol=1e-5)
+            np.testing.assert_allclose(_arr(p1), _arr(p2), rtol=1e-3, atol=1e-5)
+            s1 = mi.Float(rng.random(n))
+            s2 = mi.Point2f(rng.random(n), rng.random(n))
+            b1, w1 = ours.sample(ctx, si, s1, s2)
+            b2, w2 = ref.sample(ctx, si, s1, s2)
+            np.testing.assert_allclose(_arr(b1.wo), _arr(b2.wo), atol=1e-5)
+            np.testing.assert_allclose(_arr(w1), _arr(w2), rtol=1e-3, atol=1e-5)
+
+
+def test_rough_eval_is_reciprocal():
+    """For reflection, f(wi, wo) = f(wo, wi) (a multilayer facet reflects the same both ways)."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = mi.load_dict(_rough(mi, alpha=0.25, layer_0_index=1.56, layer_0_thickness_nm=90.0,
+                                   layer_1_index=1.4, layer_1_thickness_nm=90.0, repeat=6, int_ior=1.56))
+        rng = np.random.default_rng(5)
+        n = 1000
+        a = mi.warp.square_to_uniform_hemisphere(mi.Point2f(rng.random(n), rng.random(n)))
+        b = mi.warp.square_to_uniform_hemisphere(mi.Point2f(rng.random(n), rng.random(n)))
+        ctx = mi.BSDFContext()
+        si = _si(mi, np.zeros(n))
+        si.wi = a
+        f_ab = _arr(bsdf.eval(ctx, si, b)) / _arr(mi.Frame3f.cos_theta(b))
+        si.wi = b
+        f_ba = _arr(bsdf.eval(ctx, si, a)) / _arr(mi.Frame3f.cos_theta(a))
+        np.testing.assert_allclose(f_ab, f_ba, rtol=2e-3, atol=1e-6)
+        assert np.max(f_ab) > 0.1
+
+
+@pytest.mark.parametrize("transmission,int_k", [(True, None), (False, None), (False, 0.4)])
+def test_rough_white_furnace(transmission, int_k):
+    """Mean sampled weight = reflected + transmitted energy: <= 1 always; = 1 for a lossless
+    stack with transmission at low roughness (microfacet masking loses a little, as for
+    roughdielectric, whose albedo we reproduce)."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        kw = dict(alpha=0.05, layer_0_index=1.56, layer_0_thickness_nm=90.0, layer_1_index=1.4,
+                  layer_1_thickness_nm=90.0, repeat=6, int_ior=1.56, transmission=transmission)
+        if int_k is not None:
+            kw["int_k"] = int_k
+        bsdf = mi.load_dict(_rough(mi, **kw))
+        rng = np.random.default_rng(6)
+        n = 400000
+        for theta in (0.2, 0.8, 1.3):
+            si = _si(mi, np.full(n, theta))
+            # importance transport: weights carry energy (no eta^2 radiance scaling)
+            _, w = bsdf.sample(mi.BSDFContext(mi.TransportMode.Importance), si, mi.Float(rng.random(n)),
+                               mi.Point2f(rng.random(n), rng.random(n)))
+            albedo = _arr(w).mean(axis=1)
+            assert np.all(albedo <= 1.0 + 5e-3), albedo
+            if transmission:
+                np.testing.assert_allclose(albedo, 1.0, atol=1.5e-2)
+            else:
+                # reflection only: close to the flat stack's R at that angle (smooth limit)
+                R = np.array([PAPER.reflectance(l, np.degrees(theta)) if int_k is None else
+                              Stack.paper(substrate=(1.56, int_k)).reflectance(l, np.degrees(theta)) for l in LANES])
+                np.testing.assert_allclose(albedo, R, atol=0.05)
+
+
+def test_flat_spectrum_through_mitsuba_matches_the_optics_core():
+    """The acceptance check of the plugin issue: within 0.5 % at 15 and 45 degrees
+    (2^16 paths, 5 nm bins, randomized QMC; measured max 0.25 %)."""
+    bins = cm.SpectralBins.uniform(380, 780, 5)
+    for theta in (15.0, 45.0):
+        wl, R = cm.flat_spectrum(PAPER, theta, spp=2 ** 16)
+        ref = bins.average(lambda w: PAPER.reflectance(w, theta))
+        np.testing.assert_allclose(wl, bins.centers_nm)
+        rel = np.abs(R - ref) / ref
+        assert rel.max() < 5e-3, rel.max()

@@ -1,0 +1,689 @@
+"""Files: OpenEXR images (RGB and spectral), PNG previews, spectrum CSV tables.
+
+EXR goes through the ``OpenEXR`` Python package (3.x: ``OpenEXR.File`` with a header dict and
+a dict of channels holding NumPy arrays). Pixels are written as 32-bit float unless
+``half=True`` is asked for; the default ZIP compression is lossless, so a float32 image reads
+back bit for bit.
+
+Spectral images follow the channel naming of Fichet, Pacanowski and Wilkie, "An OpenEXR Layout
+for Spectral Images", JCGT 10(3), 1 (2021), which colour-science reads too
+(``colour.io.read_spectral_image_Fichet2021``): one channel per band, ``S0.<wavelength>nm`` for
+emissive images (radiance; Stokes component S0) and ``T.<wavelength>nm`` for reflective ones
+(reflectance or transmittance factors), the decimal separator being a comma because ``.``
+separates EXR layers. Wavelengths are zero-padded to 4 integer digits with 2 decimals, so that
+EXR's alphabetical channel order is the wavelength order: 400 nm -> ``S0.0400,00nm``,
+1064.5 nm -> ``S0.1064,50nm``. The header also carries ``spectralLayoutVersion = "1.0"`` and the
+band wavelengths as a float vector ``wavelengths_nm``.
+
+>>> from calidea_mi import io as cio
+>>> cio.write_rgb_exr("out.exr", rgb)                          # (H, W, 3) linear, float32
+>>> cio.write_spectral_exr("spec.exr", wavelength_nm, image)   # (H, W, N)
+>>> names, arrays, header = cio.read_exr("spec.exr")
+>>> spec = cio.read_spectral_exr("spec.exr")                   # .wavelength_nm, .image (H, W, N)
+"""
+from __future__ import annotations
+
+import csv
+import math
+import numbers
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = [
+    "ChannelInfo", "ExrImage", "SpectralImage", "exr_info", "list_channels",
+    "parse_spectral_channel_name", "read_exr", "read_spectral_exr", "read_spectrum_csv",
+    "spectral_channel_name", "write_exr", "write_png_preview", "write_rgb_exr",
+    "write_spectral_exr", "write_spectrum_csv",
+]
+
+#: Compression names -> OpenEXR enum member names. zip, zips, piz, rle, none are lossless;
+#: pxr24 (float32 -> 24 bit), b44, b44a (half only) and dwaa, dwab are lossy.
+COMPRESSIONS = {
+    "none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_COMPRESSION",
+    "zip": "ZIP_COMPRESSION", "piz": "PIZ_COMPRESSION", "pxr24": "PXR24_COMPRESSION",
+    "b44": "B44_COMPRESSION", "b44a": "B44A_COMPRESSION", "dwaa": "DWAA_COMPRESSION",
+    "dwab": "DWAB_COMPRESSION",
+}
+LOSSLESS = ("none", "rle", "zips", "zip", "piz")
+
+#: Spectral channel prefixes of the Fichet et al. (2021) layout.
+SPECTRAL_KINDS = {"emissive": "S0", "reflective": "T"}
+
+# A Fichet (2021) spectral channel: component S0..S3 or T, a number with an optional comma
+# decimal part and exponent, an optional SI prefix, then the unit (m or Hz).
+_SPECTRAL_RE = re.compile(
+    r"^(?P<component>S[0-3]|T)\.(?P<number>\d*,?\d*(?:[eE][-+]?\d+)?)"
+    r"(?P<prefix>Y|Z|E|P|T|G|M|k|h|da|d|c|m|u|n|p|f|a|z|y)?(?P<unit>m|Hz)$")
+_SI_EXPONENT = {"Y": 24, "Z": 21, "E": 18, "P": 15, "T": 12, "G": 9, "M": 6, "k": 3, "h": 2,
+                "da": 1, "": 0, "d": -1, "c": -2, "m": -3, "u": -6, "n": -9, "p": -12,
+                "f": -15, "a": -18, "z": -21, "y": -24}
+_SPEED_OF_LIGHT = 299792458.0  # [m/s]
+
+_RESERVED_ATTRIBUTES = ("channels", "dataWindow", "displayWindow", "compression", "type",
+                        "lineOrder", "pixelAspectRatio", "screenWindowCenter",
+                        "screenWindowWidth", "tiles", "chunkCount", "name", "version")
+
+
+def _openexr():
+    import OpenEXR
+    return OpenEXR
+
+
+def _path(path: Any, name: str = "path") -> Path:
+    if not isinstance(path, (str, Path)):
+        raise TypeError(f"{name} must be a str or pathlib.Path, got {path!r}")
+    return Path(path)
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+# --------------------------------------------------------------------------------------------
+
+def _attribute_value(key: str, value: Any):
+    """A Python/NumPy value in a form the OpenEXR binding stores (and reads back)."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (bool, np.bool_)):
+        return int(value)
+    if isinstance(value, numbers.Integral):
+        value = int(value)
+        if not -2**31 <= value < 2**31:
+            raise ValueError(f"attributes[{key!r}] = {value} does not fit EXR's 32-bit int")
+        return value
+    if isinstance(value, numbers.Real):
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"attributes[{key!r}] must be finite, got {value!r}")
+        return value  # stored as a 32-bit EXR float
+    if isinstance(value, (list, tuple, np.ndarray)):
+        arr = np.asarray(value)
+        if arr.ndim == 1 and arr.size and all(isinstance(x, str) for x in value):
+            return [str(x) for x in value]
+        if arr.dtype.kind in "biuf" and arr.ndim == 1 and arr.size:
+            arr = arr.astype(np.float32)
+            if not np.isfinite(arr).all():
+                raise ValueError(f"attributes[{key!r}] must be finite, got {value!r}")
+            return arr  # an EXR float vector
+    raise TypeError(f"attributes[{key!r}] must be a str, int, float, or a non-empty 1-D sequence "
+                    f"of numbers or of str, got {type(value).__name__}: {value!r}")
+
+
+def _header(attributes: Mapping[str, Any] | None, compression: str) -> dict:
+    OpenEXR = _openexr()
+    if not isinstance(compression, str) or compression.lower() not in COMPRESSIONS:
+        raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+    header = {"compression": getattr(OpenEXR, COMPRESSIONS[compression.lower()]),
+              "type": OpenEXR.scanlineimage}
+    if attributes is None:
+        return header
+    if not isinstance(attributes, Mapping):
+        raise TypeError(f"attributes must be a mapping name -> value, got {attributes!r}")
+    for key, value in attributes.items():
+        if not isinstance(key, str) or not key:
+            raise TypeError(f"attributes keys must be non-empty str, got {key!r}")
+        if key in _RESERVED_ATTRIBUTES:
+            raise ValueError(f"attributes[{key!r}] is a reserved EXR attribute; use the "
+                             f"writer's own arguments (compression=...) instead")
+        header[key] = _attribute_value(key, value)
+    return header
+
+
+def _channel_array(name: str, data: Any, half: bool, check_finite: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(data)
+    except (TypeError, ValueError):
+        raise TypeError(f"channel {name!r} must be an array of numbers") from None
+    if arr.dtype.kind not in "biuf":
+        raise TypeError(f"channel {name!r} must hold real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or 0 in arr.shape:
+        raise ValueError(f"channel {name!r} must be a non-empty 2-D (height, width) array, got "
+                         f"shape {arr.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported just below
+        out = np.ascontiguousarray(arr, dtype=np.float16 if half else np.float32)
+    if check_finite:
+        bad = ~np.isfinite(out)
+        if bad.any():
+            y, x = (int(i) for i in np.argwhere(bad)[0])
+            cause = ("overflows float16" if half else "overflows float32") \
+                if np.isfinite(arr[y, x]) else "is not finite"
+            raise ValueError(f"channel {name!r}: pixel (y={y}, x={x}) = {arr[y, x]!r} {cause} "
+                             f"({int(bad.sum())} such pixels; check_finite=False writes them)")
+    return out
+
+
+def write_exr(path: Any, channels: Mapping[str, Any], attributes: Mapping[str, Any] | None = None,
+              compression: str = "zip", half: bool = False, check_finite: bool = True) -> Path:
+    """Write named 2-D channels to a single-part scanline EXR file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        Output file; parent folders must exist.
+    channels : mapping str -> array_like (H, W)
+        Channel name -> pixels. Every channel has the same shape. EXR stores channels sorted
+        by name, whatever the order given.
+    attributes : mapping str -> value, optional
+        Extra header attributes: str, int (32-bit), float (stored as 32-bit float), or 1-D
+        sequences of numbers (32-bit float vector) or of str.
+    compression : str
+        One of :data:`COMPRESSIONS`; default ``"zip"`` (lossless).
+    half : bool
+        Store 16-bit half floats instead of 32-bit floats (default False: float32).
+    check_finite : bool
+        Refuse NaN and Inf pixels, and values that overflow the storage type (default True).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    OpenEXR = _openexr()
+    path = _path(path)
+    if not isinstance(channels, Mapping) or not channels:
+        raise ValueError(f"channels must be a non-empty mapping name -> (H, W) array, got "
+                         f"{type(channels).__name__}")
+    arrays = {}
+    shape = None
+    for name, data in channels.items():
+        if not isinstance(name, str) or not name:
+            raise TypeError(f"channel names must be non-empty str, got {name!r}")
+        arr = _channel_array(name, data, half, check_finite)
+        if shape is None:
+            shape = arr.shape
+        elif arr.shape != shape:
+            raise ValueError(f"channel {name!r} has shape {arr.shape}, the others {shape}")
+        arrays[name] = arr
+    header = _header(attributes, compression)
+    OpenEXR.File(header, arrays).write(str(path))
+    return path
+
+
+def _image_hwc(image: Any, name: str, depth: int | Sequence[int]) -> np.ndarray:
+    try:
+        arr = np.asarray(image)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be an array of numbers") from None
+    depths = (depth,) if isinstance(depth, int) else tuple(depth)
+    if arr.ndim != 3 or arr.shape[2] not in depths:
+        planes = " or ".join(map(str, depths))
+        raise ValueError(f"{name} must have shape (height, width, {planes}), got {arr.shape}")
+    return arr
+
+
+def write_rgb_exr(path: Any, rgb: Any, attributes: Mapping[str, Any] | None = None,
+                  compression: str = "zip", half: bool = False, check_finite: bool = True,
+                  alpha: Any = None) -> Path:
+    """Write a linear RGB(A) image: channels R, G, B (and A).
+
+    Parameters
+    ----------
+    rgb : array_like, shape (H, W, 3) or (H, W, 4)
+        Linear (scene-referred) RGB, e.g. linear sRGB; a 4th plane is alpha.
+    alpha : array_like, shape (H, W), optional
+        Alpha channel A, if ``rgb`` has 3 planes.
+    path, attributes, compression, half, check_finite
+        As in :func:`write_exr`.
+    """
+    arr = _image_hwc(rgb, "rgb", (3, 4))
+    channels = {"R": arr[..., 0], "G": arr[..., 1], "B": arr[..., 2]}
+    if arr.shape[2] == 4:
+        if alpha is not None:
+            raise ValueError("alpha given twice: rgb has 4 planes and alpha= is set")
+        channels["A"] = arr[..., 3]
+    elif alpha is not None:
+        channels["A"] = alpha
+    return write_exr(path, channels, attributes, compression, half, check_finite)
+
+
+def _check_kind(kind: Any) -> str:
+    if kind not in SPECTRAL_KINDS:
+        raise ValueError(f"kind must be one of {sorted(SPECTRAL_KINDS)}, got {kind!r}")
+    return SPECTRAL_KINDS[kind]
+
+
+def spectral_channel_name(wavelength_nm: float, kind: str = "emissive") -> str:
+    """EXR channel name of one spectral band, e.g. 400 -> ``"S0.0400,00nm"``.
+
+    Parameters
+    ----------
+    wavelength_nm : float
+        Band wavelength [nm], in (0, 10000), written with 2 decimals.
+    kind : {"emissive", "reflective"}
+        ``S0.`` (radiance) or ``T.`` (reflectance / transmittance factor) prefix.
+    """
+    prefix = _check_kind(kind)
+    if isinstance(wavelength_nm, bool) or not isinstance(wavelength_nm, numbers.Real):
+        raise TypeError(f"wavelength_nm must be a real number [nm], got {wavelength_nm!r}")
+    wl = float(wavelength_nm)
+    if not (math.isfinite(wl) and 0.0 < wl < 9999.995):
+        raise ValueError(f"wavelength_nm must be in (0, 10000) nm, got {wavelength_nm!r}")
+    return f"{prefix}.{wl:07.2f}".replace(".", ",").replace(",", ".", 1) + "nm"
+
+
+def parse_spectral_channel_name(name: str) -> tuple[str, float] | None:
+    """``(component, wavelength_nm)`` of a Fichet (2021) spectral channel name, else None.
+
+    Accepts the layout's general form (``S0.550nm``, ``T.550,5nm``, ``S1.5,5e2nm``,
+    ``S0.0,55um``, frequencies in Hz); ``component`` is ``"S0"``..``"S3"`` or ``"T"``.
+    """
+    if not isinstance(name, str):
+        return None
+    m = _SPECTRAL_RE.match(name)
+    if m is None or m["number"] in ("", ","):
+        return None
+    number = float(m["number"].replace(",", "."))
+    exponent = _SI_EXPONENT[m["prefix"] or ""]
+    if m["unit"] == "Hz":
+        hertz = number * 10.0 ** exponent
+        if hertz <= 0:
+            return None
+        return m["component"], _SPEED_OF_LIGHT / hertz * 1e9
+    shift = exponent + 9  # metres * 10**exponent -> nm, exact for "nm" (shift 0)
+    return m["component"], number * 10.0 ** shift if shift >= 0 else number / 10.0 ** -shift
+
+
+def write_spectral_exr(path: Any, wavelength_nm: Any, image: Any, kind: str = "emissive",
+                       rgb: Any = None, attributes: Mapping[str, Any] | None = None,
+                       compression: str = "zip", half: bool = False,
+                       check_finite: bool = True, units: str | None = None) -> Path:
+    """Write a spectral image, one channel per band (Fichet et al. 2021 layout).
+
+    Parameters
+    ----------
+    wavelength_nm : array_like, shape (N,)
+        Band wavelengths [nm], strictly increasing, distinct at 0.01 nm (the channel names'
+        resolution), in (0, 10000).
+    image : array_like, shape (H, W, N)
+        Band values: radiance (``kind="emissive"``) or reflectance factors (``"reflective"``).
+    kind : {"emissive", "reflective"}
+        Channel prefix ``S0.`` or ``T.`` (see the module docstring).
+    rgb : array_like, shape (H, W, 3), optional
+        A linear RGB rendering of the same image (e.g. from
+        :func:`calidea_mi.color.spectrum_to_srgb`), stored as R, G, B for ordinary viewers.
+    units : str, optional
+        Stored as ``emissiveUnits`` (emissive images), e.g. ``"W.m^-2.sr^-1"``.
+    path, attributes, compression, half, check_finite
+        As in :func:`write_exr`. ``wavelengths_nm`` and ``spectralLayoutVersion`` are set here.
+    """
+    prefix = _check_kind(kind)
+    try:
+        wl = np.asarray(wavelength_nm, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"wavelength_nm must be a 1-D array of numbers [nm], got "
+                        f"{wavelength_nm!r}") from None
+    if wl.ndim != 1 or wl.size == 0:
+        raise ValueError(f"wavelength_nm must be a non-empty 1-D array [nm], got shape {wl.shape}")
+    arr = _image_hwc(image, "image", wl.size)
+    names = [spectral_channel_name(float(w), kind) for w in wl]
+    if np.any(np.diff(wl) <= 0):
+        raise ValueError("wavelength_nm must be strictly increasing")
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ValueError(f"wavelength_nm: two bands round to the same channel name {dup!r} "
+                         f"(0.01 nm resolution)")
+    channels = {n: arr[..., i] for i, n in enumerate(names)}
+    if rgb is not None:
+        rgb_arr = _image_hwc(rgb, "rgb", 3)
+        if rgb_arr.shape[:2] != arr.shape[:2]:
+            raise ValueError(f"rgb has size {rgb_arr.shape[:2]}, image {arr.shape[:2]}")
+        channels.update({"R": rgb_arr[..., 0], "G": rgb_arr[..., 1], "B": rgb_arr[..., 2]})
+    attrs = dict(attributes or {})
+    for key in ("wavelengths_nm", "spectralLayoutVersion", "emissiveUnits"):
+        if key in attrs:
+            raise ValueError(f"attributes[{key!r}] is set by write_spectral_exr itself")
+    attrs["spectralLayoutVersion"] = "1.0"
+    attrs["wavelengths_nm"] = wl
+    if units is not None:
+        if not isinstance(units, str) or prefix != "S0":
+            raise ValueError(f"units must be a str and only applies to emissive images, got "
+                             f"{units!r} for kind {kind!r}")
+        attrs["emissiveUnits"] = units
+    return write_exr(path, channels, attrs, compression, half, check_finite)
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+# --------------------------------------------------------------------------------------------
+
+class ExrImage(NamedTuple):
+    """An EXR part read back: ``names, arrays, header = read_exr(path)``.
+
+    Attributes
+    ----------
+    channel_names : tuple of str
+        In file order (alphabetical, as EXR stores them).
+    arrays : dict str -> numpy.ndarray (H, W)
+        Pixels in their stored type: float32 (FLOAT), float16 (HALF) or uint32 (UINT).
+    header : dict
+        Header attributes (the OpenEXR binding's values; ``channels`` left out).
+    """
+
+    channel_names: tuple
+    arrays: dict
+    header: dict
+
+    def stack(self, names: Iterable[str]) -> np.ndarray:
+        """Channels ``names`` stacked on a last axis, shape (H, W, len(names))."""
+        names = list(names)
+        missing = [n for n in names if n not in self.arrays]
+        if missing:
+            raise ValueError(f"channel(s) {missing} not in this image; it has "
+                             f"{list(self.channel_names)}")
+        return np.stack([self.arrays[n] for n in names], axis=-1)
+
+    def rgb(self) -> np.ndarray:
+        """The R, G, B channels as an (H, W, 3) array."""
+        return self.stack(("R", "G", "B"))
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One channel of an EXR header: name, pixel type ("FLOAT", "HALF", "UINT"), sampling and
+    size [pixels]."""
+
+    name: str
+    pixel_type: str
+    x_sampling: int
+    y_sampling: int
+    width: int
+    height: int
+
+
+def _open(path: Any, header_only: bool):
+    OpenEXR = _openexr()
+    path = _path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such EXR file: {str(path)!r}")
+    try:
+        return OpenEXR.File(str(path), separate_channels=True, header_only=header_only)
+    except Exception as e:  # the binding raises RuntimeError / OpenEXR errors on bad files
+        raise ValueError(f"{str(path)!r} is not a readable OpenEXR file: {e}") from None
+
+
+def _check_part(f, part: Any, path) -> int:
+    if isinstance(part, bool) or not isinstance(part, numbers.Integral):
+        raise TypeError(f"part must be an int, got {part!r}")
+    n = len(f.parts)
+    if not 0 <= part < n:
+        raise ValueError(f"part must be in [0, {n}) for {str(path)!r}, got {part!r}")
+    return int(part)
+
+
+def _clean_header(header: dict) -> dict:
+    return {k: v for k, v in header.items() if k != "channels"}
+
+
+def read_exr(path: Any, part: int = 0) -> ExrImage:
+    """Read every channel and the header of one part of an EXR file (scanline or tiled).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+    part : int
+        Part index of a multi-part file (default 0).
+
+    Returns
+    -------
+    ExrImage
+        ``(channel_names, arrays, header)``; pixels keep their stored type (float32 for what
+        this module writes). Channels are never merged into an "RGB" array.
+    """
+    f = _open(path, header_only=False)
+    part = _check_part(f, part, path)
+    chans = f.channels(part)
+    names = tuple(chans.keys())
+    arrays = {n: np.asarray(chans[n].pixels) for n in names}
+    return ExrImage(names, arrays, _clean_header(f.header(part)))
+
+
+_PIXEL_TYPES = {np.dtype(np.float32): "FLOAT", np.dtype(np.float16): "HALF",
+                np.dtype(np.uint32): "UINT"}
+
+
+def _channel_infos(f, part: int) -> list[ChannelInfo]:
+    header_channels = {ch.name: ch for ch in f.header(part).get("channels", [])}
+    out = []
+    for name, ch in f.channels(part).items():
+        pix = np.asarray(ch.pixels)
+        meta = header_channels.get(name, ch)
+        out.append(ChannelInfo(name, _PIXEL_TYPES.get(pix.dtype, str(pix.dtype)),
+                               int(meta.xSampling), int(meta.ySampling),
+                               int(pix.shape[1]), int(pix.shape[0])))
+    return out
+
+
+def list_channels(path: Any, part: int = 0) -> list[ChannelInfo]:
+    """The channels of one part of an EXR file: name, pixel type, sampling, size.
+
+    Reads the pixels too: the OpenEXR binding only knows a channel's type from its pixels.
+    """
+    f = _open(path, header_only=False)
+    return _channel_infos(f, _check_part(f, part, path))
+
+
+def exr_info(path: Any, part: int = 0) -> tuple[list[ChannelInfo], dict, dict, int]:
+    """``(channels, arrays, header, n_parts)`` of one part of an EXR file, in one read."""
+    f = _open(path, header_only=False)
+    part = _check_part(f, part, path)
+    arrays = {n: np.asarray(c.pixels) for n, c in f.channels(part).items()}
+    return _channel_infos(f, part), arrays, _clean_header(f.header(part)), len(f.parts)
+
+
+@dataclass(frozen=True)
+class SpectralImage:
+    """A spectral EXR read back.
+
+    Attributes
+    ----------
+    wavelength_nm : numpy.ndarray, shape (N,)
+        Band wavelengths [nm], increasing, from the channel names (0.01 nm resolution as
+        this module writes them; exact for other writers' names).
+    image : numpy.ndarray, shape (H, W, N)
+        Bands in wavelength order, stored type (float32 for this module's files).
+    component : str
+        ``"S0"`` (emissive), ``"T"`` (reflective), or ``"S1"``..``"S3"``.
+    channel_names : tuple of str
+        The band channels, in wavelength order.
+    rgb : numpy.ndarray (H, W, 3) or None
+        R, G, B channels if the file has them.
+    header : dict
+    """
+
+    wavelength_nm: np.ndarray
+    image: np.ndarray
+    component: str
+    channel_names: tuple
+    rgb: np.ndarray | None
+    header: dict
+
+
+def read_spectral_exr(path: Any, component: str | None = None, part: int = 0) -> SpectralImage:
+    """Read the spectral bands of an EXR file written in the Fichet et al. (2021) layout.
+
+    Parameters
+    ----------
+    component : str, optional
+        ``"S0"``, ``"S1"``, ``"S2"``, ``"S3"`` or ``"T"``; needed only if the file has several.
+    path, part
+        As in :func:`read_exr`.
+    """
+    img = read_exr(path, part)
+    bands: dict[str, list[tuple[float, str]]] = {}
+    for name in img.channel_names:
+        parsed = parse_spectral_channel_name(name)
+        if parsed is not None:
+            bands.setdefault(parsed[0], []).append((parsed[1], name))
+    if not bands:
+        raise ValueError(f"{str(path)!r} has no spectral channels (names like 'S0.0550,00nm' or "
+                         f"'T.550nm'); its channels are {list(img.channel_names)}")
+    if component is None:
+        if len(bands) > 1:
+            raise ValueError(f"{str(path)!r} holds several spectral components "
+                             f"{sorted(bands)}; pass component=")
+        component = next(iter(bands))
+    elif component not in bands:
+        raise ValueError(f"component {component!r} not in {str(path)!r}; it has {sorted(bands)}")
+    entries = sorted(bands[component])
+    wl = np.array([w for w, _ in entries])
+    if np.any(np.diff(wl) <= 0):
+        raise ValueError(f"{str(path)!r}: two {component} channels have the same wavelength")
+    names = tuple(n for _, n in entries)
+    rgb = img.rgb() if all(c in img.arrays for c in "RGB") else None
+    return SpectralImage(wl, img.stack(names), component, names, rgb, img.header)
+
+
+# --------------------------------------------------------------------------------------------
+# PNG preview
+# --------------------------------------------------------------------------------------------
+
+TONEMAPS = ("clip", "reinhard")
+
+
+def write_png_preview(path: Any, rgb_linear: Any, exposure_stops: float = 0.0,
+                      tonemap: str = "clip") -> Path:
+    """Write an 8-bit sRGB PNG preview of a linear RGB image (matplotlib's ``imsave``).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        Output ``.png`` file.
+    rgb_linear : array_like, shape (H, W, 3), (H, W, 4) or (H, W)
+        Linear sRGB (a 4th plane is alpha, kept linear in [0, 1]; a 2-D array is grey).
+    exposure_stops : float
+        Scale by ``2 ** exposure_stops`` before tone mapping [photographic stops].
+    tonemap : {"clip", "reinhard"}
+        ``"clip"``: clip to [0, 1]; ``"reinhard"``: ``x / (1 + x)`` per channel.
+
+    Notes
+    -----
+    The tone-mapped linear values are sRGB-encoded with
+    :func:`calidea_mi.color.srgb_encode` (colour-science) and rounded to 8 bits. NaN pixels
+    become 0.
+    """
+    import matplotlib.image
+
+    from .color import srgb_encode
+
+    path = _path(path)
+    if isinstance(exposure_stops, bool) or not isinstance(exposure_stops, numbers.Real) \
+            or not math.isfinite(exposure_stops):
+        raise ValueError(f"exposure_stops must be a finite number, got {exposure_stops!r}")
+    if tonemap not in TONEMAPS:
+        raise ValueError(f"tonemap must be one of {TONEMAPS}, got {tonemap!r}")
+    arr = np.asarray(rgb_linear, dtype=np.float64)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    arr = _image_hwc(arr, "rgb_linear", (3, 4)).copy()
+    color = np.nan_to_num(arr[..., :3], nan=0.0, posinf=np.inf, neginf=0.0)
+    color = np.maximum(color * 2.0 ** float(exposure_stops), 0.0)
+    if tonemap == "reinhard":
+        color = np.where(np.isinf(color), 1.0, color / (1.0 + color))
+    color = np.clip(color, 0.0, 1.0)
+    out = [srgb_encode(color)]
+    if arr.shape[2] == 4:
+        out.append(np.clip(np.nan_to_num(arr[..., 3:], nan=0.0), 0.0, 1.0))
+    pixels = np.round(np.concatenate(out, axis=2) * 255.0).astype(np.uint8)
+    matplotlib.image.imsave(str(path), pixels, format="png")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# spectrum tables (CSV)
+# --------------------------------------------------------------------------------------------
+
+def write_spectrum_csv(path: Any, wavelength_nm: Any, columns: Any,
+                       names: Sequence[str] | None = None, comment: str | None = None) -> Path:
+    """Write spectra as CSV: a header ``wavelength_nm,<name>,...`` then one row per wavelength.
+
+    Parameters
+    ----------
+    wavelength_nm : array_like, shape (N,)
+        Wavelengths [nm].
+    columns : mapping str -> array (N,), or array_like (N,) or (N, K)
+        The spectra; a mapping gives the column names.
+    names : sequence of str, optional
+        Column names for an array ``columns`` (default ``value`` or ``value_0``...).
+    comment : str, optional
+        Written first, each line prefixed with ``# `` (:func:`read_spectrum_csv` skips them).
+
+    Notes
+    -----
+    Numbers are written with ``repr`` precision (17 significant digits), so float64 values
+    read back exactly.
+    """
+    path = _path(path)
+    wl = np.asarray(wavelength_nm, dtype=np.float64)
+    if wl.ndim != 1 or wl.size == 0:
+        raise ValueError(f"wavelength_nm must be a non-empty 1-D array [nm], got shape {wl.shape}")
+    if isinstance(columns, Mapping):
+        if names is not None:
+            raise ValueError("names= is only for array columns; a mapping names its columns")
+        names = list(columns.keys())
+        data = [np.asarray(columns[n], dtype=np.float64) for n in names]
+    else:
+        arr = np.asarray(columns, dtype=np.float64)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        if arr.ndim != 2:
+            raise ValueError(f"columns must be (N,) or (N, K), got shape {arr.shape}")
+        data = list(arr.T)
+        if names is None:
+            names = ["value"] if len(data) == 1 else [f"value_{i}" for i in range(len(data))]
+        names = list(names)
+        if len(names) != len(data):
+            raise ValueError(f"names has {len(names)} entries for {len(data)} columns")
+    for n, d in zip(names, data):
+        if not isinstance(n, str) or not n or any(c in n for c in ",\n\r\"#"):
+            raise ValueError(f"column name {n!r} must be a non-empty str without , \" # or "
+                             f"newlines")
+        if d.shape != wl.shape:
+            raise ValueError(f"column {n!r} has shape {d.shape}, wavelength_nm {wl.shape}")
+    if "wavelength_nm" in names:
+        raise ValueError("column name 'wavelength_nm' is taken by the wavelength column")
+    with open(path, "w", newline="") as fh:
+        if comment:
+            for line in str(comment).splitlines():
+                fh.write(f"# {line}\n")
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["wavelength_nm", *names])
+        for i in range(wl.size):
+            w.writerow([repr(float(wl[i])), *(repr(float(d[i])) for d in data)])
+    return path
+
+
+def read_spectrum_csv(path: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Read a spectrum CSV (as :func:`write_spectrum_csv` writes, or ``calidea stack --csv``).
+
+    The first non-comment line is the header; its first column is the wavelength [nm].
+    Lines starting with ``#`` and blank lines are skipped.
+
+    Returns
+    -------
+    (wavelength_nm, columns)
+        ``wavelength_nm`` shape (N,), ``columns`` name -> array (N,), float64.
+    """
+    path = _path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such CSV file: {str(path)!r}")
+    with open(path, newline="") as fh:
+        rows = [r for r in csv.reader(line for line in fh
+                                      if line.strip() and not line.lstrip().startswith("#"))]
+    if len(rows) < 2:
+        raise ValueError(f"{str(path)!r}: needs a header line and at least one data row")
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        raise ValueError(f"{str(path)!r}: duplicate column names in header {header}")
+    data = np.empty((len(rows) - 1, len(header)))
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{str(path)!r}: data row {i} has {len(row)} fields, the header "
+                             f"{len(header)}")
+        try:
+            data[i - 2] = [float(x) for x in row]
+        except ValueError:
+            raise ValueError(f"{str(path)!r}: data row {i} is not numeric: {row}") from None
+    return data[:, 0].copy(), {h: data[:, j].copy() for j, h in enumerate(header) if j > 0}

@@ -1,0 +1,339 @@
+"""calidea_mi.io: EXR (RGB, spectral), PNG previews, CSV; the ``calidea info`` command; and a
+Mitsuba render of a grey plane checked against its closed-form radiance."""
+import re
+
+import colour
+import matplotlib.image
+import numpy as np
+import OpenEXR
+import pytest
+from colour.io.fichet2021 import PATTERN_FICHET2021, match_groups_to_nm
+from conftest import mitsuba_variant
+
+import calidea_mi.color as cc
+from calidea_mi import cli
+from calidea_mi import io as cio
+
+
+def random_image(rng, shape, scale=1.0):
+    """float32 pixels spanning signs and magnitudes (exactly representable by construction)."""
+    mag = 10.0 ** rng.uniform(-6, 4, shape)
+    return (scale * np.where(rng.random(shape) < 0.2, -mag, mag)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# EXR round trips
+# ---------------------------------------------------------------------------------------------
+
+def test_rgb_exr_round_trip_is_exact(tmp_path, rng):
+    rgb = random_image(rng, (7, 11, 3))
+    path = cio.write_rgb_exr(tmp_path / "rgb.exr", rgb,
+                             attributes={"comment": "grey plane", "spp": 64, "exposure": 0.25,
+                                         "bands": [1.5, 2.5, 3.5, 4.5], "tags": ["a", "b"]})
+    names, arrays, header = cio.read_exr(path)
+    assert names == ("B", "G", "R")  # EXR stores channels alphabetically
+    for i, c in enumerate("RGB"):
+        assert arrays[c].dtype == np.float32 and arrays[c].shape == (7, 11)
+        assert np.array_equal(arrays[c], rgb[..., i])  # bit-exact float32
+    assert header["comment"] == "grey plane" and header["spp"] == 64
+    assert header["exposure"] == 0.25
+    np.testing.assert_array_equal(header["bands"], [1.5, 2.5, 3.5, 4.5])
+    assert list(header["tags"]) == ["a", "b"]
+    assert "channels" not in header
+    img = cio.read_exr(path)
+    assert np.array_equal(img.rgb(), rgb)
+    # the file is a real OpenEXR file for the binding itself
+    raw = OpenEXR.File(str(path), separate_channels=True)
+    assert raw.channels()["G"].type() == OpenEXR.FLOAT
+
+
+def test_rgba_and_half_on_request(tmp_path, rng):
+    rgba = rng.uniform(0, 1, (4, 5, 4)).astype(np.float32)
+    cio.write_rgb_exr(tmp_path / "a.exr", rgba)
+    img = cio.read_exr(tmp_path / "a.exr")
+    assert img.channel_names == ("A", "B", "G", "R")
+    assert np.array_equal(img.arrays["A"], rgba[..., 3])
+    cio.write_rgb_exr(tmp_path / "h.exr", rgba[..., :3], alpha=rgba[..., 3], half=True)
+    infos = cio.list_channels(tmp_path / "h.exr")
+    assert {i.pixel_type for i in infos} == {"HALF"}
+    assert [(i.width, i.height) for i in infos] == [(5, 4)] * 4
+    np.testing.assert_array_equal(cio.read_exr(tmp_path / "h.exr").arrays["R"],
+                                  rgba[..., 0].astype(np.float16))
+    assert {i.pixel_type for i in cio.list_channels(tmp_path / "a.exr")} == {"FLOAT"}
+
+
+def test_generic_channels_and_float64_input(tmp_path, rng):
+    depth = rng.uniform(0, 100, (3, 4))  # float64 in, float32 stored
+    path = cio.write_exr(tmp_path / "g.exr", {"Z": depth, "mask": np.ones((3, 4), int)},
+                         compression="piz")
+    img = cio.read_exr(path)
+    assert img.channel_names == ("Z", "mask")
+    assert np.array_equal(img.arrays["Z"], depth.astype(np.float32))
+    assert img.header["compression"] == OpenEXR.PIZ_COMPRESSION
+    np.testing.assert_array_equal(img.stack(["mask", "Z"])[..., 0], 1.0)
+
+
+def test_exr_writer_validation(tmp_path):
+    ok = np.zeros((2, 3), np.float32)
+    with pytest.raises(ValueError, match="'B' has shape"):
+        cio.write_exr(tmp_path / "x.exr", {"A": ok, "B": np.zeros((3, 2))})
+    bad = ok.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"channel 'G'.*y=1, x=2"):
+        cio.write_rgb_exr(tmp_path / "x.exr", np.stack([ok, bad, ok], axis=-1))
+    with pytest.raises(ValueError, match="overflows float32"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": np.full((2, 2), 1e300)})
+    with pytest.raises(ValueError, match="overflows float16"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": np.full((2, 2), 1e5)}, half=True)
+    cio.write_exr(tmp_path / "nan.exr", {"Y": bad}, check_finite=False)
+    assert np.isnan(cio.read_exr(tmp_path / "nan.exr").arrays["Y"][1, 2])
+    with pytest.raises(ValueError, match="compression"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": ok}, compression="jpeg")
+    with pytest.raises(TypeError, match="channel names"):
+        cio.write_exr(tmp_path / "x.exr", {3: ok})
+    with pytest.raises(ValueError, match="2-D"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": np.zeros(4)})
+    with pytest.raises(ValueError, match="rgb must have shape"):
+        cio.write_rgb_exr(tmp_path / "x.exr", np.zeros((2, 3, 2)))
+    with pytest.raises(ValueError, match="reserved"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": ok}, attributes={"compression": "zip"})
+    with pytest.raises(TypeError, match=r"attributes\['d'\]"):
+        cio.write_exr(tmp_path / "x.exr", {"Y": ok}, attributes={"d": {"a": 1}})
+    with pytest.raises(ValueError, match="non-empty"):
+        cio.write_exr(tmp_path / "x.exr", {})
+
+
+def test_exr_reader_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        cio.read_exr(tmp_path / "missing.exr")
+    junk = tmp_path / "junk.exr"
+    junk.write_bytes(b"not an exr file at all")
+    with pytest.raises(ValueError, match="not a readable OpenEXR"):
+        cio.read_exr(junk)
+    cio.write_exr(tmp_path / "y.exr", {"Y": np.zeros((2, 2))})
+    with pytest.raises(ValueError, match="part"):
+        cio.read_exr(tmp_path / "y.exr", part=1)
+    with pytest.raises(ValueError, match=r"\['R'\] not in"):
+        cio.read_exr(tmp_path / "y.exr").stack(["R"])
+    with pytest.raises(ValueError, match="no spectral channels"):
+        cio.read_spectral_exr(tmp_path / "y.exr")
+
+
+# ---------------------------------------------------------------------------------------------
+# spectral EXR
+# ---------------------------------------------------------------------------------------------
+
+def test_spectral_channel_names_follow_fichet_2021():
+    fichet = re.compile(rf"^(S[0-3]|T)\.*{PATTERN_FICHET2021}$")
+    wl = [380.0, 400.0, 555.55, 999.99, 1000.0, 1064.5, 2500.0]
+    for kind in ("emissive", "reflective"):
+        names = [cio.spectral_channel_name(w, kind) for w in wl]
+        assert names == sorted(names)  # alphabetical order == wavelength order
+        for w, n in zip(wl, names):
+            m = fichet.match(n)  # colour-science's own parser of the layout
+            assert m is not None, n
+            assert m.group(1) == ("S0" if kind == "emissive" else "T")
+            assert match_groups_to_nm(m.group(2), m.group(4) or "", m.group(5)) == \
+                pytest.approx(w, abs=1e-9)
+            assert cio.parse_spectral_channel_name(n) == (m.group(1), pytest.approx(w, abs=1e-9))
+    assert cio.spectral_channel_name(400.0) == "S0.0400,00nm"
+    assert cio.parse_spectral_channel_name("S0.0,55um") == ("S0", pytest.approx(550.0))
+    assert cio.parse_spectral_channel_name("T.550nm") == ("T", 550.0)
+    assert cio.parse_spectral_channel_name("R") is None
+    assert cio.parse_spectral_channel_name("S0.nm") is None
+    with pytest.raises(ValueError, match="kind"):
+        cio.spectral_channel_name(500.0, "absorptive")
+    with pytest.raises(ValueError, match="wavelength_nm"):
+        cio.spectral_channel_name(-5.0)
+
+
+def test_spectral_exr_round_trip(tmp_path, rng):
+    wl = np.arange(380.0, 781.0, 10.0)
+    img = rng.uniform(0, 1, (5, 6, wl.size)).astype(np.float32)
+    rgb = rng.uniform(0, 1, (5, 6, 3)).astype(np.float32)
+    path = cio.write_spectral_exr(tmp_path / "s.exr", wl, img, rgb=rgb, units="W.m^-2.sr^-1",
+                                  attributes={"scene": "flat"})
+    spec = cio.read_spectral_exr(path)
+    np.testing.assert_array_equal(spec.wavelength_nm, wl)
+    assert spec.image.dtype == np.float32 and np.array_equal(spec.image, img)
+    assert np.array_equal(spec.rgb, rgb)
+    assert spec.component == "S0" and len(spec.channel_names) == wl.size
+    assert spec.header["spectralLayoutVersion"] == "1.0"
+    assert spec.header["emissiveUnits"] == "W.m^-2.sr^-1" and spec.header["scene"] == "flat"
+    np.testing.assert_array_equal(spec.header["wavelengths_nm"], wl.astype(np.float32))
+    # reflective layout, unsorted channel order on disk is irrelevant to the reader
+    cio.write_spectral_exr(tmp_path / "t.exr", [450.0, 1100.0], img[..., :2], kind="reflective")
+    t = cio.read_spectral_exr(tmp_path / "t.exr")
+    assert t.component == "T" and t.rgb is None
+    np.testing.assert_array_equal(t.wavelength_nm, [450.0, 1100.0])
+    assert np.array_equal(t.image, img[..., :2])
+
+
+def test_spectral_exr_validation(tmp_path):
+    img = np.zeros((2, 2, 3))
+    with pytest.raises(ValueError, match="image must have shape"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [400.0, 500.0], img)
+    with pytest.raises(ValueError, match="same channel name"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [400.0, 400.001, 500.0], img)
+    with pytest.raises(ValueError, match="increasing"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [500.0, 400.0, 600.0], img)
+    with pytest.raises(ValueError, match="kind"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [400.0, 500.0, 600.0], img, kind="xyz")
+    with pytest.raises(ValueError, match="units"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [400.0, 500.0, 600.0], img,
+                               kind="reflective", units="W")
+    with pytest.raises(ValueError, match="set by write_spectral_exr"):
+        cio.write_spectral_exr(tmp_path / "x.exr", [400.0, 500.0, 600.0], img,
+                               attributes={"wavelengths_nm": [1.0]})
+    cio.write_exr(tmp_path / "two.exr", {"S0.0500,00nm": img[..., 0], "T.0500,00nm": img[..., 1]})
+    with pytest.raises(ValueError, match="several spectral components"):
+        cio.read_spectral_exr(tmp_path / "two.exr")
+    assert cio.read_spectral_exr(tmp_path / "two.exr", component="T").component == "T"
+
+
+def test_spectral_exr_integrates_to_srgb(tmp_path):
+    """Bands written, read back and converted per pixel by the batch function equal
+    colour-science's single-spectrum sd_to_XYZ -> XYZ_to_sRGB, pixel by pixel."""
+    wl = np.arange(380.0, 781.0, 5.0)
+    centers = np.linspace(430.0, 650.0, 4)
+    widths = np.array([10.0, 25.0, 60.0])
+    spectra = np.array([[0.9 * np.exp(-0.5 * ((wl - c) / w) ** 2) + 0.02 for c in centers]
+                        for w in widths])  # (3, 4, N) float64 truth
+    rgb = cc.spectrum_to_srgb(wl, spectra)
+    cio.write_spectral_exr(tmp_path / "bands.exr", wl, spectra, kind="reflective", rgb=rgb)
+    back = cio.read_spectral_exr(tmp_path / "bands.exr")
+    rgb_back = cc.spectrum_to_srgb(back.wavelength_nm, back.image)
+    D65 = colour.SDS_ILLUMINANTS["D65"]
+    with colour.utilities.suppress_warnings(colour_usage_warnings=True,
+                                            colour_runtime_warnings=True):
+        white = colour.sd_to_XYZ(colour.SpectralDistribution(np.ones(wl.size), wl),
+                                 illuminant=D65) / 100.0
+        for idx in np.ndindex(3, 4):
+            XYZ = colour.sd_to_XYZ(colour.SpectralDistribution(spectra[idx], wl),
+                                   illuminant=D65) / 100.0
+            ref = colour.XYZ_to_sRGB(XYZ, illuminant=white[:2] / white.sum(),
+                                     apply_cctf_encoding=False)
+            np.testing.assert_allclose(rgb_back[idx], ref, atol=2e-7)  # float32 bands
+            np.testing.assert_allclose(back.rgb[idx], ref, atol=2e-7)  # stored RGB planes
+
+
+# ---------------------------------------------------------------------------------------------
+# PNG preview, CSV
+# ---------------------------------------------------------------------------------------------
+
+def srgb8(x):
+    """8-bit IEC 61966-2-1 sRGB code value of a linear value, written out."""
+    x = np.clip(np.asarray(x, dtype=float), 0, 1)
+    return np.round(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055))
+
+
+def test_png_preview_is_srgb_encoded(tmp_path):
+    lin = np.zeros((2, 4, 3))
+    lin[0] = np.array([0.0, 0.18, 0.5, 1.0])[:, None]
+    lin[1] = np.array([2.0, 0.001, np.nan, 0.25])[:, None]
+    lin[..., 1] *= 0.5  # not grey: channels stay apart
+    cio.write_png_preview(tmp_path / "p.png", lin)
+    png = matplotlib.image.imread(tmp_path / "p.png")
+    assert png.shape[:2] == (2, 4)
+    expected = srgb8(np.nan_to_num(lin, nan=0.0))
+    np.testing.assert_array_equal(np.round(png[..., :3] * 255), expected)
+    cio.write_png_preview(tmp_path / "e.png", lin, exposure_stops=-1.0)
+    png = matplotlib.image.imread(tmp_path / "e.png")
+    np.testing.assert_array_equal(np.round(png[..., :3] * 255),
+                                  srgb8(np.nan_to_num(lin, nan=0.0) / 2))
+    cio.write_png_preview(tmp_path / "r.png", np.full((1, 1, 3), 1.0), tonemap="reinhard")
+    png = matplotlib.image.imread(tmp_path / "r.png")
+    np.testing.assert_array_equal(np.round(png[0, 0, :3] * 255), srgb8(0.5) * np.ones(3))
+    with pytest.raises(ValueError, match="tonemap"):
+        cio.write_png_preview(tmp_path / "x.png", lin, tonemap="aces")
+    with pytest.raises(ValueError, match="exposure_stops"):
+        cio.write_png_preview(tmp_path / "x.png", lin, exposure_stops=np.nan)
+
+
+def test_spectrum_csv_round_trip(tmp_path, rng):
+    wl = np.arange(400.0, 701.0, 12.5)
+    cols = {"R_0deg": rng.random(wl.size), "R_45deg": rng.random(wl.size) / 3}
+    cio.write_spectrum_csv(tmp_path / "s.csv", wl, cols, comment="paper stack\nunpolarized")
+    text = (tmp_path / "s.csv").read_text().splitlines()
+    assert text[:3] == ["# paper stack", "# unpolarized", "wavelength_nm,R_0deg,R_45deg"]
+    wl2, cols2 = cio.read_spectrum_csv(tmp_path / "s.csv")
+    assert np.array_equal(wl2, wl)
+    assert list(cols2) == ["R_0deg", "R_45deg"]
+    assert all(np.array_equal(cols2[k], cols[k]) for k in cols)  # exact (repr precision)
+    # ``calidea stack --csv`` writes with numpy.savetxt: readable too
+    table = np.column_stack([wl, cols["R_0deg"]])
+    np.savetxt(tmp_path / "stack.csv", table, delimiter=",", header="wavelength_nm,R_0deg",
+               comments="")
+    wl3, cols3 = cio.read_spectrum_csv(tmp_path / "stack.csv")
+    np.testing.assert_allclose(cols3["R_0deg"], cols["R_0deg"], rtol=1e-15)
+    cio.write_spectrum_csv(tmp_path / "a.csv", wl, np.ones((wl.size, 2)), names=["a", "b"])
+    assert list(cio.read_spectrum_csv(tmp_path / "a.csv")[1]) == ["a", "b"]
+    with pytest.raises(ValueError, match="column 'x' has shape"):
+        cio.write_spectrum_csv(tmp_path / "x.csv", wl, {"x": np.ones(3)})
+    with pytest.raises(ValueError, match="column name"):
+        cio.write_spectrum_csv(tmp_path / "x.csv", wl, {"a,b": np.ones(wl.size)})
+    (tmp_path / "bad.csv").write_text("wavelength_nm,R\n400,0.1\n410,abc\n")
+    with pytest.raises(ValueError, match="row 3"):
+        cio.read_spectrum_csv(tmp_path / "bad.csv")
+
+
+# ---------------------------------------------------------------------------------------------
+# calidea info
+# ---------------------------------------------------------------------------------------------
+
+def test_info_command(tmp_path, capsys):
+    ramp = np.linspace(0.0, 1.0, 12, dtype=np.float32).reshape(3, 4)
+    wl = [450.0, 550.0]
+    cio.write_spectral_exr(tmp_path / "i.exr", wl, np.stack([ramp, 2 * ramp], axis=-1),
+                           attributes={"comment": "ramp"})
+    assert cli.main(["info", str(tmp_path / "i.exr")]) == 0
+    out = capsys.readouterr().out
+    assert "4 x 3 pixels, 2 channels" in out
+    rows = {line.split()[0]: line.split() for line in out.splitlines()
+            if line.startswith("  S0.")}
+    assert set(rows) == {"S0.0450,00nm", "S0.0550,00nm"}
+    name, ptype, size, lo, hi, mean = rows["S0.0550,00nm"]
+    assert (ptype, size) == ("FLOAT", "4x3")
+    assert (float(lo), float(hi)) == (0.0, 2.0)
+    assert float(mean) == pytest.approx(float((2 * ramp).mean()), rel=1e-5)
+    assert "comment = ramp" in out and "spectral: 2 bands (S0), 450 .. 550 nm" in out
+    assert cli.main(["info", str(tmp_path / "nope.exr")]) == 2
+    assert "no such EXR file" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# Render check: a grey Lambertian plane under a constant environment
+# ---------------------------------------------------------------------------------------------
+
+def test_rendered_grey_plane_has_analytic_radiance(tmp_path):
+    """Constant environment L = 1, diffuse albedo rho = 0.5, nothing above the plane: the
+    reflected radiance is rho * L = 0.5 in every direction (in expectation)."""
+    rho, L = 0.5, 1.0
+    with mitsuba_variant("scalar_rgb") as mi:
+        T = mi.ScalarTransform4f()
+        scene = mi.load_dict({
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 4},
+            "sensor": {"type": "orthographic",
+                       "to_world": T.look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 32, "height": 32,
+                                "pixel_format": "rgb", "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": 64}},
+            "plane": {"type": "rectangle", "to_world": T.scale(2.0),
+                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}}},
+            "light": {"type": "constant", "radiance": {"type": "rgb", "value": L}},
+        })
+        image = np.array(mi.render(scene, seed=7))
+        mi.Bitmap(image).write(str(tmp_path / "mitsuba.exr"))  # Mitsuba's own EXR writer
+    assert image.shape == (32, 32, 3)
+    path = cio.write_rgb_exr(tmp_path / "plane.exr", image, attributes={"spp": 64})
+    img = cio.read_exr(path)
+    rgb = img.rgb()
+    assert np.array_equal(rgb, image.astype(np.float32))
+    # per-pixel noise ~0.015 over 1024 pixels: the mean is rho * L within ~5e-4
+    np.testing.assert_allclose(rgb.mean(axis=(0, 1)), rho * L, atol=3e-3)
+    assert abs(float(np.median(rgb)) - rho * L) < 0.02
+    # the reader also reads an independent writer's file, bit for bit
+    other = cio.read_exr(tmp_path / "mitsuba.exr")
+    assert set("RGB") <= set(other.channel_names)
+    assert np.array_equal(other.rgb(), image.astype(np.float32))
