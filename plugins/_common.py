@@ -13,8 +13,8 @@ import numpy as np
 
 from calidea_mi.optics import ConstantIndex, Layer, Stack, as_material
 from calidea_mi.optics.cmath import DrComplex
-from calidea_mi.optics.drjit_backend import stack_response
-from calidea_mi.optics.table import ResponseTable
+from calidea_mi.optics.drjit_backend import polarized_channels, stack_response
+from calidea_mi.optics.table import CHANNELS, ResponseTable
 
 #: Parameters common to every multilayer plugin: name -> one-line description (docs + checks).
 COMMON_PARAMETERS = {
@@ -338,14 +338,8 @@ class LayerResponse:
         resp = self._exact(stack_side, side == 1, wl, cos_abs, self.transmission)
         if self.mode == "unpolarized":
             return [0.5 * (resp.R_s + resp.R_p), 0.5 * (resp.T_s + resp.T_p)]
-        rr = resp.r_s.conj() * resp.r_p
-        tt = resp.t_s.conj() * resp.t_p
-        ts2 = resp.t_s.re * resp.t_s.re + resp.t_s.im * resp.t_s.im
-        tp2 = resp.t_p.re * resp.t_p.re + resp.t_p.im * resp.t_p.im
-        import drjit as dr
-        prod = ts2 * tp2
-        f = dr.select(prod > 0, dr.safe_sqrt(resp.T_s * resp.T_p / dr.select(prod > 0, prod, 1.0)), 0.0)
-        return [resp.R_s, resp.R_p, rr.re, rr.im, resp.T_s, resp.T_p, tt.re * f, tt.im * f]
+        ch = polarized_channels(resp)
+        return [ch[name] for name in CHANNELS["polarized"]]
 
     def _rgb_table(self, side, cos_abs):
         import drjit as dr

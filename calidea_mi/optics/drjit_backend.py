@@ -74,7 +74,24 @@ def stack_response(stack, wavelength_nm, cos_theta, *, thickness_nm: Sequence | 
 #: What a NumPy-facing evaluation returns: amplitudes and powers, or powers only.
 OUTPUTS = {"all": ("r_s", "r_p", "t_s", "t_p", "R_s", "R_p", "T_s", "T_p"),
            "RT": ("R_s", "R_p", "T_s", "T_p"),
-           "R": ("R_s", "R_p")}
+           "R": ("R_s", "R_p"),
+           # the smooth quantities a Mueller matrix is built from (see polarized_channels)
+           "channels": ("R_s", "R_p", "rr_re", "rr_im", "T_s", "T_p", "tt_re", "tt_im")}
+
+
+def polarized_channels(resp: Response) -> dict:
+    """R_s, R_p, conj(r_s) r_p, T_s, T_p and conj(t_s) t_p f (f = T / |t|^2, the power factor
+    of the outer media) from a Dr.Jit :class:`Response`: smooth in angle and wavelength, unlike
+    the phases themselves, and all a reflection or transmission Mueller matrix needs."""
+    import drjit as dr
+    rr = resp.r_s.conj() * resp.r_p
+    tt = resp.t_s.conj() * resp.t_p
+    ts2 = resp.t_s.re * resp.t_s.re + resp.t_s.im * resp.t_s.im
+    tp2 = resp.t_p.re * resp.t_p.re + resp.t_p.im * resp.t_p.im
+    prod = ts2 * tp2
+    f = dr.select(prod > 0, dr.safe_sqrt(resp.T_s * resp.T_p / dr.select(prod > 0, prod, 1.0)), 0.0)
+    return {"R_s": resp.R_s, "R_p": resp.R_p, "rr_re": rr.re, "rr_im": rr.im,
+            "T_s": resp.T_s, "T_p": resp.T_p, "tt_re": tt.re * f, "tt_im": tt.im * f}
 
 
 @functools.lru_cache(maxsize=64)
@@ -86,9 +103,10 @@ def _frozen_kernel(stack, double: bool, what: str):
 
     def kernel(wl, cos0):
         resp = stack_response(stack, wl, cos0, double=double, transmission=(what != "R"))
+        source = polarized_channels(resp) if what == "channels" else {f: getattr(resp, f) for f in fields}
         out = []
         for f in fields:
-            z = getattr(resp, f)
+            z = source[f]
             out += [z.re, z.im] if isinstance(z, DrComplex) else [z]
         zero = 0.0 * wl  # literal results (e.g. an empty stack) become arrays of the input size
         return tuple(x + zero for x in out)
@@ -126,5 +144,5 @@ def evaluate_numpy(stack, wl: np.ndarray, ang: np.ndarray, double: bool, what: s
     result = {}
     for f in OUTPUTS[what]:
         re = np.asarray(next(out)).reshape(shape)
-        result[f] = re + 1j * np.asarray(next(out)).reshape(shape) if f[0] in "rt" else re
+        result[f] = re + 1j * np.asarray(next(out)).reshape(shape) if f in ("r_s", "r_p", "t_s", "t_p") else re
     return result

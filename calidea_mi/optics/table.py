@@ -79,10 +79,18 @@ class ResponseTable:
         angles = np.degrees(np.arccos(self.cos_theta))
         # float64 either way; Dr.Jit's LLVM kernel is ~30x faster than NumPy on a 1e6-node grid
         from .._llvm import llvm_problem
-        backend = "drjit" if llvm_problem() is None else "numpy"
-        resp = stack.amplitudes(self.wavelength_nm[:, None], angles, backend=backend, precision="double")
+        if llvm_problem() is None:
+            from .drjit_backend import evaluate_numpy
+            out = evaluate_numpy(stack, self.wavelength_nm[:, None], angles, double=True, what="channels")
+            if mode == "unpolarized":
+                values = [0.5 * (out["R_s"] + out["R_p"]), 0.5 * (out["T_s"] + out["T_p"])]
+            else:
+                values = [out[c] for c in CHANNELS["polarized"]]
+            self.values = np.stack(values, axis=-1)
+        else:
+            resp = stack.amplitudes(self.wavelength_nm[:, None], angles)
+            self.values = _channels_from_response(resp, mode)
         #: float64 values, shape (n_wavelengths, n_cos, n_channels)
-        self.values = _channels_from_response(resp, mode)
         self._drjit = {}
 
     @property

@@ -46,8 +46,9 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     n = 6 if detector.shape == "hexagon" else 64
     phi = 2 * np.pi * np.arange(n) / n
     center = detector.center_um(source)
-    # corners ordered so that the polygon's normal points back at the sample (-w)
-    corners = center + detector.radius_um * (np.cos(phi)[:, None] * v + np.sin(phi)[:, None] * u)
+    # the forward engine's hexagon (corners at 0, 60, ... deg from u), wound so that the
+    # polygon's normal points back at the sample (-w)
+    corners = center + detector.radius_um * (np.cos(phi)[:, None] * u - np.sin(phi)[:, None] * v)
     emitter = polygon_mesh(mi, corners, name="detector", emitter={"type": "area", "radiance": UNIFORM_ONE})
     scene = {
         "type": "scene",
