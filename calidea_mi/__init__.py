@@ -53,8 +53,9 @@ from . import plugins  # noqa: E402
 
 plugins.install()
 
-from .spectrometer import (Detector, MeasuredSpectrum, Source, SpectralBins,  # noqa: E402
-                           flat_spectrum, paper_setup, reciprocal_spectrum)
+from .spectrometer import (Detector, ForwardEngine, ForwardSample, MeasuredSpectrum,  # noqa: E402
+                           Source, SpectralBins, flat_spectrum, measure, paper_setup,
+                           reciprocal_spectrum)
 
-__all__ += ["Source", "Detector", "SpectralBins", "paper_setup", "MeasuredSpectrum",
-            "flat_spectrum", "reciprocal_spectrum"]
+__all__ += ["Source", "Detector", "SpectralBins", "paper_setup", "MeasuredSpectrum", "measure",
+            "ForwardEngine", "ForwardSample", "flat_spectrum", "reciprocal_spectrum"]

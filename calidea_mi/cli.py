@@ -13,6 +13,8 @@ import sys
 COMMANDS = {
     "demo": "demo",
     "stack": "stack",
+    "spectrum": "spectrum",
+    "brdf": "brdf",
     "mesh": "mesh",
     "info": "info",
 }

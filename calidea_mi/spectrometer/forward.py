@@ -65,8 +65,14 @@ class _Optics:
         ang = np.degrees(np.arccos(cos))
         blocks, means = [], []
         self.errors = {}
+        zeros = np.zeros((self.n_nodes, self.n_cos, 4), dtype=np.float32)
         for si, stack in enumerate(stacks):
             for side, st in enumerate((stack, stack.reversed())):
+                if side == 1 and not transmission:
+                    # nothing gets inside without a transmitted lobe: a back-side hit absorbs
+                    blocks += [zeros, zeros]
+                    means += [np.zeros(self.n_cos), np.zeros(self.n_cos)]
+                    continue
                 out = evaluate_numpy(st, nodes_nm[:, None], ang, double=True, what="channels")
                 # Jones diag(a, b) acts on S2 + i S3 as a b*: re = Re(a b*), im = Im(a b*);
                 # with a = r_s, b = r_p: a b* = conj(conj(r_s) r_p)
@@ -208,7 +214,8 @@ class ForwardEngine:
             poly = s.cell.polygon_um
             n_e, h, T = s.cell.edges()
             # a primitive parallelogram of two edge translations covers the cell modulo the lattice
-            a1, a2 = T[0], T[1] if abs(np.cross(T[0], T[1])) > 1e-9 else T[2]
+            a1 = T[0]
+            a2 = T[1] if abs(T[0][0] * T[1][1] - T[0][1] * T[1][0]) > 1e-9 else T[2]
             xy = (u01[:, :1] - 0.5) * a1 + (u01[:, 1:] - 0.5) * a2
             d = np.broadcast_to(src.beam_direction, (n, 3)).copy()
             p = np.column_stack([xy, np.full(n, s.z_top_um)])
@@ -296,6 +303,7 @@ class ForwardEngine:
         n_records = 0
         leaves = {"parent": [], "root": [], "n": [], "c2": [], "s2": []}
         counts = np.zeros(5, dtype=np.int64)   # lost_down, missed_detector, collapsed, too_many_bounces, split
+        fluxes = np.zeros(4)                   # band-mean power: lost_down, missed, too deep, collapsed
         det = self.detector
         c_det = V(*[float(x) for x in det.center_um(self.source)])
         u_det, v_det, w_det = (V(*[float(x) for x in a]) for a in det.frame(self.source))
@@ -373,13 +381,20 @@ class ForwardEngine:
                 to_eval += [d_t, int_t, ok_t]
             if edges is not None:
                 to_eval += [o_wrap, T_wrap]
-            cnt = [dr.count(~hit & ~wrap & (d.z <= 0)), dr.count(escape & ~got), dr.count(hit & (k >= K))]
+            lost = ~hit & ~wrap & (d.z <= 0)
+            missed = escape & ~got
+            deep = hit & (k >= K)
+            cnt = [dr.count(lost), dr.count(missed), dr.count(deep)]
             cnt += [dr.count(bounce & ~ok & (w > 0)) for ok, _, w, _, _ in branch]
-            dr.eval(to_eval, cnt)
+            # band-mean power bookkeeping (source power = n): where the light that is not detected went
+            flux = [dr.sum(mi.Float64(dr.select(m, intensity, 0.0))) for m in (lost, missed, deep)]
+            flux.append(dr.sum(mi.Float64(sum(dr.select(bounce & ~ok, w, 0.0) for ok, _, w, _, _ in branch))))
+            dr.eval(to_eval, cnt, flux)
             c = [int(x[0]) for x in cnt]
             counts[:2] += c[:2]
             counts[3] += c[2]
             counts[2] += sum(c[3:])
+            fluxes += [float(x[0]) for x in flux]
             # --- leaves
             gi = dr.compress(got)
             if dr.width(gi):
@@ -420,6 +435,8 @@ class ForwardEngine:
             dr.eval(state, rec, leaves)
         stats = dict(zip(("lost_down", "missed_detector", "collapsed", "too_many_bounces", "split"),
                          counts.tolist()))
+        stats.update({f"{name}_flux": float(v) for name, v in
+                      zip(("lost_down", "missed_detector", "too_many_bounces", "collapsed"), fluxes)})
         stats["events"] = events
         stats["unfinished"] = int(alive)
         records = {key: (_concat(mi, v) if v else None) for key, v in rec.items()}
@@ -640,13 +657,17 @@ class ForwardEngine:
         values, stderr = merge_batches(arr[:, 0])
         comps = {"one_bounce": arr[:, 1].mean(0), "two_bounce": arr[:, 2].mean(0), "three_plus": arr[:, 3].mean(0)}
         stack0 = self.sample.stacks[0]
-        flat = bins.average(lambda wl: stack0.reflectance(wl, self.source.incidence_deg), samples_per_bin=8)
+        # the flat stack's R at the source's incidence, with the same wavelength quadrature
+        flat = (stack0.reflectance(self.nodes, self.source.incidence_deg) * self.node_weights).reshape(
+            len(bins), self.per_bin).sum(axis=1)
         meta = {"engine": "forward", "rays": len(results) * self._rays_per_batch,
                 "batches": len(results), "polarization": self.polarization,
                 "transmission": self.transmission, "incidence_deg": self.source.incidence_deg,
                 "sample": self.sample.description, "wall_s": round(time.perf_counter() - t0, 3),
                 "setup_s": round(self.setup_s, 3), "partial": partial}
-        meta.update({f"n_{k}": v for k, v in stats.items()})
+        meta.update({f"n_{k}": v for k, v in stats.items() if not k.endswith("_flux")})
+        n_rays = max(1, len(results) * self._rays_per_batch)
+        meta.update({k: v / n_rays for k, v in stats.items() if k.endswith("_flux")})
         return MeasuredSpectrum(bins.centers_nm, values, stderr, flat, comps, meta)
 
 

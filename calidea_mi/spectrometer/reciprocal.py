@@ -67,12 +67,14 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
 
 def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, spp: int = 2 ** 16,
                         batches: int = 8, variant: str = "llvm_ad_spectral", seed: int = 0,
-                        max_depth: int = 16, sampler: str = "ldsampler",
+                        max_depth: int = 16, sampler: str = "independent",
                         components: bool = False, flat=None) -> MeasuredSpectrum:
     """Measure ``sample`` with Mitsuba's path tracer in reciprocal form.
 
-    ``batches`` renders with different seeds (randomized quasi-Monte Carlo with the default
-    ``ldsampler``) give the standard error. ``components`` adds the split into paths with one,
+    ``batches`` renders with different seeds give the standard error. The default
+    ``independent`` sampler keeps the BSDF's lobe choice uncorrelated with the wavelength
+    sample (``ldsampler`` correlates those dimensions and biased the transmitted lobe by 15 %
+    in a test here); without a transmitted lobe ``ldsampler`` is safe and much quieter. ``components`` adds the split into paths with one,
     two and three or more reflections (renders with max_depth 2, 3 and full). ``flat`` (a
     Stack) adds its R at the source's incidence, averaged over each bin.
     """
@@ -126,5 +128,5 @@ def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str 
     sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5 * size_um),
                          "bsdf": multilayer_bsdf(stack, transmission=False, method=method)}}
     result = reciprocal_spectrum(sample, source, detector, spp=spp, batches=batches, variant=variant,
-                                 seed=seed, max_depth=3)
+                                 seed=seed, max_depth=3, sampler="ldsampler")
     return result.wavelength_nm, result.values

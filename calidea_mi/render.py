@@ -1,0 +1,544 @@
+"""Rendering API: a Mitsuba XML scene (bundled or yours) to linear sRGB and spectral images.
+
+>>> import calidea_mi.render as cr
+>>> result = cr.render_scene("microscope", spp=16, params={"width": 128, "height": 128})
+>>> result.rgb.shape, result.spectral.shape          # (128, 128, 3), (128, 128, 41)
+>>> result.save("microscope.exr", spectral_exr="microscope_bands.exr", png="microscope.png")
+
+How colour is made (the choice, and why)
+----------------------------------------
+In a spectral variant (the default, ``llvm_ad_spectral``) the scene's film is replaced by a
+Mitsuba ``specfilm`` of narrow box bands (default :data:`DEFAULT_BANDS_NM`: 41 bands of 10 nm
+centred on 380, 390, ..., 780 nm, float32). Each band channel is the integral of the radiance
+over the band; divided by the band's width it is the band mean. With the bundled scenes' emitters
+of *uniform* spectral radiance 1, that mean is the reflection factor of what the pixel sees (1 =
+a perfect mirror reflecting the light). The linear sRGB image is then computed from those spectra
+by :func:`calidea_mi.color.spectrum_to_srgb` (colour-science: CIE 1931 2 degree observer, the
+spectra viewed under D65 and adapted to sRGB's D65 white with CAT02), so a perfect white
+reflector is exactly (1, 1, 1) and the colours are those of the stack seen under daylight.
+
+Mitsuba's own ``hdrfilm`` in a spectral variant would instead show the equal-energy light itself
+(a perfect reflector of a uniform emitter comes out pinkish, (1.2, 0.95, 0.91)), and its RGB
+cannot give a spectral cube; so the XML files keep an ``hdrfilm`` (for ``mi.load_file`` users)
+and this module swaps it. A scene whose first sensor already has a ``specfilm`` (e.g.
+``flat_multilayer.xml``) keeps its bands unless ``spectral_bands`` is given.
+
+Other variants: in RGB variants (``llvm_ad_rgb``) the scene's own film is rendered and its
+linear sRGB kept (the ``multilayer`` plugin integrates its spectrum over each channel there); no
+spectral cube. Mono variants give a grey image. Polarized variants
+(``llvm_ad_spectral_polarized``, ``polarized=True``) track Stokes vectors through the multilayer's
+Mueller matrices; the film records the intensity.
+
+Progress and passes
+-------------------
+The image is rendered in passes of at most :data:`PASS_PATHS` camera paths (whole samples per
+pixel), each with its own seed, merged exactly (weighted by their spp), and Mitsuba's logger
+shows a progress bar (``mi.logger().log_progress``, the channel Mitsuba's own progress reporter
+writes to) after each pass. Kernels are compiled by the first pass and reused.
+
+Scene parameters
+----------------
+The bundled scenes declare ``<default>`` parameters (``spp``, ``width``, ``height``, angles,
+sizes); ``params`` overrides them exactly as ``mi.load_file(path, **params)`` does. An unknown
+key is refused with the list of the scene's parameters (:func:`scene_defaults`).
+"""
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import time
+import xml.etree.ElementTree as ET
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["DEFAULT_BANDS_NM", "DEFAULT_VARIANT", "PASS_PATHS", "RenderResult", "band_grid",
+           "render_scene", "scene_defaults", "resolve_variant"]
+
+#: The default variant (spectral, LLVM).
+DEFAULT_VARIANT = "llvm_ad_spectral"
+#: Default spectral bands (start, stop, step) [nm]: band centres start..stop, each step wide.
+DEFAULT_BANDS_NM = (380.0, 780.0, 10.0)
+#: Mitsuba's spectral range [nm] (MI_CIE_MIN, MI_CIE_MAX): bands must lie inside.
+MITSUBA_RANGE_NM = (360.0, 830.0)
+#: Most camera paths (pixels x spp) per pass.
+PASS_PATHS = 1 << 21
+
+
+# --------------------------------------------------------------------------------------------
+# result
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class RenderResult:
+    """A rendered image.
+
+    Attributes
+    ----------
+    rgb : numpy.ndarray, shape (H, W, 3), float32
+        Linear sRGB (D65 white; a perfect reflector of the unit light is (1, 1, 1)). Saturated
+        colours may have components < 0 (outside the sRGB gamut); they are kept.
+    spectral : numpy.ndarray, shape (H, W, N), float32, or None
+        Band means of the radiance [relative to a unit-radiance emitter: a reflection factor],
+        spectral variants only.
+    wavelength_nm : numpy.ndarray, shape (N,), or None
+        Band centres [nm] (SRF centroids for a scene's own specfilm bands).
+    band_width_nm : numpy.ndarray, shape (N,), or None
+        Band widths [nm] (integral of each band's SRF).
+    metadata : dict
+        scene, variant, spp, seed, passes, width, height, params, bands_nm, film, rgb_from,
+        wall_s, versions.
+    """
+
+    rgb: np.ndarray
+    spectral: np.ndarray | None = None
+    wavelength_nm: np.ndarray | None = None
+    band_width_nm: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+    def exr_attributes(self) -> dict:
+        """The metadata as EXR header attributes (``calidea.*``: str, int, float, vectors)."""
+        m = self.metadata
+        attrs = {
+            "calidea.scene": str(m.get("scene", "")),
+            "calidea.variant": str(m.get("variant", "")),
+            "calidea.spp": int(m.get("spp", 0)),
+            "calidea.seed": int(m.get("seed", 0)),
+            "calidea.passes": int(m.get("passes", 1)),
+            "calidea.params": json.dumps(m.get("params", {}), sort_keys=True),
+            "calidea.film": str(m.get("film", "")),
+            "calidea.rgb_from": str(m.get("rgb_from", "")),
+            "calidea.wall_s": float(m.get("wall_s", 0.0)),
+            "calidea.software": str(m.get("software", "")),
+        }
+        if self.wavelength_nm is not None:
+            attrs["calidea.spectral_quantity"] = ("band mean of the radiance relative to a "
+                                                  "unit-radiance emitter (reflection factor)")
+        if m.get("bands_nm") is not None:
+            attrs["calidea.bands_nm"] = [float(x) for x in m["bands_nm"]]
+        return attrs
+
+    def save(self, path_exr, spectral_exr=None, png=None, exposure_stops: float = 0.0,
+             tonemap: str = "clip") -> dict:
+        """Write the image files.
+
+        Parameters
+        ----------
+        path_exr : str or pathlib.Path or None
+            Linear float32 sRGB EXR (channels R, G, B; metadata as ``calidea.*`` attributes).
+        spectral_exr : str or pathlib.Path, optional
+            Multichannel spectral EXR (:func:`calidea_mi.io.write_spectral_exr`: one float32
+            ``S0.<wavelength>nm`` channel per band, plus R, G, B).
+        png : str or pathlib.Path, optional
+            8-bit sRGB preview (:func:`calidea_mi.io.write_png_preview`).
+        exposure_stops : float
+            Preview exposure [photographic stops] (``2 ** exposure_stops`` before tone mapping).
+        tonemap : {"clip", "reinhard"}
+            Preview tone mapping.
+
+        Returns
+        -------
+        dict
+            ``{"exr": Path, "spectral_exr": Path, "png": Path}`` for the files written.
+
+        Raises
+        ------
+        ValueError
+            ``spectral_exr`` for a render without a spectral image (non-spectral variant).
+        """
+        from . import io
+
+        written = {}
+        attrs = self.exr_attributes()
+        if path_exr is not None:
+            written["exr"] = io.write_rgb_exr(path_exr, self.rgb, attributes=attrs)
+        if spectral_exr is not None:
+            if self.spectral is None:
+                raise ValueError(f"spectral_exr={str(spectral_exr)!r}: this render has no "
+                                 f"spectral image (variant {self.metadata.get('variant')!r}; "
+                                 f"use a spectral variant)")
+            written["spectral_exr"] = io.write_spectral_exr(
+                spectral_exr, self.wavelength_nm, self.spectral, kind="emissive", rgb=self.rgb,
+                attributes=attrs)
+        if png is not None:
+            written["png"] = io.write_png_preview(png, self.rgb, exposure_stops, tonemap)
+        return written
+
+
+# --------------------------------------------------------------------------------------------
+# bands, variants, scene files
+# --------------------------------------------------------------------------------------------
+
+def band_grid(bands) -> tuple[np.ndarray, np.ndarray]:
+    """Band centres and widths [nm] of ``(start, stop, step)``.
+
+    Parameters
+    ----------
+    bands : (float, float, float)
+        First and last band centre and the band width = spacing [nm]; ``stop - start`` must be
+        a whole number of steps, and the bands ``[c - step/2, c + step/2]`` must lie inside
+        Mitsuba's spectral range 360-830 nm.
+
+    Returns
+    -------
+    (centres, widths) : numpy.ndarray, numpy.ndarray
+    """
+    try:
+        start, stop, step = (float(b) for b in bands)
+    except (TypeError, ValueError):
+        raise TypeError(f"spectral_bands must be (start, stop, step) in nm, got {bands!r}") from None
+    if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop < start:
+        raise ValueError(f"spectral_bands must have finite start <= stop and step > 0 [nm], got "
+                         f"{bands!r}")
+    n = (stop - start) / step
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+        raise ValueError(f"spectral_bands: stop - start = {stop - start:g} nm is not a whole "
+                         f"number of steps of {step:g} nm")
+    n = int(round(n)) + 1
+    lo, hi = start - step / 2, stop + step / 2
+    if lo < MITSUBA_RANGE_NM[0] - 1e-9 or hi > MITSUBA_RANGE_NM[1] + 1e-9:
+        raise ValueError(f"spectral_bands {bands!r} span {lo:g}-{hi:g} nm, outside Mitsuba's "
+                         f"spectral range {MITSUBA_RANGE_NM[0]:g}-{MITSUBA_RANGE_NM[1]:g} nm")
+    if n > 1000:
+        raise ValueError(f"spectral_bands {bands!r} give {n} bands; at most 1000")
+    centres = start + step * np.arange(n)
+    return centres, np.full(n, step)
+
+
+def resolve_variant(variant: str = DEFAULT_VARIANT, polarized: bool = False) -> str:
+    """The Mitsuba variant to use: ``variant``, turned into its ``_polarized`` sibling if
+    ``polarized``; ValueError naming the variant if Mitsuba does not have it."""
+    import mitsuba as mi
+
+    if not isinstance(variant, str) or not variant:
+        raise TypeError(f"variant must be a Mitsuba variant name (str), got {variant!r}")
+    if polarized and not variant.endswith("_polarized"):
+        variant = variant + "_polarized"
+    if variant not in mi.variants():
+        raise ValueError(f"variant {variant!r} is not available; Mitsuba has: "
+                         f"{', '.join(mi.variants())}")
+    return variant
+
+
+def _is_spectral(variant: str) -> bool:
+    return "_spectral" in variant
+
+
+def _scene_file(path_or_name) -> Path:
+    from .scenes import scene_path
+
+    if not isinstance(path_or_name, (str, Path)):
+        raise TypeError(f"scene must be a path or a bundled scene name, got {path_or_name!r}")
+    p = Path(path_or_name)
+    if p.is_file():
+        return p.resolve()
+    return scene_path(str(path_or_name)).resolve()
+
+
+def scene_defaults(path_or_name) -> dict:
+    """The ``<default name=... value=...>`` parameters of a scene file: name -> default (str)."""
+    root = _parse(_scene_file(path_or_name))
+    return {d.get("name"): d.get("value") for d in root.iter("default")}
+
+
+def _parse(path: Path) -> ET.Element:
+    try:
+        return ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise ValueError(f"scene {str(path)!r} is not well-formed XML: {e}") from None
+
+
+def _param_value(key: str, value) -> str:
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, numbers.Real):
+        if isinstance(value, numbers.Integral):
+            return str(int(value))
+        v = float(value)
+        if not math.isfinite(v):
+            raise ValueError(f"params[{key!r}] must be finite, got {value!r}")
+        return repr(v)
+    if isinstance(value, str):
+        return value
+    raise TypeError(f"params[{key!r}] must be a number, bool or str, got "
+                    f"{type(value).__name__}: {value!r}")
+
+
+def _check_params(path: Path, root: ET.Element, params: Mapping) -> dict:
+    if not isinstance(params, Mapping):
+        raise TypeError(f"params must be a mapping name -> value, got {type(params).__name__}")
+    defaults = {d.get("name"): d.get("value") for d in root.iter("default")}
+    out = {}
+    for key, value in params.items():
+        if not isinstance(key, str) or key not in defaults:
+            known = ", ".join(f"{k}={v}" for k, v in defaults.items()) or "none"
+            raise ValueError(f"unknown scene parameter {key!r} for {path.name}; its parameters "
+                             f"are: {known}")
+        out[key] = _param_value(key, value)
+    return out
+
+
+_FILM_KEEP = ("width", "height", "crop_offset_x", "crop_offset_y", "crop_width", "crop_height",
+              "sample_border")
+
+
+def _specfilm(old: ET.Element | None, centres: np.ndarray, widths: np.ndarray) -> ET.Element:
+    """A ``specfilm`` element: the old film's size, crop and filter, and one box band per
+    (centre, width)."""
+    film = ET.Element("film", {"type": "specfilm"})
+    if old is not None:
+        for child in old:
+            if child.get("name") in _FILM_KEEP or child.tag == "rfilter":
+                film.append(child)
+    ET.SubElement(film, "string", {"name": "component_format", "value": "float32"})
+    for i, (c, w) in enumerate(zip(centres, widths)):
+        lo, hi = c - w / 2, c + w / 2
+        ET.SubElement(film, "spectrum", {"name": f"band_{i:04d}", "value": f"{lo!r}:1, {hi!r}:1"})
+    return film
+
+
+def _specfilm_bands(film: ET.Element, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids and SRF integrals [nm] of a specfilm's bands (in channel = name order)."""
+    bands = []
+    for child in film:
+        if child.tag != "spectrum":
+            continue
+        name, value = child.get("name"), child.get("value")
+        try:
+            pairs = [tuple(float(x) for x in item.split(":")) for item in value.split(",")]
+            wl, srf = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+            if len(wl) < 2 or np.any(np.diff(wl) <= 0):
+                raise ValueError
+        except (AttributeError, ValueError, IndexError):
+            raise ValueError(f"{path.name}: specfilm band {name!r} must be a list "
+                             f"'wavelength:value, ...' (increasing wavelengths), got {value!r}"
+                             ) from None
+        area = float(np.sum(0.5 * (srf[1:] + srf[:-1]) * np.diff(wl)))
+        moment = float(np.sum(0.5 * (srf[1:] * wl[1:] + srf[:-1] * wl[:-1]) * np.diff(wl)))
+        if not area > 0:
+            raise ValueError(f"{path.name}: specfilm band {name!r} has a zero response")
+        bands.append((name, moment / area, area))
+    if not bands:
+        raise ValueError(f"{path.name}: its specfilm has no bands")
+    bands.sort()
+    return np.array([b[1] for b in bands]), np.array([b[2] for b in bands])
+
+
+@contextmanager
+def _search_path(mi, folder: Path):
+    """Prepend ``folder`` to Mitsuba's file resolver (so a scene loaded from a string finds its
+    meshes), restoring the resolver afterwards."""
+    fr = mi.file_resolver()
+    old = [str(fr[i]) for i in range(len(fr))]
+    fr.prepend(str(folder))
+    try:
+        yield
+    finally:
+        fr.clear()
+        for p in old:
+            fr.append(p)
+
+
+def _fmt_time(s: float) -> str:
+    return f"{s:.1f}s" if s < 60 else f"{int(s // 60)}m {s % 60:.0f}s"
+
+
+class _Progress:
+    """A progress bar through Mitsuba's logger (where Mitsuba's own ProgressReporter writes)."""
+
+    def __init__(self, mi, label: str, enabled: bool):
+        self.logger = mi.logger() if enabled else None
+        self.label = label
+        self.t0 = time.perf_counter()
+
+    def update(self, fraction: float):
+        if self.logger is None:
+            return
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        eta_s = _fmt_time(eta) if math.isfinite(eta) else "?"
+        fill = int(round(40 * fraction))
+        line = (f"\r{self.label} [{'=' * fill}{' ' * (40 - fill)}] "
+                f"({_fmt_time(elapsed)}, ETA: {eta_s})  ")
+        if fraction >= 1:
+            line += "\n"
+        self.logger.log_progress(100.0 * fraction, self.label, line, eta_s, None)
+
+
+def _pass_plan(spp: int, pixels: int) -> list[int]:
+    """spp per pass: equal passes of at most PASS_PATHS paths (a divisor of spp if one fits)."""
+    cap = max(1, PASS_PATHS // max(pixels, 1))
+    if spp <= cap:
+        return [spp]
+    per = max(d for d in range(1, cap + 1) if spp % d == 0)
+    if per < cap // 2:  # no good divisor: equal passes and a shorter last one
+        per = cap
+    n, rest = divmod(spp, per)
+    return [per] * n + ([rest] if rest else [])
+
+
+def _pass_seed(seed: int, i: int) -> int:
+    return (seed * 0x9E3779B1 + i * 0x85EBCA77 + i) & 0xFFFFFFFF
+
+
+# --------------------------------------------------------------------------------------------
+# rendering
+# --------------------------------------------------------------------------------------------
+
+def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VARIANT,
+                 params: Mapping[str, Any] | None = None, spectral_bands=None, seed: int = 0,
+                 progress: bool = True, polarized: bool = False) -> RenderResult:
+    """Render a scene file to linear sRGB (and a spectral cube in spectral variants).
+
+    Parameters
+    ----------
+    path_or_name : str or pathlib.Path
+        An XML file, or the name of a bundled scene (``"microscope"``,
+        ``"microscope_lateral45"``, ``"flat_multilayer"``, ``"shield_patch"``;
+        :func:`calidea_mi.scenes.scene_path`).
+    spp : int, optional
+        Samples per pixel (default: the scene's sampler, i.e. its ``spp`` parameter).
+    variant : str
+        Mitsuba variant (default ``llvm_ad_spectral``); spectral variants give the spectral cube.
+    params : mapping, optional
+        Overrides of the scene's ``<default>`` parameters (``{"width": 128, "light_polar_deg":
+        5}``), as ``mi.load_file(path, **params)`` takes them; unknown keys are refused.
+    spectral_bands : (start, stop, step), optional
+        Band centres start..stop and width = step [nm] of the specfilm (spectral variants;
+        default :data:`DEFAULT_BANDS_NM`, or the scene's own specfilm bands if it has one).
+    seed : int
+        Base seed (pass i renders with a seed hashed from (seed, i)).
+    progress : bool
+        Show Mitsuba's progress bar.
+    polarized : bool
+        Use the ``_polarized`` sibling of ``variant`` (``llvm_ad_spectral_polarized``).
+
+    Returns
+    -------
+    RenderResult
+
+    Raises
+    ------
+    ValueError
+        Unknown scene name, unknown scene parameter, bad bands, a variant Mitsuba lacks,
+        ``spectral_bands`` with a non-spectral variant, or a scene Mitsuba cannot load (its
+        message included).
+    """
+    import mitsuba as mi
+
+    from . import __version__, color
+    from ._llvm import check_llvm
+
+    t_start = time.perf_counter()
+    path = _scene_file(path_or_name)
+    variant = resolve_variant(variant, polarized)
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2^32), got {seed!r}")
+    if spp is not None and (isinstance(spp, bool) or not isinstance(spp, numbers.Integral)
+                            or spp < 1):
+        raise ValueError(f"spp must be a positive integer, got {spp!r}")
+    root = _parse(path)
+    loaded_params = _check_params(path, root, params or {})
+    if spp is not None and "spp" in scene_defaults(path):
+        loaded_params["spp"] = str(int(spp))
+    spectral = _is_spectral(variant)
+    if spectral_bands is not None and not spectral:
+        raise ValueError(f"spectral_bands={spectral_bands!r} needs a spectral variant, got "
+                         f"variant {variant!r}")
+
+    sensor = next(root.iter("sensor"), None)
+    if sensor is None:
+        raise ValueError(f"scene {path.name} has no <sensor>")
+    film = sensor.find("film")
+    film_type = film.get("type") if film is not None else "hdrfilm"
+    centres = widths = None
+    if spectral:
+        if film_type == "specfilm" and spectral_bands is None:
+            centres, widths = _specfilm_bands(film, path)
+            bands_nm = None
+        else:
+            bands_nm = tuple(float(b) for b in (spectral_bands or DEFAULT_BANDS_NM))
+            centres, widths = band_grid(bands_nm)
+            new = _specfilm(film, centres, widths)
+            if film is not None:
+                sensor.remove(film)
+            sensor.append(new)
+        film_used = "specfilm"
+    else:
+        bands_nm = None
+        film_used = film_type
+
+    if variant.startswith("llvm"):
+        check_llvm(strict=True)
+    old_variant = mi.variant()
+    if old_variant != variant:
+        mi.set_variant(variant)
+    try:
+        from . import register_plugins
+        register_plugins(variant)
+        text = ET.tostring(root, encoding="unicode")
+        with _search_path(mi, path.parent):
+            try:
+                scene = mi.load_string(text, **loaded_params)
+            except RuntimeError as e:
+                raise ValueError(f"Mitsuba could not load {str(path)!r} with params "
+                                 f"{loaded_params}: {e}") from None
+        mi_sensor = scene.sensors()[0]
+        total_spp = int(spp) if spp is not None else int(mi_sensor.sampler().sample_count())
+        size = mi_sensor.film().crop_size()
+        W, H = int(size[0]), int(size[1])
+        plan = _pass_plan(total_spp, W * H)
+        bar = _Progress(mi, f"Rendering {path.stem}", progress)
+        bar.update(0.0)
+        acc = None
+        done = 0
+        for i, n in enumerate(plan):
+            img = np.asarray(mi.render(scene, spp=n, seed=_pass_seed(int(seed), i)),
+                             dtype=np.float64)
+            acc = img * n if acc is None else acc + img * n
+            done += n
+            bar.update(done / total_spp)
+        image = acc / total_spp
+    finally:
+        if old_variant is not None and old_variant != mi.variant():
+            mi.set_variant(old_variant)
+    if image.ndim == 2:
+        image = image[..., None]
+
+    if spectral:
+        if image.shape[2] < len(centres):
+            raise ValueError(f"{path.name}: the film returned {image.shape[2]} channels for "
+                             f"{len(centres)} bands")
+        cube = image[..., :len(centres)] / widths
+        rgb = color.spectrum_to_srgb(centres, cube, illuminant="D65")
+        spectral_img = cube.astype(np.float32)
+        rgb_from = ("calidea_mi.color.spectrum_to_srgb of the band means (CIE 1931 2 deg, "
+                    "viewed under D65, CAT02 to sRGB D65)")
+    else:
+        rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
+        spectral_img = None
+        rgb_from = f"Mitsuba {film_type} ({variant})"
+    import drjit as dr
+    meta = {
+        "scene": str(path), "variant": variant, "spp": total_spp, "seed": int(seed),
+        "passes": len(plan), "width": W, "height": H, "params": dict(loaded_params),
+        "bands_nm": bands_nm, "film": film_used, "rgb_from": rgb_from,
+        "wall_s": round(time.perf_counter() - t_start, 3),
+        "software": f"calidea_mi {__version__}, Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}",
+    }
+    return RenderResult(rgb=np.ascontiguousarray(rgb, dtype=np.float32), spectral=spectral_img,
+                        wavelength_nm=None if centres is None else np.asarray(centres, float),
+                        band_width_nm=None if widths is None else np.asarray(widths, float),
+                        metadata=meta)

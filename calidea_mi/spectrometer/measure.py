@@ -1,0 +1,78 @@
+"""One call for the product's main job: the paper's measurement of the dimpled shield (or of the
+flat stack), with either engine."""
+from __future__ import annotations
+
+from ..optics import Stack
+from .forward import ForwardEngine
+from .reciprocal import reciprocal_spectrum
+from .sample import ForwardSample
+from .setup import Detector, SpectralBins, Source, paper_setup
+from .spectrum import MeasuredSpectrum
+
+__all__ = ["measure", "ENGINES"]
+
+ENGINES = ("forward", "reciprocal")
+
+
+def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
+            seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
+            triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
+            bin_width_nm: float = 1.0, polarization: str = "stokes", progress: bool = False,
+            source: Source | None = None, detector: Detector | None = None, on_batch=None,
+            **engine_options) -> MeasuredSpectrum:
+    """The reflection-factor spectrum of the paper's setup (Sec. V).
+
+    Parameters
+    ----------
+    incidence_deg : float
+        Polar angle of the source [deg]; the detector is specular.
+    engine : {"forward", "reciprocal"}
+        The paper's forward Monte Carlo, or Mitsuba's path tracer in reciprocal form.
+    rays : int
+        Source rays (forward) or total samples (reciprocal: ``rays / batches`` spp per batch).
+    flat : bool
+        Measure the flat stack instead of the dimpled surface.
+    surface : DimpleLattice, optional
+        Default ``DimpleLattice.paper()``. Forward: one periodic cell (or ``cells=(n, m)``
+        for a finite patch); reciprocal: a finite patch (default 7 x 7 cells, which contains
+        the paper's 200-um beam).
+    triangles_per_cell, preset : mesh resolution (``preset="paper"``: 352 triangles).
+    """
+    from ..geometry import DimpleLattice
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    stack = stack or Stack.paper()
+    if source is None or detector is None:
+        src, det = paper_setup(incidence_deg, bin_width_nm=bin_width_nm)
+        source = source or src
+        detector = detector or det
+    surface = surface or DimpleLattice.paper()
+    if engine == "forward":
+        if flat:
+            sample = ForwardSample.flat(stack)
+        else:
+            s = surface if cells is None else surface.replace(cells=tuple(cells))
+            sample = ForwardSample.from_lattice(s, stack, triangles_per_cell=triangles_per_cell, preset=preset,
+                                                periodic=cells is None, smooth_normals=preset is None)
+        eng = ForwardEngine(sample, source, detector, polarization=polarization, **engine_options)
+        return eng.run(rays, batches, seed, progress=progress, on_batch=on_batch)
+    import mitsuba as mi
+    from .reciprocal import _use_variant
+    from ..geometry import build_mesh, to_mitsuba
+    from ..scenes import multilayer_bsdf
+    variant = engine_options.pop("variant", "llvm_ad_spectral_polarized" if polarization == "stokes"
+                                 else "llvm_ad_spectral")
+    mi = _use_variant(variant)
+    lossless = stack.substrate.is_constant() and stack.substrate.k == 0
+    bsdf = multilayer_bsdf(stack, transmission=lossless)
+    if flat:
+        shapes = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(5e3), "bsdf": bsdf}}
+    else:
+        s = surface.replace(cells=tuple(cells) if cells is not None else (7, 7))
+        kw = {"preset": preset} if preset else {"triangles_per_cell": triangles_per_cell}
+        mesh = build_mesh(s, smooth_normals=preset is None, **kw)
+        shapes = {"sample": to_mitsuba(mesh, bsdf=bsdf, name="sample")}
+    spp = max(1, int(rays) // batches)
+    return reciprocal_spectrum(shapes, source, detector, spp=spp, batches=batches, variant=variant, seed=seed,
+                               components=engine_options.pop("components", True), flat=stack,
+                               **engine_options)

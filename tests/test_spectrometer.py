@@ -1,0 +1,257 @@
+"""Rungs 5-7: the spectrometer's two engines, against each other, against closed forms and
+conservation laws, and the physics of the paper (Eq. 2, 4, 5)."""
+import math
+
+import numpy as np
+import pytest
+
+import calidea_mi as cm
+from calidea_mi.bragg import bragg_wavelength_nm, double_reflection_wavelength_nm, period_and_mean_index
+from calidea_mi.geometry import DimpleLattice
+from calidea_mi.spectrometer import (Detector, ForwardEngine, ForwardSample, MeasuredSpectrum, Source,
+                                     SpectralBins, measure)
+from calidea_mi.spectrometer.forward import _gauss_legendre_nodes
+
+PAPER = cm.Stack.paper()
+BINS5 = SpectralBins.uniform(380, 780, 5)
+
+
+@pytest.fixture(scope="module")
+def jit():
+    import mitsuba as mi
+    if mi.variant() is None or mi.variant().startswith("scalar"):
+        mi.set_variant("llvm_ad_rgb")
+    return mi
+
+
+def _setup(theta, bins=BINS5, **det):
+    return Source(incidence_deg=theta), Detector(bins=bins, **det)
+
+
+def test_flat_sample_gives_R_flat_exactly(jit):
+    """All wavelengths share each path, and every ray meets the same flat stack: no noise."""
+    for theta in (15.0, 45.0):
+        src, det = _setup(theta)
+        res = ForwardEngine(ForwardSample.flat(PAPER), src, det).run(rays=4096, batches=4)
+        nodes, w = _gauss_legendre_nodes(det.bins, 2)
+        exact = (PAPER.reflectance(nodes, theta) * w).reshape(-1, 2).sum(1)
+        assert np.all(res.stderr == 0)
+        np.testing.assert_allclose(res.values, exact, atol=2e-6)
+        np.testing.assert_allclose(res.components["one_bounce"], res.values)
+        assert res.meta["n_detected"] == 4096
+
+
+def test_perfect_mirror_dimples_conserve_energy_over_the_hemisphere(jit):
+    """A lossless plasma substrate (n = 0, k > 0) reflects everything: a detector covering the
+    hemisphere collects all the power, through any number of bounces."""
+    mirror = cm.Stack([], 1.0, (0.0, 5.0))
+    assert np.allclose(mirror.reflectance([400.0, 700.0], [0.0, 60.0]), 1.0)
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), mirror, triangles_per_cell=2000)
+    src = Source(incidence_deg=15.0)
+    det = Detector(distance_um=1e3, aperture_um=1e9, shape="disk", bins=SpectralBins.uniform(400, 700, 50))
+    assert det.half_angle_deg() > 89.9
+    res = ForwardEngine(smp, src, det, collapse=0.0, max_bounces=32).run(rays=8192, batches=2)
+    lost = res.meta["n_too_many_bounces"] + res.meta["n_lost_down"]
+    assert lost == 0
+    np.testing.assert_allclose(res.values, 1.0, atol=1e-5)
+    # some light really bounced more than once in the dips
+    assert res.components["two_bounce"].mean() > 0.01
+
+
+def test_power_balance_of_the_ray_tree(jit):
+    """A bare chitin interface (R and T flat in wavelength, so band means are exact): detected
+    power (hemisphere detector) + power lost into the substrate's depth = source power, with
+    every transmitted successor followed through the dips."""
+    bare = cm.Stack([], 1.0, 1.56)
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), bare, triangles_per_cell=2000)
+    det = Detector(polar_deg=0.0, distance_um=1e3, aperture_um=1e9, shape="disk",
+                   bins=SpectralBins.uniform(400, 700, 50))
+    # the tree's bookkeeping carries unpolarized (s/p-mean) powers, so balance them in that mode
+    res = ForwardEngine(smp, Source(incidence_deg=15.0), det, collapse=0.0, max_bounces=32,
+                        polarization="average").run(rays=8192, batches=2)
+    assert res.meta["transmission"] and res.meta["n_split"] > 8192
+    balance = res.values + res.meta["lost_down_flux"] + res.meta["missed_detector_flux"] \
+        + res.meta["too_many_bounces_flux"] + res.meta["collapsed_flux"]
+    np.testing.assert_allclose(balance, 1.0, atol=2e-5)
+    assert res.meta["missed_detector_flux"] < 1e-6          # the detector covers the hemisphere
+    # light refracted into the cuticle re-emerges through the dip walls (more than two events)
+    assert res.components["three_plus"].mean() > 0
+    # with polarization tracked, multiply reflected light is partly polarized: a different total
+    pol = ForwardEngine(smp, Source(incidence_deg=15.0), det, collapse=0.0, max_bounces=32).run(rays=8192, batches=2)
+    assert abs(pol.values.mean() - res.values.mean()) > 1e-4
+
+
+def test_one_bounce_escape_from_a_hemisphere_matches_geometry(jit):
+    """Normal incidence on a hemispherical dip: a ray meeting the sphere at local angle gamma
+    reflects along a chord that leaves through the opening only if gamma < 30 deg (rho < r/2).
+    So the one-bounce power is (flat area) R(0) + integral over rho < r/2 of R(gamma(rho))."""
+    bare = cm.Stack([], 1.0, 1.56)
+    surface = DimpleLattice.paper()
+    smp = ForwardSample.from_lattice(surface, bare, triangles_per_cell=20000, smooth_normals=True)
+    det = Detector(polar_deg=0.0, distance_um=1e3, aperture_um=1e9, shape="disk",
+                   bins=SpectralBins.uniform(500, 520, 20))
+    res = ForwardEngine(smp, Source(incidence_deg=0.0), det, polarization="average",
+                        illumination="cell").run(rays=2 ** 16, batches=4)
+    a, r = 133.0, 44.0
+    rho = np.linspace(0, r / 2, 2001)[1:]
+    gamma = np.degrees(np.arcsin(rho / r))
+    dip = np.trapezoid(bare.reflectance(510.0, gamma) * 2 * np.pi * rho, rho) / a ** 2
+    expected = (1 - np.pi * r ** 2 / a ** 2) * bare.reflectance(510.0, 0.0) + dip
+    assert res.components["one_bounce"][0] == pytest.approx(expected, rel=2e-3)
+
+
+def test_error_bars_shrink_and_cover_the_truth(jit):
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000)
+    src, det = _setup(15.0)
+    eng = ForwardEngine(smp, src, det)
+    small = eng.run(rays=2 ** 13, batches=8, seed=1)
+    large = eng.run(rays=2 ** 15, batches=8, seed=2)
+    ref = eng.run(rays=2 ** 18, batches=8, seed=3)
+    ratio = np.median(large.stderr / small.stderr)
+    assert ratio < 0.6, ratio          # at least as fast as 1/sqrt(N) (QMC: faster)
+    z = np.abs(small.values - ref.values) / np.sqrt(small.stderr ** 2 + ref.stderr ** 2)
+    coverage = np.mean(z < 2.0)
+    assert 0.75 <= coverage <= 1.0, coverage      # +-2 s.e. with 8 batches: t(7) gives 0.91
+
+
+def test_periodic_wrapping_agrees_with_a_tiling(jit):
+    """One wrapped cell of an infinite lattice = a finite 9 x 9 tiling larger than the beam."""
+    src, det = _setup(15.0)
+    periodic = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000)
+    tiled = ForwardSample.from_lattice(DimpleLattice.paper(cells=(9, 9)), PAPER, triangles_per_cell=2000,
+                                       periodic=False)
+    a = ForwardEngine(periodic, src, det).run(rays=2 ** 16, batches=8)
+    b = ForwardEngine(tiled, src, det).run(rays=2 ** 16, batches=8)
+    sigma = np.sqrt(a.stderr ** 2 + b.stderr ** 2)
+    assert np.max(np.abs(a.values - b.values) / np.maximum(sigma, 1e-6)) < 5
+    np.testing.assert_allclose(a.values, b.values, atol=2e-3)
+    assert a.meta["n_events"] > b.meta["n_events"] / 4  # the periodic run really wrapped rays
+
+
+def test_forward_and_reciprocal_engines_agree(jit):
+    """The paper's forward Monte Carlo and Mitsuba's path tracer run backwards (distant sensor,
+    detector-sized emitter) measure the same finite patch within their error bars."""
+    surface = DimpleLattice.paper(cells=(5, 5))
+    src = Source(incidence_deg=15.0, radius_um=150.0)
+    det = Detector(bins=SpectralBins.uniform(400, 700, 10))
+    fwd = measure(15.0, engine="forward", rays=2 ** 16, batches=8, surface=surface, cells=(5, 5),
+                  triangles_per_cell=2000, source=src, detector=det)
+    rec = measure(15.0, engine="reciprocal", rays=2 ** 18, batches=8, surface=surface, cells=(5, 5),
+                  triangles_per_cell=2000, source=src, detector=det, polarization="stokes")
+    # the reciprocal estimate is heavy-tailed (rare paths through the transmitted lobe), so a
+    # single bin's 8-batch error bar can come out too small: floor it at the median error bar
+    rec_err = np.maximum(rec.stderr, np.median(rec.stderr))
+    z = (fwd.values - rec.values) / np.sqrt(fwd.stderr ** 2 + rec_err ** 2)
+    assert np.mean(np.abs(z) < 3) >= 0.9, z
+    assert abs(np.mean(z)) < 1.0, z                  # no systematic offset
+    assert np.mean(np.abs(fwd.values - rec.values) < 6e-3) >= 0.9
+    assert np.median(rec.stderr) > 2 * np.median(fwd.stderr)   # the forward engine is the quieter one
+
+
+def test_sideband_moves_the_wrong_way(jit):
+    """Eq. 4-5: the double reflection sits on the short side of the main peak at 15 deg and on
+    the long side at 45 deg; the main peak follows Eq. 2 (flat Bragg position)."""
+    a, n = period_and_mean_index(PAPER)
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=5000, smooth_normals=True)
+    bins = SpectralBins.uniform(380, 780, 2)
+    peaks = {}
+    for theta in (15.0, 45.0):
+        res = ForwardEngine(smp, Source(incidence_deg=theta), Detector(bins=bins)).run(rays=2 ** 16, batches=4)
+        main, flat_peak, side = res.peak_nm(), res.peak_nm("flat"), res.peak_nm("two_bounce")
+        assert abs(main - flat_peak) <= 2.0
+        assert abs(main - bragg_wavelength_nm(a, n, theta)) < 8.0
+        peaks[theta] = (main, side)
+    assert peaks[15.0][1] < peaks[15.0][0] - 20          # blue sideband at 15 deg
+    assert peaks[45.0][1] > peaks[45.0][0] + 20          # red sideband at 45 deg
+    assert peaks[45.0][1] > peaks[15.0][1]               # it moves red as theta grows (Eq. 5)
+    assert abs(peaks[45.0][1] - double_reflection_wavelength_nm(a, n, 45.0)) < 15.0
+
+
+def test_results_converge_as_the_mesh_is_refined(jit):
+    src, det = _setup(15.0)
+    runs = {}
+    for tri in (352, 2000, 12000, 60000):
+        smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=tri, smooth_normals=True)
+        runs[tri] = ForwardEngine(smp, src, det).run(rays=2 ** 16, batches=4, seed=7)
+    ref = runs[60000].values
+    err = [np.abs(runs[t].values - ref).max() for t in (352, 2000, 12000)]
+    assert err[0] > err[1] > err[2], err
+    assert err[2] < 3e-3
+
+
+def test_stokes_tracking_differs_from_the_sp_average_inside_dips(jit):
+    """Between the two reflections of a dip the plane of incidence turns: averaging s and p per
+    hit changes the two-bounce part measurably, not the one-bounce part (unpolarized source)."""
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=5000, smooth_normals=True)
+    src, det = _setup(15.0)
+    st = ForwardEngine(smp, src, det, polarization="stokes").run(rays=2 ** 15, batches=2, seed=4)
+    av = ForwardEngine(smp, src, det, polarization="average").run(rays=2 ** 15, batches=2, seed=4)
+    np.testing.assert_allclose(st.components["one_bounce"], av.components["one_bounce"], atol=1e-6)
+    two_s, two_a = st.components["two_bounce"], av.components["two_bounce"]
+    rel = np.abs(two_s - two_a).max() / two_s.max()
+    assert rel > 0.01, rel
+
+
+def test_analyzer_follows_malus(jit):
+    """An s-polarized source on the flat stack: an analyzer along s passes R_s, across it 0."""
+    src = Source(incidence_deg=30.0, polarization="s")
+    bins = SpectralBins.uniform(450, 650, 20)
+    for ang, expect in ((0.0, lambda wl: PAPER.reflectance(wl, 30.0, "s")), (90.0, lambda wl: 0 * wl)):
+        det = Detector(bins=bins, analyzer_deg=ang)
+        res = ForwardEngine(ForwardSample.flat(PAPER), src, det).run(rays=1024, batches=2)
+        nodes, w = _gauss_legendre_nodes(bins, 2)
+        np.testing.assert_allclose(res.values, (expect(nodes) * w).reshape(-1, 2).sum(1), atol=2e-6)
+
+
+def test_interrupted_run_returns_partial_batches(jit):
+    src, det = _setup(15.0)
+    eng = ForwardEngine(ForwardSample.flat(PAPER), src, det)
+
+    def stop(i, partial):
+        if i == 1:
+            raise KeyboardInterrupt
+
+    res = eng.run(rays=4096, batches=8, on_batch=stop)
+    assert res.partial and res.meta["batches"] == 2
+
+
+def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
+    src, det = _setup(15.0)
+    res = ForwardEngine(ForwardSample.flat(PAPER), src, det).run(rays=1024, batches=2)
+    path = tmp_path / "s.csv"
+    res.to_csv(path)
+    header = [l for l in path.read_text().splitlines() if not l.startswith("#")][0]
+    assert header == "wavelength_nm,reflectance,stderr,flat,one_bounce,two_bounce,three_plus"
+    back = MeasuredSpectrum.from_csv(path)
+    np.testing.assert_allclose(back.values, res.values, rtol=1e-8)
+    np.testing.assert_allclose(back.flat, res.flat, rtol=1e-8)
+    sd = res.to_sd()
+    assert sd.wavelengths[0] == res.wavelength_nm[0] and len(sd.values) == len(res.values)
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda: Source(incidence_deg=95.0), "incidence_deg must be in \\[0, 90\\)"),
+    (lambda: Source(incidence_deg=float("nan")), "incidence_deg must be a finite number"),
+    (lambda: Source(radius_um=-1.0), "radius_um must be > 0"),
+    (lambda: Source(shape="square"), "shape must be 'hexagon' or 'disk'"),
+    (lambda: Source(polarization="circular"), "polarization must be"),
+    (lambda: Detector(aperture_um=0.0), "aperture_um must be > 0"),
+    (lambda: SpectralBins((500.0, 400.0)), "increasing"),
+    (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), polarization="jones"), "polarization"),
+    (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), max_bounces=0), "max_bounces"),
+    (lambda: measure(15.0, engine="raytrace"), "engine must be one of"),
+])
+def test_bad_settings_are_refused(make, match, jit):
+    with pytest.raises((ValueError, TypeError), match=match):
+        make()
+
+
+def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):
+    from calidea_mi.cli import main
+    out = tmp_path / "s.csv"
+    rc = main(["spectrum", "--incidence", "15", "--rays", "4096", "--batches", "2", "--bin-nm", "5",
+               "--triangles", "2000", "--out", str(out), "--quiet"])
+    assert rc == 0 and out.exists() and out.with_suffix(".png").exists()
+    res = MeasuredSpectrum.from_csv(out)
+    assert len(res.values) == 80 and res.peak_nm() == pytest.approx(res.peak_nm("flat"), abs=5)
+    assert main(["spectrum", "--rays", "many", "--out", str(out)]) == 2
