@@ -683,12 +683,21 @@ def _take_shape(mi, shapes, idx):
 
 
 def _concat(mi, parts):
+    """Concatenate 1-D (or 3-vector) arrays by scatters at opaque offsets: the kernel's IR does
+    not depend on the sizes, so it compiles once (dr.concat bakes offsets in as literals)."""
     import drjit as dr
     if len(parts) == 1:
         return parts[0]
     if isinstance(parts[0], mi.Vector3f):
-        return mi.Vector3f(*(dr.concat([p[c] for p in parts]) for c in range(3)))
-    return dr.concat(parts)
+        return mi.Vector3f(*(_concat(mi, [p[c] for p in parts]) for c in range(3)))
+    T = type(parts[0])
+    sizes = [dr.width(p) for p in parts]
+    out = dr.empty(T, sum(sizes))
+    offset = 0
+    for part, size in zip(parts, sizes):
+        dr.scatter(out, part, dr.arange(mi.UInt32, size) + dr.opaque(mi.UInt32, offset))
+        offset += size
+    return out
 
 
 def _count(mask) -> int:
