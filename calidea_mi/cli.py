@@ -17,6 +17,7 @@ COMMANDS = {
     "brdf": "brdf",
     "mesh": "mesh",
     "info": "info",
+    "render": "render",
 }
 
 

@@ -57,7 +57,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["DEFAULT_BANDS_NM", "DEFAULT_VARIANT", "PASS_PATHS", "RenderResult", "band_grid",
-           "render_scene", "scene_defaults", "resolve_variant"]
+           "bands_to_srgb", "render_scene", "scene_defaults", "resolve_variant"]
 
 #: The default variant (spectral, LLVM).
 DEFAULT_VARIANT = "llvm_ad_spectral"
@@ -91,7 +91,7 @@ class RenderResult:
         Band widths [nm] (integral of each band's SRF).
     metadata : dict
         scene, variant, spp, seed, passes, width, height, params, bands_nm, film, rgb_from,
-        wall_s, versions.
+        load_s (XML to scene), render_s (the passes), wall_s (everything) [s], software.
     """
 
     rgb: np.ndarray
@@ -304,7 +304,7 @@ def _specfilm(old: ET.Element | None, centres: np.ndarray, widths: np.ndarray) -
                 film.append(child)
     ET.SubElement(film, "string", {"name": "component_format", "value": "float32"})
     for i, (c, w) in enumerate(zip(centres, widths)):
-        lo, hi = c - w / 2, c + w / 2
+        lo, hi = float(c - w / 2), float(c + w / 2)
         ET.SubElement(film, "spectrum", {"name": f"band_{i:04d}", "value": f"{lo!r}:1, {hi!r}:1"})
     return film
 
@@ -393,6 +393,49 @@ def _pass_seed(seed: int, i: int) -> int:
     return (seed * 0x9E3779B1 + i * 0x85EBCA77 + i) & 0xFFFFFFFF
 
 
+def _interpolation_matrix(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
+    """Matrix M (len(x), len(xp)) with ``M @ f == np.interp(x, xp, f)`` for every f."""
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    t = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
+    M = np.zeros((len(x), len(xp)))
+    rows = np.arange(len(x))
+    M[rows, j] = 1.0 - t
+    M[rows, j + 1] += t
+    return M
+
+
+def bands_to_srgb(centres_nm, cube) -> tuple[np.ndarray, str]:
+    """Linear sRGB (..., 3) of band means ``cube`` (..., N) at ``centres_nm`` (N,).
+
+    :func:`calidea_mi.color.spectrum_to_srgb` under D65 when colour-science integrates on the
+    band centres (uniform integer-nm grids such as 380, 390, ... 780). Otherwise (e.g. 5-nm
+    bands centred on 382.5, 387.5, ... nm, which colour-science 0.4 cannot interpolate), the
+    band means are interpolated linearly onto the whole nanometres between the first and last
+    centre and integrated there, as one (N, 3) matrix (:func:`calidea_mi.color.weighting_matrix`
+    composed with the interpolation) and :func:`calidea_mi.color.XYZ_to_srgb`.
+
+    Returns
+    -------
+    (rgb, how) : numpy.ndarray, str
+        ``how`` names the path taken (recorded in the render's metadata).
+    """
+    from . import color
+
+    c = np.asarray(centres_nm, dtype=np.float64)
+    cube = np.asarray(cube, dtype=np.float64)
+    try:
+        return color.spectrum_to_srgb(c, cube, illuminant="D65"), "spectrum_to_srgb"
+    except ValueError:
+        if len(c) < 2:
+            raise
+    grid = np.arange(math.ceil(c[0]), math.floor(c[-1]) + 1.0, 1.0)
+    W = _interpolation_matrix(grid, c).T @ color.weighting_matrix(grid, "D65")   # (N, 3)
+    white = W.sum(axis=0)
+    XYZ = cube @ W
+    rgb = color.XYZ_to_srgb(XYZ, white[:2] / white.sum())
+    return rgb, f"weighting_matrix on {grid[0]:g}-{grid[-1]:g} nm (1 nm, interpolated bands)"
+
+
 # --------------------------------------------------------------------------------------------
 # rendering
 # --------------------------------------------------------------------------------------------
@@ -438,7 +481,7 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
     """
     import mitsuba as mi
 
-    from . import __version__, color
+    from . import __version__
     from ._llvm import check_llvm
 
     t_start = time.perf_counter()
@@ -469,8 +512,9 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
             centres, widths = _specfilm_bands(film, path)
             bands_nm = None
         else:
-            bands_nm = tuple(float(b) for b in (spectral_bands or DEFAULT_BANDS_NM))
-            centres, widths = band_grid(bands_nm)
+            centres, widths = band_grid(DEFAULT_BANDS_NM if spectral_bands is None
+                                        else spectral_bands)
+            bands_nm = (float(centres[0]), float(centres[-1]), float(widths[0]))
             new = _specfilm(film, centres, widths)
             if film is not None:
                 sensor.remove(film)
@@ -489,12 +533,14 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
         from . import register_plugins
         register_plugins(variant)
         text = ET.tostring(root, encoding="unicode")
+        t_load = time.perf_counter()
         with _search_path(mi, path.parent):
             try:
                 scene = mi.load_string(text, **loaded_params)
             except RuntimeError as e:
                 raise ValueError(f"Mitsuba could not load {str(path)!r} with params "
                                  f"{loaded_params}: {e}") from None
+        load_s = time.perf_counter() - t_load
         mi_sensor = scene.sensors()[0]
         total_spp = int(spp) if spp is not None else int(mi_sensor.sampler().sample_count())
         size = mi_sensor.film().crop_size()
@@ -502,6 +548,7 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
         plan = _pass_plan(total_spp, W * H)
         bar = _Progress(mi, f"Rendering {path.stem}", progress)
         bar.update(0.0)
+        t_render = time.perf_counter()
         acc = None
         done = 0
         for i, n in enumerate(plan):
@@ -511,6 +558,7 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
             done += n
             bar.update(done / total_spp)
         image = acc / total_spp
+        render_s = time.perf_counter() - t_render
     finally:
         if old_variant is not None and old_variant != mi.variant():
             mi.set_variant(old_variant)
@@ -522,10 +570,10 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
             raise ValueError(f"{path.name}: the film returned {image.shape[2]} channels for "
                              f"{len(centres)} bands")
         cube = image[..., :len(centres)] / widths
-        rgb = color.spectrum_to_srgb(centres, cube, illuminant="D65")
+        rgb, how = bands_to_srgb(centres, cube)
         spectral_img = cube.astype(np.float32)
-        rgb_from = ("calidea_mi.color.spectrum_to_srgb of the band means (CIE 1931 2 deg, "
-                    "viewed under D65, CAT02 to sRGB D65)")
+        rgb_from = (f"calidea_mi.color {how} of the band means (CIE 1931 2 deg, viewed under "
+                    f"D65, CAT02 to sRGB D65)")
     else:
         rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
         spectral_img = None
@@ -535,6 +583,7 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
         "scene": str(path), "variant": variant, "spp": total_spp, "seed": int(seed),
         "passes": len(plan), "width": W, "height": H, "params": dict(loaded_params),
         "bands_nm": bands_nm, "film": film_used, "rgb_from": rgb_from,
+        "load_s": round(load_s, 3), "render_s": round(render_s, 3),
         "wall_s": round(time.perf_counter() - t_start, 3),
         "software": f"calidea_mi {__version__}, Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}",
     }

@@ -3,16 +3,16 @@
 Rays leave the source, are traced through the sample with Mitsuba's ``scene.ray_intersect``
 and, at each hit, meet the multilayer of the surface there. Two phases:
 
-1. **Geometry** (one pass per bounce, vectorised over all rays): the specular directions do not
-   depend on wavelength, so each ray follows one geometric path. At each hit the ray either
-   reflects or (lossless substrates) refracts, chosen with the band-mean reflectance as
-   probability; the collapse threshold ``i_c`` of the paper stops rays whose band-mean
-   intensity fell below it. Rays that leave the sample are tested against the detector's
-   aperture; rays that leave one cell of an infinite lattice sideways re-enter it through the
-   opposite side. Only the detected paths go on.
+1. **Geometry** (one event per pass, vectorised over all live rays): the specular directions do
+   not depend on wavelength, so every ray of the tree follows one geometric path. At each hit
+   the ray is replaced by its reflected and (lossless substrates) refracted successors, as in
+   the paper's ray list; a successor whose band-mean intensity falls below the paper's
+   collapse level ``i_c`` is not created (its power is counted in ``meta``). Rays that leave
+   the sample are tested against the detector's aperture; rays that leave one cell of an
+   infinite lattice sideways re-enter it through the opposite side. Only detected paths go on.
 2. **Optics** (vectorised over detected paths x wavelengths): each path's Stokes vector, per
    wavelength, is rotated into the s/p basis of each hit and multiplied by that hit's Mueller
-   matrix (from complex r_s, r_p or t_s, t_p of the stack), divided by the branch probability.
+   matrix (from complex r_s, r_p or t_s, t_p of the stack).
    ``polarization="average"`` instead multiplies by (R_s + R_p)/2 per hit, the shortcut that
    is measurably wrong inside a dip (planes of incidence rotate between the two reflections).
 
@@ -117,8 +117,8 @@ class _Optics:
             out.append(dr.lerp(v0, v1, w))
         return out
 
-    def max_error(self, stacks, n_probe=2000, seed=0):
-        """Max |lookup - exact| of the reflection channels at random cos, per table (NumPy)."""
+    def max_error(self, stacks, n_probe=2000, seed=0, sides=2):
+        """Max |lookup - exact| of R_s at random cos and nodes, per (stack, side) table (NumPy)."""
         rng = np.random.default_rng(seed)
         c = rng.uniform(0, 1, n_probe)
         k = rng.integers(0, self.n_nodes, n_probe)
@@ -127,7 +127,7 @@ class _Optics:
         w = t - j
         errs = []
         for si, stack in enumerate(stacks):
-            for side, st in enumerate((stack, stack.reversed())):
+            for side, st in enumerate((stack, stack.reversed())[:sides]):
                 tab = self.values[4 * si + 2 * side]
                 approx = tab[k, j, 0] * (1 - w) + tab[k, j + 1, 0] * w
                 exact = st.reflectance(self.nodes[k], np.degrees(np.arccos(c)), "s")
@@ -193,6 +193,8 @@ class ForwardEngine:
         self.per_bin = wavelengths_per_bin
         t0 = time.perf_counter()
         self.optics = _Optics(mi, sample.stacks, self.nodes, self.transmission, polarization, cos_samples)
+        #: max |R_s(table) - R_s(exact)| at random cos and nodes, front side of each stack
+        self.table_error = max(self.optics.max_error(sample.stacks, sides=1))
         self.setup_s = time.perf_counter() - t0
         self._shape_ptrs = None
         shapes = sample.scene.shapes()
@@ -664,7 +666,8 @@ class ForwardEngine:
                 "batches": len(results), "polarization": self.polarization,
                 "transmission": self.transmission, "incidence_deg": self.source.incidence_deg,
                 "sample": self.sample.description, "wall_s": round(time.perf_counter() - t0, 3),
-                "setup_s": round(self.setup_s, 3), "partial": partial}
+                "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
+                "partial": partial}
         meta.update({f"n_{k}": v for k, v in stats.items() if not k.endswith("_flux")})
         n_rays = max(1, len(results) * self._rays_per_batch)
         meta.update({k: v / n_rays for k, v in stats.items() if k.endswith("_flux")})
