@@ -245,14 +245,33 @@ def weighting_matrix(wavelength_nm: Any, illuminant: Any = "D65",
     """
     wl = _grid(wavelength_nm)
     observer = _observer(observer)
-    method = _resolve_method(wl, _method(method))
+    requested = _method(method)
+    resolved = _resolve_method(wl, requested)
     key = _illuminant_key(illuminant)
     try:
-        return _weighting_matrix_cached(tuple(wl.tolist()), key, observer, method)
+        return _weighting_matrix_cached(tuple(wl.tolist()), key, observer, resolved)
     except (ValueError, TypeError, AssertionError) as e:
-        raise ValueError(f"wavelength_nm: colour-science cannot integrate on this grid "
-                         f"({wl[0]:g}..{wl[-1]:g} nm, {wl.size} samples, method {method!r}): {e}"
-                         ) from e
+        # colour-science 0.4 cannot interpolate some grids (e.g. the band centres 382.5, 387.5,
+        # ... nm of 5-nm bands): with method "auto", integrate their linear interpolation on
+        # whole nanometres; an explicitly requested method is not substituted
+        grid = np.arange(math.ceil(wl[0]), math.floor(wl[-1]) + 1.0, 1.0)
+        if grid.size < 2 or requested != "auto":
+            raise ValueError(f"wavelength_nm: colour-science cannot integrate on this grid "
+                             f"({wl[0]:g}..{wl[-1]:g} nm, {wl.size} samples, method {resolved!r}): {e}"
+                             ) from e
+        fine = _weighting_matrix_cached(tuple(grid.tolist()), key, observer, _resolve_method(grid, requested))
+        return _interpolation_matrix(grid, wl).T @ fine
+
+
+def _interpolation_matrix(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
+    """Matrix M (len(x), len(xp)) with ``M @ f == np.interp(x, xp, f)`` for every f."""
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    t = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
+    M = np.zeros((len(x), len(xp)))
+    rows = np.arange(len(x))
+    M[rows, j] = 1.0 - t
+    M[rows, j + 1] += t
+    return M
 
 
 def spectrum_to_XYZ(wavelength_nm: Any, values: Any, illuminant: Any = "D65",

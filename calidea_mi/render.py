@@ -393,47 +393,21 @@ def _pass_seed(seed: int, i: int) -> int:
     return (seed * 0x9E3779B1 + i * 0x85EBCA77 + i) & 0xFFFFFFFF
 
 
-def _interpolation_matrix(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
-    """Matrix M (len(x), len(xp)) with ``M @ f == np.interp(x, xp, f)`` for every f."""
-    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
-    t = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
-    M = np.zeros((len(x), len(xp)))
-    rows = np.arange(len(x))
-    M[rows, j] = 1.0 - t
-    M[rows, j + 1] += t
-    return M
-
-
 def bands_to_srgb(centres_nm, cube) -> tuple[np.ndarray, str]:
-    """Linear sRGB (..., 3) of band means ``cube`` (..., N) at ``centres_nm`` (N,).
-
-    :func:`calidea_mi.color.spectrum_to_srgb` under D65 when colour-science integrates on the
-    band centres (uniform integer-nm grids such as 380, 390, ... 780). Otherwise (e.g. 5-nm
-    bands centred on 382.5, 387.5, ... nm, which colour-science 0.4 cannot interpolate), the
-    band means are interpolated linearly onto the whole nanometres between the first and last
-    centre and integrated there, as one (N, 3) matrix (:func:`calidea_mi.color.weighting_matrix`
-    composed with the interpolation) and :func:`calidea_mi.color.XYZ_to_srgb`.
+    """Linear sRGB (..., 3) of band means ``cube`` (..., N) at ``centres_nm`` (N,), viewed under
+    D65 (:func:`calidea_mi.color.spectrum_to_srgb`; grids colour-science cannot interpolate,
+    such as half-integer band centres, are integrated through their linear interpolation on
+    whole nanometres there).
 
     Returns
     -------
     (rgb, how) : numpy.ndarray, str
-        ``how`` names the path taken (recorded in the render's metadata).
+        ``how`` names the conversion (recorded in the render's metadata).
     """
     from . import color
 
     c = np.asarray(centres_nm, dtype=np.float64)
-    cube = np.asarray(cube, dtype=np.float64)
-    try:
-        return color.spectrum_to_srgb(c, cube, illuminant="D65"), "spectrum_to_srgb"
-    except ValueError:
-        if len(c) < 2:
-            raise
-    grid = np.arange(math.ceil(c[0]), math.floor(c[-1]) + 1.0, 1.0)
-    W = _interpolation_matrix(grid, c).T @ color.weighting_matrix(grid, "D65")   # (N, 3)
-    white = W.sum(axis=0)
-    XYZ = cube @ W
-    rgb = color.XYZ_to_srgb(XYZ, white[:2] / white.sum())
-    return rgb, f"weighting_matrix on {grid[0]:g}-{grid[-1]:g} nm (1 nm, interpolated bands)"
+    return color.spectrum_to_srgb(c, np.asarray(cube, dtype=np.float64), illuminant="D65"), "spectrum_to_srgb"
 
 
 # --------------------------------------------------------------------------------------------

@@ -338,3 +338,15 @@ def test_custom_illuminant_sd(rng):
     v = rng.uniform(0, 1, wl.size)
     np.testing.assert_allclose(cc.spectrum_to_XYZ(wl, v, d65), cc.spectrum_to_XYZ(wl, v, "D65"),
                                rtol=1e-12)
+
+
+def test_half_integer_band_centres_integrate():
+    """5-nm band centres (382.5, 387.5, ...) that colour-science cannot interpolate directly are
+    integrated through their linear interpolation on whole nanometres: a flat spectrum keeps
+    its value, and a band spectrum matches the same spectrum sampled on the 1 nm grid."""
+    centres = np.arange(382.5, 780.0, 5.0)
+    xyz = cc.spectrum_to_XYZ(centres, np.full(centres.size, 0.5))
+    assert xyz[1] == pytest.approx(0.5, abs=2e-3)
+    f = lambda w: np.exp(-0.5 * ((w - 530.0) / 30.0) ** 2)
+    fine = np.arange(383.0, 778.0, 1.0)
+    np.testing.assert_allclose(cc.spectrum_to_XYZ(centres, f(centres)), cc.spectrum_to_XYZ(fine, f(fine)), atol=3e-3)
