@@ -59,3 +59,16 @@ from .spectrometer import (Detector, ForwardEngine, ForwardSample, MeasuredSpect
 
 __all__ += ["Source", "Detector", "SpectralBins", "paper_setup", "MeasuredSpectrum", "measure",
             "ForwardEngine", "ForwardSample", "flat_spectrum", "reciprocal_spectrum"]
+
+_SUBMODULES = ("bragg", "color", "geometry", "io", "plots", "render", "scenes", "spectrometer", "optics")
+
+
+def __getattr__(name):
+    """``cm.color``, ``cm.render``, ... imported on first use (they pull in colour-science,
+    matplotlib or trimesh, which ``import calidea_mi`` alone does not need)."""
+    if name in _SUBMODULES:
+        import importlib
+        module = importlib.import_module(f".{name}", __name__)
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module 'calidea_mi' has no attribute {name!r}")

@@ -9,18 +9,22 @@ import numpy as np
 __all__ = ["plot_spectrum", "plot_iridescence"]
 
 
-def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+def _figure(figsize):
+    """A figure outside pyplot's state machine: no backend is switched (so Jupyter's inline
+    display keeps working) and nothing stays open; it renders to files through Agg."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=figsize, dpi=120)
+    FigureCanvasAgg(fig)
+    return fig
 
 
-def plot_spectrum(result, path: str | Path | None = None, title: str | None = None):
+def plot_spectrum(result, path: str | Path | None = None, title: str | None = None, log: bool = False):
     """Dimpled (solid, with its 2-sigma band) vs flat (dashed), and the one/two/three+ bounce
-    parts; returns the figure, and saves it as PNG if ``path``."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    parts; ``log`` uses a logarithmic axis (the two-bounce sideband is ~1 % of the main band).
+    Returns the figure, and saves it as PNG if ``path``."""
+    fig = _figure((7, 4.2))
+    ax = fig.subplots()
     wl = result.wavelength_nm
     ax.plot(wl, result.values, color="k", lw=1.4, label="dimpled (total)")
     if np.any(result.stderr > 0):
@@ -38,12 +42,14 @@ def plot_spectrum(result, path: str | Path | None = None, title: str | None = No
     ax.set_title(title or f"{result.meta.get('engine', '')} engine, incidence {theta} deg")
     ax.legend(fontsize=8, frameon=False)
     ax.set_xlim(wl[0], wl[-1])
-    ax.set_ylim(bottom=0)
+    if log:
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(bottom=0)
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path)
-        plt.close(fig)
     return fig
 
 
@@ -52,8 +58,8 @@ def plot_iridescence(table: dict, path: str | Path | None = None):
 
     ``table`` holds arrays ``incidence_deg``, ``main_peak_nm``, ``sideband_peak_nm``,
     ``eq2_nm``, ``eq5_nm``."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    fig = _figure((6, 4))
+    ax = fig.subplots()
     th = table["incidence_deg"]
     ax.plot(th, table["main_peak_nm"], "o", color="#c9a400", label="main peak (simulated)")
     ax.plot(th, table["eq2_nm"], "-", color="#c9a400", lw=1, label="Eq. 2, gamma = theta")
@@ -66,5 +72,4 @@ def plot_iridescence(table: dict, path: str | Path | None = None):
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path)
-        plt.close(fig)
     return fig

@@ -42,6 +42,11 @@ _LAYER_KEY = re.compile(r"^layer_(\d+)_(index|k|material|thickness_nm)$")
 TABLE_TOLERANCE = 1e-4
 
 
+def _lossless(material) -> bool:
+    """No absorption over Mitsuba's wavelength range (360-830 nm)."""
+    return bool(np.all(material.nk(np.linspace(360.0, 830.0, 95)).imag == 0))
+
+
 class PluginError(ValueError):
     """A bad plugin parameter; the message names the plugin, the parameter and the value."""
 
@@ -281,6 +286,7 @@ class LayerResponse:
     def _build_tables(self):
         self.tables = None
         self.table_errors = []
+        self.back_by_reciprocity = False
         if self.method != "table":
             for m in [self.stack.incident, self.stack.substrate] + [l.material for l in self.stack.layers]:
                 m.prepare_drjit(self.mi.Float)
@@ -288,6 +294,14 @@ class LayerResponse:
         sides = [self.stack] + ([self.stack.reversed()] if self.transmission else [])
         for m in [self.stack.incident, self.stack.substrate] + [l.material for l in self.stack.layers]:
             m.prepare_drjit(self.mi.Float)  # the exact path may serve a side whose table is too coarse
+        # Lossless layers, unpolarized: the substrate side needs no table of its own. By
+        # reciprocity T_back(theta_sub) = T_front(theta_ext) at the Snell-conjugate angle, and
+        # R_back = 1 - T_back (= 1 beyond the critical angle): the front table serves both sides,
+        # which avoids the critical-angle kink a back table cannot interpolate.
+        self.back_by_reciprocity = (self.transmission and self.mode == "unpolarized" and self.spectral
+                                    and all(_lossless(l.material) for l in self.stack.layers))
+        if self.back_by_reciprocity:
+            sides = sides[:1]
         if self.spectral:
             self.tables = []
             self.table_errors = []
@@ -330,6 +344,8 @@ class LayerResponse:
     def _side(self, side: int, wl, cos_abs):
         """Channels for one side (0 front, 1 back) as a list of arrays shaped like ``wl``."""
         mi = self.mi
+        if self.method == "table" and self.spectral and side == 1 and self.back_by_reciprocity:
+            return self._back_from_front(wl, cos_abs)
         if self.method == "table" and self.spectral and self.tables[side] is not None:
             return self.tables[side].lookup_drjit(wl, cos_abs)
         if self.method == "table" and not self.spectral:
@@ -340,6 +356,16 @@ class LayerResponse:
             return [0.5 * (resp.R_s + resp.R_p), 0.5 * (resp.T_s + resp.T_p)]
         ch = polarized_channels(resp)
         return [ch[name] for name in CHANNELS["polarized"]]
+
+    def _back_from_front(self, wl, cos_abs):
+        """(R, T) from the substrate side via the front table (lossless layers, see above)."""
+        import drjit as dr
+        ratio = self.stack.substrate.n / self.stack.incident.n
+        cos2_ext = 1.0 - ratio * ratio * (1.0 - cos_abs * cos_abs)
+        tir = cos2_ext <= 0
+        R_f, T_f = self.tables[0].lookup_drjit(wl, dr.safe_sqrt(cos2_ext))
+        T = dr.select(tir, 0.0, T_f)
+        return [1.0 - T, T]
 
     def _rgb_table(self, side, cos_abs):
         import drjit as dr

@@ -141,16 +141,28 @@ def test_table_interpolation_error_is_bounded():
         assert min(err.values()) > 0
 
 
-def test_table_falls_back_to_exact_where_it_cannot_meet_the_bound():
-    """From the substrate side R has a kink at the critical angle: that side stays exact."""
-    with mitsuba_variant("llvm_ad_spectral") as mi:
-        bsdf = mi.load_dict(multilayer_bsdf(PAPER, method="table"))
-        text = str(bsdf)
-        assert "method = table" in text
-        si = _si(mi, np.linspace(0.3, 1.0, 50), back=True)   # across the critical angle (0.695 rad)
-        bs, w = bsdf.sample(mi.BSDFContext(), si, 1e-6, mi.Point2f(0.5, 0.5))
-        R = np.array([PAPER.reversed().reflectance(l, np.degrees(np.linspace(0.3, 1.0, 50))) for l in LANES])
-        np.testing.assert_allclose(_arr(w) * _arr(bs.pdf), R, atol=2e-5)
+def test_substrate_side_is_served_within_the_table_bound():
+    """From the substrate side R has a kink at the critical angle that a table cannot
+    interpolate. Unpolarized, lossless layers: reciprocity serves that side from the front
+    table (T_back(theta_sub) = T_front(theta_ext), R = 1 - T, R = 1 beyond the critical angle);
+    polarized: that side falls back to the exact recursion. Both stay within the 1e-4 bound."""
+    theta = np.linspace(0.3, 1.2, 91)                     # across the critical angle (0.695 rad)
+    R = np.array([PAPER.reversed().reflectance(l, np.degrees(theta)) for l in LANES])
+    for variant, tol in (("llvm_ad_spectral", 1e-4), ("llvm_ad_spectral_polarized", 2e-5)):
+        with mitsuba_variant(variant) as mi:
+            bsdf = mi.load_dict(multilayer_bsdf(PAPER, method="table"))
+            resp = bsdf.response
+            assert resp.back_by_reciprocity == (variant == "llvm_ad_spectral")
+            if variant.endswith("polarized"):
+                assert resp.tables[1] is None and resp.table_errors[1] > 1e-4   # refused, exact
+            si = _si(mi, theta, back=True)
+            bs, w = bsdf.sample(mi.BSDFContext(), si, 1e-6, mi.Point2f(0.5, 0.5))
+            value = _arr(w) * _arr(bs.pdf) if not variant.endswith("polarized") else None
+            if value is None:
+                value = np.array(w[0][0]) * _arr(bs.pdf)
+            np.testing.assert_allclose(value, R, atol=tol)
+            beyond = theta > np.arcsin(1 / 1.56) + 1e-3
+            np.testing.assert_allclose(value[:, beyond], 1.0, atol=1e-5)   # float32 weight x pdf
 
 
 def test_all_variant_families_render_the_plugin():

@@ -112,13 +112,15 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
 
 def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str = "llvm_ad_spectral",
                   bin_width_nm: float = 5.0, wavelength_range_nm=(380.0, 780.0), batches: int = 1,
-                  seed: int = 0, method: str = "table", size_um: float = 2000.0):
+                  seed: int = 0, method: str = "exact", size_um: float = 2000.0):
     """Specular reflection factor of a flat multilayer sample measured through Mitsuba.
 
     Returns ``(wavelength_nm, reflectance)`` NumPy arrays (bin centres, bin means). The sample
     is a square of ``size_um`` carrying ``multilayer`` with ``transmission`` off: light refracted
     into a semi-infinite substrate never reaches the detector, so that lobe is work the
-    measurement does not need (and noise).
+    measurement does not need (and noise). ``method="exact"`` (default) runs the layer
+    recursion per sample: for one flat BSDF that is faster than building a response table
+    and free of its interpolation error (2e-5 in R, 0.2 % relative where R is 0.01).
     """
     from ..scenes import multilayer_bsdf
     mi = _use_variant(variant)
