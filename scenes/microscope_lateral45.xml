@@ -47,6 +47,9 @@
     <default name="light_distance_um" value="100000"/>
     <default name="light_radius_um" value="36397"/>
     <!-- longest path (camera ray + bounces); rays may bounce many times in a hemisphere -->
+    <!-- thickness of every layer of the mirror [nm]: 95, the SEM's value for the insect
+         (Sec. IV, Fig. 5); the paper's Sec. V simulation (and calidea spectrum) uses 90 -->
+    <default name="layer_thickness_nm" value="95"/>
     <default name="max_depth" value="16"/>
     <!-- the mesh (PLY next to this file, from scenes/make_meshes.py) -->
     <default name="mesh" value="dimples_5x5.ply"/>
@@ -89,9 +92,9 @@
          real, opaque cuticle never returns). Dropping the lobe also removes its noise. -->
     <bsdf type="multilayer" id="chitin_mirror">
         <float name="layer_0_index" value="1.56"/>
-        <float name="layer_0_thickness_nm" value="90"/>
+        <float name="layer_0_thickness_nm" value="$layer_thickness_nm"/>
         <float name="layer_1_index" value="1.40"/>
-        <float name="layer_1_thickness_nm" value="90"/>
+        <float name="layer_1_thickness_nm" value="$layer_thickness_nm"/>
         <integer name="repeat" value="6"/>
         <float name="ext_ior" value="1.0"/>
         <float name="int_ior" value="1.56"/>

@@ -291,15 +291,17 @@ def test_microscope_near_normal_dark_disks_yellow_spot_blue_ring(microscope_rend
         assert mask.sum() >= 10, k
     Y = {k: v[1] for k, v in m.items()}
 
+    # the scene's mirror has the insect's 95-nm layers (SEM, Sec. IV): the paper's names,
+    # "yellow green" (measured peak ~560 nm) for the spot and the ground
     for k in ("centre", "ground"):
         s, y, dom = m[k]
-        assert not dom.complementary and 535.0 <= dom.wavelength_nm <= 575.0, (k, dom)
+        assert not dom.complementary and 550.0 <= dom.wavelength_nm <= 575.0, (k, dom)
         name = cc.iscc_nbs_name(wl, np.clip(s, 0, None))
-        assert name.hue_name in YELLOW_GREENS, (k, str(name))
+        assert name.hue_name == "yellow green", (k, str(name))
     assert Y["centre"] > 0.5 * Y["ground"]        # the spot is as bright as the ground
 
     s, y, dom = m["annulus"]
-    assert not dom.complementary and dom.wavelength_nm < 500.0, dom
+    assert not dom.complementary and dom.wavelength_nm < 505.0, dom
     # its hue, named at a lightness where ISCC-NBS has hues (the mean is nearly black)
     name = cc.iscc_nbs_name(wl, np.clip(s, 0, None) * (0.1 / y))
     assert name.hue_name in BLUES, str(name)
