@@ -51,11 +51,6 @@ class PluginError(ValueError):
     """A bad plugin parameter; the message names the plugin, the parameter and the value."""
 
 
-def _get(props, key):
-    props.mark_queried(key) if hasattr(props, "mark_queried") else None
-    return props[key]
-
-
 def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     """Read and validate a multilayer description from Mitsuba ``Properties``.
 
@@ -72,7 +67,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     def number(key, default=None, minimum=None, integer=False):
         if key not in keys:
             return default
-        value = _get(props, key)
+        value = props[key]
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if not ok or (integer and not float(value).is_integer()) or not np.isfinite(float(value)):
             kind = "an integer" if integer else "a finite number"
@@ -84,7 +79,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     def medium(key, default):
         if key not in keys:
             return default
-        value = _get(props, key)
+        value = props[key]
         try:
             return as_material(value, key)
         except (ValueError, TypeError) as e:
@@ -100,7 +95,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     if "stack" in keys:
         if layer_keys:
             raise PluginError(f"{plugin}: give either 'stack' (a file) or inline layer_<i>_* parameters, not both")
-        path = _get(props, "stack")
+        path = props["stack"]
         if not isinstance(path, str):
             raise PluginError(f"{plugin}: parameter 'stack' must be a file path string, got {path!r}")
         resolved = _resolve(path)
@@ -157,13 +152,13 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     absorbing = sub.k > 0
     transmission = not absorbing
     if "transmission" in keys:
-        transmission = _get(props, "transmission")
+        transmission = props["transmission"]
         if not isinstance(transmission, bool):
             raise PluginError(f"{plugin}: parameter 'transmission' must be a boolean, got {transmission!r}")
         if transmission and absorbing:
             raise PluginError(f"{plugin}: 'transmission' cannot be true with an absorbing substrate "
                               f"(int_k = {sub.k}): refraction into an absorber is not a ray")
-    method = _get(props, "method") if "method" in keys else "table"
+    method = props["method"] if "method" in keys else "table"
     if method not in ("table", "exact"):
         raise PluginError(f"{plugin}: parameter 'method' must be 'table' or 'exact', got {method!r}")
     for m in [l.material for l in layers]:
@@ -177,7 +172,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
                rgb_wavelengths=number("rgb_wavelengths", 16, minimum=2, integer=True))
     for key in allowed_extra:
         if key in keys:
-            cfg[key] = _get(props, key)
+            cfg[key] = props[key]
     return cfg
 
 

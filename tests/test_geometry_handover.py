@@ -5,7 +5,6 @@ own (exact) geometric error, shading normals are the sphere's, and files round-t
 """
 from __future__ import annotations
 
-import contextlib
 import subprocess
 import sys
 from pathlib import Path
@@ -18,19 +17,12 @@ from calidea_mi.cli import main
 from calidea_mi.geometry import (DimpleLattice, build_mesh, export_mesh, geometric_error,
                                  mesh_info, shape_dict, shape_xml, to_mitsuba)
 
+from conftest import mitsuba_variant
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@contextlib.contextmanager
-def variant(name):
-    import mitsuba as mi
-    old = mi.variant()
-    mi.set_variant(name)
-    try:
-        yield mi
-    finally:
-        if old is not None:
-            mi.set_variant(old)
+variant = mitsuba_variant   # conftest's variant context (restores the previous variant)
 
 
 def surface_distance(s, p):

@@ -489,8 +489,10 @@ class ForwardEngine:
                 totals[group] += part
         return totals, M
 
-    def _leaf_geometry(self, tr, sel, nb):
-        """Per selected leaf: the record chain (list, first bounce first) and initial Stokes."""
+    def _record_chains(self, tr, sel, nb):
+        """Bounce records of the selected leaves, walking back from the last bounce: entry m
+        of the returned list holds, per leaf, the record m steps before it (NO_RECORD past the
+        root)."""
         import drjit as dr
         mi = self.mi
         U = mi.UInt32
@@ -556,7 +558,7 @@ class ForwardEngine:
         M = dr.width(sel)
         L = dr.gather(U, leaves["n"], sel)
         kmax = int(dr.max(L)[0])
-        chain_back = self._leaf_geometry(tr, sel, kmax)
+        chain_back = self._record_chains(tr, sel, kmax)
         chain_flat = _concat(mi, chain_back)               # index m * M + i: m steps back from leaf i
         dr.eval(chain_flat)
         root_all = dr.gather(U, leaves["root"], sel)
