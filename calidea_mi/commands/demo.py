@@ -12,7 +12,7 @@ HELP = "the main job: the paper's stack, spectra at 15 and 45 deg, a microscope 
 
 def add_arguments(p) -> None:
     p.add_argument("--out", default="out", help="output folder (default: out)")
-    p.add_argument("--rays", default="2.6e5", help="source rays per spectrum (default 2.6e5)")
+    p.add_argument("--rays", default="262144", help="source rays per spectrum (default 2^18)")
     p.add_argument("--spp", type=int, default=32, help="samples per pixel of the image (default 32)")
     p.add_argument("--no-image", action="store_true", help="skip the microscope image")
 

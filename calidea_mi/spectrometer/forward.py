@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 
@@ -210,7 +211,10 @@ class ForwardEngine:
         axis e1 of each ray, as NumPy arrays."""
         from scipy.stats import qmc
         src = self.source
-        u01 = qmc.Sobol(2, scramble=True, seed=int(seed)).random(n)
+        with warnings.catch_warnings():
+            # Sobol's balance is best for power-of-2 batches; other sizes are still valid QMC
+            warnings.filterwarnings("ignore", message="The balance properties of Sobol")
+            u01 = qmc.Sobol(2, scramble=True, seed=int(seed)).random(n)
         s = self.sample
         if self.illumination == "cell":
             poly = s.cell.polygon_um
