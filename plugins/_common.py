@@ -189,21 +189,13 @@ def rgb_channel_weights(wavelengths_nm: np.ndarray, mono: bool = False) -> np.nd
     """Weights w[c, j] turning a reflectance sampled at ``wavelengths_nm`` into linear sRGB (or
     luminance Y if ``mono``) under D65: channel = sum_j w[c, j] R(lambda_j), with R = 1 giving 1.
 
-    Riemann weights of D65 x the sRGB colour-matching functions (CIE 1931 2-degree CMFs mapped
-    through colour-science's XYZ -> sRGB matrix).
+    The tristimulus weights are :func:`calidea_mi.color.weighting_matrix` (colour-science's
+    integration under D65), mapped through colour-science's XYZ -> sRGB matrix.
     """
     import colour
-    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
-    d65 = colour.SDS_ILLUMINANTS["D65"]
-    wl = np.asarray(wavelengths_nm, dtype=np.float64)
-    xyz = np.stack([np.interp(wl, cmfs.wavelengths, cmfs.values[:, i], left=0, right=0) for i in range(3)])
-    s = np.interp(wl, d65.wavelengths, d65.values, left=0, right=0)
-    step = np.gradient(wl) if len(wl) > 1 else np.ones(1)
-    weights_xyz = xyz * s * step
-    if mono:
-        w = weights_xyz[1:2]
-    else:
-        w = colour.RGB_COLOURSPACES["sRGB"].matrix_XYZ_to_RGB @ weights_xyz
+    from calidea_mi.color import weighting_matrix
+    W = weighting_matrix(np.asarray(wavelengths_nm, dtype=np.float64), "D65").T      # (3, N) XYZ
+    w = W[1:2] if mono else colour.RGB_COLOURSPACES["sRGB"].matrix_XYZ_to_RGB @ W
     return w / w.sum(axis=1, keepdims=True)
 
 
