@@ -27,7 +27,13 @@ def inside_aperture(lu, lv, det: Detector):
 class DetectorFrame:
     """The detector's plane in world space for one source: centre and axes u, v = 's', w, kept
     as Python floats (constants of the kernels; Dr.Jit arrays of width 1 here were widened in
-    place by ``dr.dot`` on a later call, a Dr.Jit 1.5 quirk this avoids)."""
+    place by ``dr.dot`` on a later call, a Dr.Jit 1.5 quirk this avoids).
+
+    The forward engine's detector protocol: ``direction_bins`` (how many outgoing-direction
+    bins the detector has; the aperture is one) and :meth:`detect`. A goniometer implements the
+    same two to bin escaping rays by direction (``ForwardEngine(..., directions=...)``)."""
+
+    direction_bins = 1
 
     def __init__(self, mi, detector: Detector, source: Source):
         self.detector = detector
@@ -39,8 +45,9 @@ class DetectorFrame:
         return a.x * axis[0] + a.y * axis[1] + a.z * axis[2]
 
     def detect(self, mi, x, d, e1, escaping):
-        """(detected mask, cos 2 phi, sin 2 phi) for rays at true positions ``x`` travelling
-        along ``d`` with reference axes ``e1``; only ``escaping`` rays can be detected."""
+        """(detected mask, cos 2 phi, sin 2 phi, direction bin) for rays at true positions ``x``
+        travelling along ``d`` with reference axes ``e1``; only ``escaping`` rays can be
+        detected. The aperture's one direction bin is 0."""
         import drjit as dr
         dw = self._dot(d, self.w)
         t_d = (sum(c * w for c, w in zip(self.center, self.w)) - self._dot(x, self.w)) / dw
@@ -49,4 +56,4 @@ class DetectorFrame:
                                                                 self.detector)
         ref = dr.normalize(mi.Vector3f(*self.v) - self._dot(d, self.v) * d)
         c2, s2 = rotation_cos_sin(dr.dot(ref, e1), dr.dot(ref, dr.cross(d, e1)))
-        return got, c2, s2
+        return got, c2, s2, dr.zeros(mi.UInt32, dr.width(got))

@@ -21,6 +21,7 @@ import os
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from .setup import Detector, Source
 from .spectrum import MeasuredSpectrum, merge_batches
 from .tree import LOSSES, PowerLedger, TreeTracer
 
-__all__ = ["ForwardEngine", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes"]
+__all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes"]
 
 #: Source rays traced at once: bounds the engine's memory whatever the ray count.
 CHUNK_RAYS = 2 ** 18
@@ -44,6 +45,19 @@ BALANCE_TOLERANCE = 1e-4
 
 class AccuracyWarning(UserWarning):
     """A result whose truncations or losses may exceed its error bars."""
+
+
+@dataclass
+class BinnedRun:
+    """What :meth:`ForwardEngine.run_binned` traced: ``totals[batch, component, direction bin,
+    wavelength bin]``, the detected intensity per source ray (components: total, 1, 2, 3+
+    bounces), bin-averaged over each wavelength bin; the power ledger over all batches."""
+
+    totals: np.ndarray
+    ledger: PowerLedger
+    rays: int
+    partial: bool
+    meta: dict
 
 
 def gauss_legendre_nodes(bins, per_bin: int):
@@ -87,13 +101,19 @@ class ForwardEngine:
     max_events : int
         Most tracing events (hits, wraps) per chunk; rays still alive then are booked as
         ``unfinished``.
+    directions : object or None
+        Replaces the detector's aperture test: an object with ``direction_bins`` and
+        ``detect(mi, x, d, e1, escaping) -> (got, cos 2 phi, sin 2 phi, bin)`` (the protocol of
+        :class:`~calidea_mi.spectrometer.detection.DetectorFrame`), e.g. a goniometer's
+        hemisphere of outgoing-direction bins; ``detector`` still gives the wavelength bins
+        and the analyzer. Measure with :meth:`run_binned`.
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
                  polarization: str = "stokes", transmission: bool | None = None, max_bounces: int = 16,
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
-                 chunk_rays: int = CHUNK_RAYS, progress: bool = False):
+                 chunk_rays: int = CHUNK_RAYS, directions=None, progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -121,7 +141,10 @@ class ForwardEngine:
         self._build_table(int(cos_samples), progress)
         self.setup_s = time.perf_counter() - t0
         eta = [(s.incident.n, s.substrate.n) for s in sample.stacks]
-        self.tracer = TreeTracer(mi, sample, DetectorFrame(mi, detector, source), self._band_mean, eta,
+        #: the detector protocol the tracer tests escaping rays with (aperture or direction bins)
+        self.directions = DetectorFrame(mi, detector, source) if directions is None else directions
+        whole_number("directions.direction_bins", self.directions.direction_bins, 1)
+        self.tracer = TreeTracer(mi, sample, self.directions, self._band_mean, eta,
                                  transmission=self.transmission, max_bounces=self.max_bounces,
                                  collapse=self.collapse, max_events=self.max_events)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
@@ -205,6 +228,24 @@ class ForwardEngine:
         """Measure with ``rays`` rays in ``batches`` independent batches (standard error from
         their spread). ``on_batch(i, partial_spectrum)`` is called after each batch; a
         ``KeyboardInterrupt`` returns the batches finished so far, marked ``partial``."""
+        if self.directions.direction_bins != 1:
+            raise ValueError(f"run() measures one detector; this engine has {self.directions.direction_bins} "
+                             f"direction bins: use run_binned()")
+        t0 = time.perf_counter()
+
+        def report(b, results, per_batch, ledger):
+            on_batch(b, self._assemble([r[:, 0] for r in results], per_batch, t0, ledger, seed, partial=True))
+
+        run = self.run_binned(rays, batches, seed, progress, report if on_batch is not None else None)
+        return self._assemble([r[:, 0] for r in run.totals], run.rays // len(run.totals), t0, run.ledger, seed,
+                              run.partial)
+
+    def run_binned(self, rays: int = 2 ** 20, batches: int = 8, seed: int = 0, progress: bool = False,
+                   on_batch=None) -> "BinnedRun":
+        """Trace ``rays`` rays in ``batches`` independent batches and keep the detected
+        intensity per batch, component and direction bin (see :class:`BinnedRun`): the raw
+        material of :meth:`run` (one bin) and of a goniometer (many). The power balance is
+        checked. ``on_batch(i, results, per_batch, ledger)`` is called after each batch."""
         batches = whole_number("batches", batches, 1)
         rays = whole_number("rays", rays, batches)
         seed = whole_number("seed", seed, 0)
@@ -212,14 +253,15 @@ class ForwardEngine:
         t0 = time.perf_counter()
         results, ledger, partial = [], PowerLedger(), False
         bar = _progress_bar(progress, per_batch * batches)
+        n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
         try:
             for b in range(batches):
                 totals, led = self._batch(per_batch, seed * 1000003 + b + 1, bar)
                 ledger.add(led)
-                results.append((totals / per_batch * self.node_weights[None, :]).reshape(
-                    4, len(self.detector.bins), self.per_bin).sum(axis=2))
+                results.append((totals / per_batch * self.node_weights).reshape(
+                    4, n_dir, n_bins, self.per_bin).sum(axis=3))
                 if on_batch is not None:
-                    on_batch(b, self._assemble(results, per_batch, t0, ledger, seed, partial=True, check=False))
+                    on_batch(b, results, per_batch, ledger)
         except KeyboardInterrupt:
             partial = True
             if not results:
@@ -227,22 +269,28 @@ class ForwardEngine:
         finally:
             if bar is not None:
                 bar.close()
-        return self._assemble(results, per_batch, t0, ledger, seed, partial)
+        n_rays = len(results) * per_batch
+        self._check_power(ledger, n_rays, merge_batches(np.array(results)[:, 0])[1])
+        return BinnedRun(np.array(results), ledger, n_rays, partial,
+                         self._meta(len(results), n_rays, seed, t0, ledger, partial))
 
     def _batch(self, n: int, seed: int, bar):
-        """One batch: per-node totals (4, n_nodes) and its power ledger, in bounded chunks."""
+        """One batch: per-node totals (4, direction bins, n_nodes) and its power ledger, in
+        bounded chunks."""
         sampler = SourceSampler(self.source, self.sample, self.illumination, seed)
-        totals = np.zeros((4, len(self.nodes)))
+        totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
         ledger = PowerLedger()
         for start in range(0, n, self.chunk_rays):
             tree = self.tracer.trace(sampler.next(min(self.chunk_rays, n - start)))
-            totals += self.optics.spectra(tree)
+            totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
             ledger.add(tree.ledger)
             if bar is not None:
                 bar.update(tree.rays)
         return totals, ledger
 
-    def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial, check=True):
+    def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
+        """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already
+        checked by :meth:`run_binned`)."""
         bins = self.detector.bins
         arr = np.array(results)                         # (batches, 4, n_bins)
         values, stderr = merge_batches(arr[:, 0])
@@ -250,8 +298,6 @@ class ForwardEngine:
         parts = [merge_batches(arr[:, i + 1]) for i in range(3)]
         n_rays = len(results) * per_batch
         meta = self._meta(len(results), n_rays, seed, t0, ledger, partial)
-        if check:
-            self._check_power(ledger, n_rays, stderr)
         flat = (self.sample.stacks[0].reflectance(self.nodes, self.source.incidence_deg)
                 * self.node_weights).reshape(len(bins), self.per_bin).sum(axis=1)
         return MeasuredSpectrum(bins.centers_nm, values, stderr, flat, {k: p[0] for k, p in zip(names, parts)},

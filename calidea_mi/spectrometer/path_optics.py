@@ -58,19 +58,24 @@ class PathOptics:
 
     def spectra(self, tree: RayTree) -> np.ndarray:
         """(4, n_nodes): detected intensity per node, total and by bounce count (1, 2, 3+)."""
-        totals = np.zeros((4, self.n_nodes))
+        return self.binned_spectra(tree, 1)[:, 0]
+
+    def binned_spectra(self, tree: RayTree, direction_bins: int) -> np.ndarray:
+        """(4, direction_bins, n_nodes): :meth:`spectra` per direction bin of the leaves
+        (``tree.leaves.bin``, from the detector)."""
+        totals = np.zeros((4, direction_bins, self.n_nodes))
         if not len(tree.leaves):
             return totals
         L = np.asarray(tree.leaves.n)
         one = np.nonzero(L == 1)[0]
         if len(one):
-            totals[1] = self._single_bounce(tree, one)
-            totals[0] += totals[1]
+            bins = np.asarray(tree.leaves.bin)[one].astype(np.int64)
+            totals[1] = self._single_bounce(tree, one, bins, direction_bins)
         for group, mask in ((2, L == 2), (3, L >= 3)):
             sel = np.nonzero(mask)[0]
             if len(sel):
-                totals[group] = self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)))
-                totals[0] += totals[group]
+                totals[group] = self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins)
+        totals[0] = totals[1] + totals[2] + totals[3]
         return totals
 
     # ------------------------------------------------------------------ one bounce
@@ -99,42 +104,46 @@ class PathOptics:
         k2 = cp * fs2 + sp * fc2
         return [0.25 * (1 + k1) * (1 + r1), 0.25 * (1 - k1) * (1 - r1), 0.5 * k2 * r2, zero]
 
-    def _single_bounce(self, tree: RayTree, sel) -> np.ndarray:
-        """Sum over one-bounce leaves: histograms over the cos nodes of each table (or, exact,
-        over each distinct cos)."""
+    def _single_bounce(self, tree: RayTree, sel, bins, n_dir: int) -> np.ndarray:
+        """(n_dir, n_nodes) sum over one-bounce leaves in direction bins ``bins``: histograms
+        over the cos nodes of each table (or, exact, over each distinct cos)."""
         r = np.asarray(tree.leaves.parent)[sel]
         cos = np.asarray(tree.records.cos)[r].astype(np.float64)
         tid, branch = self.table_id(np.asarray(tree.records.flags)[r])
         coef = self._one_bounce_coefficients(tree, sel, r)
-        out = np.zeros(self.n_nodes)
+        out = np.zeros((n_dir, self.n_nodes))
         for key in np.unique(tid * 2 + branch):
             t, b = divmod(int(key), 2)
             m = (tid * 2 + branch) == key
-            out += self._weighted_channels(t, b, cos[m], [c[m] for c in coef])
+            out += self._weighted_channels(t, b, cos[m], [c[m] for c in coef], bins[m], n_dir)
         return out
 
-    def _weighted_channels(self, t: int, branch: int, cos, coef) -> np.ndarray:
-        """sum_paths sum_c coef_c(path) channel_c(node, cos(path)), per node."""
-        out = np.zeros(self.n_nodes)
+    def _weighted_channels(self, t: int, branch: int, cos, coef, bins, n_dir: int) -> np.ndarray:
+        """(n_dir, n_nodes): sum over the paths of each direction bin of
+        sum_c coef_c(path) channel_c(node, cos(path))."""
+        out = np.zeros((n_dir, self.n_nodes))
         chans = [c for c in range(4) if np.any(coef[c])]
         if t in self.exact_tables:
             u, inv = np.unique(cos, return_inverse=True)
-            weights = [np.bincount(inv, coef[c], minlength=len(u)) for c in range(4)]
+            key = bins * len(u) + inv.ravel()
+            weights = [np.bincount(key, coef[c], minlength=n_dir * len(u)).reshape(n_dir, len(u)) for c in range(4)]
             nodes = self.table.wavelength_nm
-            for start in range(0, len(u), max(1, 2 ** 22 // self.n_nodes)):
-                part = slice(start, start + max(1, 2 ** 22 // self.n_nodes))
+            step = max(1, 2 ** 22 // self.n_nodes)
+            for start in range(0, len(u), step):
+                part = slice(start, start + step)
                 vals = self.table.exact(t, nodes[:, None], u[None, part])       # (nodes, U, 8)
                 for c in chans:
-                    out += vals[:, :, 4 * branch + c] @ weights[c][part]
+                    out += weights[c][:, part] @ vals[:, :, 4 * branch + c].T
             return out
         n_cos = self.table.n_cos
         from ..optics.table import grid_cell
         j, w = grid_cell(cos, n_cos)
+        j = bins * n_cos + j
         values = self.table.values[t]                                          # (nodes, cos, 8)
         for c in chans:
-            hist = (np.bincount(j, coef[c] * (1 - w), minlength=n_cos)
-                    + np.bincount(j + 1, coef[c] * w, minlength=n_cos))
-            out += values[:, :, 4 * branch + c] @ hist
+            hist = (np.bincount(j, coef[c] * (1 - w), minlength=n_dir * n_cos)
+                    + np.bincount(j + 1, coef[c] * w, minlength=n_dir * n_cos))
+            out += hist.reshape(n_dir, n_cos) @ values[:, :, 4 * branch + c].T
         return out
 
     # ------------------------------------------------------------------ two or more bounces
@@ -149,8 +158,9 @@ class PathOptics:
             chain_back.append(dr.gather(U, tree.records.parent, prev, prev != NO_RECORD))
         return chain_back
 
-    def _multi_bounce(self, tree: RayTree, sel) -> np.ndarray:
-        """Sum over the selected leaves (two or more bounces), path by path, per node chunk."""
+    def _multi_bounce(self, tree: RayTree, sel, n_dir: int) -> np.ndarray:
+        """(n_dir, n_nodes) sum over the selected leaves (two or more bounces), path by path,
+        per node chunk."""
         import drjit as dr
         mi = self.mi
         U = mi.UInt32
@@ -166,14 +176,21 @@ class PathOptics:
         root = dr.gather(U, tree.leaves.root, sel)
         stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
                    dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
-        out = np.zeros(self.n_nodes)
+        leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
+        out = np.zeros((n_dir, self.n_nodes))
         chunk = max(1, min(self.n_nodes, self.chunk_elems // M))
         for start in range(0, self.n_nodes, chunk):
             C = min(chunk, self.n_nodes - start)
             values = exact.values(start, C) if exact is not None else None
             I = self._chunk_intensity(tree, sel, L, chain, kmax, start, C, M, stokes0, exact, values)
             # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
-            out[start:start + C] = np.asarray(dr.block_sum(mi.Float64(I), M), dtype=np.float64)
+            if n_dir == 1:
+                out[0, start:start + C] = np.asarray(dr.block_sum(mi.Float64(I), M), dtype=np.float64)
+                continue
+            idx = dr.arange(U, C * M)
+            acc = dr.zeros(mi.Float64, C * n_dir)
+            dr.scatter_reduce(dr.ReduceOp.Add, acc, mi.Float64(I), (idx // M) * n_dir + dr.gather(U, leaf_bin, idx % M))
+            out[:, start:start + C] = np.asarray(acc, dtype=np.float64).reshape(C, n_dir).T
         return out
 
     def _chunk_intensity(self, tree, sel, L, chain, kmax, start, C, M, stokes0, exact, exact_values):

@@ -114,14 +114,15 @@ class BounceRecords:
 
 @dataclass
 class Leaves:
-    """Detected rays: their last record, source ray, bounce count and the rotation of their
-    reference axis into the detector's 's' axis."""
+    """Detected rays: their last record, source ray, bounce count, the rotation of their
+    reference axis into the detector's 's' axis, and their direction bin (0 for an aperture)."""
 
     parent: object = None
     root: object = None
     n: object = None
     c2: object = None
     s2: object = None
+    bin: object = None
 
     def __len__(self) -> int:
         import drjit as dr
@@ -148,7 +149,9 @@ class TreeTracer:
     """Traces chunks of source rays through ``sample`` (see the module docstring).
 
     ``band_mean(stack_id, back, cos)`` gives the band-mean (R, T) of hits (the response
-    table's band-mean lookup); ``eta`` the (exterior, substrate) indices of each stack."""
+    table's band-mean lookup); ``eta`` the (exterior, substrate) indices of each stack;
+    ``detector_frame`` follows :class:`~calidea_mi.spectrometer.detection.DetectorFrame`'s
+    protocol (an aperture, or a goniometer's direction bins)."""
 
     def __init__(self, mi, sample, detector_frame: DetectorFrame, band_mean, eta, *, transmission: bool,
                  max_bounces: int, collapse: float, max_events: int):
@@ -208,7 +211,7 @@ class TreeTracer:
             wrap = ~hit & (t_wall < dr.minimum(t_top, t_bot))
             o_wrap = f.o + t_wall * f.d - T_wrap
         escape = ~hit & ~wrap & (f.d.z > 0)
-        got, leaf_c2, leaf_s2 = self.det.detect(mi, f.o + f.shift, f.d, f.e1, escape)
+        got, leaf_c2, leaf_s2, leaf_bin = self.det.detect(mi, f.o + f.shift, f.d, f.e1, escape)
         hit_info = self._hit(f, si, hit)
         branches = self._branches(f, si, hit_info)
         down = ~hit & ~wrap & (f.d.z <= 0)
@@ -217,14 +220,14 @@ class TreeTracer:
                  "detected": got}
         # one kernel evaluates every per-ray quantity of the event (the intersection included);
         # the reductions and compactions below then only read evaluated arrays
-        dr.eval(fates, leaf_c2, leaf_s2, wrap, o_wrap, T_wrap, hit_info, branches)
+        dr.eval(fates, leaf_c2, leaf_s2, leaf_bin, wrap, o_wrap, T_wrap, hit_info, branches)
         flux, counts = self._book(f, fates, hit_info, branches)
         dr.eval(flux, counts)
         for k, v in flux.items():
             ledger.flux[k] += float(v[0])
         for k, v in counts.items():
             ledger.counts[k] += int(v[0])
-        self._leaves(f, got, leaf_c2, leaf_s2, leaves)
+        self._leaves(f, got, (leaf_c2, leaf_s2, leaf_bin), leaves)
         succ = self._successors(f, hit_info, branches, records)
         wi = dr.compress(wrap)
         if dr.width(wi):
@@ -291,12 +294,14 @@ class TreeTracer:
             counts["split"] = dr.count(branches[0][0] & branches[1][0])
         return flux, counts
 
-    def _leaves(self, f: RayFront, got, c2, s2, leaves: dict) -> None:
+    def _leaves(self, f: RayFront, got, detected, leaves: dict) -> None:
         import drjit as dr
         mi = self.mi
+        c2, s2, direction_bin = detected
         gi = dr.compress(got)
         if dr.width(gi):
-            for key, v in (("parent", f.parent), ("root", f.root), ("n", f.k), ("c2", c2), ("s2", s2)):
+            for key, v in (("parent", f.parent), ("root", f.root), ("n", f.k), ("c2", c2), ("s2", s2),
+                           ("bin", direction_bin)):
                 leaves[key].append(_take(mi, v, gi))
 
     def _successors(self, f: RayFront, h: dict, branches: list, records: dict) -> list:
