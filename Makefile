@@ -12,8 +12,10 @@ setup:
 run: setup
 	$(VENV)/bin/calidea demo --out out
 
+# the suite in TEST_WORKERS processes (pytest-xdist; each has its own Dr.Jit JIT), slowest 15 listed
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q -p no:cacheprovider
+	$(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --durations=15
 
 bench: setup
 	$(PY) -m pip install -q -r benchmarks/requirements.txt
