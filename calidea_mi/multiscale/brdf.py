@@ -1,0 +1,216 @@
+"""The spectral BRDF of the dimpled surface for one incidence (:func:`brdf`), measured by the
+forward engine on the infinite lattice with a :class:`~.goniometer.Goniometer`.
+
+A wide collimated beam (``illumination="cell"``: rays uniform over one cell of the infinite
+lattice) arrives from (theta_i, phi_i); every escaping ray lands in an outgoing-direction bin
+with its spectrum (the paper's tree of rays: dips, multiple bounces, light re-emerging from the
+substrate). Per unit incident power, the power in bin B is the integral of f cos(theta_o) over
+B, so the bin's mean BRDF is that power over the bin's projected solid angle [1/sr]. The flat
+ground's mirror reflection is a Dirac lobe: it is not tabulated but kept exact,
+``delta_weight = flat_share x R_stack(theta_i, lambda)`` (unpolarized): every part of the flat
+ground is lit and seen (the dips lie below it, so nothing shadows it), and the share is the
+mesh's own (the flat triangles' area over the cell's). The Monte Carlo's estimate of the same
+lobe (the goniometer's delta bin) is kept as ``delta_weight_mc``: it checks the bookkeeping.
+
+The result is one incidence of the BRDF file (/BRDF_FORMAT.md): see
+:mod:`calidea_mi.multiscale.table` for the file and the table over incidence.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..validate import finite_number, one_of, whole_number
+from .goniometer import Goniometer, HemisphereBins
+
+__all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS"]
+
+FORMAT = "calidea_mi.brdf/1"
+#: per-bounce parts of the tabulated lobe (optional variables ``brdf_<component>``)
+COMPONENTS = ("one_bounce", "two_bounce", "three_plus")
+
+
+@dataclass(frozen=True)
+class BrdfSetup:
+    """What a BRDF measurement depends on besides the incidence (checked; see :func:`brdf`)."""
+
+    stack: object = None
+    surface: object = None
+    flat: bool = False
+    triangles_per_cell: int = 20000
+    preset: str | None = None
+    theta_step_deg: float = 2.0
+    phi_step_deg: float = 2.0
+    wavelength_min_nm: float = 380.0
+    wavelength_max_nm: float = 780.0
+    bin_width_nm: float = 5.0
+    polarization: str = "stokes"
+
+    def __post_init__(self):
+        from ..geometry import DimpleLattice
+        from ..optics import Stack
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
+        put("stack", Stack.paper() if self.stack is None else self.stack)
+        if not isinstance(self.stack, Stack):
+            raise TypeError(f"stack must be a Stack, got {type(self.stack).__name__}")
+        put("surface", DimpleLattice.paper() if self.surface is None else self.surface)
+        if not isinstance(self.surface, DimpleLattice):
+            raise TypeError(f"surface must be a DimpleLattice, got {type(self.surface).__name__}")
+        if self.surface.corrugation is not None or self.surface.n_cells != 1:
+            raise ValueError("the BRDF needs one periodic cell with a flat ground (no corrugation_um, cells=(1, 1))")
+        put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
+        HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
+        finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
+        if not 0 < self.wavelength_min_nm < self.wavelength_max_nm:
+            raise ValueError(f"wavelength range must be increasing and positive, got "
+                             f"{self.wavelength_min_nm!r}..{self.wavelength_max_nm!r}")
+        one_of("polarization", self.polarization, ("stokes", "average"))
+
+    @property
+    def directions(self) -> HemisphereBins:
+        return HemisphereBins(self.theta_step_deg, self.phi_step_deg)
+
+    def spectral_bins(self):
+        from ..spectral import SpectralBins
+        return SpectralBins.uniform(self.wavelength_min_nm, self.wavelength_max_nm, self.bin_width_nm)
+
+    def sample(self):
+        """(ForwardSample, flat share of the cell, triangles per cell) in the active JIT variant."""
+        from ..spectrometer.sample import ForwardSample
+        if self.flat:
+            return ForwardSample.flat(self.stack), 1.0, 2
+        from ..geometry import build_mesh
+        from ..geometry.mesh import FLAT, mesh_info
+        kw = {"preset": self.preset} if self.preset else {"triangles_per_cell": self.triangles_per_cell}
+        smooth = self.preset is None
+        sample = ForwardSample.from_lattice(self.surface, self.stack, smooth_normals=smooth, **kw)
+        mesh = build_mesh(self.surface, smooth_normals=smooth, **kw)
+        part = mesh_info(mesh)["face_part"]
+        share = float(mesh.area_faces[part == FLAT].sum() / self.surface.periodic_cell().area_um2)
+        return sample, share, int(len(mesh.faces))
+
+
+def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2 ** 20, batches: int = 8,
+         seed: int = 0, setup: BrdfSetup | None = None, components: bool = True, progress: bool = False,
+         **options):
+    """The spectral BRDF of the dimpled surface (or the flat stack) for one incidence.
+
+    Parameters
+    ----------
+    incidence_deg, azimuth_deg : float
+        Direction towards the light [deg]: polar angle in [0, 90), azimuth from +x.
+    rays, batches, seed : int
+        Source rays over the cell, in ``batches`` independent batches (the error bars).
+    setup : BrdfSetup, optional
+        Stack, surface, mesh, direction and wavelength bins, polarization model. Or give its
+        fields as keywords (``preset="paper"``, ``theta_step_deg=10``, ``flat=True``, ...).
+    components : bool
+        Also return ``brdf_one_bounce`` / ``brdf_two_bounce`` / ``brdf_three_plus``.
+    **options
+        BrdfSetup fields, else forward-engine options (``max_bounces``, ``collapse``, ...).
+
+    Returns
+    -------
+    xarray.Dataset
+        The BRDF file's variables (/BRDF_FORMAT.md) with length-1 ``theta_i_deg`` and
+        ``phi_i_deg``; also ``delta_weight_mc`` (+ stderr), the Monte Carlo's flat specular
+        share, and the forward engine's ledger in the attributes.
+    """
+    import dataclasses
+    names = {f.name for f in dataclasses.fields(BrdfSetup)}
+    fields = {k: options.pop(k) for k in list(options) if k in names}
+    if setup is None:
+        setup = BrdfSetup(**fields)
+    elif fields:
+        setup = dataclasses.replace(setup, **fields)
+    theta = finite_number("incidence_deg", incidence_deg, 0.0)
+    if not theta < 90:
+        raise ValueError(f"incidence_deg must be in [0, 90), got {incidence_deg!r}")
+    phi = finite_number("azimuth_deg", azimuth_deg)
+    from ..variants import require_jit_variant, use_variant
+    with use_variant(require_jit_variant()):
+        return _measure(theta, phi, rays, batches, seed, setup, components, progress, options)
+
+
+def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, progress, options):
+    from ..spectrometer.forward import ForwardEngine
+    from ..spectrometer.setup import Detector, Source
+    t0 = time.perf_counter()
+    sample, share, triangles = setup.sample()
+    source = Source(incidence_deg=theta, azimuth_deg=phi, polarization="unpolarized")
+    a = source.axis
+    gonio = Goniometer(setup.directions, (-a[0], -a[1], a[2]), flat_z_um=0.0)
+    detector = Detector(bins=setup.spectral_bins())
+    engine = ForwardEngine(sample, source, detector, directions=gonio, illumination="cell",
+                           polarization=setup.polarization, progress=progress, **options)
+    run = engine.run_binned(rays, batches, seed, progress=progress)
+    n_wl = len(detector.bins)
+    R = (setup.stack.reflectance(engine.nodes, theta) * engine.node_weights).reshape(n_wl, -1).sum(axis=1)
+    ds = _dataset(run, setup, theta, phi, share * R, share, components)
+    ds.attrs.update(triangles_per_cell=triangles, rays_per_incidence=int(run.rays), seed=int(seed),
+                    wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
+    return ds
+
+
+def _ledger_attrs(run) -> dict:
+    """The power ledger's shares (per source ray) as ``ledger_<fate>`` attributes."""
+    n = max(run.rays, 1)
+    out = {f"ledger_{k}": float(v) / n for k, v in run.ledger.flux.items()}
+    out["ledger_unaccounted"] = float(run.ledger.unaccounted(n))
+    out["partial"] = int(bool(run.partial))
+    return out
+
+
+def _dataset(run, setup: BrdfSetup, theta, phi, delta, share, components):
+    """The one-incidence Dataset of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`."""
+    import xarray as xr
+    from ..spectrometer.spectrum import merge_batches
+    dirs = setup.directions
+    psa = dirs.projected_solid_angle()                                    # (n_t, n_p)
+    tot = np.asarray(run.totals, dtype=np.float64)                        # (B, 4, n_dir + 1, n_wl)
+    B, n_wl = tot.shape[0], tot.shape[-1]
+    lobe = tot[:, :, :-1].reshape(B, 4, dirs.n_theta, dirs.n_phi, n_wl).transpose(0, 1, 4, 2, 3)
+    f = lobe / psa                                                        # (B, 4, n_wl, n_t, n_p)
+    dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+    dims3 = dims5[:3]
+    data = {}
+
+    def put5(name, per_batch):
+        mean, err = merge_batches(per_batch)
+        data[name] = (dims5, mean[None, None].astype(np.float32))
+        data[name + "_stderr"] = (dims5, err[None, None].astype(np.float32))
+
+    put5("brdf", f[:, 0])
+    if components:
+        for c, name in enumerate(COMPONENTS, start=1):
+            put5(f"brdf_{name}", f[:, c])
+    lobe_albedo = merge_batches(lobe[:, 0].sum(axis=(2, 3)))
+    delta_mc = merge_batches(tot[:, 0, -1])
+    data["delta_weight"] = (dims3, np.asarray(delta, dtype=np.float64)[None, None])
+    data["albedo"] = (dims3, (delta + lobe_albedo[0])[None, None])
+    data["albedo_stderr"] = (dims3, lobe_albedo[1][None, None])
+    data["delta_weight_mc"] = (dims3, delta_mc[0][None, None])
+    data["delta_weight_mc_stderr"] = (dims3, delta_mc[1][None, None])
+    data["flat_share"] = ((), float(share))
+    bins = setup.spectral_bins()
+    coords = {"theta_i_deg": [float(theta)], "phi_i_deg": [float(phi)], "wavelength_nm": bins.centers_nm,
+              "wavelength_edge_nm": bins.edges, "theta_o_deg": dirs.theta_deg, "phi_o_deg": dirs.phi_deg,
+              "theta_o_edge_deg": dirs.theta_edges_deg, "phi_o_edge_deg": dirs.phi_edges_deg}
+    ds = xr.Dataset(data, coords={k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()})
+    ds.attrs.update(_setup_attrs(setup))
+    return ds
+
+
+def _setup_attrs(setup: BrdfSetup) -> dict:
+    from .. import __version__
+    s = setup.surface
+    flat = setup.flat
+    return {"format": FORMAT, "symmetry": "C4v", "stack_json": setup.stack.to_json(indent=None),
+            "radius_um": 0.0 if flat else float(s.radius_um), "period_um": 100.0 if flat else float(s.period_um),
+            "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
+            "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
+            "calidea_mi_version": __version__,
+            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -1,0 +1,141 @@
+"""The goniometer: the forward engine's detector replaced by a hemisphere of outgoing-direction
+bins, every escaping ray detected (Appendix: "the full bidirectional reflectance distribution
+function of the multiscale surface").
+
+The bins are uniform in the polar angle theta_o (edges 0..90 deg) and the azimuth phi_o (edges
+0..360 deg), as the BRDF file fixes them (/BRDF_FORMAT.md, :mod:`calidea_mi.multiscale.brdf`).
+One extra bin, the last, receives the flat ground's specular paths (one reflection on the flat
+part of the cell, escaping): they form the exact delta lobe, which the BRDF keeps apart, so the
+Monte Carlo must not smear them into a tabulated bin. They are told by what only they have: a
+ray that leaves from the flat ground's plane (|z - z_flat| below a hair) exactly along the
+specular direction of the beam (to float32 rounding). Dip facets reach the specular direction
+only where their normal is +z, which happens only at a dip's bottom, far below the flat plane;
+paths through the substrate that come back out through the flat ground are refracted, not
+mirrored, and hit the specular direction only on a set of measure zero.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..optics.polarization import rotation_cos_sin
+from ..validate import finite_number
+
+__all__ = ["HemisphereBins", "Goniometer", "SPECULAR_COS_TOLERANCE"]
+
+#: 1 - cos of the largest angle between a flat-ground reflection and the exact specular
+#: direction in float32 (rounding of the normalised reflected direction: ~1e-7)
+SPECULAR_COS_TOLERANCE = 2e-6
+
+
+@dataclass(frozen=True)
+class HemisphereBins:
+    """Outgoing-direction bins uniform in theta_o over [0, 90] and phi_o over [0, 360) [deg].
+
+    Bin ``k = i_theta * n_phi + i_phi``; its projected solid angle is
+    ``0.5 (sin^2 theta_1 - sin^2 theta_0) (phi_1 - phi_0)`` [sr] (the BRDF file's definition).
+    """
+
+    theta_step_deg: float = 2.0
+    phi_step_deg: float = 2.0
+
+    def __post_init__(self):
+        for name in ("theta_step_deg", "phi_step_deg"):
+            finite_number(name, getattr(self, name), 0.0, 90.0 if name[0] == "t" else 360.0, strict_min=True)
+        for name, span in (("theta_step_deg", 90.0), ("phi_step_deg", 360.0)):
+            n = span / getattr(self, name)
+            if abs(n - round(n)) > 1e-6:
+                raise ValueError(f"{name} must divide {span:g} deg into whole bins, got {getattr(self, name)!r}")
+
+    @property
+    def n_theta(self) -> int:
+        return int(round(90.0 / self.theta_step_deg))
+
+    @property
+    def n_phi(self) -> int:
+        return int(round(360.0 / self.phi_step_deg))
+
+    def __len__(self) -> int:
+        return self.n_theta * self.n_phi
+
+    @property
+    def theta_edges_deg(self) -> np.ndarray:
+        return np.linspace(0.0, 90.0, self.n_theta + 1)
+
+    @property
+    def phi_edges_deg(self) -> np.ndarray:
+        return np.linspace(0.0, 360.0, self.n_phi + 1)
+
+    @property
+    def theta_deg(self) -> np.ndarray:
+        e = self.theta_edges_deg
+        return 0.5 * (e[1:] + e[:-1])
+
+    @property
+    def phi_deg(self) -> np.ndarray:
+        e = self.phi_edges_deg
+        return 0.5 * (e[1:] + e[:-1])
+
+    def projected_solid_angle(self) -> np.ndarray:
+        """(n_theta, n_phi) projected solid angle of each bin [sr]; they sum to pi."""
+        s2 = np.sin(np.radians(self.theta_edges_deg)) ** 2
+        return np.outer(0.5 * np.diff(s2), np.diff(np.radians(self.phi_edges_deg)))
+
+    def index(self, theta_deg, phi_deg) -> tuple[np.ndarray, np.ndarray]:
+        """(i_theta, i_phi) of directions (NumPy): phi taken modulo 360, theta clipped to [0, 90]."""
+        it = np.clip(np.floor(np.asarray(theta_deg) / self.theta_step_deg).astype(int), 0, self.n_theta - 1)
+        ip = np.floor(np.mod(phi_deg, 360.0) / self.phi_step_deg).astype(int) % self.n_phi
+        return it, ip
+
+
+class Goniometer:
+    """The forward engine's detector protocol (``direction_bins``, ``detect``) for a hemisphere
+    of :class:`HemisphereBins`, plus one last bin for the flat ground's specular paths.
+
+    Parameters
+    ----------
+    bins : HemisphereBins
+    specular : (3,) unit vector
+        The specular direction of the beam (the mirror image of the source axis).
+    flat_z_um : float or None
+        Height of the flat ground (z = 0 for a dimple lattice); None: no delta bin is told
+        apart (every escaping ray is tabulated).
+    z_tolerance_um : float
+        How far from ``flat_z_um`` a flat-ground reflection leaves (the tracer's offset of new
+        rays off a surface, ~1e-4 of the coordinates, is inside it).
+    """
+
+    def __init__(self, bins: HemisphereBins, specular, flat_z_um: float | None = 0.0,
+                 z_tolerance_um: float = 0.05):
+        self.bins = bins
+        self.specular = tuple(float(x) for x in np.asarray(specular, dtype=np.float64) / np.linalg.norm(specular))
+        self.flat_z_um = None if flat_z_um is None else float(flat_z_um)
+        self.z_tolerance_um = float(z_tolerance_um)
+        #: hemisphere bins, then the delta bin
+        self.direction_bins = len(bins) + 1
+        self.delta_bin = len(bins)
+
+    def detect(self, mi, x, d, e1, escaping):
+        """(got, cos 2 phi, sin 2 phi, bin) of rays at positions ``x`` along ``d`` (reference
+        axes ``e1``): every ``escaping`` ray is detected; the Stokes reference of a detected
+        ray becomes its 's' axis about +z (perpendicular to the plane of d and z)."""
+        import drjit as dr
+        b = self.bins
+        theta = dr.acos(dr.clip(d.z, -1.0, 1.0))
+        phi = dr.atan2(d.y, d.x)
+        phi = dr.select(phi < 0, phi + 2 * math.pi, phi)
+        it = dr.clip(mi.Int32(theta * (1.0 / math.radians(b.theta_step_deg))), 0, b.n_theta - 1)
+        ip = dr.clip(mi.Int32(phi * (1.0 / math.radians(b.phi_step_deg))), 0, b.n_phi - 1)
+        k = mi.UInt32(it * b.n_phi + ip)
+        if self.flat_z_um is not None:
+            sx, sy, sz = self.specular
+            along = d.x * sx + d.y * sy + d.z * sz
+            delta = (dr.abs(x.z - self.flat_z_um) < self.z_tolerance_um) & (along > 1.0 - SPECULAR_COS_TOLERANCE)
+            k = dr.select(delta, mi.UInt32(self.delta_bin), k)
+        s_axis = mi.Vector3f(-d.y, d.x, 0.0)          # z x d
+        n = dr.norm(s_axis)
+        s_axis = dr.select(n > 1e-7, s_axis / dr.maximum(n, 1e-30), mi.Vector3f(0.0, 1.0, 0.0))
+        c2, s2 = rotation_cos_sin(dr.dot(s_axis, e1), dr.dot(s_axis, dr.cross(d, e1)))
+        return escaping, c2, s2, k

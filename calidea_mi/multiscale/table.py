@@ -1,0 +1,283 @@
+"""The BRDF table over incidence, its resumable store and its file (/BRDF_FORMAT.md).
+
+The file
+--------
+One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.zarr``):
+
+* dims ``theta_i_deg`` (incidence polar angles, in [0, 90)), ``phi_i_deg`` (incidence azimuths
+  in the square lattice's fundamental domain [0, 45]: C4v symmetry), ``wavelength_nm`` (bin
+  centres; ``wavelength_edge_nm`` the edges), ``theta_o_deg`` / ``phi_o_deg`` (outgoing bin
+  centres, uniform; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
+* ``brdf`` and ``brdf_stderr`` (theta_i, phi_i, wavelength, theta_o, phi_o) float32 [1/sr]: the
+  tabulated lobe averaged over each outgoing bin, without the flat ground's mirror lobe;
+  optional ``brdf_one_bounce`` / ``brdf_two_bounce`` / ``brdf_three_plus`` (+ ``_stderr``);
+* ``delta_weight`` (theta_i, phi_i, wavelength): the exact mirror lobe's reflectance
+  ``flat_share x R_stack(theta_i, lambda)``; ``albedo`` (+ ``albedo_stderr``) = delta_weight +
+  sum(brdf x projected solid angle), the escaping power per unit incident power;
+  ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check);
+  ``point_seed`` (theta_i, phi_i): each incidence's seed; ``flat_share`` (scalar);
+* attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
+  ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
+  ``seed``, ``illumination = "cell"``, ``polarization = "unpolarized"``, ``calidea_mi_version``,
+  ``created_utc``.
+
+A bin's projected solid angle is ``0.5 (sin^2 theta_1 - sin^2 theta_0) (phi_1 - phi_0)``.
+Directions point away from the surface (the incident one towards the light); the specular
+direction of (theta_i, phi_i) is (theta_i, phi_i + 180).
+
+Symmetry
+--------
+The square lattice is invariant under C4v (rotations by 90 deg, mirrors x, y, x = y), and so
+is its BRDF: f(g i, g o) = f(i, o). :func:`fold_azimuth` gives the operation that brings an
+incidence azimuth into [0, 45] (phi -> sign * phi + shift); apply the same to phi_o.
+
+The table is built point by point (:func:`brdf_table`); each point is one
+:func:`~calidea_mi.multiscale.brdf.brdf` measurement, with its seed from
+:func:`calidea_mi.studies.point_seed` (independent of the order and of the other points), saved
+whole into a store folder as it finishes (one NetCDF file per incidence, renamed into place),
+so an interrupted build resumes where it stopped.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .brdf import FORMAT, BrdfSetup, brdf
+
+__all__ = ["brdf_table", "fold_azimuth", "write_brdf", "load_brdf_table", "DIMS"]
+
+DIMS = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+#: variables every BRDF file has, with their dims
+REQUIRED = {"brdf": DIMS, "brdf_stderr": DIMS, "delta_weight": DIMS[:3], "albedo": DIMS[:3],
+            "albedo_stderr": DIMS[:3], "flat_share": ()}
+
+
+def fold_azimuth(phi_deg):
+    """(folded, sign, shift): the C4v operation ``phi -> sign * phi + shift`` (mod 360) that
+    brings the azimuth ``phi_deg`` into [0, 45] [deg]; the outgoing azimuth maps the same way."""
+    phi = np.mod(np.asarray(phi_deg, dtype=np.float64), 360.0)
+    k = np.floor(phi / 90.0)
+    p = phi - 90.0 * k
+    lower = p <= 45.0
+    sign = np.where(lower, 1.0, -1.0)
+    shift = np.where(lower, -90.0 * k, 90.0 * (k + 1))
+    return np.mod(sign * phi + shift, 360.0), sign, np.mod(shift, 360.0)
+
+
+def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
+    v = np.unique(np.asarray(values, dtype=np.float64).ravel())
+    if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
+        raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {values!r}")
+    return v
+
+
+def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: int = 8, seed: int = 0,
+               setup: BrdfSetup | None = None, store=None, on_point=None, components: bool = False,
+               **options):
+    """The BRDF over a grid of incidences, as one Dataset of the BRDF file (see the module doc).
+
+    Parameters
+    ----------
+    theta_i_deg : sequence of float
+        Incidence polar angles [deg] in [0, 90).
+    phi_i_deg : sequence of float
+        Incidence azimuths [deg] in C4v's fundamental domain [0, 45] (fold others with
+        :func:`fold_azimuth`).
+    rays, batches, seed : per incidence (each point's seed is derived from ``seed``).
+    setup : BrdfSetup, optional (or its fields as keywords, e.g. ``preset="paper"``)
+    store : path, optional
+        A folder the points are saved to as they finish; rerunning the same table resumes it;
+        a store of another table is refused.
+    on_point : callable, optional
+        ``on_point(theta_i, phi_i, done, total)`` after each point.
+    components : bool
+        Keep the per-bounce parts of the lobe.
+    """
+    import dataclasses
+    from ..studies import point_seed
+    from ..validate import whole_number
+    names = {f.name for f in dataclasses.fields(BrdfSetup)}
+    fields = {k: options.pop(k) for k in list(options) if k in names}
+    setup = BrdfSetup(**fields) if setup is None else dataclasses.replace(setup, **fields)
+    if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
+        raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
+                         f"got {setup.phi_step_deg!r}")
+    thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
+    phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
+    rays, batches = whole_number("rays", rays, 1), whole_number("batches", batches, 2)
+    seed = whole_number("seed", seed, 0)
+    ident = _identity(setup, thetas, phis, rays, batches, seed, components, options)
+    points = list(itertools.product(range(len(thetas)), range(len(phis))))
+    done = {}
+
+    def measure(i, j):
+        p = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
+        s = point_seed(seed, p)
+        ds = brdf(thetas[i], phis[j], rays=rays, batches=batches, seed=s, setup=setup,
+                  components=components, **options)
+        ds["point_seed"] = (("theta_i_deg", "phi_i_deg"), np.array([[s]], dtype=np.int64))
+        return ds
+
+    if store is None:
+        for n, (i, j) in enumerate(points, start=1):
+            done[i, j] = measure(i, j)
+            if on_point is not None:
+                on_point(float(thetas[i]), float(phis[j]), n, len(points))
+    else:
+        done = _run_in_store(Path(store), ident, points, measure, on_point, thetas, phis)
+    return _assemble(done, thetas, phis, seed)
+
+
+def _identity(setup, thetas, phis, rays, batches, seed, components, options) -> dict:
+    """What identifies a table (a store holds one): its settings and grid, and their hash."""
+    from ..studies.parameters import canonical_json
+    public = {"setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__},
+              "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
+              "seed": seed, "components": components, "options": options}
+    text = canonical_json(public)
+    return {"id": hashlib.sha256(text.encode()).hexdigest()[:32], "definition": json.loads(text)}
+
+
+def _run_in_store(path: Path, ident: dict, points, measure, on_point, thetas, phis) -> dict:
+    """Measure the points missing from the store folder ``path``, saving each as it finishes."""
+    from ..files import OutputError, atomic_write, output_lock
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"store {str(path)!r} is a file; a BRDF table store is a folder")
+    done = {}
+    with output_lock(path, "store"):
+        path.mkdir(parents=True, exist_ok=True)
+        marker = path / "brdf_table.json"
+        if marker.exists():
+            old = json.loads(marker.read_text())
+            if old.get("id") != ident["id"]:
+                raise OutputError(f"store {str(path)!r} holds another BRDF table; rerun the same table to "
+                                  f"resume it, or choose another folder")
+        elif any(path.iterdir()):
+            raise OutputError(f"store {str(path)!r} exists and is not a BRDF table store; choose another folder")
+        else:
+            with atomic_write(marker, name="store") as fh:
+                json.dump(ident, fh, indent=1, sort_keys=True)
+        for n, (i, j) in enumerate(points, start=1):
+            point_file = path / f"point_{i:03d}_{j:03d}.nc"
+            if not point_file.exists():
+                write_brdf(measure(i, j), point_file, overwrite=False, name="store")
+            done[i, j] = load_brdf_table(point_file)
+            if on_point is not None:
+                on_point(float(thetas[i]), float(phis[j]), n, len(points))
+    return done
+
+
+def _assemble(done: dict, thetas, phis, seed: int):
+    """One Dataset over (theta_i, phi_i) from the points' one-incidence Datasets."""
+    import xarray as xr
+    first = done[0, 0]
+    data = {}
+    for name, var in first.data_vars.items():
+        if "theta_i_deg" not in var.dims:
+            data[name] = var
+            continue
+        shape = (len(thetas), len(phis)) + var.shape[2:]
+        arr = np.empty(shape, dtype=var.dtype)
+        for (i, j), ds in done.items():
+            arr[i, j] = ds[name].values[0, 0]
+        data[name] = (var.dims, arr)
+    coords = {k: v for k, v in first.coords.items() if k not in ("theta_i_deg", "phi_i_deg")}
+    coords.update(theta_i_deg=("theta_i_deg", thetas), phi_i_deg=("phi_i_deg", phis))
+    attrs = {k: v for k, v in first.attrs.items()
+             if not k.startswith("ledger_") and k not in ("wall_s", "partial", "created_utc")}
+    import time
+    attrs.update(seed=int(seed), created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 wall_s=round(float(sum(ds.attrs.get("wall_s", 0.0) for ds in done.values())), 3))
+    return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
+    """Write a BRDF Dataset as NetCDF-4 (``.nc``, h5netcdf, zlib-compressed) or Zarr (``.zarr``),
+    atomically; an existing file is refused unless ``overwrite``. Returns the path."""
+    from ..files import OutputError, atomic_path
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in (".nc", ".zarr"):
+        raise OutputError(f"{name} must end in .nc (NetCDF) or .zarr, got {str(p)!r}")
+    if p.exists() and not overwrite:
+        raise OutputError(f"{name} {str(p)!r} exists; choose another name (outputs are never overwritten)")
+    if ds.attrs.get("format") != FORMAT:
+        raise ValueError(f"not a BRDF Dataset (format {ds.attrs.get('format')!r}, expected {FORMAT!r})")
+    if suffix == ".zarr":
+        _write_zarr(ds, p)
+        return p
+    enc = {v: {"zlib": True, "complevel": 4} for v in ds.data_vars if ds[v].ndim >= 3}
+    with atomic_path(p, name) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf", encoding=enc, invalid_netcdf=False)
+    return p
+
+
+def _write_zarr(ds, p: Path) -> None:
+    """A Zarr folder written beside ``p`` and renamed into place whole."""
+    import contextlib
+    import os
+    import shutil
+    import tempfile
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent))
+    try:
+        ds.to_zarr(tmp, mode="w", consolidated=False)
+        if p.exists():
+            shutil.rmtree(p)
+        os.rename(tmp, p)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            shutil.rmtree(tmp)
+
+
+def load_brdf_table(path):
+    """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing (one line naming the file)
+    one whose ``format``, dims, variables or grids are not those of /BRDF_FORMAT.md."""
+    import xarray as xr
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{str(p)!r}: no such BRDF file")
+    try:
+        if p.suffix.lower() == ".zarr":
+            with xr.open_zarr(p, consolidated=False) as ds:
+                ds = ds.load()
+        else:
+            with xr.open_dataset(p, engine="h5netcdf") as ds:
+                ds = ds.load()
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {e})") from None
+    _validate(ds, str(p))
+    return ds
+
+
+def _validate(ds, where: str) -> None:
+    fmt = ds.attrs.get("format")
+    if fmt != FORMAT:
+        raise ValueError(f"{where}: format {fmt!r}, expected {FORMAT!r} (not a calidea_mi BRDF file)")
+    for name, dims in REQUIRED.items():
+        if name not in ds.variables:
+            raise ValueError(f"{where}: variable {name!r} is missing")
+        if tuple(ds[name].dims) != dims:
+            raise ValueError(f"{where}: {name} has dims {tuple(ds[name].dims)}, expected {dims}")
+    edges = {"wavelength_nm": "wavelength_edge_nm", "theta_o_deg": "theta_o_edge_deg", "phi_o_deg": "phi_o_edge_deg"}
+    for dim in DIMS:
+        c = np.asarray(ds[dim].values, dtype=np.float64)
+        if not (np.all(np.isfinite(c)) and np.all(np.diff(c) > 0)):
+            raise ValueError(f"{where}: {dim} must be finite and increasing")
+        if dim in edges:
+            e = np.asarray(ds[edges[dim]].values, dtype=np.float64)
+            if len(e) != len(c) + 1 or not np.all((e[:-1] < c) & (c < e[1:])):
+                raise ValueError(f"{where}: {edges[dim]} must be the {len(c) + 1} edges around {dim}")
+    checks = (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, 45.0))
+    for dim, lo, hi in checks:
+        c = ds[dim].values
+        if c.min() < lo or c.max() > hi or (dim == "theta_i_deg" and c.max() >= hi):
+            raise ValueError(f"{where}: {dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}")
+    for edge, hi in (("theta_o_edge_deg", 90.0), ("phi_o_edge_deg", 360.0)):
+        e = ds[edge].values
+        if abs(e[0]) > 1e-9 or abs(e[-1] - hi) > 1e-9 or not np.allclose(np.diff(e), np.diff(e)[0]):
+            raise ValueError(f"{where}: {edge} must be uniform from 0 to {hi:g}")
