@@ -25,6 +25,7 @@ COMMANDS = {
     "sweep": "sweep",
     "plot": "plot",
     "fit": "fit",
+    "brdf": "brdf",
 }
 
 #: errors a user can cause (bad values, files, Mitsuba/Dr.Jit refusing a scene): one line, exit 2

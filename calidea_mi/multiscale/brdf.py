@@ -42,6 +42,7 @@ class BrdfSetup:
     flat: bool = False
     triangles_per_cell: int = 20000
     preset: str | None = None
+    normals: str | None = None
     theta_step_deg: float = 2.0
     phi_step_deg: float = 2.0
     wavelength_min_nm: float = 380.0
@@ -68,6 +69,8 @@ class BrdfSetup:
             raise ValueError(f"wavelength range must be increasing and positive, got "
                              f"{self.wavelength_min_nm!r}..{self.wavelength_max_nm!r}")
         one_of("polarization", self.polarization, ("stokes", "average"))
+        if self.normals is not None:
+            one_of("normals", self.normals, ("geometric", "shading"))
 
     @property
     def directions(self) -> HemisphereBins:
@@ -85,7 +88,7 @@ class BrdfSetup:
         from ..geometry import build_mesh
         from ..geometry.mesh import FLAT, mesh_info
         kw = {"preset": self.preset} if self.preset else {"triangles_per_cell": self.triangles_per_cell}
-        smooth = self.preset is None
+        smooth = self.preset is None if self.normals is None else self.normals == "shading"
         sample = ForwardSample.from_lattice(self.surface, self.stack, smooth_normals=smooth, **kw)
         mesh = build_mesh(self.surface, smooth_normals=smooth, **kw)
         part = mesh_info(mesh)["face_part"]

@@ -7,11 +7,14 @@ The bins are uniform in the polar angle theta_o (edges 0..90 deg) and the azimut
 One extra bin, the last, receives the flat ground's specular paths (one reflection on the flat
 part of the cell, escaping): they form the exact delta lobe, which the BRDF keeps apart, so the
 Monte Carlo must not smear them into a tabulated bin. They are told by what only they have: a
-ray that leaves from the flat ground's plane (|z - z_flat| below a hair) exactly along the
-specular direction of the beam (to float32 rounding). Dip facets reach the specular direction
-only where their normal is +z, which happens only at a dip's bottom, far below the flat plane;
-paths through the substrate that come back out through the flat ground are refracted, not
-mirrored, and hit the specular direction only on a set of measure zero.
+ray that escapes exactly along the specular direction of the beam (to float32 rounding) from
+a point not below the flat ground's plane (its last origin: the hit point lifted off the
+surface, or, after a wrap across the cell's side, a point on its way up). A dip reflects into
+the specular direction only where its normal is +z: at its bottom, far below the flat plane
+(and a ray leaving a dip cannot wrap before it has risen out of it, through its opening, which
+lies inside the cell); paths through the substrate that come back out through the flat ground
+are refracted, not mirrored, and reach the exact specular direction only on a set of measure
+zero.
 """
 from __future__ import annotations
 
@@ -103,8 +106,8 @@ class Goniometer:
         Height of the flat ground (z = 0 for a dimple lattice); None: no delta bin is told
         apart (every escaping ray is tabulated).
     z_tolerance_um : float
-        How far from ``flat_z_um`` a flat-ground reflection leaves (the tracer's offset of new
-        rays off a surface, ~1e-4 of the coordinates, is inside it).
+        How far below ``flat_z_um`` a ray's origin may lie and still count as leaving the flat
+        ground (float rounding of the hit point; dips' bottoms are micrometres deeper).
     """
 
     def __init__(self, bins: HemisphereBins, specular, flat_z_um: float | None = 0.0,
@@ -130,9 +133,11 @@ class Goniometer:
         ip = dr.clip(mi.Int32(phi * (1.0 / math.radians(b.phi_step_deg))), 0, b.n_phi - 1)
         k = mi.UInt32(it * b.n_phi + ip)
         if self.flat_z_um is not None:
-            sx, sy, sz = self.specular
+            # opaque: the incidence is not baked into the kernel, which is then reused by every
+            # incidence of a table (no recompilation per point)
+            sx, sy, sz = (dr.opaque(mi.Float, c) for c in self.specular)
             along = d.x * sx + d.y * sy + d.z * sz
-            delta = (dr.abs(x.z - self.flat_z_um) < self.z_tolerance_um) & (along > 1.0 - SPECULAR_COS_TOLERANCE)
+            delta = (x.z > self.flat_z_um - self.z_tolerance_um) & (along > 1.0 - SPECULAR_COS_TOLERANCE)
             k = dr.select(delta, mi.UInt32(self.delta_bin), k)
         s_axis = mi.Vector3f(-d.y, d.x, 0.0)          # z x d
         n = dr.norm(s_axis)

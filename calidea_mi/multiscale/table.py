@@ -71,7 +71,8 @@ def fold_azimuth(phi_deg):
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
     v = np.unique(np.asarray(values, dtype=np.float64).ravel())
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
-        raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {values!r}")
+        shown = ", ".join(f"{x:g}" for x in np.asarray(values, dtype=np.float64).ravel())
+        raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
     return v
 
 

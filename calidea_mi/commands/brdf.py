@@ -1,0 +1,127 @@
+"""``calidea brdf``: the spectral BRDF of the dimpled surface (issue 14), measured by the forward
+engine with a goniometer on the infinite lattice, written as the BRDF file (/BRDF_FORMAT.md).
+
+One incidence (``--incidence 15``, ``--azimuth 0``) writes ``--out`` (``.nc`` or ``.zarr``) and a
+PNG of the outgoing hemisphere in colour beside it; several (``--incidence 0 10 20`` and/or
+``--azimuth 0 22.5 45``, azimuths within [0, 45]: the lattice's C4v symmetry) write the table
+over incidence in one file, point by point into ``--store`` if given (rerun to resume).
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from . import _common
+
+HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
+
+#: library parameter -> CLI flag, for errors raised by the measurement
+FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
+         "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
+         "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches"}
+
+
+def add_arguments(p) -> None:
+    """The flags of ``calidea brdf`` (``calidea brdf -h`` lists them)."""
+    _common.add_incidence(p, default=[15.0], what="; several make a table")
+    p.add_argument("--azimuth", nargs="+", default=["0"], metavar="DEG",
+                   help="incidence azimuth(s) [deg] from +x (default 0); a table's lie in [0, 45]")
+    p.add_argument("--rays", default="1e6", metavar="N", help="source rays per incidence (default 1e6)")
+    p.add_argument("--batches", default="8", metavar="N", help="independent batches for the error bars (default 8)")
+    p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
+    p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000, smooth normals)")
+    p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle faceted cell")
+    p.add_argument("--flat", action="store_true", help="the flat multilayer (a pure delta lobe)")
+    p.add_argument("--theta-step", default="2", metavar="DEG", help="outgoing polar bin width [deg] (default 2)")
+    p.add_argument("--phi-step", default="2", metavar="DEG", help="outgoing azimuth bin width [deg] (default 2)")
+    p.add_argument("--bin-nm", default="5", metavar="NM", help="wavelength bin width [nm] (default 5)")
+    p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
+    p.add_argument("--stack", metavar="FILE.json", help="stack JSON file (default: the paper's 12-layer mirror)")
+    p.add_argument("--out", default="brdf.nc", metavar="FILE.nc", help="BRDF file, .nc or .zarr (default brdf.nc)")
+    p.add_argument("--store", metavar="FOLDER", help="a table's resumable store (points saved as they finish)")
+    p.add_argument("--no-plot", action="store_true", help="no PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+
+
+def _setup(args):
+    from ..multiscale import BrdfSetup
+    from .stack import load_stack
+    if args.preset and args.triangles is not None:
+        raise ValueError("--preset paper fixes the mesh (352 triangles per cell); drop --triangles")
+    tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
+    theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
+    phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
+    with _common.flag_names(FLAGS):
+        return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, flat=args.flat,
+                         triangles_per_cell=tri, preset=args.preset, theta_step_deg=theta, phi_step_deg=phi,
+                         bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
+                         polarization=args.polarization)
+
+
+def _outputs(args, table: bool):
+    """(file, PNG or None), checked before any work (naming the flag)."""
+    from pathlib import Path
+    from .. import files
+    out = Path(args.out) if args.out and str(args.out).strip() else None
+    if out is None or out.suffix.lower() not in (".nc", ".zarr"):
+        raise ValueError(f"--out must end in .nc (NetCDF) or .zarr, got {args.out!r}")
+    if out.exists():
+        raise ValueError(f"--out {str(out)!r} exists; choose another name (outputs are never overwritten)")
+    png = None if args.no_plot or table else out.with_suffix(".png")
+    if png is not None and png.exists():
+        raise ValueError(f"the plot {str(png)!r} beside --out exists; choose another --out or --no-plot")
+    files.check_outputs({"--out": out, "the plot": png})
+    if args.store is not None:
+        files.output_folder(args.store, "--store")
+    return out, png
+
+
+def run(args) -> int:
+    """Run ``calidea brdf`` on the parsed ``args``; returns the exit status."""
+    from .. import files
+    from ..multiscale import brdf
+    from ..multiscale.table import brdf_table, write_brdf
+    thetas = _common.incidence_angles(args)
+    phis = np.array([_common.number("--azimuth", a) for a in args.azimuth])
+    table = len(thetas) > 1 or len(phis) > 1
+    setup = _setup(args)
+    rays = _common.rays(args.rays)
+    batches = _common.count("--batches", args.batches, 2)
+    seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
+    if args.store is not None and not table:
+        raise ValueError("--store is for a table (several --incidence or --azimuth values)")
+    out, png = _outputs(args, table)
+    with files.output_lock(out, "--out"), _common.flag_names(FLAGS):
+        if table:
+            def tick(t, p, done, total):
+                if not args.quiet:
+                    print(f"point {done}/{total}: theta_i {t:g}, phi_i {p:g} deg", file=sys.stderr)
+            ds = brdf_table(thetas, phis, rays=rays, batches=batches, seed=seed, setup=setup,
+                            store=args.store, on_point=tick)
+        else:
+            ds = brdf(float(thetas[0]), float(phis[0]), rays=rays, batches=batches, seed=seed, setup=setup,
+                      progress=not args.quiet)
+        ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
+        write_brdf(ds, out, name="--out")
+        if png is not None:
+            from ..multiscale.plot import plot_hemisphere
+            with files.atomic_path(png, "the plot") as tmp:
+                plot_hemisphere(ds, tmp)
+    _report(ds, out, png)
+    return 0
+
+
+def _report(ds, out, png) -> None:
+    """Summary lines: the grid, albedo and delta share, the worst error bar, files."""
+    f, e = ds.brdf.values, ds.brdf_stderr.values
+    peak = float(np.nanmax(f)) if f.size else 0.0
+    strong = f > 0.01 * peak
+    rel = float(np.nanmax(e[strong] / f[strong])) if strong.any() else float("nan")
+    print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences, "
+          f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
+          f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "
+          f"flat share {float(ds.flat_share):.4f}); max rel. stderr where f > 1% of peak: {rel:.1%}",
+          file=sys.stderr)
+    if png is not None:
+        print(f"wrote {png}", file=sys.stderr)

@@ -1,0 +1,238 @@
+"""The goniometric BRDF of the dimpled surface (issue 14): the delta lobe's bookkeeping, energy,
+C4v symmetry, Helmholtz reciprocity, the file and the table store.
+
+Coarse and fast: the paper's 352-triangle cell, 10 x 30 deg outgoing bins, 50-nm wavelength
+bins, 2^14..2^16 rays; tolerances from the reported error bars (8..16 independent batches).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from calidea_mi.multiscale import BrdfSetup, brdf
+from calidea_mi.multiscale.table import brdf_table, fold_azimuth, load_brdf_table, write_brdf
+
+COARSE = dict(preset="paper", theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
+
+
+@pytest.fixture(scope="module")
+def dimpled15(jit):
+    return brdf(15.0, 0.0, rays=2 ** 15, batches=8, **COARSE)
+
+
+def _R_bins(stack, theta_deg, setup: BrdfSetup):
+    """The stack's unpolarized R averaged over each wavelength bin (the engine's 2-node rule)."""
+    from calidea_mi.spectrometer.forward import gauss_legendre_nodes
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    return (stack.reflectance(nodes, theta_deg) * w).reshape(-1, 2).sum(axis=1)
+
+
+def test_flat_sample_has_only_the_delta_lobe(jit):
+    """No dips: every escaping ray is the flat mirror reflection, so the tabulated lobe is
+    exactly zero and the delta weight (and the albedo) is R_stack(theta_i)."""
+    ds = brdf(30.0, 20.0, rays=2 ** 12, batches=4, flat=True, **{k: v for k, v in COARSE.items() if k != "preset"})
+    setup = BrdfSetup(flat=True, **{k: v for k, v in COARSE.items() if k != "preset"})
+    R = _R_bins(setup.stack, 30.0, setup)
+    assert float(ds.flat_share) == 1.0
+    assert np.all(ds.brdf.values == 0.0) and np.all(ds.brdf_stderr.values == 0.0)
+    np.testing.assert_allclose(ds.delta_weight.values[0, 0], R, rtol=1e-12)
+    np.testing.assert_allclose(ds.albedo.values[0, 0], R, rtol=1e-12)
+    # the Monte Carlo's delta bin got every ray, through the response table (its error bound)
+    np.testing.assert_allclose(ds.delta_weight_mc.values[0, 0], R, atol=2e-4)
+
+
+def test_delta_weight_is_the_flat_share_times_R_and_the_mc_agrees(dimpled15):
+    """delta_weight = flat share x R_stack; the flat share is the mesh's (an inscribed polygon
+    rim: a little above 1 - pi r^2 / a^2); the goniometer's delta bin, the rays it told apart as
+    flat-ground mirror paths, carries the same power within its error bars: no dip path is
+    taken for a flat one, no flat one is left in the tabulated lobe."""
+    ds = dimpled15
+    setup = BrdfSetup(**COARSE)
+    share = float(ds.flat_share)
+    analytic = 1.0 - math.pi * 44.0 ** 2 / 133.0 ** 2
+    assert analytic < share < analytic + 0.01
+    R = _R_bins(setup.stack, 15.0, setup)
+    np.testing.assert_allclose(ds.delta_weight.values[0, 0], share * R, rtol=1e-12)
+    mc, err = ds.delta_weight_mc.values[0, 0], ds.delta_weight_mc_stderr.values[0, 0]
+    assert np.all(err > 0)
+    assert np.all(np.abs(mc - share * R) <= 5 * err + 2e-4 * share)
+
+
+def test_albedo_equals_the_escaping_power_for_a_grey_surface(jit):
+    """A bare substrate (Fresnel: the same R at every wavelength): the band-mean power ledger is
+    then the spectral one, so the albedo (exact delta + sum f x projected solid angle) must
+    equal the ledger's detected share (every escaping ray is detected) within the delta's
+    Monte Carlo error; nothing escapes undetected. (The ledger multiplies band-mean s/p
+    averages per hit, so the comparison is exact for ``polarization="average"`` only.)"""
+    from calidea_mi import Stack
+    ds = brdf(40.0, 0.0, rays=2 ** 14, batches=8, stack=Stack([], substrate=1.56), polarization="average",
+              **COARSE)
+    albedo = ds.albedo.values[0, 0]
+    assert ds.attrs["ledger_missed_detector"] == 0.0
+    assert np.ptp(albedo) < 1e-6
+    err = float(ds.delta_weight_mc_stderr.values[0, 0, 0])
+    assert abs(albedo.mean() - ds.attrs["ledger_detected"]) <= 5 * err + 1e-6
+    # the lobe is there (the dips), well resolved
+    assert np.all((albedo - ds.delta_weight.values[0, 0]) > 10 * ds.albedo_stderr.values[0, 0])
+
+
+def test_albedo_equals_an_all_catching_detector(dimpled15, jit):
+    """Energy, spectrally: the table's albedo equals the escaping power measured the classic
+    way, by the forward engine's aperture detector made large enough to catch every escaping
+    ray (a 1e9-um hexagon 1 mm above the cell), with an independent seed."""
+    from calidea_mi.spectrometer.forward import ForwardEngine
+    from calidea_mi.spectrometer.setup import Detector, Source
+    setup = BrdfSetup(**COARSE)
+    sample, _, _ = setup.sample()
+    det = Detector(polar_deg=0.0, distance_um=1e3, aperture_um=1e9, bins=setup.spectral_bins())
+    eng = ForwardEngine(sample, Source(incidence_deg=15.0, azimuth_deg=0.0), det, illumination="cell")
+    res = eng.run(2 ** 15, 8, seed=77)
+    a, ea = dimpled15.albedo.values[0, 0], dimpled15.albedo_stderr.values[0, 0]
+    z = (a - res.values) / np.hypot(ea, res.stderr)
+    assert np.all(np.abs(z) < 5), z
+
+
+#: a smooth lobe (exact vertex normals; the 352 facets of the paper's cell give a lobe of
+#: discrete spikes whose bin averages depend on where the bin edges fall)
+SMOOTH = dict(triangles_per_cell=4000, theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0,
+              components=False)
+#: two outgoing bins (i_theta, i_phi) for reciprocity: 20-30 and 40-50 deg, azimuth 0-30 deg
+BIN_A, BIN_B = (2, 0), (4, 0)
+
+
+def _subpoints(it, ip, theta_step=10.0, phi_step=30.0):
+    """2 x 2 directions splitting a bin into four parts of equal projected solid angle
+    (midpoints in sin^2 theta and phi)."""
+    u0, u1 = (math.sin(math.radians(theta_step * k)) ** 2 for k in (it, it + 1))
+    thetas = [math.degrees(math.asin(math.sqrt(u0 + a * (u1 - u0)))) for a in (0.25, 0.75)]
+    return [(t, phi_step * (ip + b)) for t in thetas for b in (0.25, 0.75)]
+
+
+@pytest.fixture(scope="module")
+def smooth_runs(jit):
+    """BRDFs at the four sub-incidences of bins A and B, and at two C4v images of the first."""
+    runs = {}
+    for k, (t, p) in enumerate(_subpoints(*BIN_A) + _subpoints(*BIN_B)):
+        runs[t, p] = brdf(t, p, rays=2 ** 14, batches=8, seed=k, **SMOOTH)
+    t, p = _subpoints(*BIN_A)[0]
+    for q in (90.0 - p, 90.0 + p):
+        runs[t, q] = brdf(t, q, rays=2 ** 14, batches=16, seed=11, **SMOOTH)
+    return runs
+
+
+def _bin_to_bin(runs, source_bin, target_bin):
+    """Mean BRDF from bin ``source_bin`` (incidence averaged over its four parts) into
+    ``target_bin``, and its standard error (spectra)."""
+    it, ip = target_bin
+    sel = [runs[d] for d in _subpoints(*source_bin)]
+    f = np.mean([r.brdf.values[0, 0, :, it, ip] for r in sel], axis=0)
+    e = np.sqrt(np.sum([r.brdf_stderr.values[0, 0, :, it, ip] ** 2 for r in sel], axis=0)) / len(sel)
+    return f, e
+
+
+@pytest.mark.slow
+def test_helmholtz_reciprocity_bin_to_bin(smooth_runs):
+    """f(i -> o) = f(o -> i), compared consistently for bins: the BRDF averaged over incidences
+    in bin A (four equal-projected-solid-angle parts) and outgoing directions in bin B equals
+    the same from B into A, within error bars, at every wavelength."""
+    f_ab, e_ab = _bin_to_bin(smooth_runs, BIN_A, BIN_B)
+    f_ba, e_ba = _bin_to_bin(smooth_runs, BIN_B, BIN_A)
+    assert np.all(f_ab > 5 * e_ab)                          # a real signal, well resolved
+    z = (f_ab - f_ba) / np.hypot(e_ab, e_ba)
+    assert np.all(np.abs(z) < 4), z
+    # and the test can tell: the bins' own backscatter differs from the pair's
+    f_aa, e_aa = _bin_to_bin(smooth_runs, BIN_A, BIN_A)
+    assert np.any(np.abs(f_aa - f_ab) > 5 * np.hypot(e_aa, e_ab))
+
+
+def _remapped(ds_ref, ds, phi_i):
+    """``ds``'s brdf (incidence azimuth phi_i) on the outgoing grid of the folded incidence."""
+    _, sign, shift = fold_azimuth(phi_i)
+    target = np.mod(sign * ds.phi_o_deg.values + shift, 360.0)      # g(phi_o) for each bin of ds
+    order = np.searchsorted(ds_ref.phi_o_edge_deg.values, target, side="right") - 1
+    out = np.empty_like(ds.brdf.values[0, 0])
+    err = np.empty_like(out)
+    out[..., order] = ds.brdf.values[0, 0]
+    err[..., order] = ds.brdf_stderr.values[0, 0]
+    return out, err
+
+
+@pytest.mark.slow
+def test_c4v_unfolded_incidences_agree(smooth_runs):
+    """The square lattice's C4v symmetry: incidences at phi_i = 82.5 (mirror x = y) and 97.5
+    (rotation by 90) give the BRDF of phi_i = 7.5 on the mapped outgoing grid, within error
+    bars (band-integrated per well-resolved direction bin; the mesh itself is C4v-symmetric
+    only up to its triangulation, well inside them)."""
+    t, p = _subpoints(*BIN_A)[0]
+    ref_ds = smooth_runs[t, p]
+    ref = ref_ds.brdf.values[0, 0].sum(axis=0)
+    ref_err = np.sqrt((ref_ds.brdf_stderr.values[0, 0] ** 2).sum(axis=0))
+    for q in (90.0 - p, 90.0 + p):
+        assert float(fold_azimuth(q)[0]) == p
+        f, e = _remapped(ref_ds, smooth_runs[t, q], q)
+        f, e = f.sum(axis=0), np.sqrt((e ** 2).sum(axis=0))
+        # bins reached by few rays per batch have skewed, unreliable error bars: compare the
+        # well-resolved ones (relative error below 10 %)
+        ok = (ref > 10 * ref_err) & (f > 10 * e)
+        z = (f - ref)[ok] / np.hypot(ref_err, e)[ok]
+        assert ok.sum() >= 20
+        assert np.max(np.abs(z)) < 5, (q, np.max(np.abs(z)))
+        assert np.mean(z ** 2) < 2.0, (q, np.mean(z ** 2))
+        # where one side has nothing, so has the other (no light moved into an empty bin)
+        assert np.all((f == 0) == (ref == 0))
+
+
+def test_file_round_trip_and_refusals(dimpled15, tmp_path):
+    """The file holds the documented variables and dims and reads back equal; a file of another
+    format, wrong dims or a wrong grid is refused with one line; nothing is overwritten."""
+    p = write_brdf(dimpled15, tmp_path / "b.nc")
+    back = load_brdf_table(p)
+    for v in ("brdf", "brdf_stderr", "delta_weight", "albedo", "albedo_stderr", "flat_share"):
+        np.testing.assert_array_equal(back[v].values, dimpled15[v].values)
+    assert back.attrs["format"] == "calidea_mi.brdf/1" and back.attrs["symmetry"] == "C4v"
+    assert back.brdf.dims == ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+    with pytest.raises(ValueError, match="exists"):
+        write_brdf(dimpled15, p)
+    with pytest.raises(ValueError, match="must end in .nc"):
+        write_brdf(dimpled15, tmp_path / "b.h5")
+    bad = dimpled15.copy()
+    bad.attrs["format"] = "other/1"
+    bad.to_netcdf(tmp_path / "bad.nc", engine="h5netcdf")
+    with pytest.raises(ValueError, match="format 'other/1'"):
+        load_brdf_table(tmp_path / "bad.nc")
+    swapped = dimpled15.copy()
+    swapped["brdf"] = dimpled15.brdf.transpose("theta_i_deg", "phi_i_deg", "wavelength_nm", "phi_o_deg", "theta_o_deg")
+    swapped.to_netcdf(tmp_path / "swapped.nc", engine="h5netcdf")
+    with pytest.raises(ValueError, match="brdf has dims"):
+        load_brdf_table(tmp_path / "swapped.nc")
+    z = write_brdf(dimpled15, tmp_path / "b.zarr")
+    np.testing.assert_array_equal(load_brdf_table(z).brdf.values, dimpled15.brdf.values)
+
+
+def test_table_store_resumes_and_refuses_another_table(tmp_path, jit, monkeypatch):
+    """A table over (theta_i, phi_i) built into a store: a rerun measures nothing again and
+    returns the same numbers; the points' seeds differ; another table's store is refused."""
+    import calidea_mi.multiscale.table as table
+    kw = dict(rays=2 ** 10, batches=2, theta_step_deg=30.0, phi_step_deg=90.0, bin_width_nm=200.0,
+              preset="paper", store=tmp_path / "st")
+    ds = brdf_table([45.0], [0.0, 45.0], **kw)
+    assert ds.brdf.shape == (1, 2, 2, 3, 4)
+    assert len(np.unique(ds.point_seed.values)) == 2
+    calls = []
+    monkeypatch.setattr(table, "brdf", lambda *a, **k: calls.append(a))
+    again = brdf_table([45.0], [0.0, 45.0], **kw)
+    assert calls == []
+    np.testing.assert_array_equal(again.brdf.values, ds.brdf.values)
+    with pytest.raises(ValueError, match="another BRDF table"):
+        brdf_table([0.0, 30.0], [0.0], **kw)
+    with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\]"):
+        brdf_table([10.0], [60.0], **{**kw, "store": None})
+
+
+@pytest.mark.parametrize("phi, folded, sign, shift", [
+    (10.0, 10.0, 1, 0), (80.0, 10.0, -1, 90), (100.0, 10.0, 1, 270), (190.0, 10.0, 1, 180),
+    (350.0, 10.0, -1, 0), (-30.0, 30.0, -1, 0), (45.0, 45.0, 1, 0), (135.0, 45.0, 1, 270), (260.0, 10.0, -1, 270)])
+def test_fold_azimuth(phi, folded, sign, shift):
+    """fold_azimuth gives a C4v operation (phi -> sign phi + shift) landing in [0, 45]."""
+    f, s, t = fold_azimuth(phi)
+    assert (float(f), float(s), float(t)) == (folded, sign, shift)
