@@ -236,3 +236,26 @@ def test_fold_azimuth(phi, folded, sign, shift):
     """fold_azimuth gives a C4v operation (phi -> sign phi + shift) landing in [0, 45]."""
     f, s, t = fold_azimuth(phi)
     assert (float(f), float(s), float(t)) == (folded, sign, shift)
+
+
+def test_cli_brdf_writes_the_file_and_the_picture_and_refuses_bad_input(tmp_path, jit, capsys):
+    """``calidea brdf``: one incidence -> a valid BRDF file + a PNG beside it; a second run
+    does not overwrite them; bad flags get one line naming the flag, before any work."""
+    from calidea_mi.cli import main
+    out = tmp_path / "b.nc"
+    fast = ["--preset", "paper", "--theta-step", "15", "--phi-step", "45", "--bin-nm", "100",
+            "--rays", "4096", "--batches", "2", "--quiet"]
+    assert main(["brdf", "--incidence", "20", "--azimuth", "30", "--out", str(out)] + fast) == 0
+    ds = load_brdf_table(out)
+    assert ds.theta_i_deg.values.tolist() == [20.0] and ds.phi_i_deg.values.tolist() == [30.0]
+    assert ds.sizes["theta_o_deg"] == 6 and ds.sizes["phi_o_deg"] == 8
+    assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    for argv, flag in ((["--out", str(out)], "--out"), (["--out", str(tmp_path / "x.csv")], "--out"),
+                       (["--theta-step", "7", "--out", str(tmp_path / "y.nc")], "--theta-step"),
+                       (["--incidence", "10", "20", "--azimuth", "60", "--out", str(tmp_path / "t.nc")], "--azimuth"),
+                       (["--incidence", "95", "--out", str(tmp_path / "z.nc")], "--incidence")):
+        assert main(["brdf"] + fast + argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and flag in err, err
+    assert not (tmp_path / "y.nc").exists() and not (tmp_path / "t.nc").exists()
