@@ -34,7 +34,7 @@ def relative_errors(ds) -> dict:
     f, e = ds.brdf.values[0, 0], ds.brdf_stderr.values[0, 0]
     m = f > 0.01 * f.max()
     r = e[m] / f[m]
-    fb, eb = f.sum(axis=0), np.sqrt((e ** 2).sum(axis=0))
+    fb, eb = f.sum(axis=0), e.sum(axis=0)        # geometric noise: the same paths at every wavelength
     mb = fb > 0.01 * fb.max()
     return {"max": float(r.max()), "p99": float(np.percentile(r, 99)), "band_max": float(np.max(eb[mb] / fb[mb])),
             "entries": int(m.sum())}
