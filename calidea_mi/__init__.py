@@ -61,10 +61,11 @@ __all__ += ["Source", "Detector", "SpectralBins", "paper_setup", "MeasuredSpectr
             "ForwardEngine", "ForwardSample", "flat_spectrum", "reciprocal_spectrum", "probe"]
 
 _SUBMODULES = ("bragg", "color", "geometry", "io", "plots", "render", "scenes", "spectrometer", "optics",
-               "studies", "fitting")
+               "studies", "fitting", "multiscale")
 #: functions of lazy submodules offered at the top level (``cm.sweep`` pulls in xarray, ``cm.fit``
 #: scipy's optimizers, only when used)
-_LAZY_FUNCTIONS = {"sweep": "studies", "open_sweep": "studies", "fit": "fitting", "design": "fitting"}
+_LAZY_FUNCTIONS = {"sweep": "studies", "open_sweep": "studies", "fit": "fitting", "design": "fitting",
+                   "brdf": "multiscale", "brdf_table": "multiscale", "load_brdf_table": "multiscale"}
 
 
 def __getattr__(name):

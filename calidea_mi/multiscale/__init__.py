@@ -3,5 +3,7 @@ with a goniometer), its table over incidence and the documented file a macro-sca
 reads (/BRDF_FORMAT.md)."""
 from .brdf import COMPONENTS, FORMAT, BrdfSetup, brdf
 from .goniometer import Goniometer, HemisphereBins
+from .table import brdf_table, fold_azimuth, load_brdf_table, write_brdf
 
-__all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "Goniometer", "HemisphereBins"]
+__all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "Goniometer", "HemisphereBins", "brdf_table",
+           "fold_azimuth", "load_brdf_table", "write_brdf"]

@@ -120,13 +120,20 @@ class PathOptics:
 
     def _weighted_channels(self, t: int, branch: int, cos, coef, bins, n_dir: int) -> np.ndarray:
         """(n_dir, n_nodes): sum over the paths of each direction bin of
-        sum_c coef_c(path) channel_c(node, cos(path))."""
+        sum_c coef_c(path) channel_c(node, cos(path)). Many direction bins (a goniometer's
+        hemisphere): the (bin, cos) histograms are sparse matrices (a dense one is n_dir x n_cos
+        per channel, whatever the number of paths)."""
         out = np.zeros((n_dir, self.n_nodes))
         chans = [c for c in range(4) if np.any(coef[c])]
         if t in self.exact_tables:
             u, inv = np.unique(cos, return_inverse=True)
-            key = bins * len(u) + inv.ravel()
-            weights = [np.bincount(key, coef[c], minlength=n_dir * len(u)).reshape(n_dir, len(u)) for c in range(4)]
+            if n_dir > 1:
+                from scipy.sparse import csc_matrix
+                weights = [csc_matrix((coef[c], (bins, inv.ravel())), shape=(n_dir, len(u))) for c in range(4)]
+            else:
+                key = bins * len(u) + inv.ravel()
+                weights = [np.bincount(key, coef[c], minlength=n_dir * len(u)).reshape(n_dir, len(u))
+                           for c in range(4)]
             nodes = self.table.wavelength_nm
             step = max(1, 2 ** 22 // self.n_nodes)
             for start in range(0, len(u), step):
@@ -138,8 +145,16 @@ class PathOptics:
         n_cos = self.table.n_cos
         from ..optics.table import grid_cell
         j, w = grid_cell(cos, n_cos)
-        j = bins * n_cos + j
         values = self.table.values[t]                                          # (nodes, cos, 8)
+        if n_dir > 1:
+            from scipy.sparse import csr_matrix
+            rows, cols = np.concatenate([bins, bins]), np.concatenate([j, j + 1])
+            for c in chans:
+                hist = csr_matrix((np.concatenate([coef[c] * (1 - w), coef[c] * w]), (rows, cols)),
+                                  shape=(n_dir, n_cos))
+                out += hist @ values[:, :, 4 * branch + c].T
+            return out
+        j = bins * n_cos + j
         for c in chans:
             hist = (np.bincount(j, coef[c] * (1 - w), minlength=n_dir * n_cos)
                     + np.bincount(j + 1, coef[c] * w, minlength=n_dir * n_cos))
