@@ -29,15 +29,19 @@ TABLE_PHIS = 19             # 0, 2.5, ..., 45
 
 
 def relative_errors(ds) -> dict:
-    """stderr / f over the entries with f > 1 % of the peak: per (wavelength, direction) entry
-    (max and 99th percentile) and per band-integrated direction bin (max)."""
+    """stderr / f over the entries with f > 1 % of the peak, per (wavelength, direction) entry
+    and per band-integrated direction bin: quantiles, and the share already within the target.
+    (A maximum of 1 is a bin lit in one batch only: it says nothing about the rays needed.)"""
     f, e = ds.brdf.values[0, 0], ds.brdf_stderr.values[0, 0]
     m = f > 0.01 * f.max()
     r = e[m] / f[m]
     fb, eb = f.sum(axis=0), e.sum(axis=0)        # geometric noise: the same paths at every wavelength
     mb = fb > 0.01 * fb.max()
-    return {"max": float(r.max()), "p99": float(np.percentile(r, 99)), "band_max": float(np.max(eb[mb] / fb[mb])),
-            "entries": int(m.sum())}
+    rb = eb[mb] / fb[mb]
+    return {"max": float(r.max()), "p50": float(np.median(r)), "p90": float(np.percentile(r, 90)),
+            "ok": float(np.mean(r <= TARGET)), "band_p50": float(np.median(rb)),
+            "band_p90": float(np.percentile(rb, 90)), "band_ok": float(np.mean(rb <= TARGET)),
+            "entries": int(m.sum()), "bins": int(mb.sum())}
 
 
 def rays_for(target, n1, r1, n2, r2):
@@ -68,18 +72,23 @@ def main():
         rel = relative_errors(ds)
         rows.append((rays, dt, rel))
         print(f"rays {rays:>8d}: {dt:7.1f} s (aperture anchor {anchor:6.1f} s, ratio {dt / anchor:4.2f}); "
-              f"rel. stderr where f > 1% of peak ({rel['entries']} entries): max {rel['max']:.3f}, "
-              f"p99 {rel['p99']:.3f}, band-integrated max {rel['band_max']:.3f}; albedo {float(ds.albedo.mean()):.4f}")
+              f"albedo {float(ds.albedo.mean()):.4f}")
+        print(f"   rel. stderr where f > 1% of peak: {rel['entries']} entries: median {rel['p50']:.3f}, p90 "
+              f"{rel['p90']:.3f}, max {rel['max']:.3f}, {rel['ok']:.1%} within {TARGET:.0%}; {rel['bins']} "
+              f"band-integrated bins: median {rel['band_p50']:.3f}, p90 {rel['band_p90']:.3f}, "
+              f"{rel['band_ok']:.1%} within {TARGET:.0%}")
     (n1, t1_, e1), (n2, t2, e2) = rows
     per_ray = max((t2 - t1_) / (n2 - n1), 1e-12)
     overhead = max(t2 - per_ray * n2, 0.0)
-    for key, what in (("max", "every entry"), ("p99", "99 % of the entries"), ("band_max", "every band-integrated bin")):
+    print(f"cost: {overhead:.1f} s setup + {per_ray * 1e6:.1f} us/ray per incidence")
+    for key, what in (("p50", "half the entries"), ("p90", "90 % of the entries"),
+                      ("band_p90", "90 % of the band-integrated bins")):
         need, alpha = rays_for(TARGET, n1, e1[key], n2, e2[key])
         t_need = overhead + per_ray * need
-        print(f"{TARGET:.0%} for {what}: error ~ rays^-{alpha:.2f} -> {need:.3g} rays, {t_need:.3g} s per incidence "
-              f"({overhead:.1f} s setup + {per_ray * 1e6:.2f} us/ray); table of {TABLE_THETAS} incidences "
-              f"(phi_i = 0): {TABLE_THETAS * t_need / 60:.3g} min, of {TABLE_THETAS * TABLE_PHIS} (phi_i 0..45): "
-              f"{TABLE_THETAS * TABLE_PHIS * t_need / 3600:.3g} h (target 10 min)")
+        print(f"{TARGET:.0%} for {what}: error ~ rays^-{alpha:.2f} -> {need:.3g} rays, {t_need:.3g} s per "
+              f"incidence; table of {TABLE_THETAS} incidences (phi_i = 0): {TABLE_THETAS * t_need / 60:.3g} min, "
+              f"of {TABLE_THETAS * TABLE_PHIS} (phi_i 0..45): {TABLE_THETAS * TABLE_PHIS * t_need / 3600:.3g} h "
+              f"(target 10 min)")
 
 if __name__ == "__main__":
     main()

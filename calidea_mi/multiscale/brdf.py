@@ -35,7 +35,20 @@ COMPONENTS = ("one_bounce", "two_bounce", "three_plus")
 
 @dataclass(frozen=True)
 class BrdfSetup:
-    """What a BRDF measurement depends on besides the incidence (checked; see :func:`brdf`)."""
+    """What a BRDF measurement depends on besides the incidence (checked; see :func:`brdf`).
+
+    Attributes
+    ----------
+    stack : Stack (default the paper's), surface : DimpleLattice (default the paper's; one cell,
+        no corrugation), flat : measure the flat stack instead (a pure delta lobe).
+    triangles_per_cell, preset : the cell's mesh (default 20000 triangles; ``"paper"``: 352).
+    normals : {"geometric", "shading"} or None
+        Facet normals (exact mirrors: reciprocal, but a faceted cell's lobe is a set of spikes)
+        or interpolated exact normals (a smooth lobe); default shading, geometric for a preset.
+    theta_step_deg, phi_step_deg : outgoing bin widths [deg] (must divide 90 and 360).
+    wavelength_min_nm, wavelength_max_nm, bin_width_nm : wavelength bins [nm].
+    polarization : {"stokes", "average"} the engine's model (the light is unpolarized).
+    """
 
     stack: object = None
     surface: object = None
