@@ -135,13 +135,24 @@ def dimpled():
         return DimpledModel([15.0], Stack.paper(), rays=DIMPLED_RAYS, seed=3, bin_width_nm=10.0)
 
 
-def _engine_with(engine, stack):
+def _engine_with(engine, stack, **options):
     import gc
     from calidea_mi.spectrometer import ForwardEngine, ForwardSample
     gc.collect()  # see DimpledModel: no Dr.Jit array may be freed inside the table's dr.freeze recording
     s = engine.sample
     sample = ForwardSample(s.scene, [stack], s.z_top_um, s.z_bottom_um, s.cell, s.normals)
-    return ForwardEngine(sample, engine.source, engine.detector)
+    return ForwardEngine(sample, engine.source, engine.detector, **options)
+
+
+@pytest.fixture(scope="module")
+def smooth():
+    """A smooth-normal mesh: its recorded cos values are many, so the front side goes through
+    the engine's table nodes ("grid"), the substrate side (a critical-angle kink) exactly."""
+    from calidea_mi.fitting.paths import DimpledModel
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return DimpledModel([15.0], Stack.paper(), rays=DIMPLED_RAYS, seed=3, bin_width_nm=10.0, preset=None,
+                            triangles_per_cell=600)
 
 
 def test_recorded_paths_give_the_engine_spectrum_of_another_stack(dimpled):
@@ -173,6 +184,41 @@ def test_gradient_through_recorded_paths_equals_finite_differences_of_full_rerun
                 runs.append(_engine_with(dimpled.engines[0], p.stack_at(x)).run(DIMPLED_RAYS, batches=1, seed=3).values)
         fd = (runs[0] - runs[1]) / (2 * h)
         np.testing.assert_allclose(d[j, 0], fd, atol=3e-3 * np.abs(fd).max())
+
+
+def test_recorded_paths_interpolate_only_within_the_table_bound_else_evaluate_exactly(smooth):
+    """Through the table nodes where the pilot estimate keeps the table within its bound (the
+    paper's stack), at the recorded cos values where it would not (a 20-um top layer: angular
+    fringes far finer than the cos grid), as the forward engine does: both reproduce an engine
+    run with the same seed (held exact for the thick layer), and the interpolated table would
+    not have for the thick layer."""
+    paper = StackParameters.build(Stack.paper(), ["period_nm"])
+    thick = StackParameters.build(Stack.paper(), ["d0_nm"])
+    assert smooth.meta["table_modes"] == [["grid", "exact"]]
+    assert smooth.modes(paper, paper.start) == ("grid", "exact")
+    assert smooth.modes(thick, [20000.0]) == ("exact", "exact")
+    eng = smooth.engines[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = _engine_with(eng, paper.stack_at(paper.start)).run(DIMPLED_RAYS, batches=1, seed=3)
+        exact = _engine_with(eng, thick.stack_at([20000.0]), table_bound=1e-12)
+        run_thick = exact.run(DIMPLED_RAYS, batches=1, seed=3)
+    assert exact.exact_tables == {0, 1}
+    np.testing.assert_allclose(smooth.bin_spectra(paper, paper.start, jacobian=False)[0][0], run.values,
+                               rtol=1e-4, atol=1e-7)
+    got = smooth.bin_spectra(thick, [20000.0], jacobian=False)[0][0]
+    np.testing.assert_allclose(got, run_thick.values, rtol=1e-6, atol=1e-12)   # the same exact arithmetic
+    interpolated = smooth.bin_spectra(thick, [20000.0], jacobian=False, modes=("grid", "exact"))[0][0]
+    # the interpolated table misses the engine by several times the tolerance of the paper stack
+    assert np.max(np.abs(interpolated - run_thick.values)) > 3 * (1e-4 * run_thick.values.max() + 1e-7)
+
+
+def test_recorded_paths_refuse_an_exact_evaluation_too_large(smooth, monkeypatch):
+    from calidea_mi.fitting import paths
+    monkeypatch.setattr(paths, "MAX_EXACT_POINTS", 1000)
+    thick = StackParameters.build(Stack.paper(), ["d0_nm"])
+    with pytest.raises(ValueError, match="would miss its error bound.*exact evaluation at the .* recorded cos values"):
+        smooth.bin_spectra(thick, [20000.0], jacobian=False)
 
 
 def test_dimpled_recovery_from_a_spectrum_of_another_seed_and_mesh(dimpled):

@@ -3,18 +3,26 @@
 The geometric paths of the forward engine do not depend on the stack, only the Mueller
 matrices along them do (the collapse level i_c, a band-mean threshold of 1e-6, is the only
 exception, and negligible). :class:`RecordedPaths` traces the engine's ray trees once (fixed
-seeds: common random numbers) and keeps what the optics phase reads: one-bounce paths as
-histograms over the response table's cos nodes (their contribution is linear in the table),
-multi-bounce paths as per-hit records (cos, table, branch, Stokes rotation). A new stack then
-costs one response table on the engine's grid (wavelength nodes x cos nodes) and one pass over
-the recorded paths, with exactly the engine's maths (:mod:`calidea_mi.spectrometer.path_optics`).
+seeds: common random numbers) and keeps what the optics phase reads: per hit its cos theta,
+table (stack side), branch and Stokes rotation. The cos values are fixed after the trace, so a
+new stack needs its response only at the recorded ones: at each distinct recorded cos (exact,
+no interpolation), or, where that would be more points, at the engine's table nodes the paths'
+interpolation touches (within the table's bound, checked per stack with the engine's own
+pilot estimate: a stack whose table would miss the bound is evaluated exactly, as the forward
+engine does, or refused when that is too large). One-bounce paths enter as a histogram over
+these points (their contribution is linear in the response); multi-bounce paths are summed
+path by path, in groups of similar bounce counts, with the engine's per-hit maths
+(:mod:`calidea_mi.optics.polarization`, the same Stokes rotations and Mueller matrices).
 
-Derivatives are exact for the recorded paths: the table's derivative with respect to each
-stack parameter comes from Dr.Jit forward AD through the solver (:mod:`.ad`), and the path sum's
-directional derivative from Dr.Jit forward AD through the Stokes products (one-bounce: linear,
-a matrix product). Lattice parameters (dip radius, period, depth) change the paths: they are
-fitted by a derivative-free outer loop that re-traces with the same seeds
-(:func:`calidea_mi.fitting.geometry.fit_geometry`).
+Derivatives are exact for the recorded paths: the response's derivative with respect to each
+stack parameter comes from Dr.Jit forward AD through the solver (:mod:`.ad`) at the same points,
+and the path sums' directional derivatives from Dr.Jit forward AD through the Stokes products
+(one-bounce: linear, the histogram), one pass per parameter, the values coming with the first.
+(Reverse mode through the path sums needs a scatter-add per gathered channel: on the CPU those
+kernels ran 10x slower than the forward ones, more than the passes they would save for the few
+stack parameters of a dimpled fit.) Lattice parameters (dip radius, period,
+depth) change the paths: they are fitted by a derivative-free outer loop that re-traces with the
+same seeds (:func:`calidea_mi.fitting.geometry.fit_geometry`).
 """
 from __future__ import annotations
 
@@ -23,190 +31,328 @@ import math
 import numpy as np
 
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
-from ..optics.table import grid_cell, lerp
+from ..optics.table import ResponseTable, grid_cell, lerp
 from .ad import response_and_jacobian
 from .models import apply_scale_background
 
-__all__ = ["RecordedPaths", "DimpledModel"]
+__all__ = ["RecordedPaths", "DimpledModel", "MAX_EXACT_POINTS"]
 
 NO_RECORD = 0xFFFFFFFF
+#: multi-bounce paths are summed in groups of bounce counts (kmax[i - 1], kmax[i]]
+BUCKETS = (2, 3, 4, 8, 16, 32, 64)
+#: most solver points (recorded cos values x wavelength nodes) of one exact evaluation
+MAX_EXACT_POINTS = 2 ** 24
 
 
-class _PathSet:
-    """Multi-bounce paths, hits in order from the source: arrays (kmax, M) in NumPy."""
+def _after_hit(S, channels, c2, s2, polarization: str):
+    """The Stokes vector after a hit whose response channels are (|a|^2, |b|^2, Re, Im of
+    conj(a) b), its reference axis turned into the hit's s axis by (c2, s2) (NumPy or Dr.Jit)."""
+    A, B, re, im = channels
+    if polarization == "average":
+        return [0.5 * (A + B) * S[0], S[1], S[2], S[3]]
+    r1, r2 = rotate_stokes(S[1], S[2], c2, s2)
+    return list(apply_mueller(mueller_coefficients(A, B, re, im), S[0], r1, r2, S[3]))
 
-    def __init__(self):
-        self.parts = []
 
-    def add(self, cos, tid, branch, c2, s2, L, S1, S2, lc2, ls2):
-        self.parts.append((cos, tid, branch, c2, s2, L, S1, S2, lc2, ls2))
+def _detected(S, leaf_c2, leaf_s2, analyzer_deg, polarization: str):
+    """The detected intensity of a leaf's Stokes vector (through the analyzer, if any)."""
+    if analyzer_deg is None or polarization != "stokes":
+        return S[0]
+    r1, r2 = rotate_stokes(S[1], S[2], leaf_c2, leaf_s2)
+    psi = math.radians(analyzer_deg)
+    return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
 
-    def finish(self, mi):
-        self.M = sum(p[5].size for p in self.parts)
-        if not self.M:
-            return
-        kmax = max(p[0].shape[0] for p in self.parts)
-        self.kmax = kmax
 
-        def hits(i, dtype):
-            return np.concatenate([np.pad(p[i], ((0, kmax - p[i].shape[0]), (0, 0))) for p in self.parts],
-                                  axis=1).astype(dtype).ravel()
+class _Bucket:
+    """Multi-bounce paths with at most ``kmax`` hits: per hit (kmax, M) table id, branch, cos,
+    Stokes rotation, in order from the source; per path its bounce count and Stokes data."""
 
-        def leaf(i, dtype):
-            return np.concatenate([p[i] for p in self.parts]).astype(dtype)
+    def __init__(self, kmax: int):
+        self.kmax, self.parts, self.M = kmax, [], 0
 
-        F, U = mi.Float, mi.UInt32
-        self.cos, self.c2, self.s2 = F(hits(0, np.float32)), F(hits(3, np.float32)), F(hits(4, np.float32))
-        self.tid, self.branch = U(hits(1, np.uint32)), U(hits(2, np.uint32))
-        self.L, self.S1, self.S2 = U(leaf(5, np.uint32)), F(leaf(6, np.float32)), F(leaf(7, np.float32))
-        self.lc2, self.ls2 = F(leaf(8, np.float32)), F(leaf(9, np.float32))
+    def finish(self, mi) -> None:
+        self.M = sum(p["L"].size for p in self.parts)
+        if self.M:
+            def hits(key):
+                return np.concatenate([np.pad(p[key], ((0, self.kmax - p[key].shape[0]), (0, 0)))
+                                       for p in self.parts], axis=1)
+
+            def leaf(key):
+                return np.concatenate([p[key] for p in self.parts])
+
+            F, U = mi.Float, mi.UInt32
+            self.L = leaf("L")
+            self.active = np.arange(self.kmax)[:, None] < self.L[None, :]
+            self.tid, self.cos = hits("tid"), hits("cos").astype(np.float64)
+            self.branch = U(hits("branch").astype(np.uint32).ravel())
+            self.c2, self.s2 = (F(hits(k).astype(np.float32).ravel()) for k in ("c2", "s2"))
+            self.dL = U(self.L.astype(np.uint32))
+            self.S1, self.S2, self.lc2, self.ls2 = (F(leaf(k).astype(np.float32)) for k in ("S1", "S2", "lc2", "ls2"))
         self.parts = None
+
+    @property
+    def row(self) -> int:
+        """The spectrum component: 2 (two bounces) or 3 (three or more)."""
+        return 2 if self.kmax == 2 else 3
+
+
+class _Layout:
+    """The evaluation points (table, cos) of one choice of per-table modes ("exact": the
+    recorded cos values; "grid": the engine's table nodes they interpolate between), the
+    one-bounce histogram over them, and per multi-bounce hit its two points and weight."""
+
+    def __init__(self, paths: "RecordedPaths", modes):
+        self.modes = tuple(modes)
+        self.interpolated = "grid" in self.modes
+        self.n_cos = paths.engine.table.n_cos
+        grid = paths.engine.table.cos_theta
+        table, cos, self._where = [], [], []
+        offset = 0
+        for t, mode in enumerate(self.modes):
+            used = paths.cos_used[t]
+            if mode == "exact":
+                keys = pts = used
+            else:
+                j, _ = grid_cell(used, self.n_cos)
+                keys = np.unique(np.concatenate([j, j + 1]))          # grid node indices
+                pts = grid[keys]
+            self._where.append((offset, keys, mode))
+            table.append(np.full(len(pts), t))
+            cos.append(pts)
+            offset += len(pts)
+        self.table, self.cos, self.n_points = np.concatenate(table), np.concatenate(cos), offset
+        self.hist = np.zeros((offset, 2, 4))
+        one = paths.one
+        for t in range(len(self.modes)):
+            m = one["tid"] == t
+            lo, hi, w = self.locate(t, one["cos"][m])
+            for c in range(4):
+                np.add.at(self.hist[:, :, c], (lo, one["branch"][m]), one["coef"][m, c] * (1 - w))
+                np.add.at(self.hist[:, :, c], (hi, one["branch"][m]), one["coef"][m, c] * w)
+        self.hits = [self._bucket_points(paths.mi, b) for b in paths.buckets]
+
+    def locate(self, t: int, cos):
+        """Points below and above recorded cos values of table ``t``, and the lerp weight."""
+        offset, keys, mode = self._where[t]
+        if mode == "exact":
+            i = offset + np.searchsorted(keys, cos)
+            return i, i, np.zeros(len(cos))
+        j, w = grid_cell(cos, self.n_cos)
+        return offset + np.searchsorted(keys, j), offset + np.searchsorted(keys, j + 1), w
+
+    def _bucket_points(self, mi, b: _Bucket):
+        """Per hit of a bucket: (lo, hi, w) as Dr.Jit arrays (inactive hits: point 0)."""
+        lo, hi, w = np.zeros(b.tid.shape, np.int64), np.zeros(b.tid.shape, np.int64), np.zeros(b.tid.shape)
+        for t in range(len(self.modes)):
+            m = b.active & (b.tid == t)
+            lo[m], hi[m], w[m] = self.locate(t, b.cos[m])
+        U = mi.UInt32
+        return U(lo.astype(np.uint32).ravel()), U(hi.astype(np.uint32).ravel()), mi.Float(w.astype(np.float32).ravel())
 
 
 class RecordedPaths:
     """The ray trees of one trace of ``engine`` (``rays`` source rays, one batch with the
     engine's seed for batch 0 of ``seed``), reduced to what the optics phase needs.
 
-    ``spectra(V)`` is then exactly ``engine.optics.spectra`` summed over the chunks, for the
-    response table values ``V`` (T, nodes, cos, 8) of any stack on the engine's grid."""
+    ``spectra(V, layout)`` is then the engine's spectrum summed over the chunks, for the
+    response values ``V`` (points, nodes, 8) of any stack at the layout's points."""
 
     def __init__(self, engine, rays: int, seed: int = 0):
         from ..spectrometer.rays import SourceSampler
         self.engine, self.mi, self.rays = engine, engine.mi, int(rays)
-        self.n_cos, self.n_nodes = engine.table.n_cos, len(engine.nodes)
-        self.n_tables = engine.table.values.shape[0]
-        self.hist = np.zeros((self.n_tables, 2, 4, self.n_cos))
-        self.sets = {2: _PathSet(), 3: _PathSet()}
+        self.n_nodes, self.n_tables = len(engine.nodes), engine.table.values.shape[0]
+        if self.n_tables != engine.sides:
+            raise ValueError("recorded paths need a sample of one stack")
+        self.optics = engine.optics
+        self._one, self.buckets = [], [_Bucket(k) for k in BUCKETS]
         sampler = SourceSampler(engine.source, engine.sample, engine.illumination, seed * 1000003 + 1)
         self.detected = 0
         for start in range(0, self.rays, engine.chunk_rays):
-            tree = engine.tracer.trace(sampler.next(min(engine.chunk_rays, self.rays - start)))
-            self._add(tree)
-        for s in self.sets.values():
-            s.finish(self.mi)
+            self._add(engine.tracer.trace(sampler.next(min(engine.chunk_rays, self.rays - start))))
+        self.one = _reduce_one_bounce(self._one)
+        self._one = None
+        for b in self.buckets:
+            b.finish(self.mi)
+        self.buckets = [b for b in self.buckets if b.M]
+        self.cos_used = [np.unique(np.concatenate([self.one["cos"][self.one["tid"] == t]]
+                                                  + [b.cos[b.active & (b.tid == t)] for b in self.buckets]))
+                         for t in range(self.n_tables)]
+        self.modes = self._trace_modes()
+        self._layouts = {}
 
+    def _trace_modes(self) -> tuple:
+        """Per table: "exact" where the engine evaluates it exactly or where the recorded cos
+        values are no more points than the grid nodes their interpolation touches, else "grid"."""
+        n = self.engine.table.n_cos
+        modes = []
+        for t, used in enumerate(self.cos_used):
+            j, _ = grid_cell(used, n)
+            grid_points = len(np.unique(np.concatenate([j, j + 1])))
+            modes.append("exact" if t in self.engine.exact_tables or len(used) <= grid_points else "grid")
+        return tuple(modes)
+
+    def layout(self, modes) -> _Layout:
+        """The (cached) evaluation points of per-table ``modes``; refuses an exact evaluation
+        of more than :data:`MAX_EXACT_POINTS` solver points."""
+        modes = tuple(modes)
+        exact = sum(len(u) for u, m in zip(self.cos_used, modes) if m == "exact")
+        if exact * self.n_nodes > MAX_EXACT_POINTS:
+            raise ValueError(f"recorded paths: a response table of this stack would miss its error bound, and an "
+                             f"exact evaluation at the {exact} recorded cos values x {self.n_nodes} wavelength nodes "
+                             f"exceeds {MAX_EXACT_POINTS} points: use fewer rays or wider bins")
+        if modes not in self._layouts:
+            self._layouts[modes] = _Layout(self, modes)
+        return self._layouts[modes]
+
+    # ------------------------------------------------------------------ trace
     def _add(self, tree) -> None:
         if not len(tree.leaves):
             return
         L = np.asarray(tree.leaves.n)
         self.detected += len(L)
-        rec_cos = np.asarray(tree.records.cos, dtype=np.float64)
-        rec_flags = np.asarray(tree.records.flags)
+        data = {"cos": np.asarray(tree.records.cos), "flags": np.asarray(tree.records.flags),
+                "c2": np.asarray(tree.records.c2), "s2": np.asarray(tree.records.s2),
+                "parent": np.asarray(tree.records.parent), "leaf_parent": np.asarray(tree.leaves.parent),
+                "root": np.asarray(tree.leaves.root), "S1": np.asarray(tree.S1).ravel(),
+                "S2": np.asarray(tree.S2).ravel(), "lc2": np.asarray(tree.leaves.c2), "ls2": np.asarray(tree.leaves.s2)}
         one = np.nonzero(L == 1)[0]
         if len(one):
-            optics = self.engine.optics
-            r = np.asarray(tree.leaves.parent)[one]
-            coef = optics._one_bounce_coefficients(tree, one, r)
-            tid, branch = optics.table_id(rec_flags[r])
-            j, w = grid_cell(rec_cos[r], self.n_cos)
-            for c in range(4):
-                for key in np.unique(tid * 2 + branch):
-                    t, b = divmod(int(key), 2)
-                    m = (tid * 2 + branch) == key
-                    self.hist[t, b, c] += (np.bincount(j[m], coef[c][m] * (1 - w[m]), minlength=self.n_cos)
-                                           + np.bincount(j[m] + 1, coef[c][m] * w[m], minlength=self.n_cos))
-        for group, mask in ((2, L == 2), (3, L >= 3)):
-            sel = np.nonzero(mask)[0]
+            self._one.append(self._one_bounce(data, one))
+        bucket = np.searchsorted(BUCKETS, L)
+        for k, b in enumerate(self.buckets):
+            sel = np.nonzero((L >= 2) & (bucket == k))[0]
             if len(sel):
-                self._add_multi(tree, sel, L[sel], rec_cos, rec_flags, self.sets[group])
+                b.parts.append(self._multi(data, sel, L[sel]))
 
-    def _add_multi(self, tree, sel, L, rec_cos, rec_flags, pathset) -> None:
-        parent = np.asarray(tree.records.parent)
+    def _one_bounce(self, data, sel) -> dict:
+        """One-bounce paths: per (table, branch, cos) the weights of the hit's four channels in
+        the detected intensity (the intensity is linear in them: evaluated at unit channels)."""
+        r = data["leaf_parent"][sel]
+        tid, branch = self.optics.table_id(data["flags"][r])
+        root = data["root"][sel]
+        S = [1.0, data["S1"][root].astype(np.float64), data["S2"][root].astype(np.float64), 0.0]
+        c2, s2 = (data[k][r].astype(np.float64) for k in ("c2", "s2"))
+        lc2, ls2 = (data[k][sel].astype(np.float64) for k in ("lc2", "ls2"))
+        pol, analyzer = self.optics.polarization, self.optics.analyzer_deg
+        coef = np.stack([np.broadcast_to(_detected(_after_hit(S, np.eye(4)[c], c2, s2, pol), lc2, ls2, analyzer, pol),
+                                         sel.shape) for c in range(4)], axis=-1)
+        return _reduce_one_bounce([{"tid": tid, "branch": branch, "cos": data["cos"][r], "coef": coef}])
+
+    def _multi(self, data, sel, L) -> dict:
+        """Per hit (from the source) of the selected leaves: record data, (kmax, m) arrays."""
+        parent = data["parent"]
         kmax = int(L.max())
-        back = [np.asarray(tree.leaves.parent)[sel]]
+        back = [data["leaf_parent"][sel]]
         for _ in range(kmax - 1):
             prev = back[-1]
             back.append(np.where(prev != NO_RECORD, parent[np.minimum(prev, len(parent) - 1)], NO_RECORD))
         back = np.array(back)                                  # (kmax, M): m steps back from the leaf
         b = np.arange(kmax)[:, None]
-        fwd_idx = np.clip(L[None, :] - 1 - b, 0, kmax - 1)     # hit b from the source
-        rec = np.take_along_axis(back, fwd_idx, axis=0)
+        rec = np.take_along_axis(back, np.clip(L[None, :] - 1 - b, 0, kmax - 1), axis=0)
         rec = np.where(b < L[None, :], rec, 0).astype(np.int64)
-        tid, branch = self.engine.optics.table_id(rec_flags[rec])
-        root = np.asarray(tree.leaves.root)[sel]
-        pathset.add(rec_cos[rec], tid, branch, np.asarray(tree.records.c2)[rec], np.asarray(tree.records.s2)[rec],
-                    L, np.asarray(tree.S1).ravel()[root], np.asarray(tree.S2).ravel()[root],
-                    np.asarray(tree.leaves.c2)[sel], np.asarray(tree.leaves.s2)[sel])
+        tid, branch = self.optics.table_id(data["flags"][rec])
+        root = data["root"][sel]
+        return {"tid": tid, "branch": branch, "cos": data["cos"][rec], "c2": data["c2"][rec], "s2": data["s2"][rec],
+                "L": L, "S1": data["S1"][root], "S2": data["S2"][root], "lc2": data["lc2"][sel], "ls2": data["ls2"][sel]}
 
     # ------------------------------------------------------------------ evaluation
-    def spectra(self, V: np.ndarray, dV: np.ndarray | None = None):
-        """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces; with
-        ``dV`` (P, T, nodes, cos, 8) also its derivatives (P, 4, nodes)."""
-        out = np.zeros((4, self.n_nodes))
-        P = 0 if dV is None else dV.shape[0]
-        dout = np.zeros((P, 4, self.n_nodes))
-        # one bounce: linear in the table
-        out[1] = _one_bounce(V, self.hist)
+    def spectra(self, V: np.ndarray, layout: _Layout, dV: np.ndarray | None = None):
+        """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces, for
+        the response ``V`` (points, nodes, 8) at ``layout``'s points; with ``dV`` (P, points,
+        nodes, 8) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one pass per
+        parameter, the values coming with the first)."""
+        n, P = self.n_nodes, 0 if dV is None else len(dV)
+        out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
+        hist = layout.hist.reshape(layout.n_points, 1, 8)
+        out[1] = np.einsum("pnc,pxc->n", V, hist)
         for j in range(P):
-            dout[j, 1] = _one_bounce(dV[j], self.hist)
-        for g, row in ((2, 2), (3, 3)):
-            s = self.sets[g]
-            if s.M:
-                out[row], d = self._multi(s, V, dV)
-                dout[:, row] = d
+            dout[j, 1] = np.einsum("pnc,pxc->n", dV[j], hist)
+        flat = self.mi.Float(np.asarray(V, dtype=np.float32).ravel())
+        tangents = [self.mi.Float(np.asarray(d, dtype=np.float32).ravel()) for d in (dV if P else [])]
+        for b, hits in zip(self.buckets, layout.hits):
+            o, d = self._bucket_sum(b, hits, flat, tangents, layout.interpolated)
+            out[b.row] += o
+            dout[:, b.row] += d
         out[0] = out[1:].sum(axis=0)
         dout[:, 0] = dout[:, 1:].sum(axis=1)
         return out / self.rays, dout / self.rays
 
-    def _multi(self, s: _PathSet, V, dV):
+    def _bucket_sum(self, b: _Bucket, hits, flat, tangents, interpolated: bool):
+        """Per-node sum over one bucket's paths (n,) and its directional derivatives (P, n)
+        along the response tangents (flat arrays like ``flat``)."""
         import drjit as dr
-        F = self.mi.Float
         dr.eval()  # pending work of others must not merge into (and re-key) these kernels
-        flat = F(V.astype(np.float32).ravel())
-        P = 0 if dV is None else dV.shape[0]
-        out, dout = np.zeros(self.n_nodes), np.zeros((P, self.n_nodes))
-        chunk = max(1, min(self.n_nodes, 2 ** 22 // s.M))
+        out, dout = np.zeros(self.n_nodes), np.zeros((len(tangents), self.n_nodes))
+        chunk = max(1, min(self.n_nodes, 2 ** 22 // b.M))
+
+        def node_sums(I, C):
+            # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
+            return np.asarray(I).reshape(b.M, C).sum(axis=0, dtype=np.float64)
+
         for start in range(0, self.n_nodes, chunk):
             C = min(chunk, self.n_nodes - start)
-            out[start:start + C] = np.asarray(dr.block_sum(self.mi.Float64(self._intensity(s, flat, start, C)), s.M))
-            for j in range(P):
-                Vj = F(flat)
-                dr.enable_grad(Vj)
-                dr.set_grad(Vj, F(dV[j].astype(np.float32).ravel()))
-                I = dr.block_sum(self._intensity(s, Vj, start, C), s.M)
+            part = slice(start, start + C)
+            if not tangents:
+                I = self._intensity(b, hits, flat, start, C, interpolated)
+                dr.eval(I)
+                out[part] = node_sums(I, C)
+            for j, tangent in enumerate(tangents):
+                V = self.mi.Float(flat)
+                dr.enable_grad(V)
+                dr.set_grad(V, tangent)
+                I = self._intensity(b, hits, V, start, C, interpolated)
                 dr.forward_to(I)
-                dout[j, start:start + C] = np.asarray(dr.grad(I), dtype=np.float64)
+                dI, I = dr.grad(I), dr.detach(I)
+                dr.eval(dI, I) if j == 0 else dr.eval(dI)   # values with the first tangent
+                if j == 0:
+                    out[part] = node_sums(I, C)
+                dout[j, part] = node_sums(dI, C)
         return out, dout
 
-    def _intensity(self, s: _PathSet, V, start: int, C: int):
-        """Detected intensity of every (node in [start, start + C), path) pair (Float)."""
+    def _intensity(self, b: _Bucket, hits, V, start: int, C: int, interpolated: bool):
+        """Detected intensity of every (path, node in [start, start + C)) pair (Float, node
+        fastest: neighbouring lanes read, and in reverse add to, neighbouring addresses)."""
         import drjit as dr
         mi = self.mi
         F, U = mi.Float, mi.UInt32
-        M = s.M
+        M, n = b.M, self.n_nodes
+        lo, hi, w = hits
         idx = dr.arange(U, C * M)
-        node = dr.opaque(U, start) + idx // M
-        leaf = idx % M
-        Lr = dr.gather(U, s.L, leaf)
-        S = [dr.full(F, 1.0, C * M), dr.gather(F, s.S1, leaf), dr.gather(F, s.S2, leaf), dr.zeros(F, C * M)]
-        pol = self.engine.optics.polarization
-        for b in range(s.kmax):
-            act = b < Lr
-            h = b * M + leaf
-            cos = dr.gather(F, s.cos, h, act)
-            tid, br = dr.gather(U, s.tid, h, act), dr.gather(U, s.branch, h, act)
-            j, w = grid_cell(cos, self.n_cos)
-            base = ((tid * self.n_nodes + node) * self.n_cos + j) * 8 + 4 * br
-            A, B, re, im = [lerp(dr.gather(F, V, base + c, act), dr.gather(F, V, base + 8 + c, act), w)
-                            for c in range(4)]
-            if pol == "average":
-                S[0] = dr.select(act, 0.5 * (A + B) * S[0], S[0])
-                continue
-            r1, r2 = rotate_stokes(S[1], S[2], dr.gather(F, s.c2, h, act), dr.gather(F, s.s2, h, act))
-            new = apply_mueller(mueller_coefficients(A, B, re, im), S[0], r1, r2, S[3])
-            S = [dr.select(act, x, y) for x, y in zip(new, S)]
-        analyzer = self.engine.optics.analyzer_deg
-        if analyzer is None or pol != "stokes":
-            return S[0]
-        r1, r2 = rotate_stokes(S[1], S[2], dr.gather(F, s.lc2, leaf), dr.gather(F, s.ls2, leaf))
-        psi = math.radians(analyzer)
-        return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
+        leaf = idx // C
+        node = dr.opaque(U, start) + idx % C
+        Lr = dr.gather(U, b.dL, leaf)
+        S = [dr.full(F, 1.0, C * M), dr.gather(F, b.S1, leaf), dr.gather(F, b.S2, leaf), dr.zeros(F, C * M)]
+        pol = self.optics.polarization
+        always = int(b.L.min())
+        for k in range(b.kmax):
+            act = True if k < always else k < Lr
+            h = k * M + leaf
+            br = dr.gather(U, b.branch, h, act)
+            base = (dr.gather(U, lo, h, act) * n + node) * 8 + 4 * br
+            vals = [dr.gather(F, V, base + c, act) for c in range(4)]
+            if interpolated:
+                top = (dr.gather(U, hi, h, act) * n + node) * 8 + 4 * br
+                wk = dr.gather(F, w, h, act)
+                vals = [lerp(v, dr.gather(F, V, top + c, act), wk) for c, v in enumerate(vals)]
+            new = _after_hit(S, vals, dr.gather(F, b.c2, h, act), dr.gather(F, b.s2, h, act), pol)
+            S = new if k < always else [dr.select(act, x, y) for x, y in zip(new, S)]
+        return _detected(S, dr.gather(F, b.lc2, leaf), dr.gather(F, b.ls2, leaf), self.optics.analyzer_deg, pol)
 
 
-def _one_bounce(V, hist):
-    """sum_{t, branch, c} V[t, node, :, 4 branch + c] @ hist[t, branch, c, :] per node."""
-    Vb = V.reshape(V.shape[0], V.shape[1], V.shape[2], 2, 4)          # (T, N, K, branch, c)
-    return np.einsum("tnkbc,tbck->n", Vb, hist)
+def _reduce_one_bounce(parts) -> dict:
+    """One-bounce weights summed per distinct (table, branch, cos) (cos as recorded, float32)."""
+    if not parts:
+        return {"tid": np.zeros(0, np.int64), "branch": np.zeros(0, np.int64), "cos": np.zeros(0), "coef": np.zeros((0, 4))}
+    tid = np.concatenate([p["tid"] for p in parts]).astype(np.uint64)
+    branch = np.concatenate([p["branch"] for p in parts]).astype(np.uint64)
+    cos = np.concatenate([p["cos"] for p in parts]).astype(np.float32)
+    coef = np.concatenate([p["coef"] for p in parts])
+    key = ((tid * 2 + branch) << np.uint64(32)) | cos.view(np.uint32).astype(np.uint64)
+    u, inv = np.unique(key, return_inverse=True)
+    sums = np.stack([np.bincount(inv.ravel(), coef[:, c], minlength=len(u)) for c in range(4)], axis=-1)
+    tb = (u >> np.uint64(32)).astype(np.int64)
+    cos_u = (u & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.float32)
+    return {"tid": tb // 2, "branch": tb % 2, "cos": cos_u.astype(np.float64), "coef": sums}
 
 
 class DimpledModel:
@@ -253,7 +399,8 @@ class DimpledModel:
             self.paths.append(RecordedPaths(eng, rays, seed))
         self.meta = {"rays": int(rays), "seed": int(seed), "triangles": sample.meta.get("triangles"),
                      "bin_width_nm": float(bin_width_nm), "incidences_deg": self.incidences,
-                     "detected_paths": [p.detected for p in self.paths]}
+                     "detected_paths": [p.detected for p in self.paths],
+                     "table_modes": [list(p.modes) for p in self.paths]}
         self.measurements = None
 
     @classmethod
@@ -271,34 +418,53 @@ class DimpledModel:
     def centers_nm(self) -> np.ndarray:
         return np.asarray(self.bins.centers_nm)
 
-    def bin_spectra(self, params, x, jacobian: bool = True, incidence_index: int = 0):
+    def bin_spectra(self, params, x, jacobian: bool = True, incidence_index: int = 0, modes=None):
         """Per-bin spectra (4, bins) (total, 1, 2, 3+ bounces) of one incidence and their
-        derivatives (P, 4, bins), before scale and background."""
+        derivatives (P, 4, bins), before scale and background; ``modes`` (per table, "exact"
+        or "grid") overrides :meth:`modes`."""
         eng, paths = self.engines[incidence_index], self.paths[incidence_index]
-        V, dV = self.table_values(params, x, eng, jacobian)
-        nodes, dnodes = paths.spectra(V, dV)
+        layout = paths.layout(self.modes(params, x, incidence_index) if modes is None else modes)
+        V, dV = self._response(params, x, eng, layout, jacobian)
+        nodes, dnodes = paths.spectra(V, layout, dV)
         k = eng.per_bin
         w = eng.node_weights
 
         def binned(a):
             return (a * w).reshape(a.shape[:-1] + (len(self.bins), k)).sum(axis=-1)
 
-        return binned(nodes), (binned(dnodes) if dV is not None else None)
+        return binned(nodes), (binned(dnodes) if jacobian else None)
 
-    def table_values(self, params, x, engine, jacobian: bool = True):
-        """Response table values (T, nodes, cos, 8) of the stack at ``x`` on the engine's grid,
-        and their derivatives (P, T, nodes, cos, 8) by Dr.Jit AD (None without ``jacobian``)."""
-        nodes, cos = engine.nodes, engine.table.cos_theta
-        wl = np.repeat(nodes, len(cos))
-        cc = np.tile(cos, len(nodes))
-        sides = [False, True][:engine.sides]
-        vals, jacs = [], []
-        for reverse in sides:
-            v, J = response_and_jacobian(params, x, wl, cc, "polarized", reverse=reverse, jacobian=jacobian)
-            vals.append(v.reshape(len(nodes), len(cos), 8))
+    def modes(self, params, x, incidence_index: int = 0) -> tuple:
+        """Per table, how the paths get the response of the stack at ``x``: "exact" at the
+        recorded cos values, or "grid" (interpolated in the engine's table nodes) where the
+        engine's pilot estimate keeps that table within the engine's bound for this stack."""
+        eng, paths = self.engines[incidence_index], self.paths[incidence_index]
+        modes = list(paths.modes)
+        for t, mode in enumerate(modes):
+            if mode == "grid":
+                stack = params.stack_at(x)
+                stack = stack.reversed() if t % eng.sides else stack
+                if ResponseTable.pilot_error(stack, eng.nodes, eng.table.n_cos) > eng.table_bound:
+                    modes[t] = "exact"
+        return tuple(modes)
+
+    @staticmethod
+    def _response(params, x, engine, layout, jacobian: bool):
+        """Response (points, nodes, 8) of the stack at ``x`` at the layout's points and its
+        derivatives (P, points, nodes, 8) (Dr.Jit forward AD, :mod:`.ad`), or None."""
+        nodes = engine.nodes
+        n = len(nodes)
+        V = np.zeros((layout.n_points, n, 8))
+        dV = np.zeros((len(params.free), layout.n_points, n, 8)) if jacobian else None
+        for t in np.unique(layout.table):
+            m = layout.table == t
+            cos = layout.cos[m]
+            v, J = response_and_jacobian(params, x, np.tile(nodes, len(cos)), np.repeat(cos, n), "polarized",
+                                         reverse=bool(t % engine.sides), jacobian=jacobian)
+            V[m] = v.reshape(len(cos), n, 8)
             if jacobian:
-                jacs.append(J.reshape(len(params.free), len(nodes), len(cos), 8))
-        return np.stack(vals), (np.stack(jacs, axis=1) if jacobian else None)
+                dV[:, m] = J.reshape(len(params.free), len(cos), n, 8)
+        return V, dV
 
     def evaluate(self, params, x, jacobian: bool = True):
         """Model and Jacobian at the measurements' wavelengths (linear interpolation of the bins)."""
