@@ -3,9 +3,11 @@
 * D: a 3-parameter stack fit (period_nm, n_low, scale) to a dimpled 15-degree spectrum: the
   paper's 352-triangle cell traced once with 2^20 rays (target: trace + fit <= 30 s on 2
   cores); the data: the forward engine with another seed (2^18 rays), 5-nm bins, true period
-  186 nm and n_low 1.42. Printed: trace time, fit time, time per forward optics pass (the
-  spectrum of a new stack from the recorded paths: response table + path sums) and per
-  Jacobian (Dr.Jit forward AD, all 3 parameters), and their ratio per parameter (target <= 3).
+  186 nm and n_low 1.42. Printed: trace time, fit time (target: trace + fit <= 30 s), time
+  per forward optics pass (the spectrum of a new stack from the recorded paths: the response
+  at the points the paths use + the path sums) and per gradient (the whole Jacobian, Dr.Jit
+  forward AD, one pass per stack parameter; scale needs none), their ratio (target <= 3
+  forward passes in total), and where each goes (response vs path sums).
 * F: a 10-parameter flat-stack fit (the thicknesses d0..d9 of the paper's 12 layers, 15 and 45
   degrees, 281 wavelengths each; target <= 2 s), from a start 2 nm off per layer.
 
@@ -42,17 +44,27 @@ def dimpled() -> None:
         r = fit(m, model, free="period_nm,n_low,scale")
         fit_s = time.perf_counter() - t0
     p = StackParameters.build(Stack.paper(), ["period_nm", "n_low", "scale"])
-    fwd, _ = best_of(lambda: model.bin_spectra(p, p.start, jacobian=False), repeat=3)
-    jac, _ = best_of(lambda: model.bin_spectra(p, p.start, jacobian=True), repeat=3)
+    x = np.array(p.start)
+    fwd, _ = best_of(lambda: model.bin_spectra(p, x, jacobian=False), repeat=5)
+    jac, _ = best_of(lambda: model.bin_spectra(p, x, jacobian=True), repeat=5)
+    eng, paths = model.engines[0], model.paths[0]
+    layout = paths.layout(model.modes(p, x))
+    parts = {}
+    for name, j in (("forward", False), ("gradient", True)):
+        t_resp, (V, dV) = best_of(lambda: model._response(p, x, eng, layout, j), repeat=3)
+        t_paths, _ = best_of(lambda: paths.spectra(V, layout, dV), repeat=3)
+        parts[name] = (t_resp, t_paths)
     n_stack = 2  # scale needs no AD pass
     print(f"D  dimpled 15 deg, {model.meta['detected_paths'][0]} detected paths of 2^20 rays, "
-          f"{len(model.centers_nm)} bins")
-    print(f"   trace once {trace_s:.1f} s, fit {fit_s:.1f} s ({r.meta['evaluations']} evaluations), "
-          f"total {trace_s + fit_s:.1f} s (target <= 30 s)")
-    print(f"   forward optics pass {fwd:.3f} s, Jacobian (3 params, {n_stack} AD passes) {jac:.3f} s: "
-          f"{jac / fwd:.2f} forward passes, {jac / fwd / n_stack:.2f} per AD parameter (target <= 3)")
-    print(f"   fitted period {r.best['period_nm']:.2f} +/- {r.stderr[0]:.2f} nm (true 186), n_low "
-          f"{r.best['n_low']:.4f} +/- {r.stderr[1]:.4f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f}")
+          f"{len(model.centers_nm)} bins; response at {layout.n_points} cos points x {len(eng.nodes)} nodes "
+          f"(modes {'/'.join(layout.modes)})")
+    print(f"   trace once {trace_s:.1f} s, fit {fit_s:.1f} s ({r.meta['evaluations']} evaluations, "
+          f"{r.meta['jacobians']} gradients), total {trace_s + fit_s:.1f} s (target <= 30 s)")
+    print(f"   forward optics pass {fwd:.3f} s (response {parts['forward'][0]:.3f} + paths {parts['forward'][1]:.3f}); "
+          f"gradient (3 params, {n_stack} AD passes) {jac:.3f} s (response {parts['gradient'][0]:.3f} + paths "
+          f"{parts['gradient'][1]:.3f}): {jac / fwd:.2f} forward passes (target <= 3), {jac / fwd / n_stack:.2f} per AD parameter")
+    print(f"   fitted period {r.best['period_nm']:.3f} +/- {r.stderr[0]:.3f} nm (true 186), n_low "
+          f"{r.best['n_low']:.5f} +/- {r.stderr[1]:.5f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f}")
 
 
 def flat() -> None:

@@ -136,9 +136,14 @@ def dimpled():
 
 
 def _engine_with(engine, stack, **options):
+    """The engine of ``engine``'s setup for another stack, plain Monte Carlo like the recorded
+    paths (no flat-part control variate, where the engine has one)."""
     import gc
+    import inspect
     from calidea_mi.spectrometer import ForwardEngine, ForwardSample
     gc.collect()  # see DimpledModel: no Dr.Jit array may be freed inside the table's dr.freeze recording
+    if "flat_control" in inspect.signature(ForwardEngine).parameters:
+        options.setdefault("flat_control", False)
     s = engine.sample
     sample = ForwardSample(s.scene, [stack], s.z_top_um, s.z_bottom_um, s.cell, s.normals)
     return ForwardEngine(sample, engine.source, engine.detector, **options)

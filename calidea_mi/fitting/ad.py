@@ -3,7 +3,11 @@ forward-mode AD through the transfer-matrix solver (:func:`calidea_mi.optics.drj
 one pass per parameter, float64 (LLVM).
 
 Parameter values enter as ``dr.opaque`` scalars, so every iteration of a fit replays the same
-kernels (no recompilation when the values change).
+kernels (no recompilation when the values change). Measured alternatives, not taken: reverse
+mode with one parameter copy per point gives every parameter's derivative in one pass, but in
+Dr.Jit 1.5 its ~10,000-operation kernel was not keyed the same from one call to the next (an
+~8 s LLVM compile on most calls); all tangents of one traced graph in one kernel ran no faster
+and compiled 8 s (2 tangents) to 44 s (4 tangents) per new stack.
 """
 from __future__ import annotations
 

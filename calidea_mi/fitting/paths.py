@@ -71,6 +71,7 @@ class _Bucket:
         self.kmax, self.parts, self.M = kmax, [], 0
 
     def finish(self, mi) -> None:
+        """Concatenate the chunks' parts (hits padded to ``kmax``) and upload what the kernel reads."""
         self.M = sum(p["L"].size for p in self.parts)
         if self.M:
             def hits(key):
@@ -206,6 +207,7 @@ class RecordedPaths:
 
     # ------------------------------------------------------------------ trace
     def _add(self, tree) -> None:
+        """Keep one chunk's detected paths: one-bounce reduced to weights, the rest per hit."""
         if not len(tree.leaves):
             return
         L = np.asarray(tree.leaves.n)
