@@ -156,7 +156,7 @@ def smooth():
     from calidea_mi.fitting.paths import DimpledModel
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return DimpledModel([15.0], Stack.paper(), rays=DIMPLED_RAYS, seed=3, bin_width_nm=10.0, preset=None,
+        return DimpledModel([15.0], Stack.paper(), rays=DIMPLED_RAYS, seed=3, bin_width_nm=5.0, preset=None,
                             triangles_per_cell=600)
 
 

@@ -7,9 +7,9 @@ seeds: common random numbers) and keeps what the optics phase reads: per hit its
 table (stack side), branch and Stokes rotation. The cos values are fixed after the trace, so a
 new stack needs its response only at the recorded ones: at each distinct recorded cos (exact,
 no interpolation), or, where that would be more points, at the engine's table nodes the paths'
-interpolation touches (within the table's bound, checked per stack with the engine's own
-pilot estimate: a stack whose table would miss the bound is evaluated exactly, as the forward
-engine does, or refused when that is too large). One-bounce paths enter as a histogram over
+interpolation touches (plus the check each stack then needs: within the table's bound by the
+engine's own pilot estimate; a stack whose table would miss the bound is evaluated exactly, as
+the forward engine does, or refused when that is too large). One-bounce paths enter as a histogram over
 these points (their contribution is linear in the response); multi-bounce paths are summed
 path by path, in groups of similar bounce counts, with the engine's per-hit maths
 (:mod:`calidea_mi.optics.polarization`, the same Stokes rotations and Mueller matrices).
@@ -183,13 +183,17 @@ class RecordedPaths:
 
     def _trace_modes(self) -> tuple:
         """Per table: "exact" where the engine evaluates it exactly or where the recorded cos
-        values are no more points than the grid nodes their interpolation touches, else "grid"."""
+        values are no more points than the grid nodes their interpolation touches plus the
+        per-stack bound check the grid needs (the engine's pilot estimate: 8 wavelengths x
+        (2 n_cos - 1) points), else "grid"."""
         n = self.engine.table.n_cos
+        pilot = min(8, self.n_nodes) * (2 * n - 1) / self.n_nodes
         modes = []
         for t, used in enumerate(self.cos_used):
             j, _ = grid_cell(used, n)
             grid_points = len(np.unique(np.concatenate([j, j + 1])))
-            modes.append("exact" if t in self.engine.exact_tables or len(used) <= grid_points else "grid")
+            exact = t in self.engine.exact_tables or len(used) <= grid_points + pilot
+            modes.append("exact" if exact else "grid")
         return tuple(modes)
 
     def layout(self, modes) -> _Layout:
@@ -380,6 +384,7 @@ class DimpledModel:
                  bin_width_nm: float = 5.0, wavelength_range_nm=(380.0, 780.0), preset: str | None = "paper",
                  triangles_per_cell: int | None = None, polarization: str = "stokes", **engine_options):
         import gc
+        import inspect
         from ..geometry import DimpleLattice
         from ..spectrometer import ForwardEngine, ForwardSample, paper_setup
         # Engines hold reference cycles (engine <-> tracer); collected in the middle of the
@@ -393,6 +398,8 @@ class DimpledModel:
         self.incidences = [float(a) for a in incidences_deg]
         self.bins = SpectralBins.uniform(wavelength_range_nm[0], wavelength_range_nm[1], bin_width_nm)
         self.engines, self.paths = [], []
+        if "flat_control" in inspect.signature(ForwardEngine).parameters:
+            engine_options.setdefault("flat_control", False)   # the recorded paths are plain Monte Carlo
         for inc in self.incidences:
             src, det = paper_setup(inc)
             det = Detector(distance_um=det.distance_um, aperture_um=det.aperture_um, shape=det.shape, bins=self.bins)
