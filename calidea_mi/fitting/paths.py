@@ -17,7 +17,8 @@ path by path, in groups of similar bounce counts, with the engine's per-hit math
 Derivatives are exact for the recorded paths: the response's derivative with respect to each
 stack parameter comes from Dr.Jit forward AD through the solver (:mod:`.ad`) at the same points,
 and the path sums' directional derivatives from Dr.Jit forward AD through the Stokes products
-(one-bounce: linear, the histogram), one pass per parameter, the values coming with the first.
+(one-bounce: linear, the histogram): the paths' graph is traced once, each parameter's tangent
+pushed through it in turn, and values and tangents evaluated in one kernel per group.
 (Reverse mode through the path sums needs a scatter-add per gathered channel: on the CPU those
 kernels ran 10x slower than the forward ones, more than the passes they would save for the few
 stack parameters of a dimpled fit.) Lattice parameters (dip radius, period,
@@ -265,8 +266,8 @@ class RecordedPaths:
     def spectra(self, V: np.ndarray, layout: _Layout, dV: np.ndarray | None = None):
         """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces, for
         the response ``V`` (points, nodes, 8) at ``layout``'s points; with ``dV`` (P, points,
-        nodes, 8) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one pass per
-        parameter, the values coming with the first)."""
+        nodes, 8) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one kernel per group
+        of paths for the values and every tangent)."""
         n, P = self.n_nodes, 0 if dV is None else len(dV)
         out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
         hist = layout.hist.reshape(layout.n_points, 1, 8)
@@ -302,17 +303,24 @@ class RecordedPaths:
                 I = self._intensity(b, hits, flat, start, C, interpolated)
                 dr.eval(I)
                 out[part] = node_sums(I, C)
-            for j, tangent in enumerate(tangents):
+            if tangents:
+                # the paths' graph traced once, each tangent pushed through it in turn (edges
+                # kept), values and every tangent evaluated in one kernel: the primal once
                 V = self.mi.Float(flat)
                 dr.enable_grad(V)
-                dr.set_grad(V, tangent)
                 I = self._intensity(b, hits, V, start, C, interpolated)
-                dr.forward_to(I)
-                dI, I = dr.grad(I), dr.detach(I)
-                dr.eval(dI, I) if j == 0 else dr.eval(dI)   # values with the first tangent
-                if j == 0:
-                    out[part] = node_sums(I, C)
-                dout[j, part] = node_sums(dI, C)
+                keep = dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior
+                dI = []
+                for tangent in tangents:
+                    dr.set_grad(V, tangent)
+                    dr.forward_to(I, flags=keep)
+                    dI.append(dr.grad(I))
+                    dr.clear_grad(I)
+                I = dr.detach(I)
+                dr.eval(I, *dI)
+                out[part] = node_sums(I, C)
+                for j, g in enumerate(dI):
+                    dout[j, part] = node_sums(g, C)
         return out, dout
 
     def _intensity(self, b: _Bucket, hits, V, start: int, C: int, interpolated: bool):
