@@ -13,6 +13,7 @@ import importlib
 PLUGINS: dict[str, str] = {
     "multilayer": "multilayer",
     "rough_multilayer": "rough_multilayer",
+    "dimpled_multilayer": "dimpled_multilayer",
 }
 
 _registered: set[tuple[str, str]] = set()

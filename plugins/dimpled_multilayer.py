@@ -1,0 +1,356 @@
+""".. _bsdf-dimpled_multilayer:
+
+Dimpled multilayer, macro scale (``dimpled_multilayer``)
+--------------------------------------------------------
+
+The dimpled, multilayered cuticle of *Calidea panaethiopica* seen from far enough that a pixel
+covers many dips: a BRDF read from a table file (``calidea_mi.brdf/1``, written by the
+goniometric measurement of the forward engine; see the BRDF table format). Two lobes:
+
+* the **delta lobe** of the flat ground between the dips: mirror reflection with weight
+  (visible flat share) x R_stack(theta_i, lambda). R_stack is re-evaluated by the optics core
+  from the stack stored in the file (``stack_json``) at each path's wavelengths, and the visible
+  share per incidence node is the file's ``delta_weight`` / R_stack there (interpolated like the
+  tabulated lobe);
+* the **tabulated lobe** (everything else: the dips, multiple bounces): the file's ``brdf``,
+  constant over each outgoing bin, linearly interpolated between incidence nodes (theta_i,
+  phi_i) as a mixture, and between wavelength bin centres (clamped outside the table's range).
+
+The square lattice's C4v symmetry: the incidence azimuth is folded into the table's [0, 45]
+deg, and the outgoing direction mapped by the same rotation / mirror. Sampling chooses the delta
+lobe with probability a_d / (a_d + a_t) (the lobes' albedos averaged over wavelength and
+interpolated in incidence), else an incidence node with probability proportional to its
+interpolation weight times its tabulated albedo, then an outgoing bin from that node's discrete
+distribution (weights: brdf x projected solid angle, averaged over wavelength), then a direction
+uniformly in projected solid angle within the bin; ``pdf`` is the same mixture, so ``sample``,
+``eval`` and ``pdf`` agree exactly (chi^2-tested). RGB / mono variants integrate the tabulated
+spectrum over each channel (D65 x sRGB colour-matching weights at the table's wavelengths) and
+take the delta lobe's R_stack from the multilayer plugins' channel-weighted response table:
+never one wavelength per channel. The back side (cos theta_i <= 0 or cos theta_o <= 0) is black.
+JIT variants only (``llvm_*``, ``cuda_*``), not polarized (the table is unpolarized).
+
+.. list-table:: Parameters
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - ``filename``
+     - string
+     - the BRDF table (``.nc`` NetCDF or ``.zarr``), resolved like other scene files
+   * - ``delta``
+     - boolean
+     - keep the flat ground's delta lobe (default true; false: the tabulated lobe only)
+
+XML::
+
+    <bsdf type="dimpled_multilayer">
+        <string name="filename" value="brdf_table.nc"/>
+    </bsdf>
+
+``load_dict``::
+
+    bsdf = mi.load_dict({"type": "dimpled_multilayer", "filename": "brdf_table.nc"})
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .brdf_file import BrdfFileError, BrdfTable
+from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
+
+PLUGIN = "dimpled_multilayer"
+PARAMETERS = {"filename": "string", "delta": "boolean"}
+
+
+def _config(props) -> dict:
+    """``filename`` (a resolved Path) and ``delta`` from Mitsuba Properties, or a PluginError."""
+    keys = list(props.keys())
+    for key in keys:
+        if key not in PARAMETERS:
+            raise PluginError(f"{PLUGIN}: unknown parameter '{key}' (allowed: {', '.join(PARAMETERS)})")
+    if "filename" not in keys or not isinstance(props["filename"], str) or not props["filename"]:
+        raise PluginError(f"{PLUGIN}: parameter 'filename' (the BRDF table file) is required")
+    delta = props["delta"] if "delta" in keys else True
+    if not isinstance(delta, bool):
+        raise PluginError(f"{PLUGIN}: parameter 'delta' must be a boolean, got {delta!r}")
+    return {"filename": _resolve(props["filename"]), "delta": delta}
+
+
+def delta_shares(table: BrdfTable) -> np.ndarray:
+    """(n_ti, n_pi) visible flat share per incidence node: delta_weight / R_stack, the ratio of
+    their sums over the table's wavelengths (0 where there is no delta lobe)."""
+    if table.stack is None:
+        return np.zeros(table.delta_weight.shape[:2])
+    R = table.stack.reflectance(table.wavelength_nm[None, :], table.theta_i_deg[:, None])   # (n_ti, n_wl)
+    R_sum = np.maximum(R.sum(axis=-1), 1e-300)
+    return table.delta_weight.sum(axis=-1) / R_sum[:, None]
+
+
+def _sampling_arrays(table: BrdfTable):
+    """Per node: the bins' sampling weights (n_nodes, n_bins), their normalized CDF, and the
+    node's total (its tabulated albedo averaged over wavelength)."""
+    s = table.sampling_weights()
+    n_ti, n_pi = s.shape[:2]
+    pmf = s.reshape(n_ti * n_pi, -1)
+    total = pmf.sum(axis=1)
+    cdf = np.cumsum(pmf, axis=1) / np.where(total > 0, total, 1.0)[:, None]
+    cdf[:, -1] = np.where(total > 0, 1.0, 0.0)
+    return pmf, cdf, total
+
+
+def make(mi):
+    """The ``dimpled_multilayer`` BSDF class for variant module ``mi``."""
+    import drjit as dr
+
+    if mi.is_polarized or mi.variant().startswith("scalar"):
+        class Refused(mi.BSDF):
+            def __init__(self, props):
+                raise PluginError(f"{PLUGIN}: variant {mi.variant()!r} is not supported: use a JIT, "
+                                  f"unpolarized variant (llvm_ad_spectral, llvm_ad_rgb, cuda_ad_spectral, ...)")
+        return Refused
+
+    class DimpledMultilayerBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            cfg = _config(props)
+            try:
+                self.table = BrdfTable(cfg["filename"], PLUGIN)
+            except BrdfFileError as e:
+                raise PluginError(str(e)) from None
+            self.lobes = _Lobes(mi, self.table, cfg["delta"])
+            flags = mi.BSDFFlags
+            self.m_components = [flags.DeltaReflection | flags.FrontSide,
+                                 flags.GlossyReflection | flags.FrontSide]
+            self.m_flags = self.m_components[0] | self.m_components[1]
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            return self.lobes.sample(ctx, si, sample1, sample2, active)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)[0]
+
+        def pdf(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)[1]
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)
+
+        def to_string(self):
+            t = self.table
+            return (f"DimpledMultilayerBSDF[filename = {str(t.path)!r}, shape = {t.shape}, "
+                    f"flat_share = {t.flat_share:g}, delta = {self.lobes.has_delta}]")
+
+    DimpledMultilayerBSDF.__name__ = DimpledMultilayerBSDF.__qualname__ = "DimpledMultilayerBSDF"
+    return DimpledMultilayerBSDF
+
+
+def _cell(mi, nodes, n: int, x):
+    """Indices (i0, i1) and weight w of ``x`` between the sorted ``nodes`` (a Float array of n),
+    clamped to the end nodes: the value there is v[i0] (1 - w) + v[i1] w."""
+    import drjit as dr
+    if n == 1:
+        return mi.UInt32(0), mi.UInt32(0), dr.zeros(mi.Float, dr.width(x))
+    i1 = dr.binary_search(1, n - 1, lambda k: dr.gather(mi.Float, nodes, k) <= x)
+    i0 = i1 - 1
+    x0, x1 = dr.gather(mi.Float, nodes, i0), dr.gather(mi.Float, nodes, i1)
+    return i0, i1, dr.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+
+
+#: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
+_RESPONSES: dict = {}
+
+
+def _stack_response(mi, stack):
+    """R_stack of the front side (the multilayer plugins' response: table or exact, spectral or
+    channel-weighted), shared by every BSDF of the same stack and variant."""
+    key = (mi.variant(), stack.to_json(None))
+    if key not in _RESPONSES:
+        cfg = dict(stack=stack, transmission=False, method="table", table_step_nm=0.25,
+                   table_cos_samples=512, rgb_wavelengths=16)
+        _RESPONSES[key] = LayerResponse(mi, PLUGIN, cfg)
+    return _RESPONSES[key]
+
+
+class _Lobes:
+    """The two lobes on Dr.Jit arrays (one instance per BSDF)."""
+
+    def __init__(self, mi, table: BrdfTable, delta: bool):
+        self.mi = mi
+        self.table = table
+        self.spectral = bool(mi.is_spectral)
+        n_ti, n_pi, n_wl, n_to, n_po = table.shape
+        self.n_ti, self.n_pi, self.n_wl, self.n_to, self.n_po = n_ti, n_pi, n_wl, n_to, n_po
+        self.n_bins = n_to * n_po
+        self.dphi_deg = 360.0 / n_po
+        values = table.brdf if self.spectral else table.channel_brdf(
+            rgb_channel_weights(table.wavelength_nm, mono=bool(mi.is_monochromatic)))
+        self.n_ch = values.shape[2]
+        F = mi.Float
+        self.f_data = F(values.reshape(-1).astype(np.float32))
+        pmf, cdf, total = _sampling_arrays(table)
+        self.pmf, self.cdf, self.total = F(pmf.ravel()), F(cdf.ravel()), F(total)
+        self.psa = F(table.psa.ravel())
+        self.theta_i, self.phi_i = F(table.theta_i_deg), F(table.phi_i_deg)
+        self.wl = F(table.wavelength_nm)
+        self.theta_edges = F(table.theta_o_edge_deg)
+        self.sin2_edges = F(np.sin(np.radians(table.theta_o_edge_deg)) ** 2)
+        self.has_delta = bool(delta and table.stack is not None and np.any(table.delta_weight > 0))
+        self.share = F(delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        self.delta_mean = F(table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        self.response = _stack_response(mi, table.stack) if self.has_delta else None
+
+    # ------------------------------------------------------------ geometry
+    def nodes(self, wi):
+        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...])
+        with fold = (k, mirror) (rotation by -90 k deg, then the mirror phi -> 90 - phi)."""
+        import drjit as dr
+        mi = self.mi
+        theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wi), -1.0, 1.0)) * (180.0 / math.pi)
+        phi = dr.atan2(wi.y, wi.x) * (180.0 / math.pi)
+        phi = dr.select(phi < 0, phi + 360.0, phi)
+        k = dr.floor(phi / 90.0)
+        rot = phi - 90.0 * k
+        mirror = rot > 45.0
+        folded = dr.select(mirror, 90.0 - rot, rot)
+        t0, t1, wt = _cell(mi, self.theta_i, self.n_ti, theta)
+        p0, p1, wp = _cell(mi, self.phi_i, self.n_pi, folded)
+        pairs = [(t0, p0, (1 - wt) * (1 - wp))]
+        if self.n_ti > 1:
+            pairs.append((t1, p0, wt * (1 - wp)))
+        if self.n_pi > 1:
+            pairs.append((t0, p1, (1 - wt) * wp))
+            if self.n_ti > 1:
+                pairs.append((t1, p1, wt * wp))
+        return (k, mirror), [(t * self.n_pi + p, w) for t, p, w in pairs]
+
+    def fold_out(self, fold, wo):
+        """Folded outgoing azimuth [deg, 0..360) of ``wo`` under ``fold``."""
+        import drjit as dr
+        k, mirror = fold
+        phi = dr.atan2(wo.y, wo.x) * (180.0 / math.pi) - 90.0 * k
+        phi = dr.select(mirror, 90.0 - phi, phi)
+        return phi - 360.0 * dr.floor(phi / 360.0)
+
+    def unfold_out(self, fold, phi_folded_deg):
+        """World azimuth [rad] of a folded outgoing azimuth."""
+        import drjit as dr
+        k, mirror = fold
+        phi = dr.select(mirror, 90.0 - phi_folded_deg, phi_folded_deg) + 90.0 * k
+        return phi * (math.pi / 180.0)
+
+    def out_bin(self, fold, wo):
+        """Outgoing bin index (theta bin x n_po + phi bin) of ``wo`` in the folded frame."""
+        import drjit as dr
+        mi = self.mi
+        theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wo), -1.0, 1.0)) * (180.0 / math.pi)
+        bt = dr.binary_search(0, self.n_to - 1, lambda j: dr.gather(mi.Float, self.theta_edges, j + 1) <= theta)
+        bp = dr.minimum(mi.UInt32(self.fold_out(fold, wo) / self.dphi_deg), self.n_po - 1)
+        return bt * self.n_po + bp
+
+    # ------------------------------------------------------------ values
+    def tab_value(self, si, nodes, b):
+        """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
+        import drjit as dr
+        mi = self.mi
+        def at(node, ch):
+            return dr.gather(mi.Float, self.f_data, (node * self.n_ch + ch) * self.n_bins + b)
+        if not self.spectral:
+            chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
+            return mi.UnpolarizedSpectrum(*chans)
+        lanes = []
+        for lane in range(len(si.wavelengths)):
+            j0, j1, wl_w = _cell(mi, self.wl, self.n_wl, si.wavelengths[lane])
+            lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
+        return mi.UnpolarizedSpectrum(*lanes)
+
+    def delta_value(self, si, nodes):
+        """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
+        import drjit as dr
+        mi = self.mi
+        share = sum(w * dr.gather(mi.Float, self.share, n) for n, w in nodes)
+        cos_i = dr.abs(mi.Frame3f.cos_theta(si.wi))
+        R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
+        return R * share
+
+    def p_delta(self, ctx, nodes):
+        """Probability of the delta lobe and the mixture's total tabulated weight sum_n w_n T_n."""
+        import drjit as dr
+        mi = self.mi
+        T = sum(w * dr.gather(mi.Float, self.total, n) for n, w in nodes)
+        D = sum(w * dr.gather(mi.Float, self.delta_mean, n) for n, w in nodes)
+        has_d = self.has_delta and ctx.is_enabled(mi.BSDFFlags.DeltaReflection, 0)
+        has_g = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1)
+        if not has_g:
+            return mi.Float(1.0 if has_d else 0.0), T
+        if not has_d:
+            return mi.Float(0.0), T
+        return dr.select(D + T > 0, D / (D + T), 0.0), T
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        """The tabulated lobe's f cos(theta_o) and its pdf (1 - p_delta) x the node mixture's."""
+        import drjit as dr
+        mi = self.mi
+        cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+        active = mi.Bool(active) & (cos_i > 0) & (cos_o > 0)
+        if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
+            return dr.zeros(mi.Spectrum), mi.Float(0.0)
+        fold, nodes = self.nodes(si.wi)
+        b = self.out_bin(fold, wo)
+        p_d, T = self.p_delta(ctx, nodes)
+        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
+        psa = dr.gather(mi.Float, self.psa, b)
+        pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
+        value = self.tab_value(si, nodes, b) * cos_o
+        return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
+
+    def sample_tab(self, fold, nodes, T, u_node, sample2):
+        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x), a point
+        uniform in projected solid angle inside it (the bin search's remainder, sample2.y)."""
+        import drjit as dr
+        mi = self.mi
+        node, c = nodes[0][0], mi.Float(0.0)
+        for n, w in nodes:
+            q = w * dr.gather(mi.Float, self.total, n) / dr.select(T > 0, T, 1.0)
+            node = dr.select((u_node >= c) & (q > 0), n, node)
+            c = c + q
+        base = node * self.n_bins
+        u = sample2.x
+        b = dr.binary_search(0, self.n_bins - 1, lambda j: dr.gather(mi.Float, self.cdf, base + j) <= u)
+        lo = dr.select(b > 0, dr.gather(mi.Float, self.cdf, base + b - 1, b > 0), 0.0)
+        hi = dr.gather(mi.Float, self.cdf, base + b)
+        u_t = dr.clip((u - lo) / dr.select(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        bt, bp = b // self.n_po, b % self.n_po
+        s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
+        phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
+        sin_t = dr.safe_sqrt(s2)
+        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2))
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        """Delta lobe with probability p_delta, else the tabulated lobe (see sample_tab)."""
+        import drjit as dr
+        mi = self.mi
+        active = mi.Bool(active) & (mi.Frame3f.cos_theta(si.wi) > 0)
+        bs = dr.zeros(mi.BSDFSample3f)
+        fold, nodes = self.nodes(si.wi)
+        p_d, T = self.p_delta(ctx, nodes)
+        pick_d = sample1 < p_d
+        u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
+        wo_tab = self.sample_tab(fold, nodes, T, u_node, sample2)
+        bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
+        bs.eta = 1.0
+        bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
+        bs.sampled_type = dr.select(pick_d, mi.UInt32(+mi.BSDFFlags.DeltaReflection),
+                                    mi.UInt32(+mi.BSDFFlags.GlossyReflection))
+        value, pdf = self.eval_pdf(ctx, si, bs.wo, active & ~pick_d)
+        bs.pdf = dr.select(pick_d, p_d, pdf)
+        if self.has_delta:
+            d_weight = self.delta_value(si, nodes) / dr.select(p_d > 0, p_d, 1.0)
+        else:
+            d_weight = dr.zeros(mi.Spectrum)
+        weight = dr.select(pick_d, d_weight, value / dr.select(pdf > 0, pdf, 1.0))
+        ok = active & (bs.pdf > 0)
+        bs.pdf = dr.select(ok, bs.pdf, 0.0)
+        return bs, dr.select(ok, weight, 0.0)

@@ -1,0 +1,222 @@
+"""The macro-scale BSDF ``dimpled_multilayer`` against synthetic BRDF tables whose bin averages,
+albedos and delta lobes are known in closed form (tests/macro_tables.py)."""
+import math
+
+import numpy as np
+import pytest
+
+from calidea_mi.optics import Stack
+from conftest import mitsuba_variant
+from macro_tables import analytic_brdf, lobe_albedo, write_synthetic, synthetic_dataset
+
+LANES = (450.0, 530.0, 610.0, 690.0)        # path wavelengths: table bin centres
+FLAT_SHARE = 0.6
+
+
+@pytest.fixture(scope="module")
+def table_file(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("brdf") / "synthetic.nc", flat_share=FLAT_SHARE)
+
+
+def _bsdf(mi, path, **extra):
+    return mi.load_dict({"type": "dimpled_multilayer", "filename": str(path), **extra})
+
+
+def _direction(theta_deg, phi_deg):
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+
+
+def _si(mi, wi, n, wavelengths=LANES):
+    import drjit as dr
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(*[mi.Float(np.full(n, float(c))) for c in wi])
+    if mi.is_spectral:
+        si.wavelengths = mi.UnpolarizedSpectrum(*(mi.Float(np.full(n, w)) for w in wavelengths))
+    return si
+
+
+def _vec(mi, d):
+    d = np.atleast_2d(d)
+    return mi.Vector3f(*[mi.Float(d[:, i].astype(np.float64)) for i in range(3)])
+
+
+def _spec(x):
+    return np.array(x, dtype=np.float64)
+
+
+def _ctx(mi, component=None):
+    ctx = mi.BSDFContext()
+    if component is not None:
+        ctx.component = component
+    return ctx
+
+
+def _sample_weights(mi, bsdf, wi, n, ctx, seed=3):
+    import drjit as dr
+    si = _si(mi, wi, n)
+    rng = mi.PCG32(n, seed)
+    bs, w = bsdf.sample(ctx, si, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()))
+    return bs, _spec(w)
+
+
+# -------------------------------------------------------------------------------- sampling
+@pytest.fixture(scope="module")
+def chi2_table_file(tmp_path_factory):
+    """Outgoing bins uniform in cos(theta) (6) and 15 deg in phi, so that the chi^2 test's cells
+    (1/48 in cos theta, 7.5 deg) never straddle a bin edge: the pdf is smooth in each cell and
+    its quadrature there exact enough for a million samples."""
+    edges = np.degrees(np.arccos(np.linspace(1.0, 0.0, 7)))
+    return write_synthetic(tmp_path_factory.mktemp("brdf") / "chi2.nc", flat_share=FLAT_SHARE,
+                           theta_o_edge_deg=edges)
+
+
+@pytest.mark.parametrize("theta_deg, phi_deg", [(20.0, 0.0), (33.0, 100.0), (52.0, 160.0)])
+def test_tabulated_lobe_passes_chi2(chi2_table_file, theta_deg, phi_deg):
+    """sample() draws the tabulated lobe with the density pdf() reports (mitsuba.chi2), at a node,
+    between nodes after a 90-degree fold, and between nodes after a mirror fold."""
+    table_file = chi2_table_file
+    with mitsuba_variant("llvm_ad_rgb") as mi:
+        from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+        wi = [float(x) for x in _direction(theta_deg, phi_deg)]
+        sample_func, pdf_func = BSDFAdapter("dimpled_multilayer", {"type": "dimpled_multilayer", "filename": str(table_file)}, wi=wi,
+                                            ctx=_ctx(mi, 1))
+        chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample_func, pdf_func=pdf_func,
+                             sample_dim=3, seed=5, res=96)
+        assert chi2.run(), chi2.messages
+
+
+def test_pdf_of_a_sample_is_the_pdf_of_its_direction_and_integrates_to_the_lobe_share(table_file):
+    """bs.pdf of tabulated samples equals pdf(wo); pdf integrates over the hemisphere to
+    1 - p_delta (the delta lobe's probability a_d / (a_d + a_t), from the closed forms)."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file)
+        wi = _direction(20.0, 0.0)
+        ctx = _ctx(mi)
+        bs, _ = _sample_weights(mi, bsdf, wi, 4096, ctx)
+        glossy = np.array(bs.sampled_component) == 1
+        pdf = _spec(bsdf.pdf(ctx, _si(mi, wi, 4096), bs.wo))
+        np.testing.assert_allclose(_spec(bs.pdf)[glossy], pdf[glossy], rtol=1e-4)
+        # midpoint quadrature of pdf over the hemisphere in (cos^2 theta, phi)
+        n = 256
+        u = (np.arange(n) + 0.5) / n
+        c2, ph = np.meshgrid(u, 2 * np.pi * u, indexing="ij")
+        ct = np.sqrt(c2.ravel())
+        st = np.sqrt(1 - c2.ravel())
+        wo = np.stack([st * np.cos(ph.ravel()), st * np.sin(ph.ravel()), ct], axis=1)
+        p = _spec(bsdf.pdf(ctx, _si(mi, wi, len(wo)), _vec(mi, wo)))
+        integral = np.sum(p / (2 * ct)) * (1.0 / n) * (2 * np.pi / n)    # d omega = d(cos^2) dphi / (2 cos)
+        ds = synthetic_dataset(flat_share=FLAT_SHARE)
+        wl = ds.wavelength_nm.values
+        a_d = FLAT_SHARE * Stack.paper().reflectance(wl, 20.0).mean()
+        a_t = lobe_albedo(wl, 20.0).mean()
+        assert integral == pytest.approx(a_t / (a_d + a_t), rel=5e-3)
+
+
+# -------------------------------------------------------------------------------- values
+@pytest.mark.parametrize("phi_i_deg", [30.0, 120.0, 150.0, 300.0])
+def test_eval_is_the_tables_bin_average_under_c4v_folding(table_file, phi_i_deg):
+    """At incidence node (40 deg, 30 deg) reached directly, by a 90-degree rotation (120), by
+    a rotation and the x = y mirror (150: folded to 30), or by the x mirror (300 = -60 -> 30
+    after rotation... 300 - 270 = 30): f cos(theta_o) at bin centres equals the closed-form
+    bin average of the analytic lobe, whose value depends on phi_o - phi_i and 4 phi_o."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file)
+        te, pe = np.linspace(0, 90, 10), np.linspace(0, 360, 25)
+        tc, pc = 0.5 * (te[1:] + te[:-1]), 0.5 * (pe[1:] + pe[:-1])
+        T, P = np.meshgrid(tc, pc, indexing="ij")
+        # the world outgoing direction whose folded azimuth is the bin centre pc
+        k = np.floor(phi_i_deg / 90.0)
+        rot = phi_i_deg - 90 * k
+        folded_world = np.where(rot > 45, 90.0 - P, P) + 90 * k
+        wo = np.stack([_direction(t, p) for t, p in zip(T.ravel(), folded_world.ravel())])
+        f = _spec(bsdf.eval(_ctx(mi), _si(mi, _direction(40.0, phi_i_deg), len(wo)), _vec(mi, wo)))
+        expected = analytic_brdf([40.0], [30.0], np.array(LANES), te, pe)[0, 0]      # (n_wl, n_to, n_po)
+        expected = expected.reshape(len(LANES), -1) * np.cos(np.radians(T.ravel()))[None, :]
+        np.testing.assert_allclose(f, expected, rtol=2e-5, atol=1e-7)
+
+
+def test_delta_lobe_is_the_flat_share_times_the_stacks_reflectance(table_file):
+    """Sampling only the delta lobe (component 0) returns the mirror direction with weight
+    flat_share x R_stack(theta_i, lambda), also between incidence nodes (27 deg), from the
+    optics core."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file)
+        for theta in (20.0, 27.0, 47.5):
+            wi = _direction(theta, 10.0)
+            bs, w = _sample_weights(mi, bsdf, wi, 16, _ctx(mi, 0))
+            np.testing.assert_allclose(_spec(bs.wo)[:, 0], [-wi[0], -wi[1], wi[2]], atol=1e-6)
+            R = Stack.paper().reflectance(np.array(LANES), theta)
+            np.testing.assert_allclose(w[:, 0], FLAT_SHARE * R, atol=2e-4)
+
+
+@pytest.mark.parametrize("theta_deg, phi_deg", [(20.0, 0.0), (30.0, 200.0)])
+def test_sampled_weights_average_to_the_tables_albedo(table_file, theta_deg, phi_deg):
+    """E[weight] of sample() = delta_weight + the tabulated lobe's albedo (at 30 deg: the mixture
+    of the 20 and 40-degree nodes, weights 1/2), within 5 standard errors."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file)
+        n = 1 << 16
+        _, w = _sample_weights(mi, bsdf, _direction(theta_deg, phi_deg), n, _ctx(mi))
+        mean, err = w.mean(axis=1), w.std(axis=1) / math.sqrt(n)
+        lanes = np.array(LANES)
+        nodes = [(20.0, 1.0)] if theta_deg == 20.0 else [(20.0, 0.5), (40.0, 0.5)]
+        R = Stack.paper().reflectance(lanes, theta_deg)
+        shares = sum(wt * FLAT_SHARE * Stack.paper().reflectance(lanes, t).sum() /
+                     Stack.paper().reflectance(lanes, t).sum() for t, wt in nodes)
+        expected = shares * R + sum(wt * lobe_albedo(lanes, t) for t, wt in nodes)
+        assert np.all(np.abs(mean - expected) < 5 * err + 2e-4), (mean, expected, err)
+
+
+def test_rgb_is_the_spectrum_integrated_per_channel(table_file):
+    """The RGB variant's f equals the spectral variant's f (sampled on a 2-nm grid) converted
+    by calidea_mi.color.spectrum_to_srgb (D65): the channels integrate the spectrum."""
+    from calidea_mi.color import spectrum_to_srgb
+    wi, wo = _direction(40.0, 30.0), _direction(25.0, 200.0)
+    grid = np.arange(380.0, 781.0, 2.0)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file, delta=False)
+        f_spec = []
+        for i in range(0, len(grid), 4):
+            lanes = tuple(grid[min(i + j, len(grid) - 1)] for j in range(4))
+            f_spec.extend(_spec(bsdf.eval(_ctx(mi), _si(mi, wi, 1, lanes), _vec(mi, wo)))[:, 0])
+        f_spec = np.array(f_spec[:len(grid)])
+    with mitsuba_variant("llvm_ad_rgb") as mi:
+        bsdf = _bsdf(mi, table_file, delta=False)
+        f_rgb = _spec(bsdf.eval(_ctx(mi), _si(mi, wi, 1), _vec(mi, wo)))[:, 0]
+    scale = f_spec.max()
+    np.testing.assert_allclose(f_rgb / scale, spectrum_to_srgb(grid, f_spec / scale), atol=0.01)
+    assert f_rgb[2] > f_rgb[0]              # at 40 deg the lobe's bump is at 480 nm: blue
+
+
+def test_back_side_is_black(table_file):
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, table_file)
+        up, down = _direction(30.0, 10.0), _direction(150.0, 10.0)
+        for wi, wo in ((down, up), (up, down), (down, down)):
+            si = _si(mi, wi, 1)
+            assert np.all(_spec(bsdf.eval(_ctx(mi), si, _vec(mi, wo))) == 0)
+            assert np.all(_spec(bsdf.pdf(_ctx(mi), si, _vec(mi, wo))) == 0)
+        bs, w = _sample_weights(mi, bsdf, down, 64, _ctx(mi))
+        assert np.all(w == 0) and np.all(_spec(bs.pdf) == 0)
+
+
+def test_bad_files_are_refused_in_one_line(tmp_path):
+    """Missing file, not a table, wrong format, missing variable, negative brdf: one line each,
+    naming the plugin and the 'filename' parameter."""
+    (tmp_path / "junk.nc").write_text("not netcdf")
+    ds = synthetic_dataset()
+    ds.assign_attrs(format="other/1").to_netcdf(tmp_path / "format.nc", engine="h5netcdf")
+    ds.drop_vars("delta_weight").to_netcdf(tmp_path / "missing.nc", engine="h5netcdf")
+    (ds.assign(brdf=-ds.brdf)).to_netcdf(tmp_path / "negative.nc", engine="h5netcdf")
+    cases = {"absent.nc": "no such file", "junk.nc": "is not a NetCDF/Zarr BRDF table",
+             "format.nc": "is not a calidea_mi.brdf/1 table", "missing.nc": "lacks the variable.*delta_weight",
+             "negative.nc": "brdf must be finite and >= 0"}
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        for name, match in cases.items():
+            with pytest.raises(Exception, match=f"dimpled_multilayer: parameter 'filename'.*{match}") as e:
+                _bsdf(mi, tmp_path / name)
+            # Mitsuba wraps the plugin's exception with a traceback; ours is its last line, whole
+            assert "dimpled_multilayer: parameter 'filename'" in str(e.value).strip().splitlines()[-1]
+        with pytest.raises(Exception, match="dimpled_multilayer: unknown parameter 'alpha'"):
+            mi.load_dict({"type": "dimpled_multilayer", "filename": "x.nc", "alpha": 0.1})
