@@ -147,16 +147,41 @@ def make(mi):
     return DimpledMultilayerBSDF
 
 
-def _cell(mi, nodes, n: int, x):
-    """Indices (i0, i1) and weight w of ``x`` between the sorted ``nodes`` (a Float array of n),
-    clamped to the end nodes: the value there is v[i0] (1 - w) + v[i1] w."""
-    import drjit as dr
-    if n == 1:
-        return mi.UInt32(0), mi.UInt32(0), dr.zeros(mi.Float, dr.width(x))
-    i1 = dr.binary_search(1, n - 1, lambda k: dr.gather(mi.Float, nodes, k) <= x)
-    i0 = i1 - 1
-    x0, x1 = dr.gather(mi.Float, nodes, i0), dr.gather(mi.Float, nodes, i1)
-    return i0, i1, dr.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+class _Axis:
+    """Sorted nodes (or bin edges) on Dr.Jit: cells by arithmetic when the nodes are uniform
+    (to 1e-6 of their range), else by binary search."""
+
+    def __init__(self, mi, nodes):
+        nodes = np.asarray(nodes, dtype=np.float64)
+        self.mi, self.n = mi, len(nodes)
+        self.lo, self.hi = float(nodes[0]), float(nodes[-1])
+        steps = np.diff(nodes)
+        self.uniform = self.n > 1 and float(np.ptp(steps)) <= 1e-6 * (self.hi - self.lo)
+        self.step = float(steps.mean()) if self.n > 1 else 1.0
+        self.data = mi.Float(nodes)
+
+    def cell(self, x):
+        """Indices (i0, i1) and weight w of ``x`` between the nodes, clamped to the end nodes:
+        the value there is v[i0] (1 - w) + v[i1] w."""
+        import drjit as dr
+        mi = self.mi
+        if self.n == 1:
+            return mi.UInt32(0), mi.UInt32(0), dr.zeros(mi.Float, dr.width(x))
+        if self.uniform:
+            t = (dr.clip(x, self.lo, self.hi) - self.lo) * (1.0 / self.step)
+            i0 = dr.minimum(mi.UInt32(t), self.n - 2)
+            return i0, i0 + 1, t - mi.Float(i0)
+        i1 = dr.binary_search(1, self.n - 1, lambda k: dr.gather(mi.Float, self.data, k) <= x)
+        x0, x1 = dr.gather(mi.Float, self.data, i1 - 1), dr.gather(mi.Float, self.data, i1)
+        return i1 - 1, i1, dr.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+
+    def bin(self, x):
+        """Index of the bin (between consecutive edges) holding ``x``, clamped."""
+        import drjit as dr
+        mi = self.mi
+        if self.uniform:
+            return dr.minimum(mi.UInt32(dr.maximum((x - self.lo) * (1.0 / self.step), 0.0)), self.n - 2)
+        return dr.binary_search(0, self.n - 2, lambda j: dr.gather(mi.Float, self.data, j + 1) <= x)
 
 
 #: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
@@ -189,13 +214,14 @@ class _Lobes:
             rgb_channel_weights(table.wavelength_nm, mono=bool(mi.is_monochromatic)))
         self.n_ch = values.shape[2]
         F = mi.Float
-        self.f_data = F(values.reshape(-1).astype(np.float32))
+        # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
+        self.f_data = F(np.moveaxis(values, 2, -1).reshape(-1).astype(np.float32))
         pmf, cdf, total = _sampling_arrays(table)
         self.pmf, self.cdf, self.total = F(pmf.ravel()), F(cdf.ravel()), F(total)
         self.psa = F(table.psa.ravel())
-        self.theta_i, self.phi_i = F(table.theta_i_deg), F(table.phi_i_deg)
-        self.wl = F(table.wavelength_nm)
-        self.theta_edges = F(table.theta_o_edge_deg)
+        self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
+        self.wl = _Axis(mi, table.wavelength_nm)
+        self.theta_edges = _Axis(mi, table.theta_o_edge_deg)
         self.sin2_edges = F(np.sin(np.radians(table.theta_o_edge_deg)) ** 2)
         self.has_delta = bool(delta and table.stack is not None and np.any(table.delta_weight > 0))
         self.share = F(delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
@@ -215,8 +241,8 @@ class _Lobes:
         rot = phi - 90.0 * k
         mirror = rot > 45.0
         folded = dr.select(mirror, 90.0 - rot, rot)
-        t0, t1, wt = _cell(mi, self.theta_i, self.n_ti, theta)
-        p0, p1, wp = _cell(mi, self.phi_i, self.n_pi, folded)
+        t0, t1, wt = self.theta_i.cell(theta)
+        p0, p1, wp = self.phi_i.cell(folded)
         pairs = [(t0, p0, (1 - wt) * (1 - wp))]
         if self.n_ti > 1:
             pairs.append((t1, p0, wt * (1 - wp)))
@@ -246,7 +272,7 @@ class _Lobes:
         import drjit as dr
         mi = self.mi
         theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wo), -1.0, 1.0)) * (180.0 / math.pi)
-        bt = dr.binary_search(0, self.n_to - 1, lambda j: dr.gather(mi.Float, self.theta_edges, j + 1) <= theta)
+        bt = self.theta_edges.bin(theta)
         bp = dr.minimum(mi.UInt32(self.fold_out(fold, wo) / self.dphi_deg), self.n_po - 1)
         return bt * self.n_po + bp
 
@@ -256,13 +282,13 @@ class _Lobes:
         import drjit as dr
         mi = self.mi
         def at(node, ch):
-            return dr.gather(mi.Float, self.f_data, (node * self.n_ch + ch) * self.n_bins + b)
+            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch)
         if not self.spectral:
             chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
             return mi.UnpolarizedSpectrum(*chans)
         lanes = []
         for lane in range(len(si.wavelengths)):
-            j0, j1, wl_w = _cell(mi, self.wl, self.n_wl, si.wavelengths[lane])
+            j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
             lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
         return mi.UnpolarizedSpectrum(*lanes)
 
@@ -298,8 +324,14 @@ class _Lobes:
         if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             return dr.zeros(mi.Spectrum), mi.Float(0.0)
         fold, nodes = self.nodes(si.wi)
-        b = self.out_bin(fold, wo)
         p_d, T = self.p_delta(ctx, nodes)
+        return self.tab_eval_pdf(si, wo, active, cos_o, fold, nodes, p_d, T)
+
+    def tab_eval_pdf(self, si, wo, active, cos_o, fold, nodes, p_d, T):
+        """eval_pdf once the incidence's fold, nodes and lobe probability are known."""
+        import drjit as dr
+        mi = self.mi
+        b = self.out_bin(fold, wo)
         mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
         psa = dr.gather(mi.Float, self.psa, b)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
@@ -344,7 +376,11 @@ class _Lobes:
         bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
         bs.sampled_type = dr.select(pick_d, mi.UInt32(+mi.BSDFFlags.DeltaReflection),
                                     mi.UInt32(+mi.BSDFFlags.GlossyReflection))
-        value, pdf = self.eval_pdf(ctx, si, bs.wo, active & ~pick_d)
+        if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
+            cos_o = mi.Frame3f.cos_theta(bs.wo)
+            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, nodes, p_d, T)
+        else:
+            value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
         if self.has_delta:
             d_weight = self.delta_value(si, nodes) / dr.select(p_d > 0, p_d, 1.0)

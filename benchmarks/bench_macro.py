@@ -1,0 +1,118 @@
+"""Benchmark: rendering cost of the macro-scale ``dimpled_multilayer`` against Mitsuba's
+``roughconductor`` (the target: at most 2x), same scene, same run, same variant.
+
+The scene: a sphere (the material on a curved surface: every pixel a different incidence)
+under a small spherical lamp and a dim constant environment, a perspective camera, the
+``path`` integrator (max_depth 4), ``llvm_ad_spectral`` (and ``llvm_ad_rgb``). The BRDF table
+is a synthetic one of realistic size (tests/macro_tables.py: 10 incidence polar angles x 4
+azimuths x 41 wavelengths x 45 x 90 outgoing bins, 2 deg x 4 deg, 6.6 M values) with the
+paper's 12-layer stack for the delta lobe; ``roughconductor`` is GGX alpha 0.2, eta 1.56 k 0.
+
+Each configuration renders once cold (scene load, the plugin's table upload and response
+table, kernel compilation), then ``--repeat`` interleaved warm renders (new seeds); the best
+warm render time is kept. ``ratio`` = dimpled_multilayer / roughconductor, per variant.
+
+    .venv/bin/python benchmarks/bench_macro.py [--quick] [--res 512] [--spp 64] [--repeat 3]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from _timing import machine_line  # noqa: E402
+
+VARIANTS = ("llvm_ad_spectral", "llvm_ad_rgb")
+
+
+def scene_dict(bsdf: dict, res: int, spp: int) -> dict:
+    """The benchmark scene with ``bsdf`` on the sphere."""
+    return {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 4},
+        "sensor": {"type": "perspective", "fov": 35,
+                   "to_world": _lookat([0, -4.0, 2.5], [0, 0, 0], [0, 0, 1]),
+                   "sampler": {"type": "independent", "sample_count": spp},
+                   "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}}},
+        "shape": {"type": "sphere", "radius": 1.0, "bsdf": bsdf},
+        "lamp": {"type": "sphere", "radius": 0.15, "center": [1.5, -2.0, 3.0],
+                 "emitter": {"type": "area", "radiance": {"type": "uniform", "value": 40.0}}},
+        "env": {"type": "constant", "radiance": {"type": "uniform", "value": 0.05}},
+    }
+
+
+def _lookat(origin, target, up):
+    import mitsuba as mi
+    return mi.ScalarTransform4f().look_at(origin=origin, target=target, up=up)
+
+
+def bsdfs(table: Path) -> dict:
+    return {"dimpled_multilayer": {"type": "dimpled_multilayer", "filename": str(table)},
+            "roughconductor": {"type": "roughconductor", "distribution": "ggx", "alpha": 0.2,
+                               "eta": {"type": "spectrum", "value": 1.56}, "k": {"type": "spectrum", "value": 0.0}}}
+
+
+def run_variant(variant: str, table: Path, res: int, spp: int, repeat: int) -> dict:
+    """Cold and best warm render seconds per BSDF in ``variant``."""
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant(variant)
+    import calidea_mi  # noqa: F401  (registers the plugins)
+    scenes, out = {}, {}
+    for name, b in bsdfs(table).items():
+        t0 = time.perf_counter()
+        scenes[name] = mi.load_dict(scene_dict(b, res, spp))
+        img = mi.render(scenes[name], seed=0)
+        dr.eval(img)
+        dr.sync_thread()
+        out[name] = {"cold_s": time.perf_counter() - t0, "best_s": float("inf"),
+                     "mean": float(np.mean(np.array(img)))}
+    for r in range(repeat):
+        for name, scene in scenes.items():
+            t0 = time.perf_counter()
+            img = mi.render(scene, seed=r + 1)
+            dr.eval(img)
+            dr.sync_thread()
+            out[name]["best_s"] = min(out[name]["best_s"], time.perf_counter() - t0)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="128 x 128, 16 spp, 1 repeat, spectral only")
+    ap.add_argument("--res", type=int, default=512)
+    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    res, spp, repeat = (128, 16, 1) if args.quick else (args.res, args.spp, args.repeat)
+    variants = VARIANTS[:1] if args.quick else VARIANTS
+    from macro_tables import write_synthetic
+    print(machine_line())
+    print(f"{res} x {res}, {spp} spp, path max_depth 4; table 10 x 4 x 41 x 45 x 90")
+    print(f"{'variant':20s} {'bsdf':20s} {'cold s':>8s} {'render s':>9s} {'Mpaths/s':>9s} {'ratio':>6s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        table = write_synthetic(Path(tmp) / "bench.nc", theta_i_deg=np.linspace(0, 81, 10),
+                                phi_i_deg=(0.0, 15.0, 30.0, 45.0), wl_edges_nm=np.arange(375.0, 786.0, 10.0),
+                                n_theta_o=45, n_phi_o=90)
+        for variant in variants:
+            times = run_variant(variant, table, res, spp, repeat)
+            anchor = times["roughconductor"]["best_s"]
+            for name, t in times.items():
+                mpaths = res * res * spp / t["best_s"] / 1e6
+                print(f"{variant:20s} {name:20s} {t['cold_s']:8.2f} {t['best_s']:9.3f} {mpaths:9.2f} "
+                      f"{t['best_s'] / anchor:6.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
