@@ -15,13 +15,17 @@ PLUGINS: dict[str, str] = {
     "rough_multilayer": "rough_multilayer",
     "dimpled_multilayer": "dimpled_multilayer",
 }
+#: sensor plugin name -> module (inside this package) that defines ``make(mi)``.
+SENSORS: dict[str, str] = {
+    "telecentric": "telecentric",
+}
 
 _registered: set[tuple[str, str]] = set()
 _installed = False
 
 
 def register(variant: str | None = None) -> list[str]:
-    """Register all plugins for ``variant`` (default: the active one); returns their names."""
+    """Register all plugins (BSDFs, sensors) for ``variant`` (default: the active one); returns their names."""
     import mitsuba
 
     variant = variant or mitsuba.variant()
@@ -33,6 +37,12 @@ def register(variant: str | None = None) -> list[str]:
         if (variant, name) not in _registered:
             cls = importlib.import_module(f"{__name__}.{module}").make(mi)
             mi.register_bsdf(name, lambda props, cls=cls: cls(props))
+            _registered.add((variant, name))
+        names.append(name)
+    for name, module in SENSORS.items():
+        if (variant, name) not in _registered:
+            cls = importlib.import_module(f"{__name__}.{module}").make(mi)
+            mi.register_sensor(name, lambda props, cls=cls: cls(props))
             _registered.add((variant, name))
         names.append(name)
     return names

@@ -32,6 +32,9 @@
     <!-- half the width of the field of view [um] (200: 3 cells of a = 133 um across, centred
          on a dip; the mesh has 5 x 5 cells, so rays leaving the view still find neighbours) -->
     <default name="half_width_um" value="200"/>
+    <!-- the objective's numerical aperture: the same NA as the light (sin 10 deg = 0.17: lit through the objective, Koehler).
+         0 gives a single viewing direction per pixel (an orthographic camera) -->
+    <default name="numerical_aperture" value="0.17"/>
     <!-- the light: a disk emitter (uniform spectral radiance 1) at light_distance_um from the
          origin, its centre light_polar_deg off the normal, towards azimuth light_azimuth_deg
          (0: +x), of radius light_radius_um; angular radius delta = atan(radius / distance):
@@ -55,9 +58,13 @@
         <integer name="rr_depth" value="1000"/>
     </integrator>
 
-    <!-- the microscope: an orthographic camera straight above the dip at the origin; local x
-         spans [-1, 1] -> [-half_width_um, half_width_um] -->
-    <sensor type="orthographic">
+    <!-- the microscope: a telecentric objective (plugins/telecentric.py) straight above the
+         dip at the origin, focused on the flat surface (z = 0); local x spans [-1, 1] ->
+         [-half_width_um, half_width_um]. Each pixel collects the directions within asin(NA) of
+         the vertical (numerical_aperture = 0: a single direction, Mitsuba's orthographic) -->
+    <sensor type="telecentric">
+        <float name="numerical_aperture" value="$numerical_aperture"/>
+        <float name="focus_distance" value="500"/>
         <float name="near_clip" value="1"/>
         <float name="far_clip" value="10000"/>
         <transform name="to_world">
