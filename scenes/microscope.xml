@@ -32,9 +32,9 @@
     <!-- half the width of the field of view [um] (200: 3 cells of a = 133 um across, centred
          on a dip; the mesh has 5 x 5 cells, so rays leaving the view still find neighbours) -->
     <default name="half_width_um" value="200"/>
-    <!-- the objective's numerical aperture: the same NA as the light (sin 10 deg = 0.17: lit through the objective, Koehler).
+    <!-- the objective's numerical aperture: the same NA as the light (sin 10 deg = 0.174: lit through the objective, Koehler; give light_radius_um = 1e5 tan(asin(NA)) with another NA).
          0 gives a single viewing direction per pixel (an orthographic camera) -->
-    <default name="numerical_aperture" value="0.17"/>
+    <default name="numerical_aperture" value="0.174"/>
     <!-- the light: a disk emitter (uniform spectral radiance 1) at light_distance_um from the
          origin, its centre light_polar_deg off the normal, towards azimuth light_azimuth_deg
          (0: +x), of radius light_radius_um; angular radius delta = atan(radius / distance):

@@ -6,11 +6,11 @@
   table that the forward engine measured on the paper's lattice (a = 133 um, dips r = 44 um,
   the 12-layer chitin mirror), with three black bands across it as the dark markings across the
   insect's iridescent areas, under a small lamp (a sphere of radius 1.5 mm at 60 mm: 1.4 deg),
-  on a dark ground. scenes/make_shield.py builds the meshes; shield_brdf.nc is a coarse table
+  against a black background. scenes/make_shield.py builds the meshes; shield_brdf.nc is a coarse table
   (see its attributes: incidence every 10 deg, 3 azimuths, 5 x 10 deg outgoing bins, 10-nm bins).
 
   Viewpoints (scene parameters, polar angle from the vertical and azimuth, 0: +x, the long axis):
-    top      view_polar_deg=0  view_azimuth_deg=0    light_polar_deg=30 light_azimuth_deg=0
+    top      view_polar_deg=0  view_azimuth_deg=0    light_polar_deg=30 light_azimuth_deg=90
     oblique  view_polar_deg=40 view_azimuth_deg=180  light_polar_deg=40 light_azimuth_deg=0 (default)
     side     view_polar_deg=60 view_azimuth_deg=90   light_polar_deg=30 light_azimuth_deg=200
 
@@ -79,9 +79,12 @@
         <string name="filename" value="$brdf_table"/>
     </bsdf>
 
-    <!-- the dark markings and the ground: near-black diffuse -->
-    <bsdf type="diffuse" id="black">
-        <spectrum name="reflectance" type="uniform"><float name="value" value="0.02"/></spectrum>
+    <!-- the dark markings: melanized cuticle, an absorbing chitin surface (n = 1.56, k = 0.3)
+         without layers, slightly rough: a 5 % glossy reflection near the lamp's mirror image, the rest absorbed -->
+    <bsdf type="rough_multilayer" id="black">
+        <float name="int_ior" value="1.56"/>
+        <float name="int_k" value="0.3"/>
+        <float name="alpha" value="0.08"/>
     </bsdf>
 
     <shape type="ply" id="dome">
@@ -94,13 +97,6 @@
         <boolean name="face_normals" value="false"/>
         <ref id="black"/>
     </shape>
-    <shape type="rectangle" id="ground">
-        <transform name="to_world">
-            <scale value="30"/>
-        </transform>
-        <ref id="black"/>
-    </shape>
-
     <shape type="sphere" id="lamp">
         <float name="radius" value="$lamp_radius_mm"/>
         <transform name="to_world">
