@@ -29,6 +29,13 @@ take the delta lobe's R_stack from the multilayer plugins' channel-weighted resp
 never one wavelength per channel. The back side (cos theta_i <= 0 or cos theta_o <= 0) is black.
 JIT variants only (``llvm_*``, ``cuda_*``), not polarized (the table is unpolarized).
 
+Directions: the table's incidence is Mitsuba's ``si.wi``. That is the direction towards the
+light in importance transport (light tracing, the reciprocal spectrometer's distant sensor), as
+the file format says; in radiance transport (a camera) it points to the camera, which is the same
+BRDF by Helmholtz reciprocity (the brdf tests check the table's reciprocity within its errors).
+The lattice's x axis is the shading frame's tangent (``dp/du``; Mitsuba's default frame on a
+mesh without UVs).
+
 .. list-table:: Parameters
    :header-rows: 1
 

@@ -220,3 +220,20 @@ def test_bad_files_are_refused_in_one_line(tmp_path):
             assert "dimpled_multilayer: parameter 'filename'" in str(e.value).strip().splitlines()[-1]
         with pytest.raises(Exception, match="dimpled_multilayer: unknown parameter 'alpha'"):
             mi.load_dict({"type": "dimpled_multilayer", "filename": "x.nc", "alpha": 0.1})
+
+
+def test_plugin_pages_document_every_parameter_and_their_xml_loads(table_file):
+    """The dimpled_multilayer and telecentric pages list each parameter the plugins accept, and
+    their XML examples load (the table's file name replaced by a real one)."""
+    import re
+    from calidea_mi.plugins import dimpled_multilayer, telecentric
+    for module in (dimpled_multilayer, telecentric):
+        for key in module.PARAMETERS:
+            assert f"``{key}``" in module.__doc__, (module.__name__, key)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        xml = re.search(r"(<bsdf type=\"dimpled_multilayer\">.*?</bsdf>)", dimpled_multilayer.__doc__, re.S).group(1)
+        xml = xml.replace("brdf_table.nc", str(table_file)).replace("<bsdf ", '<bsdf version="3.0.0" ')
+        assert "DimpledMultilayerBSDF" in str(mi.load_string(xml))
+        xml = re.search(r"(<sensor type=\"telecentric\">.*?</sensor>)", telecentric.__doc__, re.S).group(1)
+        sensor = mi.load_string(xml.replace("<sensor ", '<sensor version="3.0.0" '))
+        assert "numerical_aperture = 0.25" in str(sensor)
