@@ -19,6 +19,11 @@
   * everything else inside a dip reflects the camera ray away from the small light: the
     "dark disk".
 
+  * the objective (plugin telecentric) has numerical_aperture = 0.174, the light's own angular
+    radius (sin 10 deg: lit through the objective): the ring at R / sqrt(2) is an "annular
+    cloud" a few micrometres wide, widening with the NA (its width ~ R cos 45 deg / 4 x the
+    angular spread of light and objective together; tests/test_microscope_aperture.py).
+
   Units: micrometres (the mesh), nm (wavelengths), degrees (angles).
   Load with `import calidea_mi; mi.load_file("scenes/microscope.xml", spp=16, ...)`;
   render with `calidea render scenes/microscope.xml` (spectral, see calidea_mi/render.py).

@@ -25,6 +25,13 @@
     roughness of the real cuticle, which tilt facets by ~22 deg towards the objective: set
     mesh=shield_7x5.ply (corrugated, jittered dips) to see bright patches appear on the ground.
 
+  * the objective's aperture (numerical_aperture, default 0.3: a x10 / 0.3 objective, the
+    plugin telecentric) collects each point's light within asin(0.3) = 17.5 deg of the vertical:
+    more paths of the dip reach it, and with mesh=shield_7x5.ply (the bumpy, jittered cuticle)
+    the picture is the paper's Fig. 3 as described: a yellow-green spot at the dip centre
+    (~560 nm), bluer light over the disk (~500 nm), a yellow-green ground brighter than the
+    disk (tests/test_microscope_aperture.py measures these).
+
   Units: micrometres, nm, degrees.
 -->
 <scene version="3.0.0">

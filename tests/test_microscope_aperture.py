@@ -98,3 +98,26 @@ def test_near_normal_ring_becomes_an_annular_cloud_with_the_aperture():
         assert not dom.complementary and dom.wavelength_nm < 505.0, (na, dom)
     w = list(widths.values())
     assert w[0] * 1.25 < w[1] and w[1] * 1.25 < w[2], widths
+
+
+def test_lateral_light_with_the_aperture_and_the_bumpy_cuticle_shows_fig3():
+    """microscope_lateral45.xml with its NA 0.3 objective on the corrugated, jittered patch
+    (mesh=shield_7x5.ply): the paper's Fig. 3 as described: a yellow(-green) spot at the dip
+    centre, bluer light over the rest of the disk, and a yellow(-green) ground, brighter than the
+    disk's blue (the bumps tilt facets towards the objective)."""
+    n, hw = 96, 100.0
+    r = render_scene("microscope_lateral45", spp=8, params=dict(width=n, height=n, half_width_um=hw,
+                                                               mesh="shield_7x5.ply"), progress=False)
+    rho = _rho_um(n, hw)
+    wl = r.wavelength_nm
+    spec = r.spectral.astype(np.float64)
+    out = {}
+    for name, m in (("centre", rho < 10), ("disk", (rho > 22) & (rho < 40)), ("ground", rho > 52)):
+        s = spec[m].mean(axis=0)
+        out[name] = (cc.dominant_wavelength(wl, s), cc.spectrum_to_XYZ(wl, s)[1])
+    for name in ("centre", "ground"):
+        dom = out[name][0]
+        assert not dom.complementary and 540.0 <= dom.wavelength_nm <= 580.0, (name, dom)
+    disk = out["disk"][0]
+    assert not disk.complementary and disk.wavelength_nm < out["centre"][0].wavelength_nm - 30.0, out
+    assert out["ground"][1] > 2 * out["disk"][1], out
