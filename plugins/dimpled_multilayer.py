@@ -199,14 +199,44 @@ _RESPONSES: dict = {}
 
 
 def _stack_response(mi, stack):
-    """R_stack of the front side (the multilayer plugins' response: table or exact, spectral or
-    channel-weighted), shared by every BSDF of the same stack and variant."""
+    """R_stack of the front side, shared by every BSDF of the same stack and variant: spectral,
+    the R channel of the response table (when it meets its bound) alone; else the multilayer
+    plugins' response (exact, or RGB / mono channel-weighted)."""
     key = (mi.variant(), stack.to_json(None))
     if key not in _RESPONSES:
         cfg = dict(stack=stack, transmission=False, method="table", table_step_nm=0.25,
                    table_cos_samples=512, rgb_wavelengths=16)
-        _RESPONSES[key] = LayerResponse(mi, PLUGIN, cfg)
+        response = LayerResponse(mi, PLUGIN, cfg)
+        table = response.tables[0] if mi.is_spectral else None
+        _RESPONSES[key] = _Reflectance(mi, table) if table is not None else response
     return _RESPONSES[key]
+
+
+class _Reflectance:
+    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit (half the
+    gathers of the table's own lookup, which also fetches T)."""
+
+    def __init__(self, mi, table):
+        from calidea_mi.optics.table import CHANNELS
+        self.mi = mi
+        self.wl = table.wavelength_nm
+        self.n_cos = table.n_cos
+        r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
+        self.data = mi.Float(np.ascontiguousarray(r, dtype=np.float32).ravel())
+
+    def evaluate(self, wavelengths, cos_abs, front):
+        """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
+        import drjit as dr
+        from calidea_mi.optics.table import grid_cell, lerp
+        mi = self.mi
+        j, wj = grid_cell(cos_abs, self.n_cos)
+        lanes = []
+        for lane in range(len(wavelengths)):
+            i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
+            row = i * self.n_cos + j
+            g = [dr.gather(mi.Float, self.data, row + k) for k in (0, 1, self.n_cos, self.n_cos + 1)]
+            lanes.append(lerp(lerp(g[0], g[1], wj), lerp(g[2], g[3], wj), wi))
+        return [mi.UnpolarizedSpectrum(*lanes)]
 
 
 class _Lobes:
