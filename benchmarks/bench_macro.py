@@ -13,6 +13,13 @@ table, kernel compilation), then ``--repeat`` interleaved warm renders (new seed
 warm render time is kept. ``ratio`` = dimpled_multilayer / roughconductor, per variant.
 
     .venv/bin/python benchmarks/bench_macro.py [--quick] [--res 512] [--spp 64] [--repeat 3]
+
+Measured (2 shared cores, load 7-15, three runs, 512 x 512, 64 spp): ``llvm_ad_rgb`` 1.41-1.57x
+(within the 2x target); ``llvm_ad_spectral`` 2.66-3.71x (over it). In the spectral variant each
+evaluation gathers 4 incidence nodes x 4 wavelengths (a packet gather of a wavelength pair
+each) and the delta lobe's R_stack (4 gathers per wavelength); on 256 x 256 x 32 the tabulated
+value is ~40 % of the render, sampling (a 12-step binary search over the bins' CDF) ~25 %,
+the delta lobe ~20 %.
 """
 from __future__ import annotations
 
