@@ -4,7 +4,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test bench docs clean
+.PHONY: setup run test bench docs clean device-check
 
 setup:
 	@VENV=$(VENV) scripts/setup.sh
@@ -26,6 +26,11 @@ docs:
 	@VENV=$(VENV) EXTRAS=test,docs scripts/setup.sh
 	PYTHONPATH=$(CURDIR) $(PY) -m sphinx -b html --keep-going -q docs docs/_build/html
 	@echo "docs: open docs/_build/html/index.html"
+
+# on a GPU machine: the engine and plugin tests in cuda_ad_* variants and both benchmarks
+# (quick), logged to out/device-check/; without CUDA it says so in one line and exits 0
+device-check:
+	@VENV=$(VENV) scripts/device_check.sh
 
 clean:
 	rm -rf out build *.egg-info .pytest_cache docs/_build docs/_autosummary docs/notebooks

@@ -22,7 +22,16 @@ Also: the ResponseTable of ``Stack.paper()`` (build time, measured max interpola
 first call at that N, including kernel compilation; warm: a second call, another seed) and the
 max relative error against the optics core's bin-averaged R (5 nm bins).
 
-    .venv/bin/python benchmarks/bench_plugin.py [--quick]
+The table section also measures the substrate side on its ``CriticalAxis`` (light that gets
+out; beyond the critical angle the plugin runs the exact recursion where the table misses the
+bound) and the error at 805 angles packed within +-0.02 in cos of the critical angle.
+
+``--quick`` (about 2 minutes on 2 shared cores): 128 x 128, 3 rounds, the table and built-in
+configurations only, polarized tables, two flat runs. ``--variant`` picks the variants (repeat
+it, e.g. ``--variant cuda_ad_spectral --variant cuda_ad_spectral_polarized`` on a GPU); the
+flat runs use the first unpolarized one.
+
+    .venv/bin/python benchmarks/bench_plugin.py [--quick] [--variant NAME ...]
 """
 from __future__ import annotations
 
@@ -75,18 +84,28 @@ def megakernel_ops() -> int:
 
 
 def sides_of(scene) -> str:
-    """'table/exact' etc. for the plugin on the first shape (front/back), '-' for a built-in."""
+    """How the plugin on the first shape serves its front/back side: 'table', 'exact',
+    'recip' (the back from the front table by reciprocity), 'table+tir' (a CriticalAxis table,
+    the exact recursion beyond the critical angle) or 'none'; '-' for a built-in."""
     try:
         resp = scene.shapes()[0].bsdf().response
     except Exception:
         return "-"
     if resp.method != "table":
         return "exact/exact" if resp.transmission else "exact/none"
-    kinds = ["table" if t is not None else "exact" for t in resp.tables]
-    return "/".join(kinds + (["none"] if not resp.transmission else []))
+    front = "table" if resp.tables[0] is not None else "exact"
+    if not resp.transmission:
+        back = "none"
+    elif resp.back_by_reciprocity:
+        back = "recip"
+    elif resp.tables[1] is None:
+        back = "exact"
+    else:
+        back = "table+tir" if resp.back_exact_below > 0 else "table"
+    return f"{front}/{back}"
 
 
-def bench_renders(res, spp, quick):
+def bench_renders(res, spp, quick, variants):
     """All configurations of a variant are loaded and warmed up first, then timed in
     interleaved rounds (one render of each per round, new seed each round), so that a slow
     drift of the machine's speed biases no ratio; each configuration's best round counts."""
@@ -96,13 +115,13 @@ def bench_renders(res, spp, quick):
     n_paths = res * res * spp
     configs = [("dielectric (built-in)", lambda: {"type": "dielectric", "int_ior": 1.56, "ext_ior": 1.0}),
                ("conductor (built-in)", lambda: {"type": "conductor", "eta": 1.56, "k": 0.0})]
-    for method in ("table", "exact"):
+    for method in (("table",) if quick else ("table", "exact")):
         for trans in (True, False):
             configs.append((f"multilayer {method}, T {'on' if trans else 'off'}",
                             lambda m=method, t=trans: multilayer_bsdf(stack, method=m, transmission=t)))
-    rounds = 1 if quick else 3
+    rounds = 3
     results = {}
-    for variant in VARIANTS:
+    for variant in variants:
         mi.set_variant(variant)
         cm.register_plugins(variant)
         loaded = []
@@ -139,44 +158,61 @@ def bench_renders(res, spp, quick):
     return results
 
 
-def bench_table():
+def bench_table(quick):
+    """Build time and measured error of the response tables of Stack.paper(), both sides."""
     from calidea_mi.optics import Stack
-    from calidea_mi.optics.table import ResponseTable
+    from calidea_mi.optics.table import ResponseTable, exact_channels
     from calidea_mi._llvm import llvm_problem
+    from calidea_mi.spectral import MITSUBA_RANGE_NM
     print("\n## ResponseTable(Stack.paper()): default grid 360-830 nm x 0.25 nm, 512 cos nodes "
           f"(built with the {'Dr.Jit' if llvm_problem() is None else 'NumPy'} float64 solver)")
-    head = f"{'side':<28} {'mode':<12} {'build s':>8} {'error s':>8} {'max |table - exact| per channel'}"
+    head = f"{'side':<32} {'mode':<12} {'build s':>8} {'max |table - exact| (max over channels)'}"
     print(head)
     print("-" * (len(head) + 30))
-    for side, stack in (("front (from air)", Stack.paper()), ("back (from substrate)", Stack.paper().reversed())):
-        for mode in ("unpolarized", "polarized"):
-            ResponseTable(stack, mode=mode)  # warm-up (kernel recording)
+    front, back = Stack.paper(), Stack.paper().reversed()
+    cos_c = float(np.sqrt(1 - (1 / 1.56) ** 2))
+    rng = np.random.default_rng(0)
+    wl_near = rng.uniform(*MITSUBA_RANGE_NM, 64)
+    cos_near = cos_c + np.linspace(-0.02, 0.02, 805)
+    errors = {}
+    cases = [("front (from air)", front, "cos"), ("back, uniform in cos", back, "cos"),
+             ("back, CriticalAxis", back, "critical")]
+    for side, stack, axis in cases:
+        for mode in (("polarized",) if quick else ("unpolarized", "polarized")):
             t0 = time.perf_counter()
-            table = ResponseTable(stack, mode=mode)
+            table = ResponseTable(stack, mode=mode, axis=axis)
             t_build = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            err = table.max_error()
-            t_err = time.perf_counter() - t0
-            errs = ", ".join(f"{k} {v:.1e}" for k, v in err.items())
-            print(f"{side:<28} {mode:<12} {t_build:>8.3f} {t_err:>8.3f} {errs}")
+            parts = {"all": (0.0, 1.0)} if stack is front else {"out": (cos_c, 1.0), "tir": (0.0, cos_c)}
+            errs = {k: max(table.max_error(n_probe=4096, cos_range=r).values()) for k, r in parts.items()}
+            if stack is back:       # 64 wavelengths x 805 angles within +-0.02 in cos of the kink
+                approx = table.lookup(wl_near[:, None], cos_near[None, :])
+                exact = exact_channels(stack, wl_near[:, None], cos_near[None, :], mode)
+                out = cos_near >= cos_c
+                errs["near kink, out"] = float(np.max(np.abs(approx - exact)[:, out]))
+                errs["near kink, tir"] = float(np.max(np.abs(approx - exact)[:, ~out]))
+            errors[(side, mode)] = errs
+            print(f"{side:<32} {mode:<12} {t_build:>8.3f} " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
     from calidea_mi.plugins._common import TABLE_TOLERANCE
-    print(f"# the plugin uses a side's table only if its max error (4096 probes) is <= {TABLE_TOLERANCE:g}; "
-          "otherwise that side runs the exact recursion")
+    print(f"# out: cos theta >= cos_c = {cos_c:.4f} (light gets out), tir: beyond the critical angle. "
+          f"The plugin uses a table where its max error (4096 probes) is <= {TABLE_TOLERANCE:g}, else "
+          "the exact recursion (polarized back side beyond the critical angle: guided modes of the "
+          "layers turn the phase of conj(r_s) r_p too fast for a table)")
+    return errors
 
 
-def bench_flat(quick):
+def bench_flat(quick, variant):
     import calidea_mi as cm
     from calidea_mi.spectrometer import SpectralBins
     stack = cm.Stack.paper()
     ref = SpectralBins.uniform(380.0, 780.0, 5.0).average(lambda w: stack.reflectance(w, 15.0))
-    print("\n## flat_spectrum(Stack.paper(), 15 deg, spp=N), llvm_ad_spectral, 80 bins of 5 nm, vs the "
+    print(f"\n## flat_spectrum(Stack.paper(), 15 deg, spp=N), {variant}, 80 bins of 5 nm, vs the "
           "optics core's bin-averaged R")
     print("# its ldsampler rounds N up to a power of 4 ('used'): odd powers of 2 run as the next even one")
     head = (f"{'method':<7} {'N':>5} {'used':>5} {'cold s':>7} {'warm s':>7} {'max rel err':>11} "
             f"{'max abs err':>11} {'mean rel err':>12}")
     print(head)
     print("-" * len(head))
-    exps = (12, 14, 16, 18) if quick else range(12, 19)
+    exps = (12, 16) if quick else range(12, 19)
     level = mi.log_level()
     mi.set_log_level(mi.LogLevel.Error)  # the sampler's rounding warning, once per odd power
     try:
@@ -185,10 +221,10 @@ def bench_flat(quick):
                 n = 2 ** k
                 used = 2 * ((k + 1) // 2)
                 t0 = time.perf_counter()
-                cm.flat_spectrum(stack, 15.0, spp=n, method=method, seed=0)
+                cm.flat_spectrum(stack, 15.0, spp=n, method=method, seed=0, variant=variant)
                 cold = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                _, v = cm.flat_spectrum(stack, 15.0, spp=n, method=method, seed=1)
+                _, v = cm.flat_spectrum(stack, 15.0, spp=n, method=method, seed=1, variant=variant)
                 warm = time.perf_counter() - t0
                 rel = (v - ref) / ref
                 print(f"{method:<7} {'2^' + str(k):>5} {'2^' + str(used):>5} {cold:>7.2f} {warm:>7.2f} "
@@ -201,10 +237,19 @@ def bench_flat(quick):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="128x128, one timed round, fewer flat runs")
+    p.add_argument("--quick", action="store_true",
+                   help="128x128, table and built-in configurations only, polarized tables, two flat runs")
+    p.add_argument("--variant", action="append", default=None, metavar="NAME",
+                   help=f"a Mitsuba variant to time (repeat for several; default {', '.join(VARIANTS)})")
     args = p.parse_args(argv)
+    variants = args.variant or list(VARIANTS)
+    for v in variants:
+        if v not in mi.variants() or not ("spectral" in v and v.startswith(("llvm_", "cuda_"))):
+            p.error(f"--variant must be a JIT spectral variant of this Mitsuba "
+                    f"({', '.join(x for x in mi.variants() if 'spectral' in x and not x.startswith('scalar'))}), "
+                    f"got {v!r}")
     t_start = time.perf_counter()
-    mi.set_variant(VARIANTS[0])
+    mi.set_variant(variants[0])
     import calidea_mi  # noqa: F401  (registers the plugins)
     print("# calidea_mi plugin benchmark: multilayer BSDF vs the built-in dielectric")
     print(machine_line(("numpy", "drjit", "mitsuba")))
@@ -213,23 +258,35 @@ def main(argv=None) -> int:
           "first; '1st s' shows it, and may be served by Dr.Jit's on-disk kernel cache of an earlier run)")
     res = 128 if args.quick else 512
     spp = 32
-    ratios = bench_renders(res, spp, args.quick)
-    bench_table()
-    bench_flat(args.quick)
-    print("\n## Target: multilayer method='table' render time <= "
-          f"{TARGET_RATIO}x the built-in dielectric's")
-    fallback = False
+    ratios = bench_renders(res, spp, args.quick, variants)
+    errors = bench_table(args.quick)
+    flat_variant = next((v for v in variants if not v.endswith("polarized")), None)
+    if flat_variant is not None:
+        bench_flat(args.quick, flat_variant)
+    print_targets(ratios, errors)
+    print(load_line("end"))
+    print(f"# total wall time {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+def print_targets(ratios, errors):
+    """The issue's targets: render time ratios (same run) and the table errors near the kink."""
+    from calidea_mi.plugins._common import TABLE_TOLERANCE
+    print(f"\n## Target: multilayer method='table', transmission on, render time <= {TARGET_RATIO}x the "
+          "built-in dielectric's (ratios from the rounds above)")
     for (variant, name), (r, rc, sides) in ratios.items():
         if "table" in name:
             print(f"{variant:<28} {name:<24} {r:>5.2f}x dielectric -> {'MET' if r <= TARGET_RATIO else 'MISSED'}"
                   f"   ({rc:.2f}x conductor; sides {sides})")
-            fallback |= "exact" in sides
-    if fallback:
-        print("# a table path with an 'exact' side runs the layer recursion there for every interaction "
-              "(its table was refused: see the back-side error above)")
-    print(load_line("end"))
-    print(f"# total wall time {time.perf_counter() - t_start:.0f} s")
-    return 0
+    print(f"## Target: table error <= {TABLE_TOLERANCE:g} where the plugin uses a table")
+    for (side, mode), errs in errors.items():
+        if "uniform" in side:
+            continue
+        used = {k: v for k, v in errs.items() if not k.endswith("tir")}
+        worst = max(used.values())
+        print(f"{side:<32} {mode:<12} max {worst:.1e} -> {'MET' if worst <= TABLE_TOLERANCE else 'MISSED'}"
+              + ("   (beyond the critical angle: exact recursion, table error there "
+                 f"{max(v for k, v in errs.items() if k.endswith('tir')):.1e})" if len(used) < len(errs) else ""))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from calidea_mi.optics import ConstantIndex, Layer, Stack
 from calidea_mi.optics.schema import PLUGIN_PROPERTIES, is_stack_property
 from calidea_mi.optics.cmath import DrComplex
 from calidea_mi.optics.drjit_backend import LOOP_LAYERS, polarized_channels, stack_response, stack_response_loop
-from calidea_mi.optics.table import CHANNELS, ResponseTable
+from calidea_mi.optics.table import CHANNELS, ResponseTable, cos_squared_minus, critical_ratio
 from calidea_mi.spectral import MITSUBA_RANGE_NM, mitsuba_wavelengths
 
 #: The plugins' own parameters (the stack's are :data:`calidea_mi.optics.schema.PLUGIN_PROPERTIES`):
@@ -319,6 +319,10 @@ class LayerResponse:
         self.tables = [None, None]
         self.table_errors = []
         self.back_by_reciprocity = False
+        #: cos theta below which the back table is not used (total reflection, exact there)
+        self.back_exact_below = 0.0
+        #: the front and back tables joined (one lookup per hit), where both sides have one
+        self.joined = None
         for m in _unique_materials(self.stack):
             m.prepare_drjit(self.mi.Float)   # the exact path may serve a side whose table is too coarse
         if self.active_method != "table":
@@ -344,7 +348,15 @@ class LayerResponse:
                                         and self.tables[0] is not None
                                         and all(_lossless(m) for m in _unique_materials(self.stack, media=False)))
             if self.transmission and not self.back_by_reciprocity:
-                self.tables[1] = self._spectral_table(self._reversed(), bar)
+                self.tables[1] = self._back_table(bar)
+        if self.tables[0] is not None and self.tables[1] is not None:
+            # both sides in one array: a hit looks its side up with one gather
+            self.joined = ResponseTable.joined(self.tables)
+            for t, table in enumerate(self.tables):      # views of the joined values: no second copy
+                table.values = self.joined.values[t:t + 1]
+        for table in [self.joined] if self.joined is not None else self.tables:
+            if table is not None:
+                table.prepare_drjit(self.mi.Float)     # before any kernel is traced
 
     def _reversed(self) -> Stack:
         """The stack seen from the substrate (built once per stack)."""
@@ -359,9 +371,8 @@ class LayerResponse:
         self.table_errors.append(err)
         bar.update()
         if err > TABLE_TOLERANCE:
-            # e.g. the substrate side, where R has a sqrt kink at the critical angle
+            # e.g. a stack whose fringes are finer than the grid
             return None
-        table.prepare_drjit(self.mi.Float)
         return table
 
     def _build_rgb_tables(self):
@@ -393,30 +404,117 @@ class LayerResponse:
         return stack_response(stack_side, wl, cos_abs, thickness_nm=thickness, nk=nk, transmission=want_t,
                               double=False)
 
-    def _side(self, side: int, wl, cos_abs):
-        """Channels for one side (0 front, 1 back) as a list of arrays shaped like ``wl``."""
+    def _side(self, side: int, wl, cos_abs, mask=None):
+        """Channels for one side (0 front, 1 back) as a list of ``UnpolarizedSpectrum``; the
+        exact recursion runs only on the lanes of ``mask`` (None: all) that need it."""
+        U = self.mi.UnpolarizedSpectrum
         if self.active_method == "table" and not self.spectral:
             return self._rgb_table(side, cos_abs)
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
-            return self._back_from_front(wl, cos_abs)
+            return [U(v) for v in self._back_from_front(wl, cos_abs)]
         if self.active_method == "table" and self.tables[side] is not None:
-            return self.tables[side].lookup_drjit(wl, cos_abs)
+            values = [U(v) for v in self.tables[side].lookup_drjit(wl, cos_abs)]
+            if side == 0 or self.back_exact_below == 0.0:
+                return values
+            tir = cos_abs < self.back_exact_below              # total reflection: exact there
+            return self._exact_where(tir if mask is None else tir & mask, side, wl, cos_abs, values)
+        return self._exact_where(mask, side, wl, cos_abs, None)
+
+    def _exact_channels(self, side: int, wl, cos_abs, spectrum: bool = True):
+        """The exact recursion's channels for one side (``UnpolarizedSpectrum`` values if
+        ``spectrum``, else shaped like ``wl``)."""
+        as_value = self.mi.UnpolarizedSpectrum if spectrum else (lambda v: v)
         stack_side = self.stack if side == 0 else self._reversed()
         resp = self._exact(stack_side, side == 1, wl, cos_abs, self.transmission)
         if self.mode == "unpolarized":
-            return [0.5 * (resp.R_s + resp.R_p), 0.5 * (resp.T_s + resp.T_p)]
+            return [as_value(0.5 * (resp.R_s + resp.R_p)), as_value(0.5 * (resp.T_s + resp.T_p))]
         ch = polarized_channels(resp)
-        return [ch[name] for name in CHANNELS["polarized"]]
+        return [as_value(ch[name]) for name in CHANNELS["polarized"]]
+
+    def _exact_where(self, mask, side: int, wl, cos_abs, otherwise):
+        """The exact channels on the lanes of ``mask``, ``otherwise`` (None: zeros) elsewhere: a
+        symbolic ``if``, so that the recursion costs nothing in packets of lanes that need none
+        (plain evaluation in scalar variants, while gradients are enabled, or without a mask)."""
+        import drjit as dr
+        grads = any(dr.grad_enabled(v) for _, v in self._traversed())
+        if mask is None or self.scalar or grads:
+            exact = self._exact_channels(side, wl, cos_abs)
+            if otherwise is None or mask is None:
+                return exact
+            return [dr.select(mask, a, b) for a, b in zip(exact, otherwise)]
+        U = self.mi.UnpolarizedSpectrum
+        n_ch = len(CHANNELS[self.mode])
+        if otherwise is None:
+            otherwise = [dr.zeros(U, dr.width(cos_abs)) for _ in range(n_ch)]
+        out = dr.if_stmt((wl, cos_abs, *otherwise), mask,
+                         lambda w, c, *_: tuple(self._exact_channels(side, w, c)),
+                         lambda w, c, *rest: tuple(rest), label="calidea_mi.exact_side")
+        return list(out)
+
+    def _cos_outside(self, cos_abs):
+        """cos theta in the exterior of light hitting the back at ``cos_abs`` (Snell), and
+        whether it is totally reflected there."""
+        import drjit as dr
+        ratio = self.stack.substrate.n / self.stack.incident.n
+        if ratio > 1:
+            # 1 - ratio^2 (1 - cos^2), without float32's cancellation near the critical angle
+            cos2_ext = ratio * ratio * cos_squared_minus(cos_abs, np.sqrt(1.0 - 1.0 / (ratio * ratio)))
+        else:
+            cos2_ext = 1.0 - ratio * ratio * (1.0 - cos_abs * cos_abs)
+        return dr.safe_sqrt(cos2_ext), cos2_ext <= 0
 
     def _back_from_front(self, wl, cos_abs):
         """(R, T) from the substrate side via the front table (lossless layers, see above)."""
         import drjit as dr
-        ratio = self.stack.substrate.n / self.stack.incident.n
-        cos2_ext = 1.0 - ratio * ratio * (1.0 - cos_abs * cos_abs)
-        tir = cos2_ext <= 0
-        R_f, T_f = self.tables[0].lookup_drjit(wl, dr.safe_sqrt(cos2_ext))
+        cos_ext, tir = self._cos_outside(cos_abs)
+        R_f, T_f = self.tables[0].lookup_drjit(wl, cos_ext)
         T = dr.select(tir, 0.0, T_f)
         return [1.0 - T, T]
+
+    def _both_sides_table(self, wl, cos_abs, front):
+        """Both sides' channels from one table lookup per hit (None where a side has no
+        table): the front table at the hit's or, by reciprocity, at the exterior angle; or the
+        joined front and back tables (the exact recursion beyond the critical angle where the
+        back table misses the bound there)."""
+        import drjit as dr
+        U = self.mi.UnpolarizedSpectrum
+        if self.back_by_reciprocity:
+            cos_ext, tir = self._cos_outside(cos_abs)
+            R, T = self.tables[0].lookup_drjit(wl, dr.select(front, cos_abs, cos_ext))
+            T_back = dr.select(tir, 0.0, T)
+            return [U(dr.select(front, R, 1.0 - T_back)), U(dr.select(front, T, T_back))]
+        if self.joined is None:
+            return None
+        side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))
+        values = [U(v) for v in self.joined.lookup_drjit(wl, cos_abs, side)]
+        if self.back_exact_below == 0.0:
+            return values
+        tir = ~front & (cos_abs < self.back_exact_below)
+        return self._exact_where(tir, 1, wl, cos_abs, values)
+
+    def _back_table(self, bar) -> ResponseTable | None:
+        """The substrate side's table, on a :class:`~calidea_mi.optics.table.CriticalAxis`
+        where the substrate is the denser medium (no kink at the critical angle), each part
+        (light that gets out / total reflection) held to the bound on its own: beyond the
+        critical angle, where guided modes of the layers turn the phase of conj(r_s) r_p too
+        fast for any table, the exact recursion serves the lanes that get there."""
+        side = self._reversed()
+        if critical_ratio([side]) is None:
+            return self._spectral_table(side, bar)
+        table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode,
+                              axis="critical")
+        cos_c = table.axis.cos_critical
+        out = max(table.max_error(n_probe=4096, cos_range=(cos_c, 1.0)).values())
+        tir = max(table.max_error(n_probe=4096, seed=1, cos_range=(0.0, cos_c)).values())
+        #: the back table's measured errors: where light gets out, and beyond the critical angle
+        self.back_errors = {"out": out, "tir": tir}
+        bar.update()
+        if out > TABLE_TOLERANCE:
+            self.table_errors.append(max(out, tir))
+            return None
+        self.back_exact_below = cos_c if tir > TABLE_TOLERANCE else 0.0
+        self.table_errors.append(out if tir > TABLE_TOLERANCE else max(out, tir))  # where it serves
+        return table
 
     def _rgb_table(self, side, cos_abs):
         """(R, T) per colour channel from the weighted table of one side."""
@@ -428,16 +526,18 @@ class LayerResponse:
     def evaluate(self, wavelengths, cos_abs, front):
         """Channel values (``UnpolarizedSpectrum`` each) for hits on the front or back side."""
         import drjit as dr
-        U = self.mi.UnpolarizedSpectrum
         if not self.spectral and self.active_method == "exact":
             return self._rgb_exact(cos_abs, front)
         wl = wavelengths if self.spectral else None
-        # literal or per-ray results (e.g. a stack without dispersion) become one value per lane
-        front_vals = [U(v) for v in self._side(0, wl, cos_abs)]
+        if self.active_method == "table" and self.spectral and self.transmission and not self.scalar:
+            values = self._both_sides_table(wl, cos_abs, front)
+            if values is not None:
+                return values
+        front_vals = self._side(0, wl, cos_abs, front)
         if not self.transmission:
             # no transmitted lobe: nothing is ever inside; a back-side hit is absorbed
             return [dr.select(front, v, 0.0) for v in front_vals]
-        back_vals = [U(v) for v in self._side(1, wl, cos_abs)]
+        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front)
         return [dr.select(front, a, b) for a, b in zip(front_vals, back_vals)]
 
     def _rgb_exact(self, cos_abs, front):
@@ -449,9 +549,9 @@ class LayerResponse:
         acc_T = [0.0] * n_ch
         for j, lam in enumerate(self.rgb_wl):
             wl = mi.Float(float(lam)) + 0.0 * cos_abs
-            R, T = self._side(0, wl, cos_abs)
+            R, T = self._exact_channels(0, wl, cos_abs, spectrum=False)
             if self.transmission:
-                Rb, Tb = self._side(1, wl, cos_abs)
+                Rb, Tb = self._exact_channels(1, wl, cos_abs, spectrum=False)
                 R, T = dr.select(front, R, Rb), dr.select(front, T, Tb)
             else:
                 R, T = dr.select(front, R, 0.0), dr.select(front, T, 0.0)

@@ -98,6 +98,15 @@ against finite differences): ``path`` works (within 3 %); ``prb`` / ``prb_projec
 attached to the AD graph"), ``ptracer`` cannot reach a camera through a delta lobe, and
 ``direct_projective`` sees direct light only (gradient 0). For those use ``rough_multilayer``.
 
+Substrate side (``method="table"``): unpolarized, with lossless layers, the front table serves
+it by reciprocity; otherwise it has its own table on a
+:class:`~calidea_mi.optics.table.CriticalAxis` (nodes uniform in the exit medium's cos theta,
+one node on the critical angle: no kink to interpolate across), held to the bound where light
+gets out; beyond the critical angle, where the layers' guided modes turn the phase of
+conj(r_s) r_p faster than any table resolves, polarized hits there run the exact recursion (a
+symbolic branch: packets without such a hit skip it). A hit looks its side up with one gather
+per wavelength and grid node (both sides' tables joined, each node's channels contiguous).
+
 Many layers: above 8 layers (JIT variants, no gradients) the exact recursion is one symbolic
 loop over the layers, so a 1000-layer stack loads in 0.2 s and compiles one small kernel; a
 table whose error is predicted far above its bound is not built. Table set-ups that take more

@@ -141,28 +141,70 @@ def test_table_interpolation_error_is_bounded():
         assert min(err.values()) > 0
 
 
-def test_substrate_side_is_served_within_the_table_bound():
-    """From the substrate side R has a kink at the critical angle that a table cannot
-    interpolate. Unpolarized, lossless layers: reciprocity serves that side from the front
-    table (T_back(theta_sub) = T_front(theta_ext), R = 1 - T, R = 1 beyond the critical angle);
-    polarized: that side falls back to the exact recursion. Both stay within the 1e-4 bound."""
-    theta = np.linspace(0.3, 1.2, 91)                     # across the critical angle (0.695 rad)
-    R = np.array([PAPER.reversed().reflectance(l, np.degrees(theta)) for l in LANES])
-    for variant, tol in (("llvm_ad_spectral", 1e-4), ("llvm_ad_spectral_polarized", 2e-5)):
+def test_critical_axis_removes_the_kink():
+    """Seen from the substrate, the response has a square-root kink at the critical angle:
+    a table uniform in cos theta misses the bound (error ~ sqrt(spacing)), one on the
+    CriticalAxis (a node on the critical angle, smooth coordinates on both sides) meets it
+    where light gets out, at the same 512 nodes."""
+    from calidea_mi.optics.table import CriticalAxis, ResponseTable
+    back = PAPER.reversed()
+    cos_c = np.sqrt(1 - (1 / 1.56) ** 2)
+    axis = CriticalAxis(1 / 1.56, 512)
+    u = np.linspace(0, 1, 512)
+    assert np.isclose(axis.cos_theta(u[axis.node]), cos_c, atol=1e-12)
+    np.testing.assert_allclose(axis.coordinate(axis.cos_theta(u)), u, atol=1e-9)   # inverse
+    kw = dict(wavelength_range_nm=(400.0, 430.0), mode="polarized")
+    uniform = ResponseTable(back, **kw).max_error(4000, cos_range=(cos_c, cos_c + 0.02))
+    table = ResponseTable(back, axis="critical", **kw)
+    critical = table.max_error(4000, cos_range=(cos_c, 1.0))
+    assert max(uniform.values()) > 1e-3, uniform
+    assert max(critical.values()) <= 1e-4, critical
+    # both sides in one table (as the plugin looks them up): each keeps its own cos axis
+    front = ResponseTable(PAPER, **kw)
+    joined = ResponseTable.joined([front, table])
+    wl, c = np.linspace(400.0, 430.0, 50), np.linspace(0.0, 1.0, 50)
+    np.testing.assert_array_equal(joined.lookup(wl, c, 0), front.lookup(wl, c))
+    np.testing.assert_array_equal(joined.lookup(wl, c, 1), table.lookup(wl, c))
+    with pytest.raises(ValueError, match="axis='critical'"):
+        ResponseTable(PAPER, axis="critical", **kw)           # from air: no critical angle
+
+
+def _plugin_channels(mi, bsdf, wavelengths, cos, front):
+    """The plugin's channels (R, T or the 8 polarized ones) at (wavelength lane, cos), NumPy."""
+    resp = bsdf.response
+    n = len(cos)
+    wl = mi.UnpolarizedSpectrum(*(mi.Float(np.full(n, w)) for w in wavelengths))
+    vals = resp.evaluate(wl, mi.Float(cos), mi.Bool(np.full(n, front)))
+    return np.stack([_arr(v) for v in vals], axis=-1)            # (lanes, n, channels)
+
+
+def test_both_sides_meet_the_table_bound_across_the_critical_angle():
+    """The plugin's channels (spectral: R, T; polarized: all 8) against the float64 exact
+    recursion, from both sides, at angles packed around the critical angle (+-0.02 in cos,
+    down to 1e-6 from it) and across [0, 1]: within the 1e-4 bound everywhere. Polarized, the
+    substrate side uses its CriticalAxis table where light gets out and the exact recursion
+    beyond the critical angle (guided modes there turn the phases too fast for a table)."""
+    from calidea_mi.optics.table import exact_channels
+    cos_c = np.sqrt(1 - (1 / 1.56) ** 2)
+    near = cos_c + np.concatenate([np.linspace(-0.02, 0.02, 801), [-1e-6, -1e-5, 1e-6, 1e-5]])
+    cos = np.float32(np.concatenate([near, np.linspace(0.0, 1.0, 201)])).astype(np.float64)
+    lanes = (361.0, 433.3, 517.9, 829.0)
+    for variant, mode in (("llvm_ad_spectral", "unpolarized"), ("llvm_ad_spectral_polarized", "polarized")):
         with mitsuba_variant(variant) as mi:
             bsdf = mi.load_dict(multilayer_bsdf(PAPER, method="table"))
             resp = bsdf.response
-            assert resp.back_by_reciprocity == (variant == "llvm_ad_spectral")
-            if variant.endswith("polarized"):
-                assert resp.tables[1] is None and resp.table_errors[1] > 1e-4   # refused, exact
-            si = _si(mi, theta, back=True)
-            bs, w = bsdf.sample(mi.BSDFContext(), si, 1e-6, mi.Point2f(0.5, 0.5))
-            value = _arr(w) * _arr(bs.pdf) if not variant.endswith("polarized") else None
-            if value is None:
-                value = np.array(w[0][0]) * _arr(bs.pdf)
-            np.testing.assert_allclose(value, R, atol=tol)
-            beyond = theta > np.arcsin(1 / 1.56) + 1e-3
-            np.testing.assert_allclose(value[:, beyond], 1.0, atol=1e-5)   # float32 weight x pdf
+            assert all(t is not None for t in resp.tables) or resp.back_by_reciprocity
+            if mode == "polarized":
+                assert resp.tables[1].axis is not None and resp.back_exact_below == pytest.approx(cos_c)
+            for front, side in ((True, PAPER), (False, PAPER.reversed())):
+                got = _plugin_channels(mi, bsdf, lanes, cos, front)
+                ref = exact_channels(side, np.array(lanes)[:, None], cos[None, :], mode)
+                err = np.abs(got - ref)
+                assert err.max() <= 1e-4, (variant, front, err.max(axis=(0, 1)))
+                if not front:
+                    beyond = cos < cos_c - 1e-6              # total reflection: R = 1, T = 0
+                    R = got[..., 0] if mode == "unpolarized" else 0.5 * (got[..., 0] + got[..., 1])
+                    np.testing.assert_allclose(R[:, beyond], 1.0, atol=1e-5)
 
 
 def test_all_variant_families_render_the_plugin():
@@ -452,8 +494,13 @@ def test_layer_counts_in_every_variant_family(variant):
                 continue   # one path at a time in Python: 1000 layers cost ~0.1 s per sample here
             stack = Stack.paper(n_layers=n)
             # RGB / mono tables integrate 471 wavelengths x 512 angles in NumPy (10 s for 100
-            # layers, ~70 s per side for 1000, with a progress bar): those cases check the exact path
-            opts = {"method": "exact", "rgb_wavelengths": 4} if n >= 100 and not mi.is_spectral else {}
+            # layers, ~70 s per side for 1000, with a progress bar): those cases check the exact path.
+            # A coarse table grid (16x fewer nodes than the default): each side still takes the
+            # table where its measured error meets the bound (few layers) and falls back to the
+            # exact recursion where it does not (predicted hopeless: not even built); the default
+            # grid's built-then-refused fallback is the render below.
+            opts = ({"method": "exact", "rgb_wavelengths": 4} if n >= 100 and not mi.is_spectral else
+                    {"table_step_nm": 1.0, "table_cos_samples": 128})
             bsdf = mi.load_dict(multilayer_bsdf(stack, **opts))
             for back in (False, True):
                 if scalar:
@@ -475,8 +522,13 @@ def test_layer_counts_in_every_variant_family(variant):
                     # float32 kernels: 1000 layers accumulate ~4000 rad of phase, whose float32
                     # rounding moves the sharp fringes (measured max 2.2e-3 over these 960 values)
                     np.testing.assert_allclose(R, ref, atol=5e-3 if n == 1000 else 3e-4, err_msg=f"{n} layers")
-        # a tiny render with the stack that crashed (after the loads above, in the same process)
-        img = np.array(mi.render(mi.load_dict(_lit_plane(mi, multilayer_bsdf(Stack.paper(17)))), spp=2))
+        # a tiny render with the stack that crashed (after the loads above, in the same process):
+        # the default grid, whose 17-layer front table is built, measured and refused (exact)
+        scene = mi.load_dict(_lit_plane(mi, multilayer_bsdf(Stack.paper(17))))
+        if mi.is_spectral and not scalar:
+            resp = scene.shapes()[0].bsdf().response
+            assert resp.tables[0] is None and resp.table_errors[0] > 1e-4
+        img = np.array(mi.render(scene, spp=2))
         assert np.all(np.isfinite(img)) and 0 < img.mean() <= 1.0 + 1e-3, img.mean()
 
 

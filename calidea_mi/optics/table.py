@@ -5,8 +5,11 @@ For stacks that are uniform over a surface, one exact float64 solve per grid nod
 replaces the layer recursion in the render kernel by lookups. A table holds one or more stacks
 (e.g. a stack seen from its front and from its substrate), each on the same grid:
 
-* the **cos theta** axis (incident medium) is uniform over [0, 1] and linearly interpolated
-  (:func:`grid_cell` + :func:`lerp`, written once for NumPy and Dr.Jit);
+* the **cos theta** axis (incident medium) is linearly interpolated on nodes uniform in a
+  coordinate u in [0, 1] (:func:`grid_cell` + :func:`lerp`, written once for NumPy and Dr.Jit):
+  ``axis="cos"`` (default) u = cos theta; ``axis="critical"`` (incidence from the denser
+  medium, e.g. a stack seen from its substrate) the coordinate of :class:`CriticalAxis`, in
+  which the response has no kink at the critical angle;
 * the **wavelength** axis is either a uniform grid, interpolated too (the plugins: any
   wavelength Mitsuba samples), or a list of nodes looked up by index (the forward engine's
   quadrature nodes; the RGB channels of :meth:`ResponseTable.weighted`).
@@ -36,7 +39,7 @@ from ..spectral import MITSUBA_RANGE_NM
 from .drjit_backend import LOOP_LAYERS
 from .stack import Stack
 
-__all__ = ["ResponseTable", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
+__all__ = ["ResponseTable", "CriticalAxis", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
 
 CHANNELS = {
     "unpolarized": ("R", "T"),
@@ -69,6 +72,105 @@ def grid_cell(x, n: int, lo: float = 0.0, hi: float = 1.0):
 def lerp(a, b, w):
     """a (1 - w) + b w, for NumPy and Dr.Jit values alike."""
     return a + (b - a) * w
+
+
+def cos_squared_minus(cos_theta, cos_critical: float):
+    """cos^2 - cos_critical^2 = (kz_t / n_i)^2, accurate near the critical angle in float32
+    too: as (cos - c_hi - c_lo) (cos + cos_critical), c_hi + c_lo = cos_critical with c_hi a
+    float32 (cos - c_hi is then exact), where 1 - ratio^2 sin^2 would lose all its digits
+    (an error of 1e-7 there is 3e-4 in kz_t, 1e-3 in T)."""
+    hi = float(np.float32(cos_critical))
+    return ((cos_theta - hi) - (cos_critical - hi)) * (cos_theta + cos_critical)
+
+
+#: Share of a :class:`CriticalAxis`' nodes beyond the critical angle.
+TIR_SHARE = 0.1
+
+
+class CriticalAxis:
+    """The cos theta axis of a table for light incident from the denser medium (index ratio
+    ``ratio`` = n_exit / n_incident < 1): nodes uniform in a coordinate u in [0, 1] in which the
+    response is smooth on both sides of the critical angle, with a node on it.
+
+    The response of a planar stack is an analytic function of the normal wavevectors of its
+    two semi-infinite media, kz_i = n_i cos theta (incident) and kz_t (exit), and of the
+    layers' kz only through kz^2; in cos theta it has a square-root kink where kz_t = 0 (the
+    critical angle, cos_c = sqrt(1 - ratio^2)). So:
+
+    * below the critical angle (cos theta >= cos_c, light gets out) u runs linearly in
+      cos theta_t = kz_t / n_t, the cosine in the exit medium, from u_c to 1;
+    * beyond it (total reflection, kz_t = i |kz_t|) (kz_i, |kz_t|) lies on a circle of radius
+      n_i cos_c, and u runs linearly in its angle phi = atan2(|kz_t|, kz_i), from u_c
+      (phi = 0, the critical angle) down to 0 (phi = pi / 2, grazing).
+
+    ``tir_share`` of the nodes lie beyond the critical angle, the node at the critical angle
+    has index ``node`` (u_c = node / (n - 1)). Light that gets out sees a smooth response (512
+    nodes, 10 % beyond: 5e-5 max in cos for the paper's stack seen from its substrate, order
+    2); beyond the critical angle a stack with layers denser than the exit medium guides
+    modes (frustrated total reflection): R = 1 but the phase of conj(r_s) r_p turns by 2 pi
+    over a few 1e-3 in cos, which no affordable table resolves (0.4 error at 1024 nodes).
+    :meth:`ResponseTable.max_error` with ``cos_range`` measures each part on its own.
+    """
+
+    def __init__(self, ratio: float, n_nodes: int, tir_share: float = TIR_SHARE):
+        if not (0.0 < ratio < 1.0):
+            raise ValueError(f"CriticalAxis needs an index ratio n_exit / n_incident in (0, 1), got {ratio!r}")
+        if n_nodes < 3:
+            raise ValueError(f"a CriticalAxis needs >= 3 cos nodes, got {n_nodes!r}")
+        self.ratio = float(ratio)
+        self.cos_critical = math.sqrt(1.0 - self.ratio ** 2)
+        self.node = min(max(int(round(tir_share * (n_nodes - 1))), 1), n_nodes - 2)
+        self.u_critical = self.node / (n_nodes - 1)
+
+    def coordinate(self, cos_theta):
+        """u of ``cos_theta`` (incident medium, NumPy or Dr.Jit, clipped to [0, 1])."""
+        uc = self.u_critical
+        if _is_drjit(cos_theta):
+            import drjit as dr
+            c = dr.clip(cos_theta, 0.0, 1.0)
+            q = cos_squared_minus(c, self.cos_critical)       # (kz_t / n_i)^2
+            out = uc + (1.0 - uc) / self.ratio * dr.safe_sqrt(q)
+            tir = uc - uc * (2.0 / math.pi) * dr.atan2(dr.safe_sqrt(-q), c)
+            return dr.select(q >= 0, out, tir)
+        c = np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0)
+        q = cos_squared_minus(c, self.cos_critical)
+        return np.where(q >= 0, uc + (1.0 - uc) / self.ratio * np.sqrt(np.maximum(q, 0.0)),
+                        uc * (1.0 - (2.0 / math.pi) * np.arctan2(np.sqrt(np.maximum(-q, 0.0)), c)))
+
+    def cos_theta(self, u) -> np.ndarray:
+        """cos theta (incident medium) at coordinate ``u`` (NumPy): the inverse of :meth:`coordinate`."""
+        u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0)
+        uc = self.u_critical
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos_t = (u - uc) / (1.0 - uc)
+            out = np.sqrt(1.0 - self.ratio ** 2 * (1.0 - cos_t ** 2))
+            tir = self.cos_critical * np.cos((1.0 - u / uc) * (math.pi / 2))
+        return np.clip(np.where(u >= uc, out, tir), 0.0, 1.0)
+
+def critical_ratio(stacks) -> float | None:
+    """n_substrate / n_incident common to ``stacks`` where it is below 1 (both media
+    non-dispersive, the substrate lossless): the ``ratio`` of their :class:`CriticalAxis`;
+    None where they have no (common) critical angle."""
+    ratios = set()
+    for s in stacks:
+        if not (s.incident.is_constant() and s.substrate.is_constant()) or s.substrate.k != 0:
+            return None
+        ratios.add(s.substrate.n / s.incident.n)
+    ratio = ratios.pop() if len(ratios) == 1 else None
+    return ratio if ratio is not None and 0.0 < ratio < 1.0 else None
+
+
+def _axis(stacks, axis: str, n_nodes: int) -> CriticalAxis | None:
+    """The coordinate map of ``axis`` (None: u = cos theta); a one-line error if it cannot apply."""
+    if axis == "cos":
+        return None
+    if axis != "critical":
+        raise ValueError(f"axis must be 'cos' or 'critical', got {axis!r}")
+    ratio = critical_ratio(stacks)
+    if ratio is None:
+        raise ValueError("axis='critical' needs stacks seen from a denser medium (one common ratio "
+                         "n_substrate / n_incident < 1, non-dispersive media, lossless substrate)")
+    return CriticalAxis(ratio, n_nodes)
 
 
 def _channels_from_response(resp, mode: str) -> np.ndarray:
@@ -151,11 +253,14 @@ class ResponseTable:
         Which channels to store (see the module docstring).
     wavelength_nodes_nm : array_like, optional
         Instead of the uniform grid: wavelengths [nm] looked up by node index, not interpolated.
+    axis : {"cos", "critical"}
+        Nodes uniform in cos theta, or in the :class:`CriticalAxis` coordinate (stacks seen from
+        the denser medium: no interpolation kink at the critical angle).
     """
 
     def __init__(self, stacks: Stack | Sequence[Stack], wavelength_range_nm=MITSUBA_RANGE_NM,
                  wavelength_step_nm: float = 0.25, cos_samples: int = 512, mode: str = "unpolarized", *,
-                 wavelength_nodes_nm=None, skip=()):
+                 wavelength_nodes_nm=None, skip=(), axis: str = "cos"):
         lo, hi = _check_settings(mode, wavelength_range_nm, wavelength_step_nm, cos_samples)
         self.stacks = [stacks] if isinstance(stacks, Stack) else list(stacks)
         if not self.stacks or not all(isinstance(s, Stack) for s in self.stacks):
@@ -168,7 +273,13 @@ class ResponseTable:
             self.wavelength_nm = np.asarray(wavelength_nodes_nm, dtype=np.float64).ravel()
             if self.wavelength_nm.size < 1 or not np.all(self.wavelength_nm > 0):
                 raise ValueError("wavelength_nodes_nm must be one or more positive wavelengths [nm]")
-        self.cos_theta = np.linspace(0.0, 1.0, int(cos_samples))
+        mapping = _axis(self.stacks, axis, int(cos_samples))
+        #: per table, the coordinate map of its cos axis (None: nodes uniform in cos theta)
+        self.axes = [mapping] * len(self.stacks)
+        u = np.linspace(0.0, 1.0, int(cos_samples))
+        #: cos theta (incident medium) at the nodes (per table, (n_tables, n_cos), for a
+        #: :meth:`joined` table whose tables have different axes)
+        self.cos_theta = u if mapping is None else mapping.cos_theta(u)
         #: float64 values, shape (n_tables, n_wavelengths, n_cos, n_channels)
         shape = (len(self.wavelength_nm), len(self.cos_theta), len(CHANNELS[mode]))
         self.values = np.stack([np.zeros(shape) if t in skip else
@@ -183,20 +294,52 @@ class ResponseTable:
     @classmethod
     def _from_values(cls, like: "ResponseTable", values: np.ndarray, weights) -> "ResponseTable":
         t = cls.__new__(cls)
-        t.stacks, t.mode, t.cos_theta = like.stacks, like.mode, like.cos_theta
+        t.stacks, t.mode, t.cos_theta, t.axes = like.stacks, like.mode, like.cos_theta, like.axes
         t.interpolated = False
         t.wavelength_nm = like.wavelength_nm
         t.values, t.weights, t._drjit, t.skipped = values, weights, {}, like.skipped
         return t
 
+    @classmethod
+    def joined(cls, tables: Sequence["ResponseTable"]) -> "ResponseTable":
+        """One table holding the tables of ``tables`` in order (same wavelength grid, mode and
+        number of cos nodes; their cos axes may differ), so that a kernel looks any of them up
+        with one set of gathers (``table`` a ``UInt32`` per lane)."""
+        first = tables[0]
+        for t in tables[1:]:
+            if (t.mode != first.mode or t.n_cos != first.n_cos or t.interpolated != first.interpolated
+                    or not np.array_equal(t.wavelength_nm, first.wavelength_nm) or t.weights is not None):
+                raise ValueError("joined() needs tables of one mode, wavelength grid and cos node count")
+        out = cls._from_values(first, np.concatenate([t.values for t in tables]), None)
+        out.interpolated = first.interpolated
+        out.stacks = [s for t in tables for s in t.stacks]
+        out.axes = [a for t in tables for a in t.axes]
+        out.skipped = frozenset(k + sum(len(u.stacks) for u in tables[:n]) for n, t in enumerate(tables)
+                                for k in t.skipped)
+        out.cos_theta = (first.cos_theta if all(a is out.axes[0] for a in out.axes) else
+                         np.stack([np.broadcast_to(t.cos_theta, (len(t.stacks), t.n_cos)) for t in tables]
+                                  ).reshape(len(out.axes), -1))
+        return out
+
+    @property
+    def axis(self) -> CriticalAxis | None:
+        """The cos axis' coordinate map common to all tables (None: uniform in cos theta)."""
+        if any(a is not self.axes[0] for a in self.axes):
+            raise ValueError("the tables of this joined table have different cos axes: see .axes")
+        return self.axes[0]
+
     @staticmethod
-    def pilot_error(stack: Stack, wavelengths_nm, cos_samples: int, mode: str = "polarized", probes: int = 8) -> float:
+    def pilot_error(stack: Stack, wavelengths_nm, cos_samples: int, mode: str = "polarized", probes: int = 8,
+                    axis: str = "cos") -> float:
         """Estimated max interpolation error of a table of ``stack`` with ``cos_samples``
-        nodes, from the exact values at the nodes and midpoints of a few wavelengths: cheap,
-        so a table that could not meet its bound is never built."""
+        nodes (on ``axis``), from the exact values at the nodes and midpoints of a few
+        wavelengths: cheap, so a table that could not meet its bound is never built."""
         wl = np.asarray(wavelengths_nm, dtype=np.float64).ravel()
         wl = wl[np.linspace(0, len(wl) - 1, min(probes, len(wl))).astype(int)]
         grid = np.linspace(0.0, 1.0, 2 * cos_samples - 1)         # nodes and midpoints
+        mapping = _axis([stack], axis, cos_samples)
+        if mapping is not None:
+            grid = mapping.cos_theta(grid)
         v = exact_channels(stack, wl[:, None], grid[None, :], mode)
         mid = 0.5 * (v[:, 0:-1:2] + v[:, 2::2])
         return float(np.max(np.abs(mid - v[:, 1::2])))
@@ -217,11 +360,36 @@ class ResponseTable:
 
     @property
     def n_cos(self) -> int:
-        return len(self.cos_theta)
+        return self.cos_theta.shape[-1]
 
     @property
     def nbytes_float32(self) -> int:
         return self.values.size * 4
+
+    def coordinate(self, cos_theta, table=0):
+        """The grid coordinate u in [0, 1] of ``cos_theta`` (NumPy or Dr.Jit) on the cos axis of
+        ``table`` (an int or, per lane, an array): the nodes are uniform in u (u = cos theta
+        unless that table has a :class:`CriticalAxis`)."""
+        on = lambda a: cos_theta if a is None else a.coordinate(cos_theta)
+        axes = self.axes
+        if all(a is axes[0] for a in axes):
+            return on(axes[0])
+        if isinstance(table, (int, np.integer)):
+            return on(axes[table])
+        select = np.where
+        if _is_drjit(cos_theta):
+            import drjit as dr
+            select = dr.select
+        u = on(axes[0])
+        for t in range(1, len(axes)):
+            if axes[t] is not axes[0]:
+                u = select(table == t, on(axes[t]), u)
+        return u
+
+    def cell(self, cos_theta, table=0):
+        """Grid cell ``j`` and weight ``w`` of ``cos_theta`` on the cos axis of ``table`` (see
+        :func:`grid_cell`)."""
+        return grid_cell(self.coordinate(cos_theta, table), self.n_cos)
 
     # ---------------------------------------------------------------- NumPy lookup
     def lookup(self, wavelength_nm, cos_theta, table: int = 0) -> np.ndarray:
@@ -232,7 +400,7 @@ class ResponseTable:
                                     np.asarray(cos_theta, dtype=np.float64))
         wl_grid = self.wavelength_nm
         i, wi = grid_cell(wl, len(wl_grid), wl_grid[0], wl_grid[-1])
-        j, wj = grid_cell(c, self.n_cos)
+        j, wj = self.cell(c, table)
         v = self.values[table]
         a = lerp(v[i, j], v[i, j + 1], wj[..., None])
         b = lerp(v[i + 1, j], v[i + 1, j + 1], wj[..., None])
@@ -242,7 +410,7 @@ class ResponseTable:
         """Interpolation in cos(theta) at wavelength node indices (NumPy); shape + (n_channels,)."""
         node, c, table = np.broadcast_arrays(np.asarray(node), np.asarray(cos_theta, dtype=np.float64),
                                              np.asarray(table))
-        j, w = grid_cell(c, self.n_cos)
+        j, w = self.cell(c, table)
         v = self.values
         return lerp(v[table, node, j], v[table, node, j + 1], w[..., None])
 
@@ -274,11 +442,12 @@ class ResponseTable:
             out.append(float(np.max(np.abs(approx - self.exact(t, wl, c)))))
         return out
 
-    def max_error(self, n_probe: int = 20000, seed: int = 0) -> dict:
-        """Max |table - exact| per channel (over all stacks) at random points."""
+    def max_error(self, n_probe: int = 20000, seed: int = 0, cos_range=(0.0, 1.0)) -> dict:
+        """Max |table - exact| per channel (over all stacks) at random points, cos theta in
+        ``cos_range`` (e.g. either side of a :class:`CriticalAxis`' critical angle)."""
         rng = np.random.default_rng(seed)
         wl = rng.uniform(self.wavelength_nm[0], self.wavelength_nm[-1], n_probe)
-        c = rng.uniform(0.0, 1.0, n_probe)
+        c = rng.uniform(float(cos_range[0]), float(cos_range[1]), n_probe)
         err = np.zeros(len(self.channels))
         for t in range(len(self.stacks)):
             err = np.maximum(err, np.max(np.abs(self.lookup(wl, c, t) - self.exact(t, wl, c)), axis=0))
@@ -309,26 +478,49 @@ class ResponseTable:
         shaped like ``wavelength_nm`` (``Float`` or a Mitsuba ``Spectrum``, lanes one by one);
         ``table`` an int or a ``UInt32`` array."""
         import drjit as dr
+        cell = self.cell(cos_theta, table)               # once for all lanes
         if dr.depth_v(wavelength_nm) > 1:
-            lanes = [self.lookup_drjit(wavelength_nm[i], cos_theta, table) for i in range(len(wavelength_nm))]
+            lanes = [self._lookup_lane(wavelength_nm[i], cell, table) for i in range(len(wavelength_nm))]
             Spectrum = type(wavelength_nm)
             return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(self.channels))]
+        return self._lookup_lane(wavelength_nm, cell, table)
+
+    def _lookup_lane(self, wavelength_nm, cell, table):
+        """:meth:`lookup_drjit` of one ``Float`` of wavelengths, at the cos cell ``cell``."""
         Float = type(wavelength_nm)
         n_wl = len(self.wavelength_nm)
         i, wi = grid_cell(wavelength_nm, n_wl, float(self.wavelength_nm[0]), float(self.wavelength_nm[-1]))
-        j, wj = grid_cell(cos_theta, self.n_cos)
+        j, wj = cell
         row = table * n_wl + i
-        chans = range(len(self.channels))
-        below = self._gather_row(Float, row, j, wj, chans)
-        above = self._gather_row(Float, row + 1, j, wj, chans)
+        below = self._gather_nodes(Float, row, j, wj)
+        above = self._gather_nodes(Float, row + 1, j, wj)
         return [lerp(a, b, wi) for a, b in zip(below, above)]
+
+    def _gather_nodes(self, Float, row, j, w):
+        """All channels at flat row ``row`` (table * n_wl + wavelength), lerped in cos between
+        nodes j and j + 1. A node's channels are contiguous: one packet gather per node
+        (Dr.Jit's ``PacketOps``: aligned loads and a transpose, not one gather per channel;
+        measured: the polarized lookup ~1.4x faster). A layout with a grid cell's four corners
+        contiguous (4x the memory, one packet per lookup) measured no faster."""
+        import sys
+
+        import drjit as dr
+        self.prepare_drjit(Float)
+        data = self._drjit[Float]
+        n_ch = self.values.shape[-1]
+        ArrayXf = sys.modules[Float.__module__].ArrayXf
+        node = row * self.n_cos + j
+        width = dr.width(node)
+        lo = dr.gather(ArrayXf, data, node, shape=(n_ch, width))
+        hi = dr.gather(ArrayXf, data, node + 1, shape=(n_ch, width))
+        return [lerp(lo[c], hi[c], w) for c in range(n_ch)]
 
     def lookup_node_drjit(self, node, cos_theta, table=0, channels=None, channel_offset=0):
         """Interpolation in cos(theta) at wavelength node indices in a kernel: a list of the
         ``channels`` (indices, default all; each shifted by ``channel_offset``, an int or a
         ``UInt32`` array) as arrays of ``cos_theta``'s type."""
         Float = type(cos_theta)
-        j, w = grid_cell(cos_theta, self.n_cos)
+        j, w = self.cell(cos_theta, table)
         row = table * self.values.shape[1] + node
         chans = range(self.values.shape[-1]) if channels is None else channels
         return self._gather_row(Float, row, j, w, chans, channel_offset)
