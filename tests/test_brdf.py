@@ -259,3 +259,38 @@ def test_cli_brdf_writes_the_file_and_the_picture_and_refuses_bad_input(tmp_path
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and flag in err, err
     assert not (tmp_path / "y.nc").exists() and not (tmp_path / "t.nc").exists()
+
+
+def test_write_refuses_what_the_reader_refuses(dimpled15, tmp_path):
+    """write_brdf checks the file's contract before writing (a writer must not produce a file
+    load_brdf_table refuses): an incidence azimuth outside [0, 45], a missing variable; the
+    reader refuses NaN or negative lobes (a render would be poisoned), and so does the writer."""
+    outside = dimpled15.assign_coords(phi_i_deg=[100.0])
+    with pytest.raises(ValueError, match=r"phi_i_deg must lie in \[0, 45\]"):
+        write_brdf(outside, tmp_path / "phi.nc")
+    with pytest.raises(ValueError, match="'brdf_stderr' is missing"):
+        write_brdf(dimpled15.drop_vars("brdf_stderr"), tmp_path / "nostd.nc")
+    for value, what in ((np.nan, "NaN or infinite"), (-1.0, "negative")):
+        bad = dimpled15.copy(deep=True)
+        bad["brdf"].values[0, 0, 0, 0, 0] = value
+        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+            write_brdf(bad, tmp_path / "bad.nc")
+        bad.to_netcdf(tmp_path / "bad.nc", engine="h5netcdf")
+        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+            load_brdf_table(tmp_path / "bad.nc")
+        (tmp_path / "bad.nc").unlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("azimuth, folded", [("400", "40"), ("-10", "10"), ("50", "40")])
+def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, azimuth, folded):
+    """One incidence too: the file holds phi_i in [0, 45], so ``--azimuth 400`` is refused
+    before any work, in one line naming the flag, the value and the folded azimuth to use."""
+    from calidea_mi.cli import main
+    out = tmp_path / "b.nc"
+    assert main(["brdf", "--incidence", "20", "--azimuth", azimuth, "--rays", "64", "--quiet",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--azimuth" in err and azimuth in err, err
+    assert f"measure {folded} instead" in err, err
+    assert list(tmp_path.iterdir()) == []

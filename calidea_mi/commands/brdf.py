@@ -3,7 +3,7 @@ engine with a goniometer on the infinite lattice, written as the BRDF file (/BRD
 
 One incidence (``--incidence 15``, ``--azimuth 0``) writes ``--out`` (``.nc`` or ``.zarr``) and a
 PNG of the outgoing hemisphere in colour beside it; several (``--incidence 0 10 20`` and/or
-``--azimuth 0 22.5 45``, azimuths within [0, 45]: the lattice's C4v symmetry) write the table
+``--azimuth 0 22.5 45``; every azimuth within [0, 45]: the lattice's C4v symmetry) write the table
 over incidence in one file, point by point into ``--store`` if given (rerun to resume).
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ def add_arguments(p) -> None:
     """The flags of ``calidea brdf`` (``calidea brdf -h`` lists them)."""
     _common.add_incidence(p, default=[15.0], what="; several make a table")
     p.add_argument("--azimuth", nargs="+", default=["0"], metavar="DEG",
-                   help="incidence azimuth(s) [deg] from +x (default 0); a table's lie in [0, 45]")
+                   help="incidence azimuth(s) [deg] from +x in [0, 45] (C4v; default 0)")
     p.add_argument("--rays", default="1e6", metavar="N", help="source rays per incidence (default 1e6)")
     p.add_argument("--batches", default="8", metavar="N", help="independent batches for the error bars (default 8)")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
@@ -59,6 +59,19 @@ def _setup(args):
                          polarization=args.polarization)
 
 
+def _azimuths(values) -> np.ndarray:
+    """``--azimuth`` values [deg], each in the file's domain [0, 45] (the lattice's C4v
+    symmetry: the error names the folded azimuth that gives the same BRDF)."""
+    from ..multiscale.table import fold_azimuth
+    phis = np.array([_common.number("--azimuth", a) for a in values])
+    for phi in phis:
+        if not 0.0 <= phi <= 45.0:
+            folded = float(fold_azimuth(phi)[0])
+            raise ValueError(f"--azimuth must lie in [0, 45] deg (the square lattice's C4v domain), got "
+                             f"{phi:g}: measure {folded:g} instead (the same BRDF, outgoing directions mapped)")
+    return phis
+
+
 def _outputs(args, table: bool):
     """(file, PNG or None), checked before any work (naming the flag)."""
     from pathlib import Path
@@ -83,7 +96,7 @@ def run(args) -> int:
     from ..multiscale import brdf
     from ..multiscale.table import brdf_table, write_brdf
     thetas = _common.incidence_angles(args)
-    phis = np.array([_common.number("--azimuth", a) for a in args.azimuth])
+    phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
     setup = _setup(args)
     rays = _common.rays(args.rays)

@@ -208,6 +208,7 @@ def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
         raise OutputError(f"{name} {str(p)!r} exists; choose another name (outputs are never overwritten)")
     if ds.attrs.get("format") != FORMAT:
         raise ValueError(f"not a BRDF Dataset (format {ds.attrs.get('format')!r}, expected {FORMAT!r})")
+    _validate(ds, f"{name} {str(p)!r}")       # never write a file that load_brdf_table refuses
     if suffix == ".zarr":
         _write_zarr(ds, p)
         return p
@@ -282,3 +283,18 @@ def _validate(ds, where: str) -> None:
         e = ds[edge].values
         if abs(e[0]) > 1e-9 or abs(e[-1] - hi) > 1e-9 or not np.allclose(np.diff(e), np.diff(e)[0]):
             raise ValueError(f"{where}: {edge} must be uniform from 0 to {hi:g}")
+    _validate_values(ds, where)
+
+
+def _validate_values(ds, where: str) -> None:
+    """The lobe, its error bars, the delta weight and the albedo are finite and >= 0 (a NaN or
+    negative BRDF would poison every render that reads it); the flat share lies in [0, 1]."""
+    for name in ("brdf", "brdf_stderr", "delta_weight", "albedo", "albedo_stderr"):
+        a = ds[name].values
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: {name} has {int(np.count_nonzero(~np.isfinite(a)))} NaN or infinite values")
+        if a.size and float(a.min()) < 0:
+            raise ValueError(f"{where}: {name} has negative values (min {float(a.min()):g})")
+    share = float(ds["flat_share"].values)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"{where}: flat_share must lie in [0, 1], got {share:g}")
