@@ -294,3 +294,23 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     assert len(err.splitlines()) == 1 and "--azimuth" in err and azimuth in err, err
     assert f"measure {folded} instead" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(rays=0), "rays must be >= 8, got 0"), (dict(rays=1, batches=2), "rays must be >= 2, got 1"), (dict(batches=1), "batches must be >= 2, got 1"),
+    (dict(seed=-1), "seed must be >= 0, got -1"), (dict(setup="paper"), "setup must be a BrdfSetup, got str"),
+    (dict(flat="no"), "flat must be True or False, got 'no'"), (dict(preset="papr"), "preset must be one of 'paper'"),
+    (dict(wavelength_min_nm="a"), "wavelength_min_nm must be a finite number, got 'a'"),
+    (dict(wavelength_max_nm=300.0), "wavelength_max_nm must be > 380, got 300"),
+    (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90")])
+def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
+    """cm.brdf checks its arguments up front, one line naming the parameter and the value:
+    before, rays / batches / seed were checked only by the engine after the mesh was built
+    (``batches=1`` even ran, giving NaN error bars), ``flat="no"`` measured the flat stack and
+    ``setup="paper"`` failed with an AttributeError. No work starts (the mesh is never built)."""
+    import importlib
+    module = importlib.import_module("calidea_mi.multiscale.brdf")
+    monkeypatch.setattr(module, "_measure", lambda *a, **k: pytest.fail("work started"))
+    kwargs = {"rays": 2 ** 10, **kwargs}
+    with pytest.raises((ValueError, TypeError), match=message):
+        brdf(**kwargs)

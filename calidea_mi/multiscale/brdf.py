@@ -73,14 +73,18 @@ class BrdfSetup:
         put("surface", DimpleLattice.paper() if self.surface is None else self.surface)
         if not isinstance(self.surface, DimpleLattice):
             raise TypeError(f"surface must be a DimpleLattice, got {type(self.surface).__name__}")
+        if not isinstance(self.flat, bool):
+            raise TypeError(f"flat must be True or False, got {self.flat!r}")
+        if self.preset is not None:
+            from ..geometry.mesh import PRESETS
+            one_of("preset", self.preset, sorted(PRESETS))
         if self.surface.corrugation is not None or self.surface.n_cells != 1:
             raise ValueError("the BRDF needs one periodic cell with a flat ground (no corrugation_um, cells=(1, 1))")
         put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
-        if not 0 < self.wavelength_min_nm < self.wavelength_max_nm:
-            raise ValueError(f"wavelength range must be increasing and positive, got "
-                             f"{self.wavelength_min_nm!r}..{self.wavelength_max_nm!r}")
+        lo = finite_number("wavelength_min_nm", self.wavelength_min_nm, 0.0, strict_min=True)
+        finite_number("wavelength_max_nm", self.wavelength_max_nm, lo, strict_min=True)
         one_of("polarization", self.polarization, ("stokes", "average"))
         if self.normals is not None:
             one_of("normals", self.normals, ("geometric", "shading"))
@@ -109,6 +113,17 @@ class BrdfSetup:
         return sample, share, int(len(mesh.faces))
 
 
+def setup_with(setup, options: dict) -> BrdfSetup:
+    """``setup`` (a :class:`BrdfSetup`, or None: the default) with the BrdfSetup fields found in
+    ``options`` applied; those are removed from ``options`` (the rest go to the engine)."""
+    import dataclasses
+    if setup is not None and not isinstance(setup, BrdfSetup):
+        raise TypeError(f"setup must be a BrdfSetup, got {type(setup).__name__}")
+    names = {f.name for f in dataclasses.fields(BrdfSetup)}
+    fields = {k: options.pop(k) for k in list(options) if k in names}
+    return BrdfSetup(**fields) if setup is None else dataclasses.replace(setup, **fields)
+
+
 def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2 ** 20, batches: int = 8,
          seed: int = 0, setup: BrdfSetup | None = None, components: bool = True, progress: bool = False,
          **options):
@@ -135,17 +150,12 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
         ``phi_i_deg``; also ``delta_weight_mc`` (+ stderr), the Monte Carlo's flat specular
         share, and the forward engine's ledger in the attributes.
     """
-    import dataclasses
-    names = {f.name for f in dataclasses.fields(BrdfSetup)}
-    fields = {k: options.pop(k) for k in list(options) if k in names}
-    if setup is None:
-        setup = BrdfSetup(**fields)
-    elif fields:
-        setup = dataclasses.replace(setup, **fields)
-    theta = finite_number("incidence_deg", incidence_deg, 0.0)
-    if not theta < 90:
-        raise ValueError(f"incidence_deg must be in [0, 90), got {incidence_deg!r}")
+    setup = setup_with(setup, options)
+    theta = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
     phi = finite_number("azimuth_deg", azimuth_deg)
+    batches = whole_number("batches", batches, 2)          # the error bars need two batches
+    rays = whole_number("rays", rays, batches)
+    seed = whole_number("seed", seed, 0)
     from ..variants import require_jit_variant, use_variant
     with use_variant(require_jit_variant()):
         return _measure(theta, phi, rays, batches, seed, setup, components, progress, options)

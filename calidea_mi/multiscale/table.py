@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import FORMAT, BrdfSetup, brdf
+from .brdf import FORMAT, BrdfSetup, brdf, setup_with
 
 __all__ = ["brdf_table", "fold_azimuth", "write_brdf", "load_brdf_table", "DIMS"]
 
@@ -98,18 +98,16 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     components : bool
         Keep the per-bounce parts of the lobe.
     """
-    import dataclasses
     from ..studies import point_seed
     from ..validate import whole_number
-    names = {f.name for f in dataclasses.fields(BrdfSetup)}
-    fields = {k: options.pop(k) for k in list(options) if k in names}
-    setup = BrdfSetup(**fields) if setup is None else dataclasses.replace(setup, **fields)
+    setup = setup_with(setup, options)
     if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
         raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
                          f"got {setup.phi_step_deg!r}")
     thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
     phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
-    rays, batches = whole_number("rays", rays, 1), whole_number("batches", batches, 2)
+    batches = whole_number("batches", batches, 2)
+    rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
     ident = _identity(setup, thetas, phis, rays, batches, seed, components, options)
     points = list(itertools.product(range(len(thetas)), range(len(phis))))
