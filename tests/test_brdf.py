@@ -314,3 +314,25 @@ def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch
     kwargs = {"rays": 2 ** 10, **kwargs}
     with pytest.raises((ValueError, TypeError), match=message):
         brdf(**kwargs)
+
+
+def test_load_refuses_folders_truncated_and_foreign_files_in_one_line(dimpled15, tmp_path):
+    """load_brdf_table: a folder that is not a .zarr store (h5py's message ran over several
+    lines), a .zarr name that is a file, a truncated file, an empty one, another NetCDF, no
+    path at all: each one line naming the file (or the parameter)."""
+    import xarray as xr
+    good = write_brdf(dimpled15, tmp_path / "b.nc")
+    data = good.read_bytes()
+    (tmp_path / "cut.nc").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.nc").write_bytes(b"")
+    (tmp_path / "file.zarr").write_text("x")
+    (tmp_path / "folder.nc").mkdir()
+    xr.Dataset({"a": ("x", np.arange(3.0))}).to_netcdf(tmp_path / "other.nc", engine="h5netcdf")
+    for name, what in (("folder.nc", "not a BRDF file"), ("file.zarr", "not a BRDF file"),
+                       ("cut.nc", "not a readable BRDF file"), ("empty.nc", "not a readable BRDF file"),
+                       ("other.nc", "format None")):
+        with pytest.raises(ValueError, match=what) as e:
+            load_brdf_table(tmp_path / name)
+        assert len(str(e.value).splitlines()) == 1 and name in str(e.value), str(e.value)
+    with pytest.raises(TypeError, match="path must be a BRDF file name"):
+        load_brdf_table(None)

@@ -238,9 +238,13 @@ def load_brdf_table(path):
     """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing (one line naming the file)
     one whose ``format``, dims, variables or grids are not those of /BRDF_FORMAT.md."""
     import xarray as xr
+    if not isinstance(path, (str, Path)) or not str(path).strip():
+        raise TypeError(f"path must be a BRDF file name (.nc or .zarr), got {path!r}")
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{str(p)!r}: no such BRDF file")
+    if p.is_dir() != (p.suffix.lower() == ".zarr"):
+        raise ValueError(f"{str(p)!r} is not a BRDF file: a .zarr one is a folder, a .nc one a file")
     try:
         if p.suffix.lower() == ".zarr":
             with xr.open_zarr(p, consolidated=False) as ds:
@@ -249,7 +253,8 @@ def load_brdf_table(path):
             with xr.open_dataset(p, engine="h5netcdf") as ds:
                 ds = ds.load()
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {e})") from None
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {first})") from None
     _validate(ds, str(p))
     return ds
 
