@@ -302,12 +302,15 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     (dict(flat="no"), "flat must be True or False, got 'no'"), (dict(preset="papr"), "preset must be one of 'paper'"),
     (dict(wavelength_min_nm="a"), "wavelength_min_nm must be a finite number, got 'a'"),
     (dict(wavelength_max_nm=300.0), "wavelength_max_nm must be > 380, got 300"),
-    (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90")])
+    (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
+    (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
+    (dict(illumination="source"), "unknown or fixed option 'illumination'")])
 def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
     """cm.brdf checks its arguments up front, one line naming the parameter and the value:
     before, rays / batches / seed were checked only by the engine after the mesh was built
     (``batches=1`` even ran, giving NaN error bars), ``flat="no"`` measured the flat stack and
-    ``setup="paper"`` failed with an AttributeError. No work starts (the mesh is never built)."""
+    ``setup="paper"`` failed with an AttributeError, an unknown keyword failed in the engine
+    after the mesh was built. No work starts (the mesh is never built)."""
     import importlib
     module = importlib.import_module("calidea_mi.multiscale.brdf")
     monkeypatch.setattr(module, "_measure", lambda *a, **k: pytest.fail("work started"))

@@ -156,9 +156,28 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     batches = whole_number("batches", batches, 2)          # the error bars need two batches
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
+    _check_engine_options(options)
     from ..variants import require_jit_variant, use_variant
     with use_variant(require_jit_variant()):
         return _measure(theta, phi, rays, batches, seed, setup, components, progress, options)
+
+
+#: forward-engine options the measurement sets itself
+_FIXED_OPTIONS = ("sample", "source", "detector", "directions", "illumination", "polarization", "progress")
+
+
+def _check_engine_options(options: dict) -> None:
+    """Refuse, before any work, keywords that are neither BrdfSetup fields nor options of the
+    forward engine (or that the measurement fixes itself), naming them and what is allowed."""
+    import dataclasses
+    import inspect
+    from ..spectrometer.forward import ForwardEngine
+    allowed = [k for k in inspect.signature(ForwardEngine).parameters if k not in _FIXED_OPTIONS]
+    bad = [k for k in options if k not in allowed]
+    if bad:
+        fields = ", ".join(f.name for f in dataclasses.fields(BrdfSetup))
+        raise TypeError(f"unknown or fixed option {bad[0]!r}: give BrdfSetup fields ({fields}) or forward-engine "
+                        f"options ({', '.join(allowed)})")
 
 
 def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, progress, options):
