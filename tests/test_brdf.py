@@ -339,3 +339,22 @@ def test_load_refuses_folders_truncated_and_foreign_files_in_one_line(dimpled15,
         assert len(str(e.value).splitlines()) == 1 and name in str(e.value), str(e.value)
     with pytest.raises(TypeError, match="path must be a BRDF file name"):
         load_brdf_table(None)
+
+
+def test_cli_brdf_leaves_nothing_when_the_plot_fails(tmp_path, jit, capsys, monkeypatch):
+    """The file and its PNG are written both or neither: a plot that fails (here: made to)
+    leaves no BRDF file behind (before, the .nc was already written, and a rerun was refused
+    because it existed), and the error is one line."""
+    import calidea_mi.multiscale.plot as plot
+    from calidea_mi.cli import main
+
+    def broken(ds, path, title=None):
+        raise RuntimeError("matplotlib failed")
+    monkeypatch.setattr(plot, "plot_hemisphere", broken)
+    out = tmp_path / "b.nc"
+    fast = ["--preset", "paper", "--theta-step", "30", "--phi-step", "90", "--bin-nm", "200",
+            "--rays", "1024", "--batches", "2", "--quiet"]
+    assert main(["brdf", "--incidence", "20", "--out", str(out)] + fast) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "matplotlib failed" in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -94,7 +94,7 @@ def run(args) -> int:
     """Run ``calidea brdf`` on the parsed ``args``; returns the exit status."""
     from .. import files
     from ..multiscale import brdf
-    from ..multiscale.table import brdf_table, write_brdf
+    from ..multiscale.table import brdf_table
     thetas = _common.incidence_angles(args)
     phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
@@ -116,13 +116,23 @@ def run(args) -> int:
             ds = brdf(float(thetas[0]), float(phis[0]), rays=rays, batches=batches, seed=seed, setup=setup,
                       progress=not args.quiet)
         ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
-        write_brdf(ds, out, name="--out")
-        if png is not None:
-            from ..multiscale.plot import plot_hemisphere
-            with files.atomic_path(png, "the plot") as tmp:
-                plot_hemisphere(ds, tmp)
+        _write(ds, out, png)
     _report(ds, out, png)
     return 0
+
+
+def _write(ds, out, png) -> None:
+    """The BRDF file and its PNG, both or neither: the PNG is drawn first (into a temporary file,
+    renamed into place only after the file is written), so a failing plot leaves no file."""
+    from .. import files
+    from ..multiscale.table import write_brdf
+    if png is None:
+        write_brdf(ds, out, name="--out")
+        return
+    from ..multiscale.plot import plot_hemisphere
+    with files.atomic_path(png, "the plot") as tmp:
+        plot_hemisphere(ds, tmp)
+        write_brdf(ds, out, name="--out")
 
 
 def _report(ds, out, png) -> None:
