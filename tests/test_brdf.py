@@ -358,3 +358,20 @@ def test_cli_brdf_leaves_nothing_when_the_plot_fails(tmp_path, jit, capsys, monk
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "matplotlib failed" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (30.0, 90.0)])
+def test_projected_solid_angle_is_the_integral_of_cos_theta(theta_step, phi_step):
+    """A bin's projected solid angle is the integral of cos(theta) sin(theta) dtheta dphi over
+    it (midpoint rule, independent of the closed form); the hemisphere's adds up to pi."""
+    from calidea_mi.multiscale import HemisphereBins
+    bins = HemisphereBins(theta_step, phi_step)
+    psa = bins.projected_solid_angle()
+    n = 2000
+    for i in (0, bins.n_theta // 2, bins.n_theta - 1):
+        t0, t1 = np.radians(bins.theta_edges_deg[i:i + 2])
+        t = t0 + (np.arange(n) + 0.5) * (t1 - t0) / n
+        integral = np.sum(np.cos(t) * np.sin(t)) * (t1 - t0) / n * math.radians(phi_step)
+        np.testing.assert_allclose(psa[i], integral, rtol=1e-5)
+    assert psa.shape == (bins.n_theta, bins.n_phi)
+    assert abs(psa.sum() - math.pi) < 1e-12
