@@ -375,3 +375,15 @@ def test_projected_solid_angle_is_the_integral_of_cos_theta(theta_step, phi_step
         np.testing.assert_allclose(psa[i], integral, rtol=1e-5)
     assert psa.shape == (bins.n_theta, bins.n_phi)
     assert abs(psa.sum() - math.pi) < 1e-12
+
+
+def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
+    """``--incidence 10 10`` (or brdf_table([10, 10])) used to be merged silently into one
+    point, and the table then had no PNG: a repeated value is refused, naming it and the flag."""
+    from calidea_mi.cli import main
+    with pytest.raises(ValueError, match="theta_i_deg repeats 10: give each incidence once"):
+        brdf_table([10.0, 20.0, 10.0], rays=64, batches=2)
+    assert main(["brdf", "--incidence", "10", "10", "--rays", "64", "--quiet", "--out", str(tmp_path / "t.nc")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--incidence repeats 10" in err, err
+    assert list(tmp_path.iterdir()) == []

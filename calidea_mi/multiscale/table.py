@@ -69,7 +69,12 @@ def fold_azimuth(phi_deg):
 
 
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
-    v = np.unique(np.asarray(values, dtype=np.float64).ravel())
+    """The sorted grid of ``values`` [deg], each finite, in [lo, hi] (or [lo, hi)), none repeated."""
+    given = np.asarray(values, dtype=np.float64).ravel()
+    v = np.unique(given)
+    if v.size < given.size:
+        twice = sorted({float(x) for x in given if np.count_nonzero(given == x) > 1})
+        raise ValueError(f"{name} repeats {', '.join(f'{x:g}' for x in twice)}: give each incidence once")
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
         shown = ", ".join(f"{x:g}" for x in np.asarray(values, dtype=np.float64).ravel())
         raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
