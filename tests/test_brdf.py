@@ -387,3 +387,17 @@ def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--incidence repeats 10" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_store_with_a_damaged_record_is_refused_in_one_line(tmp_path, monkeypatch):
+    """A store whose brdf_table.json is not its record (damaged, or another tool's file) is
+    refused naming the store (it raised a bare JSONDecodeError), and nothing is measured."""
+    import calidea_mi.multiscale.table as table
+    monkeypatch.setattr(table, "brdf", lambda *a, **k: pytest.fail("measured"))
+    for text in ("{not json", "[1, 2]"):
+        store = tmp_path / f"st{len(text)}"
+        store.mkdir()
+        (store / "brdf_table.json").write_text(text)
+        with pytest.raises(ValueError, match=r"store .*st\d+.*: brdf_table.json is not a BRDF table store's record"):
+            brdf_table([10.0, 20.0], rays=64, batches=2, store=store)
+        assert [p.name for p in store.iterdir()] == ["brdf_table.json"]

@@ -156,7 +156,13 @@ def _run_in_store(path: Path, ident: dict, points, measure, on_point, thetas, ph
         path.mkdir(parents=True, exist_ok=True)
         marker = path / "brdf_table.json"
         if marker.exists():
-            old = json.loads(marker.read_text())
+            try:
+                old = json.loads(marker.read_text())
+            except (ValueError, UnicodeDecodeError):
+                old = None
+            if not isinstance(old, dict):
+                raise OutputError(f"store {str(path)!r}: {marker.name} is not a BRDF table store's record; "
+                                  f"choose another folder")
             if old.get("id") != ident["id"]:
                 raise OutputError(f"store {str(path)!r} holds another BRDF table; rerun the same table to "
                                   f"resume it, or choose another folder")
