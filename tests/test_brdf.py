@@ -401,3 +401,15 @@ def test_a_store_with_a_damaged_record_is_refused_in_one_line(tmp_path, monkeypa
         with pytest.raises(ValueError, match=r"store .*st\d+.*: brdf_table.json is not a BRDF table store's record"):
             brdf_table([10.0, 20.0], rays=64, batches=2, store=store)
         assert [p.name for p in store.iterdir()] == ["brdf_table.json"]
+
+
+def test_cli_brdf_refuses_a_store_that_is_the_output(tmp_path, capsys):
+    """``--store t.zarr --out t.zarr`` created the store folder at --out's path, then refused
+    with "being written by another run" (the run's own lock on --out) and left the empty
+    folder behind: now one line saying the two are the same path, and nothing created."""
+    from calidea_mi.cli import main
+    same = str(tmp_path / "t.zarr")
+    assert main(["brdf", "--incidence", "10", "20", "--rays", "64", "--quiet", "--store", same, "--out", same]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--store and --out are the same path" in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -86,6 +86,9 @@ def _outputs(args, table: bool):
         raise ValueError(f"the plot {str(png)!r} beside --out exists; choose another --out or --no-plot")
     files.check_outputs({"--out": out, "the plot": png})
     if args.store is not None:
+        if Path(args.store).resolve() == out.resolve():
+            raise ValueError(f"--store and --out are the same path {str(out)!r}; the store is a folder of "
+                             f"points, --out the assembled file: give two names")
         files.output_folder(args.store, "--store")
     return out, png
 
