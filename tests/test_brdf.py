@@ -259,3 +259,157 @@ def test_cli_brdf_writes_the_file_and_the_picture_and_refuses_bad_input(tmp_path
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and flag in err, err
     assert not (tmp_path / "y.nc").exists() and not (tmp_path / "t.nc").exists()
+
+
+def test_write_refuses_what_the_reader_refuses(dimpled15, tmp_path):
+    """write_brdf checks the file's contract before writing (a writer must not produce a file
+    load_brdf_table refuses): an incidence azimuth outside [0, 45], a missing variable; the
+    reader refuses NaN or negative lobes (a render would be poisoned), and so does the writer."""
+    outside = dimpled15.assign_coords(phi_i_deg=[100.0])
+    with pytest.raises(ValueError, match=r"phi_i_deg must lie in \[0, 45\]"):
+        write_brdf(outside, tmp_path / "phi.nc")
+    with pytest.raises(ValueError, match="'brdf_stderr' is missing"):
+        write_brdf(dimpled15.drop_vars("brdf_stderr"), tmp_path / "nostd.nc")
+    for value, what in ((np.nan, "NaN or infinite"), (-1.0, "negative")):
+        bad = dimpled15.copy(deep=True)
+        bad["brdf"].values[0, 0, 0, 0, 0] = value
+        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+            write_brdf(bad, tmp_path / "bad.nc")
+        bad.to_netcdf(tmp_path / "bad.nc", engine="h5netcdf")
+        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+            load_brdf_table(tmp_path / "bad.nc")
+        (tmp_path / "bad.nc").unlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("azimuth, folded", [("400", "40"), ("-10", "10"), ("50", "40")])
+def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, azimuth, folded):
+    """One incidence too: the file holds phi_i in [0, 45], so ``--azimuth 400`` is refused
+    before any work, in one line naming the flag, the value and the folded azimuth to use."""
+    from calidea_mi.cli import main
+    out = tmp_path / "b.nc"
+    assert main(["brdf", "--incidence", "20", "--azimuth", azimuth, "--rays", "64", "--quiet",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--azimuth" in err and azimuth in err, err
+    assert f"measure {folded} instead" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(rays=0), "rays must be >= 8, got 0"), (dict(rays=1, batches=2), "rays must be >= 2, got 1"), (dict(batches=1), "batches must be >= 2, got 1"),
+    (dict(seed=-1), "seed must be >= 0, got -1"), (dict(setup="paper"), "setup must be a BrdfSetup, got str"),
+    (dict(flat="no"), "flat must be True or False, got 'no'"), (dict(preset="papr"), "preset must be one of 'paper'"),
+    (dict(wavelength_min_nm="a"), "wavelength_min_nm must be a finite number, got 'a'"),
+    (dict(wavelength_max_nm=300.0), "wavelength_max_nm must be > 380, got 300"),
+    (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
+    (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
+    (dict(illumination="source"), "unknown or fixed option 'illumination'")])
+def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
+    """cm.brdf checks its arguments up front, one line naming the parameter and the value:
+    before, rays / batches / seed were checked only by the engine after the mesh was built
+    (``batches=1`` even ran, giving NaN error bars), ``flat="no"`` measured the flat stack and
+    ``setup="paper"`` failed with an AttributeError, an unknown keyword failed in the engine
+    after the mesh was built. No work starts (the mesh is never built)."""
+    import importlib
+    module = importlib.import_module("calidea_mi.multiscale.brdf")
+    monkeypatch.setattr(module, "_measure", lambda *a, **k: pytest.fail("work started"))
+    kwargs = {"rays": 2 ** 10, **kwargs}
+    with pytest.raises((ValueError, TypeError), match=message):
+        brdf(**kwargs)
+
+
+def test_load_refuses_folders_truncated_and_foreign_files_in_one_line(dimpled15, tmp_path):
+    """load_brdf_table: a folder that is not a .zarr store (h5py's message ran over several
+    lines), a .zarr name that is a file, a truncated file, an empty one, another NetCDF, no
+    path at all: each one line naming the file (or the parameter)."""
+    import xarray as xr
+    good = write_brdf(dimpled15, tmp_path / "b.nc")
+    data = good.read_bytes()
+    (tmp_path / "cut.nc").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.nc").write_bytes(b"")
+    (tmp_path / "file.zarr").write_text("x")
+    (tmp_path / "folder.nc").mkdir()
+    xr.Dataset({"a": ("x", np.arange(3.0))}).to_netcdf(tmp_path / "other.nc", engine="h5netcdf")
+    for name, what in (("folder.nc", "not a BRDF file"), ("file.zarr", "not a BRDF file"),
+                       ("cut.nc", "not a readable BRDF file"), ("empty.nc", "not a readable BRDF file"),
+                       ("other.nc", "format None")):
+        with pytest.raises(ValueError, match=what) as e:
+            load_brdf_table(tmp_path / name)
+        assert len(str(e.value).splitlines()) == 1 and name in str(e.value), str(e.value)
+    with pytest.raises(TypeError, match="path must be a BRDF file name"):
+        load_brdf_table(None)
+
+
+def test_cli_brdf_leaves_nothing_when_the_plot_fails(tmp_path, jit, capsys, monkeypatch):
+    """The file and its PNG are written both or neither: a plot that fails (here: made to)
+    leaves no BRDF file behind (before, the .nc was already written, and a rerun was refused
+    because it existed), and the error is one line."""
+    import calidea_mi.multiscale.plot as plot
+    from calidea_mi.cli import main
+
+    def broken(ds, path, title=None):
+        raise RuntimeError("matplotlib failed")
+    monkeypatch.setattr(plot, "plot_hemisphere", broken)
+    out = tmp_path / "b.nc"
+    fast = ["--preset", "paper", "--theta-step", "30", "--phi-step", "90", "--bin-nm", "200",
+            "--rays", "1024", "--batches", "2", "--quiet"]
+    assert main(["brdf", "--incidence", "20", "--out", str(out)] + fast) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "matplotlib failed" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (30.0, 90.0)])
+def test_projected_solid_angle_is_the_integral_of_cos_theta(theta_step, phi_step):
+    """A bin's projected solid angle is the integral of cos(theta) sin(theta) dtheta dphi over
+    it (midpoint rule, independent of the closed form); the hemisphere's adds up to pi."""
+    from calidea_mi.multiscale import HemisphereBins
+    bins = HemisphereBins(theta_step, phi_step)
+    psa = bins.projected_solid_angle()
+    n = 2000
+    for i in (0, bins.n_theta // 2, bins.n_theta - 1):
+        t0, t1 = np.radians(bins.theta_edges_deg[i:i + 2])
+        t = t0 + (np.arange(n) + 0.5) * (t1 - t0) / n
+        integral = np.sum(np.cos(t) * np.sin(t)) * (t1 - t0) / n * math.radians(phi_step)
+        np.testing.assert_allclose(psa[i], integral, rtol=1e-5)
+    assert psa.shape == (bins.n_theta, bins.n_phi)
+    assert abs(psa.sum() - math.pi) < 1e-12
+
+
+def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
+    """``--incidence 10 10`` (or brdf_table([10, 10])) used to be merged silently into one
+    point, and the table then had no PNG: a repeated value is refused, naming it and the flag."""
+    from calidea_mi.cli import main
+    with pytest.raises(ValueError, match="theta_i_deg repeats 10: give each incidence once"):
+        brdf_table([10.0, 20.0, 10.0], rays=64, batches=2)
+    assert main(["brdf", "--incidence", "10", "10", "--rays", "64", "--quiet", "--out", str(tmp_path / "t.nc")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--incidence repeats 10" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_store_with_a_damaged_record_is_refused_in_one_line(tmp_path, monkeypatch):
+    """A store whose brdf_table.json is not its record (damaged, or another tool's file) is
+    refused naming the store (it raised a bare JSONDecodeError), and nothing is measured."""
+    import calidea_mi.multiscale.table as table
+    monkeypatch.setattr(table, "brdf", lambda *a, **k: pytest.fail("measured"))
+    for text in ("{not json", "[1, 2]"):
+        store = tmp_path / f"st{len(text)}"
+        store.mkdir()
+        (store / "brdf_table.json").write_text(text)
+        with pytest.raises(ValueError, match=r"store .*st\d+.*: brdf_table.json is not a BRDF table store's record"):
+            brdf_table([10.0, 20.0], rays=64, batches=2, store=store)
+        assert [p.name for p in store.iterdir()] == ["brdf_table.json"]
+
+
+def test_cli_brdf_refuses_a_store_that_is_the_output(tmp_path, capsys):
+    """``--store t.zarr --out t.zarr`` created the store folder at --out's path, then refused
+    with "being written by another run" (the run's own lock on --out) and left the empty
+    folder behind: now one line saying the two are the same path, and nothing created."""
+    from calidea_mi.cli import main
+    same = str(tmp_path / "t.zarr")
+    assert main(["brdf", "--incidence", "10", "20", "--rays", "64", "--quiet", "--store", same, "--out", same]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--store and --out are the same path" in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import FORMAT, BrdfSetup, brdf
+from .brdf import FORMAT, BrdfSetup, brdf, setup_with
 
 __all__ = ["brdf_table", "fold_azimuth", "write_brdf", "load_brdf_table", "DIMS"]
 
@@ -69,7 +69,12 @@ def fold_azimuth(phi_deg):
 
 
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
-    v = np.unique(np.asarray(values, dtype=np.float64).ravel())
+    """The sorted grid of ``values`` [deg], each finite, in [lo, hi] (or [lo, hi)), none repeated."""
+    given = np.asarray(values, dtype=np.float64).ravel()
+    v = np.unique(given)
+    if v.size < given.size:
+        twice = sorted({float(x) for x in given if np.count_nonzero(given == x) > 1})
+        raise ValueError(f"{name} repeats {', '.join(f'{x:g}' for x in twice)}: give each incidence once")
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
         shown = ", ".join(f"{x:g}" for x in np.asarray(values, dtype=np.float64).ravel())
         raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
@@ -98,18 +103,16 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     components : bool
         Keep the per-bounce parts of the lobe.
     """
-    import dataclasses
     from ..studies import point_seed
     from ..validate import whole_number
-    names = {f.name for f in dataclasses.fields(BrdfSetup)}
-    fields = {k: options.pop(k) for k in list(options) if k in names}
-    setup = BrdfSetup(**fields) if setup is None else dataclasses.replace(setup, **fields)
+    setup = setup_with(setup, options)
     if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
         raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
                          f"got {setup.phi_step_deg!r}")
     thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
     phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
-    rays, batches = whole_number("rays", rays, 1), whole_number("batches", batches, 2)
+    batches = whole_number("batches", batches, 2)
+    rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
     ident = _identity(setup, thetas, phis, rays, batches, seed, components, options)
     points = list(itertools.product(range(len(thetas)), range(len(phis))))
@@ -153,7 +156,13 @@ def _run_in_store(path: Path, ident: dict, points, measure, on_point, thetas, ph
         path.mkdir(parents=True, exist_ok=True)
         marker = path / "brdf_table.json"
         if marker.exists():
-            old = json.loads(marker.read_text())
+            try:
+                old = json.loads(marker.read_text())
+            except (ValueError, UnicodeDecodeError):
+                old = None
+            if not isinstance(old, dict):
+                raise OutputError(f"store {str(path)!r}: {marker.name} is not a BRDF table store's record; "
+                                  f"choose another folder")
             if old.get("id") != ident["id"]:
                 raise OutputError(f"store {str(path)!r} holds another BRDF table; rerun the same table to "
                                   f"resume it, or choose another folder")
@@ -208,6 +217,7 @@ def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
         raise OutputError(f"{name} {str(p)!r} exists; choose another name (outputs are never overwritten)")
     if ds.attrs.get("format") != FORMAT:
         raise ValueError(f"not a BRDF Dataset (format {ds.attrs.get('format')!r}, expected {FORMAT!r})")
+    _validate(ds, f"{name} {str(p)!r}")       # never write a file that load_brdf_table refuses
     if suffix == ".zarr":
         _write_zarr(ds, p)
         return p
@@ -239,9 +249,13 @@ def load_brdf_table(path):
     """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing (one line naming the file)
     one whose ``format``, dims, variables or grids are not those of /BRDF_FORMAT.md."""
     import xarray as xr
+    if not isinstance(path, (str, Path)) or not str(path).strip():
+        raise TypeError(f"path must be a BRDF file name (.nc or .zarr), got {path!r}")
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{str(p)!r}: no such BRDF file")
+    if p.is_dir() != (p.suffix.lower() == ".zarr"):
+        raise ValueError(f"{str(p)!r} is not a BRDF file: a .zarr one is a folder, a .nc one a file")
     try:
         if p.suffix.lower() == ".zarr":
             with xr.open_zarr(p, consolidated=False) as ds:
@@ -250,7 +264,8 @@ def load_brdf_table(path):
             with xr.open_dataset(p, engine="h5netcdf") as ds:
                 ds = ds.load()
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {e})") from None
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {first})") from None
     _validate(ds, str(p))
     return ds
 
@@ -282,3 +297,18 @@ def _validate(ds, where: str) -> None:
         e = ds[edge].values
         if abs(e[0]) > 1e-9 or abs(e[-1] - hi) > 1e-9 or not np.allclose(np.diff(e), np.diff(e)[0]):
             raise ValueError(f"{where}: {edge} must be uniform from 0 to {hi:g}")
+    _validate_values(ds, where)
+
+
+def _validate_values(ds, where: str) -> None:
+    """The lobe, its error bars, the delta weight and the albedo are finite and >= 0 (a NaN or
+    negative BRDF would poison every render that reads it); the flat share lies in [0, 1]."""
+    for name in ("brdf", "brdf_stderr", "delta_weight", "albedo", "albedo_stderr"):
+        a = ds[name].values
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: {name} has {int(np.count_nonzero(~np.isfinite(a)))} NaN or infinite values")
+        if a.size and float(a.min()) < 0:
+            raise ValueError(f"{where}: {name} has negative values (min {float(a.min()):g})")
+    share = float(ds["flat_share"].values)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"{where}: flat_share must lie in [0, 1], got {share:g}")
