@@ -285,3 +285,24 @@ def test_parameters_reach_the_source_surface_detector_and_stack():
     # the detector stays specular for the swept azimuth: mirror image of the source
     src, det = kw["source"], kw["detector"]
     np.testing.assert_allclose(det.axis(src), src.axis * [-1, -1, 1], atol=1e-12)
+
+
+def test_worker_setup_undoes_dasks_pinned_mmap_threshold():
+    """Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which pins glibc's mmap
+    threshold at 128 KiB: each 1-MiB NumPy temporary is mapped afresh and its 256 pages fault
+    in again (the forward engine ran 1.6x the CPU time per point). After the worker set-up
+    freed buffers are reused: no page faults."""
+    code = ("import resource, numpy as np\n"
+            "from calidea_mi.studies.executors import _keep_freed_memory\n"
+            "def faults():\n"
+            "    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+            "    for _ in range(100):\n"
+            "        np.ones(2 ** 17)\n"
+            "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0\n"
+            "before = faults(); changed = _keep_freed_memory(); faults()\n"
+            "print(before, changed, faults(), _keep_freed_memory())\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MALLOC_TRIM_THRESHOLD_="65536")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    before, changed, after, again = out.stdout.split()[-4:]
+    assert int(before) > 100 * 200 and changed == "True", out.stdout     # ~256 faults per array
+    assert int(after) < 100 and again == "False", out.stdout             # reused; tuned once

@@ -7,6 +7,13 @@ anyway); a process per worker gets its own JIT. Pool workers are *spawned*, not 
 copies a running Dr.Jit (threads, LLVM) into a child, which can deadlock. Each worker process
 runs Dr.Jit on ``jit_threads`` threads (default 1: one process per core is the recipe); the
 numbers do not depend on it (the forward engine is deterministic whatever the thread count).
+
+Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (its default
+``distributed.nanny.pre-spawn-environ``; a pool spawned after a ``LocalCluster`` inherits it).
+Setting that variable also freezes glibc's mmap threshold at 128 KiB, so every NumPy temporary
+above it is a fresh ``mmap`` whose pages fault in again on each use: a point of the forward
+engine ran ~1.8x slower in such a process. The first point of a worker therefore raises both
+thresholds back to where glibc's own dynamic rule would take them (:func:`_keep_freed_memory`).
 """
 from __future__ import annotations
 
@@ -17,11 +24,35 @@ from typing import Iterator
 __all__ = ["run_point", "in_process", "process_pool", "dask_cluster"]
 
 _WORKER_THREADS = None
+_MALLOC_TUNED = False
+#: glibc's mallopt() parameters and the largest mmap threshold its dynamic rule reaches (64-bit)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX = -1, -3, 32 * 2 ** 20
+
+
+def _keep_freed_memory() -> bool:
+    """In a process started with ``MALLOC_TRIM_THRESHOLD_`` or ``MALLOC_MMAP_THRESHOLD_`` (a
+    Dask worker): mmap threshold 32 MiB, trim threshold 64 MiB (glibc's dynamic maximum), so
+    freed NumPy buffers are reused instead of unmapped. Returns whether it changed anything
+    (False without those variables or without glibc)."""
+    global _MALLOC_TUNED
+    import os
+    if _MALLOC_TUNED or not {"MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"} & set(os.environ):
+        return False
+    import ctypes
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_TUNED = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX)) and \
+        bool(mallopt(_M_TRIM_THRESHOLD, 2 * _MMAP_THRESHOLD_MAX))
+    return _MALLOC_TUNED
 
 
 def _setup_worker(jit_threads):
-    """Once per worker process: Dr.Jit's thread count, and Ctrl-C left to the driver."""
+    """Once per worker process: Dr.Jit's thread count, glibc's thresholds, Ctrl-C left to the
+    driver."""
     global _WORKER_THREADS
+    _keep_freed_memory()
     if _WORKER_THREADS == jit_threads:
         return
     import drjit as dr
