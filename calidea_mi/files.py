@@ -1,8 +1,9 @@
 """Writing files, one owner: atomic writes, output-path checks, locks, and the one CSV table format.
 
-Every output of calidea_mi (CSV, EXR, PNG, JSON, PLY/OBJ, stores) goes through :func:`atomic_write`
-or :func:`atomic_path`: the data goes to a temporary file in the destination's folder, which is
-renamed over the destination only once it is complete, so a failure midway (a full disk,
+Every output of calidea_mi (CSV, EXR, PNG, JSON, PLY/OBJ) goes through :func:`atomic_write`
+or :func:`atomic_path`, and a new folder of files (a Zarr store's skeleton) through
+:func:`atomic_folder`: the data goes to a temporary file (or folder) in the destination's folder,
+which is renamed over (or to) the destination only once it is complete, so a failure midway (a full disk,
 ``ulimit -f``, Ctrl-C) leaves an existing file as it was. :func:`check_outputs` refuses, before
 any work is done, outputs that would overwrite each other or cannot be written, naming the
 flag or parameter; :func:`output_lock` refuses a second writer of the same output.
@@ -23,6 +24,7 @@ import io as _io
 import math
 import os
 import re
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +32,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_path", "check_outputs", "output_folder", "output_lock", "write_table_csv",
+__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "output_folder", "output_lock", "write_table_csv",
            "read_table_csv", "OutputError"]
 
 
@@ -143,6 +145,40 @@ def atomic_path(path: Any, name: str = "path") -> Iterator[Path]:
 
 
 @contextlib.contextmanager
+def atomic_folder(path: Any, name: str = "path") -> Iterator[Path]:
+    """A temporary folder beside ``path`` for a writer of a folder of files (a Zarr store);
+    renamed to ``path`` when the block ends without error, removed with its content otherwise
+    (an error, Ctrl-C), so ``path`` appears complete or not at all.
+
+    A folder is never merged into or replaced: an existing ``path`` is refused (naming
+    ``name``). Before the rename every file and folder in it is flushed to disk; the folder
+    gets the umask's permissions (not ``mkdtemp``'s private 0o700).
+    """
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"{name} must be a folder path, got {path!r}")
+    dest = Path(path)
+    if dest.exists():
+        raise OutputError(f"{name} {str(dest)!r} exists; a new folder never replaces it")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    try:
+        yield tmp
+        for folder, _, names in os.walk(tmp):
+            for n in names:
+                _fsync(Path(folder) / n)
+            _fsync(Path(folder))
+        os.chmod(tmp, 0o777 & ~_umask())
+        try:
+            os.rename(tmp, dest)     # refused (ENOTEMPTY) if another writer's folder appeared
+        except OSError as e:
+            raise OutputError(f"{name} {str(dest)!r}: cannot move the new folder into place "
+                              f"({e.strerror})") from None
+        _fsync(dest.parent)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
 def atomic_write(path: Any, mode: str = "w", name: str = "path", **open_kwargs):
     """``open(path, mode)`` whose content lands whole or not at all (see the module doc)."""
     if mode not in ("w", "wb"):
@@ -170,13 +206,19 @@ def _new_mode(dest: Path) -> int:
     umask (read from /proc where possible: os.umask is process-wide and not thread safe)."""
     with contextlib.suppress(OSError):
         return dest.stat().st_mode & 0o7777
+    return 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    """The process's umask, read from /proc where possible (os.umask is process-wide and not
+    thread safe)."""
     try:
         with open("/proc/self/status") as fh:
             mask = next(int(line.split()[1], 8) for line in fh if line.startswith("Umask:"))
     except (OSError, StopIteration, ValueError, IndexError):
         mask = os.umask(0)
         os.umask(mask)
-    return 0o666 & ~mask
+    return mask
 
 
 @contextlib.contextmanager

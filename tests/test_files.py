@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from calidea_mi import files
-from calidea_mi.files import (OutputError, atomic_path, atomic_write, check_outputs, output_lock,
+from calidea_mi.files import (OutputError, atomic_folder, atomic_path, atomic_write, check_outputs, output_lock,
                               read_table_csv, write_table_csv)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -38,6 +38,41 @@ def test_writer_failing_midway_leaves_the_old_file_and_no_temp(tmp_path):
             np.save(tmp, np.zeros(10))
             raise RuntimeError("interrupted")
     assert not (tmp_path / "image.npy").exists() and _leftovers(tmp_path) == []
+
+
+def test_atomic_folder_appears_whole_or_not_at_all(tmp_path):
+    out = tmp_path / "deep" / "store.zarr"
+    for stop in (RuntimeError("disk on fire"), KeyboardInterrupt()):
+        with pytest.raises(type(stop)):
+            with atomic_folder(out, "--out") as tmp:
+                (tmp / "a").mkdir()
+                (tmp / "a" / "chunk").write_bytes(b"12")
+                assert not out.exists()          # nothing at the destination while writing
+                raise stop
+        assert not out.exists() and _leftovers(out.parent) == []
+    old_umask = os.umask(0o027)
+    try:
+        with atomic_folder(out, "--out") as tmp:
+            (tmp / "a").mkdir()
+            (tmp / "a" / "chunk").write_bytes(b"12")
+    finally:
+        os.umask(old_umask)
+    assert (out / "a" / "chunk").read_bytes() == b"12" and _leftovers(out.parent) == []
+    assert stat.S_IMODE(out.stat().st_mode) == 0o750         # the umask's, not mkdtemp's 0o700
+    with pytest.raises(OutputError, match=r"^--out '.*store.zarr' exists; a new folder never replaces it$"):
+        with atomic_folder(out, "--out") as tmp:
+            (tmp / "other").write_text("x")
+    assert sorted(p.name for p in out.iterdir()) == ["a"] and _leftovers(out.parent) == []
+
+
+def test_atomic_folder_never_merges_into_a_folder_made_meanwhile(tmp_path):
+    out = tmp_path / "store.zarr"
+    with pytest.raises(OutputError, match="cannot move the new folder into place"):
+        with atomic_folder(out, "store") as tmp:
+            (tmp / "mine").write_text("x")
+            out.mkdir()
+            (out / "theirs").write_text("y")         # another writer got there first
+    assert [p.name for p in out.iterdir()] == ["theirs"] and _leftovers(tmp_path) == []
 
 
 def test_file_size_limit_midway_leaves_the_old_file_and_no_temp(tmp_path):

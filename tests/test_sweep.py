@@ -306,3 +306,19 @@ def test_worker_setup_undoes_dasks_pinned_mmap_threshold():
     before, changed, after, again = out.stdout.split()[-4:]
     assert int(before) > 100 * 200 and changed == "True", out.stdout     # ~256 faults per array
     assert int(after) < 100 and again == "False", out.stdout             # reused; tuned once
+
+
+def test_unreachable_scheduler_is_one_line_and_leaves_no_store(tmp_path, capsys):
+    from calidea_mi.cli import main
+    store = tmp_path / "s.zarr"
+    with pytest.raises(ValueError, match=r"^scheduler 'tcp://127.0.0.1:1': cannot connect \(Connection refused\)$"):
+        sweep({"incidence_deg": [10.0]}, **SETTINGS, store=store, scheduler="tcp://127.0.0.1:1")
+    for address, reason in (("tcp://127.0.0.1:1", "Connection refused"), ("nonsense", "missing port number"),
+                            ("http://host:8786", "unknown address scheme 'http'")):
+        assert main(["sweep", "--incidence", "10", "--scheduler", address, "--out", str(store), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"calidea sweep: error: --scheduler {address!r}: cannot connect (") \
+            and reason in err and "\n" not in err, err
+    assert list(tmp_path.iterdir()) == []           # no store, no lock, no temporary folder
+    with pytest.raises(ValueError, match=r"^scheduler must be a Dask scheduler address .* got 8786$"):
+        sweep({"incidence_deg": [10.0]}, **SETTINGS, scheduler=8786)

@@ -130,7 +130,10 @@ def run(args) -> int:
         ds = sweep(grid, seed=seed, store=args.out, workers=workers, scheduler=args.scheduler,
                    progress=not args.quiet, on_point=lambda *a: computed.append(a), **settings)
     except KeyboardInterrupt:
-        done = int(open_sweep(args.out, "--out")["done"].sum())
+        try:
+            done = int(open_sweep(args.out, "--out")["done"].sum())
+        except (OSError, ValueError):      # interrupted before the store was made (or it is another's)
+            done = 0
         print(f"calidea sweep: interrupted: {done} of {n_points} points are in {args.out}; "
               f"rerun the same command to measure the rest", file=sys.stderr)
         return 130

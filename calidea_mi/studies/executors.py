@@ -17,11 +17,12 @@ thresholds back to where glibc's own dynamic rule would take them (:func:`_keep_
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import signal
 from typing import Iterator
 
-__all__ = ["run_point", "in_process", "process_pool", "dask_cluster"]
+__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster"]
 
 _WORKER_THREADS = None
 _MALLOC_TUNED = False
@@ -114,16 +115,59 @@ class _PoolTask:
         return run_point(self.settings, task)
 
 
-def dask_cluster(settings, tasks, scheduler, jit_threads: int = 1, key_prefix: str = "calidea-point"
-                 ) -> Iterator[tuple]:
-    """Points on a Dask distributed cluster: ``scheduler`` is an address (``tcp://host:8786``)
-    or a ``distributed.Client``. Results come back to this process as they finish."""
-    from distributed import Client, as_completed
-    own = not isinstance(scheduler, Client)
+#: how long connecting to a Dask scheduler may take [s]
+CONNECT_TIMEOUT_S = 10.0
+
+
+def _probe(address: str) -> None:
+    """Open and close a TCP connection to a ``tcp://`` scheduler address (raises OSError).
+
+    Done before ``Client(address)``: a Client that cannot connect waits its whole timeout, then
+    prints a traceback from its ``__del__`` while closing (distributed 2026.11)."""
+    import socket
+
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    scheme, location = parse_address(address)
+    if scheme != "tcp":
+        return
+    host, port = parse_host_port(location)
+    with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+        pass
+
+
+@contextlib.contextmanager
+def dask_client(scheduler) -> Iterator:
+    """The ``distributed.Client`` of ``scheduler`` (an address: connected here, closed after;
+    a Client: used as it is; None: None). One-line ValueError naming ``scheduler`` and the
+    address when it cannot connect."""
+    if scheduler is None:
+        yield None
+        return
+    from distributed import Client
+    if isinstance(scheduler, Client):
+        yield scheduler
+        return
+    if not isinstance(scheduler, str) or not scheduler.strip():
+        raise ValueError(f"scheduler must be a Dask scheduler address such as tcp://host:8786 or a "
+                         f"distributed.Client, got {scheduler!r}")
     try:
-        client = Client(scheduler, timeout="10s") if own else scheduler
-    except OSError as e:
-        raise ValueError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
+        _probe(scheduler)
+        client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
+    except (OSError, ValueError, TypeError) as e:     # socket errors, bad addresses, timeouts
+        reason = getattr(e, "strerror", None) or str(e) or type(e).__name__
+        raise ValueError(f"scheduler {scheduler!r}: cannot connect ({' '.join(reason.split())})") from None
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def dask_cluster(settings, tasks, client, jit_threads: int = 1, key_prefix: str = "calidea-point"
+                 ) -> Iterator[tuple]:
+    """Points on a Dask distributed cluster through ``client`` (see :func:`dask_client`).
+    Results come back to this process as they finish."""
+    from distributed import as_completed
     futures = []
     try:
         settings_future = client.scatter(settings, broadcast=True, hash=False)
@@ -135,5 +179,3 @@ def dask_cluster(settings, tasks, scheduler, jit_threads: int = 1, key_prefix: s
     finally:
         if futures:
             client.cancel(futures)
-        if own:
-            client.close()

@@ -11,11 +11,7 @@ shared file system.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -92,17 +88,12 @@ def _encoding(ds) -> dict:
     return enc
 
 
-def create_store(path: Path, template) -> None:
-    """Write the skeleton to a temporary folder beside ``path``, renamed into place once
-    complete (a directory store: :func:`calidea_mi.files.atomic_path` handles files)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
+def create_store(path: Path, template, name: str = "store") -> None:
+    """Write the skeleton (every chunk NaN, no point done) to a new store at ``path``, whole
+    or not at all (:func:`calidea_mi.files.atomic_folder`)."""
+    from ..files import atomic_folder
+    with atomic_folder(path, name) as tmp:
         template.to_zarr(tmp, mode="w", encoding=_encoding(template), consolidated=False)
-        os.rename(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            shutil.rmtree(tmp)
 
 
 def open_store(path: Path, definition: dict, name: str = "store"):

@@ -112,12 +112,12 @@ def _jsonable(obj):
     return json.loads(canonical_json(obj))
 
 
-def _executor(definition, tasks, workers, scheduler, jit_threads):
+def _executor(definition, tasks, workers, client, jit_threads):
     from . import executors
     settings = definition["settings"]
-    if scheduler is not None:
+    if client is not None:
         prefix = f"calidea-{definition['id'][:8]}-{uuid.uuid4().hex[:8]}"
-        return executors.dask_cluster(settings, tasks, scheduler, jit_threads, key_prefix=prefix)
+        return executors.dask_cluster(settings, tasks, client, jit_threads, key_prefix=prefix)
     if workers is None:
         return executors.in_process(settings, tasks)
     return executors.process_pool(settings, tasks, workers, jit_threads)
@@ -168,12 +168,14 @@ def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, w
     if workers is not None:
         workers = whole_number("workers", workers, 1)
     definition = sweep_definition(grid, points, seed, **settings)
-    if store is None:
-        ds = empty_dataset(definition)
-        _run(definition, definition["tasks"], workers, scheduler, jit_threads, progress, on_point,
-             lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
-        return ds
-    return _sweep_into_store(definition, Path(store), workers, scheduler, jit_threads, progress, on_point)
+    from .executors import dask_client
+    with dask_client(scheduler) as client:      # connected before the store is touched
+        if store is None:
+            ds = empty_dataset(definition)
+            _run(definition, definition["tasks"], workers, client, jit_threads, progress, on_point,
+                 lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
+            return ds
+        return _sweep_into_store(definition, Path(store), workers, client, jit_threads, progress, on_point)
 
 
 def _fill(ds, index, arrays, seed):
@@ -183,30 +185,30 @@ def _fill(ds, index, arrays, seed):
     ds["done"].values[index] = True
 
 
-def _sweep_into_store(definition, path, workers, scheduler, jit_threads, progress, on_point, name="store"):
+def _sweep_into_store(definition, path, workers, client, jit_threads, progress, on_point, name="store"):
     from ..files import output_lock
     from . import store as st
     if path.exists() and not path.is_dir():
         raise st.SweepStoreError(f"{name} {str(path)!r} is a file; a sweep store is a folder")
     with output_lock(path, name):
         if not path.exists():
-            st.create_store(path, st.empty_dataset(definition))
+            st.create_store(path, st.empty_dataset(definition), name)
         group = st.open_store(path, definition, name)
         done = st.finished_mask(group)
         todo = [t for t in definition["tasks"] if not done[t[0]]]
-        _run(definition, todo, workers, scheduler, jit_threads, progress, on_point,
+        _run(definition, todo, workers, client, jit_threads, progress, on_point,
              lambda index, arrays, s: st.write_point(group, index, arrays, s), int(done.sum()))
     return st.read_store(path, name)
 
 
-def _run(definition, tasks, workers, scheduler, jit_threads, progress, on_point, save, done_before):
+def _run(definition, tasks, workers, client, jit_threads, progress, on_point, save, done_before):
     from tqdm import tqdm
     total = len(definition["tasks"])
     points = {t[0]: t[1] for t in tasks}
     bar = tqdm(total=total, initial=done_before, unit="point", desc="sweep", disable=not progress)
     done = done_before
     try:
-        with contextlib.closing(_executor(definition, tasks, workers, scheduler, jit_threads)) as results:
+        with contextlib.closing(_executor(definition, tasks, workers, client, jit_threads)) as results:
             for index, arrays, s in results:
                 save(tuple(index), arrays, s)
                 done += 1
