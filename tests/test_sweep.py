@@ -87,6 +87,20 @@ def test_point_seeds_do_not_depend_on_order_or_process(reference):
     assert seeds == {point_seed(0, pts[0])}
 
 
+def test_derived_seeds_are_valid_seeds_of_both_engines():
+    """Point seeds use 31 bits (no reduction to the 4295 seeds the reciprocal engine took before:
+    a seed from 4295 up crashed inside Mitsuba, whose render seed is 32 bits, and 4295 seeds
+    repeat within a few hundred points). The largest one runs on the reciprocal engine."""
+    seeds = [point_seed(0, {"incidence_deg": float(a)}) for a in range(90)]
+    assert len(set(seeds)) == 90 and max(seeds) < 2 ** 31 and max(seeds) > 2 ** 30
+    m = cm.measure(30.0, engine="reciprocal", flat=True, seed=2 ** 31 - 1, rays=64, batches=2,
+                   bin_width_nm=50.0, components=False)
+    assert m.meta["seed"] == 2 ** 31 - 1 and np.isfinite(m.values).all() and (m.values >= 0).all()
+    assert (m.stderr > 0).all()
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        cm.measure(30.0, engine="reciprocal", flat=True, seed=-1, rays=64, batches=2, components=False)
+
+
 def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store):
     from distributed import Client, LocalCluster
     xr.testing.assert_identical(pool_store[1], reference)

@@ -75,8 +75,10 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
     variant is active again on return (:func:`calidea_mi.variants.use_variant`).
     """
+    from ..validate import whole_number
     from ..variants import use_variant
     check_spectral_variant(variant)
+    seed = whole_number("seed", seed, 0)
     if batches < 1 or spp < 1:
         raise ValueError(f"spp and batches must be >= 1, got spp={spp}, batches={batches}")
     t0 = time.perf_counter()
@@ -84,8 +86,9 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     with use_variant(variant) as mi:
         def run(depth):
             scene = mi.load_dict(reciprocal_scene(mi, sample, source, detector, depth, sampler))
-            # the same seeds at every depth: a depth-limited pass traces the same path prefixes
-            return np.array([np.asarray(mi.render(scene, spp=spp, seed=seed * 1000003 + b * 7919),
+            # the same seeds at every depth: a depth-limited pass traces the same path prefixes;
+            # Mitsuba's seed is 32 bits (unchanged below 2^32, distinct for seeds < 2^32)
+            return np.array([np.asarray(mi.render(scene, spp=spp, seed=(seed * 1000003 + b * 7919) % 2 ** 32),
                                         dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
                              for b in range(batches)])
 

@@ -153,11 +153,10 @@ def _jsonable(obj):
     raise TypeError(f"cannot describe {type(obj).__name__} in a sweep definition")
 
 
-def point_seed(sweep_seed: int, point: dict, engine: str = "forward") -> int:
+def point_seed(sweep_seed: int, point: dict) -> int:
     """The seed of one point: SHA-256 of the sweep seed and the point's values, so it does not
     depend on the order of points or on which worker runs it (Python's ``hash()`` is salted
-    per process). 31 bits; below 4294 for the reciprocal engine (whose Mitsuba seed is
-    ``seed * 1000003 + ...`` in 32 bits)."""
+    per process). 31 bits: a valid seed of every engine (the reciprocal engine folds its
+    per-batch Mitsuba seeds into 32 bits)."""
     digest = hashlib.sha256(canonical_json([int(sweep_seed), point]).encode()).digest()
-    seed = int.from_bytes(digest[:4], "little") >> 1
-    return seed % 4294 if engine == "reciprocal" else seed
+    return int.from_bytes(digest[:4], "little") >> 1

@@ -91,8 +91,7 @@ def sweep_definition(grid=None, points=None, seed: int = 0, **settings) -> dict:
                                                 for k, v in fixed.items()}}
     public.update(axes if grid is not None else {"points": plist})
     public = _jsonable(public)
-    engine = fixed.get("engine", "forward")
-    tasks = [(idx, p, point_seed(seed, p, p.get("engine", engine))) for idx, p in tasks]
+    tasks = [(idx, p, point_seed(seed, p)) for idx, p in tasks]
     for idx, p, s in tasks:
         try:
             measure_inputs(fixed, p, s)
