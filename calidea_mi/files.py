@@ -32,7 +32,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "output_folder", "output_lock", "write_table_csv",
+__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "check_output_folder", "output_folder", "output_lock", "write_table_csv",
            "read_table_csv", "OutputError"]
 
 
@@ -90,6 +90,34 @@ def check_outputs(outputs: Mapping[str, Any]) -> dict[str, Path]:
         seen[key] = name
         out[name] = p
     return out
+
+
+def check_output_folder(path: Any, name: str = "path") -> Path:
+    """Check a folder output before any work (a new folder, or one written into such as a sweep
+    store being resumed): refuses an empty path, a file, a path under a file, a parent that
+    cannot be created, and a folder (for a new one: its parent) that is not writable, naming
+    ``name``. Parent folders are created; the folder itself is not."""
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"{name} must be a folder path, got {path!r}")
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{name} {str(p)!r} is a file; give a folder")
+    up = first_existing(p.parent)
+    if not up.is_dir():
+        raise OutputError(f"{name} {str(p)!r} is under the file {str(up)!r}; give a folder")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{name} {str(p)!r}: cannot create its folder ({e.strerror})") from None
+    where = p if p.exists() else p.parent
+    try:  # the real test (root passes os.access on read-only file systems)
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=where)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise OutputError(f"{name} {str(p)!r}: the folder {str(where)!r} is not writable "
+                          f"({e.strerror})") from None
+    return p
 
 
 def first_existing(path: Path) -> Path:

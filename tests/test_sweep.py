@@ -253,6 +253,19 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "10", "--rays", "many"], "--rays must be a whole number"),
     (["--incidence", "10", "--workers", "0"], "--workers must be >= 1"),
     (["--incidence", "10", "--bin-nm", "-1"], "--bin-nm must be > 0"),
+    (["--incidence", "10", "--param", "layer_thickness_nm=85,a"],
+     "--param 'layer_thickness_nm=85,a': layer_thickness_nm must be a finite number, got 'a'"),
+    (["--incidence", "10", "--param", "n_layers=2.5,3"], "--param 'n_layers=2.5,3': n_layers must be a whole number"),
+    (["--incidence", "10", "--param", "radius_um=40,44,40"], "--param 'radius_um=40,44,40': a value is given twice"),
+    (["--incidence", "10", "--param", "incidence_deg=20,30"], "incidence_deg is already swept by --incidence"),
+    (["--incidence", "10", "--rays", "64", "--param", "rays=64,128"], "--rays 64: rays is also swept by --param"),
+    (["--incidence", "10", "--rays", "64", "--set", "rays=128"], "--set 'rays=128': rays is also given by --rays"),
+    (["--incidence", "10", "--set", "incidence_deg=20"], "--set 'incidence_deg=20': incidence_deg is swept by --incidence"),
+    (["--incidence", "10", "--set", "azimuth_deg=east"], "--set 'azimuth_deg=east': azimuth_deg must be a finite number"),
+    (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
+    (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
+    (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
+    (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be < 90, got STOP 90"),
 ])
 def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     from calidea_mi.cli import main
@@ -260,6 +273,35 @@ def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("calidea sweep: error: ") and flag in err and "\n" not in err, err
     assert not (tmp_path / "x.zarr").exists()
+
+
+@pytest.mark.parametrize("out, message", [
+    ("", "--out must be a folder path, got ''"),
+    ("a_file/s.zarr", "--out '{tmp}/a_file/s.zarr' is under the file '{tmp}/a_file'; give a folder"),
+    ("a_file", "--out '{tmp}/a_file' is a file; give a folder"),
+    ("/proc/s.zarr", "--out '/proc/s.zarr': the folder '/proc' is not writable"),
+])
+def test_cli_sweep_refuses_an_out_it_cannot_write(out, message, tmp_path, capsys):
+    from calidea_mi.cli import main
+    (tmp_path / "a_file").write_text("not a store")
+    out = out if out in ("", "/proc/s.zarr") else str(tmp_path / out)
+    assert main(["sweep", "--incidence", "10", "--out", out, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("calidea sweep: error: ") and message.format(tmp=tmp_path) in err and "\n" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_cli_flag_defaults_give_way_to_a_swept_parameter():
+    """--param rays=... replaces --rays' default (no "both swept and fixed"), --set replaces a
+    flag's default, and the other flags keep theirs."""
+    from calidea_mi.cli import build_parser
+    from calidea_mi.commands.sweep import _grid, _settings
+    args = build_parser().parse_args(["sweep", "--incidence", "10", "--param", "rays=1e3,2e3",
+                                      "--param", "engine=forward,reciprocal", "--set", "batches=4"])
+    grid = _grid(args)
+    settings = _settings(args, grid)
+    assert grid == {"incidence_deg": [10.0], "rays": [1000, 2000], "engine": ["forward", "reciprocal"]}
+    assert settings == {"batches": 4, "triangles_per_cell": 20000, "bin_width_nm": 5.0}
 
 
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):

@@ -21,12 +21,12 @@ def add_arguments(p) -> None:
                         "(repeatable; names: see calidea_mi.studies.PARAMETERS)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a fixed parameter, e.g. azimuth_deg=90 (repeatable)")
-    p.add_argument("--rays", default="1e6", help="source rays per point (default 1e6)")
-    p.add_argument("--batches", default="8", help="independent batches per point (default 8)")
+    p.add_argument("--rays", help="source rays per point (default 1e6)")
+    p.add_argument("--batches", help="independent batches per point (default 8)")
     p.add_argument("--seed", default="0", help="sweep seed (each point's seed derives from it)")
-    p.add_argument("--engine", choices=["forward", "reciprocal"], default="forward")
+    p.add_argument("--engine", choices=["forward", "reciprocal"], help="default forward")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle cell")
-    p.add_argument("--triangles", default="20000", help="triangles per cell (default 20000)")
+    p.add_argument("--triangles", help="triangles per cell (default 20000)")
     p.add_argument("--bin-nm", type=float, default=5.0, help="detector bin width [nm] (default 5)")
     p.add_argument("--out", default="sweep.zarr", help="Zarr store (folder); rerun to resume (default sweep.zarr)")
     where = p.add_mutually_exclusive_group()
@@ -59,8 +59,10 @@ def _value(text: str):
 
 
 def parse_param(flag: str, text: str) -> tuple[str, list]:
-    """``NAME=START:STOP:STEP`` or ``NAME=V1,V2,...`` -> (name, values)."""
+    """``NAME=START:STOP:STEP`` or ``NAME=V1,V2,...`` -> (name, values), each value checked
+    against the parameter's kind (one-line errors name ``flag`` and ``text``)."""
     from ..studies import PARAMETERS
+    from ..studies.parameters import normalize_value
     name, eq, spec = text.partition("=")
     name = name.strip()
     if not eq or not name or not spec.strip():
@@ -73,37 +75,72 @@ def parse_param(flag: str, text: str) -> tuple[str, list]:
             start, stop, step = (float(x) for x in parts)
         except ValueError:
             raise ValueError(f"{flag} {text!r}: START:STOP:STEP must be three numbers") from None
-        return name, inclusive_range(f"{flag} {name}", start, stop, step)
-    return name, [_value(v.strip()) for v in spec.split(",")]
+        values = inclusive_range(f"{flag} {name}", start, stop, step)
+    else:
+        keep_text = PARAMETERS[name].kind is str          # lattice=square, engine=forward
+        values = [v.strip() if keep_text else _value(v.strip()) for v in spec.split(",")]
+    try:
+        values = [normalize_value(name, v) for v in values]
+    except ValueError as e:
+        raise ValueError(f"{flag} {text!r}: {e}") from None
+    if len(set(values)) != len(values):
+        raise ValueError(f"{flag} {text!r}: a value is given twice")
+    return name, values
 
 
 def _grid(args) -> dict:
+    from ..validate import finite_number
     if args.incidence is not None:
-        angles = list(args.incidence)
+        angles = [finite_number("--incidence", a, 0.0, 90.0, strict_max=True) for a in args.incidence]
+        if len(set(angles)) != len(angles):
+            raise ValueError(f"--incidence {' '.join(f'{a:g}' for a in angles)}: an angle is given twice")
     else:
         angles = inclusive_range("--incidence-range", *args.incidence_range)
+        if angles[-1] >= 90.0:
+            raise ValueError(f"--incidence-range: angles must be < 90, got STOP {angles[-1]:g}")
     grid = {"incidence_deg": angles}
     for text in args.param:
         name, values = parse_param("--param", text)
         if name in grid:
-            raise ValueError(f"--param {text!r}: {name} is swept twice")
+            flag = "--incidence/--incidence-range" if name == "incidence_deg" else "another --param"
+            raise ValueError(f"--param {text!r}: {name} is already swept by {flag}")
         grid[name] = values
     return grid
 
 
-def _settings(args) -> dict:
+#: parameters with their own flag: (flag, default)
+_FLAGS = {"rays": ("--rays", "1e6"), "batches": ("--batches", "8"), "engine": ("--engine", "forward"),
+          "triangles_per_cell": ("--triangles", "20000"), "preset": ("--preset", None)}
+
+
+def _settings(args, grid: dict) -> dict:
+    """The fixed settings: the flags (their defaults where not given), then ``--set``; a
+    parameter given twice (a flag and --param or --set) is refused naming both."""
     from ..validate import whole_number
-    settings = dict(rays=whole_number("--rays", args.rays, 1), batches=whole_number("--batches", args.batches, 2),
-                    engine=args.engine, bin_width_nm=args.bin_nm,
-                    triangles_per_cell=whole_number("--triangles", args.triangles, 2))
-    if args.preset:
-        settings["preset"] = args.preset
+    given = {name: getattr(args, flag[2:]) for name, (flag, _) in _FLAGS.items()}
+    fixed = {}
     for text in args.set:
         name, values = parse_param("--set", text)
         if len(values) != 1:
             raise ValueError(f"--set {text!r}: one value (use --param to sweep)")
-        settings[name] = values[0]
-    return settings
+        if name in grid:
+            by = "--incidence" if name == "incidence_deg" else "--param"
+            raise ValueError(f"--set {text!r}: {name} is swept by {by}; give it once")
+        if name in fixed:
+            raise ValueError(f"--set {text!r}: {name} is set twice")
+        if given.get(name) is not None:
+            raise ValueError(f"--set {text!r}: {name} is also given by {_FLAGS[name][0]}; give it once")
+        fixed[name] = values[0]
+    for name, (flag, default) in _FLAGS.items():
+        if name in grid and given[name] is not None:
+            raise ValueError(f"{flag} {given[name]}: {name} is also swept by --param; give it once")
+        if name in grid or name in fixed or (given[name] or default) is None:
+            continue
+        value = given[name] or default
+        if name in ("rays", "batches", "triangles_per_cell"):
+            value = whole_number(flag, value, {"rays": 1, "batches": 2, "triangles_per_cell": 2}[name])
+        fixed[name] = value
+    return {**fixed, "bin_width_nm": args.bin_nm}
 
 
 def _flag_error(e: ValueError, names: dict) -> ValueError:
@@ -121,7 +158,7 @@ def run(args) -> int:
     from ..validate import whole_number
     workers = whole_number("--workers", args.workers, 1) if args.workers is not None else None
     grid = _grid(args)
-    settings = _settings(args)
+    settings = _settings(args, grid)
     seed = whole_number("--seed", args.seed, 0)
     n_points = int(np.prod([len(v) for v in grid.values()]))
     computed = []

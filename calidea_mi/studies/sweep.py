@@ -5,7 +5,6 @@ import contextlib
 import hashlib
 import itertools
 import uuid
-from pathlib import Path
 
 import numpy as np
 
@@ -167,14 +166,17 @@ def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, w
     if workers is not None:
         workers = whole_number("workers", workers, 1)
     definition = sweep_definition(grid, points, seed, **settings)
+    from ..files import check_output_folder
     from .executors import dask_client
+    if store is not None:
+        store = check_output_folder(store, "store")      # before connecting: no wait to hear it
     with dask_client(scheduler) as client:      # connected before the store is touched
         if store is None:
             ds = empty_dataset(definition)
             _run(definition, definition["tasks"], workers, client, jit_threads, progress, on_point,
                  lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
             return ds
-        return _sweep_into_store(definition, Path(store), workers, client, jit_threads, progress, on_point)
+        return _sweep_into_store(definition, store, workers, client, jit_threads, progress, on_point)
 
 
 def _fill(ds, index, arrays, seed):
@@ -187,8 +189,6 @@ def _fill(ds, index, arrays, seed):
 def _sweep_into_store(definition, path, workers, client, jit_threads, progress, on_point, name="store"):
     from ..files import output_lock
     from . import store as st
-    if path.exists() and not path.is_dir():
-        raise st.SweepStoreError(f"{name} {str(path)!r} is a file; a sweep store is a folder")
     with output_lock(path, name):
         if not path.exists():
             st.create_store(path, st.empty_dataset(definition), name)
