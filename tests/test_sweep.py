@@ -77,14 +77,7 @@ def test_point_seeds_do_not_depend_on_order_or_process(reference):
         np.testing.assert_array_equal(listed["reflectance"].isel(point=i), reference["reflectance"].sel(p))
         assert int(listed["seed"][i]) == int(reference["seed"].sel(p))
     assert point_seed(1, pts[0]) != point_seed(0, pts[0]) != point_seed(0, pts[1])
-    code = ("from calidea_mi.studies import point_seed; "
-            "print(point_seed(0, {'incidence_deg': 40.0, 'layer_thickness_nm': 95.0}))")
-    seeds = set()
-    for hash_seed in ("1", "2"):
-        env = dict(os.environ, PYTHONHASHSEED=hash_seed, PYTHONPATH=str(ROOT))
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-        seeds.add(int(out.stdout.strip().splitlines()[-1]))
-    assert seeds == {point_seed(0, pts[0])}
+    # in other processes, whose str-hash salt differs from this one's: see the Dask test
 
 
 def test_derived_seeds_are_valid_seeds_of_both_engines():
@@ -101,15 +94,37 @@ def test_derived_seeds_are_valid_seeds_of_both_engines():
         cm.measure(30.0, engine="reciprocal", flat=True, seed=-1, rays=64, batches=2, components=False)
 
 
-def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store):
+@pytest.fixture(scope="module")
+def dask_client():
+    """A real distributed.LocalCluster of 2 worker processes (and a Client of it), started
+    once for the tests that need one. Its workers are spawned with this process's sys.path,
+    so they import this source tree."""
     from distributed import Client, LocalCluster
-    xr.testing.assert_identical(pool_store[1], reference)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        on_dask = sweep(GRID, **SETTINGS, scheduler=client)
-        workers = client.run(os.getpid)
+        yield client
+
+
+def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store, dask_client):
+    xr.testing.assert_identical(pool_store[1], reference)
+    workers = dask_client.run(os.getpid)
     assert len(set(workers.values())) == 2 and os.getpid() not in workers.values()
+    # by address, as `calidea sweep --scheduler ADDR` does: a Client of its own, closed after
+    on_dask = sweep(GRID, **SETTINGS, scheduler=dask_client.scheduler.address)
     xr.testing.assert_identical(on_dask, reference)
+    # a point's seed is the same in processes with another str-hash salt (Dask's workers: 6640)
+    point = {"incidence_deg": 40.0, "layer_thickness_nm": 95.0}
+    salts = dask_client.run(hash, "calidea")
+    assert hash("calidea") not in salts.values()
+    assert set(dask_client.run(point_seed, 0, point).values()) == {point_seed(0, point)}
+    ran = dask_client.run(lambda: __import__("calidea_mi.studies.executors").studies.executors.__file__)
+    assert {os.path.dirname(f) for f in ran.values()} == {str(ROOT / "calidea_mi" / "studies")}
+    assert len(dask_client.scheduler_info()["workers"]) == 2      # our Client is untouched by the other's close
+    # a Client given: used as it is (and left open)
+    on_client = sweep(points=[{"incidence_deg": 40.0, "layer_thickness_nm": 85.0}], **SETTINGS, scheduler=dask_client)
+    np.testing.assert_array_equal(on_client["reflectance"].isel(point=0),
+                                  reference["reflectance"].sel(incidence_deg=40.0, layer_thickness_nm=85.0))
+    assert dask_client.status == "running"
 
 
 def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_path):
@@ -131,7 +146,7 @@ def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_p
     xr.testing.assert_identical(resumed, reference)
 
 
-def test_killed_cli_sweep_resumes(reference, tmp_path):
+def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
     """SIGKILL the CLI once a point is stored; the rerun measures only the rest."""
     store = tmp_path / "cli.zarr"
     cmd = [sys.executable, "-m", "calidea_mi.cli", "sweep", "--incidence", "10", "40",
@@ -150,10 +165,10 @@ def test_killed_cli_sweep_resumes(reference, tmp_path):
         proc.wait()
     before = int(open_sweep(store)["done"].sum())
     assert 1 <= before < 4, "the sweep was not caught midway"
-    rerun = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                           capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr
-    assert f"({4 - before} measured now, {before} already there)" in rerun.stderr
+    from calidea_mi.cli import main                  # the rerun here: no second start-up to wait for
+    capsys.readouterr()
+    assert main(cmd[3:]) == 0
+    assert f"({4 - before} measured now, {before} already there)" in capsys.readouterr().err
     done = open_sweep(store)
     for var in SCIENCE:
         xr.testing.assert_equal(done[var], reference[var])
@@ -348,8 +363,10 @@ def test_worker_setup_undoes_dasks_pinned_mmap_threshold():
     threshold at 128 KiB: each 1-MiB NumPy temporary is mapped afresh and its 256 pages fault
     in again (the forward engine ran 1.6x the CPU time per point). After the worker set-up
     freed buffers are reused: no page faults."""
-    code = ("import resource, numpy as np\n"
-            "from calidea_mi.studies.executors import _keep_freed_memory\n"
+    code = ("import importlib.util, resource, sys, numpy as np\n"       # the module alone: no Mitsuba to import
+            "spec = importlib.util.spec_from_file_location('executors', sys.argv[1])\n"
+            "executors = importlib.util.module_from_spec(spec); spec.loader.exec_module(executors)\n"
+            "_keep_freed_memory = executors._keep_freed_memory\n"
             "def faults():\n"
             "    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
             "    for _ in range(100):\n"
@@ -357,8 +374,9 @@ def test_worker_setup_undoes_dasks_pinned_mmap_threshold():
             "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0\n"
             "before = faults(); changed = _keep_freed_memory(); faults()\n"
             "print(before, changed, faults(), _keep_freed_memory())\n")
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MALLOC_TRIM_THRESHOLD_="65536")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    module = ROOT / "calidea_mi" / "studies" / "executors.py"
+    out = subprocess.run([sys.executable, "-c", code, str(module)], env=env, capture_output=True, text=True, check=True)
     before, changed, after, again = out.stdout.split()[-4:]
     assert int(before) > 100 * 200 and changed == "True", out.stdout     # ~256 faults per array
     assert int(after) < 100 and again == "False", out.stdout             # reused; tuned once
