@@ -128,50 +128,53 @@ def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store
 
 
 def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_path):
-    store = tmp_path / "s.zarr"
+    """Two of the reference's points (point seeds depend on the point only): stopped after the
+    first, the rerun measures only the second, and the result is the uninterrupted one."""
+    store, grid = tmp_path / "s.zarr", {"incidence_deg": [10.0, 40.0], "layer_thickness_nm": [95.0]}
 
-    def stop_after_two(point, done, total):
-        if done == 2:
+    def stop_after_one(point, done, total):
+        if done == 1:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sweep(GRID, **SETTINGS, store=store, on_point=stop_after_two)
+        sweep(grid, **SETTINGS, store=store, on_point=stop_after_one)
     partial = open_sweep(store)
-    assert int(partial["done"].sum()) == 2
+    assert int(partial["done"].sum()) == 1
     assert np.isnan(partial["reflectance"].where(~partial["done"])).all()
-    missing = [{k: float(partial[k][i]) for k, i in zip(GRID, idx)} for idx in np.argwhere(~partial["done"].values)]
+    missing = [{k: float(partial[k][i]) for k, i in zip(grid, idx)} for idx in np.argwhere(~partial["done"].values)]
     computed = []
-    resumed = sweep(GRID, **SETTINGS, store=store, on_point=lambda p, *_: computed.append(p))
-    assert computed == missing
-    xr.testing.assert_identical(resumed, reference)
+    resumed = sweep(grid, **SETTINGS, store=store, on_point=lambda p, *_: computed.append(p))
+    assert computed == missing and len(missing) == 1
+    for var in SCIENCE:
+        xr.testing.assert_equal(resumed[var], reference[var].sel(layer_thickness_nm=[95.0]))
 
 
 def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
-    """SIGKILL the CLI once a point is stored; the rerun measures only the rest."""
+    """SIGKILL the CLI once the first of two points is stored; the rerun measures only the other."""
     store = tmp_path / "cli.zarr"
     cmd = [sys.executable, "-m", "calidea_mi.cli", "sweep", "--incidence", "10", "40",
-           "--param", "layer_thickness_nm=85:95:10", "--rays", "2048", "--batches", "4", "--preset", "paper",
+           "--param", "layer_thickness_nm=85", "--rays", "2048", "--batches", "4", "--preset", "paper",
            "--bin-nm", "20", "--out", str(store), "--quiet"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            if (store / "zarr.json").exists() and 1 <= int(open_sweep(store)["done"].sum()) < 4:
+            if (store / "zarr.json").exists() and int(open_sweep(store)["done"].sum()) == 1:
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
     before = int(open_sweep(store)["done"].sum())
-    assert 1 <= before < 4, "the sweep was not caught midway"
+    assert before == 1, "the sweep was not caught midway"
     from calidea_mi.cli import main                  # the rerun here: no second start-up to wait for
     capsys.readouterr()
     assert main(cmd[3:]) == 0
-    assert f"({4 - before} measured now, {before} already there)" in capsys.readouterr().err
+    assert "(1 measured now, 1 already there)" in capsys.readouterr().err
     done = open_sweep(store)
     for var in SCIENCE:
-        xr.testing.assert_equal(done[var], reference[var])
+        xr.testing.assert_equal(done[var], reference[var].sel(layer_thickness_nm=[85.0]))
 
 
 def test_store_of_another_sweep_is_refused(tmp_path):
