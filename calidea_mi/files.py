@@ -173,20 +173,23 @@ def atomic_path(path: Any, name: str = "path") -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def atomic_folder(path: Any, name: str = "path") -> Iterator[Path]:
+def atomic_folder(path: Any, name: str = "path", replace: bool = False) -> Iterator[Path]:
     """A temporary folder beside ``path`` for a writer of a folder of files (a Zarr store);
     renamed to ``path`` when the block ends without error, removed with its content otherwise
     (an error, Ctrl-C), so ``path`` appears complete or not at all.
 
-    A folder is never merged into or replaced: an existing ``path`` is refused (naming
-    ``name``). Before the rename every file and folder in it is flushed to disk; the folder
-    gets the umask's permissions (not ``mkdtemp``'s private 0o700).
+    An existing ``path`` is refused (naming ``name``), unless ``replace``: then the old folder
+    is moved aside, the new one renamed into place and the old one deleted (put back if the
+    rename fails), so ``path`` is never a mix of the two. Before the rename every file and
+    folder in it is flushed to disk; the folder gets the umask's permissions (not
+    ``mkdtemp``'s private 0o700).
     """
     if path is None or str(path).strip() == "":
         raise OutputError(f"{name} must be a folder path, got {path!r}")
     dest = Path(path)
-    if dest.exists():
-        raise OutputError(f"{name} {str(dest)!r} exists; a new folder never replaces it")
+    if dest.exists() and not (replace and dest.is_dir()):
+        what = "a new folder never replaces it" if dest.is_dir() else "it is not a folder"
+        raise OutputError(f"{name} {str(dest)!r} exists; {what}")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
     try:
@@ -196,14 +199,29 @@ def atomic_folder(path: Any, name: str = "path") -> Iterator[Path]:
                 _fsync(Path(folder) / n)
             _fsync(Path(folder))
         os.chmod(tmp, 0o777 & ~_umask())
-        try:
-            os.rename(tmp, dest)     # refused (ENOTEMPTY) if another writer's folder appeared
-        except OSError as e:
-            raise OutputError(f"{name} {str(dest)!r}: cannot move the new folder into place "
-                              f"({e.strerror})") from None
-        _fsync(dest.parent)
+        _move_into_place(tmp, dest, name, replace)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _move_into_place(tmp: Path, dest: Path, name: str, replace: bool) -> None:
+    """Rename the folder ``tmp`` to ``dest``; with ``replace`` an existing ``dest`` is moved
+    aside first and deleted after (put back if the rename fails)."""
+    old = None
+    if replace and dest.is_dir():
+        old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".old", dir=dest.parent))
+        os.rename(dest, old / dest.name)
+    try:
+        os.rename(tmp, dest)     # refused (ENOTEMPTY) if another writer's folder appeared
+    except OSError as e:
+        if old is not None:
+            os.rename(old / dest.name, dest)
+        raise OutputError(f"{name} {str(dest)!r}: cannot move the new folder into place "
+                          f"({e.strerror})") from None
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    _fsync(dest.parent)
 
 
 @contextlib.contextmanager

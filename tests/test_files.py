@@ -65,6 +65,26 @@ def test_atomic_folder_appears_whole_or_not_at_all(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["a"] and _leftovers(out.parent) == []
 
 
+def test_atomic_folder_replaces_whole_only_when_asked(tmp_path):
+    out = tmp_path / "table.zarr"
+    out.mkdir()
+    (out / "old_chunk").write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_folder(out, "--out", replace=True) as tmp:
+            (tmp / "new_chunk").write_text("half")
+            raise RuntimeError("interrupted")
+    assert [p.name for p in out.iterdir()] == ["old_chunk"] and _leftovers(tmp_path) == []
+    with atomic_folder(out, "--out", replace=True) as tmp:
+        (tmp / "new_chunk").write_text("new")
+        assert (out / "old_chunk").exists()          # the old folder stays until the new one is whole
+    assert [p.name for p in out.iterdir()] == ["new_chunk"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["table.zarr"]     # no temp, no .old left
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(OutputError, match="exists; it is not a folder"):
+        with atomic_folder(tmp_path / "a_file", "--out", replace=True):
+            pass
+
+
 def test_atomic_folder_never_merges_into_a_folder_made_meanwhile(tmp_path):
     out = tmp_path / "store.zarr"
     with pytest.raises(OutputError, match="cannot move the new folder into place"):
