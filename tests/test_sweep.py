@@ -283,7 +283,8 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
     (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
     (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
-    (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be < 90, got STOP 90"),
+    (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be in [0, 90), got 0 to 90"),
+    (["--incidence-range", "-10", "20", "10"], "--incidence-range: angles must be in [0, 90), got -10 to 20"),
 ])
 def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     from calidea_mi.cli import main

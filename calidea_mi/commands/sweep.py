@@ -96,8 +96,8 @@ def _grid(args) -> dict:
             raise ValueError(f"--incidence {' '.join(f'{a:g}' for a in angles)}: an angle is given twice")
     else:
         angles = inclusive_range("--incidence-range", *args.incidence_range)
-        if angles[-1] >= 90.0:
-            raise ValueError(f"--incidence-range: angles must be < 90, got STOP {angles[-1]:g}")
+        if angles[0] < 0.0 or angles[-1] >= 90.0:
+            raise ValueError(f"--incidence-range: angles must be in [0, 90), got {angles[0]:g} to {angles[-1]:g}")
     grid = {"incidence_deg": angles}
     for text in args.param:
         name, values = parse_param("--param", text)
