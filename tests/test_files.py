@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from calidea_mi import files
-from calidea_mi.files import (OutputError, atomic_folder, atomic_path, atomic_write, check_outputs, output_lock,
+from calidea_mi.files import (OutputError, atomic_folder, atomic_path, atomic_write, check_output_folder, check_outputs, output_lock,
                               read_table_csv, write_table_csv)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -63,6 +63,19 @@ def test_atomic_folder_appears_whole_or_not_at_all(tmp_path):
         with atomic_folder(out, "--out") as tmp:
             (tmp / "other").write_text("x")
     assert sorted(p.name for p in out.iterdir()) == ["a"] and _leftovers(out.parent) == []
+
+
+def test_check_output_folder_accepts_new_and_existing_folders_only(tmp_path):
+    new = tmp_path / "a" / "b" / "store.zarr"
+    assert check_output_folder(new, "--out") == new
+    assert new.parent.is_dir() and not new.exists()          # parents made, the folder itself not
+    new.mkdir()
+    assert check_output_folder(new, "--out") == new          # an existing folder (resumed)
+    (tmp_path / "f").write_text("x")
+    for path, match in ((tmp_path / "f", "is a file; give a folder"), (tmp_path / "f" / "s.zarr", "is under the file"),
+                        ("", "must be a folder path"), ("/proc/s.zarr", "is not writable")):
+        with pytest.raises(OutputError, match=match):
+            check_output_folder(path, "--out")
 
 
 def test_atomic_folder_replaces_whole_only_when_asked(tmp_path):
