@@ -16,8 +16,9 @@ one thread everywhere (Dask sets that in its workers; this script sets it for it
 for the pool), every side warmed by one point at 1 deg (not in the grid: the first kernels
 compile there). The runs are interleaved twice and the best of each kept (the load of a shared
 machine drifts). Besides wall time, the CPU time the measuring processes spent per point (this
-process in-process; with its pool's workers; the Dask workers, from ``getrusage``) gives an overhead figure that the
-load of other processes does not blur.
+process in-process, with its pool's workers for the pool, the workers on Dask; from
+``getrusage``) gives an overhead figure that the load of other processes does not blur; on
+Dask, what this process spent meanwhile (client, scheduler and nanny) is listed apart.
 
 Printed: wall and CPU times, the 2-vs-1-worker speed-ups (target >= 1.8x; the machine's limit is
 its core count), the Dask per-point overhead against in-process on one thread (target <= 5 %),
@@ -104,17 +105,18 @@ def run_all(clients):
             "Dask, 1 worker": (on_dask(d1), d1),
             "Dask, 2 workers": (on_dask(d2), d2),
             "Dask, 1 worker, Dask's malloc (before)": (on_dask(d_old), d_old)}
-    best, cpu, results = {}, {}, {}
+    best, cpu, driver, results = {}, {}, {}, {}
     for _ in range(1 if QUICK else 2):                  # interleaved: the load of a shared machine drifts
         for name, (fn, client) in runs.items():
             dr.set_thread_count(cores if f"{cores} threads" in name else 1)
-            c0 = workers_cpu_s(client) if client is not None else cpu_s(children=True)
+            c0, h0 = (workers_cpu_s(client) if client is not None else cpu_s(children=True)), cpu_s()
             t, results[name] = timed(fn)
+            h = cpu_s() - h0
             c = (workers_cpu_s(client) if client is not None else cpu_s(children=True)) - c0
             if t < best.get(name, float("inf")):
-                best[name], cpu[name] = t, c
+                best[name], cpu[name], driver[name] = t, c, h if client is not None else 0.0
     dr.set_thread_count(cores)
-    return best, cpu, results
+    return best, cpu, driver, results
 
 
 def main():
@@ -136,13 +138,14 @@ def main():
         for client in (d1, d2):
             warm_workers(client)
         warm_workers(d_old, keep_dask_malloc=True)
-        best, cpu, results = run_all((d1, d2, d_old))
+        best, cpu, driver, results = run_all((d1, d2, d_old))
     ref = results["in-process, Dr.Jit 1 thread"]
     for ds in results.values():
         xr.testing.assert_identical(ds, ref)
-    print(f"{'executor':42s} {'wall [s]':>9s} {'per point [s]':>14s} {'CPU per point [s]':>18s}")
+    print(f"{'executor':42s} {'wall [s]':>9s} {'per point [s]':>14s} {'CPU per point [s]':>18s} "
+          f"{'+ driver [s]':>13s}")
     for name, t in best.items():
-        print(f"{name:42s} {t:9.2f} {t / n:14.3f} {cpu[name] / n:18.3f}")
+        print(f"{name:42s} {t:9.2f} {t / n:14.3f} {cpu[name] / n:18.3f} {driver[name] / n:13.3f}")
     anchor, dask1 = "in-process, Dr.Jit 1 thread", "Dask, 1 worker"
     print(f"speed-up 2 vs 1 workers: pool {best['pool, 1 worker (cold)'] / best['pool, 2 workers (cold)']:.2f}x, "
           f"Dask {best[dask1] / best['Dask, 2 workers']:.2f}x (target >= 1.8x)")
