@@ -1,8 +1,9 @@
 """Writing files, one owner: atomic writes, output-path checks, locks, and the one CSV table format.
 
-Every output of calidea_mi (CSV, EXR, PNG, JSON, PLY/OBJ, stores) goes through :func:`atomic_write`
-or :func:`atomic_path`: the data goes to a temporary file in the destination's folder, which is
-renamed over the destination only once it is complete, so a failure midway (a full disk,
+Every output of calidea_mi (CSV, EXR, PNG, JSON, PLY/OBJ) goes through :func:`atomic_write`
+or :func:`atomic_path`, and a new folder of files (a Zarr store's skeleton) through
+:func:`atomic_folder`: the data goes to a temporary file (or folder) in the destination's folder,
+which is renamed over (or to) the destination only once it is complete, so a failure midway (a full disk,
 ``ulimit -f``, Ctrl-C) leaves an existing file as it was. :func:`check_outputs` refuses, before
 any work is done, outputs that would overwrite each other or cannot be written, naming the
 flag or parameter; :func:`output_lock` refuses a second writer of the same output.
@@ -23,6 +24,7 @@ import io as _io
 import math
 import os
 import re
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +32,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_path", "check_outputs", "output_folder", "output_lock", "write_table_csv",
+__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "check_output_folder", "output_folder", "output_lock", "write_table_csv",
            "read_table_csv", "OutputError"]
 
 
@@ -90,6 +92,34 @@ def check_outputs(outputs: Mapping[str, Any]) -> dict[str, Path]:
     return out
 
 
+def check_output_folder(path: Any, name: str = "path") -> Path:
+    """Check a folder output before any work (a new folder, or one written into such as a sweep
+    store being resumed): refuses an empty path, a file, a path under a file, a parent that
+    cannot be created, and a folder (for a new one: its parent) that is not writable, naming
+    ``name``. Parent folders are created; the folder itself is not."""
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"{name} must be a folder path, got {path!r}")
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{name} {str(p)!r} is a file; give a folder")
+    up = first_existing(p.parent)
+    if not up.is_dir():
+        raise OutputError(f"{name} {str(p)!r} is under the file {str(up)!r}; give a folder")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{name} {str(p)!r}: cannot create its folder ({e.strerror})") from None
+    where = p if p.exists() else p.parent
+    try:  # the real test (root passes os.access on read-only file systems)
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=where)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise OutputError(f"{name} {str(p)!r}: the folder {str(where)!r} is not writable "
+                          f"({e.strerror})") from None
+    return p
+
+
 def first_existing(path: Path) -> Path:
     """``path`` or its nearest ancestor that exists (where a new folder would hang)."""
     for up in [path, *path.parents]:
@@ -143,6 +173,58 @@ def atomic_path(path: Any, name: str = "path") -> Iterator[Path]:
 
 
 @contextlib.contextmanager
+def atomic_folder(path: Any, name: str = "path", replace: bool = False) -> Iterator[Path]:
+    """A temporary folder beside ``path`` for a writer of a folder of files (a Zarr store);
+    renamed to ``path`` when the block ends without error, removed with its content otherwise
+    (an error, Ctrl-C), so ``path`` appears complete or not at all.
+
+    An existing ``path`` is refused (naming ``name``), unless ``replace``: then the old folder
+    is moved aside, the new one renamed into place and the old one deleted (put back if the
+    rename fails), so ``path`` is never a mix of the two. Before the rename every file and
+    folder in it is flushed to disk; the folder gets the umask's permissions (not
+    ``mkdtemp``'s private 0o700).
+    """
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"{name} must be a folder path, got {path!r}")
+    dest = Path(path)
+    if dest.exists() and not (replace and dest.is_dir()):
+        what = "a new folder never replaces it" if dest.is_dir() else "it is not a folder"
+        raise OutputError(f"{name} {str(dest)!r} exists; {what}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    try:
+        yield tmp
+        for folder, _, names in os.walk(tmp):
+            for n in names:
+                _fsync(Path(folder) / n)
+            _fsync(Path(folder))
+        os.chmod(tmp, 0o777 & ~_umask())
+        _move_into_place(tmp, dest, name, replace)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _move_into_place(tmp: Path, dest: Path, name: str, replace: bool) -> None:
+    """Rename the folder ``tmp`` to ``dest``; with ``replace`` an existing ``dest`` is moved
+    aside first and deleted after (put back if the rename fails)."""
+    old = None
+    if replace and dest.is_dir():
+        old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".old", dir=dest.parent))
+        os.rename(dest, old / dest.name)
+    try:
+        os.rename(tmp, dest)     # refused (ENOTEMPTY) if another writer's folder appeared
+    except OSError as e:
+        if old is not None:
+            os.rename(old / dest.name, dest)
+        raise OutputError(f"{name} {str(dest)!r}: cannot move the new folder into place "
+                          f"({e.strerror})") from None
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    _fsync(dest.parent)
+
+
+@contextlib.contextmanager
 def atomic_write(path: Any, mode: str = "w", name: str = "path", **open_kwargs):
     """``open(path, mode)`` whose content lands whole or not at all (see the module doc)."""
     if mode not in ("w", "wb"):
@@ -170,13 +252,19 @@ def _new_mode(dest: Path) -> int:
     umask (read from /proc where possible: os.umask is process-wide and not thread safe)."""
     with contextlib.suppress(OSError):
         return dest.stat().st_mode & 0o7777
+    return 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    """The process's umask, read from /proc where possible (os.umask is process-wide and not
+    thread safe)."""
     try:
         with open("/proc/self/status") as fh:
             mask = next(int(line.split()[1], 8) for line in fh if line.startswith("Umask:"))
     except (OSError, StopIteration, ValueError, IndexError):
         mask = os.umask(0)
         os.umask(mask)
-    return 0o666 & ~mask
+    return mask
 
 
 @contextlib.contextmanager

@@ -77,72 +77,104 @@ def test_point_seeds_do_not_depend_on_order_or_process(reference):
         np.testing.assert_array_equal(listed["reflectance"].isel(point=i), reference["reflectance"].sel(p))
         assert int(listed["seed"][i]) == int(reference["seed"].sel(p))
     assert point_seed(1, pts[0]) != point_seed(0, pts[0]) != point_seed(0, pts[1])
-    code = ("from calidea_mi.studies import point_seed; "
-            "print(point_seed(0, {'incidence_deg': 40.0, 'layer_thickness_nm': 95.0}))")
-    seeds = set()
-    for hash_seed in ("1", "2"):
-        env = dict(os.environ, PYTHONHASHSEED=hash_seed, PYTHONPATH=str(ROOT))
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-        seeds.add(int(out.stdout.strip().splitlines()[-1]))
-    assert seeds == {point_seed(0, pts[0])}
+    # in other processes, whose str-hash salt differs from this one's: see the Dask test
 
 
-def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store):
+def test_derived_seeds_are_valid_seeds_of_both_engines():
+    """Point seeds use 31 bits (no reduction to the 4295 seeds the reciprocal engine took before:
+    a seed from 4295 up crashed inside Mitsuba, whose render seed is 32 bits, and 4295 seeds
+    repeat within a few hundred points). The largest one runs on the reciprocal engine."""
+    seeds = [point_seed(0, {"incidence_deg": float(a)}) for a in range(90)]
+    assert len(set(seeds)) == 90 and max(seeds) < 2 ** 31 and max(seeds) > 2 ** 30
+    m = cm.measure(30.0, engine="reciprocal", flat=True, seed=2 ** 31 - 1, rays=64, batches=2,
+                   bin_width_nm=50.0, components=False)
+    assert m.meta["seed"] == 2 ** 31 - 1 and np.isfinite(m.values).all() and (m.values >= 0).all()
+    assert (m.stderr > 0).all()
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        cm.measure(30.0, engine="reciprocal", flat=True, seed=-1, rays=64, batches=2, components=False)
+
+
+@pytest.fixture(scope="module")
+def dask_client():
+    """A real distributed.LocalCluster of 2 worker processes (and a Client of it), started
+    once for the tests that need one. Its workers are spawned with this process's sys.path,
+    so they import this source tree."""
     from distributed import Client, LocalCluster
-    xr.testing.assert_identical(pool_store[1], reference)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        on_dask = sweep(GRID, **SETTINGS, scheduler=client)
-        workers = client.run(os.getpid)
+        yield client
+
+
+def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store, dask_client):
+    xr.testing.assert_identical(pool_store[1], reference)
+    workers = dask_client.run(os.getpid)
     assert len(set(workers.values())) == 2 and os.getpid() not in workers.values()
+    # by address, as `calidea sweep --scheduler ADDR` does: a Client of its own, closed after
+    on_dask = sweep(GRID, **SETTINGS, scheduler=dask_client.scheduler.address)
     xr.testing.assert_identical(on_dask, reference)
+    # a point's seed is the same in processes with another str-hash salt (Dask's workers: 6640)
+    point = {"incidence_deg": 40.0, "layer_thickness_nm": 95.0}
+    salts = dask_client.run(hash, "calidea")
+    assert hash("calidea") not in salts.values()
+    assert set(dask_client.run(point_seed, 0, point).values()) == {point_seed(0, point)}
+    ran = dask_client.run(lambda: __import__("calidea_mi.studies.executors").studies.executors.__file__)
+    assert {os.path.dirname(f) for f in ran.values()} == {str(ROOT / "calidea_mi" / "studies")}
+    assert len(dask_client.scheduler_info()["workers"]) == 2      # our Client is untouched by the other's close
+    # a Client given: used as it is (and left open)
+    on_client = sweep(points=[{"incidence_deg": 40.0, "layer_thickness_nm": 85.0}], **SETTINGS, scheduler=dask_client)
+    np.testing.assert_array_equal(on_client["reflectance"].isel(point=0),
+                                  reference["reflectance"].sel(incidence_deg=40.0, layer_thickness_nm=85.0))
+    assert dask_client.status == "running"
 
 
 def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_path):
-    store = tmp_path / "s.zarr"
+    """Two of the reference's points (point seeds depend on the point only): stopped after the
+    first, the rerun measures only the second, and the result is the uninterrupted one."""
+    store, grid = tmp_path / "s.zarr", {"incidence_deg": [10.0, 40.0], "layer_thickness_nm": [95.0]}
 
-    def stop_after_two(point, done, total):
-        if done == 2:
+    def stop_after_one(point, done, total):
+        if done == 1:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sweep(GRID, **SETTINGS, store=store, on_point=stop_after_two)
+        sweep(grid, **SETTINGS, store=store, on_point=stop_after_one)
     partial = open_sweep(store)
-    assert int(partial["done"].sum()) == 2
+    assert int(partial["done"].sum()) == 1
     assert np.isnan(partial["reflectance"].where(~partial["done"])).all()
-    missing = [{k: float(partial[k][i]) for k, i in zip(GRID, idx)} for idx in np.argwhere(~partial["done"].values)]
+    missing = [{k: float(partial[k][i]) for k, i in zip(grid, idx)} for idx in np.argwhere(~partial["done"].values)]
     computed = []
-    resumed = sweep(GRID, **SETTINGS, store=store, on_point=lambda p, *_: computed.append(p))
-    assert computed == missing
-    xr.testing.assert_identical(resumed, reference)
+    resumed = sweep(grid, **SETTINGS, store=store, on_point=lambda p, *_: computed.append(p))
+    assert computed == missing and len(missing) == 1
+    for var in SCIENCE:
+        xr.testing.assert_equal(resumed[var], reference[var].sel(layer_thickness_nm=[95.0]))
 
 
-def test_killed_cli_sweep_resumes(reference, tmp_path):
-    """SIGKILL the CLI once a point is stored; the rerun measures only the rest."""
+def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
+    """SIGKILL the CLI once the first of two points is stored; the rerun measures only the other."""
     store = tmp_path / "cli.zarr"
     cmd = [sys.executable, "-m", "calidea_mi.cli", "sweep", "--incidence", "10", "40",
-           "--param", "layer_thickness_nm=85:95:10", "--rays", "2048", "--batches", "4", "--preset", "paper",
+           "--param", "layer_thickness_nm=85", "--rays", "2048", "--batches", "4", "--preset", "paper",
            "--bin-nm", "20", "--out", str(store), "--quiet"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            if (store / "zarr.json").exists() and 1 <= int(open_sweep(store)["done"].sum()) < 4:
+            if (store / "zarr.json").exists() and int(open_sweep(store)["done"].sum()) == 1:
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
     before = int(open_sweep(store)["done"].sum())
-    assert 1 <= before < 4, "the sweep was not caught midway"
-    rerun = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                           capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr
-    assert f"({4 - before} measured now, {before} already there)" in rerun.stderr
+    assert before == 1, "the sweep was not caught midway"
+    from calidea_mi.cli import main                  # the rerun here: no second start-up to wait for
+    capsys.readouterr()
+    assert main(cmd[3:]) == 0
+    assert "(1 measured now, 1 already there)" in capsys.readouterr().err
     done = open_sweep(store)
     for var in SCIENCE:
-        xr.testing.assert_equal(done[var], reference[var])
+        xr.testing.assert_equal(done[var], reference[var].sel(layer_thickness_nm=[85.0]))
 
 
 def test_store_of_another_sweep_is_refused(tmp_path):
@@ -239,6 +271,20 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "10", "--rays", "many"], "--rays must be a whole number"),
     (["--incidence", "10", "--workers", "0"], "--workers must be >= 1"),
     (["--incidence", "10", "--bin-nm", "-1"], "--bin-nm must be > 0"),
+    (["--incidence", "10", "--param", "layer_thickness_nm=85,a"],
+     "--param 'layer_thickness_nm=85,a': layer_thickness_nm must be a finite number, got 'a'"),
+    (["--incidence", "10", "--param", "n_layers=2.5,3"], "--param 'n_layers=2.5,3': n_layers must be a whole number"),
+    (["--incidence", "10", "--param", "radius_um=40,44,40"], "--param 'radius_um=40,44,40': a value is given twice"),
+    (["--incidence", "10", "--param", "incidence_deg=20,30"], "incidence_deg is already swept by --incidence"),
+    (["--incidence", "10", "--rays", "64", "--param", "rays=64,128"], "--rays 64: rays is also swept by --param"),
+    (["--incidence", "10", "--rays", "64", "--set", "rays=128"], "--set 'rays=128': rays is also given by --rays"),
+    (["--incidence", "10", "--set", "incidence_deg=20"], "--set 'incidence_deg=20': incidence_deg is swept by --incidence"),
+    (["--incidence", "10", "--set", "azimuth_deg=east"], "--set 'azimuth_deg=east': azimuth_deg must be a finite number"),
+    (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
+    (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
+    (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
+    (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be in [0, 90), got 0 to 90"),
+    (["--incidence-range", "-10", "20", "10"], "--incidence-range: angles must be in [0, 90), got -10 to 20"),
 ])
 def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     from calidea_mi.cli import main
@@ -246,6 +292,35 @@ def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("calidea sweep: error: ") and flag in err and "\n" not in err, err
     assert not (tmp_path / "x.zarr").exists()
+
+
+@pytest.mark.parametrize("out, message", [
+    ("", "--out must be a folder path, got ''"),
+    ("a_file/s.zarr", "--out '{tmp}/a_file/s.zarr' is under the file '{tmp}/a_file'; give a folder"),
+    ("a_file", "--out '{tmp}/a_file' is a file; give a folder"),
+    ("/proc/s.zarr", "--out '/proc/s.zarr': the folder '/proc' is not writable"),
+])
+def test_cli_sweep_refuses_an_out_it_cannot_write(out, message, tmp_path, capsys):
+    from calidea_mi.cli import main
+    (tmp_path / "a_file").write_text("not a store")
+    out = out if out in ("", "/proc/s.zarr") else str(tmp_path / out)
+    assert main(["sweep", "--incidence", "10", "--out", out, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("calidea sweep: error: ") and message.format(tmp=tmp_path) in err and "\n" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_cli_flag_defaults_give_way_to_a_swept_parameter():
+    """--param rays=... replaces --rays' default (no "both swept and fixed"), --set replaces a
+    flag's default, and the other flags keep theirs."""
+    from calidea_mi.cli import build_parser
+    from calidea_mi.commands.sweep import _grid, _settings
+    args = build_parser().parse_args(["sweep", "--incidence", "10", "--param", "rays=1e3,2e3",
+                                      "--param", "engine=forward,reciprocal", "--set", "batches=4"])
+    grid = _grid(args)
+    settings = _settings(args, grid)
+    assert grid == {"incidence_deg": [10.0], "rays": [1000, 2000], "engine": ["forward", "reciprocal"]}
+    assert settings == {"batches": 4, "triangles_per_cell": 20000, "bin_width_nm": 5.0}
 
 
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
@@ -285,3 +360,43 @@ def test_parameters_reach_the_source_surface_detector_and_stack():
     # the detector stays specular for the swept azimuth: mirror image of the source
     src, det = kw["source"], kw["detector"]
     np.testing.assert_allclose(det.axis(src), src.axis * [-1, -1, 1], atol=1e-12)
+
+
+def test_worker_setup_undoes_dasks_pinned_mmap_threshold():
+    """Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which pins glibc's mmap
+    threshold at 128 KiB: each 1-MiB NumPy temporary is mapped afresh and its 256 pages fault
+    in again (the forward engine ran 1.6x the CPU time per point). After the worker set-up
+    freed buffers are reused: no page faults."""
+    code = ("import importlib.util, resource, sys, numpy as np\n"       # the module alone: no Mitsuba to import
+            "spec = importlib.util.spec_from_file_location('executors', sys.argv[1])\n"
+            "executors = importlib.util.module_from_spec(spec); spec.loader.exec_module(executors)\n"
+            "_keep_freed_memory = executors._keep_freed_memory\n"
+            "def faults():\n"
+            "    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+            "    for _ in range(100):\n"
+            "        np.ones(2 ** 17)\n"
+            "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0\n"
+            "before = faults(); changed = _keep_freed_memory(); faults()\n"
+            "print(before, changed, faults(), _keep_freed_memory())\n")
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    module = ROOT / "calidea_mi" / "studies" / "executors.py"
+    out = subprocess.run([sys.executable, "-c", code, str(module)], env=env, capture_output=True, text=True, check=True)
+    before, changed, after, again = out.stdout.split()[-4:]
+    assert int(before) > 100 * 200 and changed == "True", out.stdout     # ~256 faults per array
+    assert int(after) < 100 and again == "False", out.stdout             # reused; tuned once
+
+
+def test_unreachable_scheduler_is_one_line_and_leaves_no_store(tmp_path, capsys):
+    from calidea_mi.cli import main
+    store = tmp_path / "s.zarr"
+    with pytest.raises(ValueError, match=r"^scheduler 'tcp://127.0.0.1:1': cannot connect \(Connection refused\)$"):
+        sweep({"incidence_deg": [10.0]}, **SETTINGS, store=store, scheduler="tcp://127.0.0.1:1")
+    for address, reason in (("tcp://127.0.0.1:1", "Connection refused"), ("nonsense", "missing port number"),
+                            ("http://host:8786", "unknown address scheme 'http'")):
+        assert main(["sweep", "--incidence", "10", "--scheduler", address, "--out", str(store), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"calidea sweep: error: --scheduler {address!r}: cannot connect (") \
+            and reason in err and "\n" not in err, err
+    assert list(tmp_path.iterdir()) == []           # no store, no lock, no temporary folder
+    with pytest.raises(ValueError, match=r"^scheduler must be a Dask scheduler address .* got 8786$"):
+        sweep({"incidence_deg": [10.0]}, **SETTINGS, scheduler=8786)

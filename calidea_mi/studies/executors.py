@@ -7,21 +7,53 @@ anyway); a process per worker gets its own JIT. Pool workers are *spawned*, not 
 copies a running Dr.Jit (threads, LLVM) into a child, which can deadlock. Each worker process
 runs Dr.Jit on ``jit_threads`` threads (default 1: one process per core is the recipe); the
 numbers do not depend on it (the forward engine is deterministic whatever the thread count).
+
+Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (its default
+``distributed.nanny.pre-spawn-environ``; a pool spawned after a ``LocalCluster`` inherits it).
+Setting that variable also freezes glibc's mmap threshold at 128 KiB, so every NumPy temporary
+above it is a fresh ``mmap`` whose pages fault in again on each use: a point of the forward
+engine ran ~1.8x slower in such a process. The first point of a worker therefore raises both
+thresholds back to where glibc's own dynamic rule would take them (:func:`_keep_freed_memory`).
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import signal
 from typing import Iterator
 
-__all__ = ["run_point", "in_process", "process_pool", "dask_cluster"]
+__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster"]
 
 _WORKER_THREADS = None
+_MALLOC_TUNED = False
+#: glibc's mallopt() parameters and the largest mmap threshold its dynamic rule reaches (64-bit)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX = -1, -3, 32 * 2 ** 20
+
+
+def _keep_freed_memory() -> bool:
+    """In a process started with ``MALLOC_TRIM_THRESHOLD_`` or ``MALLOC_MMAP_THRESHOLD_`` (a
+    Dask worker): mmap threshold 32 MiB, trim threshold 64 MiB (glibc's dynamic maximum), so
+    freed NumPy buffers are reused instead of unmapped. Returns whether it changed anything
+    (False without those variables or without glibc)."""
+    global _MALLOC_TUNED
+    import os
+    if _MALLOC_TUNED or not {"MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"} & set(os.environ):
+        return False
+    import ctypes
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_TUNED = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX)) and \
+        bool(mallopt(_M_TRIM_THRESHOLD, 2 * _MMAP_THRESHOLD_MAX))
+    return _MALLOC_TUNED
 
 
 def _setup_worker(jit_threads):
-    """Once per worker process: Dr.Jit's thread count, and Ctrl-C left to the driver."""
+    """Once per worker process: Dr.Jit's thread count, glibc's thresholds, Ctrl-C left to the
+    driver."""
     global _WORKER_THREADS
+    _keep_freed_memory()
     if _WORKER_THREADS == jit_threads:
         return
     import drjit as dr
@@ -83,16 +115,59 @@ class _PoolTask:
         return run_point(self.settings, task)
 
 
-def dask_cluster(settings, tasks, scheduler, jit_threads: int = 1, key_prefix: str = "calidea-point"
-                 ) -> Iterator[tuple]:
-    """Points on a Dask distributed cluster: ``scheduler`` is an address (``tcp://host:8786``)
-    or a ``distributed.Client``. Results come back to this process as they finish."""
-    from distributed import Client, as_completed
-    own = not isinstance(scheduler, Client)
+#: how long connecting to a Dask scheduler may take [s]
+CONNECT_TIMEOUT_S = 10.0
+
+
+def _probe(address: str) -> None:
+    """Open and close a TCP connection to a ``tcp://`` scheduler address (raises OSError).
+
+    Done before ``Client(address)``: a Client that cannot connect waits its whole timeout, then
+    prints a traceback from its ``__del__`` while closing (distributed 2026.11)."""
+    import socket
+
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    scheme, location = parse_address(address)
+    if scheme != "tcp":
+        return
+    host, port = parse_host_port(location)
+    with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+        pass
+
+
+@contextlib.contextmanager
+def dask_client(scheduler) -> Iterator:
+    """The ``distributed.Client`` of ``scheduler`` (an address: connected here, closed after;
+    a Client: used as it is; None: None). One-line ValueError naming ``scheduler`` and the
+    address when it cannot connect."""
+    if scheduler is None:
+        yield None
+        return
+    from distributed import Client
+    if isinstance(scheduler, Client):
+        yield scheduler
+        return
+    if not isinstance(scheduler, str) or not scheduler.strip():
+        raise ValueError(f"scheduler must be a Dask scheduler address such as tcp://host:8786 or a "
+                         f"distributed.Client, got {scheduler!r}")
     try:
-        client = Client(scheduler, timeout="10s") if own else scheduler
-    except OSError as e:
-        raise ValueError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
+        _probe(scheduler)
+        client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
+    except (OSError, ValueError, TypeError) as e:     # socket errors, bad addresses, timeouts
+        reason = getattr(e, "strerror", None) or str(e) or type(e).__name__
+        raise ValueError(f"scheduler {scheduler!r}: cannot connect ({' '.join(reason.split())})") from None
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def dask_cluster(settings, tasks, client, jit_threads: int = 1, key_prefix: str = "calidea-point"
+                 ) -> Iterator[tuple]:
+    """Points on a Dask distributed cluster through ``client`` (see :func:`dask_client`).
+    Results come back to this process as they finish."""
+    from distributed import as_completed
     futures = []
     try:
         settings_future = client.scatter(settings, broadcast=True, hash=False)
@@ -104,5 +179,3 @@ def dask_cluster(settings, tasks, scheduler, jit_threads: int = 1, key_prefix: s
     finally:
         if futures:
             client.cancel(futures)
-        if own:
-            client.close()
