@@ -82,18 +82,13 @@ class PeriodicCell:
         xy = np.asarray(xy, dtype=np.float64)
         A = self.lattice_vectors_um                         # rows a1, a2
         rel = xy - self.center_um
-        frac = rel @ np.linalg.inv(A)
-        base = np.floor(frac)
-        best = np.full(xy.shape[:-1], np.inf)
-        shift = np.zeros_like(xy)
-        for di in (-1.0, 0.0, 1.0, 2.0):
-            for dj in (-1.0, 0.0, 1.0, 2.0):
-                k = base + np.array([di, dj])
-                s = k @ A
-                d2 = np.sum((rel - s) ** 2, axis=-1)
-                better = d2 < best
-                best = np.where(better, d2, best)
-                shift = np.where(better[..., None], s, shift)
+        base = np.floor(rel @ np.linalg.inv(A))
+        # the 16 lattice points around the parallelogram holding each point, all at once
+        steps = np.array([(i, j) for i in (-1.0, 0.0, 1.0, 2.0) for j in (-1.0, 0.0, 1.0, 2.0)]) @ A
+        near = (base @ A)[..., None, :] + steps                                     # (..., 16, 2)
+        diff = rel[..., None, :] - near
+        best = np.argmin(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1], axis=-1)
+        shift = np.take_along_axis(near, best[..., None, None], axis=-2)[..., 0, :]
         return xy - shift, shift
 
     def exit_drjit(self, mi, o, d):

@@ -125,7 +125,7 @@ class ForwardEngine:
                                  transmission=self.transmission, max_bounces=self.max_bounces,
                                  collapse=self.collapse, max_events=self.max_events)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
-                                 detector.analyzer_deg)
+                                 detector.analyzer_deg, table_bound=self.table_bound)
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:

@@ -22,6 +22,10 @@ from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
 
 __all__ = ["PathOptics"]
 
+#: Stacks up to this many layers get their exact channels from an unrolled float64 Dr.Jit
+#: kernel (it compiles in about a second, once per stack and session); deeper ones from NumPy.
+FAST_EXACT_LAYERS = 32
+
 
 class PathOptics:
     """Per-node sums of the detected intensity of a :class:`~calidea_mi.spectrometer.tree.RayTree`.
@@ -39,12 +43,18 @@ class PathOptics:
     """
 
     def __init__(self, mi, table, exact_tables, sides: int, polarization: str, analyzer_deg,
-                 chunk_elems: int = 2 ** 23):
+                 chunk_elems: int = 2 ** 23, table_bound: float = 1e-4):
         self.mi, self.table = mi, table
         self.exact_tables = set(exact_tables)
         self.sides, self.polarization, self.analyzer_deg = sides, polarization, analyzer_deg
         self.n_nodes = table.values.shape[1]
         self.chunk_elems = chunk_elems
+        self._fast_exact = table.mode == "polarized"
+        #: per exact-evaluated table that could be filled: which cos cells of its (filled)
+        #: table miss the bound (the records there stay exact; elsewhere the table serves)
+        self.exact_cells = {t: self._fill_table(t, table_bound) for t in sorted(self.exact_tables)
+                            if self._fast_exact and len(table.stacks[t].layers) <= FAST_EXACT_LAYERS}
+        self.exact_cells = {t: c for t, c in self.exact_cells.items() if c is not None}
 
     def table_id(self, flags):
         """Table id and branch (0: reflection, 1: transmission) of records' flags."""
@@ -66,12 +76,56 @@ class PathOptics:
         if len(one):
             totals[1] = self._single_bounce(tree, one)
             totals[0] += totals[1]
-        for group, mask in ((2, L == 2), (3, L >= 3)):
-            sel = np.nonzero(mask)[0]
+        # paths of similar length together: a kernel runs every path of its group to the
+        # group's longest (3..64 bounces in one group cost 3x more)
+        for group, lo, hi in ((2, 2, 2), (3, 3, 3), (3, 4, 4), (3, 5, 6), (3, 7, 9), (3, 10, 1 << 30)):
+            sel = np.nonzero((L >= lo) & (L <= hi))[0]
             if len(sel):
-                totals[group] = self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)))
-                totals[0] += totals[group]
+                part = self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)))
+                totals[group] += part
+                totals[0] += part
         return totals
+
+    def exact(self, t: int, wavelength_nm, cos_theta) -> np.ndarray:
+        """The exact channels of table ``t`` (shape broadcast + (8,)), float64: through one
+        unrolled Dr.Jit kernel for stacks of up to ``FAST_EXACT_LAYERS`` layers (~15x NumPy's
+        speed here, equal to 1e-12), else the table's own (NumPy) recursion."""
+        stack = self.table.stacks[t]
+        if self._fast_exact and len(stack.layers) <= FAST_EXACT_LAYERS:
+            from ..optics.drjit_backend import evaluate_numpy
+            from ..optics.table import CHANNELS
+            wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
+                                        np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
+            try:
+                return _dr_exact(stack, wl, c, evaluate_numpy, CHANNELS["polarized"])
+            except RuntimeError:        # no usable LLVM backend: NumPy below, from now on
+                self._fast_exact = False
+        return self.table.exact(t, wavelength_nm, cos_theta)
+
+    def _fill_table(self, t: int, bound: float, probes: int = 64, margin: int = 2):
+        """Build the skipped table ``t`` (Dr.Jit exact kernel) and flag the cos cells where
+        linear interpolation misses ``bound``: measured at the cells' midpoints on ``probes``
+        wavelength nodes, and widened by ``margin`` cells (a kink's worst point need not be a
+        midpoint). None where the stack cannot be evaluated fast."""
+        tab = self.table
+        nodes, grid = tab.wavelength_nm, tab.cos_theta
+        try:
+            values = self.exact(t, nodes[:, None], grid[None, :])
+        except RuntimeError:
+            return None
+        if not self._fast_exact:
+            return None
+        sub = np.unique(np.linspace(0, len(nodes) - 1, min(probes, len(nodes))).astype(int))
+        mid = 0.5 * (grid[:-1] + grid[1:])
+        err = np.abs(self.exact(t, nodes[sub, None], mid[None, :])
+                     - 0.5 * (values[sub, :-1] + values[sub, 1:])).max(axis=(0, 2))      # per cell
+        bad = err > 0.5 * bound
+        for k in range(1, margin + 1):
+            bad[k:] |= bad[:-k].copy()
+            bad[:-k] |= bad[k:].copy()
+        tab.values[t] = values
+        tab._drjit.clear()          # the uploaded copy (if any) was the empty table
+        return bad
 
     # ------------------------------------------------------------------ one bounce
     def _one_bounce_coefficients(self, tree: RayTree, sel, r):
@@ -123,7 +177,7 @@ class PathOptics:
             nodes = self.table.wavelength_nm
             for start in range(0, len(u), max(1, 2 ** 22 // self.n_nodes)):
                 part = slice(start, start + max(1, 2 ** 22 // self.n_nodes))
-                vals = self.table.exact(t, nodes[:, None], u[None, part])       # (nodes, U, 8)
+                vals = self.exact(t, nodes[:, None], u[None, part])             # (nodes, U, 8)
                 for c in chans:
                     out += vals[:, :, 4 * branch + c] @ weights[c][part]
             return out
@@ -210,6 +264,22 @@ class PathOptics:
         return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
 
 
+def _dr_exact(stack, wl, c, evaluate_numpy, names, chunk: int = 2 ** 18) -> np.ndarray:
+    """Exact float64 channels through the Dr.Jit kernel, in fixed-size padded chunks (the
+    recorded kernel replays for one size)."""
+    flat_wl, flat_ang = wl.ravel(), np.degrees(np.arccos(c.ravel()))
+    size = flat_wl.size
+    step = 2 ** 12 if size <= 2 ** 12 else chunk
+    out = np.empty((size, len(names)))
+    for start in range(0, size, step):
+        n = min(step, size - start)
+        pad_wl, pad_ang = np.full(step, flat_wl[start]), np.zeros(step)
+        pad_wl[:n], pad_ang[:n] = flat_wl[start:start + n], flat_ang[start:start + n]
+        res = evaluate_numpy(stack, pad_wl, pad_ang, double=True, what="channels")
+        out[start:start + n] = np.stack([res[ch][:n] for ch in names], axis=-1)
+    return out.reshape(wl.shape + (len(names),))
+
+
 class _ExactRecords:
     """Exact channels for the records of exact-evaluated tables that multi-bounce paths use:
     one evaluation per distinct (table, cos), per node chunk."""
@@ -222,6 +292,13 @@ class _ExactRecords:
         keep = np.isin(tid, list(optics.exact_tables))
         used, tid = used[keep], tid[keep]
         cos = np.asarray(tree.records.cos)[used].astype(np.float64)
+        if optics.exact_cells:      # filled tables: only the records in cells that miss the bound
+            from ..optics.table import grid_cell
+            j, _ = grid_cell(cos, optics.table.n_cos)
+            keep = np.ones(len(used), dtype=bool)
+            for t, bad in optics.exact_cells.items():
+                keep &= (tid != t) | bad[j]
+            used, tid, cos = used[keep], tid[keep], cos[keep]
         pairs, inv = np.unique(np.column_stack([tid, cos]), axis=0, return_inverse=True)
         self.pairs = pairs
         uid = np.full(dr_width(tree.records.cos), NO_RECORD, dtype=np.uint32)
@@ -234,7 +311,7 @@ class _ExactRecords:
         out = np.zeros((len(self.pairs), C, 8))
         for t in np.unique(self.pairs[:, 0]).astype(int):
             m = self.pairs[:, 0] == t
-            out[m] = self.optics.table.exact(t, nodes[None, :], self.pairs[m, 1][:, None])
+            out[m] = self.optics.exact(t, nodes[None, :], self.pairs[m, 1][:, None])
         return self.optics.mi.Float(out.astype(np.float32).ravel())
 
     def replace(self, r, node_in_chunk, C, branch, values, table_values, active):
