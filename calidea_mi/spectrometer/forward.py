@@ -28,6 +28,7 @@ import numpy as np
 from ..optics.table import TABLE_TOLERANCE, ResponseTable
 from ..validate import finite_number, one_of, whole_number
 from .detection import DetectorFrame
+from .flat_part import FlatControl
 from .path_optics import PathOptics
 from .rays import ILLUMINATIONS, SourceSampler
 from .sample import ForwardSample
@@ -113,7 +114,7 @@ class ForwardEngine:
                  polarization: str = "stokes", transmission: bool | None = None, max_bounces: int = 16,
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
-                 chunk_rays: int = CHUNK_RAYS, directions=None, progress: bool = False):
+                 chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -149,6 +150,7 @@ class ForwardEngine:
                                  collapse=self.collapse, max_events=self.max_events)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
                                  detector.analyzer_deg, table_bound=self.table_bound)
+        self.flat_control = FlatControl.build(self) if flat_control else None
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
@@ -280,12 +282,20 @@ class ForwardEngine:
         sampler = SourceSampler(self.source, self.sample, self.illumination, seed)
         totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
         ledger = PowerLedger()
+        n_flat = 0
         for start in range(0, n, self.chunk_rays):
-            tree = self.tracer.trace(sampler.next(min(self.chunk_rays, n - start)))
+            rays = sampler.next(min(self.chunk_rays, n - start))
+            if self.flat_control is not None:
+                n_flat += self.flat_control.count(rays)
+            tree = self.tracer.trace(rays)
             totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
             ledger.add(tree.ledger)
             if bar is not None:
                 bar.update(tree.rays)
+        if self.flat_control is not None:        # one-bounce paths on the flat part: their exact mean
+            corr = self.flat_control.correction(n_flat, n)
+            totals[0] -= corr
+            totals[1] -= corr
         return totals, ledger
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
@@ -310,7 +320,8 @@ class ForwardEngine:
                 "collapse": self.collapse, "max_bounces": self.max_bounces,
                 "sample": self.sample.description, "wall_s": round(time.perf_counter() - t0, 3),
                 "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
-                "exact_tables": len(self.exact_tables), "partial": partial}
+                "exact_tables": len(self.exact_tables), "partial": partial,
+                "flat_share": None if self.flat_control is None else self.flat_control.share}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})
         meta.update({f"{k}_flux": v / max(n_rays, 1) for k, v in ledger.flux.items()})
         meta["unaccounted_flux"] = ledger.unaccounted(n_rays)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 
 from ..geometry.periodic import PeriodicCell
 from ..optics import Stack
@@ -31,6 +32,10 @@ class ForwardSample:
     normals : {"geometric", "shading"}
         Reflect on the triangles' own normals (the paper's facets) or on interpolated vertex
         normals (for meshes built with exact smooth normals).
+    flat_dips_um : (K, 3) array or None
+        Where the sample is flat ground at z = 0 with normal +z: everywhere in the cell outside
+        these dip disks (x, y, radius) [um] (an empty array: everywhere); None if unknown.
+        Lets the engine treat the flat part exactly (:mod:`.flat_part`).
     """
 
     scene: object
@@ -41,6 +46,7 @@ class ForwardSample:
     normals: str = "geometric"
     description: str = ""
     meta: dict = field(default_factory=dict)
+    flat_dips_um: object = None
 
     def __post_init__(self):
         if self.normals not in ("geometric", "shading"):
@@ -64,7 +70,8 @@ class ForwardSample:
             "type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5 * side)}})
         cell = None if size_um is not None else PeriodicCell.rectangle(-0.5 * side, -0.5 * side, 0.5 * side, 0.5 * side)
         return cls(scene, [stack], z_top_um=1.0, z_bottom_um=-1.0, cell=cell,
-                   description="flat, infinite" if cell else f"flat {side:g} um square")
+                   description="flat, infinite" if cell else f"flat {side:g} um square",
+                   flat_dips_um=np.zeros((0, 3)) if cell else None)
 
     @classmethod
     def from_lattice(cls, surface, stack: Stack, triangles_per_cell: int | None = None, preset: str | None = None,
@@ -90,7 +97,9 @@ class ForwardSample:
                    normals=normals or ("shading" if smooth_normals else "geometric"),
                    description=f"{len(mesh.faces)} triangles, {surface.n_cells} cell(s)"
                                + (", periodic" if cell else ", finite"),
-                   meta={"triangles": int(len(mesh.faces))})
+                   meta={"triangles": int(len(mesh.faces))},
+                   flat_dips_um=(np.column_stack([surface.dip_centers_um, surface.dip_radii_um])
+                                 if cell is not None and surface.corrugation_um == 0 else None))
 
 
 def _require_jit(mi):

@@ -1,0 +1,155 @@
+"""The flat part of a periodic dimple lattice, treated exactly: a control variate for the
+forward engine.
+
+A source ray whose origin (z = z_top, brought into the cell) lies on the flat part, outside
+every dip's opening disk, meets the flat ground first and its reflection leaves at once in the
+specular direction: its one-bounce contribution is the same for all such rays, ``v`` (per
+wavelength node), the flat stack's polarized response. The number of such rays in a batch
+fluctuates (it is most of the noise at the flat stack's reflection peak), but its expectation
+is known exactly: the area of the flat part inside the beam's footprint over the footprint's
+area (or over the cell's, for ``illumination="cell"``). The engine subtracts
+``(n_flat - N share) v`` from each batch: an unbiased estimate whatever the mesh does near
+the rims, with the flat part's count noise gone. Rays are still all traced (their refracted
+successors are not flat-part business).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["disk_polygon_area", "in_flat_part", "flat_share"]
+
+
+def _segment_disk_area(a, b, r: float) -> float:
+    """Signed area of the disk of radius ``r`` at the origin intersected with the triangle
+    (origin, a, b)."""
+    def sector(p, q):
+        return 0.5 * r * r * math.atan2(p[0] * q[1] - p[1] * q[0], p[0] * q[0] + p[1] * q[1])
+
+    d = b - a
+    A, B, C = d @ d, a @ d, a @ a - r * r
+    if A == 0.0:
+        return 0.0
+    disc = B * B - A * C
+    if disc <= 0.0:                       # the segment's line misses the disk
+        return sector(a, b)
+    s = math.sqrt(disc)
+    t0, t1 = max(0.0, (-B - s) / A), min(1.0, (-B + s) / A)
+    if t0 >= t1:                          # the segment lies outside the disk
+        return sector(a, b)
+    p, q = a + t0 * d, a + t1 * d         # the part of the segment inside the disk
+    return sector(a, p) + 0.5 * (p[0] * q[1] - p[1] * q[0]) + sector(q, b)
+
+
+def disk_polygon_area(center, radius: float, polygon) -> float:
+    """Exact area of a disk intersected with a simple polygon (N, 2), counter-clockwise."""
+    P = np.asarray(polygon, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    return sum(_segment_disk_area(P[i], P[(i + 1) % len(P)], float(radius)) for i in range(len(P)))
+
+
+def in_flat_part(xy, dips) -> np.ndarray:
+    """Whether points (N, 2) of the cell lie outside every dip disk (``dips``: (K, 3) x, y, r)."""
+    flat = np.ones(len(xy), dtype=bool)
+    for x, y, r in dips:
+        flat &= (xy[:, 0] - x) ** 2 + (xy[:, 1] - y) ** 2 >= r * r
+    return flat
+
+
+def flat_share(dips, cell, footprint=None) -> float:
+    """Exact expected fraction of source rays on the flat part: over the cell (``footprint``
+    None, ``illumination="cell"``) or over a convex footprint polygon (N, 2) of true positions,
+    the dips repeating with the cell's lattice."""
+    dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
+    if footprint is None:
+        return 1.0 - float(np.sum(math.pi * dips[:, 2] ** 2)) / cell.area_um2
+    fp = np.asarray(footprint, dtype=np.float64)
+    x, y = fp.T
+    area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    if area < 0:
+        fp, area = fp[::-1], -area
+    A = cell.lattice_vectors_um
+    reach = np.max(np.linalg.norm(fp - fp.mean(axis=0), axis=1)) + np.max(np.abs(cell.polygon_um)) * 2
+    n = int(math.ceil(reach / min(np.linalg.norm(A, axis=1)))) + 2
+    c0 = fp.mean(axis=0)
+    k0 = np.round((c0 - cell.center_um) @ np.linalg.inv(A))
+    covered = 0.0
+    for i in range(-n, n + 1):
+        for j in range(-n, n + 1):
+            t = (k0 + (i, j)) @ A
+            for x0, y0, r in dips:
+                c = np.array([x0, y0]) + t
+                if np.all(fp.min(axis=0) <= c + r) and np.all(c - r <= fp.max(axis=0)):
+                    covered += disk_polygon_area(c, r, fp)
+    return 1.0 - covered / area
+
+
+def _flat_point(dips, cell) -> np.ndarray:
+    """A point of the cell as far from every dip rim and cell side as a 64 x 64 grid finds."""
+    lo, hi = cell.polygon_um.min(axis=0), cell.polygon_um.max(axis=0)
+    g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 64), np.linspace(lo[1], hi[1], 64)), -1).reshape(-1, 2)
+    n, h, _ = cell.edges()
+    clear = np.min(h[None, :] - g @ n.T, axis=1)
+    for x, y, r in dips:
+        clear = np.minimum(clear, np.hypot(g[:, 0] - x, g[:, 1] - y) - r)
+    return g[np.argmax(clear)]
+
+
+class FlatControl:
+    """The flat part's control variate of one engine (see the module docstring): the exact
+    ``share`` of source rays on the flat part and their one-bounce contribution ``v``
+    (direction bins, wavelength nodes)."""
+
+    def __init__(self, dips, share: float, v: np.ndarray):
+        self.dips, self.share, self.v = np.asarray(dips, dtype=np.float64).reshape(-1, 3), float(share), v
+
+    def count(self, rays) -> int:
+        """Source rays of a chunk whose origin lies on the flat part."""
+        return int(np.count_nonzero(in_flat_part(rays.origins_um[:, :2], self.dips)))
+
+    def correction(self, n_flat: int, n: int) -> np.ndarray:
+        """What to subtract from a batch's one-bounce totals (direction bins, nodes)."""
+        return (n_flat - n * self.share) * self.v
+
+    @classmethod
+    def build(cls, engine) -> "FlatControl | None":
+        """For a periodic sample with a known flat part, a collimated hexagonal beam (or
+        ``illumination="cell"``) and one stack; None otherwise, or where rays on the flat part
+        would not all contribute the same (a detector edge near the specular direction)."""
+        from .rays import SourceRays, SourceSampler
+        from .tree import TreeTracer
+        smp, src = engine.sample, engine.source
+        dips = getattr(smp, "flat_dips_um", None)
+        if dips is None or smp.cell is None or len(smp.stacks) != 1:
+            return None
+        footprint = None
+        if engine.illumination == "source":
+            if src.focus_um is not None or src.shape != "hexagon":
+                return None
+            d = src.beam_direction
+            corners = src.outline_um()
+            footprint = (corners + ((smp.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
+            true_xy = np.vstack([footprint, footprint.mean(axis=0)])
+        else:
+            true_xy = smp.cell.polygon_um
+        share = flat_share(dips, smp.cell, footprint)
+        y = _flat_point(dips, smp.cell)
+        _, shift = smp.cell.wrap(true_xy - y + smp.cell.center_um)
+        k = len(shift)
+        dirs = np.tile(src.beam_direction, (k, 1))
+        sampler = SourceSampler(src, smp, engine.illumination, 0)
+        e1 = sampler._reference_axes(dirs)
+        S1, S2 = sampler._stokes(dirs, e1)
+        origins = np.column_stack([np.tile(y, (k, 1)), np.full(k, smp.z_top_um)])
+        probe = TreeTracer(engine.mi, smp, engine.directions, engine._band_mean, engine.tracer.eta,
+                           transmission=False, max_bounces=1, collapse=engine.collapse, max_events=8)
+        n_dir = engine.directions.direction_bins
+        vs = []
+        for i in range(k):
+            rays = SourceRays(origins[i:i + 1], dirs[i:i + 1], np.column_stack([shift[i:i + 1], [0.0]]),
+                              e1[i:i + 1], S1[i:i + 1], S2[i:i + 1])
+            vs.append(engine.optics.binned_spectra(probe.trace(rays), n_dir)[1])
+        v = vs[0]
+        if not all(np.allclose(x, v, rtol=1e-5, atol=1e-9) for x in vs[1:]):
+            return None
+        return cls(dips, share, v)
