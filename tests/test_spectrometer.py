@@ -248,3 +248,54 @@ def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):
     res = MeasuredSpectrum.from_csv(out)
     assert len(res.values) == 80 and res.peak_nm() == pytest.approx(res.peak_nm("flat"), abs=5)
     assert main(["spectrum", "--rays", "many", "--out", str(out)]) == 2
+
+
+def test_disk_polygon_area_and_the_flat_share_are_exact():
+    """The flat part's expected share, the control variate's mean: closed forms for a disk in a
+    square, and the share of the paper's 15-degree footprint against 4e6 random points."""
+    from matplotlib.path import Path
+    from calidea_mi.spectrometer.flat_part import disk_polygon_area, flat_share, in_flat_part
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+    assert disk_polygon_area((0.5, 0.5), 0.3, sq) == pytest.approx(math.pi * 0.09, rel=1e-12)
+    assert disk_polygon_area((0.0, 0.0), 0.3, sq) == pytest.approx(math.pi * 0.09 / 4, rel=1e-12)
+    assert disk_polygon_area((0.5, 0.5), 2.0, sq) == pytest.approx(1.0, rel=1e-12)
+    segment = 0.09 * math.acos(0.1 / 0.3) - 0.1 * math.sqrt(0.08)      # a chord 0.1 from the centre
+    assert disk_polygon_area((0.5, -0.1), 0.3, sq) == pytest.approx(segment, rel=1e-12)
+    cell = DimpleLattice.paper().periodic_cell()
+    assert flat_share([(0, 0, 44)], cell) == pytest.approx(1 - math.pi * 44 ** 2 / 133 ** 2, rel=1e-12)
+    a = np.arange(6) * math.pi / 3
+    fp = np.column_stack([np.cos(a) / math.cos(math.radians(15)), np.sin(a)]) * 200 + [3.0, 7.0]
+    share = flat_share([(0, 0, 44)], cell, fp)
+    p = np.random.default_rng(0).random((4_000_000, 2)) * (fp.max(0) - fp.min(0)) + fp.min(0)
+    p = p[Path(fp).contains_points(p)]
+    mc = in_flat_part(cell.wrap(p)[0], [(0, 0, 44)]).mean()
+    assert abs(share - mc) < 4 * math.sqrt(mc * (1 - mc) / len(p))
+    assert abs(share - flat_share([(0, 0, 44)], cell)) > 0.01       # the beam is not the cell average
+
+
+def test_flat_control_keeps_the_spectrum_and_cuts_the_one_bounce_noise(jit):
+    """The flat part treated exactly (a control variate of known mean) moves the spectrum only
+    within its error bars and cuts the one-bounce noise at the flat stack's peak."""
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000, smooth_normals=True)
+    src, det = _setup(15.0, SpectralBins.uniform(500, 560, 10))
+    runs = {fc: ForwardEngine(smp, src, det, flat_control=fc, cos_samples=256).run(rays=2 ** 14, batches=8, seed=5)
+            for fc in (False, True)}
+    off, on = runs[False], runs[True]
+    assert off.meta["flat_share"] is None and 0.6 < on.meta["flat_share"] < 0.65
+    assert np.all(np.abs(on.values - off.values) <= 4 * off.stderr + 1e-9)
+    ratio = on.component_stderr["one_bounce"].max() / off.component_stderr["one_bounce"].max()
+    assert ratio < 0.6, ratio
+    assert on.meta["n_detected"] == off.meta["n_detected"]          # the same rays were traced
+
+
+def test_drjit_wrap_matches_numpy(jit):
+    """The source's lattice wrap in a Dr.Jit kernel = the NumPy nearest-lattice-point wrap."""
+    import mitsuba as mi
+    xy = np.random.default_rng(2).normal(size=(4096, 2)) * 500
+    for lattice in ("square", "hexagonal"):
+        cell = DimpleLattice(lattice=lattice).periodic_cell()
+        w, s = cell.wrap(xy)
+        out = [np.asarray(v) for v in cell.wrap_drjit(mi.Float64, mi.Float64(xy[:, 0]), mi.Float64(xy[:, 1]))]
+        np.testing.assert_allclose(np.column_stack(out[2:]), s, atol=1e-9)
+        np.testing.assert_allclose(np.column_stack(out[:2]), w, atol=1e-9)
+        assert np.all(cell.contains(w))

@@ -91,6 +91,27 @@ class PeriodicCell:
         shift = np.take_along_axis(near, best[..., None, None], axis=-2)[..., 0, :]
         return xy - shift, shift
 
+    def wrap_drjit(self, Float64, x, y):
+        """:meth:`wrap` in a Dr.Jit kernel (``Float64`` arrays ``x``, ``y``): the wrapped
+        coordinates and the shift, ``(wx, wy, sx, sy)``."""
+        import drjit as dr
+        A = self.lattice_vectors_um
+        inv = np.linalg.inv(A)
+        cx, cy = (float(c) for c in self.center_um)
+        rx, ry = x - cx, y - cy
+        fi = dr.floor(rx * float(inv[0, 0]) + ry * float(inv[1, 0]))
+        fj = dr.floor(rx * float(inv[0, 1]) + ry * float(inv[1, 1]))
+        bx = fi * float(A[0, 0]) + fj * float(A[1, 0])
+        by = fi * float(A[0, 1]) + fj * float(A[1, 1])
+        best, sx, sy = dr.full(Float64, dr.inf, dr.width(x)), dr.zeros(Float64, dr.width(x)), dr.zeros(Float64, dr.width(x))
+        for di in (-1.0, 0.0, 1.0, 2.0):
+            for dj in (-1.0, 0.0, 1.0, 2.0):
+                tx, ty = bx + float(di * A[0, 0] + dj * A[1, 0]), by + float(di * A[0, 1] + dj * A[1, 1])
+                d2 = dr.square(rx - tx) + dr.square(ry - ty)
+                better = d2 < best
+                best, sx, sy = dr.select(better, d2, best), dr.select(better, tx, sx), dr.select(better, ty, sy)
+        return x - sx, y - sy, sx, sy
+
     def exit_drjit(self, mi, o, d):
         """Where rays (Dr.Jit ``Vector3f`` origins inside the cell, directions) leave the
         vertical prism over the cell: ``(t_wall, translation)``, the translation being the
