@@ -1,89 +1,230 @@
-"""Spectrometer: error against wall time, both engines and several mesh resolutions.
+"""Forward engine against issue 13's targets, every ratio measured in this run.
 
-The reference is a converged forward run (2^21 rays, 20k triangles/cell, smooth normals).
-Printed per configuration: wall time, max standard error over the 1 nm bins (380-780 nm,
-15 deg incidence, the paper's setup), max |value - reference|, and the time the other engine
-needs for the same error. Targets (issue 5): max stderr <= 2e-5 in <= 10 s, forward >= 10x
-faster than reciprocal at equal error.
+The default 15-degree measurement (``cm.measure(15.0)``: the paper's beam, 20 000-triangle cell
+with exact normals, Stokes, transmission on; 1 nm bins over 380-780 nm) is timed phase by phase, against the bare Mitsuba ray cast on the same mesh (the limit of a
+per-event cost); then the error against time for both illuminations (the paper's beam and
+``illumination="cell"``), as a table and a PNG; time against the mesh size (352 .. 1e5
+triangles) and against the ray count; the peak RSS.
+
+    .venv/bin/python benchmarks/bench_spectrometer.py            # ~10 min on 2 idle cores
+    .venv/bin/python benchmarks/bench_spectrometer.py --quick    # ~2 min (make device-check)
+    .venv/bin/python benchmarks/bench_spectrometer.py --variant cuda_ad_rgb --png out.png
+
+Targets (issue 13): >= 5e5 source rays/s (stretch 1.5e6: per ray-event within 2x the bare cast);
+max stderr <= 2e-5 in <= 2 s (stretch 7e-7 in <= 60 s); time linear in rays and flat in the
+triangle count; peak RSS bounded by the chunk (fresh processes: benchmarks/bench_memory.py).
+The machine is shared: absolute times are noisy, the load is printed before and after.
 """
 from __future__ import annotations
 
+import argparse
 import os
+import resource
 import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
 
-import calidea_mi as cm  # noqa: E402
-from calidea_mi.geometry import DimpleLattice  # noqa: E402
-from calidea_mi.spectrometer import Detector, ForwardEngine, ForwardSample, SpectralBins, Source, measure  # noqa: E402
+from _timing import load_line, machine_line  # noqa: E402
 
-QUICK = "--quick" in sys.argv
-
-
-def forward_curve(sample, src, det, rays_list, ref):
-    eng = ForwardEngine(sample, src, det)
-    eng.run(rays=2 ** 12, batches=2)                     # compile outside the timing
-    rows = []
-    for rays in rays_list:
-        t0 = time.perf_counter()
-        res = eng.run(rays=rays, batches=8, seed=rays)
-        dt = time.perf_counter() - t0
-        rows.append((rays, dt, res.stderr.max(), np.abs(res.values - ref).max() if ref is not None else np.nan))
-    return rows, eng.setup_s
+TARGET_RATE = 5e5
+TARGET_ERR, TARGET_S = 2e-5, 2.0
+STRETCH_ERR, STRETCH_S = 7e-7, 60.0
 
 
-def main():
-    import mitsuba as mi
-    mi.set_variant("llvm_ad_rgb")
-    stack = cm.Stack.paper()
-    bins = SpectralBins.uniform(380, 780, 1)
-    src = Source(incidence_deg=15.0)
-    det = Detector(bins=bins)
-    print(f"# spectrometer benchmark: paper setup, 15 deg, 1 nm bins, {os.cpu_count()} cores")
-    fine = ForwardSample.from_lattice(DimpleLattice.paper(), stack, triangles_per_cell=20000, smooth_normals=True)
+def _args(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small ray counts (~2 min)")
+    p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba JIT variant (default llvm_ad_rgb)")
+    p.add_argument("--png", default=os.path.join(HERE, "out", "bench_spectrometer_error_vs_time.png"),
+                   help="where the error-versus-time plot goes")
+    return p.parse_args(argv)
+
+
+def _sample(triangles: int):
+    import calidea_mi as cm
+    from calidea_mi.geometry import DimpleLattice
+    from calidea_mi.spectrometer import ForwardSample
+    if triangles == 352:
+        return ForwardSample.from_lattice(DimpleLattice.paper(), cm.Stack.paper(), preset="paper")
+    return ForwardSample.from_lattice(DimpleLattice.paper(), cm.Stack.paper(), triangles_per_cell=triangles,
+                                      smooth_normals=True)
+
+
+def _engine(sample, illumination="source"):
+    from calidea_mi.spectrometer import Detector, ForwardEngine, SpectralBins, Source
+    eng = ForwardEngine(sample, Source(incidence_deg=15.0), Detector(bins=SpectralBins.uniform(380, 780, 1)),
+                        illumination=illumination)
+    eng.run(rays=2 ** 13, batches=2)                        # compile outside the timing
+    return eng
+
+
+def _timed(eng, rays, seed=1):
     t0 = time.perf_counter()
-    ref_rays = 2 ** 19 if QUICK else 2 ** 21
-    ref = ForwardEngine(fine, src, det).run(rays=ref_rays, batches=8, seed=12345)
-    print(f"reference: forward, {ref_rays} rays, {time.perf_counter() - t0:.1f} s, max stderr {ref.stderr.max():.2e}")
-    rays_list = [2 ** 14, 2 ** 16, 2 ** 18] + ([] if QUICK else [2 ** 20])
-    print("\n## forward engine, mesh resolution (error vs the 20k smooth reference)")
-    print(f"{'mesh':>22} {'rays':>9} {'wall s':>8} {'max stderr':>11} {'max |dR|':>10}")
-    curves = {}
-    for label, kw in (("paper 352 (facets)", dict(preset="paper")),
-                      ("2000 (facets)", dict(triangles_per_cell=2000)),
-                      ("20000 smooth", dict(triangles_per_cell=20000, smooth_normals=True))):
-        smp = ForwardSample.from_lattice(DimpleLattice.paper(), stack, **kw)
-        rows, setup = forward_curve(smp, src, det, rays_list, ref.values)
-        curves[label] = rows
-        for rays, dt, se, err in rows:
-            print(f"{label:>22} {rays:>9} {dt:>8.2f} {se:>11.2e} {err:>10.2e}")
-    print(f"(forward set-up: response tables {setup:.2f} s, once per engine)")
-    print("\n## reciprocal engine (Mitsuba path tracer, 7x7-cell patch, 20k smooth), same bins")
-    print(f"{'spp x batches':>22} {'wall s':>8} {'max stderr':>11} {'max |dR|':>10}")
-    rec_rows = []
-    for spp in ([2 ** 12, 2 ** 14] if QUICK else [2 ** 12, 2 ** 14, 2 ** 16]):
+    res = eng.run(rays=rays, batches=8, seed=seed)
+    return time.perf_counter() - t0, res
+
+
+def _bare_cast(mi, eng, n):
+    """Rays/s of Mitsuba's ``scene.ray_intersect`` alone on the sample, for the source's rays."""
+    import drjit as dr
+    from calidea_mi.spectrometer.rays import SourceSampler
+    rays = SourceSampler(eng.source, eng.sample, "source", 3).next(n)
+    o = mi.Point3f(*np.ascontiguousarray(rays.origins_um.T, dtype=np.float32))
+    d = mi.Vector3f(*np.ascontiguousarray(rays.directions.T, dtype=np.float32))
+    best = np.inf
+    for _ in range(4):
+        dr.eval(o, d)
+        dr.sync_thread()
         t0 = time.perf_counter()
-        res = measure(15.0, engine="reciprocal", rays=spp * 8, batches=8, triangles_per_cell=20000,
-                      source=src, detector=det, components=False)
-        dt = time.perf_counter() - t0
-        rec_rows.append((spp, dt, res.stderr.max(), np.abs(res.values - ref.values).max()))
-        print(f"{spp:>15} x 8 {dt:>8.2f} {res.stderr.max():>11.2e} {rec_rows[-1][3]:>10.2e}")
-    # Equal-error comparison. The reciprocal engine is plain Monte Carlo: its error falls as
-    # t^-1/2, so the time it needs for error e is t_best (e_best / e)^2, anchored at its best
-    # measured point. The forward engine's times are measured.
-    fwd = [(dt, se) for _, dt, se, _ in curves["20000 smooth"]]
-    t_best, e_best = rec_rows[-1][1], rec_rows[-1][2]
-    print("\n## equal error: forward (measured) vs reciprocal (t ~ e^-2 from its best point)")
-    for dt, se in fwd:
-        t_rec = t_best * (e_best / se) ** 2
-        print(f"   max stderr {se:.2e}: forward {dt:7.2f} s, reciprocal {t_rec:10.3g} s, ratio {t_rec / dt:9.3g}x"
-              f" (target >= 10x)")
-    p = np.polyfit(np.log([se for _, se in fwd[1:]]), np.log([dt for dt, _ in fwd[1:]]), 1)
-    print(f"## forward time to max stderr 2e-5 (fitted on the 20k mesh): {np.exp(np.polyval(p, np.log(2e-5))):.1f} s"
-          f" (target <= 10 s); the paper's 352-triangle cell: see its rows")
+        si = eng.sample.scene.ray_intersect(mi.Ray3f(o + 0.0, d))
+        dr.eval(si.t, si.n, si.sh_frame.n)
+        dr.sync_thread()
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def _phases(eng, n):
+    """Wall seconds of the phases of one chunk of ``n`` source rays, and its tree's counts."""
+    import drjit as dr
+    from calidea_mi.spectrometer.rays import SourceSampler
+    sampler = SourceSampler(eng.source, eng.sample, eng.illumination, 11)
+    t0 = time.perf_counter()
+    rays = sampler.next(n)
+    t1 = time.perf_counter()
+    tree = eng.tracer.trace(rays)
+    dr.sync_thread()
+    t2 = time.perf_counter()
+    eng.optics.binned_spectra(tree, 1)
+    t3 = time.perf_counter()
+    L = np.asarray(tree.leaves.n)
+    return {"source": t1 - t0, "tree": t2 - t1, "optics": t3 - t2}, tree.ledger.counts, np.bincount(L, minlength=4)
+
+
+def throughput(mi, quick):
+    print("\n## throughput: cm.measure(15.0) defaults (the paper's beam, 20k smooth, Stokes, transmission)")
+    eng = _engine(_sample(20000))
+    rays = 2 ** 18 if quick else 2 ** 20
+    dt, res = _timed(eng, rays)
+    rate = rays / dt
+    ev = res.meta["n_ray_events"]
+    bare = _bare_cast(mi, eng, 2 ** 18)
+    print(f"{rays} rays in {dt:.2f} s: {rate:.3g} source rays/s ({rate / TARGET_RATE:.2f} x the 5e5 target); "
+          f"{ev / rays:.2f} ray-events per source ray, {ev / dt:.3g} ray-events/s")
+    print(f"bare Mitsuba ray cast on the same mesh: {bare:.3g} rays/s; one ray-event costs {bare / (ev / dt):.1f} "
+          f"bare casts (stretch: <= 2); source rays/s = {rate / bare:.3f} x the bare cast rate")
+    ph, counts, by_n = _phases(eng, 2 ** 18)
+    total = sum(ph.values())
+    print(f"phases of one 2^18-ray chunk: " + ", ".join(f"{k} {v:.2f} s ({v / total:.0%})" for k, v in ph.items())
+          + f"; {counts['events']} events, {counts['ray_events']} ray-events; detected paths by bounces 1/2/3+: "
+          f"{by_n[1]}/{by_n[2]}/{by_n[3:].sum()}")
+    rays_small = rays // 4
+    dt_small, _ = _timed(eng, rays_small, seed=2)
+    print(f"linear in rays: {rays_small} rays {dt_small:.2f} s, {rays} rays {dt:.2f} s: time ratio "
+          f"{dt / dt_small:.2f} for 4x the rays (target ~4)")
+    return {"rate": rate, "bare": bare, "per_event": bare / (ev / dt), "linear": dt / dt_small, "engine": eng}
+
+
+def triangles(quick, ref_rate):
+    print("\n## time against the mesh (the paper's beam, 15 deg; 352 = the paper's faceted cell)")
+    rays = 2 ** 16 if quick else 2 ** 18
+    rows = []
+    for n in (352, 2000, 20000, 100000):
+        eng = _engine(_sample(n))
+        dt, _ = _timed(eng, rays)
+        rows.append((n, rays / dt))
+        print(f"{n:>7} triangles: {rays / dt:.3g} source rays/s")
+    base = dict(rows)[20000]
+    spread = max(r for _, r in rows) / min(r for _, r in rows)
+    print("rays/s relative to 20k: " + ", ".join(f"{n}: {r / base:.2f}" for n, r in rows)
+          + f" (flat = all near 1; max/min {spread:.2f})")
+    return spread
+
+
+def error_vs_time(quick, eng_source):
+    print("\n## error against time (max over 1 nm bins 380-780 nm; distance = max |value - long reference|)")
+    ref_rays = 2 ** 20 if quick else 2 ** 22
+    ladder = [2 ** 15, 2 ** 17] if quick else [2 ** 15, 2 ** 17, 2 ** 19, 2 ** 21]
+    curves = {}
+    print(f"{'illumination':>12} {'rays':>9} {'wall s':>8} {'max stderr':>11} {'distance':>10}")
+    for ill in ("source", "cell"):
+        eng = eng_source if ill == "source" else _engine(eng_source.sample, ill)
+        t_ref, ref = _timed(eng, ref_rays, seed=12345)
+        print(f"{ill:>12} {ref_rays:>9} {t_ref:>8.2f} {ref.stderr.max():>11.2e} {'(reference)':>10}")
+        rows = []
+        for rays in ladder:
+            dt, res = _timed(eng, rays, seed=rays)
+            rows.append((rays, dt, res.stderr.max(), np.abs(res.values - ref.values).max()))
+            print(f"{ill:>12} {rays:>9} {dt:>8.2f} {rows[-1][2]:>11.2e} {rows[-1][3]:>10.2e}")
+        rows.append((ref_rays, t_ref, ref.stderr.max(), np.nan))
+        curves[ill] = rows
+    out = {}
+    for ill, rows in curves.items():
+        t, e = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+        p = np.polyfit(np.log(e[1:]), np.log(t[1:]), 1)       # t ~ e^slope (the smallest run is overhead)
+        out[ill] = (float(np.exp(np.polyval(p, np.log(TARGET_ERR)))), float(np.exp(np.polyval(p, np.log(STRETCH_ERR)))))
+        print(f"{ill:>12}: time to max stderr 2e-5 {out[ill][0]:.2f} s (target <= 2 s), to 7e-7 "
+              f"{out[ill][1]:.3g} s (stretch <= 60 s; fitted t ~ stderr^{p[0]:.2f})")
+    return curves, out
+
+
+def plot(curves, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from calidea_mi.files import atomic_path, output_folder
+    output_folder(os.path.dirname(os.path.abspath(path)), "--png")
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for (ill, rows), colour in zip(curves.items(), ("C0", "C1")):
+        t = [r[1] for r in rows]
+        ax.loglog(t, [r[2] for r in rows], "o-", color=colour, label=f"{ill}: max stderr")
+        ax.loglog(t[:-1], [r[3] for r in rows[:-1]], "s--", color=colour, label=f"{ill}: distance to reference")
+    ax.axhline(TARGET_ERR, color="grey", lw=0.8)
+    ax.axvline(TARGET_S, color="grey", lw=0.8)
+    ax.set_xlabel("wall time [s]")
+    ax.set_ylabel("max over 1 nm bins")
+    ax.set_title("forward engine, paper setup at 15 deg (target: 2e-5 in 2 s)")
+    ax.legend(fontsize=8)
+    with atomic_path(path, "--png") as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    print(f"plot: {path}")
+
+
+def main(argv=None):
+    args = _args(argv)
+    import mitsuba as mi
+    mi.set_variant(args.variant)
+    print(f"# forward-engine benchmark (issue 13), variant {args.variant}, {'quick' if args.quick else 'full'}")
+    print(machine_line())
+    print(load_line("start"))
+    t_all = time.perf_counter()
+    th = throughput(mi, args.quick)
+    spread = triangles(args.quick, th["rate"])
+    curves, tta = error_vs_time(args.quick, th["engine"])
+    plot(curves, args.png)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"\npeak RSS of this process: {rss:.0f} MiB (chunks of 2^18 rays; per ray count in fresh processes: "
+          f"benchmarks/bench_memory.py)")
+    print(load_line("end"))
+    print("\n## targets (issue 13)")
+    print(f"{'target':>44} {'measured':>12} {'ratio':>8} {'met':>4}")
+    rows = [("source rays/s >= 5e5", th["rate"], th["rate"] / TARGET_RATE, th["rate"] >= TARGET_RATE),
+            ("ray-event cost / bare cast <= 2 (stretch)", th["per_event"], th["per_event"] / 2, th["per_event"] <= 2),
+            ("time to 2e-5, paper beam <= 2 s", tta["source"][0], tta["source"][0] / TARGET_S,
+             tta["source"][0] <= TARGET_S),
+            ("time to 2e-5, cell <= 2 s", tta["cell"][0], tta["cell"][0] / TARGET_S, tta["cell"][0] <= TARGET_S),
+            ("time to 7e-7, paper beam <= 60 s (stretch)", tta["source"][1], tta["source"][1] / STRETCH_S,
+             tta["source"][1] <= STRETCH_S),
+            ("time ratio for 4x rays ~ 4", th["linear"], th["linear"] / 4, 3.2 <= th["linear"] <= 4.8),
+            ("rays/s max/min over 352..1e5 triangles ~ 1", spread, spread, spread <= 1.5)]
+    for name, val, ratio, ok in rows:
+        print(f"{name:>44} {val:>12.3g} {ratio:>8.2f} {'yes' if ok else 'no':>4}")
+    print(f"(total {time.perf_counter() - t_all:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -275,17 +275,21 @@ def test_disk_polygon_area_and_the_flat_share_are_exact():
 
 def test_flat_control_keeps_the_spectrum_and_cuts_the_one_bounce_noise(jit):
     """The flat part treated exactly (a control variate of known mean) moves the spectrum only
-    within its error bars and cuts the one-bounce noise at the flat stack's peak."""
+    within its error bars and cuts the one-bounce noise at the flat stack's peak; tracing only
+    every 16th flat-part ray (weighted 16) keeps the spectrum and the power balance."""
     smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000, smooth_normals=True)
     src, det = _setup(15.0, SpectralBins.uniform(500, 560, 10))
-    runs = {fc: ForwardEngine(smp, src, det, flat_control=fc, cos_samples=256).run(rays=2 ** 14, batches=8, seed=5)
-            for fc in (False, True)}
-    off, on = runs[False], runs[True]
+    runs = {(fc, k): ForwardEngine(smp, src, det, flat_control=fc, flat_thinning=k, cos_samples=256).run(
+        rays=2 ** 14, batches=8, seed=5) for fc, k in ((False, 1), (True, 1), (True, 16))}
+    off, on, thin = runs[False, 1], runs[True, 1], runs[True, 16]
     assert off.meta["flat_share"] is None and 0.6 < on.meta["flat_share"] < 0.65
     assert np.all(np.abs(on.values - off.values) <= 4 * off.stderr + 1e-9)
     ratio = on.component_stderr["one_bounce"].max() / off.component_stderr["one_bounce"].max()
     assert ratio < 0.6, ratio
     assert on.meta["n_detected"] == off.meta["n_detected"]          # the same rays were traced
+    assert thin.meta["n_detected"] < 0.5 * on.meta["n_detected"]    # most flat-part rays were not
+    assert np.all(np.abs(thin.values - on.values) <= 3 * np.hypot(thin.stderr, on.stderr) + 1e-9)
+    assert abs(thin.meta["unaccounted_flux"]) < 1e-5
 
 
 def test_drjit_wrap_matches_numpy(jit):

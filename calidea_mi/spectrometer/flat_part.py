@@ -103,9 +103,27 @@ class FlatControl:
     def __init__(self, dips, share: float, v: np.ndarray):
         self.dips, self.share, self.v = np.asarray(dips, dtype=np.float64).reshape(-1, 3), float(share), v
 
-    def count(self, rays) -> int:
-        """Source rays of a chunk whose origin lies on the flat part."""
-        return int(np.count_nonzero(in_flat_part(rays.origins_um[:, :2], self.dips)))
+    def flat(self, rays) -> np.ndarray:
+        """Which source rays of a chunk start on the flat part."""
+        return in_flat_part(rays.origins_um[:, :2], self.dips)
+
+    def count(self, rays) -> float:
+        """Source rays of a chunk on the flat part, weighted (a thinned stratum counts k each)."""
+        flat = self.flat(rays)
+        return float(np.count_nonzero(flat) if rays.weight is None else np.sum(rays.weight[flat]))
+
+    def thin(self, rays, k: int, rng):
+        """Every k-th flat-part ray (from a random start), weighted k; the others all kept.
+        Unbiased (each flat ray is kept with probability 1/k): the flat rays' contribution
+        beyond the exact one-bounce ``v`` (their refracted successors, rarely detected) is
+        then estimated from fewer rays."""
+        flat = self.flat(rays)
+        if k <= 1 or not len(self.dips) or not np.any(flat):
+            return rays
+        keep_flat = (np.cumsum(flat) + int(rng.integers(k))) % k == 0
+        keep = ~flat | (flat & keep_flat)
+        weight = np.where(flat, float(k), 1.0)[keep]
+        return rays.subset(keep, weight)
 
     def correction(self, n_flat: int, n: int) -> np.ndarray:
         """What to subtract from a batch's one-bounce totals (direction bins, nodes)."""
@@ -132,6 +150,12 @@ class FlatControl:
             true_xy = np.vstack([footprint, footprint.mean(axis=0)])
         else:
             true_xy = smp.cell.polygon_um
+        # the flat part the rays meet: outside the rims by the rays' sideways travel from
+        # z_top down to the ground (the indicator need not match the mesh; a margin keeps
+        # the rays it counts exactly flat)
+        d = src.beam_direction
+        margin = 1.01 * max(smp.z_top_um, 0.0) * math.hypot(d[0], d[1]) / abs(d[2]) + 1e-3
+        dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3) + [0.0, 0.0, margin]
         share = flat_share(dips, smp.cell, footprint)
         y = _flat_point(dips, smp.cell)
         _, shift = smp.cell.wrap(true_xy - y + smp.cell.center_um)

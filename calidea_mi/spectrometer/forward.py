@@ -29,7 +29,7 @@ from ..optics.table import TABLE_TOLERANCE, ResponseTable
 from ..validate import finite_number, one_of, whole_number
 from .detection import DetectorFrame
 from .flat_part import FlatControl
-from .path_optics import PathOptics
+from .path_optics import PathOptics, fast_exact_channels
 from .rays import ILLUMINATIONS, SourceSampler
 from .sample import ForwardSample
 from .setup import Detector, Source
@@ -108,13 +108,21 @@ class ForwardEngine:
         :class:`~calidea_mi.spectrometer.detection.DetectorFrame`), e.g. a goniometer's
         hemisphere of outgoing-direction bins; ``detector`` still gives the wavelength bins
         and the analyzer. Measure with :meth:`run_binned`.
+    flat_control : bool
+        Subtract the flat part's count noise exactly (:mod:`.flat_part`: a control variate
+        with a known mean, unbiased) where the sample and beam allow it (``meta['flat_share']``).
+    flat_thinning : int
+        With ``flat_control``: trace only every k-th ray that starts on the flat part of a
+        dimpled sample, weighted k (their one-bounce part is exact; what their refracted
+        successors bring back is estimated from the traced ones, unbiased). 1: trace all.
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
                  polarization: str = "stokes", transmission: bool | None = None, max_bounces: int = 16,
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
-                 chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, progress: bool = False):
+                 chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
+                 progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -151,6 +159,7 @@ class ForwardEngine:
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
                                  detector.analyzer_deg, table_bound=self.table_bound)
         self.flat_control = FlatControl.build(self) if flat_control else None
+        self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
@@ -169,8 +178,15 @@ class ForwardEngine:
             print(f"forward: building the response table ({len(stacks)} stacks x {len(self.nodes)} nodes x "
                   f"{cos_samples} cos x {n_layers} layers)...", file=sys.stderr, flush=True)
         cos_samples, skip = self._plan_table(stacks, cos_samples)
+        # tables of shallow stacks are filled by the Dr.Jit kernel (~10x the NumPy recursion)
         table = ResponseTable(stacks, cos_samples=cos_samples, mode="polarized", wavelength_nodes_nm=self.nodes,
-                              skip=skip)
+                              skip=set(range(len(stacks))))
+        for t, st in enumerate(stacks):
+            if t not in skip:
+                values = fast_exact_channels(st, self.nodes[:, None], table.cos_theta[None, :])
+                table.values[t] = values if values is not None else table.exact(t, self.nodes[:, None],
+                                                                                 table.cos_theta[None, :])
+        table.skipped = frozenset(skip)
         errors = table.max_errors()
         self.table, self.table_errors = table, errors
         self.exact_tables = {t for t, e in enumerate(errors) if e > self.table_bound}
@@ -282,16 +298,18 @@ class ForwardEngine:
         sampler = SourceSampler(self.source, self.sample, self.illumination, seed)
         totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
         ledger = PowerLedger()
-        n_flat = 0
+        n_flat = 0.0
+        rng = np.random.default_rng(seed)
         for start in range(0, n, self.chunk_rays):
             rays = sampler.next(min(self.chunk_rays, n - start))
             if self.flat_control is not None:
+                rays = self.flat_control.thin(rays, self.flat_thinning, rng)
                 n_flat += self.flat_control.count(rays)
             tree = self.tracer.trace(rays)
             totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
             ledger.add(tree.ledger)
             if bar is not None:
-                bar.update(tree.rays)
+                bar.update(min(self.chunk_rays, n - start))
         if self.flat_control is not None:        # one-bounce paths on the flat part: their exact mean
             corr = self.flat_control.correction(n_flat, n)
             totals[0] -= corr
@@ -323,7 +341,7 @@ class ForwardEngine:
                 "exact_tables": len(self.exact_tables), "partial": partial,
                 "flat_share": None if self.flat_control is None else self.flat_control.share}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})
-        meta.update({f"{k}_flux": v / max(n_rays, 1) for k, v in ledger.flux.items()})
+        meta.update({f"{k}_flux": v / ledger.source_power(n_rays) for k, v in ledger.flux.items()})
         meta["unaccounted_flux"] = ledger.unaccounted(n_rays)
         return meta
 
@@ -334,7 +352,7 @@ class ForwardEngine:
         if not abs(unaccounted) <= BALANCE_TOLERANCE:
             raise RuntimeError(f"forward engine: {unaccounted:.3g} of the source power is unaccounted for "
                                f"(detected + losses != 1): a bug; please report it with the settings")
-        flux = {k: ledger.flux[k] / max(n_rays, 1) for k in LOSSES}
+        flux = {k: ledger.flux[k] / ledger.source_power(n_rays) for k in LOSSES}
         noise = max(3 * float(np.nanmax(stderr)) if np.size(stderr) else 0.0, 1e-6)
         if flux["missed_sample"] > 1e-3:
             warnings.warn(f"forward engine: {flux['missed_sample']:.1%} of the beam missed the sample (the beam's "

@@ -20,7 +20,7 @@ import numpy as np
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
 
-__all__ = ["PathOptics"]
+__all__ = ["PathOptics", "fast_exact_channels"]
 
 #: Stacks up to this many layers get their exact channels from an unrolled float64 Dr.Jit
 #: kernel (it compiles in about a second, once per stack and session); deeper ones from NumPy.
@@ -82,8 +82,9 @@ class PathOptics:
             bins = np.asarray(tree.leaves.bin)[one].astype(np.int64)
             totals[1] = self._single_bounce(tree, one, bins, direction_bins)
         # paths of similar length together: a kernel runs every path of its group to the
-        # group's longest (3..64 bounces in one group cost 3x more)
-        for group, lo, hi in ((2, 2, 2), (3, 3, 3), (3, 4, 4), (3, 5, 6), (3, 7, 9), (3, 10, 1 << 30)):
+        # group's longest (measured, 2^18 rays of the paper's beam: 2 groups 0.82 s of CPU,
+        # these 4 0.47 s, 6 groups 0.53 s)
+        for group, lo, hi in ((2, 2, 2), (3, 3, 4), (3, 5, 8), (3, 9, 1 << 30)):
             sel = np.nonzero((L >= lo) & (L <= hi))[0]
             if len(sel):
                 totals[group] += self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins)
@@ -91,19 +92,12 @@ class PathOptics:
         return totals
 
     def exact(self, t: int, wavelength_nm, cos_theta) -> np.ndarray:
-        """The exact channels of table ``t`` (shape broadcast + (8,)), float64: through one
-        unrolled Dr.Jit kernel for stacks of up to ``FAST_EXACT_LAYERS`` layers (~15x NumPy's
-        speed here, equal to 1e-12), else the table's own (NumPy) recursion."""
-        stack = self.table.stacks[t]
-        if self._fast_exact and len(stack.layers) <= FAST_EXACT_LAYERS:
-            from ..optics.drjit_backend import evaluate_numpy
-            from ..optics.table import CHANNELS
-            wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
-                                        np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
-            try:
-                return _dr_exact(stack, wl, c, evaluate_numpy, CHANNELS["polarized"])
-            except RuntimeError:        # no usable LLVM backend: NumPy below, from now on
-                self._fast_exact = False
+        """The exact channels of table ``t`` (shape broadcast + (8,)), float64: through
+        :func:`fast_exact_channels` where it serves, else the table's own (NumPy) recursion."""
+        if self._fast_exact:
+            out = fast_exact_channels(self.table.stacks[t], wavelength_nm, cos_theta)
+            if out is not None:
+                return out
         return self.table.exact(t, wavelength_nm, cos_theta)
 
     def _fill_table(self, t: int, bound: float, probes: int = 64, margin: int = 2):
@@ -113,11 +107,8 @@ class PathOptics:
         midpoint). None where the stack cannot be evaluated fast."""
         tab = self.table
         nodes, grid = tab.wavelength_nm, tab.cos_theta
-        try:
-            values = self.exact(t, nodes[:, None], grid[None, :])
-        except RuntimeError:
-            return None
-        if not self._fast_exact:
+        values = fast_exact_channels(tab.stacks[t], nodes[:, None], grid[None, :])
+        if values is None:
             return None
         sub = np.unique(np.linspace(0, len(nodes) - 1, min(probes, len(nodes))).astype(int))
         mid = 0.5 * (grid[:-1] + grid[1:])
@@ -143,10 +134,11 @@ class PathOptics:
         s2 = np.asarray(rec.s2)[r].astype(np.float64)
         r1, r2 = rotate_stokes(S1, S2, c2, s2)
         zero = np.zeros_like(r1)
+        w = 1.0 if getattr(tree, "weight", None) is None else np.asarray(tree.weight, dtype=np.float64)[root]
         if self.polarization == "average":
-            return [zero + 0.5, zero + 0.5, zero, zero]
+            return [zero + 0.5 * w, zero + 0.5 * w, zero, zero]
         if self.analyzer_deg is None:
-            return [0.5 * (1 + r1), 0.5 * (1 - r1), zero, zero]
+            return [0.5 * w * (1 + r1), 0.5 * w * (1 - r1), zero, zero]
         fc2 = np.asarray(leaves.c2)[sel].astype(np.float64)
         fs2 = np.asarray(leaves.s2)[sel].astype(np.float64)
         psi = math.radians(self.analyzer_deg)
@@ -155,7 +147,7 @@ class PathOptics:
         # passes I = (S0 + k1 S1 + k2 S2) / 2, k1, k2 the analyzer's axis in the leaf's basis
         k1 = cp * fc2 - sp * fs2
         k2 = cp * fs2 + sp * fc2
-        return [0.25 * (1 + k1) * (1 + r1), 0.25 * (1 - k1) * (1 - r1), 0.5 * k2 * r2, zero]
+        return [0.25 * w * (1 + k1) * (1 + r1), 0.25 * w * (1 - k1) * (1 - r1), 0.5 * w * k2 * r2, zero]
 
     def _single_bounce(self, tree: RayTree, sel, bins, n_dir: int) -> np.ndarray:
         """(n_dir, n_nodes) sum over one-bounce leaves in direction bins ``bins``: histograms
@@ -230,12 +222,16 @@ class PathOptics:
         stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
                    dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
         leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
+        weight = (None if getattr(tree, "weight", None) is None
+                  else dr.gather(F, F(np.asarray(tree.weight, dtype=np.float32)), root))
         out = np.zeros((n_dir, self.n_nodes))
         chunk = max(1, min(self.n_nodes, self.chunk_elems // M))
         for start in range(0, self.n_nodes, chunk):
             C = min(chunk, self.n_nodes - start)
             values = exact.values(start, C) if exact is not None else None
             I = self._chunk_intensity(tree, sel, L, chain, kmax, start, C, M, stokes0, exact, values)
+            if weight is not None:
+                I = I * dr.gather(F, weight, dr.arange(U, C * M) % M)
             # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
             if n_dir == 1:
                 out[0, start:start + C] = np.asarray(dr.block_sum(mi.Float64(I), M), dtype=np.float64)
@@ -280,6 +276,22 @@ class PathOptics:
         return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
 
 
+def fast_exact_channels(stack, wavelength_nm, cos_theta):
+    """The table's eight polarized channels by the exact recursion in float64 (shape broadcast
+    + (8,)), through one unrolled Dr.Jit kernel (~10x NumPy here, equal to 1e-13), for stacks of
+    up to ``FAST_EXACT_LAYERS`` layers; None for deeper stacks or without a usable LLVM."""
+    if len(stack.layers) > FAST_EXACT_LAYERS:
+        return None
+    from ..optics.drjit_backend import evaluate_numpy
+    from ..optics.table import CHANNELS
+    wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
+                                np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
+    try:
+        return _dr_exact(stack, wl, c, evaluate_numpy, CHANNELS["polarized"])
+    except RuntimeError:            # no usable LLVM backend
+        return None
+
+
 def _dr_exact(stack, wl, c, evaluate_numpy, names, chunk: int = 2 ** 18) -> np.ndarray:
     """Exact float64 channels through the Dr.Jit kernel, in fixed-size padded chunks (the
     recorded kernel replays for one size)."""
@@ -292,7 +304,8 @@ def _dr_exact(stack, wl, c, evaluate_numpy, names, chunk: int = 2 ** 18) -> np.n
         pad_wl, pad_ang = np.full(step, flat_wl[start]), np.zeros(step)
         pad_wl[:n], pad_ang[:n] = flat_wl[start:start + n], flat_ang[start:start + n]
         res = evaluate_numpy(stack, pad_wl, pad_ang, double=True, what="channels")
-        out[start:start + n] = np.stack([res[ch][:n] for ch in names], axis=-1)
+        for i, ch in enumerate(names):
+            out[start:start + n, i] = res[ch][:n]
     return out.reshape(wl.shape + (len(names),))
 
 

@@ -33,9 +33,17 @@ class SourceRays:
     e1: np.ndarray
     S1: np.ndarray
     S2: np.ndarray
+    #: each ray's power in units of one source ray (None: 1), e.g. for a thinned stratum
+    weight: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.origins_um)
+
+    def subset(self, keep, weight=None) -> "SourceRays":
+        """The rays where ``keep``, with the given weights (or theirs)."""
+        w = weight if weight is not None else (None if self.weight is None else self.weight[keep])
+        return SourceRays(self.origins_um[keep], self.directions[keep], self.shift_um[keep], self.e1[keep],
+                          self.S1[keep], self.S2[keep], w)
 
 
 def _wrap(cell, xy):

@@ -39,17 +39,26 @@ class PowerLedger:
     """Band-mean power, in units of one source ray, and ray counts, per fate."""
 
     flux: dict = field(default_factory=lambda: {k: 0.0 for k in ("detected",) + LOSSES})
-    counts: dict = field(default_factory=lambda: {k: 0 for k in ("detected", "split", "events") + LOSSES})
+    counts: dict = field(default_factory=lambda: {k: 0 for k in ("detected", "split", "events", "ray_events")
+                                                  + LOSSES})
+
+    #: power of the traced source rays (their weights' sum; 0: one per source ray)
+    source: float = 0.0
 
     def add(self, other: "PowerLedger") -> None:
         for k, v in other.flux.items():
             self.flux[k] += v
         for k, v in other.counts.items():
             self.counts[k] += v
+        self.source += other.source
+
+    def source_power(self, source_rays: int) -> float:
+        """The source power the fluxes add up to: the traced rays' weights, else their count."""
+        return self.source if self.source > 0 else float(max(source_rays, 1))
 
     def unaccounted(self, source_rays: int) -> float:
         """1 - (detected + every loss) / source power: zero up to float rounding."""
-        return 1.0 - sum(self.flux.values()) / max(source_rays, 1)
+        return 1.0 - sum(self.flux.values()) / self.source_power(source_rays)
 
 
 def _take(mi, v, idx):
@@ -139,6 +148,8 @@ class RayTree:
     S2: np.ndarray
     rays: int
     ledger: PowerLedger
+    #: each source ray's weight (NumPy), None: all 1
+    weight: np.ndarray | None = None
 
 
 def _collect(mi, cls, parts: dict):
@@ -173,6 +184,7 @@ class TreeTracer:
         self._n_records = 0
         while dr.width(front.root) and ledger.counts["events"] < self.max_events:
             ledger.counts["events"] += 1
+            ledger.counts["ray_events"] += dr.width(front.root)
             front = self._event(front, records, leaves, ledger)
             if front is None:
                 break
@@ -180,8 +192,10 @@ class TreeTracer:
         if front is not None and dr.width(front.root):
             ledger.counts["unfinished"] += dr.width(front.root)
             ledger.flux["unfinished"] += float(dr.sum(mi.Float64(front.intensity))[0])
+        weight = getattr(rays, "weight", None)
+        ledger.source = float(np.sum(weight, dtype=np.float64)) if weight is not None else float(len(rays))
         return RayTree(_collect(mi, BounceRecords, records), _collect(mi, Leaves, leaves),
-                       rays.S1, rays.S2, len(rays), ledger)
+                       rays.S1, rays.S2, len(rays), ledger, weight)
 
     def _front(self, rays) -> RayFront:
         import drjit as dr
@@ -194,7 +208,8 @@ class TreeTracer:
 
         return RayFront(o=vec(rays.origins_um), d=vec(rays.directions), e1=vec(rays.e1), shift=vec(rays.shift_um),
                         root=dr.arange(U, n), parent=dr.full(U, NO_RECORD, n), k=dr.zeros(U, n),
-                        intensity=dr.full(mi.Float, 1.0, n))
+                        intensity=dr.full(mi.Float, 1.0, n) if getattr(rays, "weight", None) is None
+                        else mi.Float(np.asarray(rays.weight, dtype=np.float32)))
 
     # ------------------------------------------------------------------ one event
     def _event(self, f: RayFront, records, leaves, ledger):
