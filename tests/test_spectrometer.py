@@ -303,3 +303,20 @@ def test_drjit_wrap_matches_numpy(jit):
         np.testing.assert_allclose(np.column_stack(out[2:]), s, atol=1e-9)
         np.testing.assert_allclose(np.column_stack(out[:2]), w, atol=1e-9)
         assert np.all(cell.contains(w))
+
+
+def test_beam_drawn_cell_by_cell_is_the_same_beam_with_less_noise(jit):
+    """The paper's beam drawn cell by cell (weights = how often the footprint covers each
+    point of the cell) measures the same spectrum as rays over the beam's cross-section, with
+    smaller error bars; the weights average to one and the power still balances."""
+    from calidea_mi.spectrometer.rays import SourceSampler
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000, smooth_normals=True)
+    src, det = _setup(15.0, SpectralBins.uniform(440, 640, 20))
+    rays = SourceSampler(src, smp, "source", 1, stratify=True).next(2 ** 14)
+    assert abs(rays.weight.mean() - 1.0) < 2e-3 and len(np.unique(rays.weight)) > 2
+    plain, strat = (ForwardEngine(smp, src, det, stratify=s, cos_samples=256).run(rays=2 ** 15, batches=8, seed=2)
+                    for s in (False, True))
+    assert strat.meta["stratified"] and not plain.meta["stratified"]
+    assert np.all(np.abs(strat.values - plain.values) <= 4 * np.hypot(strat.stderr, plain.stderr))
+    assert strat.stderr.max() < 0.8 * plain.stderr.max()
+    assert abs(strat.meta["unaccounted_flux"]) < 1e-5

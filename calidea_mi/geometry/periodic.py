@@ -42,6 +42,14 @@ class PeriodicCell:
 
     def edges(self):
         """(outward normals (N, 2), offsets h (N,), translations (N, 2)) of the edges."""
+        cached = self.__dict__.get("_edges")
+        if cached is not None:
+            return cached
+        out = self._edges_of_polygon()
+        object.__setattr__(self, "_edges", out)
+        return out
+
+    def _edges_of_polygon(self):
         p = self.polygon_um
         t = np.roll(p, -1, axis=0) - p
         n = np.stack([t[:, 1], -t[:, 0]], axis=1)            # outward for counter-clockwise order

@@ -112,18 +112,20 @@ class FlatControl:
         flat = self.flat(rays)
         return float(np.count_nonzero(flat) if rays.weight is None else np.sum(rays.weight[flat]))
 
-    def thin(self, rays, k: int, rng):
-        """Every k-th flat-part ray (from a random start), weighted k; the others all kept.
-        Unbiased (each flat ray is kept with probability 1/k): the flat rays' contribution
-        beyond the exact one-bounce ``v`` (their refracted successors, rarely detected) is
-        then estimated from fewer rays."""
+    def thin(self, rays, k: int, offset: int):
+        """Every k-th flat-part ray of a batch (counting from ``offset``, random in [0, k):
+        the flat rays of earlier chunks included, so chunking changes nothing), weighted k;
+        the others all kept. Unbiased (each flat ray is kept with probability 1/k): the flat
+        rays' contribution beyond the exact one-bounce ``v`` (their refracted successors,
+        rarely detected) is then estimated from fewer rays. Returns (rays, new offset)."""
         flat = self.flat(rays)
         if k <= 1 or not len(self.dips) or not np.any(flat):
-            return rays
-        keep_flat = (np.cumsum(flat) + int(rng.integers(k))) % k == 0
+            return rays, offset
+        keep_flat = (np.cumsum(flat) + offset) % k == 0
+        offset = int((offset + np.count_nonzero(flat)) % k)
         keep = ~flat | (flat & keep_flat)
-        weight = np.where(flat, float(k), 1.0)[keep]
-        return rays.subset(keep, weight)
+        weight = np.where(flat, float(k), 1.0) * (1.0 if rays.weight is None else rays.weight)
+        return rays.subset(keep, weight[keep]), offset
 
     def correction(self, n_flat: int, n: int) -> np.ndarray:
         """What to subtract from a batch's one-bounce totals (direction bins, nodes)."""

@@ -115,6 +115,11 @@ class ForwardEngine:
         With ``flat_control``: trace only every k-th ray that starts on the flat part of a
         dimpled sample, weighted k (their one-bounce part is exact; what their refracted
         successors bring back is estimated from the traced ones, unbiased). 1: trace all.
+    stratify : bool
+        Draw a collimated hexagonal beam on a periodic sample cell by cell (low-discrepancy
+        over the cell, weighted by how often the footprint covers each point: the same
+        expectation, :class:`~calidea_mi.spectrometer.rays.SourceSampler`); else over the
+        beam's cross-section.
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
@@ -122,7 +127,7 @@ class ForwardEngine:
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
                  chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
-                 progress: bool = False):
+                 stratify: bool = True, progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -160,6 +165,7 @@ class ForwardEngine:
                                  detector.analyzer_deg, table_bound=self.table_bound)
         self.flat_control = FlatControl.build(self) if flat_control else None
         self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
+        self.stratify = bool(stratify)
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
@@ -295,15 +301,15 @@ class ForwardEngine:
     def _batch(self, n: int, seed: int, bar):
         """One batch: per-node totals (4, direction bins, n_nodes) and its power ledger, in
         bounded chunks."""
-        sampler = SourceSampler(self.source, self.sample, self.illumination, seed)
+        sampler = SourceSampler(self.source, self.sample, self.illumination, seed, stratify=self.stratify)
         totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
         ledger = PowerLedger()
         n_flat = 0.0
-        rng = np.random.default_rng(seed)
+        offset = int(np.random.default_rng(seed).integers(self.flat_thinning))
         for start in range(0, n, self.chunk_rays):
             rays = sampler.next(min(self.chunk_rays, n - start))
             if self.flat_control is not None:
-                rays = self.flat_control.thin(rays, self.flat_thinning, rng)
+                rays, offset = self.flat_control.thin(rays, self.flat_thinning, offset)
                 n_flat += self.flat_control.count(rays)
             tree = self.tracer.trace(rays)
             totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
@@ -339,7 +345,9 @@ class ForwardEngine:
                 "sample": self.sample.description, "wall_s": round(time.perf_counter() - t0, 3),
                 "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
                 "exact_tables": len(self.exact_tables), "partial": partial,
-                "flat_share": None if self.flat_control is None else self.flat_control.share}
+                "flat_share": None if self.flat_control is None else self.flat_control.share,
+                "stratified": self.stratify and SourceSampler(self.source, self.sample, self.illumination, 0,
+                                                              stratify=True).strata is not None}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})
         meta.update({f"{k}_flux": v / ledger.source_power(n_rays) for k, v in ledger.flux.items()})
         meta["unaccounted_flux"] = ledger.unaccounted(n_rays)

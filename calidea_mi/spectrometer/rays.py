@@ -62,16 +62,20 @@ def _wrap(cell, xy):
 class SourceSampler:
     """Draws the rays of one batch chunk by chunk (``next(n)``), from the batch's seed."""
 
-    def __init__(self, source: Source, sample: ForwardSample, illumination: str, seed: int):
+    def __init__(self, source: Source, sample: ForwardSample, illumination: str, seed: int,
+                 stratify: bool = False):
         from scipy.stats import qmc
         self.source, self.sample, self.illumination = source, sample, illumination
-        self._sobol = qmc.Sobol(2, scramble=True, seed=int(seed))
+        self.strata = _CellStrata.of(source, sample) if stratify and illumination == "source" else None
+        self._sobol = qmc.Sobol(2 if self.strata is None else 3, scramble=True, seed=int(seed))
 
     def next(self, n: int) -> SourceRays:
         with warnings.catch_warnings():
             # Sobol's balance is best for power-of-2 batches; other sizes are still valid QMC
             warnings.filterwarnings("ignore", message="The balance properties of Sobol")
             u01 = self._sobol.random(n)
+        if self.strata is not None:
+            return self._stratified_rays(u01)
         if self.illumination == "cell":
             p, d = self._cell_rays(u01)
         else:
@@ -83,6 +87,19 @@ class SourceSampler:
         e1 = self._reference_axes(d)
         S1, S2 = self._stokes(d, e1)
         return SourceRays(p, d, shift, e1, S1, S2)
+
+    def _stratified_rays(self, u01) -> SourceRays:
+        """The beam's rays drawn cell by cell (see :class:`_CellStrata`)."""
+        xy, _ = _wrap(self.sample.cell, self._cell_rays(u01)[0][:, :2])
+        shift, weight = self.strata.translate(xy, u01[:, 2])
+        keep = weight > 0
+        xy, shift, weight = xy[keep], shift[keep], weight[keep]
+        n = len(xy)
+        d = np.broadcast_to(self.source.beam_direction, (n, 3)).copy()
+        p = np.column_stack([xy, np.full(n, self.sample.z_top_um)])
+        e1 = self._reference_axes(d)
+        S1, S2 = self._stokes(d, e1)
+        return SourceRays(p, d, np.column_stack([shift, np.zeros(n)]), e1, S1, S2, weight)
 
     def _cell_rays(self, u01):
         """Uniform over a primitive parallelogram of the lattice (it covers the cell once)."""
@@ -136,3 +153,86 @@ class SourceSampler:
         j12 = 0.5 * (a1 * a2 + b1 * b2)
         s0 = j11 + j22
         return (j11 - j22) / s0, 2 * j12 / s0
+
+
+class _CellStrata:
+    """A collimated beam on a periodic sample, drawn cell by cell: a point y uniform over the
+    cell (low-discrepancy there, where the sample's structure is), one of the n(y) lattice
+    translates t with y + t in the beam's footprint picked uniformly, and the weight
+    n(y) A_cell / A_footprint. The same expectation as rays uniform over the footprint (the
+    footprint folds onto the cell with density n(y)); the paper's beam covers ~6 cells, so
+    drawing over the footprint leaves the cell's structure poorly stratified."""
+
+    def __init__(self, footprint, cell):
+        x, y = footprint.T
+        self.area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        fp = footprint if self.area > 0 else footprint[::-1]
+        self.area = abs(self.area)
+        edge = np.roll(fp, -1, axis=0) - fp
+        self.normals = np.column_stack([edge[:, 1], -edge[:, 0]])
+        self.offsets = np.einsum("ij,ij->i", self.normals, fp)
+        A = cell.lattice_vectors_um
+        reach = np.max(np.linalg.norm(fp - fp.mean(axis=0), axis=1)) + 2 * np.max(np.linalg.norm(cell.polygon_um
+                                                                                                 - cell.center_um, axis=1))
+        k0 = np.round((fp.mean(axis=0) - cell.center_um) @ np.linalg.inv(A))
+        m = int(np.ceil(reach / np.min(np.linalg.norm(A, axis=1)))) + 1
+        ij = np.array([(i, j) for i in range(-m, m + 1) for j in range(-m, m + 1)]) + k0
+        t = ij @ A
+        self.translates = t[np.linalg.norm(t + cell.center_um - fp.mean(axis=0), axis=1) <= reach]
+        self.cell_area = cell.area_um2
+
+    @classmethod
+    def of(cls, source, sample):
+        """The strata of a collimated hexagonal beam on a periodic sample at least a cell wide;
+        None otherwise (such beams are drawn over their cross-section)."""
+        if sample.cell is None or source.focus_um is not None or source.shape != "hexagon":
+            return None
+        dips = getattr(sample, "flat_dips_um", None)
+        if dips is not None and len(dips) == 0:        # all flat: every ray gives the same
+            return None
+        d = source.beam_direction
+        corners = source.outline_um()
+        footprint = (corners + ((sample.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
+        strata = cls(footprint, sample.cell)
+        return strata if strata.area >= sample.cell.area_um2 else None
+
+    def translate(self, xy, u):
+        """Per cell point, the picked translate (N, 2) and the weight (N,) (0: none covers it),
+        in one Dr.Jit kernel (float64) where a JIT variant is set, else NumPy."""
+        import drjit as dr
+        import mitsuba as mi
+        slack = self.offsets[None, :] - xy @ self.normals.T                  # (N, edges)
+        nt = self.translates @ self.normals.T                                # (T, edges)
+        if mi.variant() is not None and dr.is_jit_v(mi.Float64):
+            F, I = mi.Float64, mi.Int32
+            sl = [F(slack[:, e]) for e in range(slack.shape[1])]
+            count = I(0)
+            for row in nt:
+                count += dr.select(_inside(sl, row), 1, 0)
+            pick = dr.minimum(I(F(u) * F(count)), dr.maximum(count - 1, 0))
+            seen, sx, sy = I(0), F(0.0), F(0.0)
+            for row, t in zip(nt, self.translates):
+                ins = _inside(sl, row)
+                take = ins & (seen == pick)
+                sx, sy = dr.select(take, float(t[0]), sx), dr.select(take, float(t[1]), sy)
+                seen += dr.select(ins, 1, 0)
+            dr.eval(count, sx, sy)
+            shift = np.column_stack([np.asarray(sx), np.asarray(sy)])
+            count = np.asarray(count)
+        else:
+            inside = [np.all(row <= slack, axis=1) for row in nt]
+            count = np.sum(inside, axis=0)
+            pick = np.minimum((u * count).astype(np.int64), np.maximum(count - 1, 0))
+            shift, seen = np.zeros_like(xy), np.zeros(len(xy), dtype=np.int64)
+            for t, ins in zip(self.translates, inside):
+                shift[ins & (seen == pick)] = t
+                seen += ins
+        return shift, count * (self.cell_area / self.area)
+
+
+def _inside(slack, row):
+    """Whether the translate (its edge projections ``row``) puts the point inside the footprint."""
+    ins = slack[0] >= float(row[0])
+    for e in range(1, len(row)):
+        ins &= slack[e] >= float(row[e])
+    return ins
