@@ -55,10 +55,14 @@ def _sample(triangles: int):
                                       smooth_normals=True)
 
 
-def _engine(sample, illumination="source"):
+#: the engine without its variance levers (all rays over the beam's cross-section, all traced)
+PLAIN = dict(flat_control=False, flat_thinning=1, stratify=False)
+
+
+def _engine(sample, illumination="source", **options):
     from calidea_mi.spectrometer import Detector, ForwardEngine, SpectralBins, Source
     eng = ForwardEngine(sample, Source(incidence_deg=15.0), Detector(bins=SpectralBins.uniform(380, 780, 1)),
-                        illumination=illumination)
+                        illumination=illumination, **options)
     eng.run(rays=2 ** 13, batches=2)                        # compile outside the timing
     return eng
 
@@ -92,9 +96,11 @@ def _phases(eng, n):
     """Wall seconds of the phases of one chunk of ``n`` source rays, and its tree's counts."""
     import drjit as dr
     from calidea_mi.spectrometer.rays import SourceSampler
-    sampler = SourceSampler(eng.source, eng.sample, eng.illumination, 11)
+    sampler = SourceSampler(eng.source, eng.sample, eng.illumination, 11, stratify=eng.stratify)
     t0 = time.perf_counter()
     rays = sampler.next(n)
+    if eng.flat_control is not None:
+        rays, _ = eng.flat_control.thin(rays, eng.flat_thinning, 0)
     t1 = time.perf_counter()
     tree = eng.tracer.trace(rays)
     dr.sync_thread()
@@ -146,26 +152,34 @@ def triangles(quick, ref_rate):
 
 
 def error_vs_time(quick, eng_source):
-    print("\n## error against time (max over 1 nm bins 380-780 nm; distance = max |value - long reference|)")
-    ref_rays = 2 ** 20 if quick else 2 ** 22
+    print("\n## error against time (max over 1 nm bins 380-780 nm; distance = max |value - long reference|;\n"
+          "## 'plain' = the paper's beam without the flat control variate, thinning and cell strata)")
+    ref_rays = 2 ** 19 if quick else 2 ** 22
     ladder = [2 ** 15, 2 ** 17] if quick else [2 ** 15, 2 ** 17, 2 ** 19, 2 ** 21]
     curves = {}
     print(f"{'illumination':>12} {'rays':>9} {'wall s':>8} {'max stderr':>11} {'distance':>10}")
-    for ill in ("source", "cell"):
-        eng = eng_source if ill == "source" else _engine(eng_source.sample, ill)
-        t_ref, ref = _timed(eng, ref_rays, seed=12345)
-        print(f"{ill:>12} {ref_rays:>9} {t_ref:>8.2f} {ref.stderr.max():>11.2e} {'(reference)':>10}")
-        rows = []
+    refs = {}
+    for ill in ("source", "plain", "cell"):
+        eng = {"source": lambda: eng_source, "plain": lambda: _engine(eng_source.sample, "source", **PLAIN),
+               "cell": lambda: _engine(eng_source.sample, "cell")}[ill]()
+        if ill == "plain":
+            ref, rows = refs["source"], []       # the same beam, the same reference
+        else:
+            t_ref, ref = _timed(eng, ref_rays, seed=12345)
+            refs[ill] = ref
+            print(f"{ill:>12} {ref_rays:>9} {t_ref:>8.2f} {ref.stderr.max():>11.2e} {'(reference)':>10}")
+            rows = []
         for rays in ladder:
             dt, res = _timed(eng, rays, seed=rays)
             rows.append((rays, dt, res.stderr.max(), np.abs(res.values - ref.values).max()))
             print(f"{ill:>12} {rays:>9} {dt:>8.2f} {rows[-1][2]:>11.2e} {rows[-1][3]:>10.2e}")
-        rows.append((ref_rays, t_ref, ref.stderr.max(), np.nan))
+        if ill != "plain":
+            rows.append((ref_rays, t_ref, ref.stderr.max(), np.nan))
         curves[ill] = rows
     out = {}
     for ill, rows in curves.items():
         t, e = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-        p = np.polyfit(np.log(e[1:]), np.log(t[1:]), 1)       # t ~ e^slope (the smallest run is overhead)
+        p = np.polyfit(np.log(e[1:]), np.log(t[1:]), 1) if len(e) > 2 else np.polyfit(np.log(e), np.log(t), 1)
         out[ill] = (float(np.exp(np.polyval(p, np.log(TARGET_ERR)))), float(np.exp(np.polyval(p, np.log(STRETCH_ERR)))))
         print(f"{ill:>12}: time to max stderr 2e-5 {out[ill][0]:.2f} s (target <= 2 s), to 7e-7 "
               f"{out[ill][1]:.3g} s (stretch <= 60 s; fitted t ~ stderr^{p[0]:.2f})")
@@ -179,10 +193,11 @@ def plot(curves, path):
     from calidea_mi.files import atomic_path, output_folder
     output_folder(os.path.dirname(os.path.abspath(path)), "--png")
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for (ill, rows), colour in zip(curves.items(), ("C0", "C1")):
+    for (ill, rows), colour in zip(curves.items(), ("C0", "C2", "C1")):
         t = [r[1] for r in rows]
         ax.loglog(t, [r[2] for r in rows], "o-", color=colour, label=f"{ill}: max stderr")
-        ax.loglog(t[:-1], [r[3] for r in rows[:-1]], "s--", color=colour, label=f"{ill}: distance to reference")
+        ok = [r for r in rows if r[3] == r[3]]
+        ax.loglog([r[1] for r in ok], [r[3] for r in ok], "s--", color=colour, label=f"{ill}: distance to reference")
     ax.axhline(TARGET_ERR, color="grey", lw=0.8)
     ax.axvline(TARGET_S, color="grey", lw=0.8)
     ax.set_xlabel("wall time [s]")
@@ -218,6 +233,8 @@ def main(argv=None):
             ("time to 2e-5, paper beam <= 2 s", tta["source"][0], tta["source"][0] / TARGET_S,
              tta["source"][0] <= TARGET_S),
             ("time to 2e-5, cell <= 2 s", tta["cell"][0], tta["cell"][0] / TARGET_S, tta["cell"][0] <= TARGET_S),
+            ("time to 2e-5: plain / levers (same run)", tta["plain"][0] / tta["source"][0],
+             tta["plain"][0] / tta["source"][0], tta["plain"][0] > tta["source"][0]),
             ("time to 7e-7, paper beam <= 60 s (stretch)", tta["source"][1], tta["source"][1] / STRETCH_S,
              tta["source"][1] <= STRETCH_S),
             ("time ratio for 4x rays ~ 4", th["linear"], th["linear"] / 4, 3.2 <= th["linear"] <= 4.8),

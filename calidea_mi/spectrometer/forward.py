@@ -9,6 +9,14 @@ path shares its geometry, so the noise is geometric only, and ray origins are ra
 quasi-Monte Carlo points (scrambled Sobol): a flat sample gives R_flat exactly, and each of
 ``batches`` independent scramblings gives one estimate for the standard error.
 
+Variance, not just speed (each lever unbiased, each can be switched off): the flat part of a
+dimple lattice is a control variate of known mean (:mod:`.flat_part`: its rays' one-bounce
+contribution is exact, their count's noise is subtracted), only every ``flat_thinning``-th of
+its rays is traced (weighted; what their refracted successors bring back is still estimated),
+and the paper's beam is drawn cell by cell (``stratify``: low-discrepancy over the cell,
+weighted by the footprint's coverage). Source rays then carry weights (``SourceRays.weight``),
+which the tree's intensities, the optics and the power ledger all follow.
+
 Right or refused: the response table is held to a bound (refined, or replaced by the exact
 recursion for a stack it cannot serve), each batch is traced in chunks of bounded size (memory
 does not grow with the ray count), and every run balances its power (detected + every loss =
