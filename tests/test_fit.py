@@ -141,7 +141,8 @@ def _engine_with(engine, stack):
     gc.collect()  # see DimpledModel: no Dr.Jit array may be freed inside the table's dr.freeze recording
     s = engine.sample
     sample = ForwardSample(s.scene, [stack], s.z_top_um, s.z_bottom_um, s.cell, s.normals)
-    return ForwardEngine(sample, engine.source, engine.detector)
+    from calidea_mi.spectrometer.forward import PLAIN_SAMPLING   # the rays the recorded paths replay
+    return ForwardEngine(sample, engine.source, engine.detector, **PLAIN_SAMPLING)
 
 
 def test_recorded_paths_give_the_engine_spectrum_of_another_stack(dimpled):

@@ -44,12 +44,18 @@ from .setup import Detector, Source
 from .spectrum import MeasuredSpectrum, merge_batches
 from .tree import LOSSES, PowerLedger, TreeTracer
 
-__all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes"]
+__all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes", "PLAIN_SAMPLING"]
 
 #: Source rays traced at once: bounds the engine's memory whatever the ray count.
 CHUNK_RAYS = 2 ** 18
 #: Largest unaccounted share of the source power (float32 intensities, float64 sums).
 BALANCE_TOLERANCE = 1e-4
+
+
+#: Options that make a run the plain sum over ``SourceSampler``'s rays, every ray traced (no flat
+#: control variate, thinning or cell strata): what a replay of the sampler's rays (e.g. the
+#: recorded paths of :mod:`calidea_mi.fitting.paths`) reproduces to float rounding.
+PLAIN_SAMPLING = {"flat_control": False, "flat_thinning": 1, "stratify": False}
 
 
 class AccuracyWarning(UserWarning):
