@@ -7,10 +7,11 @@ specular direction: its one-bounce contribution is the same for all such rays, `
 wavelength node), the flat stack's polarized response. The number of such rays in a batch
 fluctuates (it is most of the noise at the flat stack's reflection peak), but its expectation
 is known exactly: the area of the flat part inside the beam's footprint over the footprint's
-area (or over the cell's, for ``illumination="cell"``). The engine subtracts
-``(n_flat - N share) v`` from each batch: an unbiased estimate whatever the mesh does near
-the rims, with the flat part's count noise gone. Rays are still all traced (their refracted
-successors are not flat-part business).
+area (or over the cell's, for ``illumination="cell"``). The engine post-stratifies each batch
+with that exact share (:meth:`FlatControl.combine`): the flat part's and the dips' count noise
+are gone, whatever the mesh does near the rims (a ratio estimator: its bias is of order 1/N,
+far below the error bars). The flat part's rays need tracing only for what their refracted
+successors bring back: the engine traces every k-th of them (:meth:`FlatControl.thin`).
 """
 from __future__ import annotations
 
@@ -107,11 +108,6 @@ class FlatControl:
         """Which source rays of a chunk start on the flat part."""
         return in_flat_part(rays.origins_um[:, :2], self.dips)
 
-    def count(self, rays) -> float:
-        """Source rays of a chunk on the flat part, weighted (a thinned stratum counts k each)."""
-        flat = self.flat(rays)
-        return float(np.count_nonzero(flat) if rays.weight is None else np.sum(rays.weight[flat]))
-
     def thin(self, rays, k: int, offset: int):
         """Every k-th flat-part ray of a batch (counting from ``offset``, random in [0, k):
         the flat rays of earlier chunks included, so chunking changes nothing), weighted k;
@@ -127,9 +123,20 @@ class FlatControl:
         weight = np.where(flat, float(k), 1.0) * (1.0 if rays.weight is None else rays.weight)
         return rays.subset(keep, weight[keep]), offset
 
-    def correction(self, n_flat: int, n: int) -> np.ndarray:
-        """What to subtract from a batch's one-bounce totals (direction bins, nodes)."""
-        return (n_flat - n * self.share) * self.v
+    def combine(self, totals, power, n: int) -> np.ndarray:
+        """A batch's estimate per source ray (4, direction bins, nodes) from its totals per
+        stratum (4, bins, [dips, flat], nodes) and the strata's traced power (weights' sums):
+        post-stratified with the exact share, the flat part's one-bounce ``v`` exact,
+        ``share (v + mean_flat(f - v)) + (1 - share) mean_dips(f)``. (A perfect mirror gives
+        exactly 1.) Where a stratum got no ray, the control-variate form
+        ``mean(f) - (n_flat / n - share) v`` instead."""
+        s, (p_dip, p_flat) = self.share, power
+        one = np.zeros_like(totals[:, :, 0])
+        one[0], one[1] = self.v, self.v
+        if p_flat > 0 and (p_dip > 0 or s >= 1.0):
+            dips = totals[:, :, 0] / p_dip if p_dip > 0 else 0.0
+            return (1.0 - s) * dips + s * ((totals[:, :, 1] - p_flat * one) / p_flat + one)
+        return (totals.sum(axis=2) - (p_flat - n * s) * one) / n
 
     @classmethod
     def build(cls, engine) -> "FlatControl | None":

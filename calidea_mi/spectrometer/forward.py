@@ -316,25 +316,31 @@ class ForwardEngine:
         """One batch: per-node totals (4, direction bins, n_nodes) and its power ledger, in
         bounded chunks."""
         sampler = SourceSampler(self.source, self.sample, self.illumination, seed, stratify=self.stratify)
-        totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
+        n_dir, fc = self.directions.direction_bins, self.flat_control
+        # per stratum (0: dips, 1: flat part) where the flat part is treated exactly
+        totals = np.zeros((4, n_dir, 1 if fc is None else 2, len(self.nodes)))
+        power = np.zeros(2)
         ledger = PowerLedger()
-        n_flat = 0.0
         offset = int(np.random.default_rng(seed).integers(self.flat_thinning))
         for start in range(0, n, self.chunk_rays):
             rays = sampler.next(min(self.chunk_rays, n - start))
-            if self.flat_control is not None:
-                rays, offset = self.flat_control.thin(rays, self.flat_thinning, offset)
-                n_flat += self.flat_control.count(rays)
+            if fc is not None:
+                rays, offset = fc.thin(rays, self.flat_thinning, offset)
+                flat = fc.flat(rays)
+                w = np.ones(len(rays)) if rays.weight is None else rays.weight
+                power += (np.sum(w[~flat]), np.sum(w[flat]))
             tree = self.tracer.trace(rays)
-            totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
+            if fc is not None and len(tree.leaves):     # the stratum rides along as a second bin index
+                import drjit as dr
+                U = self.mi.UInt32
+                tree.leaves.bin = tree.leaves.bin * 2 + dr.gather(U, U(flat.astype(np.uint32)), tree.leaves.root)
+            totals += self.optics.binned_spectra(tree, totals.shape[1] * totals.shape[2]).reshape(totals.shape)
             ledger.add(tree.ledger)
             if bar is not None:
                 bar.update(min(self.chunk_rays, n - start))
-        if self.flat_control is not None:        # one-bounce paths on the flat part: their exact mean
-            corr = self.flat_control.correction(n_flat, n)
-            totals[0] -= corr
-            totals[1] -= corr
-        return totals, ledger
+        if fc is None:
+            return totals[:, :, 0], ledger
+        return n * fc.combine(totals, power, n), ledger
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
         """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already
