@@ -178,11 +178,19 @@ def error_vs_time(quick, eng_source):
         curves[ill] = rows
     out = {}
     for ill, rows in curves.items():
+        # stderr ~ rays^-q (fitted over every run of the curve, q clamped to [0.4, 1]); the time
+        # for the rays a target needs, scaled linearly from the largest run (per-batch overhead
+        # makes small runs dear: a fit of time against stderr would extrapolate it away)
+        n = np.array([r[0] for r in rows], dtype=float)
         t, e = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-        p = np.polyfit(np.log(e[1:]), np.log(t[1:]), 1) if len(e) > 2 else np.polyfit(np.log(e), np.log(t), 1)
-        out[ill] = (float(np.exp(np.polyval(p, np.log(TARGET_ERR)))), float(np.exp(np.polyval(p, np.log(STRETCH_ERR)))))
-        print(f"{ill:>12}: time to max stderr 2e-5 {out[ill][0]:.2f} s (target <= 2 s), to 7e-7 "
-              f"{out[ill][1]:.3g} s (stretch <= 60 s; fitted t ~ stderr^{p[0]:.2f})")
+        q = float(np.clip(-np.polyfit(np.log(n), np.log(e), 1)[0], 0.4, 1.0))
+        big = int(np.argmax(n))
+        need = {x: n[big] * (e[big] / x) ** (1.0 / q) for x in (TARGET_ERR, STRETCH_ERR)}
+        out[ill] = tuple(float(t[big] * max(need[x], 1.0) / n[big]) if need[x] > n[big]
+                         else float(np.interp(x, e[::-1], t[::-1])) for x in (TARGET_ERR, STRETCH_ERR))
+        print(f"{ill:>12}: stderr ~ rays^-{q:.2f}; max stderr 2e-5 needs {need[TARGET_ERR]:.3g} rays, "
+              f"{out[ill][0]:.2f} s (target <= 2 s); 7e-7 needs {need[STRETCH_ERR]:.3g} rays, {out[ill][1]:.3g} s "
+              f"(stretch <= 60 s)")
     return curves, out
 
 
