@@ -19,6 +19,11 @@
   * everything else inside a dip reflects the camera ray away from the small light: the
     "dark disk".
 
+  * the objective (plugin telecentric) has numerical_aperture = 0.174, the light's own angular
+    radius (sin 10 deg: lit through the objective): the ring at R / sqrt(2) is an "annular
+    cloud" a few micrometres wide, widening with the NA (its width ~ R cos 45 deg / 4 x the
+    angular spread of light and objective together; tests/test_microscope_aperture.py).
+
   Units: micrometres (the mesh), nm (wavelengths), degrees (angles).
   Load with `import calidea_mi; mi.load_file("scenes/microscope.xml", spp=16, ...)`;
   render with `calidea render scenes/microscope.xml` (spectral, see calidea_mi/render.py).
@@ -32,6 +37,9 @@
     <!-- half the width of the field of view [um] (200: 3 cells of a = 133 um across, centred
          on a dip; the mesh has 5 x 5 cells, so rays leaving the view still find neighbours) -->
     <default name="half_width_um" value="200"/>
+    <!-- the objective's numerical aperture: the same NA as the light (sin 10 deg = 0.174: lit through the objective, Koehler; give light_radius_um = 1e5 tan(asin(NA)) with another NA).
+         0 gives a single viewing direction per pixel (an orthographic camera) -->
+    <default name="numerical_aperture" value="0.174"/>
     <!-- the light: a disk emitter (uniform spectral radiance 1) at light_distance_um from the
          origin, its centre light_polar_deg off the normal, towards azimuth light_azimuth_deg
          (0: +x), of radius light_radius_um; angular radius delta = atan(radius / distance):
@@ -55,9 +63,13 @@
         <integer name="rr_depth" value="1000"/>
     </integrator>
 
-    <!-- the microscope: an orthographic camera straight above the dip at the origin; local x
-         spans [-1, 1] -> [-half_width_um, half_width_um] -->
-    <sensor type="orthographic">
+    <!-- the microscope: a telecentric objective (plugins/telecentric.py) straight above the
+         dip at the origin, focused on the flat surface (z = 0); local x spans [-1, 1] ->
+         [-half_width_um, half_width_um]. Each pixel collects the directions within asin(NA) of
+         the vertical (numerical_aperture = 0: a single direction, Mitsuba's orthographic) -->
+    <sensor type="telecentric">
+        <float name="numerical_aperture" value="$numerical_aperture"/>
+        <float name="focus_distance" value="500"/>
         <float name="near_clip" value="1"/>
         <float name="far_clip" value="10000"/>
         <transform name="to_world">

@@ -1,0 +1,441 @@
+""".. _bsdf-dimpled_multilayer:
+
+Dimpled multilayer, macro scale (``dimpled_multilayer``)
+--------------------------------------------------------
+
+The dimpled, multilayered cuticle of *Calidea panaethiopica* seen from far enough that a pixel
+covers many dips: a BRDF read from a table file (``calidea_mi.brdf/1``, written by the
+goniometric measurement of the forward engine; see the BRDF table format). Two lobes:
+
+* the **delta lobe** of the flat ground between the dips: mirror reflection with weight
+  (visible flat share) x R_stack(theta_i, lambda). R_stack is re-evaluated by the optics core
+  from the stack stored in the file (``stack_json``) at each path's wavelengths, and the visible
+  share per incidence node is the file's ``delta_weight`` / R_stack there (interpolated like the
+  tabulated lobe);
+* the **tabulated lobe** (everything else: the dips, multiple bounces): the file's ``brdf``,
+  constant over each outgoing bin, linearly interpolated between incidence nodes (theta_i,
+  phi_i) as a mixture, and between wavelength bin centres (clamped outside the table's range).
+
+The square lattice's C4v symmetry: the incidence azimuth is folded into the table's [0, 45]
+deg, and the outgoing direction mapped by the same rotation / mirror. Sampling chooses the delta
+lobe with probability a_d / (a_d + a_t) (the lobes' albedos averaged over wavelength and
+interpolated in incidence), else an incidence node with probability proportional to its
+interpolation weight times its tabulated albedo, then an outgoing bin from that node's discrete
+distribution (weights: brdf x projected solid angle, averaged over wavelength), then a direction
+uniformly in projected solid angle within the bin; ``pdf`` is the same mixture, so ``sample``,
+``eval`` and ``pdf`` agree exactly (chi^2-tested). RGB / mono variants integrate the tabulated
+spectrum over each channel (D65 x sRGB colour-matching weights at the table's wavelengths) and
+take the delta lobe's R_stack from the multilayer plugins' channel-weighted response table:
+never one wavelength per channel. The back side (cos theta_i <= 0 or cos theta_o <= 0) is black.
+JIT variants only (``llvm_*``, ``cuda_*``), not polarized (the table is unpolarized).
+
+Directions: the table's incidence is Mitsuba's ``si.wi``. That is the direction towards the
+light in importance transport (light tracing, the reciprocal spectrometer's distant sensor), as
+the file format says; in radiance transport (a camera) it points to the camera, which is the same
+BRDF by Helmholtz reciprocity (the brdf tests check the table's reciprocity within its errors).
+The lattice's x axis is the shading frame's tangent (``dp/du``; Mitsuba's default frame on a
+mesh without UVs).
+
+.. list-table:: Parameters
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - ``filename``
+     - string
+     - the BRDF table (``.nc`` NetCDF or ``.zarr``), resolved like other scene files
+   * - ``delta``
+     - boolean
+     - keep the flat ground's delta lobe (default true; false: the tabulated lobe only)
+
+XML::
+
+    <bsdf type="dimpled_multilayer">
+        <string name="filename" value="brdf_table.nc"/>
+    </bsdf>
+
+``load_dict``::
+
+    bsdf = mi.load_dict({"type": "dimpled_multilayer", "filename": "brdf_table.nc"})
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .brdf_file import BrdfFileError, BrdfTable
+from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
+
+PLUGIN = "dimpled_multilayer"
+PARAMETERS = {"filename": "string", "delta": "boolean"}
+
+
+def _config(props) -> dict:
+    """``filename`` (a resolved Path) and ``delta`` from Mitsuba Properties, or a PluginError."""
+    keys = list(props.keys())
+    for key in keys:
+        if key not in PARAMETERS:
+            raise PluginError(f"{PLUGIN}: unknown parameter '{key}' (allowed: {', '.join(PARAMETERS)})")
+    if "filename" not in keys or not isinstance(props["filename"], str) or not props["filename"]:
+        raise PluginError(f"{PLUGIN}: parameter 'filename' (the BRDF table file) is required")
+    delta = props["delta"] if "delta" in keys else True
+    if not isinstance(delta, bool):
+        raise PluginError(f"{PLUGIN}: parameter 'delta' must be a boolean, got {delta!r}")
+    return {"filename": _resolve(props["filename"]), "delta": delta}
+
+
+def delta_shares(table: BrdfTable) -> np.ndarray:
+    """(n_ti, n_pi) visible flat share per incidence node: delta_weight / R_stack, the ratio of
+    their sums over the table's wavelengths (0 where there is no delta lobe)."""
+    if table.stack is None:
+        return np.zeros(table.delta_weight.shape[:2])
+    R = table.stack.reflectance(table.wavelength_nm[None, :], table.theta_i_deg[:, None])   # (n_ti, n_wl)
+    R_sum = np.maximum(R.sum(axis=-1), 1e-300)
+    return table.delta_weight.sum(axis=-1) / R_sum[:, None]
+
+
+def _sampling_arrays(table: BrdfTable):
+    """Per node: the bins' sampling weights (n_nodes, n_bins), their normalized CDF, and the
+    node's total (its tabulated albedo averaged over wavelength)."""
+    s = table.sampling_weights()
+    n_ti, n_pi = s.shape[:2]
+    pmf = s.reshape(n_ti * n_pi, -1)
+    total = pmf.sum(axis=1)
+    cdf = np.cumsum(pmf, axis=1) / np.where(total > 0, total, 1.0)[:, None]
+    cdf[:, -1] = np.where(total > 0, 1.0, 0.0)
+    return pmf, cdf, total
+
+
+def make(mi):
+    """The ``dimpled_multilayer`` BSDF class for variant module ``mi``."""
+    import drjit as dr
+
+    if mi.is_polarized or mi.variant().startswith("scalar"):
+        class Refused(mi.BSDF):
+            def __init__(self, props):
+                raise PluginError(f"{PLUGIN}: variant {mi.variant()!r} is not supported: use a JIT, "
+                                  f"unpolarized variant (llvm_ad_spectral, llvm_ad_rgb, cuda_ad_spectral, ...)")
+        return Refused
+
+    class DimpledMultilayerBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            cfg = _config(props)
+            try:
+                self.table = BrdfTable(cfg["filename"], PLUGIN)
+            except BrdfFileError as e:
+                raise PluginError(str(e)) from None
+            self.lobes = _Lobes(mi, self.table, cfg["delta"])
+            flags = mi.BSDFFlags
+            self.m_components = [flags.DeltaReflection | flags.FrontSide,
+                                 flags.GlossyReflection | flags.FrontSide]
+            self.m_flags = self.m_components[0] | self.m_components[1]
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            return self.lobes.sample(ctx, si, sample1, sample2, active)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)[0]
+
+        def pdf(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)[1]
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.lobes.eval_pdf(ctx, si, wo, active)
+
+        def to_string(self):
+            t = self.table
+            return (f"DimpledMultilayerBSDF[filename = {str(t.path)!r}, shape = {t.shape}, "
+                    f"flat_share = {t.flat_share:g}, delta = {self.lobes.has_delta}]")
+
+    DimpledMultilayerBSDF.__name__ = DimpledMultilayerBSDF.__qualname__ = "DimpledMultilayerBSDF"
+    return DimpledMultilayerBSDF
+
+
+class _Axis:
+    """Sorted nodes (or bin edges) on Dr.Jit: cells by arithmetic when the nodes are uniform
+    (to 1e-6 of their range), else by binary search."""
+
+    def __init__(self, mi, nodes):
+        nodes = np.asarray(nodes, dtype=np.float64)
+        self.mi, self.n = mi, len(nodes)
+        self.lo, self.hi = float(nodes[0]), float(nodes[-1])
+        steps = np.diff(nodes)
+        self.uniform = self.n > 1 and float(np.ptp(steps)) <= 1e-6 * (self.hi - self.lo)
+        self.step = float(steps.mean()) if self.n > 1 else 1.0
+        self.data = mi.Float(nodes)
+
+    def cell(self, x):
+        """Indices (i0, i1) and weight w of ``x`` between the nodes, clamped to the end nodes:
+        the value there is v[i0] (1 - w) + v[i1] w."""
+        import drjit as dr
+        mi = self.mi
+        if self.n == 1:
+            return mi.UInt32(0), mi.UInt32(0), dr.zeros(mi.Float, dr.width(x))
+        if self.uniform:
+            t = (dr.clip(x, self.lo, self.hi) - self.lo) * (1.0 / self.step)
+            i0 = dr.minimum(mi.UInt32(t), self.n - 2)
+            return i0, i0 + 1, t - mi.Float(i0)
+        i1 = dr.binary_search(1, self.n - 1, lambda k: dr.gather(mi.Float, self.data, k) <= x)
+        x0, x1 = dr.gather(mi.Float, self.data, i1 - 1), dr.gather(mi.Float, self.data, i1)
+        return i1 - 1, i1, dr.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+
+    def bin(self, x):
+        """Index of the bin (between consecutive edges) holding ``x``, clamped."""
+        import drjit as dr
+        mi = self.mi
+        if self.uniform:
+            return dr.minimum(mi.UInt32(dr.maximum((x - self.lo) * (1.0 / self.step), 0.0)), self.n - 2)
+        return dr.binary_search(0, self.n - 2, lambda j: dr.gather(mi.Float, self.data, j + 1) <= x)
+
+
+#: Largest tabulated lobe [values] whose wavelength pairs are stored (2 x 4 bytes each).
+PAIRS_MAX = 1 << 26
+
+#: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
+_RESPONSES: dict = {}
+
+
+def _stack_response(mi, stack):
+    """R_stack of the front side, shared by every BSDF of the same stack and variant: spectral,
+    the R channel of the response table (when it meets its bound) alone; else the multilayer
+    plugins' response (exact, or RGB / mono channel-weighted)."""
+    key = (mi.variant(), stack.to_json(None))
+    if key not in _RESPONSES:
+        cfg = dict(stack=stack, transmission=False, method="table", table_step_nm=0.25,
+                   table_cos_samples=512, rgb_wavelengths=16)
+        response = LayerResponse(mi, PLUGIN, cfg)
+        table = response.tables[0] if mi.is_spectral else None
+        _RESPONSES[key] = _Reflectance(mi, table) if table is not None else response
+    return _RESPONSES[key]
+
+
+class _Reflectance:
+    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit (half the
+    gathers of the table's own lookup, which also fetches T)."""
+
+    def __init__(self, mi, table):
+        from calidea_mi.optics.table import CHANNELS
+        self.mi = mi
+        self.wl = table.wavelength_nm
+        self.n_cos = table.n_cos
+        r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
+        self.data = mi.Float(np.ascontiguousarray(r, dtype=np.float32).ravel())
+
+    def evaluate(self, wavelengths, cos_abs, front):
+        """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
+        import drjit as dr
+        from calidea_mi.optics.table import grid_cell, lerp
+        mi = self.mi
+        j, wj = grid_cell(cos_abs, self.n_cos)
+        lanes = []
+        for lane in range(len(wavelengths)):
+            i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
+            row = i * self.n_cos + j
+            g = [dr.gather(mi.Float, self.data, row + k) for k in (0, 1, self.n_cos, self.n_cos + 1)]
+            lanes.append(lerp(lerp(g[0], g[1], wj), lerp(g[2], g[3], wj), wi))
+        return [mi.UnpolarizedSpectrum(*lanes)]
+
+
+class _Lobes:
+    """The two lobes on Dr.Jit arrays (one instance per BSDF)."""
+
+    def __init__(self, mi, table: BrdfTable, delta: bool):
+        self.mi = mi
+        self.table = table
+        self.spectral = bool(mi.is_spectral)
+        n_ti, n_pi, n_wl, n_to, n_po = table.shape
+        self.n_ti, self.n_pi, self.n_wl, self.n_to, self.n_po = n_ti, n_pi, n_wl, n_to, n_po
+        self.n_bins = n_to * n_po
+        self.dphi_deg = 360.0 / n_po
+        values = table.brdf if self.spectral else table.channel_brdf(
+            rgb_channel_weights(table.wavelength_nm, mono=bool(mi.is_monochromatic)))
+        self.n_ch = values.shape[2]
+        F = mi.Float
+        # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
+        flat = np.moveaxis(values, 2, -1).reshape(-1).astype(np.float32)
+        #: spectral tables up to PAIRS_MAX values also keep (v[k], v[k + 1]) pairs: one packet
+        #: gather per node and wavelength instead of two (measured: -17 % render time)
+        self.pairs = self.spectral and flat.size <= PAIRS_MAX
+        self.f_data = F(np.stack([flat, np.append(flat[1:], 0.0)], -1).ravel() if self.pairs else flat)
+        pmf, cdf, total = _sampling_arrays(table)
+        self.pmf, self.cdf, self.total = F(pmf.ravel()), F(cdf.ravel()), F(total)
+        self.psa = F(table.psa.ravel())
+        self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
+        self.wl = _Axis(mi, table.wavelength_nm)
+        self.theta_edges = _Axis(mi, table.theta_o_edge_deg)
+        self.sin2_edges = F(np.sin(np.radians(table.theta_o_edge_deg)) ** 2)
+        self.has_delta = bool(delta and table.stack is not None and np.any(table.delta_weight > 0))
+        self.share = F(delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        self.delta_mean = F(table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        self.response = _stack_response(mi, table.stack) if self.has_delta else None
+
+    # ------------------------------------------------------------ geometry
+    def nodes(self, wi):
+        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...])
+        with fold = (k, mirror) (rotation by -90 k deg, then the mirror phi -> 90 - phi)."""
+        import drjit as dr
+        mi = self.mi
+        theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wi), -1.0, 1.0)) * (180.0 / math.pi)
+        phi = dr.atan2(wi.y, wi.x) * (180.0 / math.pi)
+        phi = dr.select(phi < 0, phi + 360.0, phi)
+        k = dr.floor(phi / 90.0)
+        rot = phi - 90.0 * k
+        mirror = rot > 45.0
+        folded = dr.select(mirror, 90.0 - rot, rot)
+        t0, t1, wt = self.theta_i.cell(theta)
+        p0, p1, wp = self.phi_i.cell(folded)
+        pairs = [(t0, p0, (1 - wt) * (1 - wp))]
+        if self.n_ti > 1:
+            pairs.append((t1, p0, wt * (1 - wp)))
+        if self.n_pi > 1:
+            pairs.append((t0, p1, (1 - wt) * wp))
+            if self.n_ti > 1:
+                pairs.append((t1, p1, wt * wp))
+        return (k, mirror), [(t * self.n_pi + p, w) for t, p, w in pairs]
+
+    def fold_out(self, fold, wo):
+        """Folded outgoing azimuth [deg, 0..360) of ``wo`` under ``fold``."""
+        import drjit as dr
+        k, mirror = fold
+        phi = dr.atan2(wo.y, wo.x) * (180.0 / math.pi) - 90.0 * k
+        phi = dr.select(mirror, 90.0 - phi, phi)
+        return phi - 360.0 * dr.floor(phi / 360.0)
+
+    def unfold_out(self, fold, phi_folded_deg):
+        """World azimuth [rad] of a folded outgoing azimuth."""
+        import drjit as dr
+        k, mirror = fold
+        phi = dr.select(mirror, 90.0 - phi_folded_deg, phi_folded_deg) + 90.0 * k
+        return phi * (math.pi / 180.0)
+
+    def out_bin(self, fold, wo):
+        """Outgoing bin index (theta bin x n_po + phi bin) of ``wo`` in the folded frame."""
+        import drjit as dr
+        mi = self.mi
+        theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wo), -1.0, 1.0)) * (180.0 / math.pi)
+        bt = self.theta_edges.bin(theta)
+        bp = dr.minimum(mi.UInt32(self.fold_out(fold, wo) / self.dphi_deg), self.n_po - 1)
+        return bt * self.n_po + bp
+
+    # ------------------------------------------------------------ values
+    def tab_value(self, si, nodes, b):
+        """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
+        import drjit as dr
+        mi = self.mi
+        def at(node, ch):
+            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch)
+        if not self.spectral:
+            chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
+            return mi.UnpolarizedSpectrum(*chans)
+        lanes = []
+        for lane in range(len(si.wavelengths)):
+            j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
+            if self.pairs:
+                pairs = [(w, dr.gather(mi.Point2f, self.f_data, (n * self.n_bins + b) * self.n_ch + j0))
+                         for n, w in nodes]
+                lanes.append(sum(w * dr.lerp(p.x, p.y, wl_w) for w, p in pairs))
+            else:
+                lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
+        return mi.UnpolarizedSpectrum(*lanes)
+
+    def delta_value(self, si, nodes):
+        """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
+        import drjit as dr
+        mi = self.mi
+        share = sum(w * dr.gather(mi.Float, self.share, n) for n, w in nodes)
+        cos_i = dr.abs(mi.Frame3f.cos_theta(si.wi))
+        R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
+        return R * share
+
+    def p_delta(self, ctx, nodes):
+        """Probability of the delta lobe and the mixture's total tabulated weight sum_n w_n T_n."""
+        import drjit as dr
+        mi = self.mi
+        T = sum(w * dr.gather(mi.Float, self.total, n) for n, w in nodes)
+        D = sum(w * dr.gather(mi.Float, self.delta_mean, n) for n, w in nodes)
+        has_d = self.has_delta and ctx.is_enabled(mi.BSDFFlags.DeltaReflection, 0)
+        has_g = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1)
+        if not has_g:
+            return mi.Float(1.0 if has_d else 0.0), T
+        if not has_d:
+            return mi.Float(0.0), T
+        return dr.select(D + T > 0, D / (D + T), 0.0), T
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        """The tabulated lobe's f cos(theta_o) and its pdf (1 - p_delta) x the node mixture's."""
+        import drjit as dr
+        mi = self.mi
+        cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+        active = mi.Bool(active) & (cos_i > 0) & (cos_o > 0)
+        if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
+            return dr.zeros(mi.Spectrum), mi.Float(0.0)
+        fold, nodes = self.nodes(si.wi)
+        p_d, T = self.p_delta(ctx, nodes)
+        return self.tab_eval_pdf(si, wo, active, cos_o, fold, nodes, p_d, T)
+
+    def tab_eval_pdf(self, si, wo, active, cos_o, fold, nodes, p_d, T):
+        """eval_pdf once the incidence's fold, nodes and lobe probability are known."""
+        import drjit as dr
+        mi = self.mi
+        b = self.out_bin(fold, wo)
+        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
+        psa = dr.gather(mi.Float, self.psa, b)
+        pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
+        value = self.tab_value(si, nodes, b) * cos_o
+        return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
+
+    def sample_tab(self, fold, nodes, T, u_node, sample2):
+        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x), a point
+        uniform in projected solid angle inside it (the bin search's remainder, sample2.y)."""
+        import drjit as dr
+        mi = self.mi
+        node, c = nodes[0][0], mi.Float(0.0)
+        for n, w in nodes:
+            q = w * dr.gather(mi.Float, self.total, n) / dr.select(T > 0, T, 1.0)
+            node = dr.select((u_node >= c) & (q > 0), n, node)
+            c = c + q
+        base = node * self.n_bins
+        u = sample2.x
+        b = dr.binary_search(0, self.n_bins - 1, lambda j: dr.gather(mi.Float, self.cdf, base + j) <= u)
+        lo = dr.select(b > 0, dr.gather(mi.Float, self.cdf, base + b - 1, b > 0), 0.0)
+        hi = dr.gather(mi.Float, self.cdf, base + b)
+        u_t = dr.clip((u - lo) / dr.select(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        bt, bp = b // self.n_po, b % self.n_po
+        s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
+        phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
+        sin_t = dr.safe_sqrt(s2)
+        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2))
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        """Delta lobe with probability p_delta, else the tabulated lobe (see sample_tab)."""
+        import drjit as dr
+        mi = self.mi
+        active = mi.Bool(active) & (mi.Frame3f.cos_theta(si.wi) > 0)
+        bs = dr.zeros(mi.BSDFSample3f)
+        fold, nodes = self.nodes(si.wi)
+        p_d, T = self.p_delta(ctx, nodes)
+        pick_d = sample1 < p_d
+        u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
+        wo_tab = self.sample_tab(fold, nodes, T, u_node, sample2)
+        bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
+        bs.eta = 1.0
+        bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
+        bs.sampled_type = dr.select(pick_d, mi.UInt32(+mi.BSDFFlags.DeltaReflection),
+                                    mi.UInt32(+mi.BSDFFlags.GlossyReflection))
+        if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
+            cos_o = mi.Frame3f.cos_theta(bs.wo)
+            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, nodes, p_d, T)
+        else:
+            value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
+        bs.pdf = dr.select(pick_d, p_d, pdf)
+        if self.has_delta:
+            d_weight = self.delta_value(si, nodes) / dr.select(p_d > 0, p_d, 1.0)
+        else:
+            d_weight = dr.zeros(mi.Spectrum)
+        weight = dr.select(pick_d, d_weight, value / dr.select(pdf > 0, pdf, 1.0))
+        ok = active & (bs.pdf > 0)
+        bs.pdf = dr.select(ok, bs.pdf, 0.0)
+        return bs, dr.select(ok, weight, 0.0)
