@@ -155,6 +155,13 @@ class SourceSampler:
         return (j11 - j22) / s0, 2 * j12 / s0
 
 
+#: Beams over more cells than this are drawn over their cross-section (the strata's translate
+#: search grows with the footprint); above KERNEL_TRANSLATES the search runs in NumPy (one
+#: unrolled Dr.Jit kernel per translate list: large lists made LLVM crash).
+MAX_TRANSLATES = 400
+KERNEL_TRANSLATES = 64
+
+
 class _CellStrata:
     """A collimated beam on a periodic sample, drawn cell by cell: a point y uniform over the
     cell (low-discrepancy there, where the sample's structure is), one of the n(y) lattice
@@ -194,7 +201,9 @@ class _CellStrata:
         corners = source.outline_um()
         footprint = (corners + ((sample.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
         strata = cls(footprint, sample.cell)
-        return strata if strata.area >= sample.cell.area_um2 else None
+        if not sample.cell.area_um2 <= strata.area or len(strata.translates) > MAX_TRANSLATES:
+            return None        # a beam narrower than a cell, or one over very many cells
+        return strata
 
     def translate(self, xy, u):
         """Per cell point, the picked translate (N, 2) and the weight (N,) (0: none covers it),
@@ -203,7 +212,7 @@ class _CellStrata:
         import mitsuba as mi
         slack = self.offsets[None, :] - xy @ self.normals.T                  # (N, edges)
         nt = self.translates @ self.normals.T                                # (T, edges)
-        if mi.variant() is not None and dr.is_jit_v(mi.Float64):
+        if mi.variant() is not None and dr.is_jit_v(mi.Float64) and len(nt) <= KERNEL_TRANSLATES:
             F, I = mi.Float64, mi.Int32
             sl = [F(slack[:, e]) for e in range(slack.shape[1])]
             count = I(0)
