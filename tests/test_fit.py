@@ -144,6 +144,9 @@ def _engine_with(engine, stack, **options):
     gc.collect()  # see DimpledModel: no Dr.Jit array may be freed inside the table's dr.freeze recording
     if "flat_control" in inspect.signature(ForwardEngine).parameters:
         options.setdefault("flat_control", False)
+    from calidea_mi.spectrometer import forward          # the rays the recorded paths replay
+    for key, value in getattr(forward, "PLAIN_SAMPLING", {}).items():
+        options.setdefault(key, value)
     s = engine.sample
     sample = ForwardSample(s.scene, [stack], s.z_top_um, s.z_bottom_um, s.cell, s.normals)
     return ForwardEngine(sample, engine.source, engine.detector, **options)

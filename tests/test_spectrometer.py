@@ -248,3 +248,75 @@ def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):
     res = MeasuredSpectrum.from_csv(out)
     assert len(res.values) == 80 and res.peak_nm() == pytest.approx(res.peak_nm("flat"), abs=5)
     assert main(["spectrum", "--rays", "many", "--out", str(out)]) == 2
+
+
+def test_disk_polygon_area_and_the_flat_share_are_exact():
+    """The flat part's expected share, the control variate's mean: closed forms for a disk in a
+    square, and the share of the paper's 15-degree footprint against 4e6 random points."""
+    from matplotlib.path import Path
+    from calidea_mi.spectrometer.flat_part import disk_polygon_area, flat_share, in_flat_part
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+    assert disk_polygon_area((0.5, 0.5), 0.3, sq) == pytest.approx(math.pi * 0.09, rel=1e-12)
+    assert disk_polygon_area((0.0, 0.0), 0.3, sq) == pytest.approx(math.pi * 0.09 / 4, rel=1e-12)
+    assert disk_polygon_area((0.5, 0.5), 2.0, sq) == pytest.approx(1.0, rel=1e-12)
+    segment = 0.09 * math.acos(0.1 / 0.3) - 0.1 * math.sqrt(0.08)      # a chord 0.1 from the centre
+    assert disk_polygon_area((0.5, -0.1), 0.3, sq) == pytest.approx(segment, rel=1e-12)
+    cell = DimpleLattice.paper().periodic_cell()
+    assert flat_share([(0, 0, 44)], cell) == pytest.approx(1 - math.pi * 44 ** 2 / 133 ** 2, rel=1e-12)
+    a = np.arange(6) * math.pi / 3
+    fp = np.column_stack([np.cos(a) / math.cos(math.radians(15)), np.sin(a)]) * 200 + [3.0, 7.0]
+    share = flat_share([(0, 0, 44)], cell, fp)
+    p = np.random.default_rng(0).random((4_000_000, 2)) * (fp.max(0) - fp.min(0)) + fp.min(0)
+    p = p[Path(fp).contains_points(p)]
+    mc = in_flat_part(cell.wrap(p)[0], [(0, 0, 44)]).mean()
+    assert abs(share - mc) < 4 * math.sqrt(mc * (1 - mc) / len(p))
+    assert abs(share - flat_share([(0, 0, 44)], cell)) > 0.01       # the beam is not the cell average
+
+
+def test_flat_control_keeps_the_spectrum_and_cuts_the_one_bounce_noise(jit):
+    """The flat part treated exactly (a control variate of known mean) moves the spectrum only
+    within its error bars and cuts the one-bounce noise at the flat stack's peak; tracing only
+    every 16th flat-part ray (weighted 16) keeps the spectrum and the power balance."""
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000, smooth_normals=True)
+    src, det = _setup(15.0, SpectralBins.uniform(500, 560, 10))
+    runs = {(fc, k): ForwardEngine(smp, src, det, flat_control=fc, flat_thinning=k, cos_samples=256).run(
+        rays=2 ** 14, batches=8, seed=5) for fc, k in ((False, 1), (True, 1), (True, 16))}
+    off, on, thin = runs[False, 1], runs[True, 1], runs[True, 16]
+    assert off.meta["flat_share"] is None and 0.6 < on.meta["flat_share"] < 0.65
+    assert np.all(np.abs(on.values - off.values) <= 4 * off.stderr + 1e-9)
+    ratio = on.component_stderr["one_bounce"].max() / off.component_stderr["one_bounce"].max()
+    assert ratio < 0.6, ratio
+    assert on.meta["n_detected"] == off.meta["n_detected"]          # the same rays were traced
+    assert thin.meta["n_detected"] < 0.5 * on.meta["n_detected"]    # most flat-part rays were not
+    assert np.all(np.abs(thin.values - on.values) <= 3 * np.hypot(thin.stderr, on.stderr) + 1e-9)
+    assert abs(thin.meta["unaccounted_flux"]) < 1e-5
+
+
+def test_drjit_wrap_matches_numpy(jit):
+    """The source's lattice wrap in a Dr.Jit kernel = the NumPy nearest-lattice-point wrap."""
+    import mitsuba as mi
+    xy = np.random.default_rng(2).normal(size=(4096, 2)) * 500
+    for lattice in ("square", "hexagonal"):
+        cell = DimpleLattice(lattice=lattice).periodic_cell()
+        w, s = cell.wrap(xy)
+        out = [np.asarray(v) for v in cell.wrap_drjit(mi.Float64, mi.Float64(xy[:, 0]), mi.Float64(xy[:, 1]))]
+        np.testing.assert_allclose(np.column_stack(out[2:]), s, atol=1e-9)
+        np.testing.assert_allclose(np.column_stack(out[:2]), w, atol=1e-9)
+        assert np.all(cell.contains(w))
+
+
+def test_beam_drawn_cell_by_cell_is_the_same_beam_with_less_noise(jit):
+    """The paper's beam drawn cell by cell (weights = how often the footprint covers each
+    point of the cell) measures the same spectrum as rays over the beam's cross-section, with
+    smaller error bars; the weights average to one and the power still balances."""
+    from calidea_mi.spectrometer.rays import SourceSampler
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), PAPER, triangles_per_cell=2000, smooth_normals=True)
+    src, det = _setup(15.0, SpectralBins.uniform(440, 640, 20))
+    rays = SourceSampler(src, smp, "source", 1, stratify=True).next(2 ** 14)
+    assert abs(rays.weight.mean() - 1.0) < 2e-3 and len(np.unique(rays.weight)) > 2
+    plain, strat = (ForwardEngine(smp, src, det, stratify=s, cos_samples=256).run(rays=2 ** 15, batches=8, seed=2)
+                    for s in (False, True))
+    assert strat.meta["stratified"] and not plain.meta["stratified"]
+    assert np.all(np.abs(strat.values - plain.values) <= 4 * np.hypot(strat.stderr, plain.stderr))
+    assert strat.stderr.max() < 0.8 * plain.stderr.max()
+    assert abs(strat.meta["unaccounted_flux"]) < 1e-5

@@ -42,6 +42,14 @@ class PeriodicCell:
 
     def edges(self):
         """(outward normals (N, 2), offsets h (N,), translations (N, 2)) of the edges."""
+        cached = self.__dict__.get("_edges")
+        if cached is not None:
+            return cached
+        out = self._edges_of_polygon()
+        object.__setattr__(self, "_edges", out)
+        return out
+
+    def _edges_of_polygon(self):
         p = self.polygon_um
         t = np.roll(p, -1, axis=0) - p
         n = np.stack([t[:, 1], -t[:, 0]], axis=1)            # outward for counter-clockwise order
@@ -82,19 +90,35 @@ class PeriodicCell:
         xy = np.asarray(xy, dtype=np.float64)
         A = self.lattice_vectors_um                         # rows a1, a2
         rel = xy - self.center_um
-        frac = rel @ np.linalg.inv(A)
-        base = np.floor(frac)
-        best = np.full(xy.shape[:-1], np.inf)
-        shift = np.zeros_like(xy)
+        base = np.floor(rel @ np.linalg.inv(A))
+        # the 16 lattice points around the parallelogram holding each point, all at once
+        steps = np.array([(i, j) for i in (-1.0, 0.0, 1.0, 2.0) for j in (-1.0, 0.0, 1.0, 2.0)]) @ A
+        near = (base @ A)[..., None, :] + steps                                     # (..., 16, 2)
+        diff = rel[..., None, :] - near
+        best = np.argmin(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1], axis=-1)
+        shift = np.take_along_axis(near, best[..., None, None], axis=-2)[..., 0, :]
+        return xy - shift, shift
+
+    def wrap_drjit(self, Float64, x, y):
+        """:meth:`wrap` in a Dr.Jit kernel (``Float64`` arrays ``x``, ``y``): the wrapped
+        coordinates and the shift, ``(wx, wy, sx, sy)``."""
+        import drjit as dr
+        A = self.lattice_vectors_um
+        inv = np.linalg.inv(A)
+        cx, cy = (float(c) for c in self.center_um)
+        rx, ry = x - cx, y - cy
+        fi = dr.floor(rx * float(inv[0, 0]) + ry * float(inv[1, 0]))
+        fj = dr.floor(rx * float(inv[0, 1]) + ry * float(inv[1, 1]))
+        bx = fi * float(A[0, 0]) + fj * float(A[1, 0])
+        by = fi * float(A[0, 1]) + fj * float(A[1, 1])
+        best, sx, sy = dr.full(Float64, dr.inf, dr.width(x)), dr.zeros(Float64, dr.width(x)), dr.zeros(Float64, dr.width(x))
         for di in (-1.0, 0.0, 1.0, 2.0):
             for dj in (-1.0, 0.0, 1.0, 2.0):
-                k = base + np.array([di, dj])
-                s = k @ A
-                d2 = np.sum((rel - s) ** 2, axis=-1)
+                tx, ty = bx + float(di * A[0, 0] + dj * A[1, 0]), by + float(di * A[0, 1] + dj * A[1, 1])
+                d2 = dr.square(rx - tx) + dr.square(ry - ty)
                 better = d2 < best
-                best = np.where(better, d2, best)
-                shift = np.where(better[..., None], s, shift)
-        return xy - shift, shift
+                best, sx, sy = dr.select(better, d2, best), dr.select(better, tx, sx), dr.select(better, ty, sy)
+        return x - sx, y - sy, sx, sy
 
     def exit_drjit(self, mi, o, d):
         """Where rays (Dr.Jit ``Vector3f`` origins inside the cell, directions) leave the

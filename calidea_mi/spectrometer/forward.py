@@ -9,6 +9,14 @@ path shares its geometry, so the noise is geometric only, and ray origins are ra
 quasi-Monte Carlo points (scrambled Sobol): a flat sample gives R_flat exactly, and each of
 ``batches`` independent scramblings gives one estimate for the standard error.
 
+Variance, not just speed (each lever unbiased, each can be switched off): the flat part of a
+dimple lattice is a control variate of known mean (:mod:`.flat_part`: its rays' one-bounce
+contribution is exact, their count's noise is subtracted), only every ``flat_thinning``-th of
+its rays is traced (weighted; what their refracted successors bring back is still estimated),
+and the paper's beam is drawn cell by cell (``stratify``: low-discrepancy over the cell,
+weighted by the footprint's coverage). Source rays then carry weights (``SourceRays.weight``),
+which the tree's intensities, the optics and the power ledger all follow.
+
 Right or refused: the response table is held to a bound (refined, or replaced by the exact
 recursion for a stack it cannot serve), each batch is traced in chunks of bounded size (memory
 does not grow with the ray count), and every run balances its power (detected + every loss =
@@ -28,19 +36,26 @@ import numpy as np
 from ..optics.table import TABLE_TOLERANCE, ResponseTable
 from ..validate import finite_number, one_of, whole_number
 from .detection import DetectorFrame
-from .path_optics import PathOptics
+from .flat_part import FlatControl
+from .path_optics import PathOptics, fast_exact_channels
 from .rays import ILLUMINATIONS, SourceSampler
 from .sample import ForwardSample
 from .setup import Detector, Source
 from .spectrum import MeasuredSpectrum, merge_batches
 from .tree import LOSSES, PowerLedger, TreeTracer
 
-__all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes"]
+__all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes", "PLAIN_SAMPLING"]
 
 #: Source rays traced at once: bounds the engine's memory whatever the ray count.
 CHUNK_RAYS = 2 ** 18
 #: Largest unaccounted share of the source power (float32 intensities, float64 sums).
 BALANCE_TOLERANCE = 1e-4
+
+
+#: Options that make a run the plain sum over ``SourceSampler``'s rays, every ray traced (no flat
+#: control variate, thinning or cell strata): what a replay of the sampler's rays (e.g. the
+#: recorded paths of :mod:`calidea_mi.fitting.paths`) reproduces to float rounding.
+PLAIN_SAMPLING = {"flat_control": False, "flat_thinning": 1, "stratify": False}
 
 
 class AccuracyWarning(UserWarning):
@@ -107,13 +122,26 @@ class ForwardEngine:
         :class:`~calidea_mi.spectrometer.detection.DetectorFrame`), e.g. a goniometer's
         hemisphere of outgoing-direction bins; ``detector`` still gives the wavelength bins
         and the analyzer. Measure with :meth:`run_binned`.
+    flat_control : bool
+        Subtract the flat part's count noise exactly (:mod:`.flat_part`: a control variate
+        with a known mean, unbiased) where the sample and beam allow it (``meta['flat_share']``).
+    flat_thinning : int
+        With ``flat_control``: trace only every k-th ray that starts on the flat part of a
+        dimpled sample, weighted k (their one-bounce part is exact; what their refracted
+        successors bring back is estimated from the traced ones, unbiased). 1: trace all.
+    stratify : bool
+        Draw a collimated hexagonal beam on a periodic sample cell by cell (low-discrepancy
+        over the cell, weighted by how often the footprint covers each point: the same
+        expectation, :class:`~calidea_mi.spectrometer.rays.SourceSampler`); else over the
+        beam's cross-section.
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
                  polarization: str = "stokes", transmission: bool | None = None, max_bounces: int = 16,
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
-                 chunk_rays: int = CHUNK_RAYS, directions=None, progress: bool = False):
+                 chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
+                 stratify: bool = True, progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -148,7 +176,10 @@ class ForwardEngine:
                                  transmission=self.transmission, max_bounces=self.max_bounces,
                                  collapse=self.collapse, max_events=self.max_events)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
-                                 detector.analyzer_deg)
+                                 detector.analyzer_deg, table_bound=self.table_bound)
+        self.flat_control = FlatControl.build(self) if flat_control else None
+        self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
+        self.stratify = bool(stratify)
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
@@ -167,8 +198,15 @@ class ForwardEngine:
             print(f"forward: building the response table ({len(stacks)} stacks x {len(self.nodes)} nodes x "
                   f"{cos_samples} cos x {n_layers} layers)...", file=sys.stderr, flush=True)
         cos_samples, skip = self._plan_table(stacks, cos_samples)
+        # tables of shallow stacks are filled by the Dr.Jit kernel (~10x the NumPy recursion)
         table = ResponseTable(stacks, cos_samples=cos_samples, mode="polarized", wavelength_nodes_nm=self.nodes,
-                              skip=skip)
+                              skip=set(range(len(stacks))))
+        for t, st in enumerate(stacks):
+            if t not in skip:
+                values = fast_exact_channels(st, self.nodes[:, None], table.cos_theta[None, :])
+                table.values[t] = values if values is not None else table.exact(t, self.nodes[:, None],
+                                                                                 table.cos_theta[None, :])
+        table.skipped = frozenset(skip)
         errors = table.max_errors()
         self.table, self.table_errors = table, errors
         self.exact_tables = {t for t, e in enumerate(errors) if e > self.table_bound}
@@ -277,16 +315,32 @@ class ForwardEngine:
     def _batch(self, n: int, seed: int, bar):
         """One batch: per-node totals (4, direction bins, n_nodes) and its power ledger, in
         bounded chunks."""
-        sampler = SourceSampler(self.source, self.sample, self.illumination, seed)
-        totals = np.zeros((4, self.directions.direction_bins, len(self.nodes)))
+        sampler = SourceSampler(self.source, self.sample, self.illumination, seed, stratify=self.stratify)
+        n_dir, fc = self.directions.direction_bins, self.flat_control
+        # per stratum (0: dips, 1: flat part) where the flat part is treated exactly
+        totals = np.zeros((4, n_dir, 1 if fc is None else 2, len(self.nodes)))
+        power = np.zeros(2)
         ledger = PowerLedger()
+        offset = int(np.random.default_rng(seed).integers(self.flat_thinning))
         for start in range(0, n, self.chunk_rays):
-            tree = self.tracer.trace(sampler.next(min(self.chunk_rays, n - start)))
-            totals += self.optics.binned_spectra(tree, self.directions.direction_bins)
+            rays = sampler.next(min(self.chunk_rays, n - start))
+            if fc is not None:
+                rays, offset = fc.thin(rays, self.flat_thinning, offset)
+                flat = fc.flat(rays)
+                w = np.ones(len(rays)) if rays.weight is None else rays.weight
+                power += (np.sum(w[~flat]), np.sum(w[flat]))
+            tree = self.tracer.trace(rays)
+            if fc is not None and len(tree.leaves):     # the stratum rides along as a second bin index
+                import drjit as dr
+                U = self.mi.UInt32
+                tree.leaves.bin = tree.leaves.bin * 2 + dr.gather(U, U(flat.astype(np.uint32)), tree.leaves.root)
+            totals += self.optics.binned_spectra(tree, totals.shape[1] * totals.shape[2]).reshape(totals.shape)
             ledger.add(tree.ledger)
             if bar is not None:
-                bar.update(tree.rays)
-        return totals, ledger
+                bar.update(min(self.chunk_rays, n - start))
+        if fc is None:
+            return totals[:, :, 0], ledger
+        return n * fc.combine(totals, power, n), ledger
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
         """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already
@@ -310,9 +364,12 @@ class ForwardEngine:
                 "collapse": self.collapse, "max_bounces": self.max_bounces,
                 "sample": self.sample.description, "wall_s": round(time.perf_counter() - t0, 3),
                 "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
-                "exact_tables": len(self.exact_tables), "partial": partial}
+                "exact_tables": len(self.exact_tables), "partial": partial,
+                "flat_share": None if self.flat_control is None else self.flat_control.share,
+                "stratified": self.stratify and SourceSampler(self.source, self.sample, self.illumination, 0,
+                                                              stratify=True).strata is not None}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})
-        meta.update({f"{k}_flux": v / max(n_rays, 1) for k, v in ledger.flux.items()})
+        meta.update({f"{k}_flux": v / ledger.source_power(n_rays) for k, v in ledger.flux.items()})
         meta["unaccounted_flux"] = ledger.unaccounted(n_rays)
         return meta
 
@@ -323,7 +380,7 @@ class ForwardEngine:
         if not abs(unaccounted) <= BALANCE_TOLERANCE:
             raise RuntimeError(f"forward engine: {unaccounted:.3g} of the source power is unaccounted for "
                                f"(detected + losses != 1): a bug; please report it with the settings")
-        flux = {k: ledger.flux[k] / max(n_rays, 1) for k in LOSSES}
+        flux = {k: ledger.flux[k] / ledger.source_power(n_rays) for k in LOSSES}
         noise = max(3 * float(np.nanmax(stderr)) if np.size(stderr) else 0.0, 1e-6)
         if flux["missed_sample"] > 1e-3:
             warnings.warn(f"forward engine: {flux['missed_sample']:.1%} of the beam missed the sample (the beam's "

@@ -20,7 +20,11 @@ import numpy as np
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
 
-__all__ = ["PathOptics"]
+__all__ = ["PathOptics", "fast_exact_channels"]
+
+#: Stacks up to this many layers get their exact channels from an unrolled float64 Dr.Jit
+#: kernel (it compiles in about a second, once per stack and session); deeper ones from NumPy.
+FAST_EXACT_LAYERS = 32
 
 
 class PathOptics:
@@ -39,12 +43,18 @@ class PathOptics:
     """
 
     def __init__(self, mi, table, exact_tables, sides: int, polarization: str, analyzer_deg,
-                 chunk_elems: int = 2 ** 23):
+                 chunk_elems: int = 2 ** 23, table_bound: float = 1e-4):
         self.mi, self.table = mi, table
         self.exact_tables = set(exact_tables)
         self.sides, self.polarization, self.analyzer_deg = sides, polarization, analyzer_deg
         self.n_nodes = table.values.shape[1]
         self.chunk_elems = chunk_elems
+        self._fast_exact = table.mode == "polarized"
+        #: per exact-evaluated table that could be filled: which cos cells of its (filled)
+        #: table miss the bound (the records there stay exact; elsewhere the table serves)
+        self.exact_cells = {t: self._fill_table(t, table_bound) for t in sorted(self.exact_tables)
+                            if self._fast_exact and len(table.stacks[t].layers) <= FAST_EXACT_LAYERS}
+        self.exact_cells = {t: c for t, c in self.exact_cells.items() if c is not None}
 
     def table_id(self, flags):
         """Table id and branch (0: reflection, 1: transmission) of records' flags."""
@@ -71,12 +81,46 @@ class PathOptics:
         if len(one):
             bins = np.asarray(tree.leaves.bin)[one].astype(np.int64)
             totals[1] = self._single_bounce(tree, one, bins, direction_bins)
-        for group, mask in ((2, L == 2), (3, L >= 3)):
-            sel = np.nonzero(mask)[0]
+        # paths of similar length together: a kernel runs every path of its group to the
+        # group's longest (measured, 2^18 rays of the paper's beam: 2 groups 0.82 s of CPU,
+        # these 4 0.47 s, 6 groups 0.53 s)
+        for group, lo, hi in ((2, 2, 2), (3, 3, 4), (3, 5, 8), (3, 9, 1 << 30)):
+            sel = np.nonzero((L >= lo) & (L <= hi))[0]
             if len(sel):
-                totals[group] = self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins)
+                totals[group] += self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins)
         totals[0] = totals[1] + totals[2] + totals[3]
         return totals
+
+    def exact(self, t: int, wavelength_nm, cos_theta) -> np.ndarray:
+        """The exact channels of table ``t`` (shape broadcast + (8,)), float64: through
+        :func:`fast_exact_channels` where it serves, else the table's own (NumPy) recursion."""
+        if self._fast_exact:
+            out = fast_exact_channels(self.table.stacks[t], wavelength_nm, cos_theta)
+            if out is not None:
+                return out
+        return self.table.exact(t, wavelength_nm, cos_theta)
+
+    def _fill_table(self, t: int, bound: float, probes: int = 64, margin: int = 2):
+        """Build the skipped table ``t`` (Dr.Jit exact kernel) and flag the cos cells where
+        linear interpolation misses ``bound``: measured at the cells' midpoints on ``probes``
+        wavelength nodes, and widened by ``margin`` cells (a kink's worst point need not be a
+        midpoint). None where the stack cannot be evaluated fast."""
+        tab = self.table
+        nodes, grid = tab.wavelength_nm, tab.cos_theta
+        values = fast_exact_channels(tab.stacks[t], nodes[:, None], grid[None, :])
+        if values is None:
+            return None
+        sub = np.unique(np.linspace(0, len(nodes) - 1, min(probes, len(nodes))).astype(int))
+        mid = 0.5 * (grid[:-1] + grid[1:])
+        err = np.abs(self.exact(t, nodes[sub, None], mid[None, :])
+                     - 0.5 * (values[sub, :-1] + values[sub, 1:])).max(axis=(0, 2))      # per cell
+        bad = err > 0.5 * bound
+        for k in range(1, margin + 1):
+            bad[k:] |= bad[:-k].copy()
+            bad[:-k] |= bad[k:].copy()
+        tab.values[t] = values
+        tab._drjit.clear()          # the uploaded copy (if any) was the empty table
+        return bad
 
     # ------------------------------------------------------------------ one bounce
     def _one_bounce_coefficients(self, tree: RayTree, sel, r):
@@ -90,10 +134,11 @@ class PathOptics:
         s2 = np.asarray(rec.s2)[r].astype(np.float64)
         r1, r2 = rotate_stokes(S1, S2, c2, s2)
         zero = np.zeros_like(r1)
+        w = 1.0 if getattr(tree, "weight", None) is None else np.asarray(tree.weight, dtype=np.float64)[root]
         if self.polarization == "average":
-            return [zero + 0.5, zero + 0.5, zero, zero]
+            return [zero + 0.5 * w, zero + 0.5 * w, zero, zero]
         if self.analyzer_deg is None:
-            return [0.5 * (1 + r1), 0.5 * (1 - r1), zero, zero]
+            return [0.5 * w * (1 + r1), 0.5 * w * (1 - r1), zero, zero]
         fc2 = np.asarray(leaves.c2)[sel].astype(np.float64)
         fs2 = np.asarray(leaves.s2)[sel].astype(np.float64)
         psi = math.radians(self.analyzer_deg)
@@ -102,7 +147,7 @@ class PathOptics:
         # passes I = (S0 + k1 S1 + k2 S2) / 2, k1, k2 the analyzer's axis in the leaf's basis
         k1 = cp * fc2 - sp * fs2
         k2 = cp * fs2 + sp * fc2
-        return [0.25 * (1 + k1) * (1 + r1), 0.25 * (1 - k1) * (1 - r1), 0.5 * k2 * r2, zero]
+        return [0.25 * w * (1 + k1) * (1 + r1), 0.25 * w * (1 - k1) * (1 - r1), 0.5 * w * k2 * r2, zero]
 
     def _single_bounce(self, tree: RayTree, sel, bins, n_dir: int) -> np.ndarray:
         """(n_dir, n_nodes) sum over one-bounce leaves in direction bins ``bins``: histograms
@@ -138,7 +183,7 @@ class PathOptics:
             step = max(1, 2 ** 22 // self.n_nodes)
             for start in range(0, len(u), step):
                 part = slice(start, start + step)
-                vals = self.table.exact(t, nodes[:, None], u[None, part])       # (nodes, U, 8)
+                vals = self.exact(t, nodes[:, None], u[None, part])             # (nodes, U, 8)
                 for c in chans:
                     out += weights[c][:, part] @ vals[:, :, 4 * branch + c].T
             return out
@@ -192,12 +237,16 @@ class PathOptics:
         stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
                    dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
         leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
+        weight = (None if getattr(tree, "weight", None) is None
+                  else dr.gather(F, F(np.asarray(tree.weight, dtype=np.float32)), root))
         out = np.zeros((n_dir, self.n_nodes))
         chunk = max(1, min(self.n_nodes, self.chunk_elems // M))
         for start in range(0, self.n_nodes, chunk):
             C = min(chunk, self.n_nodes - start)
             values = exact.values(start, C) if exact is not None else None
             I = self._chunk_intensity(tree, sel, L, chain, kmax, start, C, M, stokes0, exact, values)
+            if weight is not None:
+                I = I * dr.gather(F, weight, dr.arange(U, C * M) % M)
             # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
             if n_dir == 1:
                 out[0, start:start + C] = np.asarray(dr.block_sum(mi.Float64(I), M), dtype=np.float64)
@@ -242,6 +291,39 @@ class PathOptics:
         return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
 
 
+def fast_exact_channels(stack, wavelength_nm, cos_theta):
+    """The table's eight polarized channels by the exact recursion in float64 (shape broadcast
+    + (8,)), through one unrolled Dr.Jit kernel (~10x NumPy here, equal to 1e-13), for stacks of
+    up to ``FAST_EXACT_LAYERS`` layers; None for deeper stacks or without a usable LLVM."""
+    if len(stack.layers) > FAST_EXACT_LAYERS:
+        return None
+    from ..optics.drjit_backend import evaluate_numpy
+    from ..optics.table import CHANNELS
+    wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
+                                np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
+    try:
+        return _dr_exact(stack, wl, c, evaluate_numpy, CHANNELS["polarized"])
+    except RuntimeError:            # no usable LLVM backend
+        return None
+
+
+def _dr_exact(stack, wl, c, evaluate_numpy, names, chunk: int = 2 ** 18) -> np.ndarray:
+    """Exact float64 channels through the Dr.Jit kernel, in fixed-size padded chunks (the
+    recorded kernel replays for one size)."""
+    flat_wl, flat_ang = wl.ravel(), np.degrees(np.arccos(c.ravel()))
+    size = flat_wl.size
+    step = 2 ** 12 if size <= 2 ** 12 else chunk
+    out = np.empty((size, len(names)))
+    for start in range(0, size, step):
+        n = min(step, size - start)
+        pad_wl, pad_ang = np.full(step, flat_wl[start]), np.zeros(step)
+        pad_wl[:n], pad_ang[:n] = flat_wl[start:start + n], flat_ang[start:start + n]
+        res = evaluate_numpy(stack, pad_wl, pad_ang, double=True, what="channels")
+        for i, ch in enumerate(names):
+            out[start:start + n, i] = res[ch][:n]
+    return out.reshape(wl.shape + (len(names),))
+
+
 class _ExactRecords:
     """Exact channels for the records of exact-evaluated tables that multi-bounce paths use:
     one evaluation per distinct (table, cos), per node chunk."""
@@ -254,6 +336,13 @@ class _ExactRecords:
         keep = np.isin(tid, list(optics.exact_tables))
         used, tid = used[keep], tid[keep]
         cos = np.asarray(tree.records.cos)[used].astype(np.float64)
+        if optics.exact_cells:      # filled tables: only the records in cells that miss the bound
+            from ..optics.table import grid_cell
+            j, _ = grid_cell(cos, optics.table.n_cos)
+            keep = np.ones(len(used), dtype=bool)
+            for t, bad in optics.exact_cells.items():
+                keep &= (tid != t) | bad[j]
+            used, tid, cos = used[keep], tid[keep], cos[keep]
         pairs, inv = np.unique(np.column_stack([tid, cos]), axis=0, return_inverse=True)
         self.pairs = pairs
         uid = np.full(dr_width(tree.records.cos), NO_RECORD, dtype=np.uint32)
@@ -266,7 +355,7 @@ class _ExactRecords:
         out = np.zeros((len(self.pairs), C, 8))
         for t in np.unique(self.pairs[:, 0]).astype(int):
             m = self.pairs[:, 0] == t
-            out[m] = self.optics.table.exact(t, nodes[None, :], self.pairs[m, 1][:, None])
+            out[m] = self.optics.exact(t, nodes[None, :], self.pairs[m, 1][:, None])
         return self.optics.mi.Float(out.astype(np.float32).ravel())
 
     def replace(self, r, node_in_chunk, C, branch, values, table_values, active):
