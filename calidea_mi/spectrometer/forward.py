@@ -29,6 +29,7 @@ import os
 import sys
 import time
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +51,9 @@ __all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", 
 CHUNK_RAYS = 2 ** 18
 #: Largest unaccounted share of the source power (float32 intensities, float64 sums).
 BALANCE_TOLERANCE = 1e-4
+#: Response tables kept per process (read-only once built; each up to a few hundred MB).
+TABLE_CACHE_SIZE = 2
+_TABLE_CACHE: OrderedDict = OrderedDict()
 
 
 #: Options that make a run the plain sum over ``SourceSampler``'s rays, every ray traced (no flat
@@ -183,6 +187,32 @@ class ForwardEngine:
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
+        """The response table, its measured errors and band means: from the process's cache
+        when an engine with the same stacks, sides, wavelength nodes and bound built it (an
+        incidence sweep, a notebook's angles), else built (:meth:`_new_table`)."""
+        key = self._table_key(cos_samples)
+        cached = _TABLE_CACHE.get(key) if key is not None else None
+        if cached is None:
+            self._new_table(cos_samples, progress)
+            cached = (self.table, self.table_errors, frozenset(self.exact_tables), self.table_error, self.band)
+            if key is not None:
+                _TABLE_CACHE[key] = cached
+                while len(_TABLE_CACHE) > TABLE_CACHE_SIZE:
+                    _TABLE_CACHE.popitem(last=False)
+        else:
+            _TABLE_CACHE.move_to_end(key)
+        self.table, self.table_errors, exact, self.table_error, self.band = cached
+        self.exact_tables = set(exact)
+
+    def _table_key(self, cos_samples: int):
+        """What the response table depends on, or None where a stack has no JSON form."""
+        try:
+            stacks = tuple(st.to_json(indent=None) for st in self.sample.stacks)
+        except (NotImplementedError, TypeError, ValueError):
+            return None
+        return stacks, self.sides, self.nodes.tobytes(), int(cos_samples), float(self.table_bound)
+
+    def _new_table(self, cos_samples: int, progress: bool) -> None:
         """The polarized response at the wavelength nodes, per (stack, side), held to the bound:
         built as fine as the pilot estimate asks where memory and time allow, the exact recursion
         for tables that could not, or that still miss it."""

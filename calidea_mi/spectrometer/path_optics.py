@@ -104,7 +104,16 @@ class PathOptics:
         """Build the skipped table ``t`` (Dr.Jit exact kernel) and flag the cos cells where
         linear interpolation misses ``bound``: measured at the cells' midpoints on ``probes``
         wavelength nodes, and widened by ``margin`` cells (a kink's worst point need not be a
-        midpoint). None where the stack cannot be evaluated fast."""
+        midpoint). None where the stack cannot be evaluated fast. Done once per table (the
+        forward engine's cache shares tables between engines): the result is kept on it."""
+        tab = self.table
+        filled = tab.__dict__.setdefault("_filled_cells", {})
+        key = (t, float(bound), probes, margin)
+        if key not in filled:
+            filled[key] = self._filled_cells(t, bound, probes, margin)
+        return filled[key]
+
+    def _filled_cells(self, t: int, bound: float, probes: int, margin: int):
         tab = self.table
         nodes, grid = tab.wavelength_nm, tab.cos_theta
         values = fast_exact_channels(tab.stacks[t], nodes[:, None], grid[None, :])
