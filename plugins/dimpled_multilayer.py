@@ -65,6 +65,8 @@ import math
 
 import numpy as np
 
+from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+
 from .brdf_file import BrdfFileError, BrdfTable
 from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
 
@@ -275,16 +277,12 @@ class _Lobes:
     # ------------------------------------------------------------ geometry
     def nodes(self, wi):
         """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...])
-        with fold = (k, mirror) (rotation by -90 k deg, then the mirror phi -> 90 - phi)."""
+        with fold = (sign, shift), the operation phi -> sign phi + shift of
+        :func:`calidea_mi.multiscale.table.fold_azimuth` (the same code as the table's NumPy)."""
         import drjit as dr
         mi = self.mi
         theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wi), -1.0, 1.0)) * (180.0 / math.pi)
-        phi = dr.atan2(wi.y, wi.x) * (180.0 / math.pi)
-        phi = dr.select(phi < 0, phi + 360.0, phi)
-        k = dr.floor(phi / 90.0)
-        rot = phi - 90.0 * k
-        mirror = rot > 45.0
-        folded = dr.select(mirror, 90.0 - rot, rot)
+        folded, sign, shift = fold_azimuth(dr.atan2(wi.y, wi.x) * (180.0 / math.pi), dr)
         t0, t1, wt = self.theta_i.cell(theta)
         p0, p1, wp = self.phi_i.cell(folded)
         pairs = [(t0, p0, (1 - wt) * (1 - wp))]
@@ -294,22 +292,17 @@ class _Lobes:
             pairs.append((t0, p1, (1 - wt) * wp))
             if self.n_ti > 1:
                 pairs.append((t1, p1, wt * wp))
-        return (k, mirror), [(t * self.n_pi + p, w) for t, p, w in pairs]
+        return (sign, shift), [(t * self.n_pi + p, w) for t, p, w in pairs]
 
     def fold_out(self, fold, wo):
         """Folded outgoing azimuth [deg, 0..360) of ``wo`` under ``fold``."""
         import drjit as dr
-        k, mirror = fold
-        phi = dr.atan2(wo.y, wo.x) * (180.0 / math.pi) - 90.0 * k
-        phi = dr.select(mirror, 90.0 - phi, phi)
-        return phi - 360.0 * dr.floor(phi / 360.0)
+        return apply_fold(dr.atan2(wo.y, wo.x) * (180.0 / math.pi), *fold, dr)
 
     def unfold_out(self, fold, phi_folded_deg):
         """World azimuth [rad] of a folded outgoing azimuth."""
         import drjit as dr
-        k, mirror = fold
-        phi = dr.select(mirror, 90.0 - phi_folded_deg, phi_folded_deg) + 90.0 * k
-        return phi * (math.pi / 180.0)
+        return unapply_fold(phi_folded_deg, *fold, dr) * (math.pi / 180.0)
 
     def out_bin(self, fold, wo):
         """Outgoing bin index (theta bin x n_po + phi bin) of ``wo`` in the folded frame."""

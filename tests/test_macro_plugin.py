@@ -237,3 +237,29 @@ def test_plugin_pages_document_every_parameter_and_their_xml_loads(table_file):
         xml = re.search(r"(<sensor type=\"telecentric\">.*?</sensor>)", telecentric.__doc__, re.S).group(1)
         sensor = mi.load_string(xml.replace("<sensor ", '<sensor version="3.0.0" '))
         assert "numerical_aperture = 0.25" in str(sensor)
+
+
+def test_c4v_fold_is_one_definition_for_numpy_and_drjit():
+    """fold_azimuth / apply_fold / unapply_fold give the same operation on NumPy and Dr.Jit
+    arrays (the plugin's fold is the table's), land in [0, 45], map a C4v-related pair of
+    incidences to the same folded azimuth, and unapply_fold inverts apply_fold."""
+    from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+    rng = np.random.default_rng(5)
+    phi_i = np.concatenate([rng.uniform(-400, 400, 2000), np.arange(-360.0, 361.0, 45.0)])
+    phi_o = rng.uniform(0, 360, phi_i.size)
+    f_np, s_np, t_np = fold_azimuth(phi_i)
+    assert np.all((f_np >= 0) & (f_np <= 45 + 1e-9))
+    # a C4v image of the incidence (rotation by 90 deg, then the x mirror) folds alike
+    g = -(phi_i + 90.0)
+    np.testing.assert_allclose(fold_azimuth(g)[0], f_np, atol=1e-9)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        import drjit as dr
+        f_dr, s_dr, t_dr = fold_azimuth(mi.Float(phi_i), dr)
+        o_dr = apply_fold(mi.Float(phi_o), s_dr, t_dr, dr)
+        back = unapply_fold(o_dr, s_dr, t_dr, dr)
+        np.testing.assert_allclose(np.array(f_dr), f_np, atol=2e-4)
+        np.testing.assert_array_equal(np.array(s_dr), s_np)
+        np.testing.assert_allclose(np.array(t_dr), t_np, atol=2e-4)
+        np.testing.assert_allclose(np.array(o_dr), apply_fold(phi_o, s_np, t_np), atol=2e-3)
+        d = np.mod(np.array(back) - phi_o + 180.0, 360.0) - 180.0
+        np.testing.assert_allclose(d, 0.0, atol=2e-3)

@@ -52,10 +52,11 @@ def _geometry(params):
 def _table_spectrum(ds, wi, wo):
     """The table's tabulated lobe for one direction pair: the nearest incidence node (the
     incidence azimuth folded into [0, 45] by C4v, the outgoing one mapped alike), the outgoing bin."""
-    from calidea_mi.plugins.brdf_file import fold_c4v
+    from calidea_mi.multiscale.table import apply_fold, fold_azimuth
     ti = np.degrees(np.arccos(np.clip(wi[2], -1, 1)))
     pi_, po = np.degrees(np.arctan2(wi[1], wi[0])), np.degrees(np.arctan2(wo[1], wo[0]))
-    pi_f, po_f = fold_c4v(pi_, po)
+    pi_f, sign, shift = fold_azimuth(pi_)
+    po_f = apply_fold(po, sign, shift)
     to = np.degrees(np.arccos(np.clip(wo[2], -1, 1)))
     b = ds.brdf.sel(theta_i_deg=ti, phi_i_deg=pi_f, method="nearest")
     return b.sel(theta_o_deg=to, phi_o_deg=po_f, method="nearest").values

@@ -7,7 +7,7 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
 * dims ``theta_i_deg`` (incidence polar angles, in [0, 90)), ``phi_i_deg`` (incidence azimuths
   in the square lattice's fundamental domain [0, 45]: C4v symmetry), ``wavelength_nm`` (bin
   centres; ``wavelength_edge_nm`` the edges), ``theta_o_deg`` / ``phi_o_deg`` (outgoing bin
-  centres, uniform; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
+  centres; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
 * ``brdf`` and ``brdf_stderr`` (theta_i, phi_i, wavelength, theta_o, phi_o) float32 [1/sr]: the
   tabulated lobe averaged over each outgoing bin, without the flat ground's mirror lobe;
   optional ``brdf_one_bounce`` / ``brdf_two_bounce`` / ``brdf_three_plus`` (+ ``_stderr``);
@@ -48,7 +48,8 @@ import numpy as np
 
 from .brdf import FORMAT, BrdfSetup, brdf
 
-__all__ = ["brdf_table", "fold_azimuth", "write_brdf", "load_brdf_table", "DIMS"]
+__all__ = ["brdf_table", "fold_azimuth", "apply_fold", "unapply_fold", "write_brdf", "load_brdf_table",
+           "BrdfFileError", "DIMS"]
 
 DIMS = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
 #: variables every BRDF file has, with their dims
@@ -56,16 +57,34 @@ REQUIRED = {"brdf": DIMS, "brdf_stderr": DIMS, "delta_weight": DIMS[:3], "albedo
             "albedo_stderr": DIMS[:3], "flat_share": ()}
 
 
-def fold_azimuth(phi_deg):
+def fold_azimuth(phi_deg, dr=None):
     """(folded, sign, shift): the C4v operation ``phi -> sign * phi + shift`` (mod 360) that
-    brings the azimuth ``phi_deg`` into [0, 45] [deg]; the outgoing azimuth maps the same way."""
-    phi = np.mod(np.asarray(phi_deg, dtype=np.float64), 360.0)
-    k = np.floor(phi / 90.0)
-    p = phi - 90.0 * k
-    lower = p <= 45.0
-    sign = np.where(lower, 1.0, -1.0)
-    shift = np.where(lower, -90.0 * k, 90.0 * (k + 1))
-    return np.mod(sign * phi + shift, 360.0), sign, np.mod(shift, 360.0)
+    brings the azimuth ``phi_deg`` into [0, 45] [deg]; the outgoing azimuth maps the same way
+    (:func:`apply_fold`). NumPy arrays, or with ``dr`` (the ``drjit`` module) Dr.Jit arrays: one
+    definition for the table's NumPy code and the plugin's Dr.Jit code."""
+    floor, select = (np.floor, np.where) if dr is None else (dr.floor, dr.select)
+    phi = np.asarray(phi_deg, dtype=np.float64) if dr is None else phi_deg
+    phi = phi - 360.0 * floor(phi / 360.0)
+    k = floor(phi / 90.0)
+    lower = phi - 90.0 * k <= 45.0
+    sign = select(lower, 1.0, -1.0)
+    shift = select(lower, 360.0 - 90.0 * k, 90.0 * (k + 1))
+    shift = shift - 360.0 * floor(shift / 360.0)
+    return apply_fold(phi, sign, shift, dr), sign, shift
+
+
+def apply_fold(phi_deg, sign, shift, dr=None):
+    """``sign * phi + shift`` wrapped into [0, 360) [deg] (NumPy, or Dr.Jit with ``dr``)."""
+    floor = np.floor if dr is None else dr.floor
+    x = sign * phi_deg + shift
+    return x - 360.0 * floor(x / 360.0)
+
+
+def unapply_fold(phi_folded_deg, sign, shift, dr=None):
+    """The inverse of :func:`apply_fold` (sign is +-1): ``sign * (phi - shift)`` in [0, 360)."""
+    floor = np.floor if dr is None else dr.floor
+    x = sign * (phi_folded_deg - shift)
+    return x - 360.0 * floor(x / 360.0)
 
 
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
@@ -235,50 +254,91 @@ def _write_zarr(ds, p: Path) -> None:
             shutil.rmtree(tmp)
 
 
-def load_brdf_table(path):
-    """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing (one line naming the file)
-    one whose ``format``, dims, variables or grids are not those of /BRDF_FORMAT.md."""
+class BrdfFileError(ValueError):
+    """A missing or invalid BRDF file; the one-line message names the file (and, for a plugin,
+    its parameter) and the offending value."""
+
+
+def load_brdf_table(path, name: str = "BRDF file"):
+    """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing with a one-line
+    :class:`BrdfFileError` (``"{name} '{path}': ..."``) one whose ``format``, variables, dims,
+    grids or values are not those of the file format (see the module doc).
+
+    Parameters
+    ----------
+    path : str or Path
+    name : str
+        What the file is to the caller, leading each error (a plugin passes
+        ``"dimpled_multilayer: parameter 'filename'"``).
+    """
     import xarray as xr
     p = Path(path)
+    where = f"{name} {str(p)!r}"
     if not p.exists():
-        raise FileNotFoundError(f"{str(p)!r}: no such BRDF file")
+        raise BrdfFileError(f"{where}: no such file")
     try:
-        if p.suffix.lower() == ".zarr":
+        if p.suffix.lower() == ".zarr" or p.is_dir():
             with xr.open_zarr(p, consolidated=False) as ds:
                 ds = ds.load()
         else:
             with xr.open_dataset(p, engine="h5netcdf") as ds:
                 ds = ds.load()
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{str(p)!r} is not a readable BRDF file ({type(e).__name__}: {e})") from None
-    _validate(ds, str(p))
+    except Exception as e:   # any reader failure: not a table
+        first = str(e).splitlines()[0] if str(e) else ""
+        raise BrdfFileError(f"{where}: is not a NetCDF/Zarr BRDF table ({type(e).__name__}: {first})") from None
+    _validate(ds, where)
+    _validate_values(ds, where)
     return ds
 
 
 def _validate(ds, where: str) -> None:
+    """Format, variables, dims and grids, or a one-line BrdfFileError."""
+    def fail(what):
+        raise BrdfFileError(f"{where}: {what}")
     fmt = ds.attrs.get("format")
     if fmt != FORMAT:
-        raise ValueError(f"{where}: format {fmt!r}, expected {FORMAT!r} (not a calidea_mi BRDF file)")
-    for name, dims in REQUIRED.items():
-        if name not in ds.variables:
-            raise ValueError(f"{where}: variable {name!r} is missing")
-        if tuple(ds[name].dims) != dims:
-            raise ValueError(f"{where}: {name} has dims {tuple(ds[name].dims)}, expected {dims}")
+        fail(f"is not a {FORMAT} table (format {fmt!r})")
     edges = {"wavelength_nm": "wavelength_edge_nm", "theta_o_deg": "theta_o_edge_deg", "phi_o_deg": "phi_o_edge_deg"}
+    missing = [v for v in list(REQUIRED) + list(edges.values()) if v not in ds.variables]
+    if missing:
+        fail(f"lacks the variable(s) {', '.join(missing)}")
+    for var, dims in REQUIRED.items():
+        if tuple(ds[var].dims) != dims:
+            fail(f"{var} has dims {tuple(ds[var].dims)}, expected {dims}")
     for dim in DIMS:
         c = np.asarray(ds[dim].values, dtype=np.float64)
         if not (np.all(np.isfinite(c)) and np.all(np.diff(c) > 0)):
-            raise ValueError(f"{where}: {dim} must be finite and increasing")
+            fail(f"{dim} must be finite and increasing, got {_shown(c)}")
         if dim in edges:
             e = np.asarray(ds[edges[dim]].values, dtype=np.float64)
             if len(e) != len(c) + 1 or not np.all((e[:-1] < c) & (c < e[1:])):
-                raise ValueError(f"{where}: {edges[dim]} must be the {len(c) + 1} edges around {dim}")
-    checks = (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, 45.0))
-    for dim, lo, hi in checks:
+                fail(f"{edges[dim]} must be the {len(c) + 1} edges around {dim}, got {_shown(e)}")
+    for dim, lo, hi in (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, 45.0)):
         c = ds[dim].values
         if c.min() < lo or c.max() > hi or (dim == "theta_i_deg" and c.max() >= hi):
-            raise ValueError(f"{where}: {dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}")
-    for edge, hi in (("theta_o_edge_deg", 90.0), ("phi_o_edge_deg", 360.0)):
-        e = ds[edge].values
-        if abs(e[0]) > 1e-9 or abs(e[-1] - hi) > 1e-9 or not np.allclose(np.diff(e), np.diff(e)[0]):
-            raise ValueError(f"{where}: {edge} must be uniform from 0 to {hi:g}")
+            fail(f"{dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}, got {_shown(c)}")
+    for edge, hi, uniform in (("theta_o_edge_deg", 90.0, False), ("phi_o_edge_deg", 360.0, True)):
+        e = np.asarray(ds[edge].values, dtype=np.float64)
+        if abs(e[0]) > 1e-6 or abs(e[-1] - hi) > 1e-6 or (uniform and np.ptp(np.diff(e)) > 1e-6 * hi):
+            fail(f"{edge} must run {'uniformly ' if uniform else ''}from 0 to {hi:g}, got {_shown(e)}")
+
+
+def _validate_values(ds, where: str) -> None:
+    """Values finite and non-negative, flat_share in [0, 1], a stack for a delta lobe."""
+    for var in ("brdf", "delta_weight"):
+        v = ds[var].values
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            bad = v[~(np.isfinite(v) & (v >= 0))].ravel()[0]
+            raise BrdfFileError(f"{where}: {var} must be finite and >= 0, got {bad!r}")
+    share = float(ds["flat_share"])
+    if not 0 <= share <= 1:
+        raise BrdfFileError(f"{where}: flat_share must be in [0, 1], got {share!r}")
+    if not ds.attrs.get("stack_json") and np.any(ds["delta_weight"].values > 0):
+        raise BrdfFileError(f"{where}: has a delta lobe but no stack_json attribute (the stack to evaluate it)")
+
+
+def _shown(values) -> str:
+    """A short text of a grid for an error line."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    text = ", ".join(f"{x:g}" for x in v[:8])
+    return f"[{text}{', ...' if v.size > 8 else ''}]"
