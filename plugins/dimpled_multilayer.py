@@ -99,15 +99,34 @@ def delta_shares(table: BrdfTable) -> np.ndarray:
 
 
 def _sampling_arrays(table: BrdfTable):
-    """Per node: the bins' sampling weights (n_nodes, n_bins), their normalized CDF, and the
-    node's total (its tabulated albedo averaged over wavelength)."""
+    """Per node: the bins' sampling weights (n_nodes, n_bins), their alias table (n_nodes, n_bins,
+    2: the probability of keeping the bin, the other bin as a float) and the node's total (its
+    tabulated albedo averaged over wavelength)."""
     s = table.sampling_weights()
     n_ti, n_pi = s.shape[:2]
     pmf = s.reshape(n_ti * n_pi, -1)
     total = pmf.sum(axis=1)
-    cdf = np.cumsum(pmf, axis=1) / np.where(total > 0, total, 1.0)[:, None]
-    cdf[:, -1] = np.where(total > 0, 1.0, 0.0)
-    return pmf, cdf, total
+    alias = np.stack([alias_table(row) for row in pmf])
+    return pmf, alias, total
+
+
+def alias_table(weights) -> np.ndarray:
+    """Walker / Vose alias table of non-negative ``weights`` (n,): (n, 2) of (keep probability,
+    alias index). Bin j = floor(u n) is kept if frac(u n) < keep[j], else the alias is taken;
+    every bin then has probability weights / sum (all 1/n for an all-zero row)."""
+    w = np.asarray(weights, dtype=np.float64)
+    n = w.size
+    total = w.sum()
+    q = w * (n / total) if total > 0 else np.ones(n)
+    keep, other = np.ones(n), np.arange(n, dtype=np.float64)
+    small = [j for j in range(n) if q[j] < 1.0]
+    large = [j for j in range(n) if q[j] >= 1.0]
+    while small and large:
+        j, k = small.pop(), large.pop()
+        keep[j], other[j] = q[j], k
+        q[k] -= 1.0 - q[j]
+        (small if q[k] < 1.0 else large).append(k)
+    return np.stack([keep, other], axis=-1)
 
 
 def make(mi):
@@ -215,8 +234,9 @@ def _stack_response(mi, stack):
 
 
 class _Reflectance:
-    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit (half the
-    gathers of the table's own lookup, which also fetches T)."""
+    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit, stored as
+    the 4 corners of each (wavelength, cos) cell: one packet gather per wavelength (the table's
+    own lookup does 4 per channel and also fetches T)."""
 
     def __init__(self, mi, table):
         from calidea_mi.optics.table import CHANNELS
@@ -224,7 +244,8 @@ class _Reflectance:
         self.wl = table.wavelength_nm
         self.n_cos = table.n_cos
         r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
-        self.data = mi.Float(np.ascontiguousarray(r, dtype=np.float32).ravel())
+        corners = np.stack([r[:-1, :-1], r[:-1, 1:], r[1:, :-1], r[1:, 1:]], axis=-1)
+        self.data = mi.Float(np.ascontiguousarray(corners, dtype=np.float32).ravel())
 
     def evaluate(self, wavelengths, cos_abs, front):
         """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
@@ -235,9 +256,8 @@ class _Reflectance:
         lanes = []
         for lane in range(len(wavelengths)):
             i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
-            row = i * self.n_cos + j
-            g = [dr.gather(mi.Float, self.data, row + k) for k in (0, 1, self.n_cos, self.n_cos + 1)]
-            lanes.append(lerp(lerp(g[0], g[1], wj), lerp(g[2], g[3], wj), wi))
+            g = dr.gather(mi.Vector4f, self.data, i * (self.n_cos - 1) + j)
+            lanes.append(lerp(lerp(g.x, g.y, wj), lerp(g.z, g.w, wj), wi))
         return [mi.UnpolarizedSpectrum(*lanes)]
 
 
@@ -262,8 +282,8 @@ class _Lobes:
         #: gather per node and wavelength instead of two (measured: -17 % render time)
         self.pairs = self.spectral and flat.size <= PAIRS_MAX
         self.f_data = F(np.stack([flat, np.append(flat[1:], 0.0)], -1).ravel() if self.pairs else flat)
-        pmf, cdf, total = _sampling_arrays(table)
-        self.pmf, self.cdf, self.total = F(pmf.ravel()), F(cdf.ravel()), F(total)
+        pmf, alias, total = _sampling_arrays(table)
+        self.pmf, self.alias, self.total = F(pmf.ravel()), F(alias.astype(np.float32).ravel()), F(total)
         self.psa = F(table.psa.ravel())
         self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
         self.wl = _Axis(mi, table.wavelength_nm)
@@ -381,8 +401,9 @@ class _Lobes:
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, nodes, T, u_node, sample2):
-        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x), a point
-        uniform in projected solid angle inside it (the bin search's remainder, sample2.y)."""
+        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x, through the
+        node's alias table), a point uniform in projected solid angle inside it (the alias step's
+        remainder in sin^2 theta, sample2.y in phi)."""
         import drjit as dr
         mi = self.mi
         node, c = nodes[0][0], mi.Float(0.0)
@@ -390,12 +411,14 @@ class _Lobes:
             q = w * dr.gather(mi.Float, self.total, n) / dr.select(T > 0, T, 1.0)
             node = dr.select((u_node >= c) & (q > 0), n, node)
             c = c + q
-        base = node * self.n_bins
-        u = sample2.x
-        b = dr.binary_search(0, self.n_bins - 1, lambda j: dr.gather(mi.Float, self.cdf, base + j) <= u)
-        lo = dr.select(b > 0, dr.gather(mi.Float, self.cdf, base + b - 1, b > 0), 0.0)
-        hi = dr.gather(mi.Float, self.cdf, base + b)
-        u_t = dr.clip((u - lo) / dr.select(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        u = sample2.x * self.n_bins                      # the alias table: O(1), one packet gather
+        j = dr.minimum(mi.UInt32(u), self.n_bins - 1)
+        f = dr.clip(u - mi.Float(j), 0.0, 1.0)
+        entry = dr.gather(mi.Point2f, self.alias, node * self.n_bins + j)
+        kept = f < entry.x
+        b = dr.select(kept, j, mi.UInt32(entry.y))
+        u_t = dr.clip(dr.select(kept, f / dr.select(entry.x > 0, entry.x, 1.0),
+                                (f - entry.x) / dr.select(entry.x < 1, 1.0 - entry.x, 1.0)), 0.0, 1.0)
         bt, bp = b // self.n_po, b % self.n_po
         s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
         phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
