@@ -212,8 +212,20 @@ class _Axis:
         return dr.binary_search(0, self.n - 2, lambda j: dr.gather(mi.Float, self.data, j + 1) <= x)
 
 
-#: Largest tabulated lobe [values] whose wavelength pairs are stored (2 x 4 bytes each).
-PAIRS_MAX = 1 << 26
+#: Largest quad array [floats] of a spectral tabulated lobe (4 per value and theta_i cell).
+QUADS_MAX = 1 << 27
+
+
+def _quads(v) -> np.ndarray:
+    """(n_ti - 1, n_pi, n_to, n_po, n_wl, 4) from v (n_ti, n_pi, n_to, n_po, n_wl): for each
+    theta_i cell t and wavelength k, (v[t, k], v[t, k + 1], v[t + 1, k], v[t + 1, k + 1])
+    (indices clamped at the last node)."""
+    v1 = v[1:] if v.shape[0] > 1 else v
+    v0 = v[:-1] if v.shape[0] > 1 else v
+    def next_wl(a):
+        return np.concatenate([a[..., 1:], a[..., -1:]], axis=-1)
+    return np.stack([v0, next_wl(v0), v1, next_wl(v1)], axis=-1)
+
 
 #: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
 _RESPONSES: dict = {}
@@ -277,11 +289,11 @@ class _Lobes:
         self.n_ch = values.shape[2]
         F = mi.Float
         # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
-        flat = np.moveaxis(values, 2, -1).reshape(-1).astype(np.float32)
-        #: spectral tables up to PAIRS_MAX values also keep (v[k], v[k + 1]) pairs: one packet
-        #: gather per node and wavelength instead of two (measured: -17 % render time)
-        self.pairs = self.spectral and flat.size <= PAIRS_MAX
-        self.f_data = F(np.stack([flat, np.append(flat[1:], 0.0)], -1).ravel() if self.pairs else flat)
+        flat = np.moveaxis(values, 2, -1).astype(np.float32)          # (n_ti, n_pi, n_to, n_po, n_ch)
+        #: spectral tables up to QUADS_MAX values are kept as (theta_i node t and t + 1) x
+        #: (wavelength k and k + 1) quads: one packet gather per phi_i node and wavelength
+        self.quads = self.spectral and 4 * max(n_ti - 1, 1) * flat[0].size <= QUADS_MAX
+        self.f_data = F(_quads(flat).ravel() if self.quads else flat.ravel())
         pmf, alias, total = _sampling_arrays(table)
         self.pmf, self.alias, self.total = F(pmf.ravel()), F(alias.astype(np.float32).ravel()), F(total)
         self.psa = F(table.psa.ravel())
@@ -296,8 +308,8 @@ class _Lobes:
 
     # ------------------------------------------------------------ geometry
     def nodes(self, wi):
-        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...])
-        with fold = (sign, shift), the operation phi -> sign phi + shift of
+        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...],
+        cell) with cell = (theta node, its weight, phi nodes, weight) and fold = (sign, shift), the operation phi -> sign phi + shift of
         :func:`calidea_mi.multiscale.table.fold_azimuth` (the same code as the table's NumPy)."""
         import drjit as dr
         mi = self.mi
@@ -312,7 +324,7 @@ class _Lobes:
             pairs.append((t0, p1, (1 - wt) * wp))
             if self.n_ti > 1:
                 pairs.append((t1, p1, wt * wp))
-        return (sign, shift), [(t * self.n_pi + p, w) for t, p, w in pairs]
+        return (sign, shift), [(t * self.n_pi + p, w) for t, p, w in pairs], (t0, wt, p0, p1, wp)
 
     def fold_out(self, fold, wo):
         """Folded outgoing azimuth [deg, 0..360) of ``wo`` under ``fold``."""
@@ -334,22 +346,25 @@ class _Lobes:
         return bt * self.n_po + bp
 
     # ------------------------------------------------------------ values
-    def tab_value(self, si, nodes, b):
+    def tab_value(self, si, incidence, b):
         """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
         import drjit as dr
         mi = self.mi
+        nodes, (t0, wt, p0, p1, wp) = incidence
         def at(node, ch):
             return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch)
         if not self.spectral:
             chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
             return mi.UnpolarizedSpectrum(*chans)
+        phis = [(p0, 1 - wp)] + ([(p1, wp)] if self.n_pi > 1 else [])
         lanes = []
         for lane in range(len(si.wavelengths)):
             j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
-            if self.pairs:
-                pairs = [(w, dr.gather(mi.Point2f, self.f_data, (n * self.n_bins + b) * self.n_ch + j0))
-                         for n, w in nodes]
-                lanes.append(sum(w * dr.lerp(p.x, p.y, wl_w) for w, p in pairs))
+            if self.quads:      # 2 theta_i nodes x 2 wavelengths in one packet
+                q = [(w, dr.gather(mi.Vector4f, self.f_data,
+                                   ((t0 * self.n_pi + p) * self.n_bins + b) * self.n_ch + j0)) for p, w in phis]
+                lanes.append(sum(w * dr.lerp(dr.lerp(g.x, g.y, wl_w), dr.lerp(g.z, g.w, wl_w), wt)
+                                 for w, g in q))
             else:
                 lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
         return mi.UnpolarizedSpectrum(*lanes)
@@ -385,19 +400,20 @@ class _Lobes:
         active = mi.Bool(active) & (cos_i > 0) & (cos_o > 0)
         if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             return dr.zeros(mi.Spectrum), mi.Float(0.0)
-        fold, nodes = self.nodes(si.wi)
+        fold, nodes, cell = self.nodes(si.wi)
         p_d, T = self.p_delta(ctx, nodes)
-        return self.tab_eval_pdf(si, wo, active, cos_o, fold, nodes, p_d, T)
+        return self.tab_eval_pdf(si, wo, active, cos_o, fold, (nodes, cell), p_d, T)
 
-    def tab_eval_pdf(self, si, wo, active, cos_o, fold, nodes, p_d, T):
+    def tab_eval_pdf(self, si, wo, active, cos_o, fold, incidence, p_d, T):
         """eval_pdf once the incidence's fold, nodes and lobe probability are known."""
         import drjit as dr
         mi = self.mi
+        nodes = incidence[0]
         b = self.out_bin(fold, wo)
         mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
         psa = dr.gather(mi.Float, self.psa, b)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
-        value = self.tab_value(si, nodes, b) * cos_o
+        value = self.tab_value(si, incidence, b) * cos_o
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, nodes, T, u_node, sample2):
@@ -431,7 +447,7 @@ class _Lobes:
         mi = self.mi
         active = mi.Bool(active) & (mi.Frame3f.cos_theta(si.wi) > 0)
         bs = dr.zeros(mi.BSDFSample3f)
-        fold, nodes = self.nodes(si.wi)
+        fold, nodes, cell = self.nodes(si.wi)
         p_d, T = self.p_delta(ctx, nodes)
         pick_d = sample1 < p_d
         u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
@@ -443,7 +459,7 @@ class _Lobes:
                                     mi.UInt32(+mi.BSDFFlags.GlossyReflection))
         if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             cos_o = mi.Frame3f.cos_theta(bs.wo)
-            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, nodes, p_d, T)
+            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, (nodes, cell), p_d, T)
         else:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
