@@ -51,10 +51,35 @@ def point_brdf(theta_i_deg, phi_i_deg, wavelength_nm, theta_o_deg, phi_o_deg):
     return lobe_albedo(wavelength_nm, theta_i_deg) / np.pi * g * (1 + C4 * np.cos(4 * po) + C2 * np.cos(2 * (po - pi_)))
 
 
+def reciprocal_point(theta_i_deg, phi_i_deg, wavelength_nm, theta_o_deg, phi_o_deg):
+    """A reciprocal, C4v-invariant lobe: f(i, o) = f(o, i) =
+    A(lambda) / pi cos^M theta_i cos^M theta_o (1 + C4 cos 4 phi_i + C4 cos 4 phi_o + C2 cos 2 (phi_o - phi_i))."""
+    ti, to = np.radians(theta_i_deg), np.radians(theta_o_deg)
+    pi_, po = np.radians(phi_i_deg), np.radians(phi_o_deg)
+    az = 1 + C4 * np.cos(4 * pi_) + C4 * np.cos(4 * po) + C2 * np.cos(2 * (po - pi_))
+    return lobe_albedo(wavelength_nm, 0.0) / np.pi * (np.cos(ti) * np.cos(to)) ** M * az
+
+
+def reciprocal_brdf(theta_i_deg, phi_i_deg, wavelength_nm, theta_edge_deg, phi_edge_deg):
+    """:func:`reciprocal_point` averaged over each outgoing bin in projected solid angle (closed
+    form): (n_ti, n_pi, n_wl, n_to, n_po)."""
+    te, pe = np.radians(theta_edge_deg), np.radians(phi_edge_deg)
+    g = _theta_mean(te[:-1], te[1:]) * 2 / (M + 2)                      # mean of cos^M theta_o
+    pi_ = np.radians(np.asarray(phi_i_deg, float))[:, None]
+    az = (1 + C4 * np.cos(4 * pi_) + C4 * _cos_mean(4, 0.0, pe[None, :-1], pe[None, 1:])
+          + C2 * _cos_mean(2, -2 * pi_, pe[None, :-1], pe[None, 1:]))               # (n_pi, n_po)
+    a = lobe_albedo(np.asarray(wavelength_nm), 0.0) / np.pi                          # (n_wl,)
+    ci = np.cos(np.radians(np.asarray(theta_i_deg, float))) ** M                     # (n_ti,)
+    return (ci[:, None, None, None, None] * az[None, :, None, None, :] * a[None, None, :, None, None]
+            * g[None, None, None, :, None])
+
+
 def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0, 30.0, 45.0),
                       wl_edges_nm=np.arange(380.0, 781.0, 20.0), n_theta_o=9, n_phi_o=24,
-                      flat_share=0.6, stack: Stack | None = None, theta_o_edge_deg=None):
-    """An xarray Dataset in the BRDF table format (see the format document)."""
+                      flat_share=0.6, stack: Stack | None = None, theta_o_edge_deg=None,
+                      reciprocal: bool = False):
+    """An xarray Dataset in the BRDF table format (see the format document); ``reciprocal``:
+    the lobe of :func:`reciprocal_brdf` instead of :func:`analytic_brdf`."""
     import xarray as xr
     stack = Stack.paper() if stack is None else stack
     ti, pi_ = np.asarray(theta_i_deg, float), np.asarray(phi_i_deg, float)
@@ -62,7 +87,7 @@ def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0,
     wl = 0.5 * (we[1:] + we[:-1])
     te = np.linspace(0, 90, n_theta_o + 1) if theta_o_edge_deg is None else np.asarray(theta_o_edge_deg, float)
     pe = np.linspace(0, 360, n_phi_o + 1)
-    brdf = analytic_brdf(ti, pi_, wl, te, pe)
+    brdf = (reciprocal_brdf if reciprocal else analytic_brdf)(ti, pi_, wl, te, pe)
     R = stack.reflectance(wl[None, :], ti[:, None])                       # (n_ti, n_wl)
     delta = np.broadcast_to(flat_share * R[:, None, :], (len(ti), len(pi_), len(wl))).copy()
     psa = 0.5 * np.diff(np.sin(np.radians(te)) ** 2)[:, None] * np.radians(np.diff(pe))[None, :]

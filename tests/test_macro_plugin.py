@@ -263,3 +263,44 @@ def test_c4v_fold_is_one_definition_for_numpy_and_drjit():
         np.testing.assert_allclose(np.array(o_dr), apply_fold(phi_o, s_np, t_np), atol=2e-3)
         d = np.mod(np.array(back) - phi_o + 180.0, 360.0) - 180.0
         np.testing.assert_allclose(d, 0.0, atol=2e-3)
+
+
+# -------------------------------------------------------------------------------- reciprocity
+def _eval_pairs(mi, bsdf, wi, wo, wavelengths=LANES):
+    """f(wi -> wo) [1/sr] (eval / cos theta_o) for per-row direction pairs (n, 3), per lane."""
+    import drjit as dr
+    si = dr.zeros(mi.SurfaceInteraction3f, len(wi))
+    si.wi = _vec(mi, wi)
+    si.wavelengths = mi.UnpolarizedSpectrum(*(mi.Float(np.full(len(wi), w)) for w in wavelengths))
+    return _spec(bsdf.eval(_ctx(mi), si, _vec(mi, wo))) / wo[:, 2][None, :]
+
+
+def test_eval_is_reciprocal_for_a_reciprocal_table(tmp_path):
+    """A reciprocal, C4v-invariant lobe (closed form, tests/macro_tables.reciprocal_point) tabulated
+    with incidence nodes at the outgoing bin centres: f(a -> b) = f(b -> a) through eval, for
+    direction pairs at nodes / bin centres in all four quadrants (every fold), within the
+    closed-form bin-averaging error of the two entries (and float32)."""
+    from macro_tables import reciprocal_brdf, reciprocal_point
+    te, pe = np.linspace(0, 90, 10), np.linspace(0, 360, 25)
+    tc, pc = 0.5 * (te[1:] + te[:-1]), 0.5 * (pe[1:] + pe[:-1])
+    path = write_synthetic(tmp_path / "reciprocal.nc", theta_i_deg=tc, phi_i_deg=(7.5, 22.5, 37.5),
+                           n_theta_o=9, n_phi_o=24, flat_share=0.0, reciprocal=True)
+    ta, tb, pa, pb = (g.ravel() for g in np.meshgrid(tc, tc, [7.5, 112.5, 217.5, 322.5], pc, indexing="ij"))
+    a = np.stack([_direction(t, p) for t, p in zip(ta, pa)])
+    b = np.stack([_direction(t, p) for t, p in zip(tb, pb)])
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, path)
+        f_ab, f_ba = _eval_pairs(mi, bsdf, a, b), _eval_pairs(mi, bsdf, b, a)
+    lanes = np.array(LANES)[:, None]
+    def bin_average(t_i, p_i, t_o, p_o):     # the table's entry: the lobe averaged over o's bin
+        full = reciprocal_brdf([t_i], [p_i], np.array(LANES), te, pe)[0, 0]
+        return full[:, np.searchsorted(te, t_o) - 1, np.searchsorted(pe, p_o % 360) - 1]
+    avg_ab = np.stack([bin_average(*x) for x in zip(ta, pa, tb, pb)], axis=-1)
+    avg_ba = np.stack([bin_average(*x) for x in zip(tb, pb, ta, pa)], axis=-1)
+    exact = reciprocal_point(ta[None], pa[None], lanes, tb[None], pb[None])
+    np.testing.assert_allclose(f_ab, avg_ab, rtol=3e-5, atol=1e-8)       # eval reads the right entry
+    tol = np.abs(avg_ab - exact) + np.abs(avg_ba - exact) + 3e-5 * exact
+    assert np.all(np.abs(f_ab - f_ba) <= tol + 1e-8)
+    # the bins are fine enough for this to mean something: below 45 deg, a few per cent
+    low = (ta <= 45) & (tb <= 45)
+    assert np.median((tol / exact)[:, low]) < 0.05
