@@ -295,15 +295,17 @@ class _Lobes:
         self.quads = self.spectral and 4 * max(n_ti - 1, 1) * flat[0].size <= QUADS_MAX
         self.f_data = F(_quads(flat).ravel() if self.quads else flat.ravel())
         pmf, alias, total = _sampling_arrays(table)
-        self.pmf, self.alias, self.total = F(pmf.ravel()), F(alias.astype(np.float32).ravel()), F(total)
+        self.pmf, self.alias = F(pmf.ravel()), F(alias.astype(np.float32).ravel())
         self.psa = F(table.psa.ravel())
         self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
         self.wl = _Axis(mi, table.wavelength_nm)
         self.theta_edges = _Axis(mi, table.theta_o_edge_deg)
         self.sin2_edges = F(np.sin(np.radians(table.theta_o_edge_deg)) ** 2)
         self.has_delta = bool(delta and table.stack is not None and np.any(table.delta_weight > 0))
-        self.share = F(delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
-        self.delta_mean = F(table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        share = delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
+        delta_mean = table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
+        #: per node (tabulated albedo, delta albedo, visible flat share, 0): one packet gather
+        self.node_data = F(np.stack([total, delta_mean, share, np.zeros_like(share)], -1).astype(np.float32).ravel())
         self.response = _stack_response(mi, table.stack) if self.has_delta else None
 
     # ------------------------------------------------------------ geometry
@@ -369,28 +371,30 @@ class _Lobes:
                 lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
         return mi.UnpolarizedSpectrum(*lanes)
 
-    def delta_value(self, si, nodes):
+    def delta_value(self, si, per_node):
         """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
         import drjit as dr
         mi = self.mi
-        share = sum(w * dr.gather(mi.Float, self.share, n) for n, w in nodes)
+        share = sum(w * g.z for _, w, g in per_node)
         cos_i = dr.abs(mi.Frame3f.cos_theta(si.wi))
         R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
         return R * share
 
     def p_delta(self, ctx, nodes):
-        """Probability of the delta lobe and the mixture's total tabulated weight sum_n w_n T_n."""
+        """Probability of the delta lobe, the mixture's total tabulated weight sum_n w_n T_n, and
+        the nodes as (index, weight, (T_n, D_n, share_n, 0))."""
         import drjit as dr
         mi = self.mi
-        T = sum(w * dr.gather(mi.Float, self.total, n) for n, w in nodes)
-        D = sum(w * dr.gather(mi.Float, self.delta_mean, n) for n, w in nodes)
+        per_node = [(n, w, dr.gather(mi.Vector4f, self.node_data, n)) for n, w in nodes]
+        T = sum(w * g.x for _, w, g in per_node)
+        D = sum(w * g.y for _, w, g in per_node)
         has_d = self.has_delta and ctx.is_enabled(mi.BSDFFlags.DeltaReflection, 0)
         has_g = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1)
         if not has_g:
-            return mi.Float(1.0 if has_d else 0.0), T
+            return mi.Float(1.0 if has_d else 0.0), T, per_node
         if not has_d:
-            return mi.Float(0.0), T
-        return dr.select(D + T > 0, D / (D + T), 0.0), T
+            return mi.Float(0.0), T, per_node
+        return dr.select(D + T > 0, D / (D + T), 0.0), T, per_node
 
     def eval_pdf(self, ctx, si, wo, active=True):
         """The tabulated lobe's f cos(theta_o) and its pdf (1 - p_delta) x the node mixture's."""
@@ -401,7 +405,7 @@ class _Lobes:
         if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             return dr.zeros(mi.Spectrum), mi.Float(0.0)
         fold, nodes, cell = self.nodes(si.wi)
-        p_d, T = self.p_delta(ctx, nodes)
+        p_d, T, _ = self.p_delta(ctx, nodes)
         return self.tab_eval_pdf(si, wo, active, cos_o, fold, (nodes, cell), p_d, T)
 
     def tab_eval_pdf(self, si, wo, active, cos_o, fold, incidence, p_d, T):
@@ -416,15 +420,15 @@ class _Lobes:
         value = self.tab_value(si, incidence, b) * cos_o
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
-    def sample_tab(self, fold, nodes, T, u_node, sample2):
+    def sample_tab(self, fold, per_node, T, u_node, sample2):
         """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x, through the
         node's alias table), a point uniform in projected solid angle inside it (the alias step's
         remainder in sin^2 theta, sample2.y in phi)."""
         import drjit as dr
         mi = self.mi
-        node, c = nodes[0][0], mi.Float(0.0)
-        for n, w in nodes:
-            q = w * dr.gather(mi.Float, self.total, n) / dr.select(T > 0, T, 1.0)
+        node, c = per_node[0][0], mi.Float(0.0)
+        for n, w, g in per_node:
+            q = w * g.x / dr.select(T > 0, T, 1.0)
             node = dr.select((u_node >= c) & (q > 0), n, node)
             c = c + q
         u = sample2.x * self.n_bins                      # the alias table: O(1), one packet gather
@@ -448,10 +452,10 @@ class _Lobes:
         active = mi.Bool(active) & (mi.Frame3f.cos_theta(si.wi) > 0)
         bs = dr.zeros(mi.BSDFSample3f)
         fold, nodes, cell = self.nodes(si.wi)
-        p_d, T = self.p_delta(ctx, nodes)
+        p_d, T, per_node = self.p_delta(ctx, nodes)
         pick_d = sample1 < p_d
         u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
-        wo_tab = self.sample_tab(fold, nodes, T, u_node, sample2)
+        wo_tab = self.sample_tab(fold, per_node, T, u_node, sample2)
         bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
         bs.eta = 1.0
         bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
@@ -464,7 +468,7 @@ class _Lobes:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
         if self.has_delta:
-            d_weight = self.delta_value(si, nodes) / dr.select(p_d > 0, p_d, 1.0)
+            d_weight = self.delta_value(si, per_node) / dr.select(p_d > 0, p_d, 1.0)
         else:
             d_weight = dr.zeros(mi.Spectrum)
         weight = dr.select(pick_d, d_weight, value / dr.select(pdf > 0, pdf, 1.0))
