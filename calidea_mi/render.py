@@ -55,6 +55,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import re
 import time
 import xml.etree.ElementTree as ET
 from contextlib import contextmanager
@@ -450,6 +451,17 @@ def bands_to_srgb(centres_nm, cube) -> tuple[np.ndarray, str]:
 # rendering
 # --------------------------------------------------------------------------------------------
 
+def _load_error(path: Path, loaded_params: dict, error: RuntimeError) -> str:
+    """One line for a scene Mitsuba could not load. A Python plugin's load-time check reaches
+    us wrapped by Mitsuba (its parser location, then the Python traceback): keep the plugin's
+    own message, its last line without the exception's class name."""
+    text = str(error)
+    if "Traceback (most recent call last)" in text:
+        last = [line for line in text.strip().splitlines() if line.strip()][-1].strip()
+        return f"{str(path)!r}: {re.sub(r'^[A-Za-z_][A-Za-z0-9_.]*: ', '', last, count=1)}"
+    return f"Mitsuba could not load {str(path)!r} with params {loaded_params}: {text}"
+
+
 def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp, seed: int,
                      progress: bool):
     """Load the (edited) scene in the active variant and render it in passes; returns the
@@ -462,8 +474,7 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
         try:
             scene = mi.load_string(text, **loaded_params)
         except RuntimeError as e:
-            raise ValueError(f"Mitsuba could not load {str(path)!r} with params "
-                             f"{loaded_params}: {e}") from None
+            raise ValueError(_load_error(path, loaded_params, e)) from None
     load_s = time.perf_counter() - t_load
     mi_sensor = scene.sensors()[0]
     total_spp = int(spp) if spp is not None else int(mi_sensor.sampler().sample_count())

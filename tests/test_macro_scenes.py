@@ -129,3 +129,20 @@ def test_shield_scene_states_three_viewpoints_and_rgb_matches_spectral():
     a, b = rgb[m].mean(axis=0), spec[m].mean(axis=0)
     assert b.max() > 0 and np.all(np.abs(a - b) < 0.05 * b.max()), (a, b)
     assert b[2] > b[0]          # seen 40 deg off the vertical the dips' light is blue
+
+
+def test_cli_shows_a_plugins_load_error_as_its_own_one_line(tmp_path, capsys):
+    """`calidea render` of a scene whose dimpled_multilayer names a missing table: exit 2 and one
+    stderr line ending with the plugin's message, without Mitsuba's traceback fragments."""
+    from calidea_mi.cli import main
+    scene = tmp_path / "bad.xml"
+    scene.write_text('<scene version="3.0.0"><shape type="rectangle"><bsdf type="dimpled_multilayer">'
+                     '<string name="filename" value="absent.nc"/></bsdf></shape><sensor type="perspective">'
+                     '<film type="hdrfilm"><integer name="width" value="4"/><integer name="height" value="4"/>'
+                     '</film></sensor></scene>')
+    rc = main(["render", str(scene), "--out", str(tmp_path / "x.exr"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert err.endswith("dimpled_multilayer: parameter 'filename' 'absent.nc': no such file")
+    assert "Traceback" not in err and "File " not in err and "PluginError" not in err
+    assert not (tmp_path / "x.exr").exists()
