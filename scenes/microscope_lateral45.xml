@@ -5,6 +5,13 @@
   right). The surface appears to be imprinted by hemispherical dips which appear as blue disks,
   with a yellow spot at the center. The flat surface between the wells is brightly yellow.").
 
+  FIG. 3 AS THE PAPER DESCRIBES IT: render with the bumpy, jittered cuticle,
+      calidea render microscope_lateral45 -D mesh=shield_7x5.ply -D half_width_um=100 -o fig3.exr
+  (yellow-green spot at each dip's centre, bluer disk, bright yellow-green ground; measured by
+  tests/test_microscope_aperture.py). The default mesh, dimples_5x5.ply, is the smooth model
+  (perfect hemispheres, flat ground) that notebook 02 analyses: there the ground stays dark and
+  each dip shows a spot and two arcs, as explained below.
+
   What the model predicts for a vertical viewer and a light at 45 degrees (azimuth 0: +x):
   * inside a dip, one reflection reaches the camera where the normal bisects the view and the
     light, tilted by 22.5 deg: a spot at rho = R sin(22.5 deg) ~ 17 um from the centre, on the
