@@ -1,6 +1,7 @@
 """The macro-scale BSDF ``dimpled_multilayer`` against synthetic BRDF tables whose bin averages,
 albedos and delta lobes are known in closed form (tests/macro_tables.py)."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -304,3 +305,56 @@ def test_eval_is_reciprocal_for_a_reciprocal_table(tmp_path):
     # the bins are fine enough for this to mean something: below 45 deg, a few per cent
     low = (ta <= 45) & (tb <= 45)
     assert np.median((tol / exact)[:, low]) < 0.05
+
+
+def _node_entries(ds, t_i, p_i, t_o, p_o, j):
+    """The plugin's view of one direction pair: the 4 incidence nodes' entries (brdf, stderr)
+    in the outgoing bin of the folded frame and their bilinear weights."""
+    from calidea_mi.multiscale.table import apply_fold, fold_azimuth
+    ti, pi_ = ds.theta_i_deg.values, ds.phi_i_deg.values
+    te, pe = ds.theta_o_edge_deg.values, ds.phi_o_edge_deg.values
+    f, sign, shift = fold_azimuth(p_i)
+    it = np.searchsorted(ti, t_i) - 1
+    ip = min(np.searchsorted(pi_, f, side="right") - 1, len(pi_) - 2)
+    wt, wp = (t_i - ti[it]) / (ti[it + 1] - ti[it]), (f - pi_[ip]) / (pi_[ip + 1] - pi_[ip])
+    bt, bp = np.searchsorted(te, t_o) - 1, np.searchsorted(pe, apply_fold(p_o, sign, shift)) - 1
+    cell = (slice(it, it + 2), slice(ip, ip + 2), j, bt, bp)
+    w = np.outer([1 - wt, wt], [1 - wp, wp])
+    return ds.brdf.values[cell], ds.brdf_stderr.values[cell], w
+
+
+def test_eval_is_reciprocal_on_the_shipped_table_within_its_error_bars():
+    """scenes/shield_brdf.nc through eval: f(a -> b) and f(b -> a), for polar angles at
+    outgoing bin centres between incidence nodes and azimuths that every fold keeps at bin
+    centres, agree within their error bars (stderr propagated through the plugin's bilinear
+    incidence weights) where the table resolves them: f above 1 % of its peak and the incidence
+    nodes' entries within 30 % of each other (elsewhere the linear interpolation between nodes
+    10 deg apart, not the noise, sets the difference). Gaussian errors: median |z| ~ 0.67."""
+    import xarray as xr
+    path = Path(__file__).resolve().parent.parent / "scenes" / "shield_brdf.nc"
+    ds = xr.load_dataset(path, engine="h5netcdf")
+    thetas = (12.5, 27.5, 32.5, 47.5, 52.5, 67.5)
+    ta, tb, pb = (g.ravel() for g in np.meshgrid(thetas, thetas, (5.0, 95.0, 185.0, 275.0, 85.0, 175.0),
+                                                 indexing="ij"))
+    pa = np.full_like(ta, 5.0)
+    js = (2, 6, 10, 14)
+    lanes = ds.wavelength_nm.values[list(js)]
+    a = np.stack([_direction(t, p) for t, p in zip(ta, pa)])
+    b = np.stack([_direction(t, p) for t, p in zip(tb, pb)])
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, path, delta=False)
+        f_ab, f_ba = _eval_pairs(mi, bsdf, a, b, lanes), _eval_pairs(mi, bsdf, b, a, lanes)
+    z, resolved = np.zeros(f_ab.shape), np.zeros(f_ab.shape, bool)
+    peak = float(ds.brdf.max())
+    for k, j in enumerate(js):
+        for n in range(len(ta)):
+            v1, s1, w1 = _node_entries(ds, ta[n], pa[n], tb[n], pb[n], j)
+            v2, s2, w2 = _node_entries(ds, tb[n], pb[n], ta[n], pa[n], j)
+            np.testing.assert_allclose(f_ab[k, n], np.sum(w1 * v1), rtol=1e-4, atol=1e-6 * peak)
+            sigma = np.sqrt(np.sum((w1 * s1) ** 2) + np.sum((w2 * s2) ** 2))
+            z[k, n] = (f_ab[k, n] - f_ba[k, n]) / sigma
+            resolved[k, n] = (min(f_ab[k, n], f_ba[k, n]) > 0.01 * peak
+                              and np.ptp(v1) < 0.3 * v1.mean() and np.ptp(v2) < 0.3 * v2.mean())
+    zr = np.abs(z[resolved])
+    assert zr.size >= 20, zr.size
+    assert np.median(zr) < 1.0 and zr.max() < 4.5, (np.median(zr), zr.max())
