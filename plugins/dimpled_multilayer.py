@@ -8,8 +8,9 @@ covers many dips: a BRDF read from a table file (``calidea_mi.brdf/1``, written 
 goniometric measurement of the forward engine; see the BRDF table format). Two lobes:
 
 * the **delta lobe** of the flat ground between the dips: mirror reflection with weight
-  (visible flat share) x R_stack(theta_i, lambda). R_stack is re-evaluated by the optics core
-  from the stack stored in the file (``stack_json``) at each path's wavelengths, and the visible
+  (visible flat share) x R_stack(theta_i, lambda). R_stack is looked up at each path's
+  wavelengths in the response table (``calidea_mi.optics.table``, 0.25 nm x 512 cosines, built
+  once per stack and variant) of the stack stored in the file (``stack_json``), and the visible
   share per incidence node is the file's ``delta_weight`` / R_stack there (interpolated like the
   tabulated lobe);
 * the **tabulated lobe** (everything else: the dips, multiple bounces): the file's ``brdf``,
@@ -21,7 +22,8 @@ deg, and the outgoing direction mapped by the same rotation / mirror. Sampling c
 lobe with probability a_d / (a_d + a_t) (the lobes' albedos averaged over wavelength and
 interpolated in incidence), else an incidence node with probability proportional to its
 interpolation weight times its tabulated albedo, then an outgoing bin from that node's discrete
-distribution (weights: brdf x projected solid angle, averaged over wavelength), then a direction
+distribution (weights: brdf x projected solid angle, averaged over wavelength; drawn through an
+alias table, O(1)), then a direction
 uniformly in projected solid angle within the bin; ``pdf`` is the same mixture, so ``sample``,
 ``eval`` and ``pdf`` agree exactly (chi^2-tested). RGB / mono variants integrate the tabulated
 spectrum over each channel (D65 x sRGB colour-matching weights at the table's wavelengths) and
