@@ -358,3 +358,18 @@ def test_eval_is_reciprocal_on_the_shipped_table_within_its_error_bars():
     zr = np.abs(z[resolved])
     assert zr.size >= 20, zr.size
     assert np.median(zr) < 1.0 and zr.max() < 4.5, (np.median(zr), zr.max())
+
+
+def test_alias_table_gives_each_bin_its_share():
+    """The sampling's alias table: bin j's probability, keep_j / n plus (1 - keep_k) / n for
+    every k aliased to j, is weight_j / sum, including zero weights and a dominant bin; an
+    all-zero row is uniform."""
+    from calidea_mi.plugins.dimpled_multilayer import alias_table
+    rng = np.random.default_rng(2)
+    for w in (rng.random(4050) * (rng.random(4050) > 0.3), np.r_[1e3, np.ones(99) * 1e-3], np.zeros(7)):
+        t = alias_table(w)
+        n = len(w)
+        p = t[:, 0] / n + np.bincount(t[:, 1].astype(int), weights=1.0 - t[:, 0], minlength=n) / n
+        expected = w / w.sum() if w.sum() > 0 else np.full(n, 1.0 / n)
+        np.testing.assert_allclose(p, expected, rtol=1e-9, atol=1e-12)
+        assert np.all((t[:, 0] >= 0) & (t[:, 0] <= 1))
