@@ -10,7 +10,9 @@ paper's 12-layer stack for the delta lobe; ``roughconductor`` is GGX alpha 0.2, 
 
 Each configuration renders once cold (scene load, the plugin's table upload and response
 table, kernel compilation), then ``--repeat`` interleaved warm renders (new seeds); the best
-warm render time is kept. ``ratio`` = dimpled_multilayer / roughconductor, per variant.
+warm render time is kept. ``ratio`` = dimpled_multilayer / roughconductor, per variant, in wall
+time and in the process's CPU time (``cpu ratio``: the work done, much less sensitive than wall
+time to other processes on a shared machine).
 
     .venv/bin/python benchmarks/bench_macro.py [--quick] [--res 512] [--spp 64] [--repeat 3]
 
@@ -82,15 +84,16 @@ def run_variant(variant: str, table: Path, res: int, spp: int, repeat: int) -> d
         img = mi.render(scenes[name], seed=0)
         dr.eval(img)
         dr.sync_thread()
-        out[name] = {"cold_s": time.perf_counter() - t0, "best_s": float("inf"),
+        out[name] = {"cold_s": time.perf_counter() - t0, "best_s": float("inf"), "best_cpu_s": float("inf"),
                      "mean": float(np.mean(np.array(img)))}
     for r in range(repeat):
         for name, scene in scenes.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             img = mi.render(scene, seed=r + 1)
             dr.eval(img)
             dr.sync_thread()
             out[name]["best_s"] = min(out[name]["best_s"], time.perf_counter() - t0)
+            out[name]["best_cpu_s"] = min(out[name]["best_cpu_s"], time.process_time() - c0)
     return out
 
 
@@ -106,18 +109,19 @@ def main(argv=None) -> int:
     from macro_tables import write_synthetic
     print(machine_line())
     print(f"{res} x {res}, {spp} spp, path max_depth 4; table 10 x 4 x 41 x 45 x 90")
-    print(f"{'variant':20s} {'bsdf':20s} {'cold s':>8s} {'render s':>9s} {'Mpaths/s':>9s} {'ratio':>6s}")
+    print(f"{'variant':20s} {'bsdf':20s} {'cold s':>8s} {'render s':>9s} {'Mpaths/s':>9s} {'ratio':>6s} "
+          f"{'cpu s':>7s} {'cpu ratio':>9s}")
     with tempfile.TemporaryDirectory() as tmp:
         table = write_synthetic(Path(tmp) / "bench.nc", theta_i_deg=np.linspace(0, 81, 10),
                                 phi_i_deg=(0.0, 15.0, 30.0, 45.0), wl_edges_nm=np.arange(375.0, 786.0, 10.0),
                                 n_theta_o=45, n_phi_o=90)
         for variant in variants:
             times = run_variant(variant, table, res, spp, repeat)
-            anchor = times["roughconductor"]["best_s"]
+            anchor, cpu_anchor = times["roughconductor"]["best_s"], times["roughconductor"]["best_cpu_s"]
             for name, t in times.items():
                 mpaths = res * res * spp / t["best_s"] / 1e6
                 print(f"{variant:20s} {name:20s} {t['cold_s']:8.2f} {t['best_s']:9.3f} {mpaths:9.2f} "
-                      f"{t['best_s'] / anchor:6.2f}")
+                      f"{t['best_s'] / anchor:6.2f} {t['best_cpu_s']:7.2f} {t['best_cpu_s'] / cpu_anchor:9.2f}")
     return 0
 
 
