@@ -261,7 +261,7 @@ class _Reflectance:
         corners = np.stack([r[:-1, :-1], r[:-1, 1:], r[1:, :-1], r[1:, 1:]], axis=-1)
         self.data = mi.Float(np.ascontiguousarray(corners, dtype=np.float32).ravel())
 
-    def evaluate(self, wavelengths, cos_abs, front):
+    def evaluate(self, wavelengths, cos_abs, front, active=True):
         """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
         import drjit as dr
         from calidea_mi.optics.table import grid_cell, lerp
@@ -270,7 +270,7 @@ class _Reflectance:
         lanes = []
         for lane in range(len(wavelengths)):
             i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
-            g = dr.gather(mi.Vector4f, self.data, i * (self.n_cos - 1) + j)
+            g = dr.gather(mi.Vector4f, self.data, i * (self.n_cos - 1) + j, active)
             lanes.append(lerp(lerp(g.x, g.y, wj), lerp(g.z, g.w, wj), wi))
         return [mi.UnpolarizedSpectrum(*lanes)]
 
@@ -350,13 +350,13 @@ class _Lobes:
         return bt * self.n_po + bp
 
     # ------------------------------------------------------------ values
-    def tab_value(self, si, incidence, b):
+    def tab_value(self, si, incidence, b, active=True):
         """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
         import drjit as dr
         mi = self.mi
         nodes, (t0, wt, p0, p1, wp) = incidence
         def at(node, ch):
-            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch)
+            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch, active)
         if not self.spectral:
             chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
             return mi.UnpolarizedSpectrum(*chans)
@@ -366,20 +366,23 @@ class _Lobes:
             j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
             if self.quads:      # 2 theta_i nodes x 2 wavelengths in one packet
                 q = [(w, dr.gather(mi.Vector4f, self.f_data,
-                                   ((t0 * self.n_pi + p) * self.n_bins + b) * self.n_ch + j0)) for p, w in phis]
+                                   ((t0 * self.n_pi + p) * self.n_bins + b) * self.n_ch + j0, active)) for p, w in phis]
                 lanes.append(sum(w * dr.lerp(dr.lerp(g.x, g.y, wl_w), dr.lerp(g.z, g.w, wl_w), wt)
                                  for w, g in q))
             else:
                 lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
         return mi.UnpolarizedSpectrum(*lanes)
 
-    def delta_value(self, si, per_node):
+    def delta_value(self, si, per_node, active=True):
         """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
         import drjit as dr
         mi = self.mi
         share = sum(w * g.z for _, w, g in per_node)
         cos_i = dr.abs(mi.Frame3f.cos_theta(si.wi))
-        R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
+        if isinstance(self.response, _Reflectance):      # masked: only the lanes that pick it
+            R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True), active)[0]
+        else:
+            R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
         return R * share
 
     def p_delta(self, ctx, nodes):
@@ -416,10 +419,10 @@ class _Lobes:
         mi = self.mi
         nodes = incidence[0]
         b = self.out_bin(fold, wo)
-        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
-        psa = dr.gather(mi.Float, self.psa, b)
+        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b, active) for n, w in nodes)
+        psa = dr.gather(mi.Float, self.psa, b, active)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
-        value = self.tab_value(si, incidence, b) * cos_o
+        value = self.tab_value(si, incidence, b, active) * cos_o
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, per_node, T, u_node, sample2):
@@ -470,7 +473,7 @@ class _Lobes:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
         if self.has_delta:
-            d_weight = self.delta_value(si, per_node) / dr.select(p_d > 0, p_d, 1.0)
+            d_weight = self.delta_value(si, per_node, active & pick_d) / dr.select(p_d > 0, p_d, 1.0)
         else:
             d_weight = dr.zeros(mi.Spectrum)
         weight = dr.select(pick_d, d_weight, value / dr.select(pdf > 0, pdf, 1.0))
