@@ -16,12 +16,19 @@ time to other processes on a shared machine).
 
     .venv/bin/python benchmarks/bench_macro.py [--quick] [--res 512] [--spp 64] [--repeat 3]
 
-Measured (2 shared cores, load 7-15, three runs, 512 x 512, 64 spp): ``llvm_ad_rgb`` 1.41-1.57x
-(within the 2x target); ``llvm_ad_spectral`` 2.66-3.71x (over it). In the spectral variant each
-evaluation gathers 4 incidence nodes x 4 wavelengths (a packet gather of a wavelength pair
-each) and the delta lobe's R_stack (4 gathers per wavelength); on 256 x 256 x 32 the tabulated
-value is ~40 % of the render, sampling (a 12-step binary search over the bins' CDF) ~25 %,
-the delta lobe ~20 %.
+Measured before issue 14's speed work (2 shared cores, load 7-15, three runs, 512 x 512, 64 spp):
+``llvm_ad_rgb`` 1.41-1.57x; ``llvm_ad_spectral`` 2.66-3.71x (wall). Profile then: tabulated
+value ~40 %, sampling (a 12-step binary search over the bins' CDF) ~25 %, delta lobe ~20 %.
+
+Then: bin sampling by an alias table (O(1), one packet gather), the spectral lobe stored as
+(theta_i node pair x wavelength pair) quads (8 packet gathers per evaluation instead of 16),
+the delta lobe's R as 4-corner packets of the response table (one gather per wavelength), the
+per-node albedos and share in one packet, masked gathers. Same machine, 512 x 512, 64 spp, best
+of 3, baseline and new alternated in the same minutes, CPU-time ratios (wall ratios agreed once
+the load fell; under load, wall ratios ranged 1.5-5.9 for the same code): ``llvm_ad_spectral``
+2.30 / 2.50 -> 1.99 / 2.11 (two pairs of runs); ``llvm_ad_rgb`` 1.37 -> 1.26. The spectral
+target (<= 2x) is met only at the edge; what is left per evaluation: the C4v fold and polar
+angle of wi and wo (atan2, acos), 4 pmf gathers, the wavelength lerp of 4 lanes.
 """
 from __future__ import annotations
 
