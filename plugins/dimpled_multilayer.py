@@ -8,8 +8,9 @@ covers many dips: a BRDF read from a table file (``calidea_mi.brdf/1``, written 
 goniometric measurement of the forward engine; see the BRDF table format). Two lobes:
 
 * the **delta lobe** of the flat ground between the dips: mirror reflection with weight
-  (visible flat share) x R_stack(theta_i, lambda). R_stack is re-evaluated by the optics core
-  from the stack stored in the file (``stack_json``) at each path's wavelengths, and the visible
+  (visible flat share) x R_stack(theta_i, lambda). R_stack is looked up at each path's
+  wavelengths in the response table (``calidea_mi.optics.table``, 0.25 nm x 512 cosines, built
+  once per stack and variant) of the stack stored in the file (``stack_json``), and the visible
   share per incidence node is the file's ``delta_weight`` / R_stack there (interpolated like the
   tabulated lobe);
 * the **tabulated lobe** (everything else: the dips, multiple bounces): the file's ``brdf``,
@@ -21,7 +22,8 @@ deg, and the outgoing direction mapped by the same rotation / mirror. Sampling c
 lobe with probability a_d / (a_d + a_t) (the lobes' albedos averaged over wavelength and
 interpolated in incidence), else an incidence node with probability proportional to its
 interpolation weight times its tabulated albedo, then an outgoing bin from that node's discrete
-distribution (weights: brdf x projected solid angle, averaged over wavelength), then a direction
+distribution (weights: brdf x projected solid angle, averaged over wavelength; drawn through an
+alias table, O(1)), then a direction
 uniformly in projected solid angle within the bin; ``pdf`` is the same mixture, so ``sample``,
 ``eval`` and ``pdf`` agree exactly (chi^2-tested). RGB / mono variants integrate the tabulated
 spectrum over each channel (D65 x sRGB colour-matching weights at the table's wavelengths) and
@@ -65,6 +67,8 @@ import math
 
 import numpy as np
 
+from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+
 from .brdf_file import BrdfFileError, BrdfTable
 from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
 
@@ -97,15 +101,34 @@ def delta_shares(table: BrdfTable) -> np.ndarray:
 
 
 def _sampling_arrays(table: BrdfTable):
-    """Per node: the bins' sampling weights (n_nodes, n_bins), their normalized CDF, and the
-    node's total (its tabulated albedo averaged over wavelength)."""
+    """Per node: the bins' sampling weights (n_nodes, n_bins), their alias table (n_nodes, n_bins,
+    2: the probability of keeping the bin, the other bin as a float) and the node's total (its
+    tabulated albedo averaged over wavelength)."""
     s = table.sampling_weights()
     n_ti, n_pi = s.shape[:2]
     pmf = s.reshape(n_ti * n_pi, -1)
     total = pmf.sum(axis=1)
-    cdf = np.cumsum(pmf, axis=1) / np.where(total > 0, total, 1.0)[:, None]
-    cdf[:, -1] = np.where(total > 0, 1.0, 0.0)
-    return pmf, cdf, total
+    alias = np.stack([alias_table(row) for row in pmf])
+    return pmf, alias, total
+
+
+def alias_table(weights) -> np.ndarray:
+    """Walker / Vose alias table of non-negative ``weights`` (n,): (n, 2) of (keep probability,
+    alias index). Bin j = floor(u n) is kept if frac(u n) < keep[j], else the alias is taken;
+    every bin then has probability weights / sum (all 1/n for an all-zero row)."""
+    w = np.asarray(weights, dtype=np.float64)
+    n = w.size
+    total = w.sum()
+    q = w * (n / total) if total > 0 else np.ones(n)
+    keep, other = np.ones(n), np.arange(n, dtype=np.float64)
+    small = [j for j in range(n) if q[j] < 1.0]
+    large = [j for j in range(n) if q[j] >= 1.0]
+    while small and large:
+        j, k = small.pop(), large.pop()
+        keep[j], other[j] = q[j], k
+        q[k] -= 1.0 - q[j]
+        (small if q[k] < 1.0 else large).append(k)
+    return np.stack([keep, other], axis=-1)
 
 
 def make(mi):
@@ -191,8 +214,20 @@ class _Axis:
         return dr.binary_search(0, self.n - 2, lambda j: dr.gather(mi.Float, self.data, j + 1) <= x)
 
 
-#: Largest tabulated lobe [values] whose wavelength pairs are stored (2 x 4 bytes each).
-PAIRS_MAX = 1 << 26
+#: Largest quad array [floats] of a spectral tabulated lobe (4 per value and theta_i cell).
+QUADS_MAX = 1 << 27
+
+
+def _quads(v) -> np.ndarray:
+    """(n_ti - 1, n_pi, n_to, n_po, n_wl, 4) from v (n_ti, n_pi, n_to, n_po, n_wl): for each
+    theta_i cell t and wavelength k, (v[t, k], v[t, k + 1], v[t + 1, k], v[t + 1, k + 1])
+    (indices clamped at the last node)."""
+    v1 = v[1:] if v.shape[0] > 1 else v
+    v0 = v[:-1] if v.shape[0] > 1 else v
+    def next_wl(a):
+        return np.concatenate([a[..., 1:], a[..., -1:]], axis=-1)
+    return np.stack([v0, next_wl(v0), v1, next_wl(v1)], axis=-1)
+
 
 #: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
 _RESPONSES: dict = {}
@@ -213,8 +248,9 @@ def _stack_response(mi, stack):
 
 
 class _Reflectance:
-    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit (half the
-    gathers of the table's own lookup, which also fetches T)."""
+    """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit, stored as
+    the 4 corners of each (wavelength, cos) cell: one packet gather per wavelength (the table's
+    own lookup does 4 per channel and also fetches T)."""
 
     def __init__(self, mi, table):
         from calidea_mi.optics.table import CHANNELS
@@ -222,9 +258,10 @@ class _Reflectance:
         self.wl = table.wavelength_nm
         self.n_cos = table.n_cos
         r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
-        self.data = mi.Float(np.ascontiguousarray(r, dtype=np.float32).ravel())
+        corners = np.stack([r[:-1, :-1], r[:-1, 1:], r[1:, :-1], r[1:, 1:]], axis=-1)
+        self.data = mi.Float(np.ascontiguousarray(corners, dtype=np.float32).ravel())
 
-    def evaluate(self, wavelengths, cos_abs, front):
+    def evaluate(self, wavelengths, cos_abs, front, active=True):
         """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
         import drjit as dr
         from calidea_mi.optics.table import grid_cell, lerp
@@ -233,9 +270,8 @@ class _Reflectance:
         lanes = []
         for lane in range(len(wavelengths)):
             i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
-            row = i * self.n_cos + j
-            g = [dr.gather(mi.Float, self.data, row + k) for k in (0, 1, self.n_cos, self.n_cos + 1)]
-            lanes.append(lerp(lerp(g[0], g[1], wj), lerp(g[2], g[3], wj), wi))
+            g = dr.gather(mi.Vector4f, self.data, i * (self.n_cos - 1) + j, active)
+            lanes.append(lerp(lerp(g.x, g.y, wj), lerp(g.z, g.w, wj), wi))
         return [mi.UnpolarizedSpectrum(*lanes)]
 
 
@@ -255,36 +291,34 @@ class _Lobes:
         self.n_ch = values.shape[2]
         F = mi.Float
         # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
-        flat = np.moveaxis(values, 2, -1).reshape(-1).astype(np.float32)
-        #: spectral tables up to PAIRS_MAX values also keep (v[k], v[k + 1]) pairs: one packet
-        #: gather per node and wavelength instead of two (measured: -17 % render time)
-        self.pairs = self.spectral and flat.size <= PAIRS_MAX
-        self.f_data = F(np.stack([flat, np.append(flat[1:], 0.0)], -1).ravel() if self.pairs else flat)
-        pmf, cdf, total = _sampling_arrays(table)
-        self.pmf, self.cdf, self.total = F(pmf.ravel()), F(cdf.ravel()), F(total)
+        flat = np.moveaxis(values, 2, -1).astype(np.float32)          # (n_ti, n_pi, n_to, n_po, n_ch)
+        #: spectral tables up to QUADS_MAX values are kept as (theta_i node t and t + 1) x
+        #: (wavelength k and k + 1) quads: one packet gather per phi_i node and wavelength
+        self.quads = self.spectral and 4 * max(n_ti - 1, 1) * flat[0].size <= QUADS_MAX
+        self.f_data = F(_quads(flat).ravel() if self.quads else flat.ravel())
+        pmf, alias, total = _sampling_arrays(table)
+        self.pmf, self.alias = F(pmf.ravel()), F(alias.astype(np.float32).ravel())
         self.psa = F(table.psa.ravel())
         self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
         self.wl = _Axis(mi, table.wavelength_nm)
         self.theta_edges = _Axis(mi, table.theta_o_edge_deg)
         self.sin2_edges = F(np.sin(np.radians(table.theta_o_edge_deg)) ** 2)
         self.has_delta = bool(delta and table.stack is not None and np.any(table.delta_weight > 0))
-        self.share = F(delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
-        self.delta_mean = F(table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi))
+        share = delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
+        delta_mean = table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
+        #: per node (tabulated albedo, delta albedo, visible flat share, 0): one packet gather
+        self.node_data = F(np.stack([total, delta_mean, share, np.zeros_like(share)], -1).astype(np.float32).ravel())
         self.response = _stack_response(mi, table.stack) if self.has_delta else None
 
     # ------------------------------------------------------------ geometry
     def nodes(self, wi):
-        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...])
-        with fold = (k, mirror) (rotation by -90 k deg, then the mirror phi -> 90 - phi)."""
+        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...],
+        cell) with cell = (theta node, its weight, phi nodes, weight) and fold = (sign, shift), the operation phi -> sign phi + shift of
+        :func:`calidea_mi.multiscale.table.fold_azimuth` (the same code as the table's NumPy)."""
         import drjit as dr
         mi = self.mi
         theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wi), -1.0, 1.0)) * (180.0 / math.pi)
-        phi = dr.atan2(wi.y, wi.x) * (180.0 / math.pi)
-        phi = dr.select(phi < 0, phi + 360.0, phi)
-        k = dr.floor(phi / 90.0)
-        rot = phi - 90.0 * k
-        mirror = rot > 45.0
-        folded = dr.select(mirror, 90.0 - rot, rot)
+        folded, sign, shift = fold_azimuth(dr.atan2(wi.y, wi.x) * (180.0 / math.pi), dr)
         t0, t1, wt = self.theta_i.cell(theta)
         p0, p1, wp = self.phi_i.cell(folded)
         pairs = [(t0, p0, (1 - wt) * (1 - wp))]
@@ -294,22 +328,17 @@ class _Lobes:
             pairs.append((t0, p1, (1 - wt) * wp))
             if self.n_ti > 1:
                 pairs.append((t1, p1, wt * wp))
-        return (k, mirror), [(t * self.n_pi + p, w) for t, p, w in pairs]
+        return (sign, shift), [(t * self.n_pi + p, w) for t, p, w in pairs], (t0, wt, p0, p1, wp)
 
     def fold_out(self, fold, wo):
         """Folded outgoing azimuth [deg, 0..360) of ``wo`` under ``fold``."""
         import drjit as dr
-        k, mirror = fold
-        phi = dr.atan2(wo.y, wo.x) * (180.0 / math.pi) - 90.0 * k
-        phi = dr.select(mirror, 90.0 - phi, phi)
-        return phi - 360.0 * dr.floor(phi / 360.0)
+        return apply_fold(dr.atan2(wo.y, wo.x) * (180.0 / math.pi), *fold, dr)
 
     def unfold_out(self, fold, phi_folded_deg):
         """World azimuth [rad] of a folded outgoing azimuth."""
         import drjit as dr
-        k, mirror = fold
-        phi = dr.select(mirror, 90.0 - phi_folded_deg, phi_folded_deg) + 90.0 * k
-        return phi * (math.pi / 180.0)
+        return unapply_fold(phi_folded_deg, *fold, dr) * (math.pi / 180.0)
 
     def out_bin(self, fold, wo):
         """Outgoing bin index (theta bin x n_po + phi bin) of ``wo`` in the folded frame."""
@@ -321,48 +350,56 @@ class _Lobes:
         return bt * self.n_po + bp
 
     # ------------------------------------------------------------ values
-    def tab_value(self, si, nodes, b):
+    def tab_value(self, si, incidence, b, active=True):
         """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
         import drjit as dr
         mi = self.mi
+        nodes, (t0, wt, p0, p1, wp) = incidence
         def at(node, ch):
-            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch)
+            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch, active)
         if not self.spectral:
             chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
             return mi.UnpolarizedSpectrum(*chans)
+        phis = [(p0, 1 - wp)] + ([(p1, wp)] if self.n_pi > 1 else [])
         lanes = []
         for lane in range(len(si.wavelengths)):
             j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
-            if self.pairs:
-                pairs = [(w, dr.gather(mi.Point2f, self.f_data, (n * self.n_bins + b) * self.n_ch + j0))
-                         for n, w in nodes]
-                lanes.append(sum(w * dr.lerp(p.x, p.y, wl_w) for w, p in pairs))
+            if self.quads:      # 2 theta_i nodes x 2 wavelengths in one packet
+                q = [(w, dr.gather(mi.Vector4f, self.f_data,
+                                   ((t0 * self.n_pi + p) * self.n_bins + b) * self.n_ch + j0, active)) for p, w in phis]
+                lanes.append(sum(w * dr.lerp(dr.lerp(g.x, g.y, wl_w), dr.lerp(g.z, g.w, wl_w), wt)
+                                 for w, g in q))
             else:
                 lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
         return mi.UnpolarizedSpectrum(*lanes)
 
-    def delta_value(self, si, nodes):
+    def delta_value(self, si, per_node, active=True):
         """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
         import drjit as dr
         mi = self.mi
-        share = sum(w * dr.gather(mi.Float, self.share, n) for n, w in nodes)
+        share = sum(w * g.z for _, w, g in per_node)
         cos_i = dr.abs(mi.Frame3f.cos_theta(si.wi))
-        R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
+        if isinstance(self.response, _Reflectance):      # masked: only the lanes that pick it
+            R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True), active)[0]
+        else:
+            R = self.response.evaluate(si.wavelengths, cos_i, mi.Bool(True))[0]
         return R * share
 
     def p_delta(self, ctx, nodes):
-        """Probability of the delta lobe and the mixture's total tabulated weight sum_n w_n T_n."""
+        """Probability of the delta lobe, the mixture's total tabulated weight sum_n w_n T_n, and
+        the nodes as (index, weight, (T_n, D_n, share_n, 0))."""
         import drjit as dr
         mi = self.mi
-        T = sum(w * dr.gather(mi.Float, self.total, n) for n, w in nodes)
-        D = sum(w * dr.gather(mi.Float, self.delta_mean, n) for n, w in nodes)
+        per_node = [(n, w, dr.gather(mi.Vector4f, self.node_data, n)) for n, w in nodes]
+        T = sum(w * g.x for _, w, g in per_node)
+        D = sum(w * g.y for _, w, g in per_node)
         has_d = self.has_delta and ctx.is_enabled(mi.BSDFFlags.DeltaReflection, 0)
         has_g = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1)
         if not has_g:
-            return mi.Float(1.0 if has_d else 0.0), T
+            return mi.Float(1.0 if has_d else 0.0), T, per_node
         if not has_d:
-            return mi.Float(0.0), T
-        return dr.select(D + T > 0, D / (D + T), 0.0), T
+            return mi.Float(0.0), T, per_node
+        return dr.select(D + T > 0, D / (D + T), 0.0), T, per_node
 
     def eval_pdf(self, ctx, si, wo, active=True):
         """The tabulated lobe's f cos(theta_o) and its pdf (1 - p_delta) x the node mixture's."""
@@ -372,37 +409,41 @@ class _Lobes:
         active = mi.Bool(active) & (cos_i > 0) & (cos_o > 0)
         if not ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             return dr.zeros(mi.Spectrum), mi.Float(0.0)
-        fold, nodes = self.nodes(si.wi)
-        p_d, T = self.p_delta(ctx, nodes)
-        return self.tab_eval_pdf(si, wo, active, cos_o, fold, nodes, p_d, T)
+        fold, nodes, cell = self.nodes(si.wi)
+        p_d, T, _ = self.p_delta(ctx, nodes)
+        return self.tab_eval_pdf(si, wo, active, cos_o, fold, (nodes, cell), p_d, T)
 
-    def tab_eval_pdf(self, si, wo, active, cos_o, fold, nodes, p_d, T):
+    def tab_eval_pdf(self, si, wo, active, cos_o, fold, incidence, p_d, T):
         """eval_pdf once the incidence's fold, nodes and lobe probability are known."""
         import drjit as dr
         mi = self.mi
+        nodes = incidence[0]
         b = self.out_bin(fold, wo)
-        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b) for n, w in nodes)
-        psa = dr.gather(mi.Float, self.psa, b)
+        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b, active) for n, w in nodes)
+        psa = dr.gather(mi.Float, self.psa, b, active)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
-        value = self.tab_value(si, nodes, b) * cos_o
+        value = self.tab_value(si, incidence, b, active) * cos_o
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
-    def sample_tab(self, fold, nodes, T, u_node, sample2):
-        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x), a point
-        uniform in projected solid angle inside it (the bin search's remainder, sample2.y)."""
+    def sample_tab(self, fold, per_node, T, u_node, sample2):
+        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x, through the
+        node's alias table), a point uniform in projected solid angle inside it (the alias step's
+        remainder in sin^2 theta, sample2.y in phi)."""
         import drjit as dr
         mi = self.mi
-        node, c = nodes[0][0], mi.Float(0.0)
-        for n, w in nodes:
-            q = w * dr.gather(mi.Float, self.total, n) / dr.select(T > 0, T, 1.0)
+        node, c = per_node[0][0], mi.Float(0.0)
+        for n, w, g in per_node:
+            q = w * g.x / dr.select(T > 0, T, 1.0)
             node = dr.select((u_node >= c) & (q > 0), n, node)
             c = c + q
-        base = node * self.n_bins
-        u = sample2.x
-        b = dr.binary_search(0, self.n_bins - 1, lambda j: dr.gather(mi.Float, self.cdf, base + j) <= u)
-        lo = dr.select(b > 0, dr.gather(mi.Float, self.cdf, base + b - 1, b > 0), 0.0)
-        hi = dr.gather(mi.Float, self.cdf, base + b)
-        u_t = dr.clip((u - lo) / dr.select(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        u = sample2.x * self.n_bins                      # the alias table: O(1), one packet gather
+        j = dr.minimum(mi.UInt32(u), self.n_bins - 1)
+        f = dr.clip(u - mi.Float(j), 0.0, 1.0)
+        entry = dr.gather(mi.Point2f, self.alias, node * self.n_bins + j)
+        kept = f < entry.x
+        b = dr.select(kept, j, mi.UInt32(entry.y))
+        u_t = dr.clip(dr.select(kept, f / dr.select(entry.x > 0, entry.x, 1.0),
+                                (f - entry.x) / dr.select(entry.x < 1, 1.0 - entry.x, 1.0)), 0.0, 1.0)
         bt, bp = b // self.n_po, b % self.n_po
         s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
         phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
@@ -415,11 +456,11 @@ class _Lobes:
         mi = self.mi
         active = mi.Bool(active) & (mi.Frame3f.cos_theta(si.wi) > 0)
         bs = dr.zeros(mi.BSDFSample3f)
-        fold, nodes = self.nodes(si.wi)
-        p_d, T = self.p_delta(ctx, nodes)
+        fold, nodes, cell = self.nodes(si.wi)
+        p_d, T, per_node = self.p_delta(ctx, nodes)
         pick_d = sample1 < p_d
         u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
-        wo_tab = self.sample_tab(fold, nodes, T, u_node, sample2)
+        wo_tab = self.sample_tab(fold, per_node, T, u_node, sample2)
         bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
         bs.eta = 1.0
         bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
@@ -427,12 +468,12 @@ class _Lobes:
                                     mi.UInt32(+mi.BSDFFlags.GlossyReflection))
         if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             cos_o = mi.Frame3f.cos_theta(bs.wo)
-            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, nodes, p_d, T)
+            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, (nodes, cell), p_d, T)
         else:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
         if self.has_delta:
-            d_weight = self.delta_value(si, nodes) / dr.select(p_d > 0, p_d, 1.0)
+            d_weight = self.delta_value(si, per_node, active & pick_d) / dr.select(p_d > 0, p_d, 1.0)
         else:
             d_weight = dr.zeros(mi.Spectrum)
         weight = dr.select(pick_d, d_weight, value / dr.select(pdf > 0, pdf, 1.0))

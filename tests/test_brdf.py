@@ -268,15 +268,15 @@ def test_write_refuses_what_the_reader_refuses(dimpled15, tmp_path):
     outside = dimpled15.assign_coords(phi_i_deg=[100.0])
     with pytest.raises(ValueError, match=r"phi_i_deg must lie in \[0, 45\]"):
         write_brdf(outside, tmp_path / "phi.nc")
-    with pytest.raises(ValueError, match="'brdf_stderr' is missing"):
+    with pytest.raises(ValueError, match="lacks the variable.*brdf_stderr"):
         write_brdf(dimpled15.drop_vars("brdf_stderr"), tmp_path / "nostd.nc")
     for value, what in ((np.nan, "NaN or infinite"), (-1.0, "negative")):
         bad = dimpled15.copy(deep=True)
         bad["brdf"].values[0, 0, 0, 0, 0] = value
-        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+        with pytest.raises(ValueError, match=f"brdf must be finite and >= 0: it has .*{what}"):
             write_brdf(bad, tmp_path / "bad.nc")
         bad.to_netcdf(tmp_path / "bad.nc", engine="h5netcdf")
-        with pytest.raises(ValueError, match=f"brdf has .*{what}"):
+        with pytest.raises(ValueError, match=f"brdf must be finite and >= 0: it has .*{what}"):
             load_brdf_table(tmp_path / "bad.nc")
         (tmp_path / "bad.nc").unlink()
     assert sorted(p.name for p in tmp_path.iterdir()) == []

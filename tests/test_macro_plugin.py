@@ -1,6 +1,7 @@
 """The macro-scale BSDF ``dimpled_multilayer`` against synthetic BRDF tables whose bin averages,
 albedos and delta lobes are known in closed form (tests/macro_tables.py)."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,7 +210,7 @@ def test_bad_files_are_refused_in_one_line(tmp_path):
     ds.assign_attrs(format="other/1").to_netcdf(tmp_path / "format.nc", engine="h5netcdf")
     ds.drop_vars("delta_weight").to_netcdf(tmp_path / "missing.nc", engine="h5netcdf")
     (ds.assign(brdf=-ds.brdf)).to_netcdf(tmp_path / "negative.nc", engine="h5netcdf")
-    cases = {"absent.nc": "no such file", "junk.nc": "is not a NetCDF/Zarr BRDF table",
+    cases = {"absent.nc": "no such file", "junk.nc": "is not a readable BRDF file",
              "format.nc": "is not a calidea_mi.brdf/1 table", "missing.nc": "lacks the variable.*delta_weight",
              "negative.nc": "brdf must be finite and >= 0"}
     with mitsuba_variant("llvm_ad_spectral") as mi:
@@ -237,3 +238,138 @@ def test_plugin_pages_document_every_parameter_and_their_xml_loads(table_file):
         xml = re.search(r"(<sensor type=\"telecentric\">.*?</sensor>)", telecentric.__doc__, re.S).group(1)
         sensor = mi.load_string(xml.replace("<sensor ", '<sensor version="3.0.0" '))
         assert "numerical_aperture = 0.25" in str(sensor)
+
+
+def test_c4v_fold_is_one_definition_for_numpy_and_drjit():
+    """fold_azimuth / apply_fold / unapply_fold give the same operation on NumPy and Dr.Jit
+    arrays (the plugin's fold is the table's), land in [0, 45], map a C4v-related pair of
+    incidences to the same folded azimuth, and unapply_fold inverts apply_fold."""
+    from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+    rng = np.random.default_rng(5)
+    phi_i = np.concatenate([rng.uniform(-400, 400, 2000), np.arange(-360.0, 361.0, 45.0)])
+    phi_o = rng.uniform(0, 360, phi_i.size)
+    f_np, s_np, t_np = fold_azimuth(phi_i)
+    assert np.all((f_np >= 0) & (f_np <= 45 + 1e-9))
+    # a C4v image of the incidence (rotation by 90 deg, then the x mirror) folds alike
+    g = -(phi_i + 90.0)
+    np.testing.assert_allclose(fold_azimuth(g)[0], f_np, atol=1e-9)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        import drjit as dr
+        f_dr, s_dr, t_dr = fold_azimuth(mi.Float(phi_i), dr)
+        o_dr = apply_fold(mi.Float(phi_o), s_dr, t_dr, dr)
+        back = unapply_fold(o_dr, s_dr, t_dr, dr)
+        np.testing.assert_allclose(np.array(f_dr), f_np, atol=2e-4)
+        np.testing.assert_array_equal(np.array(s_dr), s_np)
+        np.testing.assert_allclose(np.array(t_dr), t_np, atol=2e-4)
+        np.testing.assert_allclose(np.array(o_dr), apply_fold(phi_o, s_np, t_np), atol=2e-3)
+        d = np.mod(np.array(back) - phi_o + 180.0, 360.0) - 180.0
+        np.testing.assert_allclose(d, 0.0, atol=2e-3)
+
+
+# -------------------------------------------------------------------------------- reciprocity
+def _eval_pairs(mi, bsdf, wi, wo, wavelengths=LANES):
+    """f(wi -> wo) [1/sr] (eval / cos theta_o) for per-row direction pairs (n, 3), per lane."""
+    import drjit as dr
+    si = dr.zeros(mi.SurfaceInteraction3f, len(wi))
+    si.wi = _vec(mi, wi)
+    si.wavelengths = mi.UnpolarizedSpectrum(*(mi.Float(np.full(len(wi), w)) for w in wavelengths))
+    return _spec(bsdf.eval(_ctx(mi), si, _vec(mi, wo))) / wo[:, 2][None, :]
+
+
+def test_eval_is_reciprocal_for_a_reciprocal_table(tmp_path):
+    """A reciprocal, C4v-invariant lobe (closed form, tests/macro_tables.reciprocal_point) tabulated
+    with incidence nodes at the outgoing bin centres: f(a -> b) = f(b -> a) through eval, for
+    direction pairs at nodes / bin centres in all four quadrants (every fold), within the
+    closed-form bin-averaging error of the two entries (and float32)."""
+    from macro_tables import reciprocal_brdf, reciprocal_point
+    te, pe = np.linspace(0, 90, 10), np.linspace(0, 360, 25)
+    tc, pc = 0.5 * (te[1:] + te[:-1]), 0.5 * (pe[1:] + pe[:-1])
+    path = write_synthetic(tmp_path / "reciprocal.nc", theta_i_deg=tc, phi_i_deg=(7.5, 22.5, 37.5),
+                           n_theta_o=9, n_phi_o=24, flat_share=0.0, reciprocal=True)
+    ta, tb, pa, pb = (g.ravel() for g in np.meshgrid(tc, tc, [7.5, 112.5, 217.5, 322.5], pc, indexing="ij"))
+    a = np.stack([_direction(t, p) for t, p in zip(ta, pa)])
+    b = np.stack([_direction(t, p) for t, p in zip(tb, pb)])
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, path)
+        f_ab, f_ba = _eval_pairs(mi, bsdf, a, b), _eval_pairs(mi, bsdf, b, a)
+    lanes = np.array(LANES)[:, None]
+    def bin_average(t_i, p_i, t_o, p_o):     # the table's entry: the lobe averaged over o's bin
+        full = reciprocal_brdf([t_i], [p_i], np.array(LANES), te, pe)[0, 0]
+        return full[:, np.searchsorted(te, t_o) - 1, np.searchsorted(pe, p_o % 360) - 1]
+    avg_ab = np.stack([bin_average(*x) for x in zip(ta, pa, tb, pb)], axis=-1)
+    avg_ba = np.stack([bin_average(*x) for x in zip(tb, pb, ta, pa)], axis=-1)
+    exact = reciprocal_point(ta[None], pa[None], lanes, tb[None], pb[None])
+    np.testing.assert_allclose(f_ab, avg_ab, rtol=3e-5, atol=1e-8)       # eval reads the right entry
+    tol = np.abs(avg_ab - exact) + np.abs(avg_ba - exact) + 3e-5 * exact
+    assert np.all(np.abs(f_ab - f_ba) <= tol + 1e-8)
+    # the bins are fine enough for this to mean something: below 45 deg, a few per cent
+    low = (ta <= 45) & (tb <= 45)
+    assert np.median((tol / exact)[:, low]) < 0.05
+
+
+def _node_entries(ds, t_i, p_i, t_o, p_o, j):
+    """The plugin's view of one direction pair: the 4 incidence nodes' entries (brdf, stderr)
+    in the outgoing bin of the folded frame and their bilinear weights."""
+    from calidea_mi.multiscale.table import apply_fold, fold_azimuth
+    ti, pi_ = ds.theta_i_deg.values, ds.phi_i_deg.values
+    te, pe = ds.theta_o_edge_deg.values, ds.phi_o_edge_deg.values
+    f, sign, shift = fold_azimuth(p_i)
+    it = np.searchsorted(ti, t_i) - 1
+    ip = min(np.searchsorted(pi_, f, side="right") - 1, len(pi_) - 2)
+    wt, wp = (t_i - ti[it]) / (ti[it + 1] - ti[it]), (f - pi_[ip]) / (pi_[ip + 1] - pi_[ip])
+    bt, bp = np.searchsorted(te, t_o) - 1, np.searchsorted(pe, apply_fold(p_o, sign, shift)) - 1
+    cell = (slice(it, it + 2), slice(ip, ip + 2), j, bt, bp)
+    w = np.outer([1 - wt, wt], [1 - wp, wp])
+    return ds.brdf.values[cell], ds.brdf_stderr.values[cell], w
+
+
+def test_eval_is_reciprocal_on_the_shipped_table_within_its_error_bars():
+    """scenes/shield_brdf.nc through eval: f(a -> b) and f(b -> a), for polar angles at
+    outgoing bin centres between incidence nodes and azimuths that every fold keeps at bin
+    centres, agree within their error bars (stderr propagated through the plugin's bilinear
+    incidence weights) where the table resolves them: f above 1 % of its peak and the incidence
+    nodes' entries within 30 % of each other (elsewhere the linear interpolation between nodes
+    10 deg apart, not the noise, sets the difference). Gaussian errors: median |z| ~ 0.67."""
+    import xarray as xr
+    path = Path(__file__).resolve().parent.parent / "scenes" / "shield_brdf.nc"
+    ds = xr.load_dataset(path, engine="h5netcdf")
+    thetas = (12.5, 27.5, 32.5, 47.5, 52.5, 67.5)
+    ta, tb, pb = (g.ravel() for g in np.meshgrid(thetas, thetas, (5.0, 95.0, 185.0, 275.0, 85.0, 175.0),
+                                                 indexing="ij"))
+    pa = np.full_like(ta, 5.0)
+    js = (2, 6, 10, 14)
+    lanes = ds.wavelength_nm.values[list(js)]
+    a = np.stack([_direction(t, p) for t, p in zip(ta, pa)])
+    b = np.stack([_direction(t, p) for t, p in zip(tb, pb)])
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, path, delta=False)
+        f_ab, f_ba = _eval_pairs(mi, bsdf, a, b, lanes), _eval_pairs(mi, bsdf, b, a, lanes)
+    z, resolved = np.zeros(f_ab.shape), np.zeros(f_ab.shape, bool)
+    peak = float(ds.brdf.max())
+    for k, j in enumerate(js):
+        for n in range(len(ta)):
+            v1, s1, w1 = _node_entries(ds, ta[n], pa[n], tb[n], pb[n], j)
+            v2, s2, w2 = _node_entries(ds, tb[n], pb[n], ta[n], pa[n], j)
+            np.testing.assert_allclose(f_ab[k, n], np.sum(w1 * v1), rtol=1e-4, atol=1e-6 * peak)
+            sigma = np.sqrt(np.sum((w1 * s1) ** 2) + np.sum((w2 * s2) ** 2))
+            z[k, n] = (f_ab[k, n] - f_ba[k, n]) / sigma
+            resolved[k, n] = (min(f_ab[k, n], f_ba[k, n]) > 0.01 * peak
+                              and np.ptp(v1) < 0.3 * v1.mean() and np.ptp(v2) < 0.3 * v2.mean())
+    zr = np.abs(z[resolved])
+    assert zr.size >= 20, zr.size
+    assert np.median(zr) < 1.0 and zr.max() < 4.5, (np.median(zr), zr.max())
+
+
+def test_alias_table_gives_each_bin_its_share():
+    """The sampling's alias table: bin j's probability, keep_j / n plus (1 - keep_k) / n for
+    every k aliased to j, is weight_j / sum, including zero weights and a dominant bin; an
+    all-zero row is uniform."""
+    from calidea_mi.plugins.dimpled_multilayer import alias_table
+    rng = np.random.default_rng(2)
+    for w in (rng.random(4050) * (rng.random(4050) > 0.3), np.r_[1e3, np.ones(99) * 1e-3], np.zeros(7)):
+        t = alias_table(w)
+        n = len(w)
+        p = t[:, 0] / n + np.bincount(t[:, 1].astype(int), weights=1.0 - t[:, 0], minlength=n) / n
+        expected = w / w.sum() if w.sum() > 0 else np.full(n, 1.0 / n)
+        np.testing.assert_allclose(p, expected, rtol=1e-9, atol=1e-12)
+        assert np.all((t[:, 0] >= 0) & (t[:, 0] <= 1))
