@@ -181,8 +181,11 @@ def test_iridescence_table(tmp_path, capsys):
     assert cols["main_peak_nm"][1] < cols["main_peak_nm"][0] - 20
     assert meta["seed"] == "0" and meta["cli.triangles"] == "2000"
     assert out.with_suffix(".png").exists()
-    assert main(["brdf", "--out", str(tmp_path / "b.csv")]) == 2  # the name is kept free
-    assert "invalid choice: 'brdf'" in capsys.readouterr().err
+    capsys.readouterr()
+    # 'brdf' is the goniometric BRDF now (issue 14): a spectrum's CSV name is refused, by its flag
+    assert main(["brdf", "--out", str(tmp_path / "b.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--out" in err and ".nc" in err, err
 
 
 def test_demo_writes_its_outputs(tmp_path, capsys):
