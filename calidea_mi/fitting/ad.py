@@ -16,7 +16,7 @@ import numpy as np
 from ..optics.cmath import DrComplex
 from ..optics.drjit_backend import polarized_channels, stack_response
 
-__all__ = ["response_and_jacobian", "STACK_FREE_EXCLUDED"]
+__all__ = ["response_and_jacobian", "segments_and_jacobian", "STACK_FREE_EXCLUDED"]
 
 #: parameters that do not change the stack (applied to the spectrum by the models)
 STACK_FREE_EXCLUDED = ("scale", "background")
@@ -67,27 +67,51 @@ def response_and_jacobian(params, x, wavelength_nm, cos_theta, what: str = "R", 
     values : (n, C) ndarray
     jac : (P, n, C) ndarray, d values / d x_j (zero for scale and background), or None
     """
+    values, jac = segments_and_jacobian(params, x, [(wavelength_nm, cos_theta, reverse)], what, jacobian)
+    return values.T, (None if jac is None else np.swapaxes(jac, 1, 2))
+
+
+def segments_and_jacobian(params, x, segments, what: str = "R", jacobian: bool = True):
+    """:func:`response_and_jacobian` of several segments ``(wavelength_nm, cos_theta, reverse)``,
+    concatenated, channel-major: values (C, sum n) and jac (P, C, sum n) (or None); each pass
+    writes per channel into one Dr.Jit buffer (one kernel per segment), copied once into NumPy."""
     import drjit as dr
     F = _float64()
-    wl = F(np.asarray(wavelength_nm, dtype=np.float64).ravel())
-    cos = F(np.asarray(cos_theta, dtype=np.float64).ravel())
-    n = dr.width(wl)
+    U = dr.uint32_array_t(F)
+    C = 8 if what == "polarized" else 1
+    pts = []
+    for wl, cos, reverse in segments:
+        wl, cos = (np.asarray(a, dtype=np.float64).ravel() for a in (wl, cos))
+        pts.append((F(wl), F(cos), bool(reverse), len(wl)))
+    total = sum(p[3] for p in pts)
     active = [j for j, f in enumerate(params.free) if f not in STACK_FREE_EXCLUDED] if jacobian else []
-    values, jac = None, np.zeros((len(params.free), n, 8 if what == "polarized" else 1)) if jacobian else None
+    jac = np.zeros((len(params.free), C, total)) if jacobian else None
     dr.eval()  # pending work of others must not merge into (and re-key) these kernels
+    values = None
     for j in active or [None]:
-        xs = [dr.opaque(F, float(v)) for v in x]
-        if j is not None:
-            dr.enable_grad(xs[j])
-        outs = [o + 0.0 * wl for o in _evaluate(params, xs, wl, cos, what, reverse)]
-        grads = []
-        if j is not None:
-            dr.forward_from(xs[j])
-            grads = [dr.grad(o) for o in outs]
-        prim = [dr.detach(o) for o in outs] if values is None else []
-        dr.eval(*prim, *grads)  # one kernel per pass
-        if grads:
-            jac[j] = np.stack([np.asarray(g, dtype=np.float64) for g in grads], axis=-1)
-        if prim:
-            values = np.stack([np.asarray(o, dtype=np.float64) for o in prim], axis=-1)
+        # per channel one buffer for the values (first pass) and one for the tangent, allocated
+        # before the scatters (a scatter into a lazy or dirty buffer flushes the queue)
+        value_bufs = [dr.zeros(F, total) for _ in range(C)] if values is None else []
+        grad_bufs = [dr.zeros(F, total) for _ in range(C)] if j is not None else []
+        dr.make_opaque(*value_bufs, *grad_bufs)
+        offset = 0
+        for wl, cos, reverse, n in pts:
+            xs = [dr.opaque(F, float(v)) for v in x]
+            if j is not None:
+                dr.enable_grad(xs[j])
+            outs = [o + 0.0 * wl for o in _evaluate(params, xs, wl, cos, what, reverse)]
+            if j is not None:
+                dr.forward_from(xs[j])
+            idx = dr.opaque(U, offset) + dr.arange(U, n)
+            for c, o in enumerate(outs):
+                if value_bufs:
+                    dr.scatter(value_bufs[c], dr.detach(o), idx)
+                if grad_bufs:
+                    dr.scatter(grad_bufs[c], dr.grad(o), idx)
+            dr.eval(*value_bufs, *grad_bufs)  # one kernel per segment and pass
+            offset += n
+        if value_bufs:
+            values = np.stack([np.asarray(b) for b in value_bufs])
+        if grad_bufs:
+            np.stack([np.asarray(b) for b in grad_bufs], out=jac[j])
     return values, jac

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from ..optics.table import ResponseTable, grid_cell, lerp
-from .ad import response_and_jacobian
+from .ad import segments_and_jacobian
 from .models import apply_scale_background
 
 __all__ = ["RecordedPaths", "DimpledModel", "MAX_EXACT_POINTS"]
@@ -157,7 +157,7 @@ class RecordedPaths:
     engine's seed for batch 0 of ``seed``), reduced to what the optics phase needs.
 
     ``spectra(V, layout)`` is then the engine's spectrum summed over the chunks, for the
-    response values ``V`` (points, nodes, 8) of any stack at the layout's points."""
+    response values ``V`` (8, points, nodes) of any stack at the layout's points."""
 
     def __init__(self, engine, rays: int, seed: int = 0):
         from ..spectrometer.rays import SourceSampler
@@ -265,17 +265,17 @@ class RecordedPaths:
     # ------------------------------------------------------------------ evaluation
     def spectra(self, V: np.ndarray, layout: _Layout, dV: np.ndarray | None = None):
         """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces, for
-        the response ``V`` (points, nodes, 8) at ``layout``'s points; with ``dV`` (P, points,
-        nodes, 8) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one kernel per group
+        the response ``V`` (8, points, nodes) at ``layout``'s points; with ``dV`` (P, 8, points,
+        nodes) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one kernel per group
         of paths for the values and every tangent)."""
         n, P = self.n_nodes, 0 if dV is None else len(dV)
         out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
-        hist = layout.hist.reshape(layout.n_points, 1, 8)
-        out[1] = np.einsum("pnc,pxc->n", V, hist)
+        hist = layout.hist.reshape(layout.n_points, 8).T.ravel()
+        out[1] = hist @ V.reshape(8 * layout.n_points, n)
         for j in range(P):
-            dout[j, 1] = np.einsum("pnc,pxc->n", dV[j], hist)
-        flat = self.mi.Float(np.asarray(V, dtype=np.float32).ravel())
-        tangents = [self.mi.Float(np.asarray(d, dtype=np.float32).ravel()) for d in (dV if P else [])]
+            dout[j, 1] = hist @ dV[j].reshape(8 * layout.n_points, n)
+        flat = self.mi.Float(_channel_fastest(V))
+        tangents = [self.mi.Float(_channel_fastest(d)) for d in (dV if P else [])]
         for b, hits in zip(self.buckets, layout.hits):
             o, d = self._bucket_sum(b, hits, flat, tangents, layout.interpolated)
             out[b.row] += o
@@ -351,6 +351,14 @@ class RecordedPaths:
             new = _after_hit(S, vals, dr.gather(F, b.c2, h, act), dr.gather(F, b.s2, h, act), pol)
             S = new if k < always else [dr.select(act, x, y) for x, y in zip(new, S)]
         return _detected(S, dr.gather(F, b.lc2, leaf), dr.gather(F, b.ls2, leaf), self.optics.analyzer_deg, pol)
+
+
+def _channel_fastest(V) -> np.ndarray:
+    """(8, points, nodes) as float32 (points, nodes, 8), flat: what the path kernels gather (a
+    hit's 4 channels of one node in one cache line)."""
+    out = np.empty(V.shape[1:] + V.shape[:1], dtype=np.float32)
+    out[...] = np.moveaxis(V, 0, -1)
+    return out.ravel()
 
 
 def _reduce_one_bounce(parts) -> dict:
@@ -467,20 +475,16 @@ class DimpledModel:
 
     @staticmethod
     def _response(params, x, engine, layout, jacobian: bool):
-        """Response (points, nodes, 8) of the stack at ``x`` at the layout's points and its
-        derivatives (P, points, nodes, 8) (Dr.Jit forward AD, :mod:`.ad`), or None."""
+        """Response (8, points, nodes) of the stack at ``x`` at the layout's points and its
+        derivatives (P, 8, points, nodes) (Dr.Jit forward AD, :mod:`.ad`), or None."""
         nodes = engine.nodes
         n = len(nodes)
-        V = np.zeros((layout.n_points, n, 8))
-        dV = np.zeros((len(params.free), layout.n_points, n, 8)) if jacobian else None
-        for t in np.unique(layout.table):
-            m = layout.table == t
-            cos = layout.cos[m]
-            v, J = response_and_jacobian(params, x, np.tile(nodes, len(cos)), np.repeat(cos, n), "polarized",
-                                         reverse=bool(t % engine.sides), jacobian=jacobian)
-            V[m] = v.reshape(len(cos), n, 8)
-            if jacobian:
-                dV[:, m] = J.reshape(len(params.free), len(cos), n, 8)
+        # the layout's points are grouped by table, in table order: one segment per table
+        segments = [(np.tile(nodes, int(np.sum(layout.table == t))), np.repeat(layout.cos[layout.table == t], n),
+                     bool(t % engine.sides)) for t in np.unique(layout.table)]
+        v, J = segments_and_jacobian(params, x, segments, "polarized", jacobian=jacobian)
+        V = v.reshape(8, layout.n_points, n)
+        dV = J.reshape(len(params.free), 8, layout.n_points, n) if jacobian else None
         return V, dV
 
     def evaluate(self, params, x, jacobian: bool = True):
