@@ -33,7 +33,7 @@ import numpy as np
 
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from ..optics.table import ResponseTable, grid_cell, lerp
-from .ad import segments_and_jacobian
+from .ad import STACK_FREE_EXCLUDED, segments_and_jacobian
 from .models import apply_scale_background
 
 __all__ = ["RecordedPaths", "DimpledModel", "MAX_EXACT_POINTS"]
@@ -265,21 +265,23 @@ class RecordedPaths:
     # ------------------------------------------------------------------ evaluation
     def spectra(self, V: np.ndarray, layout: _Layout, dV: np.ndarray | None = None):
         """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces, for
-        the response ``V`` (8, points, nodes) at ``layout``'s points; with ``dV`` (P, 8, points,
-        nodes) also its derivatives (P, 4, nodes) (Dr.Jit forward AD, one kernel per group
-        of paths for the values and every tangent)."""
+        the response ``V`` (8, points, nodes) at ``layout``'s points; with ``dV`` (P entries,
+        each (8, points, nodes), or None for a zero derivative, skipped) also the derivatives
+        (P, 4, nodes) (Dr.Jit forward AD, one kernel per group of paths for the values and
+        every nonzero tangent)."""
         n, P = self.n_nodes, 0 if dV is None else len(dV)
         out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
+        live = [j for j in range(P) if dV[j] is not None]
         hist = layout.hist.reshape(layout.n_points, 8).T.ravel()
         out[1] = hist @ V.reshape(8 * layout.n_points, n)
-        for j in range(P):
+        for j in live:
             dout[j, 1] = hist @ dV[j].reshape(8 * layout.n_points, n)
         flat = self.mi.Float(_channel_fastest(V))
-        tangents = [self.mi.Float(_channel_fastest(d)) for d in (dV if P else [])]
+        tangents = [self.mi.Float(_channel_fastest(dV[j])) for j in live]
         for b, hits in zip(self.buckets, layout.hits):
             o, d = self._bucket_sum(b, hits, flat, tangents, layout.interpolated)
             out[b.row] += o
-            dout[:, b.row] += d
+            dout[live, b.row] += d
         out[0] = out[1:].sum(axis=0)
         dout[:, 0] = dout[:, 1:].sum(axis=1)
         return out / self.rays, dout / self.rays
@@ -476,7 +478,8 @@ class DimpledModel:
     @staticmethod
     def _response(params, x, engine, layout, jacobian: bool):
         """Response (8, points, nodes) of the stack at ``x`` at the layout's points and its
-        derivatives (P, 8, points, nodes) (Dr.Jit forward AD, :mod:`.ad`), or None."""
+        derivatives, per parameter (8, points, nodes) or None where it is zero (Dr.Jit forward
+        AD, :mod:`.ad`), or None."""
         nodes = engine.nodes
         n = len(nodes)
         # the layout's points are grouped by table, in table order: one segment per table
@@ -484,7 +487,10 @@ class DimpledModel:
                      bool(t % engine.sides)) for t in np.unique(layout.table)]
         v, J = segments_and_jacobian(params, x, segments, "polarized", jacobian=jacobian)
         V = v.reshape(8, layout.n_points, n)
-        dV = J.reshape(len(params.free), 8, layout.n_points, n) if jacobian else None
+        dV = None
+        if jacobian:  # None for scale and background: their response derivative is zero
+            dV = [None if f in STACK_FREE_EXCLUDED else J[j].reshape(8, layout.n_points, n)
+                  for j, f in enumerate(params.free)]
         return V, dV
 
     def evaluate(self, params, x, jacobian: bool = True):
