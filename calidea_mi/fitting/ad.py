@@ -3,11 +3,16 @@ forward-mode AD through the transfer-matrix solver (:func:`calidea_mi.optics.drj
 one pass per parameter, float64 (LLVM).
 
 Parameter values enter as ``dr.opaque`` scalars, so every iteration of a fit replays the same
-kernels (no recompilation when the values change). Measured alternatives, not taken: reverse
+kernels (no recompilation when the values change). Several segments (e.g. a model's front and
+back tables) go through one call: each pass scatters its channels into one Dr.Jit buffer per
+channel (allocated first: a scatter into a lazy or dirty buffer flushes the queue and splits the
+kernel), copied into NumPy once per pass, channel-major. Measured alternatives, not taken: reverse
 mode with one parameter copy per point gives every parameter's derivative in one pass, but in
 Dr.Jit 1.5 its ~10,000-operation kernel was not keyed the same from one call to the next (an
 ~8 s LLVM compile on most calls); all tangents of one traced graph in one kernel ran no faster
-and compiled 8 s (2 tangents) to 44 s (4 tangents) per new stack.
+and compiled 8 s (2 tangents) to 44 s (4 tangents) per new stack (measured again with the
+buffers above: the same kernel time as two passes); float32 tangent passes (float64 primal)
+gave NaN derivatives and re-keyed kernels.
 """
 from __future__ import annotations
 

@@ -18,10 +18,14 @@ Derivatives are exact for the recorded paths: the response's derivative with res
 stack parameter comes from Dr.Jit forward AD through the solver (:mod:`.ad`) at the same points,
 and the path sums' directional derivatives from Dr.Jit forward AD through the Stokes products
 (one-bounce: linear, the histogram): the paths' graph is traced once, each parameter's tangent
-pushed through it in turn, and values and tangents evaluated in one kernel per group.
+pushed through it in turn, and values and tangents evaluated in one kernel per group; scale
+and background push no tangent (their response derivative is zero). The response arrays are
+channel-major (8, points, nodes); the path kernels read a channel-fastest float32 copy (a hit's
+4 channels of one node in one cache line: a channel-major read ran slower).
 (Reverse mode through the path sums needs a scatter-add per gathered channel: on the CPU those
 kernels ran 10x slower than the forward ones, more than the passes they would save for the few
-stack parameters of a dimpled fit.) Lattice parameters (dip radius, period,
+stack parameters of a dimpled fit; a per-node float64 scatter-add of the intensities inside the
+path kernels, instead of NumPy's node sums, also ran slower.) Lattice parameters (dip radius, period,
 depth) change the paths: they are fitted by a derivative-free outer loop that re-traces with the
 same seeds (:func:`calidea_mi.fitting.geometry.fit_geometry`).
 """
