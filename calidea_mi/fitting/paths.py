@@ -276,10 +276,12 @@ class RecordedPaths:
         n, P = self.n_nodes, 0 if dV is None else len(dV)
         out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
         live = [j for j in range(P) if dV[j] is not None]
+        # one-bounce paths: linear in the response (einsum, not BLAS: OpenBLAS threads left
+        # spinning after a matmul slow the path kernels that follow on a 2-core machine)
         hist = layout.hist.reshape(layout.n_points, 8).T.ravel()
-        out[1] = hist @ V.reshape(8 * layout.n_points, n)
+        out[1] = np.einsum("k,kn->n", hist, V.reshape(8 * layout.n_points, n))
         for j in live:
-            dout[j, 1] = hist @ dV[j].reshape(8 * layout.n_points, n)
+            dout[j, 1] = np.einsum("k,kn->n", hist, dV[j].reshape(8 * layout.n_points, n))
         flat = self.mi.Float(_channel_fastest(V))
         tangents = [self.mi.Float(_channel_fastest(dV[j])) for j in live]
         for b, hits in zip(self.buckets, layout.hits):
