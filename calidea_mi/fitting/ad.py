@@ -12,7 +12,10 @@ Dr.Jit 1.5 its ~10,000-operation kernel was not keyed the same from one call to 
 ~8 s LLVM compile on most calls); all tangents of one traced graph in one kernel ran no faster
 and compiled 8 s (2 tangents) to 44 s (4 tangents) per new stack (measured again with the
 buffers above: the same kernel time as two passes); float32 tangent passes (float64 primal)
-gave NaN derivatives and re-keyed kernels.
+gave NaN derivatives and re-keyed kernels. Where a dimpled gradient's time goes (paper stack,
+2 stack parameters): each tangent pass runs a kernel of ~3.5x the primal's operations (7,072
+vs 1,998 for the front table) and ~3x its time, so the response's gradient costs ~6 forward
+responses; the path sums' gradient ~2.3 forward path sums.
 """
 from __future__ import annotations
 
