@@ -48,6 +48,32 @@ def test_flat_recovery_is_within_its_reported_uncertainty(weighted):
     assert np.all(pulls < 4.0), pulls
 
 
+def test_a_model_that_misses_the_data_gets_honest_error_bars_and_a_warning():
+    """Data with 4x the noise their stderr claims (or a model missing what made them): the
+    chi^2 is improbable, so the fit warns and scales the uncertainties by sqrt(reduced chi^2)
+    instead of returning error bars 4x too small; the pulls over noise draws then stay sane.
+    Honest stderr: no warning, no scaling."""
+    from calidea_mi.fitting import FitQualityWarning
+    from calidea_mi.fitting.result import uncertainties
+    pulls = []
+    for seed in range(6):
+        m = Measurement(WL, _noisy(TRUE, 15.0, 40 + seed, sigma=4 * SIGMA), np.full(WL.shape, SIGMA), 15.0)
+        with pytest.warns(FitQualityWarning, match="scaled by sqrt"):
+            r = fit(m, "flat", free="period_nm,n_low")
+        assert 10 < r.reduced_chi2 < 25
+        pulls += [(r.best["period_nm"] - 184.0) / r.stderr[0], (r.best["n_low"] - 1.42) / r.stderr[1]]
+    assert np.all(np.abs(pulls) < 4.0), pulls
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FitQualityWarning)
+        honest = fit(Measurement(WL, _noisy(TRUE, 15.0, 3), np.full(WL.shape, SIGMA), 15.0), "flat",
+                     free="period_nm,n_low")
+    assert honest.reduced_chi2 < 2
+    J = np.random.default_rng(1).normal(size=(50, 2))
+    plain = np.linalg.inv(J.T @ J)
+    np.testing.assert_allclose(uncertainties(J, np.full(50, 0.5), True)[0], plain, rtol=1e-9)
+    np.testing.assert_allclose(uncertainties(J, np.full(50, 3.0), True)[0], plain * 9 * 50 / 48, rtol=1e-9)
+
+
 def test_two_angles_fitted_together_and_periods_scanned():
     ms = [Measurement(WL, _noisy(TRUE, a, 10 + i), np.full(WL.shape, SIGMA), a) for i, a in enumerate((15.0, 45.0))]
     r = fit(ms, "flat", free="period_nm,n_low", stack=Stack.paper(n_layers=10), periods=[5, 6, 7])

@@ -7,13 +7,13 @@ colour to a design (Dr.Jit AD through the solver and through recorded ray paths)
 """
 from .measurement import Measurement, as_measurements
 from .params import DEFAULT_BOUNDS, StackParameters
-from .result import BoundWarning, CorrelationWarning, FitResult
+from .result import BoundWarning, CorrelationWarning, FitQualityWarning, FitResult
 from .solve import fit
 from .design import design, DesignResult
 from .features import fit_features, fit_features_model, model_features, spectral_features
 
 __all__ = ["fit", "Measurement", "as_measurements", "StackParameters", "DEFAULT_BOUNDS", "FitResult",
-           "BoundWarning", "CorrelationWarning",
+           "BoundWarning", "CorrelationWarning", "FitQualityWarning",
            "design", "DesignResult", "fit_features", "fit_features_model", "model_features", "spectral_features",
            "fit_geometry", "DimpledModel"]
 

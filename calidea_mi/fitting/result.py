@@ -9,10 +9,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["FitResult", "BoundWarning", "CorrelationWarning", "uncertainties", "CORRELATED"]
+__all__ = ["FitResult", "BoundWarning", "CorrelationWarning", "FitQualityWarning", "uncertainties", "CORRELATED",
+           "CHI2_P_VALUE"]
 
 #: |correlation| above which two parameters are reported as trading off
 CORRELATED = 0.9
+#: a weighted fit whose chi^2 is less probable than this (chi^2 law with dof degrees of freedom)
+#: does not fit within the error bars: its uncertainties are scaled by sqrt(reduced chi^2)
+CHI2_P_VALUE = 1e-3
 
 
 class BoundWarning(UserWarning):
@@ -24,10 +28,18 @@ class CorrelationWarning(UserWarning):
     """Two fitted parameters trade off (|correlation| > 0.9): the data fix a combination."""
 
 
+class FitQualityWarning(UserWarning):
+    """The model does not fit within the data's error bars (an improbable chi^2): the
+    uncertainties were scaled up by sqrt(reduced chi^2) rather than returned too small."""
+
+
 def uncertainties(J: np.ndarray, residuals: np.ndarray, weighted: bool):
     """Covariance (P, P) from the weighted Jacobian at the optimum, cov = (J^T J)^-1, times the
     reduced chi^2 when the data carry no standard errors (then the noise is estimated from the
-    residuals). A direction the data cannot see (a zero singular value) gets infinite variance."""
+    residuals) or when the weighted chi^2 is improbable (p < ``CHI2_P_VALUE``: the model misses
+    the data by more than their error bars, e.g. its own Monte Carlo noise or a missing
+    parameter; the Birge ratio, never below 1). A direction the data cannot see (a zero
+    singular value) gets infinite variance."""
     n, P = J.shape
     dof = max(n - P, 1)
     chi2 = float(residuals @ residuals)
@@ -37,9 +49,16 @@ def uncertainties(J: np.ndarray, residuals: np.ndarray, weighted: bool):
     cov = (Vt.T * inv) @ Vt
     for k in np.nonzero(tiny)[0]:  # unconstrained directions
         cov += np.outer(Vt[k], Vt[k]) * 1e30
-    if not weighted:
-        cov = cov * chi2 / dof
+    if not weighted or chi2_improbable(chi2, dof):
+        cov = cov * max(chi2 / dof, 1.0 if weighted else 0.0)
     return cov, chi2, dof
+
+
+def chi2_improbable(chi2: float, dof: int) -> bool:
+    """Whether a chi^2 this large has probability below ``CHI2_P_VALUE`` for ``dof`` degrees of
+    freedom (the fit's weighted residuals are then not the data's noise alone)."""
+    from scipy.stats import chi2 as chi2_law
+    return bool(np.isfinite(chi2) and chi2_law.sf(chi2, max(dof, 1)) < CHI2_P_VALUE)
 
 
 def _correlation(cov):
@@ -98,6 +117,12 @@ class FitResult:
 
     def _warn(self) -> None:
         msgs = []
+        if self.weighted and chi2_improbable(self.chi2, self.dof):
+            msgs.append((FitQualityWarning, f"fit: the model misses the data by more than their error bars (reduced "
+                                            f"chi2 {self.reduced_chi2:.3g} on {self.dof} degrees of freedom): the "
+                                            f"uncertainties are scaled by sqrt({self.reduced_chi2:.3g}); for a dimpled "
+                                            f"model, more rays in the model (its own Monte Carlo noise) may be the "
+                                            f"cause"))
         for n in self.on_bound:
             msgs.append((BoundWarning, f"fit: {n} = {self.best[n]:.6g} sits on its bound; the optimum may lie "
                                        f"beyond it (widen bounds={{'{n}': (lo, hi)}}) and its uncertainty is not "
