@@ -1,6 +1,7 @@
 """``calidea demo``: the main job (README command one): the paper's stack, the dimpled shield
 measured at 15 and 45 degrees, a small sweep over incidence (its angle-wavelength map: the
-reverse iridescence as a picture), and a microscope image of it."""
+reverse iridescence as a picture), a microscope image of it, and the whole shield rendered with
+the macro-scale material (the dimpled surface's BRDF table)."""
 from __future__ import annotations
 
 import sys
@@ -11,7 +12,7 @@ import numpy as np
 from . import _common
 
 HELP = ("the main job: the paper's stack, spectra at 15 and 45 deg, a sweep over incidence and its "
-        "angle-wavelength map, a microscope image (into --out)")
+        "angle-wavelength map, a microscope image and the whole shield (into --out)")
 
 ANGLES_DEG = (15, 45)
 
@@ -21,7 +22,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default="out", metavar="FOLDER", help="output folder (default: out)")
     p.add_argument("--rays", default="262144", metavar="N", help="source rays per spectrum (default 2^18)")
     p.add_argument("--spp", default="32", metavar="N", help="samples per pixel of the image (default 32)")
-    p.add_argument("--no-image", action="store_true", help="skip the microscope image")
+    p.add_argument("--no-image", action="store_true", help="skip the microscope and shield images")
 
 
 def _outputs(out, image: bool) -> dict:
@@ -34,7 +35,7 @@ def _outputs(out, image: bool) -> dict:
         paths[f"plot_{theta}"] = out / f"spectrum_{theta}deg.png"
     if image:
         paths.update(exr=out / "microscope.exr", spectral_exr=out / "microscope_bands.exr",
-                     png=out / "microscope.png")
+                     png=out / "microscope.png", shield_exr=out / "shield.exr", shield_png=out / "shield.png")
     files.check_outputs({f"--out ({p.name})": p for p in paths.values()})
     paths["sweep"] = out / "sweep.zarr"      # a store (a folder): resumed, not overwritten
     return paths
@@ -65,6 +66,7 @@ def run(args) -> int:
     _small_sweep(paths)
     if not args.no_image:
         _image(paths, spp)
+        _shield(paths, spp)
     print(f"\nall outputs in {out}/ ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     return 0
 
@@ -77,6 +79,23 @@ def _image(paths: dict, spp: int) -> None:
     with files.output_lock(paths["exr"], "--out"):
         result = render_scene("microscope", spp=spp, progress=False)
         written = result.save(paths["exr"], spectral_exr=paths["spectral_exr"], png=paths["png"])
+    for kind, path in written.items():
+        print(f"  wrote {kind}: {path}")
+
+
+def _shield(paths: dict, spp: int) -> None:
+    """``scenes/shield.xml`` seen from above (the lamp 30 deg off the view), 320 x 240, with the
+    shipped coarse BRDF table: green-blue dips' light between the black bands, the flat ground's
+    yellow-green only near the lamp's mirror image."""
+    from .. import files
+    from ..render import render_scene
+
+    print("\n== 5. the whole shield, macro-scale material from the dips' BRDF table (Fig. 1)")
+    view = {"width": 320, "height": 240, "view_polar_deg": 0, "view_azimuth_deg": 0, "light_polar_deg": 30,
+            "light_azimuth_deg": 90}
+    with files.output_lock(paths["shield_exr"], "--out"):
+        result = render_scene("shield", spp=spp, params=view, progress=False)
+        written = result.save(paths["shield_exr"], png=paths["shield_png"], exposure_stops=2.0, tonemap="reinhard")
     for kind, path in written.items():
         print(f"  wrote {kind}: {path}")
 
