@@ -39,7 +39,7 @@ from ..validate import finite_number, one_of, whole_number
 from .detection import DetectorFrame
 from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
-from .rays import ILLUMINATIONS, SourceSampler
+from .rays import ILLUMINATIONS, SourceRays, SourceSampler
 from .sample import ForwardSample
 from .setup import Detector, Source
 from .spectrum import MeasuredSpectrum, merge_batches
@@ -323,13 +323,14 @@ class ForwardEngine:
         bar = _progress_bar(progress, per_batch * batches)
         n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
         try:
-            for b in range(batches):
-                totals, led = self._batch(per_batch, seed * 1000003 + b + 1, bar)
+            for group in self._batch_groups(batches, per_batch):
+                outs, led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
                 ledger.add(led)
-                results.append((totals / per_batch * self.node_weights).reshape(
-                    4, n_dir, n_bins, self.per_bin).sum(axis=3))
-                if on_batch is not None:
-                    on_batch(b, results, per_batch, ledger)
+                for b, totals in zip(group, outs):
+                    results.append((totals / per_batch * self.node_weights).reshape(
+                        4, n_dir, n_bins, self.per_bin).sum(axis=3))
+                    if on_batch is not None:
+                        on_batch(b, results, per_batch, ledger)
         except KeyboardInterrupt:
             partial = True
             if not results:
@@ -342,35 +343,61 @@ class ForwardEngine:
         return BinnedRun(np.array(results), ledger, n_rays, partial,
                          self._meta(len(results), n_rays, seed, t0, ledger, partial))
 
-    def _batch(self, n: int, seed: int, bar):
-        """One batch: per-node totals (4, direction bins, n_nodes) and its power ledger, in
-        bounded chunks."""
-        sampler = SourceSampler(self.source, self.sample, self.illumination, seed, stratify=self.stratify)
-        n_dir, fc = self.directions.direction_bins, self.flat_control
-        # per stratum (0: dips, 1: flat part) where the flat part is treated exactly
-        totals = np.zeros((4, n_dir, 1 if fc is None else 2, len(self.nodes)))
-        power = np.zeros(2)
+    def _batch_groups(self, batches: int, per_batch: int, max_bins: int = 64) -> list:
+        """Batches traced together: as many as fit in one chunk (a wavefront's ~40 events of
+        kernel launches are then paid once for all of them; each batch's sums stay its own,
+        its index riding along as one more bin) while the bins stay few (``max_bins``)."""
+        strata = 1 if self.flat_control is None else 2
+        together = min(self.chunk_rays // max(per_batch, 1), max_bins // (self.directions.direction_bins * strata))
+        together = max(1, together)
+        return [list(range(i, min(batches, i + together))) for i in range(0, batches, together)]
+
+    def _chunks(self, n: int, groups: int) -> list:
+        """Chunks of (batch in the group, rays): one batch over several chunks, or several
+        batches in one."""
+        if groups == 1:
+            return [[(0, min(self.chunk_rays, n - start))] for start in range(0, n, self.chunk_rays)]
+        return [[(g, n) for g in range(groups)]]
+
+    def _batches(self, n: int, seeds: list, bar):
+        """Batches of ``n`` rays (one per seed): per batch the per-node totals (4, direction
+        bins, n_nodes), and their power ledger, traced in bounded chunks."""
+        samplers = [SourceSampler(self.source, self.sample, self.illumination, s, stratify=self.stratify)
+                    for s in seeds]
+        n_dir, fc, G = self.directions.direction_bins, self.flat_control, len(seeds)
+        S = 1 if fc is None else 2     # per stratum (0: dips, 1: flat part) where the flat part is exact
+        totals = np.zeros((G, 4, n_dir, S, len(self.nodes)))
+        power = np.zeros((G, 2))
+        offsets = [int(np.random.default_rng(s).integers(self.flat_thinning)) for s in seeds]
         ledger = PowerLedger()
-        offset = int(np.random.default_rng(seed).integers(self.flat_thinning))
-        for start in range(0, n, self.chunk_rays):
-            rays = sampler.next(min(self.chunk_rays, n - start))
-            if fc is not None:
-                rays, offset = fc.thin(rays, self.flat_thinning, offset)
-                flat = fc.flat(rays)
-                w = np.ones(len(rays)) if rays.weight is None else rays.weight
-                power += (np.sum(w[~flat]), np.sum(w[flat]))
-            tree = self.tracer.trace(rays)
-            if fc is not None and len(tree.leaves):     # the stratum rides along as a second bin index
+        for chunk in self._chunks(n, G):
+            parts, labels = [], []
+            for g, count in chunk:
+                rays = samplers[g].next(count)
+                label = np.zeros(len(rays), dtype=np.uint32)
+                if fc is not None:
+                    rays, offsets[g] = fc.thin(rays, self.flat_thinning, offsets[g])
+                    flat = fc.flat(rays)
+                    w = np.ones(len(rays)) if rays.weight is None else rays.weight
+                    power[g] += (np.sum(w[~flat]), np.sum(w[flat]))
+                    label = flat.astype(np.uint32)
+                parts.append(rays)
+                labels.append(label + np.uint32(S * len(labels)))
+            tree = self.tracer.trace(SourceRays.concat(parts))
+            L = len(parts)
+            if L * S > 1 and len(tree.leaves):      # stratum and batch ride along as more bin indices
                 import drjit as dr
                 U = self.mi.UInt32
-                tree.leaves.bin = tree.leaves.bin * 2 + dr.gather(U, U(flat.astype(np.uint32)), tree.leaves.root)
-            totals += self.optics.binned_spectra(tree, totals.shape[1] * totals.shape[2]).reshape(totals.shape)
+                tree.leaves.bin = tree.leaves.bin * (L * S) + dr.gather(U, U(np.concatenate(labels)), tree.leaves.root)
+            part = self.optics.binned_spectra(tree, n_dir * L * S).reshape(4, n_dir, L, S, len(self.nodes))
+            for i, (g, count) in enumerate(chunk):
+                totals[g] += part[:, :, i]
+                if bar is not None:
+                    bar.update(count)
             ledger.add(tree.ledger)
-            if bar is not None:
-                bar.update(min(self.chunk_rays, n - start))
         if fc is None:
-            return totals[:, :, 0], ledger
-        return n * fc.combine(totals, power, n), ledger
+            return [t[:, :, 0] for t in totals], ledger
+        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], ledger
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
         """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already

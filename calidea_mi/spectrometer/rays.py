@@ -39,6 +39,18 @@ class SourceRays:
     def __len__(self) -> int:
         return len(self.origins_um)
 
+    @staticmethod
+    def concat(parts) -> "SourceRays":
+        """One chunk of several chunks' rays, in order (weights 1 where a part has none)."""
+        if len(parts) == 1:
+            return parts[0]
+        w = None
+        if any(p.weight is not None for p in parts):
+            w = np.concatenate([np.ones(len(p)) if p.weight is None else p.weight for p in parts])
+        cat = [np.concatenate([getattr(p, f) for p in parts]) for f in
+               ("origins_um", "directions", "shift_um", "e1", "S1", "S2")]
+        return SourceRays(*cat, w)
+
     def subset(self, keep, weight=None) -> "SourceRays":
         """The rays where ``keep``, with the given weights (or theirs)."""
         w = weight if weight is not None else (None if self.weight is None else self.weight[keep])
