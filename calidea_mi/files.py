@@ -70,17 +70,7 @@ def check_outputs(outputs: Mapping[str, Any]) -> dict[str, Path]:
         up = first_existing(parent)
         if not up.is_dir():
             raise OutputError(f"{name} {str(p)!r}: {str(up)!r} is a file, not a folder")
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise OutputError(f"{name} {str(p)!r}: cannot create its folder ({e.strerror})") from None
-        try:  # the real test (root passes os.access on read-only file systems such as /proc)
-            fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=parent)
-            os.close(fd)
-            os.unlink(probe)
-        except OSError as e:
-            raise OutputError(f"{name} {str(p)!r}: its folder {str(parent)!r} is not writable "
-                              f"({e.strerror})") from None
+        _writable_folder(name, p, parent, parent, "its folder")
         if p.exists() and not os.access(p, os.W_OK):
             raise OutputError(f"{name} {str(p)!r} exists and is not writable")
         key = p.resolve()
@@ -105,19 +95,24 @@ def check_output_folder(path: Any, name: str = "path") -> Path:
     up = first_existing(p.parent)
     if not up.is_dir():
         raise OutputError(f"{name} {str(p)!r} is under the file {str(up)!r}; give a folder")
+    _writable_folder(name, p, p.parent, p if p.exists() else p.parent, "the folder")
+    return p
+
+
+def _writable_folder(name: str, p: Path, parent: Path, where: Path, what: str) -> None:
+    """Create ``parent`` (refusing in one line naming ``name`` if it cannot be) and check that a
+    file can be written in ``where`` by writing one: the real test (root passes os.access on
+    read-only file systems such as /proc)."""
     try:
-        p.parent.mkdir(parents=True, exist_ok=True)
+        parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise OutputError(f"{name} {str(p)!r}: cannot create its folder ({e.strerror})") from None
-    where = p if p.exists() else p.parent
-    try:  # the real test (root passes os.access on read-only file systems)
+    try:
         fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=where)
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise OutputError(f"{name} {str(p)!r}: the folder {str(where)!r} is not writable "
-                          f"({e.strerror})") from None
-    return p
+        raise OutputError(f"{name} {str(p)!r}: {what} {str(where)!r} is not writable ({e.strerror})") from None
 
 
 def first_existing(path: Path) -> Path:

@@ -33,18 +33,13 @@ def register(variant: str | None = None) -> list[str]:
         return []
     mi = importlib.import_module(f"mitsuba.{variant}") if variant != mitsuba.variant() else mitsuba
     names = []
-    for name, module in PLUGINS.items():
-        if (variant, name) not in _registered:
-            cls = importlib.import_module(f"{__name__}.{module}").make(mi)
-            mi.register_bsdf(name, lambda props, cls=cls: cls(props))
-            _registered.add((variant, name))
-        names.append(name)
-    for name, module in SENSORS.items():
-        if (variant, name) not in _registered:
-            cls = importlib.import_module(f"{__name__}.{module}").make(mi)
-            mi.register_sensor(name, lambda props, cls=cls: cls(props))
-            _registered.add((variant, name))
-        names.append(name)
+    for table, register in ((PLUGINS, mi.register_bsdf), (SENSORS, mi.register_sensor)):
+        for name, module in table.items():
+            if (variant, name) not in _registered:
+                cls = importlib.import_module(f"{__name__}.{module}").make(mi)
+                register(name, lambda props, cls=cls: cls(props))
+                _registered.add((variant, name))
+            names.append(name)
     return names
 
 
