@@ -67,10 +67,18 @@ def _engine(sample, illumination="source", **options):
     return eng
 
 
-def _timed(eng, rays, seed=1):
-    t0 = time.perf_counter()
+def _cpu_s() -> float:
+    """CPU seconds of this process, all threads (Dr.Jit's workers included)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _timed(eng, rays, seed=1, cpu=False):
+    """Wall seconds of one run (and its CPU seconds with ``cpu``) and the run's spectrum."""
+    t0, c0 = time.perf_counter(), _cpu_s()
     res = eng.run(rays=rays, batches=8, seed=seed)
-    return time.perf_counter() - t0, res
+    wall, used = time.perf_counter() - t0, _cpu_s() - c0
+    return ((wall, used) if cpu else wall), res
 
 
 def _bare_cast(mi, eng, n):
@@ -97,35 +105,39 @@ def _phases(eng, n):
     import drjit as dr
     from calidea_mi.spectrometer.rays import SourceSampler
     sampler = SourceSampler(eng.source, eng.sample, eng.illumination, 11, stratify=eng.stratify)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     rays = sampler.next(n)
     if eng.flat_control is not None:
         rays, _ = eng.flat_control.thin(rays, eng.flat_thinning, 0)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), _cpu_s()
     tree = eng.tracer.trace(rays)
     dr.sync_thread()
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), _cpu_s()
     eng.optics.binned_spectra(tree, 1)
-    t3 = time.perf_counter()
+    t3, c3 = time.perf_counter(), _cpu_s()
     L = np.asarray(tree.leaves.n)
-    return {"source": t1 - t0, "tree": t2 - t1, "optics": t3 - t2}, tree.ledger.counts, np.bincount(L, minlength=4)
+    return ({"source": (t1 - t0, c1 - c0), "tree": (t2 - t1, c2 - c1), "optics": (t3 - t2, c3 - c2)},
+            tree.ledger.counts, np.bincount(L, minlength=4))
 
 
 def throughput(mi, quick):
     print("\n## throughput: cm.measure(15.0) defaults (the paper's beam, 20k smooth, Stokes, transmission)")
     eng = _engine(_sample(20000))
     rays = 2 ** 18 if quick else 2 ** 20
-    dt, res = _timed(eng, rays)
+    # a seed of its own: Dr.Jit's on-disk kernel cache must not hide a kernel compiled per chunk
+    (dt, cpu), res = _timed(eng, rays, seed=int(time.time()) % 100003 + 7, cpu=True)
     rate = rays / dt
     ev = res.meta["n_ray_events"]
     bare = _bare_cast(mi, eng, 2 ** 18)
-    print(f"{rays} rays in {dt:.2f} s: {rate:.3g} source rays/s ({rate / TARGET_RATE:.2f} x the 5e5 target); "
+    print(f"{rays} rays in {dt:.2f} s wall, {cpu:.2f} s CPU ({cpu / dt:.2f} cores busy): {rate:.3g} source rays/s "
+          f"({rate / TARGET_RATE:.2f} x the 5e5 target; {rays / cpu:.3g} per CPU-second); "
           f"{ev / rays:.2f} ray-events per source ray, {ev / dt:.3g} ray-events/s")
     print(f"bare Mitsuba ray cast on the same mesh: {bare:.3g} rays/s; one ray-event costs {bare / (ev / dt):.1f} "
           f"bare casts (stretch: <= 2); source rays/s = {rate / bare:.3f} x the bare cast rate")
     ph, counts, by_n = _phases(eng, 2 ** 18)
-    total = sum(ph.values())
-    print(f"phases of one 2^18-ray chunk: " + ", ".join(f"{k} {v:.2f} s ({v / total:.0%})" for k, v in ph.items())
+    total = sum(w for w, _ in ph.values())
+    print(f"phases of one 2^18-ray chunk (wall, CPU): " + ", ".join(f"{k} {w:.2f} s ({w / total:.0%}), {c:.2f} s"
+                                                                   for k, (w, c) in ph.items())
           + f"; {counts['events']} events, {counts['ray_events']} ray-events; detected paths by bounces 1/2/3+: "
           f"{by_n[1]}/{by_n[2]}/{by_n[3:].sum()}")
     rays_small = rays // 4

@@ -51,6 +51,9 @@ __all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", 
 CHUNK_RAYS = 2 ** 18
 #: Largest unaccounted share of the source power (float32 intensities, float64 sums).
 BALANCE_TOLERANCE = 1e-4
+#: Widest bin [nm] whose two wavelength nodes ``split_nodes`` shares out between multi-bounce
+#: paths (0.6 nm apart they are nearly one; 10-nm bins: +6 % error bars at the same rays).
+SPLIT_MAX_BIN_NM = 2.0
 #: Response tables kept per process (read-only once built; each up to a few hundred MB).
 TABLE_CACHE_SIZE = 2
 _TABLE_CACHE: OrderedDict = OrderedDict()
@@ -59,7 +62,7 @@ _TABLE_CACHE: OrderedDict = OrderedDict()
 #: Options that make a run the plain sum over ``SourceSampler``'s rays, every ray traced (no flat
 #: control variate, thinning or cell strata): what a replay of the sampler's rays (e.g. the
 #: recorded paths of :mod:`calidea_mi.fitting.paths`) reproduces to float rounding.
-PLAIN_SAMPLING = {"flat_control": False, "flat_thinning": 1, "stratify": False}
+PLAIN_SAMPLING = {"flat_control": False, "flat_thinning": 1, "stratify": False, "split_nodes": False}
 
 
 class AccuracyWarning(UserWarning):
@@ -138,6 +141,10 @@ class ForwardEngine:
         over the cell, weighted by how often the footprint covers each point: the same
         expectation, :class:`~calidea_mi.spectrometer.rays.SourceSampler`); else over the
         beam's cross-section.
+    split_nodes : bool
+        With two wavelength nodes per bin and bins up to ``SPLIT_MAX_BIN_NM`` wide: evaluate
+        each multi-bounce path at one of them (by its source ray), weighted 2 (unbiased; half
+        the multi-bounce optics, error bars the same to 1e-4 at 1-nm bins).
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
@@ -145,7 +152,7 @@ class ForwardEngine:
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
                  chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
-                 stratify: bool = True, progress: bool = False):
+                 stratify: bool = True, split_nodes: bool = True, progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
@@ -179,8 +186,11 @@ class ForwardEngine:
         self.tracer = TreeTracer(mi, sample, self.directions, self._band_mean, eta,
                                  transmission=self.transmission, max_bounces=self.max_bounces,
                                  collapse=self.collapse, max_events=self.max_events)
+        self.split_nodes = (bool(split_nodes) and self.per_bin == 2
+                            and float(np.max(np.diff(detector.bins.edges))) <= SPLIT_MAX_BIN_NM)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
-                                 detector.analyzer_deg, table_bound=self.table_bound)
+                                 detector.analyzer_deg, table_bound=self.table_bound,
+                                 node_split=2 if self.split_nodes else 1, max_bounces=self.max_bounces)
         self.flat_control = FlatControl.build(self) if flat_control else None
         self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
         self.stratify = bool(stratify)
@@ -423,6 +433,7 @@ class ForwardEngine:
                 "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
                 "exact_tables": len(self.exact_tables), "partial": partial,
                 "flat_share": None if self.flat_control is None else self.flat_control.share,
+                "split_nodes": self.split_nodes,
                 "stratified": self.stratify and SourceSampler(self.source, self.sample, self.illumination, 0,
                                                               stratify=True).strata is not None}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})

@@ -40,11 +40,22 @@ class PathOptics:
         2 if back-side (substrate) hits have their own table, 1 if no light gets inside.
     polarization : {"stokes", "average"}
     analyzer_deg : float or None
+    node_split : {1, 2}
+        2: each multi-bounce path is evaluated at one of the two (equal-weight) nodes of every
+        bin (by its source ray's number, alternating from bin to bin), weighted 2 (unbiased:
+        half the work, a little noise where the two nodes differ).
+    max_bounces : int
+        The engine's longest path (the unrolled hits of the longest group).
     """
 
     def __init__(self, mi, table, exact_tables, sides: int, polarization: str, analyzer_deg,
-                 chunk_elems: int = 2 ** 23, table_bound: float = 1e-4):
+                 chunk_elems: int = 2 ** 23, table_bound: float = 1e-4, node_split: int = 1, max_bounces: int = 64):
         self.mi, self.table = mi, table
+        if node_split not in (1, 2) or table.values.shape[1] % node_split:
+            raise ValueError(f"node_split must be 1 or 2 and divide the {table.values.shape[1]} wavelength nodes, "
+                             f"got {node_split!r}")
+        #: multi-bounce paths are evaluated at one node of every ``node_split`` (weighted so)
+        self.node_split, self.max_bounces = int(node_split), int(max_bounces)
         self.exact_tables = set(exact_tables)
         self.sides, self.polarization, self.analyzer_deg = sides, polarization, analyzer_deg
         self.n_nodes = table.values.shape[1]
@@ -87,7 +98,8 @@ class PathOptics:
         for group, lo, hi in ((2, 2, 2), (3, 3, 4), (3, 5, 8), (3, 9, 1 << 30)):
             sel = np.nonzero((L >= lo) & (L <= hi))[0]
             if len(sel):
-                totals[group] += self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins)
+                totals[group] += self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins,
+                                                    min(hi, self.max_bounces))
         totals[0] = totals[1] + totals[2] + totals[3]
         return totals
 
@@ -227,65 +239,78 @@ class PathOptics:
             chain_back.append(dr.gather(U, tree.records.parent, prev, prev != NO_RECORD))
         return chain_back
 
-    def _multi_bounce(self, tree: RayTree, sel, n_dir: int) -> np.ndarray:
-        """(n_dir, n_nodes) sum over the selected leaves (two or more bounces), path by path,
-        per node chunk."""
+    def _multi_bounce(self, tree: RayTree, sel, n_dir: int, hi: int) -> np.ndarray:
+        """(n_dir, n_nodes) sum over the selected leaves (two or more bounces, at most ``hi``),
+        path by path, per chunk of node slots (:meth:`_slots`). Every size, count and offset
+        enters the kernels as an opaque value and the unrolled hits as a power of two: the
+        kernels compile once per process, not once per chunk (~1 s per chunk before)."""
         import drjit as dr
         mi = self.mi
-        U = mi.UInt32
+        U, F = mi.UInt32, mi.Float
         M = dr.width(sel)
         L = dr.gather(U, tree.leaves.n, sel)
-        kmax = int(dr.max(L)[0])
+        L_max = int(dr.max(L)[0])
+        kmax = min(hi, max(2, 1 << (L_max - 1).bit_length()))
         chain = concat(mi, self._record_chains(tree, sel, kmax))   # index m * M + i: m steps back from leaf i
         dr.eval(chain)
         exact = _ExactRecords(self, tree, np.asarray(chain)) if self.exact_tables else None
         if exact is not None and not len(exact.pairs):
             exact = None
-        F = mi.Float
         root = dr.gather(U, tree.leaves.root, sel)
         stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
                    dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
         leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
         weight = (None if getattr(tree, "weight", None) is None
                   else dr.gather(F, F(np.asarray(tree.weight, dtype=np.float32)), root))
+        P = self.node_split
+        n_slots = self.n_nodes // P
+        parity = _path_parity(mi, tree, root) if P > 1 else None
         out = np.zeros((n_dir, self.n_nodes))
-        chunk = max(1, min(self.n_nodes, self.chunk_elems // M))
-        for start in range(0, self.n_nodes, chunk):
-            C = min(chunk, self.n_nodes - start)
-            values = exact.values(start, C) if exact is not None else None
-            I = self._chunk_intensity(tree, sel, L, chain, kmax, start, C, M, stokes0, exact, values)
+        chunk = max(1, min(n_slots, self.chunk_elems // M))
+        for start in range(0, n_slots, chunk):
+            C = min(chunk, n_slots - start)
+            slot, leaf = _lane_split(mi, dr.arange(U, C * M), M)
+            side = (dr.gather(U, parity, leaf) + slot) & 1 if P > 1 else None     # which node of the bin
+            node = (dr.opaque(U, start) + slot) * P + (side if P > 1 else 0)
+            values = exact.values(start * P, C * P) if exact is not None else None
+            I = self._chunk_intensity(tree, sel, (L, leaf, node, dr.opaque(U, start * P)), chain, kmax, C * P, M,
+                                      stokes0, exact, values)
             if weight is not None:
-                I = I * dr.gather(F, weight, dr.arange(U, C * M) % M)
+                I = I * dr.gather(F, weight, leaf)
+            nodes = slice(start * P, (start + C) * P)
             # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
+            I = mi.Float64(I) * float(P)
+            dr.eval(I)                   # once, whatever the sums below
             if n_dir == 1:
-                out[0, start:start + C] = np.asarray(dr.block_sum(mi.Float64(I), M), dtype=np.float64)
+                sums = [np.asarray(dr.block_sum(dr.select(side == q, I, 0.0), M), dtype=np.float64)
+                        for q in range(P)] if P > 1 else [np.asarray(dr.block_sum(I, M), dtype=np.float64)]
+                out[0, nodes] = np.stack(sums, axis=1).ravel()
                 continue
-            idx = dr.arange(U, C * M)
-            acc = dr.zeros(mi.Float64, C * n_dir)
-            dr.scatter_reduce(dr.ReduceOp.Add, acc, mi.Float64(I), (idx // M) * n_dir + dr.gather(U, leaf_bin, idx % M))
-            out[:, start:start + C] = np.asarray(acc, dtype=np.float64).reshape(C, n_dir).T
+            acc = dr.zeros(mi.Float64, C * P * n_dir)
+            dr.scatter_reduce(dr.ReduceOp.Add, acc, I, (node - dr.opaque(U, start * P)) * n_dir + dr.gather(U, leaf_bin, leaf))
+            out[:, nodes] = np.asarray(acc, dtype=np.float64).reshape(C * P, n_dir).T
         return out
 
-    def _chunk_intensity(self, tree, sel, L, chain, kmax, start, C, M, stokes0, exact, exact_values):
-        """Detected intensity of every (node in [start, start + C), path) pair."""
+    def _chunk_intensity(self, tree, sel, lanes, chain, kmax, C, M, stokes0, exact, exact_values):
+        """Detected intensity of every (node, path) lane; ``lanes`` = (bounce counts of the
+        paths, each lane's path and node, the chunk's first node); ``C`` nodes in the chunk."""
         import drjit as dr
         mi = self.mi
         F, U = mi.Float, mi.UInt32
-        idx = dr.arange(U, C * M)
-        node = start + idx // M
-        leaf = idx % M
+        L, leaf, node, first = lanes
         Lr = dr.gather(U, L, leaf)
-        S = [dr.full(F, 1.0, C * M), dr.gather(F, stokes0[0], leaf), dr.gather(F, stokes0[1], leaf),
-             dr.zeros(F, C * M)]
+        n = dr.width(leaf)
+        S = [dr.full(F, 1.0, n), dr.gather(F, stokes0[0], leaf), dr.gather(F, stokes0[1], leaf), dr.zeros(F, n)]
         rec = tree.records
+        Mo = dr.opaque(U, M)
         for b in range(kmax):
             act = b < Lr
-            r = dr.gather(U, chain, dr.select(act, Lr - 1 - b, 0) * M + leaf, act)
+            r = dr.gather(U, chain, dr.select(act, Lr - 1 - b, 0) * Mo + leaf, act)
             cos = dr.gather(F, rec.cos, r, act)
             tid, branch = self.table_id(dr.gather(U, rec.flags, r, act))
             A, B, re, im = self.table.lookup_node_drjit(node, cos, tid, range(4), 4 * branch)
             if exact is not None:
-                A, B, re, im = exact.replace(r, node - start, C, branch, exact_values, (A, B, re, im), act)
+                A, B, re, im = exact.replace(r, node - first, dr.opaque(U, C), branch, exact_values, (A, B, re, im), act)
             if self.polarization == "average":
                 S[0] = dr.select(act, 0.5 * (A + B) * S[0], S[0])
                 continue
@@ -298,6 +323,27 @@ class PathOptics:
         r1, r2 = rotate_stokes(S[1], S[2], dr.gather(F, tree.leaves.c2, gl), dr.gather(F, tree.leaves.s2, gl))
         psi = math.radians(self.analyzer_deg)
         return 0.5 * (S[0] + math.cos(2 * psi) * r1 + math.sin(2 * psi) * r2)
+
+
+def _path_parity(mi, tree: RayTree, root):
+    """Per path (source ray ``root``), 0 or 1: which node of the first bin it is evaluated at
+    (then alternating from bin to bin). From the source ray's number in its batch where the
+    tree has it (the same whatever the chunking), else from the path's place in the group."""
+    import drjit as dr
+    U = mi.UInt32
+    index = getattr(tree, "index", None)
+    if index is None:
+        return dr.arange(U, dr.width(root)) & 1
+    return dr.gather(U, U((np.asarray(index) & 1).astype(np.uint32)), root)
+
+
+def _lane_split(mi, idx, m: int):
+    """(idx // m, idx % m) with ``m`` opaque and no integer division (LLVM has no vector one):
+    the quotient from (idx + 1/2) / m in float64, exact for idx < 2^32."""
+    import drjit as dr
+    U = mi.UInt32
+    q = U(dr.floor((mi.Float64(idx) + 0.5) * dr.opaque(mi.Float64, 1.0 / m)))
+    return q, idx - q * dr.opaque(U, m)
 
 
 def fast_exact_channels(stack, wavelength_nm, cos_theta):
@@ -316,20 +362,28 @@ def fast_exact_channels(stack, wavelength_nm, cos_theta):
         return None
 
 
-def _dr_exact(stack, wl, c, evaluate_numpy, names, chunk: int = 2 ** 18) -> np.ndarray:
-    """Exact float64 channels through the Dr.Jit kernel, in fixed-size padded chunks (the
-    recorded kernel replays for one size)."""
+#: Sizes of the exact kernel's padded chunks (the recorded kernel replays for one size; two
+#: keep the padding under 2^15 evaluations: 2^18 alone padded 74 000 to 262 144). Totals up to
+#: 2^12 are one chunk of 2^12.
+EXACT_STEPS = (2 ** 18, 2 ** 15)
+
+
+def _dr_exact(stack, wl, c, evaluate_numpy, names) -> np.ndarray:
+    """Exact float64 channels through the Dr.Jit kernel, in padded chunks of the
+    :data:`EXACT_STEPS` sizes (the largest that the rest fills, the smallest last)."""
     flat_wl, flat_ang = wl.ravel(), np.degrees(np.arccos(c.ravel()))
     size = flat_wl.size
-    step = 2 ** 12 if size <= 2 ** 12 else chunk
     out = np.empty((size, len(names)))
-    for start in range(0, size, step):
+    start = 0
+    while start < size:
+        step = 2 ** 12 if size <= 2 ** 12 else next((s for s in EXACT_STEPS if s <= size - start), EXACT_STEPS[-1])
         n = min(step, size - start)
         pad_wl, pad_ang = np.full(step, flat_wl[start]), np.zeros(step)
         pad_wl[:n], pad_ang[:n] = flat_wl[start:start + n], flat_ang[start:start + n]
         res = evaluate_numpy(stack, pad_wl, pad_ang, double=True, what="channels")
         for i, ch in enumerate(names):
             out[start:start + n, i] = res[ch][:n]
+        start += n
     return out.reshape(wl.shape + (len(names),))
 
 

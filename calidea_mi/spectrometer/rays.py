@@ -35,6 +35,8 @@ class SourceRays:
     S2: np.ndarray
     #: each ray's power in units of one source ray (None: 1), e.g. for a thinned stratum
     weight: np.ndarray | None = None
+    #: each ray's number in its batch's sequence (None: unknown), whatever the chunking
+    index: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.origins_um)
@@ -49,13 +51,14 @@ class SourceRays:
             w = np.concatenate([np.ones(len(p)) if p.weight is None else p.weight for p in parts])
         cat = [np.concatenate([getattr(p, f) for p in parts]) for f in
                ("origins_um", "directions", "shift_um", "e1", "S1", "S2")]
-        return SourceRays(*cat, w)
+        index = None if any(p.index is None for p in parts) else np.concatenate([p.index for p in parts])
+        return SourceRays(*cat, w, index)
 
     def subset(self, keep, weight=None) -> "SourceRays":
         """The rays where ``keep``, with the given weights (or theirs)."""
         w = weight if weight is not None else (None if self.weight is None else self.weight[keep])
         return SourceRays(self.origins_um[keep], self.directions[keep], self.shift_um[keep], self.e1[keep],
-                          self.S1[keep], self.S2[keep], w)
+                          self.S1[keep], self.S2[keep], w, None if self.index is None else self.index[keep])
 
 
 def _wrap(cell, xy):
@@ -65,10 +68,14 @@ def _wrap(cell, xy):
     import mitsuba as mi
     if mi.variant() is None or not dr.is_jit_v(mi.Float64):
         return cell.wrap(xy)
-    out = cell.wrap_drjit(mi.Float64, mi.Float64(xy[:, 0]), mi.Float64(xy[:, 1]))
+    from .tree import _aligned
+    F = mi.Float64
+    out = cell.wrap_drjit(F, F(_aligned(xy[:, 0], np.float64)), F(_aligned(xy[:, 1], np.float64)))
     dr.eval(out)
-    wx, wy, sx, sy = (np.asarray(v, dtype=np.float64) for v in out)
-    return np.column_stack([wx, wy]), np.column_stack([sx, sy])
+    wrapped, shift = np.empty((len(xy), 2)), np.empty((len(xy), 2))
+    for col, v in zip((wrapped[:, 0], wrapped[:, 1], shift[:, 0], shift[:, 1]), out):
+        col[:] = np.asarray(v, dtype=np.float64)
+    return wrapped, shift
 
 
 class SourceSampler:
@@ -80,14 +87,18 @@ class SourceSampler:
         self.source, self.sample, self.illumination = source, sample, illumination
         self.strata = _CellStrata.of(source, sample) if stratify and illumination == "source" else None
         self._sobol = qmc.Sobol(2 if self.strata is None else 3, scramble=True, seed=int(seed))
+        self._drawn = 0
 
     def next(self, n: int) -> SourceRays:
+        """The next ``n`` points of the batch's sequence as rays (numbered, ``SourceRays.index``)."""
         with warnings.catch_warnings():
             # Sobol's balance is best for power-of-2 batches; other sizes are still valid QMC
             warnings.filterwarnings("ignore", message="The balance properties of Sobol")
             u01 = self._sobol.random(n)
+        index = np.arange(self._drawn, self._drawn + n, dtype=np.int64)
+        self._drawn += n
         if self.strata is not None:
-            return self._stratified_rays(u01)
+            return self._stratified_rays(u01, index)
         if self.illumination == "cell":
             p, d = self._cell_rays(u01)
         else:
@@ -96,29 +107,43 @@ class SourceSampler:
         cell = self.sample.cell
         if cell is not None:
             p[:, :2], shift[:, :2] = _wrap(cell, p[:, :2])
-        e1 = self._reference_axes(d)
-        S1, S2 = self._stokes(d, e1)
-        return SourceRays(p, d, shift, e1, S1, S2)
+        if self.illumination == "cell" or self.source.focus_um is None:
+            _, e1, S1, S2 = self._collimated(n)
+        else:
+            e1 = self._reference_axes(d)
+            S1, S2 = self._stokes(d, e1)
+        return SourceRays(p, d, shift, e1, S1, S2, None, index)
 
-    def _stratified_rays(self, u01) -> SourceRays:
+    def _stratified_rays(self, u01, index) -> SourceRays:
         """The beam's rays drawn cell by cell (see :class:`_CellStrata`)."""
         xy, _ = _wrap(self.sample.cell, self._cell_rays(u01)[0][:, :2])
         shift, weight = self.strata.translate(xy, u01[:, 2])
         keep = weight > 0
-        xy, shift, weight = xy[keep], shift[keep], weight[keep]
+        xy, shift, weight, index = xy[keep], shift[keep], weight[keep], index[keep]
         n = len(xy)
-        d = np.broadcast_to(self.source.beam_direction, (n, 3)).copy()
-        p = np.column_stack([xy, np.full(n, self.sample.z_top_um)])
+        p = np.empty((n, 3))
+        p[:, :2], p[:, 2] = xy, self.sample.z_top_um
+        s3 = np.zeros((n, 3))
+        s3[:, :2] = shift
+        d, e1, S1, S2 = self._collimated(n)
+        return SourceRays(p, d, s3, e1, S1, S2, weight, index)
+
+    def _collimated(self, n: int):
+        """Directions, reference axes and (S1, S2) of ``n`` rays of the collimated beam: one
+        ray's, broadcast (read-only views: every ray of the beam has the same)."""
+        d = self.source.beam_direction[None, :].astype(np.float64)
         e1 = self._reference_axes(d)
         S1, S2 = self._stokes(d, e1)
-        return SourceRays(p, d, np.column_stack([shift, np.zeros(n)]), e1, S1, S2, weight)
+        return (np.broadcast_to(d, (n, 3)), np.broadcast_to(e1, (n, 3)), np.broadcast_to(S1, (n,)),
+                np.broadcast_to(S2, (n,)))
 
     def _cell_rays(self, u01):
         """Uniform over a primitive parallelogram of the lattice (it covers the cell once)."""
         a1, a2 = self.sample.cell.lattice_vectors_um
-        xy = self.sample.cell.center_um + (u01[:, :1] - 0.5) * a1 + (u01[:, 1:] - 0.5) * a2
-        d = np.broadcast_to(self.source.beam_direction, (len(u01), 3)).copy()
-        return np.column_stack([xy, np.full(len(u01), self.sample.z_top_um)]), d
+        p = np.empty((len(u01), 3))
+        p[:, :2] = self.sample.cell.center_um + (u01[:, :1] - 0.5) * a1 + (u01[:, 1:] - 0.5) * a2
+        p[:, 2] = self.sample.z_top_um
+        return p, np.broadcast_to(self.source.beam_direction.astype(np.float64), (len(u01), 3))
 
     def _beam_rays(self, u01):
         """Over the source's hexagon or disk, collimated or aimed at the focal point, then
@@ -222,15 +247,17 @@ class _CellStrata:
         in one Dr.Jit kernel (float64) where a JIT variant is set, else NumPy."""
         import drjit as dr
         import mitsuba as mi
-        slack = self.offsets[None, :] - xy @ self.normals.T                  # (N, edges)
         nt = self.translates @ self.normals.T                                # (T, edges)
         if mi.variant() is not None and dr.is_jit_v(mi.Float64) and len(nt) <= KERNEL_TRANSLATES:
             F, I = mi.Float64, mi.Int32
-            sl = [F(slack[:, e]) for e in range(slack.shape[1])]
+            from .tree import _aligned       # aligned: the kernel compiles once (see there)
+            x, y = F(_aligned(xy[:, 0], np.float64)), F(_aligned(xy[:, 1], np.float64))
+            u = F(_aligned(u, np.float64))
+            sl = [float(h) - (x * float(a) + y * float(b)) for h, (a, b) in zip(self.offsets, self.normals)]
             count = I(0)
             for row in nt:
                 count += dr.select(_inside(sl, row), 1, 0)
-            pick = dr.minimum(I(F(u) * F(count)), dr.maximum(count - 1, 0))
+            pick = dr.minimum(I(u * F(count)), dr.maximum(count - 1, 0))
             seen, sx, sy = I(0), F(0.0), F(0.0)
             for row, t in zip(nt, self.translates):
                 ins = _inside(sl, row)
@@ -241,6 +268,7 @@ class _CellStrata:
             shift = np.column_stack([np.asarray(sx), np.asarray(sy)])
             count = np.asarray(count)
         else:
+            slack = self.offsets[None, :] - xy @ self.normals.T              # (N, edges)
             inside = [np.all(row <= slack, axis=1) for row in nt]
             count = np.sum(inside, axis=0)
             pick = np.minimum((u * count).astype(np.int64), np.maximum(count - 1, 0))

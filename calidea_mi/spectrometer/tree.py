@@ -32,6 +32,9 @@ NO_RECORD = 0xFFFFFFFF
 #: Where undetected power goes (band-mean), in the order of :class:`PowerLedger`.
 LOSSES = ("lost_down", "missed_sample", "missed_detector", "absorbed", "collapsed",
           "too_many_bounces", "unfinished")
+#: The fates of a ray at one event, by the code the event kernel gives it (0: it bounces, 6: it
+#: wraps into the cell; neither is booked).
+FATE_NAMES = ("", "detected", "missed_detector", "lost_down", "missed_sample", "too_many_bounces", "")
 
 
 @dataclass
@@ -150,6 +153,30 @@ class RayTree:
     ledger: PowerLedger
     #: each source ray's weight (NumPy), None: all 1
     weight: np.ndarray | None = None
+    #: each source ray's number in its batch (NumPy, ``SourceRays.index``), None: unknown
+    index: np.ndarray | None = None
+
+
+def _aligned(values, dtype) -> np.ndarray:
+    """A copy of ``values`` in 64-byte aligned memory. Dr.Jit reads NumPy arrays in place and
+    compiles its loads for their alignment: a source chunk at another alignment than the last
+    recompiled the event kernel (~0.2 s a chunk); aligned, it is compiled once."""
+    a = np.asarray(values)
+    buf = np.empty(a.size * np.dtype(dtype).itemsize + 64, dtype=np.uint8)
+    offset = (-buf.ctypes.data) % 64
+    out = buf[offset:offset + a.size * np.dtype(dtype).itemsize].view(dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
+def _segment(mi, lane, n, segments: int):
+    """(segment, index in it) of lanes over ``segments`` back-to-back arrays of ``n`` rays
+    (no integer division: LLVM has no vector one, and a scalarised one cost 60 ns a lane)."""
+    import drjit as dr
+    seg = mi.UInt32(0)
+    for k in range(1, segments):
+        seg += dr.select(lane >= n * k, mi.UInt32(1), mi.UInt32(0))
+    return seg, lane - seg * n
 
 
 def _collect(mi, cls, parts: dict):
@@ -195,7 +222,7 @@ class TreeTracer:
         weight = getattr(rays, "weight", None)
         ledger.source = float(np.sum(weight, dtype=np.float64)) if weight is not None else float(len(rays))
         return RayTree(_collect(mi, BounceRecords, records), _collect(mi, Leaves, leaves),
-                       rays.S1, rays.S2, len(rays), ledger, weight)
+                       rays.S1, rays.S2, len(rays), ledger, weight, getattr(rays, "index", None))
 
     def _front(self, rays) -> RayFront:
         import drjit as dr
@@ -204,15 +231,19 @@ class TreeTracer:
         V, U = mi.Vector3f, mi.UInt32
 
         def vec(a):
-            return V(*(np.ascontiguousarray(a.T, dtype=np.float32)))
+            return V(*(mi.Float(_aligned(a[:, c], np.float32)) for c in range(3)))
 
         return RayFront(o=vec(rays.origins_um), d=vec(rays.directions), e1=vec(rays.e1), shift=vec(rays.shift_um),
                         root=dr.arange(U, n), parent=dr.full(U, NO_RECORD, n), k=dr.zeros(U, n),
                         intensity=dr.full(mi.Float, 1.0, n) if getattr(rays, "weight", None) is None
-                        else mi.Float(np.asarray(rays.weight, dtype=np.float32)))
+                        else mi.Float(_aligned(rays.weight, np.float32)))
 
     # ------------------------------------------------------------------ one event
     def _event(self, f: RayFront, records, leaves, ledger):
+        """One event: intersect, wrap, detect, split; book the fates; the next front.
+        One kernel evaluates every per-ray quantity (the intersection included); the fates are
+        booked from three arrays on the host, and the successors and wrapped rays are compacted
+        by one ``dr.compress`` into one gather kernel (a few kernels per event, not ~170)."""
         import drjit as dr
         mi = self.mi
         s = self.sample
@@ -230,24 +261,54 @@ class TreeTracer:
         hit_info = self._hit(f, si, hit)
         branches = self._branches(f, si, hit_info)
         down = ~hit & ~wrap & (f.d.z <= 0)
-        fates = {"lost_down": down & (f.k > 0), "missed_sample": down & (f.k == 0),
-                 "missed_detector": escape & ~got, "too_many_bounces": hit & (f.k >= self.max_bounces),
-                 "detected": got}
-        # one kernel evaluates every per-ray quantity of the event (the intersection included);
-        # the reductions and compactions below then only read evaluated arrays
-        dr.eval(fates, leaf_c2, leaf_s2, leaf_bin, wrap, o_wrap, T_wrap, hit_info, branches)
-        flux, counts = self._book(f, fates, hit_info, branches)
-        dr.eval(flux, counts)
-        for k, v in flux.items():
-            ledger.flux[k] += float(v[0])
-        for k, v in counts.items():
-            ledger.counts[k] += int(v[0])
+        code, powers = self._fates(f, hit, escape, got, down, hit_info, branches)
+        dr.eval(code, powers, got, leaf_c2, leaf_s2, leaf_bin, wrap, o_wrap, T_wrap, hit_info, branches)
+        n_wrap = self._book(np.asarray(code), np.asarray(f.intensity), [np.asarray(p) for p in powers], ledger)
         self._leaves(f, got, (leaf_c2, leaf_s2, leaf_bin), leaves)
-        succ = self._successors(f, hit_info, branches, records)
-        wi = dr.compress(wrap)
-        if dr.width(wi):
-            succ.append(f.take(mi, wi, o=o_wrap, shift=f.shift + T_wrap))
-        return RayFront.concat(mi, succ) if succ else None
+        return self._next_front(f, hit_info, branches, (wrap, o_wrap, T_wrap), n_wrap, records)
+
+    def _fates(self, f: RayFront, hit, escape, got, down, h: dict, branches: list):
+        """Per ray: a fate code (bits 0-2: :data:`FATE_NAMES` index; bits 3-4: collapsed
+        successors; bit 5: split into two successors) and the float32 powers the ledger needs
+        (collapsed, absorbed and, without a transmitted lobe, refracted into the substrate)."""
+        import drjit as dr
+        U = self.mi.UInt32
+        bounce = h["bounce"]
+        code = dr.select(hit, dr.select(f.k < self.max_bounces, U(0), U(5)), U(6))
+        code = dr.select(escape, dr.select(got, U(1), U(2)), code)
+        code = dr.select(down, dr.select(f.k > 0, U(3), U(4)), code)
+        n_coll = U(0)
+        collapsed = 0.0
+        for ok, _, w, _, _ in branches:
+            lost = bounce & ~ok & (w > 0)
+            n_coll += dr.select(lost, U(1), U(0))
+            collapsed += dr.select(lost, w, 0.0)
+        code |= n_coll << 3
+        if self.transmission:
+            code |= dr.select(branches[0][0] & branches[1][0], U(32), U(0))
+        # light the stack absorbs, and (no transmitted lobe) light refracted into the substrate
+        powers = [dr.select(bounce, collapsed, 0.0), dr.select(bounce, f.intensity * (1.0 - h["R"] - h["T"]), 0.0)]
+        if not self.transmission:
+            powers.append(dr.select(bounce, f.intensity * h["T"], 0.0))
+        return code, powers
+
+    def _book(self, code, intensity, powers, ledger) -> int:
+        """Book one event's fates (float64 sums on the host); returns the wrapped rays' count."""
+        fate = code & 7
+        flux = np.bincount(fate, weights=intensity.astype(np.float64), minlength=7)
+        count = np.bincount(fate, minlength=7)
+        for i, name in enumerate(FATE_NAMES):
+            if name:
+                ledger.flux[name] += float(flux[i])
+                ledger.counts[name] += int(count[i])
+        ledger.flux["collapsed"] += float(np.sum(powers[0], dtype=np.float64))
+        ledger.flux["absorbed"] += float(np.sum(powers[1], dtype=np.float64))
+        if not self.transmission:
+            ledger.flux["lost_down"] += float(np.sum(powers[2], dtype=np.float64))
+        ledger.counts["collapsed"] += int(np.sum((code >> 3) & 3))
+        if self.transmission:
+            ledger.counts["split"] += int(np.count_nonzero(code & 32))
+        return int(count[6])
 
     def _hit(self, f: RayFront, si, hit) -> dict:
         """Local frame of each hit: |cos|, side, the rotation into its s axis, and flags."""
@@ -290,25 +351,6 @@ class TreeTracer:
                         h["p"] - h["eps"] * h["n_f"]))
         return out
 
-    def _book(self, f: RayFront, fates: dict, h: dict, branches: list):
-        """Band-mean fluxes and counts of this event's fates (unevaluated Dr.Jit sums)."""
-        import drjit as dr
-        mi = self.mi
-        F64 = mi.Float64
-        bounce = h["bounce"]
-        collapsed = sum(dr.select(bounce & ~ok & (w > 0), w, 0.0) for ok, _, w, _, _ in branches)
-        flux = {k: dr.sum(F64(dr.select(m, f.intensity, 0.0))) for k, m in fates.items()}
-        flux["collapsed"] = dr.sum(F64(dr.select(bounce, collapsed, 0.0)))
-        # light the stack absorbs, and (no transmitted lobe) light refracted into the substrate
-        flux["absorbed"] = dr.sum(F64(dr.select(bounce, f.intensity * (1.0 - h["R"] - h["T"]), 0.0)))
-        if not self.transmission:
-            flux["lost_down"] += dr.sum(F64(dr.select(bounce, f.intensity * h["T"], 0.0)))
-        counts = {k: dr.count(m) for k, m in fates.items()}
-        counts["collapsed"] = sum(dr.count(bounce & ~ok & (w > 0)) for ok, _, w, _, _ in branches)
-        if self.transmission:
-            counts["split"] = dr.count(branches[0][0] & branches[1][0])
-        return flux, counts
-
     def _leaves(self, f: RayFront, got, detected, leaves: dict) -> None:
         import drjit as dr
         mi = self.mi
@@ -319,25 +361,56 @@ class TreeTracer:
                            ("bin", direction_bin)):
                 leaves[key].append(_take(mi, v, gi))
 
-    def _successors(self, f: RayFront, h: dict, branches: list, records: dict) -> list:
+    def _next_front(self, f: RayFront, h: dict, branches: list, wrapped, n_wrap: int, records: dict):
+        """The next front, in the order reflected, transmitted, wrapped (each in ray order):
+        one ``dr.compress`` over the rays of every segment, then one gather kernel for the
+        front and one for the new bounce records (ids ``n_records + lane``). None if empty."""
         import drjit as dr
         mi = self.mi
         U = mi.UInt32
-        succ = []
-        for ok, d_new, int_new, fl, origin in branches:
-            sel = dr.compress(ok)
-            m = dr.width(sel)
-            if m == 0:
-                continue
-            ids = dr.opaque(U, self._n_records) + dr.arange(U, m)
-            self._n_records += m
-            for key, v in (("cos", h["cos_abs"]), ("flags", fl), ("c2", h["c2"]), ("s2", h["s2"]),
-                           ("parent", f.parent)):
-                records[key].append(_take(mi, v, sel))
-            nxt = f.take(mi, sel, o=origin, d=d_new, e1=h["s_ax"], intensity=int_new)
-            nxt.parent, nxt.k = ids, nxt.k + 1
-            succ.append(nxt)
-        return succ
+        wrap, o_wrap, T_wrap = wrapped
+        segs = [(ok, o, d, w) for ok, d, w, _, o in branches]
+        if o_wrap is not None:
+            segs.append((wrap, o_wrap, f.d, f.intensity))
+        n = dr.width(f.root)
+        N = dr.opaque(U, n)
+        lane = dr.arange(U, len(segs) * n)
+        seg, i = _segment(mi, lane, N, len(segs))
+        mask = dr.gather(mi.Bool, segs[0][0], i)
+        for k in range(1, len(segs)):
+            mask = dr.select(seg == k, dr.gather(mi.Bool, segs[k][0], i), mask)
+        sel = dr.compress(mask)
+        m = dr.width(sel)
+        if m == 0:
+            return None
+        n_split = m - (n_wrap if o_wrap is not None else 0)          # successors (new records)
+        seg, src = _segment(mi, sel, N, len(segs))
+        split = seg < len(branches)
+
+        def pick(k):       # field k (1: origin, 2: direction, 3: intensity) of each lane's segment
+            out = _take(mi, segs[0][k], src)
+            for j in range(1, len(segs)):
+                out = dr.select(seg == j, _take(mi, segs[j][k], src), out)
+            return out
+
+        shift = _take(mi, f.shift, src)
+        if o_wrap is not None:
+            shift = dr.select(split, shift, shift + _take(mi, T_wrap, src))
+        ids = dr.opaque(U, self._n_records) + dr.arange(U, m)
+        nxt = RayFront(o=pick(1), d=pick(2), e1=dr.select(split, _take(mi, h["s_ax"], src), _take(mi, f.e1, src)),
+                       shift=shift, root=_take(mi, f.root, src),
+                       parent=dr.select(split, ids, _take(mi, f.parent, src)),
+                       k=_take(mi, f.k, src) + dr.select(split, U(1), U(0)), intensity=pick(3))
+        if n_split:
+            r = dr.gather(U, sel, dr.arange(U, n_split))
+            rs, rsrc = _segment(mi, r, N, len(segs))
+            trans = dr.select(rs == 1, U(FLAG_TRANS), U(0))
+            for key, v in (("cos", _take(mi, h["cos_abs"], rsrc)), ("flags", _take(mi, h["flags"], rsrc) | trans),
+                           ("c2", _take(mi, h["c2"], rsrc)), ("s2", _take(mi, h["s2"], rsrc)),
+                           ("parent", _take(mi, f.parent, rsrc))):
+                records[key].append(v)
+            self._n_records += n_split
+        return nxt
 
     # ------------------------------------------------------------------ several stacks
     def _stack_index(self, si):

@@ -1,0 +1,59 @@
+"""The forward engine's speed levers change nothing a user can see beyond the error bars: the
+multi-bounce paths' shared wavelength nodes (``split_nodes``), and kernels that compile once,
+not once per chunk."""
+import numpy as np
+import pytest
+
+import calidea_mi as cm
+from calidea_mi.geometry import DimpleLattice
+from calidea_mi.spectrometer import Detector, ForwardEngine, ForwardSample, Source, SpectralBins
+
+NARROW = SpectralBins.uniform(500, 540, 1)         # 1-nm bins: two nodes 0.6 nm apart
+
+
+@pytest.fixture(scope="module")
+def paper_cell(jit):
+    return ForwardSample.from_lattice(DimpleLattice.paper(), cm.Stack.paper(), preset="paper")
+
+
+def test_split_nodes_moves_the_spectrum_by_a_fraction_of_its_error_bars(paper_cell):
+    """Each multi-bounce path at one of its bin's two nodes (weighted 2): the one-bounce part
+    is untouched, the total moves by well under its error bars, and the result still does
+    not depend on the chunk size (a path's node follows its source ray, not its chunk)."""
+    src = Source(incidence_deg=15.0)
+    on = ForwardEngine(paper_cell, src, Detector(bins=NARROW))
+    off = ForwardEngine(paper_cell, src, Detector(bins=NARROW), split_nodes=False)
+    assert on.split_nodes and not off.split_nodes
+    a, b = (e.run(rays=2 ** 14, batches=4, seed=5) for e in (on, off))
+    assert a.meta["split_nodes"] and not b.meta["split_nodes"]
+    np.testing.assert_array_equal(a.components["one_bounce"], b.components["one_bounce"])
+    assert np.any(a.components["two_bounce"] != b.components["two_bounce"])       # the lever acts
+    assert np.abs(a.values - b.values).max() <= 0.25 * b.stderr.max()
+    chunked = ForwardEngine(paper_cell, src, Detector(bins=NARROW), chunk_rays=1000).run(rays=2 ** 14, batches=4,
+                                                                                          seed=5)
+    np.testing.assert_allclose(chunked.values, a.values, rtol=1e-5, atol=1e-9)
+    # wide bins: the two nodes differ, the lever stays off
+    assert not ForwardEngine(paper_cell, src, Detector(bins=SpectralBins.uniform(500, 540, 10))).split_nodes
+
+
+def test_event_and_optics_kernels_compile_once_whatever_the_chunk(paper_cell):
+    """Every size, offset and count enters the kernels as an opaque value and the source rays
+    are uploaded aligned: a run of another size and seed launches no event or two-bounce
+    kernel whose code (hash) the first run had not compiled (before: the first event and every
+    multi-bounce group recompiled per chunk, ~1 s each)."""
+    import drjit as dr
+    eng = ForwardEngine(paper_cell, Source(incidence_deg=15.0), Detector(bins=NARROW))
+
+    def hashes(rays, seed):
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        try:
+            eng.run(rays=rays, batches=2, seed=seed)
+            return {k["hash"] for k in dr.kernel_history()
+                    if k.get("size", 0) >= 16 and 300 < (k.get("operation_count") or 0) < 700}
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+
+    first = hashes(2 ** 15, 1)
+    assert len(first) >= 3                        # the event kernels, the two-bounce group
+    assert hashes(2 ** 14 + 77, 2) <= first
