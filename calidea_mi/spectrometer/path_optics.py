@@ -22,6 +22,8 @@ from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
 
 __all__ = ["PathOptics", "fast_exact_channels"]
 
+#: Direction bins up to which the one-bounce histograms are dense matrices (more: sparse).
+DENSE_BINS = 64
 #: Stacks up to this many layers get their exact channels from an unrolled float64 Dr.Jit
 #: kernel (it compiles in about a second, once per stack and session); deeper ones from NumPy.
 FAST_EXACT_LAYERS = 32
@@ -188,12 +190,13 @@ class PathOptics:
         """(n_dir, n_nodes): sum over the paths of each direction bin of
         sum_c coef_c(path) channel_c(node, cos(path)). Many direction bins (a goniometer's
         hemisphere): the (bin, cos) histograms are sparse matrices (a dense one is n_dir x n_cos
-        per channel, whatever the number of paths)."""
+        per channel, whatever the number of paths); a few (the batches and strata of a run
+        ride along as bins): dense ones (a sparse product with a strided operand copied it)."""
         out = np.zeros((n_dir, self.n_nodes))
         chans = [c for c in range(4) if np.any(coef[c])]
         if t in self.exact_tables:
             u, inv = np.unique(cos, return_inverse=True)
-            if n_dir > 1:
+            if n_dir > DENSE_BINS:
                 from scipy.sparse import csc_matrix
                 weights = [csc_matrix((coef[c], (bins, inv.ravel())), shape=(n_dir, len(u))) for c in range(4)]
             else:
@@ -212,7 +215,7 @@ class PathOptics:
         from ..optics.table import grid_cell
         j, w = grid_cell(cos, n_cos)
         values = self.table.values[t]                                          # (nodes, cos, 8)
-        if n_dir > 1:
+        if n_dir > DENSE_BINS:
             from scipy.sparse import csr_matrix
             rows, cols = np.concatenate([bins, bins]), np.concatenate([j, j + 1])
             for c in chans:
@@ -253,18 +256,19 @@ class PathOptics:
         kmax = min(hi, max(2, 1 << (L_max - 1).bit_length()))
         chain = concat(mi, self._record_chains(tree, sel, kmax))   # index m * M + i: m steps back from leaf i
         dr.eval(chain)
-        exact = _ExactRecords(self, tree, np.asarray(chain)) if self.exact_tables else None
+        root = dr.gather(U, tree.leaves.root, sel)
+        P = self.node_split
+        parity = _path_parity(mi, tree, root) if P > 1 else None
+        exact = (_ExactRecords(self, tree, np.asarray(chain).reshape(kmax, M),
+                               None if parity is None else np.asarray(parity)) if self.exact_tables else None)
         if exact is not None and not len(exact.pairs):
             exact = None
-        root = dr.gather(U, tree.leaves.root, sel)
         stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
                    dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
         leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
         weight = (None if getattr(tree, "weight", None) is None
                   else dr.gather(F, F(np.asarray(tree.weight, dtype=np.float32)), root))
-        P = self.node_split
         n_slots = self.n_nodes // P
-        parity = _path_parity(mi, tree, root) if P > 1 else None
         out = np.zeros((n_dir, self.n_nodes))
         chunk = max(1, min(n_slots, self.chunk_elems // M))
         for start in range(0, n_slots, chunk):
@@ -389,9 +393,10 @@ def _dr_exact(stack, wl, c, evaluate_numpy, names) -> np.ndarray:
 
 class _ExactRecords:
     """Exact channels for the records of exact-evaluated tables that multi-bounce paths use:
-    one evaluation per distinct (table, cos), per node chunk."""
+    one evaluation per distinct (table, cos), per node chunk; with the paths' node ``parity``
+    (``node_split``), only at the nodes the paths through it are evaluated at."""
 
-    def __init__(self, optics: PathOptics, tree: RayTree, chain_np: np.ndarray):
+    def __init__(self, optics: PathOptics, tree: RayTree, chain_np: np.ndarray, parity=None):
         self.optics = optics
         used = np.unique(chain_np[chain_np != NO_RECORD])
         flags = np.asarray(tree.records.flags)[used]
@@ -411,14 +416,35 @@ class _ExactRecords:
         uid = np.full(dr_width(tree.records.cos), NO_RECORD, dtype=np.uint32)
         uid[used] = inv.astype(np.uint32).ravel()
         self.uid = optics.mi.UInt32(uid)
+        #: per pair, bit q set where a path of parity q goes through it (None: all nodes)
+        self.parities = None
+        if parity is not None:
+            bits = np.zeros(len(uid), dtype=np.uint8)
+            for q in (0, 1):
+                rec = chain_np[:, parity == q].ravel()
+                bits[rec[rec != NO_RECORD]] |= np.uint8(1 << q)
+            self.parities = np.zeros(len(pairs), dtype=np.uint8)
+            np.bitwise_or.at(self.parities, inv.ravel(), bits[used])
 
     def values(self, start: int, C: int):
         """Flat Float array (n_pairs, C, 8) of the exact channels at nodes [start, start + C)."""
         nodes = self.optics.table.wavelength_nm[start:start + C]
         out = np.zeros((len(self.pairs), C, 8))
+        n = np.arange(start, start + C)
+        # the node of slot n // 2 a path of parity q is evaluated at (see PathOptics._multi_bounce)
+        cols = [np.arange(C)] if self.parities is None else [np.nonzero((n & 1) == (((n >> 1) + q) & 1))[0]
+                                                             for q in (0, 1)]
         for t in np.unique(self.pairs[:, 0]).astype(int):
-            m = self.pairs[:, 0] == t
-            out[m] = self.optics.exact(t, nodes[None, :], self.pairs[m, 1][:, None])
+            rr, cc = [], []                   # the (pair, node) entries to evaluate: one call
+            for bits in ((None,) if self.parities is None else (1, 2, 3)):
+                rows = np.nonzero((self.pairs[:, 0] == t) & (True if bits is None else self.parities == bits))[0]
+                c = cols[0] if bits in (None, 1) else (cols[1] if bits == 2 else np.arange(C))
+                r2, c2 = np.meshgrid(rows, c, indexing="ij")
+                rr.append(r2.ravel())
+                cc.append(c2.ravel())
+            rr, cc = np.concatenate(rr), np.concatenate(cc)
+            if len(rr):
+                out[rr, cc] = self.optics.exact(t, nodes[cc], self.pairs[rr, 1])
         return self.optics.mi.Float(out.astype(np.float32).ravel())
 
     def replace(self, r, node_in_chunk, C, branch, values, table_values, active):
