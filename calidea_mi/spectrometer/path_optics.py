@@ -180,11 +180,33 @@ class PathOptics:
         tid, branch = self.table_id(np.asarray(tree.records.flags)[r])
         coef = self._one_bounce_coefficients(tree, sel, r)
         out = np.zeros((n_dir, self.n_nodes))
-        for key in np.unique(tid * 2 + branch):
-            t, b = divmod(int(key), 2)
-            m = (tid * 2 + branch) == key
-            out += self._weighted_channels(t, b, cos[m], [c[m] for c in coef], bins[m], n_dir)
+        for t in np.unique(tid):
+            m = tid == t
+            if t not in self.exact_tables and n_dir <= DENSE_BINS:     # both branches in one product
+                out += self._grid_histogram(int(t), cos[m], branch[m], [c[m] for c in coef], bins[m], n_dir)
+                continue
+            for b in np.unique(branch[m]):
+                mb = m & (branch == b)
+                out += self._weighted_channels(int(t), int(b), cos[mb], [c[mb] for c in coef], bins[mb], n_dir)
         return out
+
+    def _grid_histogram(self, t: int, cos, branch, coef, bins, n_dir: int) -> np.ndarray:
+        """(n_dir, n_nodes): :meth:`_weighted_channels` of a table ``t`` lookup for a few
+        direction bins, both branches at once: one histogram over (bin, cos node, channel) and
+        one product with the table's contiguous (nodes, cos x channels) rows (slicing one
+        channel out copied the strided table per channel)."""
+        from ..optics.table import grid_cell
+        n_cos = self.table.n_cos
+        j, w = grid_cell(cos, n_cos)
+        size = n_dir * n_cos * 8
+        hist = np.zeros(size)
+        for c in range(4):
+            if np.any(coef[c]):
+                base = (bins * n_cos + j) * 8 + 4 * branch + c
+                hist += (np.bincount(base, coef[c] * (1 - w), minlength=size)
+                         + np.bincount(base + 8, coef[c] * w, minlength=size))
+        rows = self.table.values[t].reshape(self.n_nodes, n_cos * 8)
+        return (rows @ hist.reshape(n_dir, n_cos * 8).T).T
 
     def _weighted_channels(self, t: int, branch: int, cos, coef, bins, n_dir: int) -> np.ndarray:
         """(n_dir, n_nodes): sum over the paths of each direction bin of
