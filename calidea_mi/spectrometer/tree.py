@@ -103,14 +103,6 @@ class RayFront:
     k: object
     intensity: object
 
-    def take(self, mi, idx, **replace) -> "RayFront":
-        vals = {f.name: replace.get(f.name, getattr(self, f.name)) for f in fields(self)}
-        return RayFront(**{k: _take(mi, v, idx) for k, v in vals.items()})
-
-    @staticmethod
-    def concat(mi, fronts) -> "RayFront":
-        return RayFront(**{f.name: concat(mi, [getattr(x, f.name) for x in fronts]) for f in fields(RayFront)})
-
 
 @dataclass
 class BounceRecords:
