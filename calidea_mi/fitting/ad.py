@@ -1,33 +1,33 @@
-"""Exact derivatives of a stack's response with respect to its free parameters: Dr.Jit
-forward-mode AD through the transfer-matrix solver (:func:`calidea_mi.optics.drjit_backend.stack_response`),
-one pass per parameter, float64 (LLVM).
+"""Exact derivatives of a stack's response with respect to all free parameters in one pass:
+the adjoint of the transfer-matrix recursion (:mod:`calidea_mi.optics.adjoint`: one forward
+and one backward sweep give every layer's d/d thickness and d/d eps), chained to the parameters
+through the Jacobian of :meth:`StackParameters.layer_values` (exact, small: per layer and
+parameter), in Dr.Jit float64 (LLVM).
 
-Parameter values enter as ``dr.opaque`` scalars, so every iteration of a fit replays the same
-kernels (no recompilation when the values change). Several segments (e.g. a model's front and
-back tables) go through one call: each pass scatters its channels into one Dr.Jit buffer per
-channel (allocated first: a scatter into a lazy or dirty buffer flushes the queue and splits the
-kernel), copied into NumPy once per pass, channel-major. Measured alternatives, not taken: reverse
-mode with one parameter copy per point gives every parameter's derivative in one pass, but in
-Dr.Jit 1.5 its ~10,000-operation kernel was not keyed the same from one call to the next (an
-~8 s LLVM compile on most calls); all tangents of one traced graph in one kernel ran no faster
-and compiled 8 s (2 tangents) to 44 s (4 tangents) per new stack (measured again with the
-buffers above: the same kernel time as two passes); float32 tangent passes (float64 primal)
-gave NaN derivatives and re-keyed kernels. Where a dimpled gradient's time goes (paper stack,
-2 stack parameters): each tangent pass runs a kernel of ~3.5x the primal's operations (7,072
-vs 1,998 for the front table) and ~3x its time, so the response's gradient costs ~6 forward
-responses; the path sums' gradient ~2.3 forward path sums.
+Values and every parameter's derivatives come out of one kernel per segment, whatever the number
+of parameters. Layer values and chain coefficients enter as ``dr.opaque`` scalars, so every
+iteration of a fit replays the same kernels (no recompilation when the values change). Several
+segments (e.g. a model's front and back tables) go through one call: each scatters its channels
+into one Dr.Jit buffer per output (allocated first: a scatter into a lazy or dirty buffer flushes
+the queue and splits the kernel), copied into NumPy once, channel-major.
+Replaced: Dr.Jit forward-mode AD, one tangent pass per parameter, each tangent kernel ~3.5x the
+primal's operations (a 2-parameter dimpled gradient cost ~4 forward passes); Dr.Jit 1.5's
+reverse mode re-keyed its kernel on most calls (an ~8 s compile each).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..optics.cmath import DrComplex
-from ..optics.drjit_backend import polarized_channels, stack_response
+from ..optics.adjoint import channel_derivatives, sweep
+from ..optics.cmath import DrComplex, DrJitOps
+from ..optics.drjit_backend import polarized_channels
+from ..optics.solver import solve
 
 __all__ = ["response_and_jacobian", "segments_and_jacobian", "STACK_FREE_EXCLUDED"]
 
 #: parameters that do not change the stack (applied to the spectrum by the models)
 STACK_FREE_EXCLUDED = ("scale", "background")
+CHANNELS = ("R_s", "R_p", "rr_re", "rr_im", "T_s", "T_p", "tt_re", "tt_im")
 
 
 def _float64():
@@ -37,21 +37,67 @@ def _float64():
     return Float64
 
 
-def _evaluate(params, xs, wl, cos, what: str, reverse: bool):
-    """Dr.Jit outputs (list of arrays) of one side of the stack for parameter values ``xs``."""
-    d, nk, _, _ = params.layer_values(xs)
-    stack = params.stack
-    nkd = {i: DrComplex(n, k) for i, (n, k) in nk.items()}
-    if reverse:
-        N = len(stack.layers)
-        stack, d = stack.reversed(), d[::-1]
-        nkd = {N - 1 - i: z for i, z in nkd.items()}
-    resp = stack_response(stack, wl, cos, thickness_nm=d, nk=nkd, double=True,
-                          transmission=(what == "polarized"))
-    if what == "R":
-        return [0.5 * (resp.R_s + resp.R_p)]
-    ch = polarized_channels(resp)
-    return [ch[k] for k in ("R_s", "R_p", "rr_re", "rr_im", "T_s", "T_p", "tt_re", "tt_im")]
+def _coefficients(params, x, active, order, opaque):
+    """Per active parameter, [(layer, d thickness / dx)] and [(layer, d eps / dx)] (eps = N^2,
+    d eps = 2 N (dn + i dk)) for the segment's layers ``order`` (its layer -> params' layer)."""
+    jd, jnk = params.layer_jacobian(x)
+    _, nk, _, _ = params.layer_values([float(v) for v in x])
+    coef_d, coef_eps = [], []
+    for j in active:
+        coef_d.append([(s, opaque(jd[i, j])) for s, i in enumerate(order) if jd[i, j] != 0])
+        ce = []
+        for s, i in enumerate(order):
+            if i in jnk:
+                c = 2.0 * complex(*nk[i]) * complex(jnk[i][0][j], jnk[i][1][j])
+                if c != 0:
+                    ce.append((s, DrComplex(opaque(c.real), opaque(c.imag))))
+        coef_eps.append(ce)
+    return coef_d, coef_eps
+
+
+def _segment(params, x, wl, cos, what: str, reverse: bool, active):
+    """Dr.Jit values (list of C arrays) of one side of the stack at ``x``, and per active
+    parameter the list of their derivatives (one graph: the adjoint sweep)."""
+    import drjit as dr
+    F = type(wl)
+
+    def opaque(v):
+        return dr.opaque(F, float(v))
+
+    stack = params.stack.reversed() if reverse else params.stack
+    N = len(stack.layers)
+    order = list(range(N))[::-1] if reverse else list(range(N))   # segment layer -> params layer
+    d, nk, _, _ = params.layer_values([float(v) for v in x])
+    cache = {}
+
+    def eps_of(material):
+        if id(material) not in cache:
+            z = material.nk_drjit(wl)
+            cache[id(material)] = z * z
+        return cache[id(material)]
+
+    eps_layers = []
+    for layer, i in zip(stack.layers, order):
+        z = DrComplex(opaque(nk[i][0]), opaque(nk[i][1])) if i in nk else None
+        eps_layers.append(z * z if z is not None else eps_of(layer.material))
+    d_layers = [opaque(d[i]) for i in order]
+    args = (2.0 * np.pi / wl, stack.incident.nk_drjit(wl).re, dr.clip(cos, 0.0, 1.0), eps_layers, d_layers,
+            eps_of(stack.substrate))
+    ops, polarized = DrJitOps(True), what == "polarized"
+    if active:
+        resp, der = sweep(ops, *args, transmission=polarized)
+    else:
+        resp, der = solve(ops, *args, transmission=polarized), None
+    if polarized:
+        ch = polarized_channels(resp)
+        values = [ch[k] for k in CHANNELS]
+    else:
+        values = [0.5 * (resp.R_s + resp.R_p)]
+    if not active:
+        return values, []
+    coef_d, coef_eps = _coefficients(params, x, active, order, opaque)
+    tt = (values[6], values[7]) if polarized else None
+    return values, channel_derivatives(resp, der, coef_d, coef_eps, tt)
 
 
 def response_and_jacobian(params, x, wavelength_nm, cos_theta, what: str = "R", reverse: bool = False,
@@ -81,8 +127,8 @@ def response_and_jacobian(params, x, wavelength_nm, cos_theta, what: str = "R", 
 
 def segments_and_jacobian(params, x, segments, what: str = "R", jacobian: bool = True):
     """:func:`response_and_jacobian` of several segments ``(wavelength_nm, cos_theta, reverse)``,
-    concatenated, channel-major: values (C, sum n) and jac (P, C, sum n) (or None); each pass
-    writes per channel into one Dr.Jit buffer (one kernel per segment), copied once into NumPy."""
+    concatenated, channel-major: values (C, sum n) and jac (P, C, sum n) (or None); values and
+    all derivatives of a segment in one kernel, written per output into one Dr.Jit buffer."""
     import drjit as dr
     F = _float64()
     U = dr.uint32_array_t(F)
@@ -93,33 +139,23 @@ def segments_and_jacobian(params, x, segments, what: str = "R", jacobian: bool =
         pts.append((F(wl), F(cos), bool(reverse), len(wl)))
     total = sum(p[3] for p in pts)
     active = [j for j, f in enumerate(params.free) if f not in STACK_FREE_EXCLUDED] if jacobian else []
-    jac = np.zeros((len(params.free), C, total)) if jacobian else None
     dr.eval()  # pending work of others must not merge into (and re-key) these kernels
-    values = None
-    for j in active or [None]:
-        # per channel one buffer for the values (first pass) and one for the tangent, allocated
-        # before the scatters (a scatter into a lazy or dirty buffer flushes the queue)
-        value_bufs = [dr.zeros(F, total) for _ in range(C)] if values is None else []
-        grad_bufs = [dr.zeros(F, total) for _ in range(C)] if j is not None else []
-        dr.make_opaque(*value_bufs, *grad_bufs)
-        offset = 0
-        for wl, cos, reverse, n in pts:
-            xs = [dr.opaque(F, float(v)) for v in x]
-            if j is not None:
-                dr.enable_grad(xs[j])
-            outs = [o + 0.0 * wl for o in _evaluate(params, xs, wl, cos, what, reverse)]
-            if j is not None:
-                dr.forward_from(xs[j])
-            idx = dr.opaque(U, offset) + dr.arange(U, n)
-            for c, o in enumerate(outs):
-                if value_bufs:
-                    dr.scatter(value_bufs[c], dr.detach(o), idx)
-                if grad_bufs:
-                    dr.scatter(grad_bufs[c], dr.grad(o), idx)
-            dr.eval(*value_bufs, *grad_bufs)  # one kernel per segment and pass
-            offset += n
-        if value_bufs:
-            values = np.stack([np.asarray(b) for b in value_bufs])
-        if grad_bufs:
-            np.stack([np.asarray(b) for b in grad_bufs], out=jac[j])
-    return values, jac
+    # one buffer per output, allocated before the scatters (a scatter into a lazy or dirty
+    # buffer flushes the queue)
+    bufs = [dr.zeros(F, total) for _ in range(C * (1 + len(active)))]
+    dr.make_opaque(*bufs)
+    offset = 0
+    for wl, cos, reverse, n in pts:
+        values, derivs = _segment(params, x, wl, cos, what, reverse, active)
+        idx = dr.opaque(U, offset) + dr.arange(U, n)
+        outs = values + [g for per_param in derivs for g in per_param]
+        for buf, o in zip(bufs, outs):
+            dr.scatter(buf, o + 0.0 * wl, idx)
+        dr.eval(*bufs)  # one kernel per segment
+        offset += n
+    arr = np.stack([np.asarray(b) for b in bufs]).reshape(1 + len(active), C, total)
+    if not jacobian:
+        return arr[0], None
+    jac = np.zeros((len(params.free), C, total))
+    jac[active] = arr[1:]
+    return arr[0], jac

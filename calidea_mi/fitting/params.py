@@ -153,6 +153,25 @@ class StackParameters:
                 nk[i] = (n, k)
         return d, nk, p.get("scale", 1.0), p.get("background", 0.0)
 
+    def layer_jacobian(self, x):
+        """d thickness_i / d x_j, (layers, P) [nm], and {layer: (d n_i / d x_j, d k_i / d x_j)}
+        ((P,) each) at ``x``, exact: :meth:`layer_values` is polynomial in ``x``, so a complex
+        step (x_j + i h, h = 1e-30) gives its derivatives to rounding, without a difference."""
+        x = np.asarray(x, dtype=np.float64)
+        h = 1e-30
+        P, N = len(x), len(self.stack.layers)
+        jd = np.zeros((N, P))
+        jnk = {}
+        for j in range(P):
+            xs = x.astype(complex)
+            xs[j] += 1j * h
+            d, nk, _, _ = self.layer_values(list(xs))
+            jd[:, j] = [complex(v).imag / h for v in d]
+            for i, (n, k) in nk.items():
+                jn, jk = jnk.setdefault(i, (np.zeros(P), np.zeros(P)))
+                jn[j], jk[j] = complex(n).imag / h, complex(k).imag / h
+        return jd, jnk
+
     def stack_at(self, x, repeats: int | None = None) -> Stack:
         """The :class:`Stack` of the vector ``x`` (NumPy floats)."""
         d, nk, _, _ = self.layer_values([float(v) for v in x])

@@ -37,7 +37,7 @@ import numpy as np
 
 from .cmath import NumpyOps
 
-__all__ = ["Response", "solve", "numpy_response", "start", "layer_step", "finish"]
+__all__ = ["Response", "solve", "numpy_response", "start", "layer_step", "layer_terms", "admittance_step", "finish"]
 
 
 @dataclass(frozen=True)
@@ -119,22 +119,32 @@ def layer_step(ops, k0, eps0, q0sq, eps, d, state, transmission: bool):
     """One layer of the recursion (permittivity ``eps``, thickness ``d``): the admittances
     below it become those on top of it (module docstring); ``state`` as :func:`start` gives it."""
     ys, yp, ps, pp, ys_sub, yp_sub = state
-    q = ops.sqrt_passive(eps - eps0 + q0sq)
-    k0d = k0 * d
-    x = ops.mul_i(q * (2.0 * k0d))
-    e1, ratio = ops.expm1_ratio(x)
-    one_plus_e = e1 + 2.0
-    g_s = ops.mul_i(ratio * (-2.0 * k0d))
-    q2g = q * q * g_s
-    inv_s = 1.0 / (one_plus_e + ys * g_s)
-    inv_p = 1.0 / (one_plus_e + yp * (g_s * eps))
-    ys = (ys * one_plus_e + q2g) * inv_s
-    yp = (yp * one_plus_e + q2g / eps) * inv_p
+    q, x, one_plus_e, g_s, _ = layer_terms(ops, k0, eps0, q0sq, eps, d)
+    inv_s, inv_p, ys, yp = admittance_step(ys, yp, eps, q, one_plus_e, g_s)
     if transmission:
         half = ops.exp(x * 0.5)
         ps = ps * (half * inv_s * 2.0)
         pp = pp * (half * inv_p * 2.0)
     return ys, yp, ps, pp, ys_sub, yp_sub
+
+
+def layer_terms(ops, k0, eps0, q0sq, eps, d):
+    """A layer's own terms: q, x = 2 i k0 q d, 1 + E, G_s = (1 - E) / q and (E - 1) / x
+    (module docstring)."""
+    q = ops.sqrt_passive(eps - eps0 + q0sq)
+    k0d = k0 * d
+    x = ops.mul_i(q * (2.0 * k0d))
+    e1, ratio = ops.expm1_ratio(x)
+    return q, x, e1 + 2.0, ops.mul_i(ratio * (-2.0 * k0d)), ratio
+
+
+def admittance_step(ys, yp, eps, q, one_plus_e, g_s):
+    """(1 / D_s, 1 / D_p, Y_s, Y_p) on top of a layer from the admittances ``ys``, ``yp`` below
+    it, D = (1 + E) + Y' G the Moebius map's denominator."""
+    q2g = q * q * g_s
+    inv_s = 1.0 / (one_plus_e + ys * g_s)
+    inv_p = 1.0 / (one_plus_e + yp * (g_s * eps))
+    return inv_s, inv_p, (ys * one_plus_e + q2g) * inv_s, (yp * one_plus_e + q2g / eps) * inv_p
 
 
 def finish(ops, n0, ys0, yp0, eps_sub, state, transmission: bool) -> Response:
