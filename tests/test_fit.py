@@ -151,6 +151,7 @@ def test_measurement_from_csv_and_bad_inputs(tmp_path):
 
 # ---------------------------------------------------------------- dimpled surface, recorded paths
 DIMPLED_RAYS = 2 ** 14
+BATCHES = 16  # the model's default: its paths are the engine's batches
 
 
 @pytest.fixture(scope="module")
@@ -197,8 +198,10 @@ def test_recorded_paths_give_the_engine_spectrum_of_another_stack(dimpled):
     spectra, _ = dimpled.bin_spectra(p, x, jacobian=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run = _engine_with(dimpled.engines[0], p.stack_at(x)).run(DIMPLED_RAYS, batches=1, seed=3)
+        run = _engine_with(dimpled.engines[0], p.stack_at(x)).run(DIMPLED_RAYS, batches=BATCHES, seed=3)
     np.testing.assert_allclose(spectra[0], run.values, rtol=1e-4, atol=1e-7)
+    _, _, per_batch = dimpled.bin_spectra(p, x, jacobian=False, per_batch=True)
+    np.testing.assert_allclose(per_batch[:, 0].std(axis=0, ddof=1) / np.sqrt(BATCHES), run.stderr, rtol=1e-3, atol=1e-8)
     for k, name in ((1, "one_bounce"), (2, "two_bounce"), (3, "three_plus")):
         np.testing.assert_allclose(spectra[k], run.components[name], rtol=1e-4, atol=1e-7)
     assert spectra[2].max() > 1e-3  # the two-bounce sideband is there to compare
@@ -215,7 +218,7 @@ def test_gradient_through_recorded_paths_equals_finite_differences_of_full_rerun
             x[j] += sign * h
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                runs.append(_engine_with(dimpled.engines[0], p.stack_at(x)).run(DIMPLED_RAYS, batches=1, seed=3).values)
+                runs.append(_engine_with(dimpled.engines[0], p.stack_at(x)).run(DIMPLED_RAYS, batches=BATCHES, seed=3).values)
         fd = (runs[0] - runs[1]) / (2 * h)
         np.testing.assert_allclose(d[j, 0], fd, atol=3e-3 * np.abs(fd).max())
 
@@ -234,9 +237,9 @@ def test_recorded_paths_interpolate_only_within_the_table_bound_else_evaluate_ex
     eng = smooth.engines[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run = _engine_with(eng, paper.stack_at(paper.start)).run(DIMPLED_RAYS, batches=1, seed=3)
+        run = _engine_with(eng, paper.stack_at(paper.start)).run(DIMPLED_RAYS, batches=BATCHES, seed=3)
         exact = _engine_with(eng, thick.stack_at([20000.0]), table_bound=1e-12)
-        run_thick = exact.run(DIMPLED_RAYS, batches=1, seed=3)
+        run_thick = exact.run(DIMPLED_RAYS, batches=BATCHES, seed=3)
     assert exact.exact_tables == {0, 1}
     np.testing.assert_allclose(smooth.bin_spectra(paper, paper.start, jacobian=False)[0][0], run.values,
                                rtol=1e-4, atol=1e-7)
@@ -271,6 +274,39 @@ def test_dimpled_recovery_from_a_spectrum_of_another_seed_and_mesh(dimpled):
     assert abs(r.best["period_nm"] - 184.0) < 3 * r.stderr[0] + 0.5, (r.best, r.stderr)
     assert r.stderr[0] < 2.0
     assert abs(r.best["scale"] - 1.0) < 3 * r.stderr[1] + 0.03
+
+
+def test_dimpled_fit_weighs_the_models_own_monte_carlo_error():
+    """Data far less noisy than the model (2^17 rays against the model's 2^11, same mesh): with
+    the model's error covariance from its source batches in the weights, chi^2 pooled over
+    draws (a new trace seed and data noise each) lies within the chi^2 law of its dof, and the
+    true values within the reported uncertainties (the pulls' sum of squares within the chi^2
+    law of their number). The model's stderr is the spread of its batches, as the engine's."""
+    from calidea_mi.fitting.paths import DimpledModel
+    from calidea_mi.spectrometer import measure
+    from scipy.stats import chi2 as chi2_law
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        data = measure(15.0, rays=2 ** 17, batches=8, seed=11, stack=Stack.paper(thickness_nm=92.0), preset="paper",
+                       bin_width_nm=20.0)
+    chi2, dof, pulls = 0.0, 0, []
+    for seed in range(6):
+        noise = 1e-4
+        y = data.values + np.random.default_rng(seed).normal(0.0, noise, data.values.shape)
+        m = Measurement(data.wavelength_nm, y, np.hypot(data.stderr, noise), 15.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = DimpledModel([15.0], Stack.paper(), rays=2 ** 11, seed=seed, bin_width_nm=20.0)
+        model.measurements = [m]
+        r = fit(m, model, free="period_nm,scale")
+        assert r.meta["model_error_in_weights"]
+        assert np.median(r.curves[0]["model_stderr"] / m.stderr) > 2.5   # the model's error dominates
+        chi2, dof = chi2 + r.chi2, dof + r.dof
+        pulls += [(r.best["period_nm"] - 184.0) / r.stderr[0], (r.best["scale"] - 1.0) / r.stderr[1]]
+    assert chi2_law.ppf(1e-3, dof) < chi2 < chi2_law.ppf(1 - 1e-3, dof), (chi2, dof)
+    pulls = np.array(pulls)
+    assert np.all(np.abs(pulls) < 4.0), pulls
+    assert chi2_law.ppf(1e-3, len(pulls)) < np.sum(pulls ** 2) < chi2_law.ppf(1 - 1e-3, len(pulls)), pulls
 
 
 def test_cli_fit_writes_report_and_plot_and_names_bad_flags(tmp_path, capsys):

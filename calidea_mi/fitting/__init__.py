@@ -1,5 +1,5 @@
 """Fits and inverse design: from a measured spectrum back to the structure, and from a wanted
-colour to a design (Dr.Jit AD through the solver and through recorded ray paths).
+colour to a design (the solver's adjoint and Dr.Jit AD through recorded ray paths).
 
 >>> import calidea_mi as cm
 >>> result = cm.fit("measured.csv", "flat", free="period_nm,n_low,scale")   # doctest: +SKIP

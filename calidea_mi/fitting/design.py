@@ -10,7 +10,7 @@ Objectives, per viewing (incidence) angle:
 * ``sideband=True`` (dimpled model): the strongest two-bounce sideband (its mean over the
   sideband's bins) with the main band kept at ``keep_main`` of its start height.
 
-The spectrum and its Jacobian come from the models of :mod:`.models` / :mod:`.paths` (Dr.Jit AD).
+The spectrum and its Jacobian come from the models of :mod:`.models` / :mod:`.paths` (the solver's adjoint; Dr.Jit AD through the paths).
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Forward models of a fit: spectrum and exact Jacobian as functions of the parameter vector.
 
 * :class:`FlatModel`: the flat stack's unpolarized R at each measurement's incidence (optionally
-  the mean over each wavelength bin, Gauss-Legendre nodes), Jacobian by Dr.Jit AD.
+  the mean over each wavelength bin, Gauss-Legendre nodes), Jacobian by the solver's adjoint (:mod:`.ad`).
 * :class:`~calidea_mi.fitting.paths.DimpledModel` (in :mod:`.paths`): the dimpled surface
   through recorded ray paths.
 

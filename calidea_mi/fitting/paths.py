@@ -14,8 +14,13 @@ these points (their contribution is linear in the response); multi-bounce paths 
 path by path, in groups of similar bounce counts, with the engine's per-hit maths
 (:mod:`calidea_mi.optics.polarization`, the same Stokes rotations and Mueller matrices).
 
-Derivatives are exact for the recorded paths: the response's derivative with respect to each
-stack parameter comes from Dr.Jit forward AD through the solver (:mod:`.ad`) at the same points,
+The rays are traced in the forward engine's independent source batches (scrambled Sobol
+sequences of seeds ``seed * 1000003 + b + 1``), each path keeping its batch: every evaluation
+gives the spectrum per batch too, whose spread is the model's own Monte Carlo standard error
+(the per-batch sums of the same pass; a fit adds it to the data's, :func:`~calidea_mi.fitting.fit`).
+
+Derivatives are exact for the recorded paths: the response's derivatives with respect to all
+stack parameters come from the solver's adjoint (:mod:`.ad`, one pass) at the same points,
 and the path sums' directional derivatives from Dr.Jit forward AD through the Stokes products
 (one-bounce: linear, the histogram): the paths' graph is traced once, each parameter's tangent
 pushed through it in turn, and values and tangents evaluated in one kernel per group; scale
@@ -88,6 +93,7 @@ class _Bucket:
 
             F, U = mi.Float, mi.UInt32
             self.L = leaf("L")
+            self.batch = leaf("batch")          # non-decreasing: the batches are traced in order
             self.active = np.arange(self.kmax)[:, None] < self.L[None, :]
             self.tid, self.cos = hits("tid"), hits("cos").astype(np.float64)
             self.branch = U(hits("branch").astype(np.uint32).ravel())
@@ -127,14 +133,15 @@ class _Layout:
             cos.append(pts)
             offset += len(pts)
         self.table, self.cos, self.n_points = np.concatenate(table), np.concatenate(cos), offset
-        self.hist = np.zeros((offset, 2, 4))
+        self.hist = np.zeros((paths.batches, offset, 2, 4))           # per source batch
         one = paths.one
         for t in range(len(self.modes)):
             m = one["tid"] == t
             lo, hi, w = self.locate(t, one["cos"][m])
+            b, br = one["batch"][m], one["branch"][m]
             for c in range(4):
-                np.add.at(self.hist[:, :, c], (lo, one["branch"][m]), one["coef"][m, c] * (1 - w))
-                np.add.at(self.hist[:, :, c], (hi, one["branch"][m]), one["coef"][m, c] * w)
+                np.add.at(self.hist[..., c], (b, lo, br), one["coef"][m, c] * (1 - w))
+                np.add.at(self.hist[..., c], (b, hi, br), one["coef"][m, c] * w)
         self.hits = [self._bucket_points(paths.mi, b) for b in paths.buckets]
 
     def locate(self, t: int, cos):
@@ -157,24 +164,28 @@ class _Layout:
 
 
 class RecordedPaths:
-    """The ray trees of one trace of ``engine`` (``rays`` source rays, one batch with the
-    engine's seed for batch 0 of ``seed``), reduced to what the optics phase needs.
+    """The ray trees of one trace of ``engine`` (``rays`` source rays in ``batches`` batches
+    with the engine's seeds for ``seed``), reduced to what the optics phase needs.
 
     ``spectra(V, layout)`` is then the engine's spectrum summed over the chunks, for the
     response values ``V`` (8, points, nodes) of any stack at the layout's points."""
 
-    def __init__(self, engine, rays: int, seed: int = 0):
+    def __init__(self, engine, rays: int, seed: int = 0, batches: int = 16):
         from ..spectrometer.rays import SourceSampler
-        self.engine, self.mi, self.rays = engine, engine.mi, int(rays)
+        from ..validate import whole_number
+        self.batches = whole_number("batches", batches, 1)
+        self.per_batch = whole_number("rays", rays, self.batches) // self.batches
+        self.engine, self.mi, self.rays = engine, engine.mi, self.per_batch * self.batches
         self.n_nodes, self.n_tables = len(engine.nodes), engine.table.values.shape[0]
         if self.n_tables != engine.sides:
             raise ValueError("recorded paths need a sample of one stack")
         self.optics = engine.optics
         self._one, self.buckets = [], [_Bucket(k) for k in BUCKETS]
-        sampler = SourceSampler(engine.source, engine.sample, engine.illumination, seed * 1000003 + 1)
         self.detected = 0
-        for start in range(0, self.rays, engine.chunk_rays):
-            self._add(engine.tracer.trace(sampler.next(min(engine.chunk_rays, self.rays - start))))
+        for b in range(self.batches):  # the forward engine's batches: independent scramblings
+            sampler = SourceSampler(engine.source, engine.sample, engine.illumination, seed * 1000003 + b + 1)
+            for start in range(0, self.per_batch, engine.chunk_rays):
+                self._add(engine.tracer.trace(sampler.next(min(engine.chunk_rays, self.per_batch - start))), b)
         self.one = _reduce_one_bounce(self._one)
         self._one = None
         for b in self.buckets:
@@ -215,8 +226,9 @@ class RecordedPaths:
         return self._layouts[modes]
 
     # ------------------------------------------------------------------ trace
-    def _add(self, tree) -> None:
-        """Keep one chunk's detected paths: one-bounce reduced to weights, the rest per hit."""
+    def _add(self, tree, batch: int) -> None:
+        """Keep one chunk's detected paths (of source batch ``batch``): one-bounce reduced to
+        weights, the rest per hit."""
         if not len(tree.leaves):
             return
         L = np.asarray(tree.leaves.n)
@@ -228,14 +240,14 @@ class RecordedPaths:
                 "S2": np.asarray(tree.S2).ravel(), "lc2": np.asarray(tree.leaves.c2), "ls2": np.asarray(tree.leaves.s2)}
         one = np.nonzero(L == 1)[0]
         if len(one):
-            self._one.append(self._one_bounce(data, one))
+            self._one.append(self._one_bounce(data, one, batch))
         bucket = np.searchsorted(BUCKETS, L)
         for k, b in enumerate(self.buckets):
             sel = np.nonzero((L >= 2) & (bucket == k))[0]
             if len(sel):
-                b.parts.append(self._multi(data, sel, L[sel]))
+                b.parts.append(self._multi(data, sel, L[sel]) | {"batch": np.full(len(sel), batch)})
 
-    def _one_bounce(self, data, sel) -> dict:
+    def _one_bounce(self, data, sel, batch: int) -> dict:
         """One-bounce paths: per (table, branch, cos) the weights of the hit's four channels in
         the detected intensity (the intensity is linear in them: evaluated at unit channels)."""
         r = data["leaf_parent"][sel]
@@ -247,7 +259,8 @@ class RecordedPaths:
         pol, analyzer = self.optics.polarization, self.optics.analyzer_deg
         coef = np.stack([np.broadcast_to(_detected(_after_hit(S, np.eye(4)[c], c2, s2, pol), lc2, ls2, analyzer, pol),
                                          sel.shape) for c in range(4)], axis=-1)
-        return _reduce_one_bounce([{"tid": tid, "branch": branch, "cos": data["cos"][r], "coef": coef}])
+        return _reduce_one_bounce([{"tid": tid, "branch": branch, "cos": data["cos"][r], "coef": coef,
+                                    "batch": np.full(len(sel), batch)}])
 
     def _multi(self, data, sel, L) -> dict:
         """Per hit (from the source) of the selected leaves: record data, (kmax, m) arrays."""
@@ -269,40 +282,44 @@ class RecordedPaths:
     # ------------------------------------------------------------------ evaluation
     def spectra(self, V: np.ndarray, layout: _Layout, dV: np.ndarray | None = None):
         """Per-node detected intensity per source ray, (4, nodes): total, 1, 2, 3+ bounces, for
-        the response ``V`` (8, points, nodes) at ``layout``'s points; with ``dV`` (P entries,
-        each (8, points, nodes), or None for a zero derivative, skipped) also the derivatives
-        (P, 4, nodes) (Dr.Jit forward AD, one kernel per group of paths for the values and
-        every nonzero tangent)."""
-        n, P = self.n_nodes, 0 if dV is None else len(dV)
-        out, dout = np.zeros((4, n)), np.zeros((P, 4, n))
+        the response ``V`` (8, points, nodes) at ``layout``'s points; its derivatives (P, 4,
+        nodes) along ``dV`` (P entries, each (8, points, nodes), or None for a zero derivative,
+        skipped; Dr.Jit forward AD, one kernel per group of paths for the values and every
+        nonzero tangent); and the same spectra per source batch (batches, 4, nodes): their mean
+        is the first, their spread its Monte Carlo error."""
+        n, P, B = self.n_nodes, 0 if dV is None else len(dV), self.batches
+        out, dout = np.zeros((B, 4, n)), np.zeros((P, 4, n))
         live = [j for j in range(P) if dV[j] is not None]
         # one-bounce paths: linear in the response (einsum, not BLAS: OpenBLAS threads left
         # spinning after a matmul slow the path kernels that follow on a 2-core machine)
-        hist = layout.hist.reshape(layout.n_points, 8).T.ravel()
-        out[1] = np.einsum("k,kn->n", hist, V.reshape(8 * layout.n_points, n))
+        hist = np.moveaxis(layout.hist.reshape(B, layout.n_points, 8), 2, 1).reshape(B, -1)
+        out[:, 1] = np.einsum("bk,kn->bn", hist, V.reshape(8 * layout.n_points, n))
+        total_hist = hist.sum(axis=0)
         for j in live:
-            dout[j, 1] = np.einsum("k,kn->n", hist, dV[j].reshape(8 * layout.n_points, n))
+            dout[j, 1] = np.einsum("k,kn->n", total_hist, dV[j].reshape(8 * layout.n_points, n))
         flat = self.mi.Float(_channel_fastest(V))
         tangents = [self.mi.Float(_channel_fastest(dV[j])) for j in live]
         for b, hits in zip(self.buckets, layout.hits):
             o, d = self._bucket_sum(b, hits, flat, tangents, layout.interpolated)
-            out[b.row] += o
+            out[:, b.row] += o
             dout[live, b.row] += d
-        out[0] = out[1:].sum(axis=0)
+        out[:, 0] = out[:, 1:].sum(axis=1)
         dout[:, 0] = dout[:, 1:].sum(axis=1)
-        return out / self.rays, dout / self.rays
+        return out.sum(axis=0) / self.rays, dout / self.rays, out / self.per_batch
 
     def _bucket_sum(self, b: _Bucket, hits, flat, tangents, interpolated: bool):
-        """Per-node sum over one bucket's paths (n,) and its directional derivatives (P, n)
-        along the response tangents (flat arrays like ``flat``)."""
+        """Per-node sums over one bucket's paths, per source batch (batches, n), and their
+        directional derivatives (P, n) along the response tangents (flat arrays like ``flat``)."""
         import drjit as dr
         dr.eval()  # pending work of others must not merge into (and re-key) these kernels
-        out, dout = np.zeros(self.n_nodes), np.zeros((len(tangents), self.n_nodes))
+        out, dout = np.zeros((self.batches, self.n_nodes)), np.zeros((len(tangents), self.n_nodes))
         chunk = max(1, min(self.n_nodes, 2 ** 22 // b.M))
+        bounds = np.searchsorted(b.batch, np.arange(self.batches + 1))     # paths of each batch
 
         def node_sums(I, C):
             # float64 accumulation: a float32 sum over 1e5 paths would err by ~1e-5
-            return np.asarray(I).reshape(b.M, C).sum(axis=0, dtype=np.float64)
+            per_path = np.asarray(I).reshape(b.M, C)
+            return np.stack([per_path[lo:hi].sum(axis=0, dtype=np.float64) for lo, hi in zip(bounds, bounds[1:])])
 
         for start in range(0, self.n_nodes, chunk):
             C = min(chunk, self.n_nodes - start)
@@ -310,7 +327,7 @@ class RecordedPaths:
             if not tangents:
                 I = self._intensity(b, hits, flat, start, C, interpolated)
                 dr.eval(I)
-                out[part] = node_sums(I, C)
+                out[:, part] = node_sums(I, C)
             if tangents:
                 # the paths' graph traced once, each tangent pushed through it in turn (edges
                 # kept), values and every tangent evaluated in one kernel: the primal once
@@ -326,9 +343,9 @@ class RecordedPaths:
                     dr.clear_grad(I)
                 I = dr.detach(I)
                 dr.eval(I, *dI)
-                out[part] = node_sums(I, C)
+                out[:, part] = node_sums(I, C)
                 for j, g in enumerate(dI):
-                    dout[j, part] = node_sums(g, C)
+                    dout[j, part] = node_sums(g, C).sum(axis=0)
         return out, dout
 
     def _intensity(self, b: _Bucket, hits, V, start: int, C: int, interpolated: bool):
@@ -370,19 +387,22 @@ def _channel_fastest(V) -> np.ndarray:
 
 
 def _reduce_one_bounce(parts) -> dict:
-    """One-bounce weights summed per distinct (table, branch, cos) (cos as recorded, float32)."""
+    """One-bounce weights summed per distinct (batch, table, branch, cos) (cos as recorded,
+    float32)."""
     if not parts:
-        return {"tid": np.zeros(0, np.int64), "branch": np.zeros(0, np.int64), "cos": np.zeros(0), "coef": np.zeros((0, 4))}
-    tid = np.concatenate([p["tid"] for p in parts]).astype(np.uint64)
-    branch = np.concatenate([p["branch"] for p in parts]).astype(np.uint64)
+        return {"tid": np.zeros(0, np.int64), "branch": np.zeros(0, np.int64), "cos": np.zeros(0),
+                "coef": np.zeros((0, 4)), "batch": np.zeros(0, np.int64)}
+    tid, branch, batch = (np.concatenate([p[k] for p in parts]).astype(np.uint64) for k in ("tid", "branch", "batch"))
     cos = np.concatenate([p["cos"] for p in parts]).astype(np.float32)
     coef = np.concatenate([p["coef"] for p in parts])
-    key = ((tid * 2 + branch) << np.uint64(32)) | cos.view(np.uint32).astype(np.uint64)
+    # batch (< 2^20), table (< 2^11) and branch above the cos bits
+    key = ((((batch << np.uint64(11)) + tid) * 2 + branch) << np.uint64(32)) | cos.view(np.uint32).astype(np.uint64)
     u, inv = np.unique(key, return_inverse=True)
     sums = np.stack([np.bincount(inv.ravel(), coef[:, c], minlength=len(u)) for c in range(4)], axis=-1)
     tb = (u >> np.uint64(32)).astype(np.int64)
     cos_u = (u & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.float32)
-    return {"tid": tb // 2, "branch": tb % 2, "cos": cos_u.astype(np.float64), "coef": sums}
+    return {"tid": (tb // 2) % 2048, "branch": tb % 2, "cos": cos_u.astype(np.float64), "coef": sums,
+            "batch": tb // 4096}
 
 
 class DimpledModel:
@@ -398,13 +418,17 @@ class DimpledModel:
         Default ``DimpleLattice.paper()`` (one periodic cell).
     rays, seed : int
         Source rays per incidence and the seed (fixed: common random numbers).
+    batches : int
+        Independent source batches the rays are traced in (the forward engine's): their
+        spread is the model's own Monte Carlo error (:meth:`evaluate` with ``stderr=True``).
     bin_width_nm, wavelength_range_nm : the detector bins of the model spectra.
     preset, triangles_per_cell : the mesh (``preset="paper"``: 352 triangles).
     """
 
     kind = "dimpled"
+    has_batches = True   # evaluate(..., batches=True): its own Monte Carlo error, from the source batches
 
-    def __init__(self, incidences_deg, stack, surface=None, rays: int = 2 ** 16, seed: int = 0,
+    def __init__(self, incidences_deg, stack, surface=None, rays: int = 2 ** 16, seed: int = 0, batches: int = 16,
                  bin_width_nm: float = 5.0, wavelength_range_nm=(380.0, 780.0), preset: str | None = "paper",
                  triangles_per_cell: int | None = None, polarization: str = "stokes", **engine_options):
         import gc
@@ -429,8 +453,9 @@ class DimpledModel:
             det = Detector(distance_um=det.distance_um, aperture_um=det.aperture_um, shape=det.shape, bins=self.bins)
             eng = ForwardEngine(sample, src, det, polarization=polarization, **engine_options)
             self.engines.append(eng)
-            self.paths.append(RecordedPaths(eng, rays, seed))
-        self.meta = {"rays": int(rays), "seed": int(seed), "triangles": sample.meta.get("triangles"),
+            self.paths.append(RecordedPaths(eng, rays, seed, batches))
+        self.batches = self.paths[0].batches
+        self.meta = {"rays": self.paths[0].rays, "seed": int(seed), "batches": self.batches, "triangles": sample.meta.get("triangles"),
                      "bin_width_nm": float(bin_width_nm), "incidences_deg": self.incidences,
                      "detected_paths": [p.detected for p in self.paths],
                      "table_modes": [list(p.modes) for p in self.paths]}
@@ -451,21 +476,24 @@ class DimpledModel:
     def centers_nm(self) -> np.ndarray:
         return np.asarray(self.bins.centers_nm)
 
-    def bin_spectra(self, params, x, jacobian: bool = True, incidence_index: int = 0, modes=None):
+    def bin_spectra(self, params, x, jacobian: bool = True, incidence_index: int = 0, modes=None,
+                    per_batch: bool = False):
         """Per-bin spectra (4, bins) (total, 1, 2, 3+ bounces) of one incidence and their
-        derivatives (P, 4, bins), before scale and background; ``modes`` (per table, "exact"
-        or "grid") overrides :meth:`modes`."""
+        derivatives (P, 4, bins), before scale and background; with ``per_batch`` also those
+        of each source batch (batches, 4, bins). ``modes`` (per table, "exact" or "grid")
+        overrides :meth:`modes`."""
         eng, paths = self.engines[incidence_index], self.paths[incidence_index]
         layout = paths.layout(self.modes(params, x, incidence_index) if modes is None else modes)
         V, dV = self._response(params, x, eng, layout, jacobian)
-        nodes, dnodes = paths.spectra(V, layout, dV)
+        nodes, dnodes, batch_nodes = paths.spectra(V, layout, dV)
         k = eng.per_bin
         w = eng.node_weights
 
         def binned(a):
             return (a * w).reshape(a.shape[:-1] + (len(self.bins), k)).sum(axis=-1)
 
-        return binned(nodes), (binned(dnodes) if jacobian else None)
+        out = binned(nodes), (binned(dnodes) if jacobian else None)
+        return out + (binned(batch_nodes),) if per_batch else out
 
     def modes(self, params, x, incidence_index: int = 0) -> tuple:
         """Per table, how the paths get the response of the stack at ``x``: "exact" at the
@@ -484,8 +512,8 @@ class DimpledModel:
     @staticmethod
     def _response(params, x, engine, layout, jacobian: bool):
         """Response (8, points, nodes) of the stack at ``x`` at the layout's points and its
-        derivatives, per parameter (8, points, nodes) or None where it is zero (Dr.Jit forward
-        AD, :mod:`.ad`), or None."""
+        derivatives, per parameter (8, points, nodes) or None where it is zero (the solver's
+        adjoint, :mod:`.ad`), or None."""
         nodes = engine.nodes
         n = len(nodes)
         # the layout's points are grouped by table, in table order: one segment per table
@@ -499,17 +527,25 @@ class DimpledModel:
                   for j, f in enumerate(params.free)]
         return V, dV
 
-    def evaluate(self, params, x, jacobian: bool = True):
-        """Model and Jacobian at the measurements' wavelengths (linear interpolation of the bins)."""
-        ys, Js = [], []
+    def evaluate(self, params, x, jacobian: bool = True, batches: bool = False):
+        """Model and Jacobian at the measurements' wavelengths (linear interpolation of the
+        bins); with ``batches`` also the model of each source batch (batches, n) from the same
+        pass: their spread is the model's own Monte Carlo error, correlated across wavelengths
+        (most of it a common scale: the share of the rays each facet receives)."""
+        ys, Js, bs = [], [], []
         for m in self.measurements:
             i = self.incidences.index(m.incidence_deg)
-            s, ds = self.bin_spectra(params, x, jacobian, i)
+            s, ds, sb = self.bin_spectra(params, x, jacobian, i, per_batch=True)
             A = _interp_matrix(m.wavelength_nm, self.centers_nm)
             ys.append(A @ s[0])
             Js.append(ds[:, 0] @ A.T if ds is not None else np.zeros((len(params.free), len(m.wavelength_nm))))
+            bs.append(sb[:, 0] @ A.T)
         out, J = apply_scale_background(params, x, np.concatenate(ys), np.concatenate(Js, axis=1))
-        return out, (J if jacobian else None)
+        result = out, (J if jacobian else None)
+        if not batches:
+            return result
+        p = params.named(x)
+        return result + (p.get("scale", 1.0) * np.concatenate(bs, axis=1) + p.get("background", 0.0),)
 
 
 def _interp_matrix(x, xp) -> np.ndarray:

@@ -1,5 +1,5 @@
 """``fit``: bounded, weighted least squares of a model spectrum to measurements, with the
-model's exact Jacobian (Dr.Jit AD), several starts, and a scan over the number of periods."""
+model's exact Jacobian, several starts, and a scan over the number of periods."""
 from __future__ import annotations
 
 import time
@@ -12,7 +12,7 @@ from .models import FlatModel
 from .params import StackParameters
 from .result import FitResult
 
-__all__ = ["fit", "least_squares_fit", "start_points"]
+__all__ = ["fit", "least_squares_fit", "start_points", "model_error_factor", "MODEL_ERROR_ROUNDS"]
 
 
 class _Objective:
@@ -21,9 +21,26 @@ class _Objective:
 
     def __init__(self, model, params, data, sigma):
         self.model, self.params, self.data, self.sigma = model, params, data, sigma
+        self.sigma_model = None   # the model's own Monte Carlo standard error, where it has one
+        self._chol = None
         self._cache = {}
         self.evaluations = 0
         self.jacobians = 0
+
+    def set_model_error(self, U) -> None:
+        """Weigh by C = diag(sigma_data^2) + U U^T (the model's error covariance, None: none):
+        residuals and Jacobian whitened by C's Cholesky factor L (L^-1 r, L^-1 J)."""
+        if U is None:
+            self._chol = self.sigma_model = None
+            return
+        self.sigma_model = np.sqrt(np.sum(U * U, axis=1))
+        self._chol = np.linalg.cholesky(np.diag(self.sigma ** 2) + U @ U.T)
+
+    def _whiten(self, a):
+        from scipy.linalg import solve_triangular
+        if self._chol is None:
+            return a / (self.sigma if a.ndim == 1 else self.sigma[:, None])
+        return solve_triangular(self._chol, a, lower=True)
 
     def _eval(self, x, jacobian: bool):
         key = (tuple(np.asarray(x, dtype=np.float64).tolist()), jacobian)
@@ -38,10 +55,10 @@ class _Objective:
         return self._cache[key]
 
     def residuals(self, x):
-        return (self._eval(x, False)[0] - self.data) / self.sigma
+        return self._whiten(self._eval(x, False)[0] - self.data)
 
     def jacobian(self, x):
-        return self._eval(x, True)[1] / self.sigma[:, None]
+        return self._whiten(self._eval(x, True)[1])
 
 
 def start_points(params: StackParameters, starts: int, spread: float = 0.1, seed: int = 0) -> list:
@@ -57,24 +74,52 @@ def start_points(params: StackParameters, starts: int, spread: float = 0.1, seed
     return pts
 
 
+#: rounds of a weighted fit to a model with its own Monte Carlo error: each refits from the
+#: last optimum with the model's error covariance re-estimated there
+MODEL_ERROR_ROUNDS = 2
+
+
+def model_error_factor(model, params, x):
+    """U (n, batches) with U U^T the covariance of the model's own Monte Carlo error at ``x``
+    (the spread of its source batches, ``model.has_batches``: the dimpled model), or None."""
+    if not getattr(model, "has_batches", False):
+        return None
+    _, _, per_batch = model.evaluate(params, x, jacobian=False, batches=True)
+    B = per_batch.shape[0]
+    if B < 2:
+        return None
+    return (per_batch - per_batch.mean(axis=0)).T / np.sqrt(B * (B - 1.0))
+
+
 def least_squares_fit(model, params: StackParameters, measurements, starts: int = 1, seed: int = 0,
                       max_nfev: int = 200):
-    """The best of ``starts`` bounded trust-region (scipy ``trf``) fits: (x, objective, nfev)."""
+    """The best of ``starts`` bounded trust-region (scipy ``trf``) fits: (x, objective, weighted).
+    Weighted by the data's stderr and, for a model with its own Monte Carlo error, by its
+    covariance too (:meth:`_Objective.set_model_error`), estimated at the start, then refitted
+    from each optimum with it re-estimated there (:data:`MODEL_ERROR_ROUNDS`); the objective
+    returned weighs by the model's error at the final optimum."""
     from scipy.optimize import least_squares
     data = np.concatenate([m.values for m in measurements])
     weighted = all(m.stderr is not None for m in measurements)
     sigma = np.concatenate([m.stderr for m in measurements]) if weighted else np.ones_like(data)
     obj = _Objective(model, params, data, sigma)
-    best = None
-    for x0 in start_points(params, starts, seed=seed):
-        r = least_squares(obj.residuals, x0, jac=obj.jacobian, bounds=(params.lower, params.upper),
-                          method="trf", x_scale="jac", max_nfev=max_nfev)
-        if best is None or r.cost < best.cost:
-            best = r
+    U = model_error_factor(model, params, params.start) if weighted else None
+    points = start_points(params, starts, seed=seed)
+    for _ in range(MODEL_ERROR_ROUNDS if U is not None else 1):
+        obj.set_model_error(U)
+        best = None
+        for x0 in points:
+            r = least_squares(obj.residuals, x0, jac=obj.jacobian, bounds=(params.lower, params.upper),
+                              method="trf", x_scale="jac", max_nfev=max_nfev)
+            if best is None or r.cost < best.cost:
+                best = r
+        points = [best.x]
+        U = None if U is None else model_error_factor(model, params, best.x)
+    obj.set_model_error(U)
     return best.x, obj, weighted
 
 
-def _curves(model, params, x, measurements):
+def _curves(model, params, x, measurements, sigma_model=None):
     y, _ = model.evaluate(params, x, jacobian=False)
     curves, start = [], 0
     for m in measurements:
@@ -82,6 +127,8 @@ def _curves(model, params, x, measurements):
         yy = y[start:start + n]
         curves.append({"incidence_deg": m.incidence_deg, "wavelength_nm": m.wavelength_nm, "data": m.values,
                        "stderr": m.stderr, "model": yy, "residual": m.values - yy})
+        if sigma_model is not None:
+            curves[-1]["model_stderr"] = sigma_model[start:start + n]
         start += n
     return curves
 
@@ -116,7 +163,11 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     -------
     FitResult
         Values, 1-sigma uncertainties from the Jacobian at the optimum (scaled by the reduced
-        chi^2 when the data carry no stderr), correlations, bound and trade-off warnings.
+        chi^2 when the data carry no stderr), correlations, bound and trade-off warnings. A
+        weighted fit to a model with its own Monte Carlo error (the dimpled model) weighs the
+        residuals by C = diag(sigma_data^2) + C_model, C_model the covariance of the model's
+        spectrum across wavelengths from its source batches, at the optimum
+        (:func:`least_squares_fit`; the curves then carry its diagonal as ``model_stderr``).
     """
     t0 = time.perf_counter()
     meas = as_measurements(measurement, incidence_deg)
@@ -138,9 +189,9 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
         results.append((float(obj.residuals(x) @ obj.residuals(x)), n_periods, par, x, obj, weighted))
     chi2, n_periods, par, x, obj, weighted = min(results, key=lambda r: r[0])
     meta = {"evaluations": obj.evaluations, "jacobians": obj.jacobians, "starts": starts, "wall_s": round(time.perf_counter() - t0, 3),
-            "model_meta": getattr(mdl, "meta", {})}
+            "model_meta": getattr(mdl, "meta", {}), "model_error_in_weights": obj.sigma_model is not None}
     if periods is not None:
         meta["period_scan"] = {str(r[1]): r[0] for r in results}
     return FitResult.build(par.free, x, obj.jacobian(x), obj.residuals(x), weighted, par.lower, par.upper,
-                           _curves(mdl, par, x, meas), par.stack_at(x), getattr(mdl, "kind", "custom"),
+                           _curves(mdl, par, x, meas, obj.sigma_model), par.stack_at(x), getattr(mdl, "kind", "custom"),
                            periods=n_periods, meta=meta)
