@@ -5,9 +5,10 @@
   cores); the data: the forward engine with another seed (2^18 rays), 5-nm bins, true period
   186 nm and n_low 1.42. Printed: trace time, fit time (target: trace + fit <= 30 s), time
   per forward optics pass (the spectrum of a new stack from the recorded paths: the response
-  at the points the paths use + the path sums) and per gradient (the whole Jacobian, Dr.Jit
-  forward AD, one pass per stack parameter; scale needs none), their ratio (target <= 3
-  forward passes in total), and where each goes (response vs path sums).
+  at the points the paths use + the path sums) and per gradient (the whole Jacobian: the
+  solver's adjoint, one pass for all stack parameters, + Dr.Jit forward AD through the path
+  sums, one tangent per stack parameter; scale needs none), their ratio (target <= 3 forward
+  passes in total), and where each goes (response vs path sums).
 * F: a 10-parameter flat-stack fit (the thicknesses d0..d9 of the paper's 12 layers, 15 and 45
   degrees, 281 wavelengths each; target <= 2 s), from a start 2 nm off per layer.
 
@@ -61,10 +62,14 @@ def dimpled() -> None:
     print(f"   trace once {trace_s:.1f} s, fit {fit_s:.1f} s ({r.meta['evaluations']} evaluations, "
           f"{r.meta['jacobians']} gradients), total {trace_s + fit_s:.1f} s (target <= 30 s)")
     print(f"   forward optics pass {fwd:.3f} s (response {parts['forward'][0]:.3f} + paths {parts['forward'][1]:.3f}); "
-          f"gradient (3 params, {n_stack} AD passes) {jac:.3f} s (response {parts['gradient'][0]:.3f} + paths "
-          f"{parts['gradient'][1]:.3f}): {jac / fwd:.2f} forward passes (target <= 3), {jac / fwd / n_stack:.2f} per AD parameter")
+          f"gradient (3 params, {n_stack} stack parameters) {jac:.3f} s (response {parts['gradient'][0]:.3f} + paths "
+          f"{parts['gradient'][1]:.3f}): {jac / fwd:.2f} forward passes (target <= 3); response gradient / response "
+          f"{parts['gradient'][0] / parts['forward'][0]:.2f}, path-sum gradient / path sums "
+          f"{parts['gradient'][1] / parts['forward'][1]:.2f}")
+    sm = np.median(r.curves[0]["model_stderr"] / m.stderr) if "model_stderr" in r.curves[0] else float("nan")
     print(f"   fitted period {r.best['period_nm']:.3f} +/- {r.stderr[0]:.3f} nm (true 186), n_low "
-          f"{r.best['n_low']:.5f} +/- {r.stderr[1]:.5f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f}")
+          f"{r.best['n_low']:.5f} +/- {r.stderr[1]:.5f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f} on {r.dof} dof "
+          f"(model's own error in the weights: median sigma_model / sigma_data {sm:.2f})")
 
 
 def flat() -> None:
@@ -87,6 +92,14 @@ def flat() -> None:
     err = max(abs(r.values[i] - true.layers[i].thickness_nm) / r.stderr[i] for i in range(10))
     print(f"F  flat 10-parameter fit (d0..d9, 2 angles x 281 wavelengths): {t:.2f} s "
           f"({r.meta['evaluations']} evaluations; target <= 2 s); worst |error| / sigma {err:.2f}")
+    from calidea_mi.fitting import StackParameters
+    from calidea_mi.fitting.models import FlatModel
+    model, p = FlatModel(ms), StackParameters.build(true, free, start=start)
+    x = np.array(p.start)
+    fwd, _ = best_of(lambda: model.evaluate(p, x, jacobian=False), repeat=10)
+    jac, _ = best_of(lambda: model.evaluate(p, x, jacobian=True), repeat=10)
+    print(f"   flat forward {fwd * 1e3:.2f} ms, gradient (10 parameters, one adjoint pass) {jac * 1e3:.2f} ms: "
+          f"{jac / fwd:.2f} forward passes")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ through the Jacobian of :meth:`StackParameters.layer_values` (exact, small: per 
 parameter), in Dr.Jit float64 (LLVM).
 
 Values and every parameter's derivatives come out of one kernel per segment, whatever the number
-of parameters. Layer values and chain coefficients enter as ``dr.opaque`` scalars, so every
+of parameters. Layer values and chain coefficients are read from one uploaded array, so every
 iteration of a fit replays the same kernels (no recompilation when the values change). Several
 segments (e.g. a model's front and back tables) go through one call: each scatters its channels
 into one Dr.Jit buffer per output (allocated first: a scatter into a lazy or dirty buffer flushes
@@ -37,22 +37,18 @@ def _float64():
     return Float64
 
 
-def _coefficients(params, x, active, order, opaque):
-    """Per active parameter, [(layer, d thickness / dx)] and [(layer, d eps / dx)] (eps = N^2,
-    d eps = 2 N (dn + i dk)) for the segment's layers ``order`` (its layer -> params' layer)."""
+def _scalars(params, x, active, order):
+    """The numbers a segment's kernel reads, for its layers ``order`` (its layer -> params'
+    layer): thicknesses [nm], {layer: (n, k)} of the free indices, and per active parameter
+    [(layer, d thickness / dx)] and [(layer, d eps / dx)] (eps = N^2: d eps = 2 N (dn + i dk))."""
+    d, nk, _, _ = params.layer_values([float(v) for v in x])
     jd, jnk = params.layer_jacobian(x)
-    _, nk, _, _ = params.layer_values([float(v) for v in x])
     coef_d, coef_eps = [], []
     for j in active:
-        coef_d.append([(s, opaque(jd[i, j])) for s, i in enumerate(order) if jd[i, j] != 0])
-        ce = []
-        for s, i in enumerate(order):
-            if i in jnk:
-                c = 2.0 * complex(*nk[i]) * complex(jnk[i][0][j], jnk[i][1][j])
-                if c != 0:
-                    ce.append((s, DrComplex(opaque(c.real), opaque(c.imag))))
-        coef_eps.append(ce)
-    return coef_d, coef_eps
+        coef_d.append([(s, jd[i, j]) for s, i in enumerate(order) if jd[i, j] != 0])
+        ce = [(s, 2.0 * complex(*nk[i]) * complex(jnk[i][0][j], jnk[i][1][j])) for s, i in enumerate(order) if i in jnk]
+        coef_eps.append([(s, c) for s, c in ce if c != 0])
+    return [d[i] for i in order], {s: nk[i] for s, i in enumerate(order) if i in nk}, coef_d, coef_eps
 
 
 def _segment(params, x, wl, cos, what: str, reverse: bool, active):
@@ -60,14 +56,23 @@ def _segment(params, x, wl, cos, what: str, reverse: bool, active):
     parameter the list of their derivatives (one graph: the adjoint sweep)."""
     import drjit as dr
     F = type(wl)
-
-    def opaque(v):
-        return dr.opaque(F, float(v))
-
+    U = dr.uint32_array_t(F)
     stack = params.stack.reversed() if reverse else params.stack
     N = len(stack.layers)
-    order = list(range(N))[::-1] if reverse else list(range(N))   # segment layer -> params layer
-    d, nk, _, _ = params.layer_values([float(v) for v in x])
+    d, nk, coef_d, coef_eps = _scalars(params, x, active, list(range(N))[::-1] if reverse else list(range(N)))
+    # every number the kernel reads from one uploaded array (not literals: the kernel stays the
+    # same for other values; one upload, not one per scalar)
+    numbers = list(d) + [v for nk_i in nk.values() for v in nk_i] + [c for cd in coef_d for _, c in cd]
+    numbers += [part for ce in coef_eps for _, c in ce for part in (c.real, c.imag)]
+    table, at = F(np.array(numbers, dtype=np.float64)), iter(range(len(numbers)))
+
+    def read():
+        return dr.gather(F, table, U(next(at)))
+
+    d_layers = [read() for _ in d]
+    nk_dr = {s: DrComplex(read(), read()) for s in nk}
+    coef_d = [[(s, read()) for s, _ in cd] for cd in coef_d]
+    coef_eps = [[(s, DrComplex(read(), read())) for s, _ in ce] for ce in coef_eps]
     cache = {}
 
     def eps_of(material):
@@ -76,18 +81,11 @@ def _segment(params, x, wl, cos, what: str, reverse: bool, active):
             cache[id(material)] = z * z
         return cache[id(material)]
 
-    eps_layers = []
-    for layer, i in zip(stack.layers, order):
-        z = DrComplex(opaque(nk[i][0]), opaque(nk[i][1])) if i in nk else None
-        eps_layers.append(z * z if z is not None else eps_of(layer.material))
-    d_layers = [opaque(d[i]) for i in order]
+    eps_layers = [nk_dr[s] * nk_dr[s] if s in nk_dr else eps_of(layer.material) for s, layer in enumerate(stack.layers)]
     args = (2.0 * np.pi / wl, stack.incident.nk_drjit(wl).re, dr.clip(cos, 0.0, 1.0), eps_layers, d_layers,
             eps_of(stack.substrate))
     ops, polarized = DrJitOps(True), what == "polarized"
-    if active:
-        resp, der = sweep(ops, *args, transmission=polarized)
-    else:
-        resp, der = solve(ops, *args, transmission=polarized), None
+    resp, der = sweep(ops, *args, transmission=polarized) if active else (solve(ops, *args, transmission=polarized), None)
     if polarized:
         ch = polarized_channels(resp)
         values = [ch[k] for k in CHANNELS]
@@ -95,7 +93,6 @@ def _segment(params, x, wl, cos, what: str, reverse: bool, active):
         values = [0.5 * (resp.R_s + resp.R_p)]
     if not active:
         return values, []
-    coef_d, coef_eps = _coefficients(params, x, active, order, opaque)
     tt = (values[6], values[7]) if polarized else None
     return values, channel_derivatives(resp, der, coef_d, coef_eps, tt)
 

@@ -159,18 +159,14 @@ class StackParameters:
         step (x_j + i h, h = 1e-30) gives its derivatives to rounding, without a difference."""
         x = np.asarray(x, dtype=np.float64)
         h = 1e-30
-        P, N = len(x), len(self.stack.layers)
-        jd = np.zeros((N, P))
-        jnk = {}
-        for j in range(P):
-            xs = x.astype(complex)
-            xs[j] += 1j * h
-            d, nk, _, _ = self.layer_values(list(xs))
-            jd[:, j] = [complex(v).imag / h for v in d]
-            for i, (n, k) in nk.items():
-                jn, jk = jnk.setdefault(i, (np.zeros(P), np.zeros(P)))
-                jn[j], jk[j] = complex(n).imag / h, complex(k).imag / h
-        return jd, jnk
+        P = len(x)
+        # all P steps at once: parameter i is the vector (x_i + i h delta_ij)_j
+        d, nk, _, _ = self.layer_values(list(x[:, None] + 1j * h * np.eye(P)))
+
+        def slope(v):
+            return np.broadcast_to(np.imag(v) / h, (P,)).copy()
+
+        return np.array([slope(v) for v in d]).reshape(len(d), P), {i: (slope(n), slope(k)) for i, (n, k) in nk.items()}
 
     def stack_at(self, x, repeats: int | None = None) -> Stack:
         """The :class:`Stack` of the vector ``x`` (NumPy floats)."""
