@@ -37,7 +37,7 @@ def dimpled() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         data = measure(15.0, rays=2 ** 18, batches=8, seed=7, stack=true, preset="paper", bin_width_nm=5.0)
-        m = Measurement(data.wavelength_nm, data.values, np.maximum(data.stderr, 1e-4), 15.0)
+        m = Measurement(data.wavelength_nm, data.values, data.stderr, 15.0)
         t0 = time.perf_counter()
         model = DimpledModel.for_measurements([m], Stack.paper(), rays=2 ** 20, seed=0, bin_width_nm=5.0)
         trace_s = time.perf_counter() - t0

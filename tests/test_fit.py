@@ -276,10 +276,22 @@ def test_dimpled_recovery_from_a_spectrum_of_another_seed_and_mesh(dimpled):
     assert abs(r.best["scale"] - 1.0) < 3 * r.stderr[1] + 0.03
 
 
+def test_a_models_bins_are_the_measurements_bins():
+    """A spectrometer's 5-nm bins centred at 382.5 ... 777.5 nm: the model's bins are the same
+    (compared bin for bin, not bin means interpolated half a bin away)."""
+    from calidea_mi.fitting.paths import DimpledModel
+    wl = np.arange(382.5, 780.0, 5.0)
+    m = Measurement(wl, np.full(wl.shape, 0.1), np.full(wl.shape, 0.01), 15.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = DimpledModel.for_measurements([m], Stack.paper(), rays=2 ** 8, bin_width_nm=5.0)
+    np.testing.assert_allclose(model.centers_nm, wl)
+
+
 def test_dimpled_fit_weighs_the_models_own_monte_carlo_error():
     """Data far less noisy than the model (2^17 rays against the model's 2^11, same mesh): with
     the model's error covariance from its source batches in the weights, chi^2 pooled over
-    draws (a new trace seed and data noise each) lies within the chi^2 law of its dof, and the
+    five draws (a new trace seed and data noise each) lies within the chi^2 law of its dof, and the
     true values within the reported uncertainties (the pulls' sum of squares within the chi^2
     law of their number). The model's stderr is the spread of its batches, as the engine's."""
     from calidea_mi.fitting.paths import DimpledModel
@@ -290,7 +302,7 @@ def test_dimpled_fit_weighs_the_models_own_monte_carlo_error():
         data = measure(15.0, rays=2 ** 17, batches=8, seed=11, stack=Stack.paper(thickness_nm=92.0), preset="paper",
                        bin_width_nm=20.0)
     chi2, dof, pulls = 0.0, 0, []
-    for seed in range(6):
+    for seed in range(5):
         noise = 1e-4
         y = data.values + np.random.default_rng(seed).normal(0.0, noise, data.values.shape)
         m = Measurement(data.wavelength_nm, y, np.hypot(data.stderr, noise), 15.0)

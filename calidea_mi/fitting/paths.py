@@ -463,11 +463,14 @@ class DimpledModel:
 
     @classmethod
     def for_measurements(cls, measurements, stack, **options) -> "DimpledModel":
-        """A model at the measurements' incidences, its bins covering their wavelengths."""
+        """A model at the measurements' incidences, its bins covering their wavelengths, centred
+        on them where they are spaced by the bin width (a spectrometer's bins: compared bin for
+        bin; bins offset by half a width would compare the data's bin means with interpolated
+        ones, a systematic error of ~3e-4 for the paper's 5-nm bins, reduced chi^2 15)."""
         lo = min(m.wavelength_nm[0] for m in measurements)
         hi = max(m.wavelength_nm[-1] for m in measurements)
         w = float(options.pop("bin_width_nm", 5.0))
-        options.setdefault("wavelength_range_nm", (max(lo - w, 360.0), hi + w))
+        options.setdefault("wavelength_range_nm", (max(lo - 0.5 * w, 360.0), hi + 0.5 * w))
         model = cls(sorted({m.incidence_deg for m in measurements}), stack, bin_width_nm=w, **options)
         model.measurements = measurements
         return model
