@@ -67,8 +67,8 @@ def dimpled() -> None:
           f"{parts['gradient'][0] / parts['forward'][0]:.2f}, path-sum gradient / path sums "
           f"{parts['gradient'][1] / parts['forward'][1]:.2f}")
     sm = np.median(r.curves[0]["model_stderr"] / m.stderr) if "model_stderr" in r.curves[0] else float("nan")
-    print(f"   fitted period {r.best['period_nm']:.3f} +/- {r.stderr[0]:.3f} nm (true 186), n_low "
-          f"{r.best['n_low']:.5f} +/- {r.stderr[1]:.5f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f} on {r.dof} dof "
+    print(f"   fitted period {r.best['period_nm']:.4f} +/- {r.stderr[0]:.4f} nm (true 186), n_low "
+          f"{r.best['n_low']:.6f} +/- {r.stderr[1]:.6f} (true 1.42), reduced chi2 {r.reduced_chi2:.2f} on {r.dof} dof "
           f"(model's own error in the weights: median sigma_model / sigma_data {sm:.2f})")
 
 
