@@ -10,9 +10,11 @@ iteration of a fit replays the same kernels (no recompilation when the values ch
 segments (e.g. a model's front and back tables) go through one call: each scatters its channels
 into one Dr.Jit buffer per output (allocated first: a scatter into a lazy or dirty buffer flushes
 the queue and splits the kernel), copied into NumPy once, channel-major.
-Replaced: Dr.Jit forward-mode AD, one tangent pass per parameter, each tangent kernel ~3.5x the
-primal's operations (a 2-parameter dimpled gradient cost ~4 forward passes); Dr.Jit 1.5's
-reverse mode re-keyed its kernel on most calls (an ~8 s compile each).
+Measured (benchmarks/bench_fit.py, dimpled 15-degree fit, 2 stack parameters): the response's
+gradient costs ~2.2 responses, the whole gradient (with the path sums' tangents) ~2.1-2.6
+forward passes (3.95 before). Replaced: Dr.Jit forward-mode AD, one tangent pass per parameter,
+each tangent kernel ~3.5x the primal's operations; Dr.Jit 1.5's reverse mode re-keyed its
+kernel on most calls (an ~8 s compile each).
 """
 from __future__ import annotations
 

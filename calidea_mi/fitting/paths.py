@@ -173,8 +173,9 @@ class RecordedPaths:
     def __init__(self, engine, rays: int, seed: int = 0, batches: int = 16):
         from ..spectrometer.rays import SourceSampler
         from ..validate import whole_number
-        self.batches = whole_number("batches", batches, 1)
-        self.per_batch = whole_number("rays", rays, self.batches) // self.batches
+        rays = whole_number("rays", rays, 1)
+        self.batches = min(whole_number("batches", batches, 1), rays)   # fewer rays: fewer batches
+        self.per_batch = rays // self.batches
         self.engine, self.mi, self.rays = engine, engine.mi, self.per_batch * self.batches
         self.n_nodes, self.n_tables = len(engine.nodes), engine.table.values.shape[0]
         if self.n_tables != engine.sides:
