@@ -319,6 +319,8 @@ class LayerResponse:
         self.tables = [None, None]
         self.table_errors = []
         self.back_by_reciprocity = False
+        #: channel indices the table lookups gather (:meth:`_gathered_channels`)
+        self.table_channels = ()
         #: cos theta below which the back table is not used (total reflection, exact there)
         self.back_exact_below = 0.0
         #: the front and back tables joined (one lookup per hit), where both sides have one
@@ -354,9 +356,25 @@ class LayerResponse:
             self.joined = ResponseTable.joined(self.tables)
             for t, table in enumerate(self.tables):      # views of the joined values: no second copy
                 table.values = self.joined.values[t:t + 1]
+        self.table_channels = self._gathered_channels()
         for table in [self.joined] if self.joined is not None else self.tables:
             if table is not None:
-                table.prepare_drjit(self.mi.Float)     # before any kernel is traced
+                table.prepare_drjit(self.mi.Float, self.table_channels)     # before any kernel is traced
+
+    def _gathered_channels(self) -> tuple:
+        """The channels a lookup gathers: those the lobes need. Unpolarized: R, T, or T alone
+        by reciprocity (R = 1 - T), or R alone without a transmitted lobe; polarized: all 8,
+        or the reflection's 4 without a transmitted lobe."""
+        if self.mode == "unpolarized":
+            return (1,) if self.back_by_reciprocity else (0, 1) if self.transmission else (0,)
+        return tuple(range(8)) if self.transmission else (0, 1, 2, 3)
+
+    def _table_values(self, table, wl, cos_abs, side=0):
+        """All channels (``UnpolarizedSpectrum``) from ``table``, gathering only
+        :attr:`table_channels` (the others, unused by the lobes, are 0)."""
+        U = self.mi.UnpolarizedSpectrum
+        got = dict(zip(self.table_channels, table.lookup_drjit(wl, cos_abs, side, self.table_channels)))
+        return [U(got[c]) if c in got else U(0.0) for c in range(len(CHANNELS[self.mode]))]
 
     def _reversed(self) -> Stack:
         """The stack seen from the substrate (built once per stack)."""
@@ -367,7 +385,7 @@ class LayerResponse:
     def _spectral_table(self, side: Stack, bar) -> ResponseTable | None:
         """The table of one side if it meets the bound (measured), else None (exact)."""
         table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode)
-        err = max(table.max_error(n_probe=4096).values())
+        err = max(table.quantize().max_error(n_probe=4096).values())       # 16-bit values measured
         self.table_errors.append(err)
         bar.update()
         if err > TABLE_TOLERANCE:
@@ -413,7 +431,7 @@ class LayerResponse:
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
             return [U(v) for v in self._back_from_front(wl, cos_abs)]
         if self.active_method == "table" and self.tables[side] is not None:
-            values = [U(v) for v in self.tables[side].lookup_drjit(wl, cos_abs)]
+            values = self._table_values(self.tables[side], wl, cos_abs)
             if side == 0 or self.back_exact_below == 0.0:
                 return values
             tir = cos_abs < self.back_exact_below              # total reflection: exact there
@@ -467,8 +485,7 @@ class LayerResponse:
         """(R, T) from the substrate side via the front table (lossless layers, see above)."""
         import drjit as dr
         cos_ext, tir = self._cos_outside(cos_abs)
-        R_f, T_f = self.tables[0].lookup_drjit(wl, cos_ext)
-        T = dr.select(tir, 0.0, T_f)
+        T = dr.select(tir, 0.0, self.tables[0].lookup_drjit(wl, cos_ext, channels=(1,))[0])
         return [1.0 - T, T]
 
     def _both_sides_table(self, wl, cos_abs, front):
@@ -480,13 +497,13 @@ class LayerResponse:
         U = self.mi.UnpolarizedSpectrum
         if self.back_by_reciprocity:
             cos_ext, tir = self._cos_outside(cos_abs)
-            R, T = self.tables[0].lookup_drjit(wl, dr.select(front, cos_abs, cos_ext))
-            T_back = dr.select(tir, 0.0, T)
-            return [U(dr.select(front, R, 1.0 - T_back)), U(dr.select(front, T, T_back))]
+            T = self.tables[0].lookup_drjit(wl, dr.select(front, cos_abs, cos_ext), channels=(1,))[0]
+            T = dr.select(front | ~tir, T, 0.0)          # lossless: R = 1 - T on both sides
+            return [U(1.0 - T), U(T)]
         if self.joined is None:
             return None
         side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))
-        values = [U(v) for v in self.joined.lookup_drjit(wl, cos_abs, side)]
+        values = self._table_values(self.joined, wl, cos_abs, side)
         if self.back_exact_below == 0.0:
             return values
         tir = ~front & (cos_abs < self.back_exact_below)
@@ -502,7 +519,7 @@ class LayerResponse:
         if critical_ratio([side]) is None:
             return self._spectral_table(side, bar)
         table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode,
-                              axis="critical")
+                              axis="critical").quantize()
         cos_c = table.axis.cos_critical
         out = max(table.max_error(n_probe=4096, cos_range=(cos_c, 1.0)).values())
         tir = max(table.max_error(n_probe=4096, seed=1, cos_range=(0.0, cos_c)).values())

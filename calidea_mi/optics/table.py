@@ -49,6 +49,14 @@ CHANNELS = {
 #: A table is used only where its measured max interpolation error (any channel) is below this.
 TABLE_TOLERANCE = 1e-4
 
+#: Range of each channel (|r_s* r_p| <= sqrt(R_s R_p) <= 1, likewise the transmitted term):
+#: the span of the 16-bit fixed-point grid of a :meth:`ResponseTable.quantize` d table.
+CHANNEL_RANGES = {"R": (0.0, 1.0), "T": (0.0, 1.0), "R_s": (0.0, 1.0), "R_p": (0.0, 1.0),
+                  "rr_re": (-1.0, 1.0), "rr_im": (-1.0, 1.0), "T_s": (0.0, 1.0), "T_p": (0.0, 1.0),
+                  "tt_re": (-1.0, 1.0), "tt_im": (-1.0, 1.0)}
+#: Steps of the fixed-point grid over a channel's range (16-bit codes).
+QUANT_STEPS = 65535
+
 
 def _is_drjit(x) -> bool:
     return type(x).__module__.startswith("drjit")
@@ -288,6 +296,8 @@ class ResponseTable:
         #: table ids left empty (their stacks are evaluated exactly by the caller)
         self.skipped = frozenset(skip)
         self.weights = None
+        #: values rounded to the 16-bit grid (:meth:`quantize`): Dr.Jit gathers packed words
+        self.quantized = False
         self._drjit = {}
 
     # ---------------------------------------------------------------- derived tables
@@ -298,6 +308,7 @@ class ResponseTable:
         t.interpolated = False
         t.wavelength_nm = like.wavelength_nm
         t.values, t.weights, t._drjit, t.skipped = values, weights, {}, like.skipped
+        t.quantized = False
         return t
 
     @classmethod
@@ -312,6 +323,7 @@ class ResponseTable:
                 raise ValueError("joined() needs tables of one mode, wavelength grid and cos node count")
         out = cls._from_values(first, np.concatenate([t.values for t in tables]), None)
         out.interpolated = first.interpolated
+        out.quantized = all(t.quantized for t in tables)
         out.stacks = [s for t in tables for s in t.stacks]
         out.axes = [a for t in tables for a in t.axes]
         out.skipped = frozenset(k + sum(len(u.stacks) for u in tables[:n]) for n, t in enumerate(tables)
@@ -352,6 +364,23 @@ class ResponseTable:
         if w.ndim != 2 or w.shape[1] != len(self.wavelength_nm):
             raise ValueError(f"weights must be (k, {len(self.wavelength_nm)}), got {w.shape}")
         return self._from_values(self, np.einsum("cj,tjkh->tckh", w, self.values), w)
+
+    def quantize(self) -> "ResponseTable":
+        """Round the values to 16-bit fixed point over each channel's :data:`CHANNEL_RANGES`
+        (error <= half a step: 7.6e-6 in R, T; 1.5e-5 in the interference terms), in place, so
+        that :meth:`max_error` measures what a kernel sees. Dr.Jit lookups then gather two
+        channels per 32-bit word: half the memory, half the cache misses. Returns self."""
+        lo, step = self._quant_grid()
+        hi = lo + step * QUANT_STEPS
+        self.values = lo + step * np.round((np.clip(self.values, lo, hi) - lo) / step)
+        self.quantized = True
+        self._drjit = {}
+        return self
+
+    def _quant_grid(self):
+        """(lo, step) per channel of the 16-bit grid (float64 arrays)."""
+        lo, hi = np.array([CHANNEL_RANGES[c] for c in self.channels]).T
+        return lo, (hi - lo) / QUANT_STEPS
 
     # ---------------------------------------------------------------- properties
     @property
@@ -454,8 +483,13 @@ class ResponseTable:
         return dict(zip(self.channels, err.tolist()))
 
     # ---------------------------------------------------------------- Dr.Jit lookup
-    def prepare_drjit(self, Float) -> None:
-        """Upload the table as a flat ``Float`` array (once per type), ahead of tracing."""
+    def prepare_drjit(self, Float, channels=None) -> None:
+        """Upload the table as a flat ``Float`` array (once per type), ahead of tracing; a
+        quantized table with ``channels`` (indices): its packed words of those channels."""
+        if self.quantized and channels is not None:
+            import sys
+            self._packed(sys.modules[Float.__module__].UInt32, tuple(channels))
+            return
         if Float not in self._drjit:
             import drjit as dr
             flat = Float(self.values.astype(np.float64 if "64" in Float.__name__ else np.float32).ravel())
@@ -473,28 +507,74 @@ class ResponseTable:
         return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + n_ch + c), w)
                 for c in channels]
 
-    def lookup_drjit(self, wavelength_nm, cos_theta, table=0):
-        """Bilinear interpolation in a kernel (uniform-grid tables): a list of channel values
-        shaped like ``wavelength_nm`` (``Float`` or a Mitsuba ``Spectrum``, lanes one by one);
-        ``table`` an int or a ``UInt32`` array."""
+    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None):
+        """Bilinear interpolation in a kernel (uniform-grid tables): a list of the ``channels``
+        (indices, default all) shaped like ``wavelength_nm`` (``Float`` or a Mitsuba
+        ``Spectrum``, lanes one by one); ``table`` an int or a ``UInt32`` array. A quantized
+        table gathers only the words holding ``channels``."""
         import drjit as dr
+        chans = tuple(range(len(self.channels)) if channels is None else channels)
         cell = self.cell(cos_theta, table)               # once for all lanes
         if dr.depth_v(wavelength_nm) > 1:
-            lanes = [self._lookup_lane(wavelength_nm[i], cell, table) for i in range(len(wavelength_nm))]
+            lanes = [self._lookup_lane(wavelength_nm[i], cell, table, chans) for i in range(len(wavelength_nm))]
             Spectrum = type(wavelength_nm)
-            return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(self.channels))]
-        return self._lookup_lane(wavelength_nm, cell, table)
+            return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(chans))]
+        return self._lookup_lane(wavelength_nm, cell, table, chans)
 
-    def _lookup_lane(self, wavelength_nm, cell, table):
+    def _lookup_lane(self, wavelength_nm, cell, table, chans):
         """:meth:`lookup_drjit` of one ``Float`` of wavelengths, at the cos cell ``cell``."""
         Float = type(wavelength_nm)
         n_wl = len(self.wavelength_nm)
         i, wi = grid_cell(wavelength_nm, n_wl, float(self.wavelength_nm[0]), float(self.wavelength_nm[-1]))
         j, wj = cell
         row = table * n_wl + i
+        if self.quantized:
+            below = self._gather_codes(Float, row, j, wj, chans)
+            above = self._gather_codes(Float, row + 1, j, wj, chans)
+            lo, step = self._quant_grid()
+            return [float(lo[c]) + float(step[c]) * lerp(a, b, wi) for c, a, b in zip(chans, below, above)]
         below = self._gather_nodes(Float, row, j, wj)
         above = self._gather_nodes(Float, row + 1, j, wj)
-        return [lerp(a, b, wi) for a, b in zip(below, above)]
+        return [lerp(below[c], above[c], wi) for c in chans]
+
+    def _packed(self, UInt32, chans):
+        """The 16-bit codes of ``chans`` as a flat ``UInt32`` array (once per type and
+        channels): one channel, word (row, j) = code(j) | code(j + 1) << 16 (both cos nodes of
+        a cell in one gather); several, per node ceil(n / 2) words of two channels each."""
+        key = (UInt32, chans)
+        if key not in self._drjit:
+            import drjit as dr
+            lo, step = self._quant_grid()
+            sel = list(chans)
+            codes = np.round((self.values[..., sel] - lo[sel]) / step[sel]).astype(np.uint32)
+            if len(sel) == 1:
+                c = codes[..., 0]
+                words = c | (np.concatenate([c[..., 1:], c[..., -1:]], axis=-1) << 16)
+            else:
+                if len(sel) % 2:
+                    codes = np.concatenate([codes, np.zeros_like(codes[..., :1])], axis=-1)
+                words = codes[..., 0::2] | (codes[..., 1::2] << 16)
+            self._drjit[key] = UInt32(np.ascontiguousarray(words).ravel())
+            dr.eval(self._drjit[key])
+        return self._drjit[key]
+
+    def _gather_codes(self, Float, row, j, w, chans):
+        """The 16-bit codes of ``chans`` at flat row ``row``, lerped in cos between nodes j and
+        j + 1 (as ``Float``): one gather per row for one channel, else a packet per node."""
+        import sys
+
+        import drjit as dr
+        module = sys.modules[Float.__module__]
+        data = self._packed(module.UInt32, chans)
+        node = row * self.n_cos + j
+        code = lambda word, half: Float(word >> 16) if half else Float(word & 0xFFFF)
+        if len(chans) == 1:
+            word = dr.gather(module.UInt32, data, node)
+            return [lerp(code(word, 0), code(word, 1), w)]
+        m = (len(chans) + 1) // 2
+        lo = dr.gather(module.ArrayXu, data, node, shape=(m, dr.width(node)))
+        hi = dr.gather(module.ArrayXu, data, node + 1, shape=(m, dr.width(node)))
+        return [lerp(code(lo[k // 2], k % 2), code(hi[k // 2], k % 2), w) for k in range(len(chans))]
 
     def _gather_nodes(self, Float, row, j, w):
         """All channels at flat row ``row`` (table * n_wl + wavelength), lerped in cos between
