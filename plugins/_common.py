@@ -25,7 +25,8 @@ PLUGIN_OPTIONS = {
     "transmission": ("boolean", "keep the transmitted lobe (default: true unless the substrate absorbs)"),
     "method": ("string", "'table' (precomputed R(lambda, cos theta), default) or 'exact' (layer recursion "
                          "per sample); a parameter with gradients enabled always runs exact"),
-    "table_step_nm": ("float", "wavelength step of the table [nm] (default 0.25)"),
+    "table_step_nm": ("float", "wavelength step of the table at its shortest wavelength [nm] (default 0.25; "
+                               "nodes uniform in 1 / wavelength)"),
     "table_cos_samples": ("integer", "cos(theta) nodes of the table (default 512)"),
     "rgb_wavelengths": ("integer", "RGB/mono with 'exact': quadrature wavelengths per evaluation (default 16)"),
 }
@@ -92,7 +93,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
             m.check_range(lo, hi, who=plugin)
         except ValueError as e:
             raise PluginError(f"{plugin}: {e} (Mitsuba samples {lo:g}-{hi:g} nm)") from None
-    cfg = dict(stack=stack, transmission=transmission, method=method,
+    cfg = dict(stack=stack, transmission=transmission, method=method, table_wavelength_axis="wavenumber",
                table_step_nm=_number(plugin, props, "table_step_nm", 0.25, 1e-3),
                table_cos_samples=_number(plugin, props, "table_cos_samples", 512, 2, integer=True),
                rgb_wavelengths=_number(plugin, props, "rgb_wavelengths", 16, 2, integer=True))
@@ -250,6 +251,8 @@ class LayerResponse:
         self.method: str = cfg["method"]
         self.table_step_nm = cfg["table_step_nm"]
         self.table_cos_samples = cfg["table_cos_samples"]
+        #: the spectral tables' wavelength axis (see ResponseTable): "wavenumber" for the BSDFs
+        self.table_wavelength_axis = cfg.get("table_wavelength_axis", "wavelength")
         self.polarized = bool(mi.is_polarized)
         self.spectral = bool(mi.is_spectral)
         self.rgb = bool(mi.is_rgb)
@@ -384,7 +387,8 @@ class LayerResponse:
 
     def _spectral_table(self, side: Stack, bar) -> ResponseTable | None:
         """The table of one side if it meets the bound (measured), else None (exact)."""
-        table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode)
+        table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode,
+                              wavelength_axis=self.table_wavelength_axis)
         err = max(table.quantize().max_error(n_probe=4096).values())       # 16-bit values measured
         self.table_errors.append(err)
         bar.update()
@@ -519,7 +523,7 @@ class LayerResponse:
         if critical_ratio([side]) is None:
             return self._spectral_table(side, bar)
         table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode,
-                              axis="critical").quantize()
+                              axis="critical", wavelength_axis=self.table_wavelength_axis).quantize()
         cos_c = table.axis.cos_critical
         out = max(table.max_error(n_probe=4096, cos_range=(cos_c, 1.0)).values())
         tir = max(table.max_error(n_probe=4096, seed=1, cos_range=(0.0, cos_c)).values())

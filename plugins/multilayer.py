@@ -76,7 +76,7 @@ matrices; tested).
      -
    * - ``table_step_nm``
      - float
-     - table wavelength step [nm] (default 0.25)
+     - table wavelength step at 360 nm [nm] (default 0.25; nodes uniform in 1 / wavelength)
      -
    * - ``table_cos_samples``
      - integer

@@ -264,18 +264,31 @@ class ResponseTable:
     axis : {"cos", "critical"}
         Nodes uniform in cos theta, or in the :class:`CriticalAxis` coordinate (stacks seen from
         the denser medium: no interpolation kink at the critical angle).
+    wavelength_axis : {"wavelength", "wavenumber"}
+        Uniform grid nodes uniform in wavelength, or in wavenumber 1 / lambda with
+        ``wavelength_step_nm`` the step at the shortest wavelength: interference fringes are
+        periodic in 1 / lambda, so the error is about even over the range with fewer nodes
+        (360-830 nm: 2.3x fewer).
     """
 
     def __init__(self, stacks: Stack | Sequence[Stack], wavelength_range_nm=MITSUBA_RANGE_NM,
                  wavelength_step_nm: float = 0.25, cos_samples: int = 512, mode: str = "unpolarized", *,
-                 wavelength_nodes_nm=None, skip=(), axis: str = "cos"):
+                 wavelength_nodes_nm=None, skip=(), axis: str = "cos", wavelength_axis: str = "wavelength"):
         lo, hi = _check_settings(mode, wavelength_range_nm, wavelength_step_nm, cos_samples)
+        if wavelength_axis not in ("wavelength", "wavenumber"):
+            raise ValueError(f"wavelength_axis must be 'wavelength' or 'wavenumber', got {wavelength_axis!r}")
+        #: uniform grid nodes uniform in 1 / lambda (else in lambda)
+        self.wavenumber = wavelength_axis == "wavenumber" and wavelength_nodes_nm is None
         self.stacks = [stacks] if isinstance(stacks, Stack) else list(stacks)
         if not self.stacks or not all(isinstance(s, Stack) for s in self.stacks):
             raise TypeError("stacks must be a Stack or a non-empty sequence of Stack")
         self.mode = mode
         self.interpolated = wavelength_nodes_nm is None
-        if self.interpolated:
+        if self.wavenumber:
+            n = int(np.ceil(lo * (1.0 - lo / hi) / wavelength_step_nm)) + 1
+            self.wavelength_nm = 1.0 / np.linspace(1.0 / lo, 1.0 / hi, n)
+            self.wavelength_nm[[0, -1]] = lo, hi
+        elif self.interpolated:
             self.wavelength_nm = np.linspace(lo, hi, int(np.ceil((hi - lo) / wavelength_step_nm)) + 1)
         else:
             self.wavelength_nm = np.asarray(wavelength_nodes_nm, dtype=np.float64).ravel()
@@ -308,7 +321,7 @@ class ResponseTable:
         t.interpolated = False
         t.wavelength_nm = like.wavelength_nm
         t.values, t.weights, t._drjit, t.skipped = values, weights, {}, like.skipped
-        t.quantized = False
+        t.quantized, t.wavenumber = False, False
         return t
 
     @classmethod
@@ -322,7 +335,7 @@ class ResponseTable:
                     or not np.array_equal(t.wavelength_nm, first.wavelength_nm) or t.weights is not None):
                 raise ValueError("joined() needs tables of one mode, wavelength grid and cos node count")
         out = cls._from_values(first, np.concatenate([t.values for t in tables]), None)
-        out.interpolated = first.interpolated
+        out.interpolated, out.wavenumber = first.interpolated, first.wavenumber
         out.quantized = all(t.quantized for t in tables)
         out.stacks = [s for t in tables for s in t.stacks]
         out.axes = [a for t in tables for a in t.axes]
@@ -415,6 +428,19 @@ class ResponseTable:
                 u = select(table == t, on(axes[t]), u)
         return u
 
+    def wavelength_cell(self, wavelength_nm):
+        """Grid cell ``i`` and weight ``w`` of ``wavelength_nm`` (NumPy or Dr.Jit) on the uniform
+        wavelength grid, in wavelength or in wavenumber (see :func:`grid_cell`)."""
+        lo, hi = float(self.wavelength_nm[0]), float(self.wavelength_nm[-1])
+        if not self.wavenumber:
+            return grid_cell(wavelength_nm, len(self.wavelength_nm), lo, hi)
+        if _is_drjit(wavelength_nm):
+            import drjit as dr
+            x = -dr.rcp(wavelength_nm)
+        else:
+            x = -1.0 / np.asarray(wavelength_nm, dtype=np.float64)
+        return grid_cell(x, len(self.wavelength_nm), -1.0 / lo, -1.0 / hi)
+
     def cell(self, cos_theta, table=0):
         """Grid cell ``j`` and weight ``w`` of ``cos_theta`` on the cos axis of ``table`` (see
         :func:`grid_cell`)."""
@@ -427,8 +453,7 @@ class ResponseTable:
             raise ValueError("lookup() needs a uniform wavelength grid; use lookup_node() for node tables")
         wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
                                     np.asarray(cos_theta, dtype=np.float64))
-        wl_grid = self.wavelength_nm
-        i, wi = grid_cell(wl, len(wl_grid), wl_grid[0], wl_grid[-1])
+        i, wi = self.wavelength_cell(wl)
         j, wj = self.cell(c, table)
         v = self.values[table]
         a = lerp(v[i, j], v[i, j + 1], wj[..., None])
@@ -525,7 +550,7 @@ class ResponseTable:
         """:meth:`lookup_drjit` of one ``Float`` of wavelengths, at the cos cell ``cell``."""
         Float = type(wavelength_nm)
         n_wl = len(self.wavelength_nm)
-        i, wi = grid_cell(wavelength_nm, n_wl, float(self.wavelength_nm[0]), float(self.wavelength_nm[-1]))
+        i, wi = self.wavelength_cell(wavelength_nm)
         j, wj = cell
         row = table * n_wl + i
         if self.quantized:

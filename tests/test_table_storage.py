@@ -1,0 +1,66 @@
+"""The response table's compact storage: 16-bit fixed-point values (packed two per 32-bit
+word on Dr.Jit) and a wavelength grid uniform in wavenumber."""
+import numpy as np
+import pytest
+
+from calidea_mi.optics import Stack
+from calidea_mi.optics.table import CHANNEL_RANGES, QUANT_STEPS, ResponseTable, exact_channels
+from conftest import mitsuba_variant
+
+PAPER = Stack.paper()
+SMALL = dict(wavelength_range_nm=(400.0, 430.0), cos_samples=64)
+
+
+def test_quantized_values_lie_on_the_16_bit_grid_within_half_a_step():
+    for mode in ("unpolarized", "polarized"):
+        table = ResponseTable(PAPER, mode=mode, **SMALL)
+        before = table.values.copy()
+        table.quantize()
+        for c, name in enumerate(table.channels):
+            lo, hi = CHANNEL_RANGES[name]
+            step = (hi - lo) / QUANT_STEPS
+            codes = (table.values[..., c] - lo) / step
+            np.testing.assert_allclose(codes, np.round(codes), atol=1e-6)
+            assert np.max(np.abs(table.values[..., c] - before[..., c])) <= 0.5 * step * (1 + 1e-9)
+            # the grid resolves the channel: not everything rounded to one code
+            assert len(np.unique(np.round(codes))) > 100, name
+
+
+@pytest.mark.parametrize("channels", [(1,), (0, 1), (0, 1, 2), (0, 1, 2, 3), tuple(range(8)), (6, 7)])
+def test_packed_drjit_lookup_equals_the_numpy_lookup(channels):
+    """Dr.Jit gathers the packed 16-bit words of the requested channels (one channel: both cos
+    nodes of a cell in one word; several: two channels per word) and gets NumPy's bilinear
+    interpolation of the same quantized values, from either table of a joined pair."""
+    mode = "polarized" if max(channels) > 1 else "unpolarized"
+    front = ResponseTable(PAPER, mode=mode, wavelength_axis="wavenumber", **SMALL).quantize()
+    back = ResponseTable(PAPER.reversed(), mode=mode, wavelength_axis="wavenumber", **SMALL).quantize()
+    joined = ResponseTable.joined([front, back])
+    rng = np.random.default_rng(3)
+    wl, cos = rng.uniform(400.0, 430.0, 500), rng.uniform(0.0, 1.0, 500)
+    side = rng.integers(0, 2, 500)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        joined.prepare_drjit(mi.Float, channels)
+        got = joined.lookup_drjit(mi.Float(wl), mi.Float(cos), mi.UInt32(side), channels)
+        got = np.stack([np.array(g) for g in got], axis=-1)
+    ref = np.where(side[:, None] == 0, joined.lookup(wl, cos, 0), joined.lookup(wl, cos, 1))[:, list(channels)]
+    # float32 cell weights: 511 x 6e-8 of a cell, times a channel's change over a cell (< 0.1)
+    np.testing.assert_allclose(got, ref, atol=5e-6)
+
+
+def test_wavenumber_grid_meets_the_bound_with_fewer_nodes():
+    """Fringes are periodic in 1 / lambda: nodes uniform in wavenumber, with the 0.25 nm step
+    at 360 nm, keep the paper's stack (16-bit values, polarized) within 1e-4 over Mitsuba's
+    range with 2.3x fewer nodes than the uniform 0.25 nm grid."""
+    table = ResponseTable(PAPER, mode="polarized", wavelength_axis="wavenumber").quantize()
+    wl = table.wavelength_nm
+    assert wl[0] == 360.0 and wl[-1] == 830.0
+    np.testing.assert_allclose(np.diff(1.0 / wl), np.diff(1.0 / wl)[0], rtol=1e-9)
+    assert wl[1] - wl[0] <= 0.25 and len(wl) == 817
+    assert len(wl) * 2.3 < len(ResponseTable(PAPER, wavelength_range_nm=(360.0, 830.0), cos_samples=2).wavelength_nm)
+    err = table.max_error(n_probe=4096)
+    assert max(err.values()) <= 1e-4, err
+    # the lookup interpolates in 1 / lambda: exact at the nodes, between them within the bound
+    np.testing.assert_allclose(table.lookup(wl[5], table.cos_theta[200]),
+                               exact_channels(PAPER, wl[5], table.cos_theta[200], "polarized"), atol=1.6e-5)
+    with pytest.raises(ValueError, match="wavelength_axis"):
+        ResponseTable(PAPER, wavelength_axis="frequency", **SMALL)
