@@ -343,15 +343,16 @@ class LayerResponse:
             return
         with _SetupProgress(self.plugin, self.stack, self.table_step_nm, self.table_cos_samples,
                             1 + self.transmission) as bar:
-            self.tables[0] = self._spectral_table(self.stack, bar)
-            # Lossless layers, unpolarized: the substrate side needs no table of its own. By
-            # reciprocity T_back(theta_sub) = T_front(theta_ext) at the Snell-conjugate angle, and
-            # R_back = 1 - T_back (= 1 beyond the critical angle): the front table serves both
-            # sides, which avoids the critical-angle kink a back table cannot interpolate.
-            # Without a front table (too coarse for this stack) both sides are exact.
-            self.back_by_reciprocity = (self.transmission and self.mode == "unpolarized"
-                                        and self.tables[0] is not None
-                                        and all(_lossless(m) for m in _unique_materials(self.stack, media=False)))
+            # Lossless layers: the substrate side needs no table of its own. By reciprocity
+            # T_back(theta_sub) = T_front(theta_ext) at the Snell-conjugate angle, and R_back =
+            # 1 - T_back (= 1 beyond the critical angle); polarized, (t_s* t_p) f is the same too
+            # and the table adds the reversed stack's r_s* r_p (mode "reciprocal"). The front
+            # table serves both sides, on the exterior's angles: no critical-angle kink. Without
+            # a front table (too coarse for this stack) both sides are exact.
+            recip = self._reciprocal_possible()
+            mode = "reciprocal" if recip and self.polarized else self.mode
+            self.tables[0] = self._spectral_table(self.stack, bar, mode)
+            self.back_by_reciprocity = recip and self.tables[0] is not None
             if self.transmission and not self.back_by_reciprocity:
                 self.tables[1] = self._back_table(bar)
         if self.tables[0] is not None and self.tables[1] is not None:
@@ -363,6 +364,13 @@ class LayerResponse:
         for table in [self.joined] if self.joined is not None else self.tables:
             if table is not None:
                 table.prepare_drjit(self.mi.Float, self.table_channels)     # before any kernel is traced
+
+    def _reciprocal_possible(self) -> bool:
+        """Whether the front table can serve the substrate side (see :meth:`_build_tables`):
+        lossless layers; polarized, also a denser substrate (the back's conjugate angle real)."""
+        if not self.transmission or not all(_lossless(m) for m in _unique_materials(self.stack, media=False)):
+            return False
+        return self.mode == "unpolarized" or self.stack.substrate.n > self.stack.incident.n
 
     def _gathered_channels(self) -> tuple:
         """The channels a lookup gathers: those the lobes need. Unpolarized: R, T, or T alone
@@ -385,9 +393,10 @@ class LayerResponse:
             self._reversed_stack, self._reversed_of = self.stack.reversed(), self.stack
         return self._reversed_stack
 
-    def _spectral_table(self, side: Stack, bar) -> ResponseTable | None:
-        """The table of one side if it meets the bound (measured), else None (exact)."""
-        table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, self.mode,
+    def _spectral_table(self, side: Stack, bar, mode=None) -> ResponseTable | None:
+        """The table of one side (channels of ``mode``, default the variant's) if it meets the
+        bound (measured), else None (exact)."""
+        table = ResponseTable(side, MITSUBA_RANGE_NM, self.table_step_nm, self.table_cos_samples, mode or self.mode,
                               wavelength_axis=self.table_wavelength_axis)
         err = max(table.quantize().max_error(n_probe=4096).values())       # 16-bit values measured
         self.table_errors.append(err)
@@ -433,7 +442,7 @@ class LayerResponse:
         if self.active_method == "table" and not self.spectral:
             return self._rgb_table(side, cos_abs)
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
-            return [U(v) for v in self._back_from_front(wl, cos_abs)]
+            return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False))
         if self.active_method == "table" and self.tables[side] is not None:
             values = self._table_values(self.tables[side], wl, cos_abs)
             if side == 0 or self.back_exact_below == 0.0:
@@ -485,12 +494,23 @@ class LayerResponse:
             cos2_ext = 1.0 - ratio * ratio * (1.0 - cos_abs * cos_abs)
         return dr.safe_sqrt(cos2_ext), cos2_ext <= 0
 
-    def _back_from_front(self, wl, cos_abs):
-        """(R, T) from the substrate side via the front table (lossless layers, see above)."""
+    def _reciprocal_values(self, wl, cos_abs, front):
+        """Both sides from the front table (lossless layers, see :meth:`_build_tables`): the
+        substrate side at the exterior angle, R = 1 - T; polarized, the reversed stack's
+        r_s* r_p from its own channels, and the exact recursion beyond the critical angle
+        (guided modes of the layers turn its phase too fast for a table)."""
         import drjit as dr
+        U = self.mi.UnpolarizedSpectrum
         cos_ext, tir = self._cos_outside(cos_abs)
-        T = dr.select(tir, 0.0, self.tables[0].lookup_drjit(wl, cos_ext, channels=(1,))[0])
-        return [1.0 - T, T]
+        at = dr.select(front, cos_abs, cos_ext)
+        if not self.polarized:
+            T = self.tables[0].lookup_drjit(wl, at, channels=(1,))[0]
+            T = dr.select(front | ~tir, T, 0.0)
+            return [U(1.0 - T), U(T)]
+        R_s, R_p, rr_re, rr_im, tt_re, tt_im, rrb_re, rrb_im = self.tables[0].lookup_drjit(wl, at)
+        values = [U(R_s), U(R_p), U(dr.select(front, rr_re, rrb_re)), U(dr.select(front, rr_im, rrb_im)),
+                  U(1.0 - R_s), U(1.0 - R_p), U(tt_re), U(tt_im)]
+        return self._exact_where(~front & tir, 1, wl, cos_abs, values)
 
     def _both_sides_table(self, wl, cos_abs, front):
         """Both sides' channels from one table lookup per hit (None where a side has no
@@ -498,12 +518,8 @@ class LayerResponse:
         joined front and back tables (the exact recursion beyond the critical angle where the
         back table misses the bound there)."""
         import drjit as dr
-        U = self.mi.UnpolarizedSpectrum
         if self.back_by_reciprocity:
-            cos_ext, tir = self._cos_outside(cos_abs)
-            T = self.tables[0].lookup_drjit(wl, dr.select(front, cos_abs, cos_ext), channels=(1,))[0]
-            T = dr.select(front | ~tir, T, 0.0)          # lossless: R = 1 - T on both sides
-            return [U(1.0 - T), U(T)]
+            return self._reciprocal_values(wl, cos_abs, front)
         if self.joined is None:
             return None
         side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))

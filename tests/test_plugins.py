@@ -181,9 +181,10 @@ def _plugin_channels(mi, bsdf, wavelengths, cos, front):
 def test_both_sides_meet_the_table_bound_across_the_critical_angle():
     """The plugin's channels (spectral: R, T; polarized: all 8) against the float64 exact
     recursion, from both sides, at angles packed around the critical angle (+-0.02 in cos,
-    down to 1e-6 from it) and across [0, 1]: within the 1e-4 bound everywhere. Polarized, the
-    substrate side uses its CriticalAxis table where light gets out and the exact recursion
-    beyond the critical angle (guided modes there turn the phases too fast for a table)."""
+    down to 1e-6 from it) and across [0, 1]: within the 1e-4 bound everywhere. The substrate
+    side comes from the front table by reciprocity (polarized: the table's "reciprocal"
+    channels) where light gets out; polarized, the exact recursion beyond the critical angle
+    (guided modes there turn the phases too fast for a table)."""
     from calidea_mi.optics.table import exact_channels
     cos_c = np.sqrt(1 - (1 / 1.56) ** 2)
     near = cos_c + np.concatenate([np.linspace(-0.02, 0.02, 801), [-1e-6, -1e-5, 1e-6, 1e-5]])
@@ -193,9 +194,8 @@ def test_both_sides_meet_the_table_bound_across_the_critical_angle():
         with mitsuba_variant(variant) as mi:
             bsdf = mi.load_dict(multilayer_bsdf(PAPER, method="table"))
             resp = bsdf.response
-            assert all(t is not None for t in resp.tables) or resp.back_by_reciprocity
-            if mode == "polarized":
-                assert resp.tables[1].axis is not None and resp.back_exact_below == pytest.approx(cos_c)
+            assert resp.back_by_reciprocity and resp.tables[0] is not None
+            assert resp.tables[0].mode == ("reciprocal" if mode == "polarized" else mode)
             for front, side in ((True, PAPER), (False, PAPER.reversed())):
                 got = _plugin_channels(mi, bsdf, lanes, cos, front)
                 ref = exact_channels(side, np.array(lanes)[:, None], cos[None, :], mode)
@@ -522,9 +522,10 @@ def test_layer_counts_in_every_variant_family(variant):
                     # float32 kernels: 1000 layers accumulate ~4000 rad of phase, whose float32
                     # rounding moves the sharp fringes (measured max 2.2e-3 over these 960 values)
                     np.testing.assert_allclose(R, ref, atol=5e-3 if n == 1000 else 3e-4, err_msg=f"{n} layers")
-        # a tiny render with the stack that crashed (after the loads above, in the same process):
-        # the default grid, whose 17-layer front table is built, measured and refused (exact)
-        scene = mi.load_dict(_lit_plane(mi, multilayer_bsdf(Stack.paper(17))))
+        # a tiny render with a stack like the one that crashed (17 layers; after the loads above,
+        # in the same process): the default grid, whose 20-layer front table is built (predicted
+        # 9.6e-4, under the hopeless mark), measured (2.6e-4) and refused (exact)
+        scene = mi.load_dict(_lit_plane(mi, multilayer_bsdf(Stack.paper(20))))
         if mi.is_spectral and not scalar:
             resp = scene.shapes()[0].bsdf().response
             assert resp.tables[0] is None and resp.table_errors[0] > 1e-4

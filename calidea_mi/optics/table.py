@@ -27,6 +27,11 @@ Channels (per grid node):
   with f = T / |t|^2 the power factor, so that the transmission Mueller matrix is built from
   smooth quantities (phases themselves wrap and would interpolate badly); see
   :mod:`calidea_mi.optics.polarization`.
+* ``reciprocal`` (lossless layers between non-dispersive media, the substrate denser): both
+  sides of the stack in 8 channels on the incident side's angles. By reciprocity and energy
+  conservation the substrate side, at the Snell-conjugate angle, has the same R_s, R_p,
+  T = 1 - R and (t_s* t_p) f; only r_s* r_p differs: R_s, R_p, rr_re, rr_im, tt_re, tt_im and
+  rrb_re, rrb_im (r_s* r_p of the reversed stack).
 """
 from __future__ import annotations
 
@@ -39,11 +44,12 @@ from ..spectral import MITSUBA_RANGE_NM
 from .drjit_backend import LOOP_LAYERS
 from .stack import Stack
 
-__all__ = ["ResponseTable", "CriticalAxis", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
+__all__ = ["ResponseTable", "CriticalAxis", "conjugate_cos", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
 
 CHANNELS = {
     "unpolarized": ("R", "T"),
     "polarized": ("R_s", "R_p", "rr_re", "rr_im", "T_s", "T_p", "tt_re", "tt_im"),
+    "reciprocal": ("R_s", "R_p", "rr_re", "rr_im", "tt_re", "tt_im", "rrb_re", "rrb_im"),
 }
 
 #: A table is used only where its measured max interpolation error (any channel) is below this.
@@ -53,7 +59,7 @@ TABLE_TOLERANCE = 1e-4
 #: the span of the 16-bit fixed-point grid of a :meth:`ResponseTable.quantize` d table.
 CHANNEL_RANGES = {"R": (0.0, 1.0), "T": (0.0, 1.0), "R_s": (0.0, 1.0), "R_p": (0.0, 1.0),
                   "rr_re": (-1.0, 1.0), "rr_im": (-1.0, 1.0), "T_s": (0.0, 1.0), "T_p": (0.0, 1.0),
-                  "tt_re": (-1.0, 1.0), "tt_im": (-1.0, 1.0)}
+                  "tt_re": (-1.0, 1.0), "tt_im": (-1.0, 1.0), "rrb_re": (-1.0, 1.0), "rrb_im": (-1.0, 1.0)}
 #: Steps of the fixed-point grid over a channel's range (16-bit codes).
 QUANT_STEPS = 65535
 
@@ -199,9 +205,21 @@ def _channels_from_response(resp, mode: str) -> np.ndarray:
 EXACT_CHUNK = 2 ** 16
 
 
+def conjugate_cos(stack: Stack, cos_theta):
+    """cos theta in the substrate of light at ``cos_theta`` in the incident medium (Snell;
+    non-dispersive media, the substrate denser)."""
+    ratio = stack.incident.n / stack.substrate.n
+    return np.sqrt(1.0 - ratio * ratio * (1.0 - np.square(cos_theta)))
+
+
 def exact_channels(stack: Stack, wavelength_nm, cos_theta, mode: str) -> np.ndarray:
     """The table's channels computed by the exact recursion (float64), shape broadcast + (n_ch,).
     Through Dr.Jit's LLVM kernel when it is usable (~30x faster than NumPy), else NumPy."""
+    if mode == "reciprocal":
+        front = exact_channels(stack, wavelength_nm, cos_theta, "polarized")
+        cos_back = conjugate_cos(stack, np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
+        back = exact_channels(stack.reversed(), wavelength_nm, cos_back, "polarized")
+        return np.concatenate([front[..., [0, 1, 2, 3, 6, 7]], back[..., 2:4]], axis=-1)
     from .._llvm import llvm_problem
     wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
                                 np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
@@ -257,7 +275,7 @@ class ResponseTable:
         Grid step in wavelength [nm].
     cos_samples : int
         Number of grid nodes in cos(theta) over [0, 1].
-    mode : {"unpolarized", "polarized"}
+    mode : {"unpolarized", "polarized", "reciprocal"}
         Which channels to store (see the module docstring).
     wavelength_nodes_nm : array_like, optional
         Instead of the uniform grid: wavelengths [nm] looked up by node index, not interpolated.
