@@ -9,7 +9,7 @@ built-in ``dielectric`` (int_ior 1.56, the anchor) or ``multilayer`` with ``Stac
 
 Each configuration: load the scene (the plugin builds its tables here), render once to compile
 (same spp and resolution); then every configuration of the variant is rendered once per round,
-3 interleaved rounds with new seeds, best round kept (``np.asarray`` of the image forces
+3 (``--rounds``) interleaved rounds with new seeds, best round kept (``np.asarray`` of the image forces
 completion). A second anchor, the built-in ``conductor`` with eta 1.56, k 0, reflects like the
 dielectric without a transmitted lobe: the fair comparison for ``transmission`` off. Mpaths/s = 512 x 512 x 32
 camera paths / best render time; ``x diel`` = render time / the dielectric's (the target:
@@ -26,16 +26,23 @@ The table section also measures the substrate side on its ``CriticalAxis`` (ligh
 out; beyond the critical angle the plugin runs the exact recursion where the table misses the
 bound) and the error at 805 angles packed within +-0.02 in cos of the critical angle.
 
+``--levers`` adds, to the same interleaved rounds, the table configuration (transmission on)
+with one of its levers undone at load time: ``float32`` storage instead of 16-bit codes,
+nodes uniform in ``wavelength`` (1881) instead of in wavenumber (817), and (polarized) a
+``joined back table`` (the substrate side's own CriticalAxis table) instead of the front table
+by reciprocity. The table section prints each table's size against the L2 cache.
+
 ``--quick`` (about 2 minutes on 2 shared cores): 128 x 128, 3 rounds, the table and built-in
 configurations only, polarized tables, two flat runs. ``--variant`` picks the variants (repeat
 it, e.g. ``--variant cuda_ad_spectral --variant cuda_ad_spectral_polarized`` on a GPU); the
 flat runs use the first unpolarized one.
 
-    .venv/bin/python benchmarks/bench_plugin.py [--quick] [--variant NAME ...]
+    .venv/bin/python benchmarks/bench_plugin.py [--quick] [--levers] [--rounds N] [--variant NAME ...]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -105,7 +112,32 @@ def sides_of(scene) -> str:
     return f"{front}/{back}"
 
 
-def bench_renders(res, spp, quick, variants):
+@contextlib.contextmanager
+def lever_undone(lever):
+    """While loading: the multilayer plugin with ``lever`` undone (None: as it is)."""
+    from calidea_mi.optics.table import ResponseTable
+    import calidea_mi.plugins._common as common
+    import calidea_mi.plugins.multilayer as multilayer
+    saved = (ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible)
+
+    def wavelength_grid(*a, **k):
+        return {**saved[1](*a, **k), "table_wavelength_axis": "wavelength"}
+    try:
+        if lever == "float32":
+            ResponseTable.quantize = lambda self: self
+        elif lever == "wavelength":
+            multilayer.parse_stack = wavelength_grid
+        elif lever == "joined back table":
+            common.LayerResponse._reciprocal_possible = lambda self: False
+        yield
+    finally:
+        ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible = saved
+
+
+LEVERS = ("float32", "wavelength", "joined back table")
+
+
+def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
     """All configurations of a variant are loaded and warmed up first, then timed in
     interleaved rounds (one render of each per round, new seed each round), so that a slow
     drift of the machine's speed biases no ratio; each configuration's best round counts."""
@@ -119,15 +151,19 @@ def bench_renders(res, spp, quick, variants):
         for trans in (True, False):
             configs.append((f"multilayer {method}, T {'on' if trans else 'off'}",
                             lambda m=method, t=trans: multilayer_bsdf(stack, method=m, transmission=t)))
-    rounds = 3
+    for lever in LEVERS if levers else ():
+        configs.append((f"T on, {lever}", lambda: multilayer_bsdf(stack, method="table", transmission=True)))
     results = {}
     for variant in variants:
         mi.set_variant(variant)
         cm.register_plugins(variant)
         loaded = []
         for name, make in configs:
+            if name.endswith("joined back table") and not variant.endswith("polarized"):
+                continue          # unpolarized: the back side came by reciprocity already before
             t0 = time.perf_counter()
-            scene = mi.load_dict(scene_dict(make(), res, spp))
+            with lever_undone(next((x for x in LEVERS if name.endswith(", " + x)), None)):
+                scene = mi.load_dict(scene_dict(make(), res, spp))
             t_load = time.perf_counter() - t0
             dr.set_flag(dr.JitFlag.KernelHistory, True)
             t_first, _ = render_s(scene, spp, 0)
@@ -158,46 +194,77 @@ def bench_renders(res, spp, quick, variants):
     return results
 
 
+#: Per core of the benchmark machine (lscpu: 4 MiB L2 in 2 instances); L3 480 MiB.
+L2_BYTES = 2 * 2 ** 20
+
+
 def bench_table(quick):
-    """Build time and measured error of the response tables of Stack.paper(), both sides."""
+    """Build time, size as gathered and measured error of the response tables of Stack.paper()
+    as the plugin builds them (16-bit values, nodes uniform in wavenumber), and the back side's
+    own tables (used when reciprocity does not apply, e.g. absorbing layers)."""
     from calidea_mi.optics import Stack
-    from calidea_mi.optics.table import ResponseTable, exact_channels
+    from calidea_mi.optics.table import ResponseTable
     from calidea_mi._llvm import llvm_problem
-    from calidea_mi.spectral import MITSUBA_RANGE_NM
-    print("\n## ResponseTable(Stack.paper()): default grid 360-830 nm x 0.25 nm, 512 cos nodes "
+    print("\n## ResponseTable(Stack.paper()) as the plugin builds it: 360-830 nm, nodes uniform in 1 / wavelength "
+          "(0.25 nm step at 360 nm: 817 nodes), 512 cos nodes, 16-bit values "
           f"(built with the {'Dr.Jit' if llvm_problem() is None else 'NumPy'} float64 solver)")
-    head = f"{'side':<32} {'mode':<12} {'build s':>8} {'max |table - exact| (max over channels)'}"
+    head = (f"{'table':<34} {'mode':<12} {'build s':>8} {'gathered':>18} "
+            f"{'max |table - exact| (max over channels)'}")
     print(head)
     print("-" * (len(head) + 30))
     front, back = Stack.paper(), Stack.paper().reversed()
     cos_c = float(np.sqrt(1 - (1 / 1.56) ** 2))
-    rng = np.random.default_rng(0)
-    wl_near = rng.uniform(*MITSUBA_RANGE_NM, 64)
-    cos_near = cos_c + np.linspace(-0.02, 0.02, 805)
     errors = {}
-    cases = [("front (from air)", front, "cos"), ("back, uniform in cos", back, "cos"),
-             ("back, CriticalAxis", back, "critical")]
-    for side, stack, axis in cases:
-        for mode in (("polarized",) if quick else ("unpolarized", "polarized")):
-            t0 = time.perf_counter()
-            table = ResponseTable(stack, mode=mode, axis=axis)
-            t_build = time.perf_counter() - t0
-            parts = {"all": (0.0, 1.0)} if stack is front else {"out": (cos_c, 1.0), "tir": (0.0, cos_c)}
-            errs = {k: max(table.max_error(n_probe=4096, cos_range=r).values()) for k, r in parts.items()}
-            if stack is back:       # 64 wavelengths x 805 angles within +-0.02 in cos of the kink
-                approx = table.lookup(wl_near[:, None], cos_near[None, :])
-                exact = exact_channels(stack, wl_near[:, None], cos_near[None, :], mode)
-                out = cos_near >= cos_c
-                errs["near kink, out"] = float(np.max(np.abs(approx - exact)[:, out]))
-                errs["near kink, tir"] = float(np.max(np.abs(approx - exact)[:, ~out]))
-            errors[(side, mode)] = errs
-            print(f"{side:<32} {mode:<12} {t_build:>8.3f} " + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
+    cases = [("front (T off: R / R, rr)", front, "unpolarized", "cos", 1),
+             ("front (T off: R / R, rr)", front, "polarized", "cos", 2),
+             ("both sides, reciprocity (T on)", front, "unpolarized", "cos", 1),
+             ("both sides, reciprocity (T on)", front, "reciprocal", "cos", 4),
+             ("back, uniform in cos", back, "polarized", "cos", 4),
+             ("back, CriticalAxis", back, "polarized", "critical", 4)]
+    for side, stack, mode, axis, words in cases:
+        if quick and mode == "unpolarized":
+            continue
+        t0 = time.perf_counter()
+        table = ResponseTable(stack, mode=mode, axis=axis, wavelength_axis="wavenumber").quantize()
+        t_build = time.perf_counter() - t0
+        size = len(table.wavelength_nm) * table.n_cos * words * 4
+        parts = {"all": (0.0, 1.0)} if stack is front else {"out": (cos_c, 1.0), "tir": (0.0, cos_c)}
+        errs = {k: max(table.max_error(n_probe=4096, cos_range=r).values()) for k, r in parts.items()}
+        if stack is back or mode == "reciprocal":
+            errs.update(_near_kink_errors(table, stack is back, cos_c))
+        errors[(side, mode)] = errs
+        print(f"{side:<34} {mode:<12} {t_build:>8.3f} {size / 2 ** 20:>6.2f} MiB ({size / L2_BYTES:>4.2f} L2) "
+              + ", ".join(f"{k} {v:.1e}" for k, v in errs.items()))
     from calidea_mi.plugins._common import TABLE_TOLERANCE
-    print(f"# out: cos theta >= cos_c = {cos_c:.4f} (light gets out), tir: beyond the critical angle. "
-          f"The plugin uses a table where its max error (4096 probes) is <= {TABLE_TOLERANCE:g}, else "
-          "the exact recursion (polarized back side beyond the critical angle: guided modes of the "
-          "layers turn the phase of conj(r_s) r_p too fast for a table)")
+    print(f"# out: cos theta >= cos_c = {cos_c:.4f} (light gets out), tir: beyond the critical angle. The plugin uses "
+          f"a table where its max error (4096 probes) is <= {TABLE_TOLERANCE:g}, else the exact recursion "
+          "(polarized back side beyond the critical angle: guided modes of the layers turn the phase of "
+          "conj(r_s) r_p too fast for a table). 'gathered': the 16-bit words a lookup gathers (two channels "
+          "per word; one channel: both cos nodes of a cell per word); the old float32 tables of all "
+          "channels on 1881 nodes were 7.3 MiB (spectral) and 2 x 29 MiB (polarized, joined)")
     return errors
+
+
+def _near_kink_errors(table, own_axis, cos_c):
+    """Max error of the substrate side's 8 polarized channels at 64 wavelengths x 805 angles
+    within +-0.02 in cos of the critical angle: from its own table (``own_axis``) or from a
+    ``reciprocal`` front table at the exterior angle (where light gets out)."""
+    from calidea_mi.optics import Stack
+    from calidea_mi.optics.table import conjugate_cos, exact_channels
+    from calidea_mi.spectral import MITSUBA_RANGE_NM
+    back = Stack.paper().reversed()
+    wl = np.random.default_rng(0).uniform(*MITSUBA_RANGE_NM, 64)[:, None]
+    cos = cos_c + np.linspace(-0.02, 0.02, 805)[None, :]
+    exact = exact_channels(back, wl, cos, "polarized")
+    out = cos[0] >= cos_c
+    if own_axis:
+        approx = table.lookup(wl, cos)
+        return {"near kink, out": float(np.max(np.abs(approx - exact)[:, out])),
+                "near kink, tir": float(np.max(np.abs(approx - exact)[:, ~out]))}
+    cos_ext = conjugate_cos(back, cos[:, out])
+    v = table.lookup(wl, cos_ext)
+    approx = np.stack([v[..., 0], v[..., 1], v[..., 6], v[..., 7], 1 - v[..., 0], 1 - v[..., 1], v[..., 4], v[..., 5]], -1)
+    return {"back near kink, out": float(np.max(np.abs(approx - exact[:, out])))}
 
 
 def bench_flat(quick, variant):
@@ -239,6 +306,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
                    help="128x128, table and built-in configurations only, polarized tables, two flat runs")
+    p.add_argument("--levers", action="store_true",
+                   help="also time the table configuration with each of its levers undone (same rounds)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3; best kept)")
     p.add_argument("--variant", action="append", default=None, metavar="NAME",
                    help=f"a Mitsuba variant to time (repeat for several; default {', '.join(VARIANTS)})")
     args = p.parse_args(argv)
@@ -258,7 +328,9 @@ def main(argv=None) -> int:
           "first; '1st s' shows it, and may be served by Dr.Jit's on-disk kernel cache of an earlier run)")
     res = 128 if args.quick else 512
     spp = 32
-    ratios = bench_renders(res, spp, args.quick, variants)
+    if args.rounds < 1:
+        p.error(f"--rounds must be >= 1, got {args.rounds}")
+    ratios = bench_renders(res, spp, args.quick, variants, args.levers, args.rounds)
     errors = bench_table(args.quick)
     flat_variant = next((v for v in variants if not v.endswith("polarized")), None)
     if flat_variant is not None:
@@ -275,7 +347,7 @@ def print_targets(ratios, errors):
     print(f"\n## Target: multilayer method='table', transmission on, render time <= {TARGET_RATIO}x the "
           "built-in dielectric's (ratios from the rounds above)")
     for (variant, name), (r, rc, sides) in ratios.items():
-        if "table" in name:
+        if name.startswith("multilayer table"):
             print(f"{variant:<28} {name:<24} {r:>5.2f}x dielectric -> {'MET' if r <= TARGET_RATIO else 'MISSED'}"
                   f"   ({rc:.2f}x conductor; sides {sides})")
     print(f"## Target: table error <= {TABLE_TOLERANCE:g} where the plugin uses a table")

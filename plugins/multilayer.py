@@ -98,14 +98,18 @@ against finite differences): ``path`` works (within 3 %); ``prb`` / ``prb_projec
 attached to the AD graph"), ``ptracer`` cannot reach a camera through a delta lobe, and
 ``direct_projective`` sees direct light only (gradient 0). For those use ``rough_multilayer``.
 
-Substrate side (``method="table"``): unpolarized, with lossless layers, the front table serves
-it by reciprocity; otherwise it has its own table on a
-:class:`~calidea_mi.optics.table.CriticalAxis` (nodes uniform in the exit medium's cos theta,
-one node on the critical angle: no kink to interpolate across), held to the bound where light
-gets out; beyond the critical angle, where the layers' guided modes turn the phase of
-conj(r_s) r_p faster than any table resolves, polarized hits there run the exact recursion (a
-symbolic branch: packets without such a hit skip it). A hit looks its side up with one gather
-per wavelength and grid node (both sides' tables joined, each node's channels contiguous).
+Substrate side (``method="table"``): with lossless layers the front table serves it by
+reciprocity, looked up at the exterior (Snell-conjugate) angle, where the response has no
+critical-angle kink: T and R = 1 - T; polarized (the substrate denser), R_s, R_p and
+(t_s* t_p) f are the same from both sides and the table carries the reversed stack's
+r_s* r_p as two more channels (mode ``reciprocal``: 8 channels, T = 1 - R). Beyond the
+critical angle, where the layers' guided modes turn the phase of conj(r_s) r_p faster than any
+table resolves, polarized hits run the exact recursion (a symbolic branch: packets without
+such a hit skip it). Otherwise (absorbing layers) the substrate side has its own table on a
+:class:`~calidea_mi.optics.table.CriticalAxis` (one node on the critical angle), joined with
+the front's. Tables hold 16-bit values (two channels per 32-bit word) on nodes uniform in
+1 / wavelength, and a hit gathers only the channels its lobes need (spectral: T, or R without
+the transmitted lobe): 1.6 MiB spectral, 6.4 MiB polarized for the paper's stack.
 
 Many layers: above 8 layers (JIT variants, no gradients) the exact recursion is one symbolic
 loop over the layers, so a 1000-layer stack loads in 0.2 s and compiles one small kernel; a

@@ -15,7 +15,10 @@ replaces the layer recursion in the render kernel by lookups. A table holds one 
   quadrature nodes; the RGB channels of :meth:`ResponseTable.weighted`).
 
 The default grid (0.25 nm x 512) keeps the interpolation error of the paper's stack below 1e-4
-in R (measured 4.2e-5 max, 5.6e-6 rms over Mitsuba's spectral range and all angles). A table is
+in R (measured 4.2e-5 max, 5.6e-6 rms over Mitsuba's spectral range and all angles). Nodes
+uniform in wavenumber (``wavelength_axis="wavenumber"``, the plugins' tables) keep the same
+0.25 nm step at 360 nm with 817 nodes instead of 1881; :meth:`ResponseTable.quantize` stores
+16-bit values (the plugins: half the memory again, the error measured after rounding). A table is
 never trusted blindly: :meth:`ResponseTable.max_errors` measures it against the exact recursion
 for each stack, :meth:`ResponseTable.pilot_error` estimates it before a table is built (so a
 caller can choose the grid, as the forward engine does), and the callers fall back to the exact recursion for a stack whose table cannot meet the bound.
