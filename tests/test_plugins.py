@@ -65,6 +65,30 @@ def test_zero_layers_reproduce_dielectric_mueller_matrices(back, mode):
                                                err_msg=f"Mueller entry {i}{j}, s1={s1}")
 
 
+def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides():
+    """The polarized table (both sides from the front table by reciprocity: the back side's
+    r_s* r_p from its own channels, T = 1 - R) gives the dielectric's Mueller values (weight x
+    pdf) within the table bound (x eta^2 for radiance through the interface), and the same
+    directions."""
+    with mitsuba_variant("llvm_ad_spectral_polarized") as mi:
+        ours = mi.load_dict({"type": "multilayer", "int_ior": 1.5, "ext_ior": 1.0, "method": "table"})
+        assert ours.response.back_by_reciprocity and ours.response.tables[0].mode == "reciprocal"
+        ref = mi.load_dict({"type": "dielectric", "int_ior": 1.5, "ext_ior": 1.0})
+        theta = np.linspace(0.05, 1.5, 16)
+        for mode in ("Radiance", "Importance"):
+            ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
+            for back in (False, True):
+                si = _si(mi, theta, back)
+                for s1 in (0.01, 0.99):
+                    bs1, M1 = ours.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
+                    bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
+                    np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
+                    for i in range(4):
+                        for j in range(4):
+                            np.testing.assert_allclose(_arr(M1[i][j]) * _arr(bs1.pdf), _arr(M2[i][j]) * _arr(bs2.pdf),
+                                                       atol=1e-4 * 1.5 ** 2, err_msg=f"{mode} back={back} M{i}{j}")
+
+
 @pytest.mark.parametrize("method", ["exact", "table"])
 def test_paper_stack_weights_equal_the_optics_core(method):
     """Reflection: weight x pdf = R(lambda) for each lane; transmission: T (x eta^2 in radiance
