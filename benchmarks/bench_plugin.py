@@ -30,7 +30,7 @@ bound) and the error at 805 angles packed within +-0.02 in cos of the critical a
 with one of its levers undone at load time: ``float32`` storage instead of 16-bit codes,
 nodes uniform in ``wavelength`` (1881) instead of in wavenumber (817), and (polarized) a
 ``joined back table`` (the substrate side's own CriticalAxis table) instead of the front table
-by reciprocity. The table section prints each table's size against the L2 cache.
+by reciprocity, and ``all three`` (the plugin as it was before them). The table section prints each table's size against the L2 cache.
 
 ``--quick`` (about 2 minutes on 2 shared cores): 128 x 128, 3 rounds, the table and built-in
 configurations only, polarized tables, two flat runs. ``--variant`` picks the variants (repeat
@@ -123,18 +123,18 @@ def lever_undone(lever):
     def wavelength_grid(*a, **k):
         return {**saved[1](*a, **k), "table_wavelength_axis": "wavelength"}
     try:
-        if lever == "float32":
+        if lever in ("float32", "all three"):
             ResponseTable.quantize = lambda self: self
-        elif lever == "wavelength":
+        if lever in ("wavelength", "all three"):
             multilayer.parse_stack = wavelength_grid
-        elif lever == "joined back table":
+        if lever == "joined back table" or (lever == "all three" and mi.is_polarized):
             common.LayerResponse._reciprocal_possible = lambda self: False
         yield
     finally:
         ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible = saved
 
 
-LEVERS = ("float32", "wavelength", "joined back table")
+LEVERS = ("float32", "wavelength", "joined back table", "all three")
 
 
 def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
