@@ -131,6 +131,18 @@ def alias_table(weights) -> np.ndarray:
     return np.stack([keep, other], axis=-1)
 
 
+def jit_floats(mi, values) -> "mi.Float":
+    """``values`` as a Dr.Jit ``Float`` array held in 64-byte aligned memory. Dr.Jit maps a float32
+    NumPy buffer without copying it and, where that buffer is not 64-byte aligned (malloc's
+    large blocks are 16-byte aligned), silently replaces packet gathers (``dr.gather(Vector4f,
+    ...)``) by scalar ones."""
+    flat = np.ascontiguousarray(values, dtype=np.float32).ravel()
+    buf = np.empty(flat.size + 16, dtype=np.float32)
+    start = (-buf.ctypes.data % 64) // 4
+    buf[start:start + flat.size] = flat
+    return mi.Float(buf[start:start + flat.size])
+
+
 def make(mi):
     """The ``dimpled_multilayer`` BSDF class for variant module ``mi``."""
     import drjit as dr
@@ -188,7 +200,7 @@ class _Axis:
         steps = np.diff(nodes)
         self.uniform = self.n > 1 and float(np.ptp(steps)) <= 1e-6 * (self.hi - self.lo)
         self.step = float(steps.mean()) if self.n > 1 else 1.0
-        self.data = mi.Float(nodes)
+        self.data = jit_floats(mi, nodes)
 
     def cell(self, x):
         """Indices (i0, i1) and weight w of ``x`` between the nodes, clamped to the end nodes:
@@ -259,7 +271,7 @@ class _Reflectance:
         self.n_cos = table.n_cos
         r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
         corners = np.stack([r[:-1, :-1], r[:-1, 1:], r[1:, :-1], r[1:, 1:]], axis=-1)
-        self.data = mi.Float(np.ascontiguousarray(corners, dtype=np.float32).ravel())
+        self.data = jit_floats(mi, corners)
 
     def evaluate(self, wavelengths, cos_abs, front, active=True):
         """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
@@ -289,7 +301,8 @@ class _Lobes:
         values = table.brdf if self.spectral else table.channel_brdf(
             rgb_channel_weights(table.wavelength_nm, mono=bool(mi.is_monochromatic)))
         self.n_ch = values.shape[2]
-        F = mi.Float
+        def F(values):
+            return jit_floats(mi, values)
         # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
         flat = np.moveaxis(values, 2, -1).astype(np.float32)          # (n_ti, n_pi, n_to, n_po, n_ch)
         #: spectral tables up to QUADS_MAX values are kept as (theta_i node t and t + 1) x
@@ -297,7 +310,7 @@ class _Lobes:
         self.quads = self.spectral and 4 * max(n_ti - 1, 1) * flat[0].size <= QUADS_MAX
         self.f_data = F(_quads(flat).ravel() if self.quads else flat.ravel())
         pmf, alias, total = _sampling_arrays(table)
-        self.pmf, self.alias = F(pmf.ravel()), F(alias.astype(np.float32).ravel())
+        self.pmf, self.alias = F(pmf.ravel()), F(alias)
         self.psa = F(table.psa.ravel())
         self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
         self.wl = _Axis(mi, table.wavelength_nm)
@@ -307,7 +320,7 @@ class _Lobes:
         share = delta_shares(table).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
         delta_mean = table.delta_weight.mean(axis=-1).ravel() if self.has_delta else np.zeros(n_ti * n_pi)
         #: per node (tabulated albedo, delta albedo, visible flat share, 0): one packet gather
-        self.node_data = F(np.stack([total, delta_mean, share, np.zeros_like(share)], -1).astype(np.float32).ravel())
+        self.node_data = F(np.stack([total, delta_mean, share, np.zeros_like(share)], -1))
         self.response = _stack_response(mi, table.stack) if self.has_delta else None
 
     # ------------------------------------------------------------ geometry
