@@ -424,14 +424,13 @@ class _Lobes:
             return dr.zeros(mi.Spectrum), mi.Float(0.0)
         fold, nodes, cell = self.nodes(si.wi)
         p_d, T, _ = self.p_delta(ctx, nodes)
-        return self.tab_eval_pdf(si, wo, active, cos_o, fold, (nodes, cell), p_d, T)
+        return self.tab_eval_pdf(si, self.out_bin(fold, wo), active, cos_o, (nodes, cell), p_d, T)
 
-    def tab_eval_pdf(self, si, wo, active, cos_o, fold, incidence, p_d, T):
-        """eval_pdf once the incidence's fold, nodes and lobe probability are known."""
+    def tab_eval_pdf(self, si, b, active, cos_o, incidence, p_d, T):
+        """eval_pdf in outgoing bin ``b`` once the incidence's nodes and lobe probability are known."""
         import drjit as dr
         mi = self.mi
         nodes = incidence[0]
-        b = self.out_bin(fold, wo)
         mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b, active) for n, w in nodes)
         psa = dr.gather(mi.Float, self.psa, b, active)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
@@ -439,9 +438,9 @@ class _Lobes:
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, per_node, T, u_node, sample2):
-        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x, through the
-        node's alias table), a point uniform in projected solid angle inside it (the alias step's
-        remainder in sin^2 theta, sample2.y in phi)."""
+        """A direction from the tabulated lobe and its bin: a node (u_node), a bin (sample2.x,
+        through the node's alias table), a point uniform in projected solid angle inside it (the
+        alias step's remainder in sin^2 theta, sample2.y in phi)."""
         import drjit as dr
         mi = self.mi
         node, c = per_node[0][0], mi.Float(0.0)
@@ -461,7 +460,7 @@ class _Lobes:
         s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
         phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
         sin_t = dr.safe_sqrt(s2)
-        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2))
+        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2)), b
 
     def sample(self, ctx, si, sample1, sample2, active=True):
         """Delta lobe with probability p_delta, else the tabulated lobe (see sample_tab)."""
@@ -473,7 +472,7 @@ class _Lobes:
         p_d, T, per_node = self.p_delta(ctx, nodes)
         pick_d = sample1 < p_d
         u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
-        wo_tab = self.sample_tab(fold, per_node, T, u_node, sample2)
+        wo_tab, b = self.sample_tab(fold, per_node, T, u_node, sample2)
         bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
         bs.eta = 1.0
         bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
@@ -481,7 +480,7 @@ class _Lobes:
                                     mi.UInt32(+mi.BSDFFlags.GlossyReflection))
         if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             cos_o = mi.Frame3f.cos_theta(bs.wo)
-            value, pdf = self.tab_eval_pdf(si, bs.wo, active & ~pick_d & (cos_o > 0), cos_o, fold, (nodes, cell), p_d, T)
+            value, pdf = self.tab_eval_pdf(si, b, active & ~pick_d & (cos_o > 0), cos_o, (nodes, cell), p_d, T)
         else:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)
         bs.pdf = dr.select(pick_d, p_d, pdf)
