@@ -226,19 +226,35 @@ class _Axis:
         return dr.binary_search(0, self.n - 2, lambda j: dr.gather(mi.Float, self.data, j + 1) <= x)
 
 
-#: Largest quad array [floats] of a spectral tabulated lobe (4 per value and theta_i cell).
-QUADS_MAX = 1 << 27
+#: Largest array of cell records [floats] (:class:`_CellRecords`); larger tables keep one value per
+#: node, bin and channel (:class:`_NodeValues`, scalar gathers).
+CELLS_MAX = 1 << 27
 
 
-def _quads(v) -> np.ndarray:
-    """(n_ti - 1, n_pi, n_to, n_po, n_wl, 4) from v (n_ti, n_pi, n_to, n_po, n_wl): for each
-    theta_i cell t and wavelength k, (v[t, k], v[t, k + 1], v[t + 1, k], v[t + 1, k + 1])
-    (indices clamped at the last node)."""
-    v1 = v[1:] if v.shape[0] > 1 else v
-    v0 = v[:-1] if v.shape[0] > 1 else v
-    def next_wl(a):
-        return np.concatenate([a[..., 1:], a[..., -1:]], axis=-1)
-    return np.stack([v0, next_wl(v0), v1, next_wl(v1)], axis=-1)
+def _corners(a) -> np.ndarray:
+    """(n_tc, n_pc, 4, ...) from a (n_ti, n_pi, ...): for each incidence cell (theta_i cell t,
+    phi_i cell p) its corner nodes (t, p), (t + 1, p), (t, p + 1), (t + 1, p + 1), clamped."""
+    t1 = a[1:] if a.shape[0] > 1 else a
+    t0 = a[:-1] if a.shape[0] > 1 else a
+    def cells(b):
+        return (b[:, :-1], b[:, 1:]) if b.shape[1] > 1 else (b, b)
+    (a00, a01), (a10, a11) = cells(t0), cells(t1)
+    return np.stack([a00, a10, a01, a11], axis=2)
+
+
+def cell_records(values, masses, psa) -> np.ndarray:
+    """(n_tc, n_pc, n_bins, 1 + n_wl, 8) float32 records from values (n_ti, n_pi, n_bins, n_wl),
+    masses (n_ti, n_pi, n_bins) and psa (n_bins,). Chunk 0: the 4 corners' masses, psa, 0, 0, 0;
+    chunk 1 + k: the corners at wavelengths k and k + 1 (c0 k, c0 k+1, c1 k, ..., c3 k+1)."""
+    m = _corners(masses)                                          # (n_tc, n_pc, 4, n_bins)
+    head = np.zeros(m.shape[:2] + (m.shape[3], 8))
+    head[..., :4] = np.moveaxis(m, 2, -1)
+    head[..., 4] = psa
+    v = np.moveaxis(_corners(values), 2, -2)                      # (n_tc, n_pc, n_bins, 4, n_wl)
+    nxt = np.concatenate([v[..., 1:], v[..., -1:]], axis=-1)
+    body = np.stack([v, nxt], axis=-1)                            # (..., 4, n_wl, 2)
+    body = np.moveaxis(body, -3, -2).reshape(v.shape[:3] + (v.shape[-1], 8))
+    return np.concatenate([head[..., None, :], body], axis=-2).astype(np.float32)
 
 
 #: (variant, stack JSON) -> LayerResponse: the stack's response table is built once per process.
@@ -262,7 +278,8 @@ def _stack_response(mi, stack):
 class _Reflectance:
     """R(lambda, cos theta) of a spectral response table, its R channel only on Dr.Jit, stored as
     the 4 corners of each (wavelength, cos) cell: one packet gather per wavelength (the table's
-    own lookup does 4 per channel and also fetches T)."""
+    own lookup does 4 per channel and also fetches T). Cells are cos-major: a path's wavelengths
+    at one cos theta read one row (a few pages), not rows 8 kB apart."""
 
     def __init__(self, mi, table):
         from calidea_mi.optics.table import CHANNELS
@@ -271,7 +288,7 @@ class _Reflectance:
         self.n_cos = table.n_cos
         r = table.values[0][..., CHANNELS["unpolarized"].index("R")]          # (n_wl, n_cos)
         corners = np.stack([r[:-1, :-1], r[:-1, 1:], r[1:, :-1], r[1:, 1:]], axis=-1)
-        self.data = jit_floats(mi, corners)
+        self.data = jit_floats(mi, np.swapaxes(corners, 0, 1))                # (cos cell, wl cell, 4)
 
     def evaluate(self, wavelengths, cos_abs, front, active=True):
         """[R] per lane, as the multilayer response's ``evaluate`` returns [R, T]."""
@@ -282,9 +299,92 @@ class _Reflectance:
         lanes = []
         for lane in range(len(wavelengths)):
             i, wi = grid_cell(wavelengths[lane], len(self.wl), float(self.wl[0]), float(self.wl[-1]))
-            g = dr.gather(mi.Vector4f, self.data, i * (self.n_cos - 1) + j, active)
+            g = dr.gather(mi.Vector4f, self.data, j * (len(self.wl) - 1) + i, active)
             lanes.append(lerp(lerp(g.x, g.y, wj), lerp(g.z, g.w, wj), wi))
         return [mi.UnpolarizedSpectrum(*lanes)]
+
+
+def _packet_type(mi):
+    """The variant's dynamic-size float array (``drjit.<backend>.ad.ArrayXf``), for packet gathers
+    of 8 floats."""
+    import importlib
+    return importlib.import_module(type(mi.Float()).__module__).ArrayXf
+
+
+class _CellRecords:
+    """A spectral tabulated lobe as :func:`cell_records` on Dr.Jit: per incidence cell and outgoing
+    bin, 8-float packets. One packet gather gives a bin's masses and projected solid angle, one per
+    path wavelength its value at the cell's 4 corner nodes and the 2 nearest table wavelengths."""
+
+    def __init__(self, mi, records):
+        self.mi = mi
+        self.n_pc, self.n_bins, self.n_chunks = records.shape[1], records.shape[2], records.shape[3]
+        self.data = jit_floats(mi, records)
+        self.packet = _packet_type(mi)
+
+    def chunk(self, cell, b, offset, active):
+        """Packet ``offset`` (8 floats) of the record of ``cell`` = (t0, wt, p0, p1, wp), bin ``b``."""
+        import drjit as dr
+        index = ((cell[0] * self.n_pc + cell[2]) * self.n_bins + b) * self.n_chunks + offset
+        return dr.gather(self.packet, self.data, index, active, shape=(8, dr.width(index)))
+
+    def mass_psa(self, incidence, b, active):
+        """The node mixture's sampling mass of bin ``b`` and the bin's projected solid angle."""
+        import drjit as dr
+        cell = incidence[1]
+        wt, wp = cell[1], cell[4]
+        g = self.chunk(cell, b, 0, active)
+        return dr.lerp(dr.lerp(g[0], g[1], wt), dr.lerp(g[2], g[3], wt), wp), g[4]
+
+    def value(self, si, incidence, b, active, wl_axis):
+        """f(wi, wo) [1/sr] of bin ``b`` (no cosine): bilinear in the incidence cell (the node
+        mixture), linear in wavelength between bin centres."""
+        import drjit as dr
+        mi = self.mi
+        cell = incidence[1]
+        wt, wp = cell[1], cell[4]
+        def mix(v0, v1, v2, v3):
+            return dr.lerp(dr.lerp(v0, v1, wt), dr.lerp(v2, v3, wt), wp)
+        lanes = []
+        for lane in range(len(si.wavelengths)):
+            j0, _, w = wl_axis.cell(si.wavelengths[lane])
+            g = self.chunk(cell, b, j0 + 1, active)
+            lanes.append(mix(dr.lerp(g[0], g[1], w), dr.lerp(g[2], g[3], w),
+                             dr.lerp(g[4], g[5], w), dr.lerp(g[6], g[7], w)))
+        return mi.UnpolarizedSpectrum(*lanes)
+
+
+class _NodeValues:
+    """The tabulated lobe one value per node, bin and channel (tables too large for
+    :class:`_CellRecords`), with the sampling masses and projected solid angles apart."""
+
+    def __init__(self, mi, values, masses, psa, spectral: bool):
+        self.mi, self.spectral = mi, spectral
+        self.n_bins, self.n_ch = values.shape[2], values.shape[3]
+        self.data, self.pmf, self.psa = jit_floats(mi, values), jit_floats(mi, masses), jit_floats(mi, psa)
+
+    def at(self, node, b, ch, active):
+        import drjit as dr
+        return dr.gather(self.mi.Float, self.data, (node * self.n_bins + b) * self.n_ch + ch, active)
+
+    def mass_psa(self, incidence, b, active):
+        """The node mixture's sampling mass of bin ``b`` and the bin's projected solid angle."""
+        import drjit as dr
+        mass = sum(w * dr.gather(self.mi.Float, self.pmf, n * self.n_bins + b, active) for n, w in incidence[0])
+        return mass, dr.gather(self.mi.Float, self.psa, b, active)
+
+    def value(self, si, incidence, b, active, wl_axis):
+        """f(wi, wo) [1/sr] of bin ``b`` (no cosine), the node mixture's."""
+        import drjit as dr
+        mi, nodes = self.mi, incidence[0]
+        if not self.spectral:
+            return mi.UnpolarizedSpectrum(*[sum(w * self.at(n, b, c, active) for n, w in nodes)
+                                            for c in range(self.n_ch)])
+        lanes = []
+        for lane in range(len(si.wavelengths)):
+            j0, j1, w = wl_axis.cell(si.wavelengths[lane])
+            lanes.append(sum(wn * dr.lerp(self.at(n, b, j0, active), self.at(n, b, j1, active), w) for n, wn in nodes))
+        return mi.UnpolarizedSpectrum(*lanes)
 
 
 class _Lobes:
@@ -303,15 +403,17 @@ class _Lobes:
         self.n_ch = values.shape[2]
         def F(values):
             return jit_floats(mi, values)
-        # layout (node, bin, channel): a bin's spectrum is contiguous (one or two cache lines)
-        flat = np.moveaxis(values, 2, -1).astype(np.float32)          # (n_ti, n_pi, n_to, n_po, n_ch)
-        #: spectral tables up to QUADS_MAX values are kept as (theta_i node t and t + 1) x
-        #: (wavelength k and k + 1) quads: one packet gather per phi_i node and wavelength
-        self.quads = self.spectral and 4 * max(n_ti - 1, 1) * flat[0].size <= QUADS_MAX
-        self.f_data = F(_quads(flat).ravel() if self.quads else flat.ravel())
+        flat = np.moveaxis(values, 2, -1).reshape(n_ti, n_pi, self.n_bins, self.n_ch)
         pmf, alias, total = _sampling_arrays(table)
-        self.pmf, self.alias = F(pmf.ravel()), F(alias)
-        self.psa = F(table.psa.ravel())
+        self.alias = F(alias)
+        masses, psa = pmf.reshape(n_ti, n_pi, self.n_bins), table.psa.ravel()
+        #: spectral: cell records (packet gathers) where they fit; RGB / mono tables are small
+        #: (3 or 1 values per node and bin: a few MB, cache-resident) and keep one value per node
+        cells = 8 * max(n_ti - 1, 1) * max(n_pi - 1, 1) * self.n_bins * (1 + self.n_ch)
+        if self.spectral and cells <= CELLS_MAX:
+            self.values = _CellRecords(mi, cell_records(flat, masses, psa))
+        else:
+            self.values = _NodeValues(mi, flat, masses, psa, self.spectral)
         self.theta_i, self.phi_i = _Axis(mi, table.theta_i_deg), _Axis(mi, table.phi_i_deg)
         self.wl = _Axis(mi, table.wavelength_nm)
         self.theta_edges = _Axis(mi, table.theta_o_edge_deg)
@@ -363,29 +465,6 @@ class _Lobes:
         return bt * self.n_po + bp
 
     # ------------------------------------------------------------ values
-    def tab_value(self, si, incidence, b, active=True):
-        """The tabulated lobe f(wi, wo) [1/sr] in the variant's representation (no cosine)."""
-        import drjit as dr
-        mi = self.mi
-        nodes, (t0, wt, p0, p1, wp) = incidence
-        def at(node, ch):
-            return dr.gather(mi.Float, self.f_data, (node * self.n_bins + b) * self.n_ch + ch, active)
-        if not self.spectral:
-            chans = [sum(w * at(n, c) for n, w in nodes) for c in range(self.n_ch)]
-            return mi.UnpolarizedSpectrum(*chans)
-        phis = [(p0, 1 - wp)] + ([(p1, wp)] if self.n_pi > 1 else [])
-        lanes = []
-        for lane in range(len(si.wavelengths)):
-            j0, j1, wl_w = self.wl.cell(si.wavelengths[lane])
-            if self.quads:      # 2 theta_i nodes x 2 wavelengths in one packet
-                q = [(w, dr.gather(mi.Vector4f, self.f_data,
-                                   ((t0 * self.n_pi + p) * self.n_bins + b) * self.n_ch + j0, active)) for p, w in phis]
-                lanes.append(sum(w * dr.lerp(dr.lerp(g.x, g.y, wl_w), dr.lerp(g.z, g.w, wl_w), wt)
-                                 for w, g in q))
-            else:
-                lanes.append(sum(w * dr.lerp(at(n, j0), at(n, j1), wl_w) for n, w in nodes))
-        return mi.UnpolarizedSpectrum(*lanes)
-
     def delta_value(self, si, per_node, active=True):
         """The delta lobe's weight: visible share x R_stack(|cos theta_i|, lambda)."""
         import drjit as dr
@@ -430,11 +509,9 @@ class _Lobes:
         """eval_pdf in outgoing bin ``b`` once the incidence's nodes and lobe probability are known."""
         import drjit as dr
         mi = self.mi
-        nodes = incidence[0]
-        mass = sum(w * dr.gather(mi.Float, self.pmf, n * self.n_bins + b, active) for n, w in nodes)
-        psa = dr.gather(mi.Float, self.psa, b, active)
+        mass, psa = self.values.mass_psa(incidence, b, active)
         pdf = (1.0 - p_d) * dr.select(T > 0, mass / T, 0.0) * cos_o / psa
-        value = self.tab_value(si, incidence, b, active) * cos_o
+        value = self.values.value(si, incidence, b, active, self.wl) * cos_o
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, per_node, T, u_node, sample2):

@@ -373,3 +373,50 @@ def test_alias_table_gives_each_bin_its_share():
         expected = w / w.sum() if w.sum() > 0 else np.full(n, 1.0 / n)
         np.testing.assert_allclose(p, expected, rtol=1e-9, atol=1e-12)
         assert np.all((t[:, 0] >= 0) & (t[:, 0] <= 1))
+
+
+def test_cell_records_hold_each_cells_corner_nodes():
+    """A cell record's packets: the 4 corner nodes' sampling masses and the bin's projected solid
+    angle, then per wavelength k the corners at k and k + 1, corners (t, p), (t+1, p), (t, p+1),
+    (t+1, p+1) clamped at the last node: also for one theta_i node or one phi_i node."""
+    from calidea_mi.plugins.dimpled_multilayer import cell_records
+    rng = np.random.default_rng(4)
+    for n_ti, n_pi in ((3, 2), (1, 3), (2, 1), (1, 1)):
+        v, m, psa = rng.random((n_ti, n_pi, 5, 6)), rng.random((n_ti, n_pi, 5)), rng.random(5)
+        r = cell_records(v, m, psa)
+        assert r.shape == (max(n_ti - 1, 1), max(n_pi - 1, 1), 5, 7, 8) and r.dtype == np.float32
+        for t, p, b in np.ndindex(r.shape[:3]):
+            t1, p1 = min(t + 1, n_ti - 1), min(p + 1, n_pi - 1)
+            corners = [(t, p), (t1, p), (t, p1), (t1, p1)]
+            np.testing.assert_allclose(r[t, p, b, 0, :5], [m[c][b] for c in corners] + [psa[b]], rtol=1e-6)
+            for k in range(6):
+                expected = [v[c][b, min(k + j, 5)] for c in corners for j in (0, 1)]
+                np.testing.assert_allclose(r[t, p, b, 1 + k], expected, rtol=1e-6)
+
+
+def test_cell_records_and_node_values_are_one_lobe(table_file, monkeypatch):
+    """The spectral lobe from cell records (packet gathers) and from one value per node (the
+    layout of tables too large for records): the same eval, pdf and sampled weights between
+    incidence nodes and after a mirror fold; eval_pdf is eval and pdf together."""
+    from calidea_mi.plugins import dimpled_multilayer as dm
+    rng = np.random.default_rng(6)
+    n = 512
+    wo = rng.normal(size=(n, 3))
+    wo[:, 2] = np.abs(wo[:, 2])
+    wo /= np.linalg.norm(wo, axis=1)[:, None]
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        records = _bsdf(mi, table_file)
+        monkeypatch.setattr(dm, "CELLS_MAX", 0)
+        nodes = _bsdf(mi, table_file)
+        assert isinstance(records.lobes.values, dm._CellRecords) and isinstance(nodes.lobes.values, dm._NodeValues)
+        ctx, si = _ctx(mi), _si(mi, _direction(33.0, 100.0), n)
+        out = {}
+        for name, bsdf in (("records", records), ("nodes", nodes)):
+            f, pdf = bsdf.eval_pdf(ctx, si, _vec(mi, wo))
+            np.testing.assert_array_equal(_spec(f), _spec(bsdf.eval(ctx, si, _vec(mi, wo))))
+            np.testing.assert_array_equal(_spec(pdf), _spec(bsdf.pdf(ctx, si, _vec(mi, wo))))
+            bs, w = _sample_weights(mi, bsdf, _direction(33.0, 100.0), n, ctx)
+            out[name] = (_spec(f), _spec(pdf), w, _spec(bs.wo), _spec(bs.pdf))
+        assert out["records"][0].max() > 0 and out["records"][1].min() > 0
+        for a, b in zip(out["records"], out["nodes"]):
+            np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7)
