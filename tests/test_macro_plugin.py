@@ -420,3 +420,16 @@ def test_cell_records_and_node_values_are_one_lobe(table_file, monkeypatch):
         assert out["records"][0].max() > 0 and out["records"][1].min() > 0
         for a, b in zip(out["records"], out["nodes"]):
             np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "scalar_spectral"])
+def test_polarized_and_scalar_variants_are_refused_in_one_line(table_file, variant):
+    """As the plugin page says (JIT variants only, not polarized: the table is unpolarized): loading
+    it in a polarized or a scalar variant fails with one line naming the plugin and the variant."""
+    with mitsuba_variant(variant) as mi:
+        import calidea_mi.plugins as plugins
+        plugins.register(mi.variant())
+        with pytest.raises(Exception) as e:
+            _bsdf(mi, table_file)
+        last = str(e.value).strip().splitlines()[-1]
+        assert f"dimpled_multilayer: variant '{mi.variant()}' is not supported" in last, last
