@@ -403,7 +403,7 @@ class _Lobes:
         self.n_ch = values.shape[2]
         def F(values):
             return jit_floats(mi, values)
-        flat = np.moveaxis(values, 2, -1).reshape(n_ti, n_pi, self.n_bins, self.n_ch)
+        flat = np.moveaxis(values, 2, -1).astype(np.float32).reshape(n_ti, n_pi, self.n_bins, self.n_ch)
         pmf, alias, total = _sampling_arrays(table)
         self.alias = F(alias)
         masses, psa = pmf.reshape(n_ti, n_pi, self.n_bins), table.psa.ravel()
