@@ -29,6 +29,27 @@ the load fell; under load, wall ratios ranged 1.5-5.9 for the same code): ``llvm
 2.30 / 2.50 -> 1.99 / 2.11 (two pairs of runs); ``llvm_ad_rgb`` 1.37 -> 1.26. The spectral
 target (<= 2x) is met only at the edge; what is left per evaluation: the C4v fold and polar
 angle of wi and wo (atan2, acos), 4 pmf gathers, the wavelength lerp of 4 lanes.
+
+Then (issue 14's second pass): (1) the tables are uploaded from 64-byte aligned buffers: Dr.Jit
+maps a float32 NumPy buffer without copying and, unaligned (malloc's 16-byte alignment), had
+turned every packet gather into 4 scalar gathers (106 of the kernel's 138 float gathers); (2)
+the spectral lobe as cell records: per incidence cell (theta_i x phi_i) and bin, 8-float packets,
+chunk 0 the 4 corner nodes' sampling masses + the bin's projected solid angle, then per
+wavelength the 4 corners at k and k + 1: 4 packet gathers per evaluation for the value, 1 for
+the pdf (were 8 + 5); (3) a sampled direction's value and pdf read the bin the alias step chose.
+Same images (to 3e-8). Measured, alternating the old and new code, 2 shared cores, load 4-6, 512 x
+512, 64 spp, CPU-time ratios (wall): ``llvm_ad_spectral`` 2.15 (2.13) and 2.39 (2.45) -> 1.87
+(1.75) and 1.91 (1.87); ``llvm_ad_rgb`` 1.29 / 1.33 -> 1.33 / 1.24 (unchanged: its 3-channel
+table is cache-resident). Not reached: 1.5x. What is left is memory, not arithmetic: with a
+cache-resident table (40 bins) the same code runs at 1.34-1.47x; the benchmark's 6.6 M values
+(147 MB of records) cost ~0.45 more, mostly the sampled direction's lookups (a random bin per
+sample: 4 wavelength packets + 1 mass packet, each a cache miss), and the delta lobe's R_stack
+(0.25 nm x 512 cos table, 15 MB, a random line per wavelength) ~0.2. Tried and not kept: 2 MB
+pages (madvise) for the tables, no change; one value per node with packet gathers and a masked
+second gather for odd wavelength pairs, slower (2.4x); memoizing the incidence between eval_pdf
+and sample, no change (Dr.Jit's value numbering already merges it). Mitsuba 3.9's Python BSDF
+trampoline does not forward ``eval_pdf_sample`` (a Python override is never called by the C++
+path integrator: it calls the Python ``eval_pdf`` and ``sample``).
 """
 from __future__ import annotations
 
