@@ -1,5 +1,5 @@
 """The goniometric BRDF of the dimpled surface (issue 14): the delta lobe's bookkeeping, energy,
-C4v symmetry, Helmholtz reciprocity, the file and the table store.
+C4v symmetry, Helmholtz reciprocity, the file and the table store (its executors: test_brdf_table.py).
 
 Coarse and fast: the paper's 352-triangle cell, 10 x 30 deg outgoing bins, 50-nm wavelength
 bins, 2^14..2^16 rays; tolerances from the reported error bars (8..16 independent batches).
@@ -223,7 +223,7 @@ def test_table_store_resumes_and_refuses_another_table(tmp_path, jit, monkeypatc
     again = brdf_table([45.0], [0.0, 45.0], **kw)
     assert calls == []
     np.testing.assert_array_equal(again.brdf.values, ds.brdf.values)
-    with pytest.raises(ValueError, match="another BRDF table"):
+    with pytest.raises(ValueError, match="holds another sweep"):
         brdf_table([0.0, 30.0], [0.0], **kw)
     with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\]"):
         brdf_table([10.0], [60.0], **{**kw, "store": None})
@@ -389,18 +389,18 @@ def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_store_with_a_damaged_record_is_refused_in_one_line(tmp_path, monkeypatch):
-    """A store whose brdf_table.json is not its record (damaged, or another tool's file) is
-    refused naming the store (it raised a bare JSONDecodeError), and nothing is measured."""
+def test_a_folder_that_is_not_a_table_store_is_refused_in_one_line(tmp_path, monkeypatch):
+    """A store folder holding something else (a damaged record, another tool's files) is refused
+    naming the store, and nothing is measured or written there."""
     import calidea_mi.multiscale.table as table
     monkeypatch.setattr(table, "brdf", lambda *a, **k: pytest.fail("measured"))
     for text in ("{not json", "[1, 2]"):
         store = tmp_path / f"st{len(text)}"
         store.mkdir()
-        (store / "brdf_table.json").write_text(text)
-        with pytest.raises(ValueError, match=r"store .*st\d+.*: brdf_table.json is not a BRDF table store's record"):
+        (store / "zarr.json").write_text(text)
+        with pytest.raises(ValueError, match=r"store .*st\d+.* exists and is not a calidea_mi sweep store"):
             brdf_table([10.0, 20.0], rays=64, batches=2, store=store)
-        assert [p.name for p in store.iterdir()] == ["brdf_table.json"]
+        assert [p.name for p in store.iterdir()] == ["zarr.json"]
 
 
 def test_cli_brdf_refuses_a_store_that_is_the_output(tmp_path, capsys):

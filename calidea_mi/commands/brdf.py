@@ -4,7 +4,9 @@ engine with a goniometer on the infinite lattice, written as the BRDF file (/BRD
 One incidence (``--incidence 15``, ``--azimuth 0``) writes ``--out`` (``.nc`` or ``.zarr``) and a
 PNG of the outgoing hemisphere in colour beside it; several (``--incidence 0 10 20`` and/or
 ``--azimuth 0 22.5 45``; every azimuth within [0, 45]: the lattice's C4v symmetry) write the table
-over incidence in one file, point by point into ``--store`` if given (rerun to resume).
+over incidence in one file (values may also be given comma-separated: ``--incidence 0,15,30``): a
+sweep of points run here, on ``--workers N`` local processes or on a Dask ``--scheduler ADDR``,
+written point by point into the Zarr ``--store`` if given (rerun to resume).
 """
 from __future__ import annotations
 
@@ -19,7 +21,8 @@ HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a tab
 #: library parameter -> CLI flag, for errors raised by the measurement
 FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
-         "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches"}
+         "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
+         "workers": "--workers", "scheduler": "--scheduler"}
 
 
 def add_arguments(p) -> None:
@@ -39,7 +42,10 @@ def add_arguments(p) -> None:
     p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
     p.add_argument("--stack", metavar="FILE.json", help="stack JSON file (default: the paper's 12-layer mirror)")
     p.add_argument("--out", default="brdf.nc", metavar="FILE.nc", help="BRDF file, .nc or .zarr (default brdf.nc)")
-    p.add_argument("--store", metavar="FOLDER", help="a table's resumable store (points saved as they finish)")
+    p.add_argument("--store", metavar="FOLDER", help="a table's resumable Zarr store (points saved as they finish)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", metavar="N", help="run a table's points on N local worker processes")
+    where.add_argument("--scheduler", metavar="ADDR", help="run a table's points on Dask, e.g. tcp://host:8786")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--quiet", action="store_true", help="no progress")
 
@@ -89,8 +95,15 @@ def _outputs(args, table: bool):
         if Path(args.store).resolve() == out.resolve():
             raise ValueError(f"--store and --out are the same path {str(out)!r}; the store is a folder of "
                              f"points, --out the assembled file: give two names")
-        files.output_folder(args.store, "--store")
+        files.check_output_folder(args.store, "--store")
     return out, png
+
+
+def _split_commas(values):
+    """``["0,15", "30"]`` -> ``["0", "15", "30"]`` (None stays None)."""
+    if values is None:
+        return None
+    return [part.strip() for v in values for part in str(v).split(",") if part.strip()] or list(values)
 
 
 def run(args) -> int:
@@ -98,6 +111,7 @@ def run(args) -> int:
     from .. import files
     from ..multiscale import brdf
     from ..multiscale.table import brdf_table
+    args.incidence, args.azimuth = _split_commas(args.incidence), _split_commas(args.azimuth)
     thetas = _common.incidence_angles(args)
     phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
@@ -105,22 +119,26 @@ def run(args) -> int:
     rays = _common.rays(args.rays)
     batches = _common.count("--batches", args.batches, 2)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
-    if args.store is not None and not table:
-        raise ValueError("--store is for a table (several --incidence or --azimuth values)")
+    workers = None if args.workers is None else _common.count("--workers", args.workers, 1, 1024)
+    for flag, given in (("--store", args.store), ("--workers", args.workers), ("--scheduler", args.scheduler)):
+        if given is not None and not table:
+            raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
     with files.output_lock(out, "--out"), _common.flag_names(FLAGS):
+        measured = []
         if table:
             def tick(t, p, done, total):
+                measured.append((t, p))
                 if not args.quiet:
                     print(f"point {done}/{total}: theta_i {t:g}, phi_i {p:g} deg", file=sys.stderr)
             ds = brdf_table(thetas, phis, rays=rays, batches=batches, seed=seed, setup=setup,
-                            store=args.store, on_point=tick)
+                            store=args.store, workers=workers, scheduler=args.scheduler, on_point=tick)
         else:
             ds = brdf(float(thetas[0]), float(phis[0]), rays=rays, batches=batches, seed=seed, setup=setup,
                       progress=not args.quiet)
         ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
         _write(ds, out, png)
-    _report(ds, out, png)
+    _report(ds, out, png, len(measured) if table else None)
     return 0
 
 
@@ -138,13 +156,16 @@ def _write(ds, out, png) -> None:
         write_brdf(ds, out, name="--out")
 
 
-def _report(ds, out, png) -> None:
-    """Summary lines: the grid, albedo and delta share, the worst error bar, files."""
+def _report(ds, out, png, measured_now=None) -> None:
+    """Summary lines: the grid (for a table: how many points were measured now, the rest came
+    from the store), albedo and delta share, the worst error bar, files."""
     f, e = ds.brdf.values, ds.brdf_stderr.values
     peak = float(np.nanmax(f)) if f.size else 0.0
     strong = f > 0.01 * peak
     rel = float(np.nanmax(e[strong] / f[strong])) if strong.any() else float("nan")
-    print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences, "
+    points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
+    now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
+    print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "
           f"flat share {float(ds.flat_share):.4f}); max rel. stderr where f > 1% of peak: {rel:.1%}",

@@ -240,16 +240,22 @@ def _dataset(run, setup: BrdfSetup, theta, phi, delta, share, components):
     data["delta_weight_mc"] = (dims3, delta_mc[0][None, None])
     data["delta_weight_mc_stderr"] = (dims3, delta_mc[1][None, None])
     data["flat_share"] = ((), float(share))
-    bins = setup.spectral_bins()
-    coords = {"theta_i_deg": [float(theta)], "phi_i_deg": [float(phi)], "wavelength_nm": bins.centers_nm,
-              "wavelength_edge_nm": bins.edges, "theta_o_deg": dirs.theta_deg, "phi_o_deg": dirs.phi_deg,
-              "theta_o_edge_deg": dirs.theta_edges_deg, "phi_o_edge_deg": dirs.phi_edges_deg}
-    ds = xr.Dataset(data, coords={k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()})
-    ds.attrs.update(_setup_attrs(setup))
+    ds = xr.Dataset(data, coords=file_coords(setup, [theta], [phi]))
+    ds.attrs.update(file_attrs(setup))
     return ds
 
 
-def _setup_attrs(setup: BrdfSetup) -> dict:
+def file_coords(setup: BrdfSetup, theta_i_deg, phi_i_deg) -> dict:
+    """The BRDF file's coordinates (incidences, wavelength and outgoing bins with their edges),
+    each on its own dimension, float64."""
+    bins, dirs = setup.spectral_bins(), setup.directions
+    coords = {"theta_i_deg": theta_i_deg, "phi_i_deg": phi_i_deg, "wavelength_nm": bins.centers_nm,
+              "wavelength_edge_nm": bins.edges, "theta_o_deg": dirs.theta_deg, "phi_o_deg": dirs.phi_deg,
+              "theta_o_edge_deg": dirs.theta_edges_deg, "phi_o_edge_deg": dirs.phi_edges_deg}
+    return {k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()}
+
+
+def file_attrs(setup: BrdfSetup) -> dict:
     from .. import __version__
     s = setup.surface
     flat = setup.flat

@@ -31,11 +31,12 @@ The square lattice is invariant under C4v (rotations by 90 deg, mirrors x, y, x 
 is its BRDF: f(g i, g o) = f(i, o). :func:`fold_azimuth` gives the operation that brings an
 incidence azimuth into [0, 45] (phi -> sign * phi + shift); apply the same to phi_o.
 
-The table is built point by point (:func:`brdf_table`); each point is one
-:func:`~calidea_mi.multiscale.brdf.brdf` measurement, with its seed from
-:func:`calidea_mi.studies.point_seed` (independent of the order and of the other points), saved
-whole into a store folder as it finishes (one NetCDF file per incidence, renamed into place),
-so an interrupted build resumes where it stopped.
+The table is a sweep (:func:`brdf_table`): each incidence is one point, one
+:func:`~calidea_mi.multiscale.brdf.brdf` measurement with its seed from
+:func:`calidea_mi.studies.point_seed` (independent of the order and of the other points), run by
+the studies' executors (here, a process pool, or Dask) and written into the sweep's Zarr store
+as it finishes (:mod:`calidea_mi.studies.store`), so an interrupted build resumes where it
+stopped and the numbers are the same whatever ran them.
 """
 from __future__ import annotations
 
@@ -46,10 +47,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import FORMAT, BrdfSetup, brdf, setup_with
+from .brdf import COMPONENTS, FORMAT, BrdfSetup, brdf, setup_with
 
-__all__ = ["brdf_table", "fold_azimuth", "apply_fold", "unapply_fold", "write_brdf", "load_brdf_table",
-           "BrdfFileError", "DIMS"]
+__all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
+           "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
 
 DIMS = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
 #: variables every BRDF file has, with their dims
@@ -101,9 +102,12 @@ def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
 
 
 def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: int = 8, seed: int = 0,
-               setup: BrdfSetup | None = None, store=None, on_point=None, components: bool = False,
+               setup: BrdfSetup | None = None, store=None, workers: int | None = None, scheduler=None,
+               jit_threads: int = 1, on_point=None, components: bool = False, progress: bool = False,
                **options):
-    """The BRDF over a grid of incidences, as one Dataset of the BRDF file (see the module doc).
+    """The BRDF over a grid of incidences, as one Dataset of the BRDF file (see the module doc):
+    a sweep (:func:`calidea_mi.studies.sweep.run_points`) whose points are :func:`brdf`
+    measurements, the same numbers whatever runs them.
 
     Parameters
     ----------
@@ -115,15 +119,36 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     rays, batches, seed : per incidence (each point's seed is derived from ``seed``).
     setup : BrdfSetup, optional (or its fields as keywords, e.g. ``preset="paper"``)
     store : path, optional
-        A folder the points are saved to as they finish; rerunning the same table resumes it;
-        a store of another table is refused.
+        A Zarr folder the points are written to as they finish; rerunning the same table
+        resumes it; a store of another table (or sweep) is refused.
+    workers, scheduler, jit_threads :
+        Where the points run: here (default), a pool of ``workers`` spawned processes, or a
+        Dask ``scheduler`` (address or Client); see :func:`calidea_mi.studies.sweep`.
     on_point : callable, optional
         ``on_point(theta_i, phi_i, done, total)`` after each point.
     components : bool
         Keep the per-bounce parts of the lobe.
     """
+    from ..studies.sweep import run_points
+    definition, setup = table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options)
+    tick = None
+    if on_point is not None:
+        def tick(point, done, total):
+            on_point(point["incidence_deg"], point["azimuth_deg"], done, total)
+    ds = run_points(definition, _template(definition, setup), run_brdf_point, store=store, workers=workers,
+                    scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick)
+    return _as_file(ds, definition)
+
+
+def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options) -> tuple:
+    """(the sweep definition of a table, its BrdfSetup), every input checked before any work:
+    ``id`` (SHA-256 of the settings and grid: a store holds one table), ``public``, ``settings``
+    (what a worker needs), ``tasks`` ``((i, j), {incidence_deg, azimuth_deg}, seed)``."""
     from ..studies import point_seed
+    from ..studies.parameters import canonical_json
     from ..validate import whole_number
+    from .brdf import _check_engine_options
+    options = dict(options)
     setup = setup_with(setup, options)
     if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
         raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
@@ -133,95 +158,87 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
-    ident = _identity(setup, thetas, phis, rays, batches, seed, components, options)
-    points = list(itertools.product(range(len(thetas)), range(len(phis))))
-    done = {}
-
-    def measure(i, j):
-        p = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
-        s = point_seed(seed, p)
-        ds = brdf(thetas[i], phis[j], rays=rays, batches=batches, seed=s, setup=setup,
-                  components=components, **options)
-        ds["point_seed"] = (("theta_i_deg", "phi_i_deg"), np.array([[s]], dtype=np.int64))
-        return ds
-
-    if store is None:
-        for n, (i, j) in enumerate(points, start=1):
-            done[i, j] = measure(i, j)
-            if on_point is not None:
-                on_point(float(thetas[i]), float(phis[j]), n, len(points))
-    else:
-        done = _run_in_store(Path(store), ident, points, measure, on_point, thetas, phis)
-    return _assemble(done, thetas, phis, seed)
+    _check_engine_options(options)
+    public = json.loads(canonical_json({
+        "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__},
+        "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
+        "seed": seed, "components": bool(components), "options": options}))
+    tasks = []
+    for i, j in itertools.product(range(len(thetas)), range(len(phis))):
+        point = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
+        tasks.append(((i, j), point, point_seed(seed, point)))
+    settings = {"setup": setup, "rays": rays, "batches": batches, "components": bool(components),
+                "options": options}
+    definition = {"id": hashlib.sha256(canonical_json(public).encode()).hexdigest()[:32], "public": public,
+                  "settings": settings, "tasks": tasks, "theta_i_deg": thetas, "phi_i_deg": phis, "seed": seed}
+    return definition, setup
 
 
-def _identity(setup, thetas, phis, rays, batches, seed, components, options) -> dict:
-    """What identifies a table (a store holds one): its settings and grid, and their hash."""
-    from ..studies.parameters import canonical_json
-    public = {"setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__},
-              "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
-              "seed": seed, "components": components, "options": options}
-    text = canonical_json(public)
-    return {"id": hashlib.sha256(text.encode()).hexdigest()[:32], "definition": json.loads(text)}
+def _variables(components: bool) -> tuple:
+    """(lobe variables over DIMS, per-wavelength variables over DIMS[:3]) of a table's point."""
+    lobe = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
+    lobe = tuple(v for name in lobe for v in (name, name + "_stderr"))
+    return lobe, ("delta_weight", "albedo", "albedo_stderr", "delta_weight_mc", "delta_weight_mc_stderr")
 
 
-def _run_in_store(path: Path, ident: dict, points, measure, on_point, thetas, phis) -> dict:
-    """Measure the points missing from the store folder ``path``, saving each as it finishes."""
-    from ..files import OutputError, atomic_write, output_lock
-    if path.exists() and not path.is_dir():
-        raise OutputError(f"store {str(path)!r} is a file; a BRDF table store is a folder")
-    done = {}
-    with output_lock(path, "store"):
-        path.mkdir(parents=True, exist_ok=True)
-        marker = path / "brdf_table.json"
-        if marker.exists():
-            try:
-                old = json.loads(marker.read_text())
-            except (ValueError, UnicodeDecodeError):
-                old = None
-            if not isinstance(old, dict):
-                raise OutputError(f"store {str(path)!r}: {marker.name} is not a BRDF table store's record; "
-                                  f"choose another folder")
-            if old.get("id") != ident["id"]:
-                raise OutputError(f"store {str(path)!r} holds another BRDF table; rerun the same table to "
-                                  f"resume it, or choose another folder")
-        elif any(path.iterdir()):
-            raise OutputError(f"store {str(path)!r} exists and is not a BRDF table store; choose another folder")
-        else:
-            with atomic_write(marker, name="store") as fh:
-                json.dump(ident, fh, indent=1, sort_keys=True)
-        for n, (i, j) in enumerate(points, start=1):
-            point_file = path / f"point_{i:03d}_{j:03d}.nc"
-            if not point_file.exists():
-                write_brdf(measure(i, j), point_file, overwrite=False, name="store")
-            done[i, j] = load_brdf_table(point_file)
-            if on_point is not None:
-                on_point(float(thetas[i]), float(phis[j]), n, len(points))
-    return done
+#: per-point scalars a table's store keeps (the file makes them its scalar and attributes)
+POINT_SCALARS = {"flat_share": np.float64, "triangles_per_cell": np.int64, "rays_per_incidence": np.int64,
+                 "wall_s": np.float64}
 
 
-def _assemble(done: dict, thetas, phis, seed: int):
-    """One Dataset over (theta_i, phi_i) from the points' one-incidence Datasets."""
+def run_brdf_point(settings: dict, task: tuple):
+    """One point of a table: ``task = ((i, j), {incidence_deg, azimuth_deg}, seed)`` -> ``((i, j),
+    arrays, seed)``, the point's slice of each variable of the table's store (an executor's
+    ``run``, :mod:`calidea_mi.studies.executors`)."""
+    index, point, seed = task
+    ds = brdf(point["incidence_deg"], point["azimuth_deg"], rays=settings["rays"], batches=settings["batches"],
+              seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
+    if ds.attrs.get("partial"):                 # the forward engine returns what it has on Ctrl-C
+        raise KeyboardInterrupt
+    lobe, per_wl = _variables(settings["components"])
+    arrays = {v: ds[v].values[0, 0] for v in lobe + per_wl}
+    arrays["flat_share"] = float(ds["flat_share"])
+    arrays.update({k: ds.attrs[k] for k in ("triangles_per_cell", "rays_per_incidence", "wall_s")})
+    return index, arrays, seed
+
+
+def _template(definition: dict, setup: BrdfSetup):
+    """The table's Dataset with every point NaN and not ``done`` (the skeleton of its store)."""
     import xarray as xr
-    first = done[0, 0]
-    data = {}
-    for name, var in first.data_vars.items():
-        if "theta_i_deg" not in var.dims:
-            data[name] = var
-            continue
-        shape = (len(thetas), len(phis)) + var.shape[2:]
-        arr = np.empty(shape, dtype=var.dtype)
-        for (i, j), ds in done.items():
-            arr[i, j] = ds[name].values[0, 0]
-        data[name] = (var.dims, arr)
-    coords = {k: v for k, v in first.coords.items() if k not in ("theta_i_deg", "phi_i_deg")}
-    coords.update(theta_i_deg=("theta_i_deg", thetas), phi_i_deg=("phi_i_deg", phis))
-    attrs = {k: v for k, v in first.attrs.items()
-             if not k.startswith("ledger_") and k not in ("wall_s", "partial", "created_utc")}
-    import time
-    attrs.update(seed=int(seed), created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 wall_s=round(float(sum(ds.attrs.get("wall_s", 0.0) for ds in done.values())), 3))
+    from .brdf import file_attrs, file_coords
+    thetas, phis = definition["theta_i_deg"], definition["phi_i_deg"]
+    coords = file_coords(setup, thetas, phis)
+    n = (len(thetas), len(phis))
+    shape = n + tuple(len(coords[d][1]) for d in DIMS[2:])
+    lobe, per_wl = _variables(definition["settings"]["components"])
+    data = {v: (DIMS, np.full(shape, np.nan, dtype=np.float32)) for v in lobe}
+    data.update({v: (DIMS[:3], np.full(shape[:3], np.nan)) for v in per_wl})
+    data.update({k: (DIMS[:2], np.zeros(n, dtype=t)) for k, t in POINT_SCALARS.items()})
+    data["seed"] = (DIMS[:2], np.zeros(n, dtype=np.int64))
+    data["done"] = (DIMS[:2], np.zeros(n, dtype=bool))
+    attrs = {**file_attrs(setup), "sweep_id": definition["id"],
+             "sweep_definition": json.dumps(definition["public"], sort_keys=True)}
     return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def _as_file(ds, definition: dict):
+    """The BRDF file's Dataset of a finished table sweep: per-point seeds as ``point_seed``, the
+    flat share as the scalar it is, the mesh and ray count as attributes; no store encodings."""
+    import time
+    if not bool(ds["done"].all()):
+        raise RuntimeError("the BRDF table has unmeasured points")   # run_points raised before
+    first = {k: ds[k].values.flat[0] for k in POINT_SCALARS}
+    attrs = {k: v for k, v in ds.attrs.items() if k not in ("sweep_id", "sweep_definition", "created_utc")}
+    attrs.update(seed=int(definition["seed"]), triangles_per_cell=int(first["triangles_per_cell"]),
+                 rays_per_incidence=int(first["rays_per_incidence"]),
+                 wall_s=round(float(ds["wall_s"].sum()), 3),
+                 created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    out = ds.drop_vars(["done", *POINT_SCALARS]).rename({"seed": "point_seed"})
+    out["flat_share"] = ((), float(first["flat_share"]))
+    out.attrs = attrs
+    for v in out.variables.values():
+        v.encoding = {}
+    return out
 
 
 def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:

@@ -22,7 +22,7 @@ import multiprocessing
 import signal
 from typing import Iterator
 
-__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster"]
+__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster", "call_point"]
 
 _WORKER_THREADS = None
 _MALLOC_TUNED = False
@@ -68,7 +68,10 @@ def _pool_init(jit_threads):
 
 
 def run_point(settings: dict, task: tuple, jit_threads=None):
-    """Measure one point: ``task = (index, point, seed)`` -> ``(index, arrays, seed)``."""
+    """Measure one point of a spectrum sweep: ``task = (index, point, seed)`` -> ``(index,
+    arrays, seed)``. The default ``run`` of the executors; any other is a module-level
+    function with this signature (a worker imports it by name), e.g. a BRDF table's
+    :func:`calidea_mi.multiscale.table.run_brdf_point`."""
     from ..spectrometer.measure import measure
     from .parameters import measure_inputs
     from .store import point_arrays
@@ -82,19 +85,26 @@ def run_point(settings: dict, task: tuple, jit_threads=None):
     return index, point_arrays(spectrum), seed
 
 
-def in_process(settings, tasks) -> Iterator[tuple]:
-    """The embedded default: points one after the other, here."""
+def call_point(run, settings: dict, task: tuple, jit_threads=None):
+    """``run(settings, task)`` in a worker set up for ``jit_threads`` (None: as it is)."""
+    if jit_threads is not None:
+        _setup_worker(jit_threads)
+    return run(settings, task)
+
+
+def in_process(settings, tasks, run=run_point) -> Iterator[tuple]:
+    """The embedded default: points one after the other, here (``run(settings, task)``)."""
     for task in tasks:
-        yield run_point(settings, task)
+        yield run(settings, task)
 
 
-def process_pool(settings, tasks, workers: int, jit_threads: int = 1) -> Iterator[tuple]:
+def process_pool(settings, tasks, workers: int, jit_threads: int = 1, run=run_point) -> Iterator[tuple]:
     """Points on ``workers`` spawned processes, results as they finish."""
     ctx = multiprocessing.get_context("spawn")
     pool = ctx.Pool(workers, initializer=_pool_init, initargs=(jit_threads,))
     ok = False
     try:
-        for result in pool.imap_unordered(_PoolTask(settings), tasks):
+        for result in pool.imap_unordered(_PoolTask(settings, run), tasks):
             yield result
         ok = True
     finally:
@@ -106,13 +116,13 @@ def process_pool(settings, tasks, workers: int, jit_threads: int = 1) -> Iterato
 
 
 class _PoolTask:
-    """A picklable ``task -> run_point(settings, task)``."""
+    """A picklable ``task -> run(settings, task)``."""
 
-    def __init__(self, settings):
-        self.settings = settings
+    def __init__(self, settings, run=run_point):
+        self.settings, self.run = settings, run
 
     def __call__(self, task):
-        return run_point(self.settings, task)
+        return self.run(self.settings, task)
 
 
 #: how long connecting to a Dask scheduler may take [s]
@@ -163,17 +173,17 @@ def dask_client(scheduler) -> Iterator:
         client.close()
 
 
-def dask_cluster(settings, tasks, client, jit_threads: int = 1, key_prefix: str = "calidea-point"
-                 ) -> Iterator[tuple]:
-    """Points on a Dask distributed cluster through ``client`` (see :func:`dask_client`).
-    Results come back to this process as they finish."""
+def dask_cluster(settings, tasks, client, jit_threads: int = 1, key_prefix: str = "calidea-point",
+                 run=run_point) -> Iterator[tuple]:
+    """Points on a Dask distributed cluster through ``client`` (see :func:`dask_client`),
+    each ``run(settings, task)``. Results come back to this process as they finish."""
     from distributed import as_completed
     futures = []
     try:
         settings_future = client.scatter(settings, broadcast=True, hash=False)
-        futures = [client.submit(run_point, settings_future, task, jit_threads, pure=False,
+        futures = [client.submit(call_point, run, settings_future, task, jit_threads, pure=False,
                                  key=f"{key_prefix}-{i}") for i, task in enumerate(tasks)]
-        for future in as_completed(futures):
+        for future in as_completed(futures, loop=client.loop):   # no default Client needed
             yield future.result()
         futures = []
     finally:

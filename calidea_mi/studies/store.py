@@ -1,5 +1,9 @@
 """The sweep's labelled result and its Zarr store (one chunk per point, written as points finish).
 
+A store holds any Dataset whose ``done`` (and ``seed``) variables span the point dims: a spectrum
+sweep's (:func:`empty_dataset`) or a BRDF table's (:mod:`calidea_mi.multiscale.table`), each
+point's variables over whatever further dims the measurement has.
+
 Why Zarr: a point's result is a few small chunks (one per variable) written in place, each by
 zarr's own atomic write (a temporary file renamed over the chunk), so finished points land
 while others run and nothing already stored is rewritten. A NetCDF/HDF5 file would be rewritten
@@ -82,9 +86,11 @@ def point_arrays(spectrum) -> dict:
 
 
 def _encoding(ds) -> dict:
+    """One chunk per point: 1 along the point dims (those of ``done``), whole along the others."""
+    point_dims = set(ds["done"].dims)
     enc = {}
     for name, var in ds.data_vars.items():
-        enc[name] = {"chunks": tuple(1 if d != "wavelength_nm" else var.sizes[d] for d in var.dims)}
+        enc[name] = {"chunks": tuple(1 if d in point_dims else var.sizes[d] for d in var.dims)}
     return enc
 
 
@@ -121,10 +127,11 @@ def finished_mask(group) -> np.ndarray:
 
 
 def write_point(group, index: tuple, arrays: dict, seed: int) -> None:
-    """Store one point's arrays, then its seed, then its ``done`` flag (last: a point counts as
+    """Store one point's arrays (by variable name: the point's slice of each, e.g. a spectrum
+    over ``wavelength_nm``), then its seed, then its ``done`` flag (last: a point counts as
     finished only when everything else is there)."""
-    for v in VARIABLES:
-        group[v][index + (slice(None),)] = arrays[v]
+    for v, a in arrays.items():
+        group[v][index] = a
     group["seed"][index] = seed
     group["done"][index] = True
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from .parameters import PARAMETERS, SETTINGS_ONLY, canonical_json, measure_inputs, normalize_value, point_seed
 
-__all__ = ["sweep", "open_sweep", "sweep_definition"]
+__all__ = ["sweep", "open_sweep", "sweep_definition", "run_points"]
 
 
 def _check_name(name: str, where: str) -> None:
@@ -110,15 +110,15 @@ def _jsonable(obj):
     return json.loads(canonical_json(obj))
 
 
-def _executor(definition, tasks, workers, client, jit_threads):
+def _executor(definition, tasks, workers, client, jit_threads, run):
     from . import executors
     settings = definition["settings"]
     if client is not None:
         prefix = f"calidea-{definition['id'][:8]}-{uuid.uuid4().hex[:8]}"
-        return executors.dask_cluster(settings, tasks, client, jit_threads, key_prefix=prefix)
+        return executors.dask_cluster(settings, tasks, client, jit_threads, key_prefix=prefix, run=run)
     if workers is None:
-        return executors.in_process(settings, tasks)
-    return executors.process_pool(settings, tasks, workers, jit_threads)
+        return executors.in_process(settings, tasks, run)
+    return executors.process_pool(settings, tasks, workers, jit_threads, run)
 
 
 def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, workers: int | None = None,
@@ -159,24 +159,43 @@ def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, w
         their ``*_stderr`` over (swept dims..., ``wavelength_nm``); ``seed`` and ``done`` per
         point; the settings as attributes.
     """
-    from ..validate import whole_number
+    from .executors import run_point
     from .store import empty_dataset
+    _check_where(workers, scheduler)
+    definition = sweep_definition(grid, points, seed, **settings)
+    return run_points(definition, empty_dataset(definition), run_point, store=store, workers=workers,
+                      scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=on_point)
+
+
+def _check_where(workers, scheduler):
+    """``workers`` as a whole number >= 1 (or None); refuses both given."""
+    from ..validate import whole_number
     if workers is not None and scheduler is not None:
         raise ValueError("give workers (a local pool) or scheduler (Dask), not both")
-    if workers is not None:
-        workers = whole_number("workers", workers, 1)
-    definition = sweep_definition(grid, points, seed, **settings)
+    return None if workers is None else whole_number("workers", workers, 1)
+
+
+def run_points(definition: dict, template, run, *, store=None, workers=None, scheduler=None,
+               jit_threads: int = 1, progress: bool = False, on_point=None, name: str = "store"):
+    """Run the tasks of ``definition`` (``id``, ``public``, ``settings``, ``tasks``: ``(index,
+    point, seed)``) with ``run(settings, task) -> (index, arrays, seed)`` (a module-level
+    function: workers import it) on the executor that ``workers`` / ``scheduler`` choose
+    (see :func:`sweep`), into ``template`` (the result's Dataset, filled in place: every point NaN and its
+    ``done`` False; its attributes ``sweep_id`` and ``sweep_definition`` identify a store), or
+    into the Zarr ``store`` (resumed where it stopped; another's refused). Returns the Dataset."""
     from ..files import check_output_folder
     from .executors import dask_client
+    workers = _check_where(workers, scheduler)
     if store is not None:
-        store = check_output_folder(store, "store")      # before connecting: no wait to hear it
+        store = check_output_folder(store, name)      # before connecting: no wait to hear it
     with dask_client(scheduler) as client:      # connected before the store is touched
         if store is None:
-            ds = empty_dataset(definition)
-            _run(definition, definition["tasks"], workers, client, jit_threads, progress, on_point,
+            ds = template                  # filled in place
+            _run(definition, definition["tasks"], workers, client, jit_threads, progress, on_point, run,
                  lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
             return ds
-        return _sweep_into_store(definition, store, workers, client, jit_threads, progress, on_point)
+        return _into_store(definition, template, store, workers, client, jit_threads, progress, on_point,
+                           run, name)
 
 
 def _fill(ds, index, arrays, seed):
@@ -186,28 +205,28 @@ def _fill(ds, index, arrays, seed):
     ds["done"].values[index] = True
 
 
-def _sweep_into_store(definition, path, workers, client, jit_threads, progress, on_point, name="store"):
+def _into_store(definition, template, path, workers, client, jit_threads, progress, on_point, run, name):
     from ..files import output_lock
     from . import store as st
     with output_lock(path, name):
         if not path.exists():
-            st.create_store(path, st.empty_dataset(definition), name)
+            st.create_store(path, template, name)
         group = st.open_store(path, definition, name)
         done = st.finished_mask(group)
         todo = [t for t in definition["tasks"] if not done[t[0]]]
-        _run(definition, todo, workers, client, jit_threads, progress, on_point,
+        _run(definition, todo, workers, client, jit_threads, progress, on_point, run,
              lambda index, arrays, s: st.write_point(group, index, arrays, s), int(done.sum()))
     return st.read_store(path, name)
 
 
-def _run(definition, tasks, workers, client, jit_threads, progress, on_point, save, done_before):
+def _run(definition, tasks, workers, client, jit_threads, progress, on_point, run, save, done_before):
     from tqdm import tqdm
     total = len(definition["tasks"])
     points = {t[0]: t[1] for t in tasks}
     bar = tqdm(total=total, initial=done_before, unit="point", desc="sweep", disable=not progress)
     done = done_before
     try:
-        with contextlib.closing(_executor(definition, tasks, workers, client, jit_threads)) as results:
+        with contextlib.closing(_executor(definition, tasks, workers, client, jit_threads, run)) as results:
             for index, arrays, s in results:
                 save(tuple(index), arrays, s)
                 done += 1
