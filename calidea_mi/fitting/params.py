@@ -153,6 +153,21 @@ class StackParameters:
                 nk[i] = (n, k)
         return d, nk, p.get("scale", 1.0), p.get("background", 0.0)
 
+    def layer_jacobian(self, x):
+        """d thickness_i / d x_j, (layers, P) [nm], and {layer: (d n_i / d x_j, d k_i / d x_j)}
+        ((P,) each) at ``x``, exact: :meth:`layer_values` is polynomial in ``x``, so a complex
+        step (x_j + i h, h = 1e-30) gives its derivatives to rounding, without a difference."""
+        x = np.asarray(x, dtype=np.float64)
+        h = 1e-30
+        P = len(x)
+        # all P steps at once: parameter i is the vector (x_i + i h delta_ij)_j
+        d, nk, _, _ = self.layer_values(list(x[:, None] + 1j * h * np.eye(P)))
+
+        def slope(v):
+            return np.broadcast_to(np.imag(v) / h, (P,)).copy()
+
+        return np.array([slope(v) for v in d]).reshape(len(d), P), {i: (slope(n), slope(k)) for i, (n, k) in nk.items()}
+
     def stack_at(self, x, repeats: int | None = None) -> Stack:
         """The :class:`Stack` of the vector ``x`` (NumPy floats)."""
         d, nk, _, _ = self.layer_values([float(v) for v in x])

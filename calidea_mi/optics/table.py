@@ -15,7 +15,10 @@ replaces the layer recursion in the render kernel by lookups. A table holds one 
   quadrature nodes; the RGB channels of :meth:`ResponseTable.weighted`).
 
 The default grid (0.25 nm x 512) keeps the interpolation error of the paper's stack below 1e-4
-in R (measured 4.2e-5 max, 5.6e-6 rms over Mitsuba's spectral range and all angles). A table is
+in R (measured 4.2e-5 max, 5.6e-6 rms over Mitsuba's spectral range and all angles). Nodes
+uniform in wavenumber (``wavelength_axis="wavenumber"``, the plugins' tables) keep the same
+0.25 nm step at 360 nm with 817 nodes instead of 1881; :meth:`ResponseTable.quantize` stores
+16-bit values (the plugins: half the memory again, the error measured after rounding). A table is
 never trusted blindly: :meth:`ResponseTable.max_errors` measures it against the exact recursion
 for each stack, :meth:`ResponseTable.pilot_error` estimates it before a table is built (so a
 caller can choose the grid, as the forward engine does), and the callers fall back to the exact recursion for a stack whose table cannot meet the bound.
@@ -27,6 +30,11 @@ Channels (per grid node):
   with f = T / |t|^2 the power factor, so that the transmission Mueller matrix is built from
   smooth quantities (phases themselves wrap and would interpolate badly); see
   :mod:`calidea_mi.optics.polarization`.
+* ``reciprocal`` (lossless layers between non-dispersive media, the substrate denser): both
+  sides of the stack in 8 channels on the incident side's angles. By reciprocity and energy
+  conservation the substrate side, at the Snell-conjugate angle, has the same R_s, R_p,
+  T = 1 - R and (t_s* t_p) f; only r_s* r_p differs: R_s, R_p, rr_re, rr_im, tt_re, tt_im and
+  rrb_re, rrb_im (r_s* r_p of the reversed stack).
 """
 from __future__ import annotations
 
@@ -39,15 +47,24 @@ from ..spectral import MITSUBA_RANGE_NM
 from .drjit_backend import LOOP_LAYERS
 from .stack import Stack
 
-__all__ = ["ResponseTable", "CriticalAxis", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
+__all__ = ["ResponseTable", "CriticalAxis", "conjugate_cos", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
 
 CHANNELS = {
     "unpolarized": ("R", "T"),
     "polarized": ("R_s", "R_p", "rr_re", "rr_im", "T_s", "T_p", "tt_re", "tt_im"),
+    "reciprocal": ("R_s", "R_p", "rr_re", "rr_im", "tt_re", "tt_im", "rrb_re", "rrb_im"),
 }
 
 #: A table is used only where its measured max interpolation error (any channel) is below this.
 TABLE_TOLERANCE = 1e-4
+
+#: Range of each channel (|r_s* r_p| <= sqrt(R_s R_p) <= 1, likewise the transmitted term):
+#: the span of the 16-bit fixed-point grid of a :meth:`ResponseTable.quantize` d table.
+CHANNEL_RANGES = {"R": (0.0, 1.0), "T": (0.0, 1.0), "R_s": (0.0, 1.0), "R_p": (0.0, 1.0),
+                  "rr_re": (-1.0, 1.0), "rr_im": (-1.0, 1.0), "T_s": (0.0, 1.0), "T_p": (0.0, 1.0),
+                  "tt_re": (-1.0, 1.0), "tt_im": (-1.0, 1.0), "rrb_re": (-1.0, 1.0), "rrb_im": (-1.0, 1.0)}
+#: Steps of the fixed-point grid over a channel's range (16-bit codes).
+QUANT_STEPS = 65535
 
 
 def _is_drjit(x) -> bool:
@@ -191,9 +208,21 @@ def _channels_from_response(resp, mode: str) -> np.ndarray:
 EXACT_CHUNK = 2 ** 16
 
 
+def conjugate_cos(stack: Stack, cos_theta):
+    """cos theta in the substrate of light at ``cos_theta`` in the incident medium (Snell;
+    non-dispersive media, the substrate denser)."""
+    ratio = stack.incident.n / stack.substrate.n
+    return np.sqrt(1.0 - ratio * ratio * (1.0 - np.square(cos_theta)))
+
+
 def exact_channels(stack: Stack, wavelength_nm, cos_theta, mode: str) -> np.ndarray:
     """The table's channels computed by the exact recursion (float64), shape broadcast + (n_ch,).
     Through Dr.Jit's LLVM kernel when it is usable (~30x faster than NumPy), else NumPy."""
+    if mode == "reciprocal":
+        front = exact_channels(stack, wavelength_nm, cos_theta, "polarized")
+        cos_back = conjugate_cos(stack, np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
+        back = exact_channels(stack.reversed(), wavelength_nm, cos_back, "polarized")
+        return np.concatenate([front[..., [0, 1, 2, 3, 6, 7]], back[..., 2:4]], axis=-1)
     from .._llvm import llvm_problem
     wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
                                 np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
@@ -249,25 +278,38 @@ class ResponseTable:
         Grid step in wavelength [nm].
     cos_samples : int
         Number of grid nodes in cos(theta) over [0, 1].
-    mode : {"unpolarized", "polarized"}
+    mode : {"unpolarized", "polarized", "reciprocal"}
         Which channels to store (see the module docstring).
     wavelength_nodes_nm : array_like, optional
         Instead of the uniform grid: wavelengths [nm] looked up by node index, not interpolated.
     axis : {"cos", "critical"}
         Nodes uniform in cos theta, or in the :class:`CriticalAxis` coordinate (stacks seen from
         the denser medium: no interpolation kink at the critical angle).
+    wavelength_axis : {"wavelength", "wavenumber"}
+        Uniform grid nodes uniform in wavelength, or in wavenumber 1 / lambda with
+        ``wavelength_step_nm`` the step at the shortest wavelength: interference fringes are
+        periodic in 1 / lambda, so the error is about even over the range with fewer nodes
+        (360-830 nm: 2.3x fewer).
     """
 
     def __init__(self, stacks: Stack | Sequence[Stack], wavelength_range_nm=MITSUBA_RANGE_NM,
                  wavelength_step_nm: float = 0.25, cos_samples: int = 512, mode: str = "unpolarized", *,
-                 wavelength_nodes_nm=None, skip=(), axis: str = "cos"):
+                 wavelength_nodes_nm=None, skip=(), axis: str = "cos", wavelength_axis: str = "wavelength"):
         lo, hi = _check_settings(mode, wavelength_range_nm, wavelength_step_nm, cos_samples)
+        if wavelength_axis not in ("wavelength", "wavenumber"):
+            raise ValueError(f"wavelength_axis must be 'wavelength' or 'wavenumber', got {wavelength_axis!r}")
+        #: uniform grid nodes uniform in 1 / lambda (else in lambda)
+        self.wavenumber = wavelength_axis == "wavenumber" and wavelength_nodes_nm is None
         self.stacks = [stacks] if isinstance(stacks, Stack) else list(stacks)
         if not self.stacks or not all(isinstance(s, Stack) for s in self.stacks):
             raise TypeError("stacks must be a Stack or a non-empty sequence of Stack")
         self.mode = mode
         self.interpolated = wavelength_nodes_nm is None
-        if self.interpolated:
+        if self.wavenumber:
+            n = int(np.ceil(lo * (1.0 - lo / hi) / wavelength_step_nm)) + 1
+            self.wavelength_nm = 1.0 / np.linspace(1.0 / lo, 1.0 / hi, n)
+            self.wavelength_nm[[0, -1]] = lo, hi
+        elif self.interpolated:
             self.wavelength_nm = np.linspace(lo, hi, int(np.ceil((hi - lo) / wavelength_step_nm)) + 1)
         else:
             self.wavelength_nm = np.asarray(wavelength_nodes_nm, dtype=np.float64).ravel()
@@ -288,6 +330,8 @@ class ResponseTable:
         #: table ids left empty (their stacks are evaluated exactly by the caller)
         self.skipped = frozenset(skip)
         self.weights = None
+        #: values rounded to the 16-bit grid (:meth:`quantize`): Dr.Jit gathers packed words
+        self.quantized = False
         self._drjit = {}
 
     # ---------------------------------------------------------------- derived tables
@@ -298,6 +342,7 @@ class ResponseTable:
         t.interpolated = False
         t.wavelength_nm = like.wavelength_nm
         t.values, t.weights, t._drjit, t.skipped = values, weights, {}, like.skipped
+        t.quantized, t.wavenumber = False, False
         return t
 
     @classmethod
@@ -311,7 +356,8 @@ class ResponseTable:
                     or not np.array_equal(t.wavelength_nm, first.wavelength_nm) or t.weights is not None):
                 raise ValueError("joined() needs tables of one mode, wavelength grid and cos node count")
         out = cls._from_values(first, np.concatenate([t.values for t in tables]), None)
-        out.interpolated = first.interpolated
+        out.interpolated, out.wavenumber = first.interpolated, first.wavenumber
+        out.quantized = all(t.quantized for t in tables)
         out.stacks = [s for t in tables for s in t.stacks]
         out.axes = [a for t in tables for a in t.axes]
         out.skipped = frozenset(k + sum(len(u.stacks) for u in tables[:n]) for n, t in enumerate(tables)
@@ -353,6 +399,23 @@ class ResponseTable:
             raise ValueError(f"weights must be (k, {len(self.wavelength_nm)}), got {w.shape}")
         return self._from_values(self, np.einsum("cj,tjkh->tckh", w, self.values), w)
 
+    def quantize(self) -> "ResponseTable":
+        """Round the values to 16-bit fixed point over each channel's :data:`CHANNEL_RANGES`
+        (error <= half a step: 7.6e-6 in R, T; 1.5e-5 in the interference terms), in place, so
+        that :meth:`max_error` measures what a kernel sees. Dr.Jit lookups then gather two
+        channels per 32-bit word: half the memory, half the cache misses. Returns self."""
+        lo, step = self._quant_grid()
+        hi = lo + step * QUANT_STEPS
+        self.values = lo + step * np.round((np.clip(self.values, lo, hi) - lo) / step)
+        self.quantized = True
+        self._drjit = {}
+        return self
+
+    def _quant_grid(self):
+        """(lo, step) per channel of the 16-bit grid (float64 arrays)."""
+        lo, hi = np.array([CHANNEL_RANGES[c] for c in self.channels]).T
+        return lo, (hi - lo) / QUANT_STEPS
+
     # ---------------------------------------------------------------- properties
     @property
     def channels(self) -> tuple[str, ...]:
@@ -386,6 +449,19 @@ class ResponseTable:
                 u = select(table == t, on(axes[t]), u)
         return u
 
+    def wavelength_cell(self, wavelength_nm):
+        """Grid cell ``i`` and weight ``w`` of ``wavelength_nm`` (NumPy or Dr.Jit) on the uniform
+        wavelength grid, in wavelength or in wavenumber (see :func:`grid_cell`)."""
+        lo, hi = float(self.wavelength_nm[0]), float(self.wavelength_nm[-1])
+        if not self.wavenumber:
+            return grid_cell(wavelength_nm, len(self.wavelength_nm), lo, hi)
+        if _is_drjit(wavelength_nm):
+            import drjit as dr
+            x = -dr.rcp(wavelength_nm)
+        else:
+            x = -1.0 / np.asarray(wavelength_nm, dtype=np.float64)
+        return grid_cell(x, len(self.wavelength_nm), -1.0 / lo, -1.0 / hi)
+
     def cell(self, cos_theta, table=0):
         """Grid cell ``j`` and weight ``w`` of ``cos_theta`` on the cos axis of ``table`` (see
         :func:`grid_cell`)."""
@@ -398,8 +474,7 @@ class ResponseTable:
             raise ValueError("lookup() needs a uniform wavelength grid; use lookup_node() for node tables")
         wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
                                     np.asarray(cos_theta, dtype=np.float64))
-        wl_grid = self.wavelength_nm
-        i, wi = grid_cell(wl, len(wl_grid), wl_grid[0], wl_grid[-1])
+        i, wi = self.wavelength_cell(wl)
         j, wj = self.cell(c, table)
         v = self.values[table]
         a = lerp(v[i, j], v[i, j + 1], wj[..., None])
@@ -454,8 +529,13 @@ class ResponseTable:
         return dict(zip(self.channels, err.tolist()))
 
     # ---------------------------------------------------------------- Dr.Jit lookup
-    def prepare_drjit(self, Float) -> None:
-        """Upload the table as a flat ``Float`` array (once per type), ahead of tracing."""
+    def prepare_drjit(self, Float, channels=None) -> None:
+        """Upload the table as a flat ``Float`` array (once per type), ahead of tracing; a
+        quantized table with ``channels`` (indices): its packed words of those channels."""
+        if self.quantized and channels is not None:
+            import sys
+            self._packed(sys.modules[Float.__module__].UInt32, tuple(channels))
+            return
         if Float not in self._drjit:
             import drjit as dr
             flat = Float(self.values.astype(np.float64 if "64" in Float.__name__ else np.float32).ravel())
@@ -473,28 +553,74 @@ class ResponseTable:
         return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + n_ch + c), w)
                 for c in channels]
 
-    def lookup_drjit(self, wavelength_nm, cos_theta, table=0):
-        """Bilinear interpolation in a kernel (uniform-grid tables): a list of channel values
-        shaped like ``wavelength_nm`` (``Float`` or a Mitsuba ``Spectrum``, lanes one by one);
-        ``table`` an int or a ``UInt32`` array."""
+    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None):
+        """Bilinear interpolation in a kernel (uniform-grid tables): a list of the ``channels``
+        (indices, default all) shaped like ``wavelength_nm`` (``Float`` or a Mitsuba
+        ``Spectrum``, lanes one by one); ``table`` an int or a ``UInt32`` array. A quantized
+        table gathers only the words holding ``channels``."""
         import drjit as dr
+        chans = tuple(range(len(self.channels)) if channels is None else channels)
         cell = self.cell(cos_theta, table)               # once for all lanes
         if dr.depth_v(wavelength_nm) > 1:
-            lanes = [self._lookup_lane(wavelength_nm[i], cell, table) for i in range(len(wavelength_nm))]
+            lanes = [self._lookup_lane(wavelength_nm[i], cell, table, chans) for i in range(len(wavelength_nm))]
             Spectrum = type(wavelength_nm)
-            return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(self.channels))]
-        return self._lookup_lane(wavelength_nm, cell, table)
+            return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(chans))]
+        return self._lookup_lane(wavelength_nm, cell, table, chans)
 
-    def _lookup_lane(self, wavelength_nm, cell, table):
+    def _lookup_lane(self, wavelength_nm, cell, table, chans):
         """:meth:`lookup_drjit` of one ``Float`` of wavelengths, at the cos cell ``cell``."""
         Float = type(wavelength_nm)
         n_wl = len(self.wavelength_nm)
-        i, wi = grid_cell(wavelength_nm, n_wl, float(self.wavelength_nm[0]), float(self.wavelength_nm[-1]))
+        i, wi = self.wavelength_cell(wavelength_nm)
         j, wj = cell
         row = table * n_wl + i
+        if self.quantized:
+            below = self._gather_codes(Float, row, j, wj, chans)
+            above = self._gather_codes(Float, row + 1, j, wj, chans)
+            lo, step = self._quant_grid()
+            return [float(lo[c]) + float(step[c]) * lerp(a, b, wi) for c, a, b in zip(chans, below, above)]
         below = self._gather_nodes(Float, row, j, wj)
         above = self._gather_nodes(Float, row + 1, j, wj)
-        return [lerp(a, b, wi) for a, b in zip(below, above)]
+        return [lerp(below[c], above[c], wi) for c in chans]
+
+    def _packed(self, UInt32, chans):
+        """The 16-bit codes of ``chans`` as a flat ``UInt32`` array (once per type and
+        channels): one channel, word (row, j) = code(j) | code(j + 1) << 16 (both cos nodes of
+        a cell in one gather); several, per node ceil(n / 2) words of two channels each."""
+        key = (UInt32, chans)
+        if key not in self._drjit:
+            import drjit as dr
+            lo, step = self._quant_grid()
+            sel = list(chans)
+            codes = np.round((self.values[..., sel] - lo[sel]) / step[sel]).astype(np.uint32)
+            if len(sel) == 1:
+                c = codes[..., 0]
+                words = c | (np.concatenate([c[..., 1:], c[..., -1:]], axis=-1) << 16)
+            else:
+                if len(sel) % 2:
+                    codes = np.concatenate([codes, np.zeros_like(codes[..., :1])], axis=-1)
+                words = codes[..., 0::2] | (codes[..., 1::2] << 16)
+            self._drjit[key] = UInt32(np.ascontiguousarray(words).ravel())
+            dr.eval(self._drjit[key])
+        return self._drjit[key]
+
+    def _gather_codes(self, Float, row, j, w, chans):
+        """The 16-bit codes of ``chans`` at flat row ``row``, lerped in cos between nodes j and
+        j + 1 (as ``Float``): one gather per row for one channel, else a packet per node."""
+        import sys
+
+        import drjit as dr
+        module = sys.modules[Float.__module__]
+        data = self._packed(module.UInt32, chans)
+        node = row * self.n_cos + j
+        code = lambda word, half: Float(word >> 16) if half else Float(word & 0xFFFF)
+        if len(chans) == 1:
+            word = dr.gather(module.UInt32, data, node)
+            return [lerp(code(word, 0), code(word, 1), w)]
+        m = (len(chans) + 1) // 2
+        lo = dr.gather(module.ArrayXu, data, node, shape=(m, dr.width(node)))
+        hi = dr.gather(module.ArrayXu, data, node + 1, shape=(m, dr.width(node)))
+        return [lerp(code(lo[k // 2], k % 2), code(hi[k // 2], k % 2), w) for k in range(len(chans))]
 
     def _gather_nodes(self, Float, row, j, w):
         """All channels at flat row ``row`` (table * n_wl + wavelength), lerped in cos between
