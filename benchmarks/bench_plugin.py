@@ -30,7 +30,8 @@ bound) and the error at 805 angles packed within +-0.02 in cos of the critical a
 with one of its levers undone at load time: ``float32`` storage instead of 16-bit codes,
 nodes uniform in ``wavelength`` (1881) instead of in wavenumber (817), and (polarized) a
 ``joined back table`` (the substrate side's own CriticalAxis table) instead of the front table
-by reciprocity, and ``all three`` (the plugin as it was before them). The table section prints each table's size against the L2 cache.
+by reciprocity, and ``all three`` (the plugin as it was before them); ``unaligned``: the table uploaded from
+NumPy's own buffer instead of 64-byte aligned memory (:mod:`calidea_mi.jit_arrays`). The table section prints each table's size against the L2 cache.
 
 ``--quick`` (about 2 minutes on 2 shared cores): 128 x 128, 3 rounds, the table and built-in
 configurations only, polarized tables, two flat runs. ``--variant`` picks the variants (repeat
@@ -118,7 +119,9 @@ def lever_undone(lever):
     from calidea_mi.optics.table import ResponseTable
     import calidea_mi.plugins._common as common
     import calidea_mi.plugins.multilayer as multilayer
+    import calidea_mi.optics.table as table_module
     saved = (ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible)
+    saved_upload = table_module.to_jit
 
     def wavelength_grid(*a, **k):
         return {**saved[1](*a, **k), "table_wavelength_axis": "wavelength"}
@@ -129,12 +132,16 @@ def lever_undone(lever):
             multilayer.parse_stack = wavelength_grid
         if lever == "joined back table" or (lever == "all three" and mi.is_polarized):
             common.LayerResponse._reciprocal_possible = lambda self: False
+        if lever == "unaligned":      # NumPy's own (16-byte aligned) buffer, as before jit_arrays
+            table_module.to_jit = lambda array_type, v, dtype=np.float32: array_type(
+                np.ascontiguousarray(v, dtype=dtype).ravel())
         yield
     finally:
+        table_module.to_jit = saved_upload
         ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible = saved
 
 
-LEVERS = ("float32", "wavelength", "joined back table", "all three")
+LEVERS = ("float32", "wavelength", "joined back table", "all three", "unaligned")
 
 
 def bench_renders(res, spp, quick, variants, levers=False, rounds=3):

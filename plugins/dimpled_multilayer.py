@@ -67,6 +67,7 @@ import math
 
 import numpy as np
 
+from calidea_mi.jit_arrays import to_jit
 from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
 
 from .brdf_file import BrdfFileError, BrdfTable
@@ -132,15 +133,9 @@ def alias_table(weights) -> np.ndarray:
 
 
 def jit_floats(mi, values) -> "mi.Float":
-    """``values`` as a Dr.Jit ``Float`` array held in 64-byte aligned memory. Dr.Jit maps a float32
-    NumPy buffer without copying it and, where that buffer is not 64-byte aligned (malloc's
-    large blocks are 16-byte aligned), silently replaces packet gathers (``dr.gather(Vector4f,
-    ...)``) by scalar ones."""
-    flat = np.ascontiguousarray(values, dtype=np.float32).ravel()
-    buf = np.empty(flat.size + 16, dtype=np.float32)
-    start = (-buf.ctypes.data % 64) // 4
-    buf[start:start + flat.size] = flat
-    return mi.Float(buf[start:start + flat.size])
+    """``values`` as a Dr.Jit ``Float`` array in 64-byte aligned memory (packet gathers need it:
+    see :mod:`calidea_mi.jit_arrays`)."""
+    return to_jit(mi.Float, values, np.float32)
 
 
 def make(mi):

@@ -43,6 +43,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..jit_arrays import to_jit
 from ..spectral import MITSUBA_RANGE_NM
 from .drjit_backend import LOOP_LAYERS
 from .stack import Stack
@@ -538,7 +539,7 @@ class ResponseTable:
             return
         if Float not in self._drjit:
             import drjit as dr
-            flat = Float(self.values.astype(np.float64 if "64" in Float.__name__ else np.float32).ravel())
+            flat = to_jit(Float, self.values, np.float64 if "64" in Float.__name__ else np.float32)
             dr.eval(flat)
             self._drjit[Float] = flat
 
@@ -600,7 +601,7 @@ class ResponseTable:
                 if len(sel) % 2:
                     codes = np.concatenate([codes, np.zeros_like(codes[..., :1])], axis=-1)
                 words = codes[..., 0::2] | (codes[..., 1::2] << 16)
-            self._drjit[key] = UInt32(np.ascontiguousarray(words).ravel())
+            self._drjit[key] = to_jit(UInt32, words, np.uint32)
             dr.eval(self._drjit[key])
         return self._drjit[key]
 
