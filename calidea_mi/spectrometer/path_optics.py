@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 
+from ..jit_arrays import to_jit
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
 
@@ -100,7 +101,7 @@ class PathOptics:
         for group, lo, hi in ((2, 2, 2), (3, 3, 4), (3, 5, 8), (3, 9, 1 << 30)):
             sel = np.nonzero((L >= lo) & (L <= hi))[0]
             if len(sel):
-                totals[group] += self._multi_bounce(tree, self.mi.UInt32(sel.astype(np.uint32)), direction_bins,
+                totals[group] += self._multi_bounce(tree, to_jit(self.mi.UInt32, sel, np.uint32), direction_bins,
                                                     min(hi, self.max_bounces))
         totals[0] = totals[1] + totals[2] + totals[3]
         return totals
@@ -285,11 +286,11 @@ class PathOptics:
                                None if parity is None else np.asarray(parity)) if self.exact_tables else None)
         if exact is not None and not len(exact.pairs):
             exact = None
-        stokes0 = (dr.gather(F, F(np.asarray(tree.S1, dtype=np.float32).ravel()), root),
-                   dr.gather(F, F(np.asarray(tree.S2, dtype=np.float32).ravel()), root))
+        stokes0 = (dr.gather(F, to_jit(F, tree.S1), root),
+                   dr.gather(F, to_jit(F, tree.S2), root))
         leaf_bin = dr.gather(U, tree.leaves.bin, sel) if n_dir > 1 else None
         weight = (None if getattr(tree, "weight", None) is None
-                  else dr.gather(F, F(np.asarray(tree.weight, dtype=np.float32)), root))
+                  else dr.gather(F, to_jit(F, tree.weight), root))
         n_slots = self.n_nodes // P
         out = np.zeros((n_dir, self.n_nodes))
         chunk = max(1, min(n_slots, self.chunk_elems // M))
@@ -360,7 +361,7 @@ def _path_parity(mi, tree: RayTree, root):
     index = getattr(tree, "index", None)
     if index is None:
         return dr.arange(U, dr.width(root)) & 1
-    return dr.gather(U, U((np.asarray(index) & 1).astype(np.uint32)), root)
+    return dr.gather(U, to_jit(U, np.asarray(index) & 1, np.uint32), root)
 
 
 def _lane_split(mi, idx, m: int):
@@ -437,7 +438,7 @@ class _ExactRecords:
         self.pairs = pairs
         uid = np.full(dr_width(tree.records.cos), NO_RECORD, dtype=np.uint32)
         uid[used] = inv.astype(np.uint32).ravel()
-        self.uid = optics.mi.UInt32(uid)
+        self.uid = to_jit(optics.mi.UInt32, uid, np.uint32)
         #: per pair, bit q set where a path of parity q goes through it (None: all nodes)
         self.parities = None
         if parity is not None:
@@ -467,7 +468,7 @@ class _ExactRecords:
             rr, cc = np.concatenate(rr), np.concatenate(cc)
             if len(rr):
                 out[rr, cc] = self.optics.exact(t, nodes[cc], self.pairs[rr, 1])
-        return self.optics.mi.Float(out.astype(np.float32).ravel())
+        return to_jit(self.optics.mi.Float, out)
 
     def replace(self, r, node_in_chunk, C, branch, values, table_values, active):
         """The four channels, exact where the record's table is exact-evaluated."""

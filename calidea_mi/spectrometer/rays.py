@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..jit_arrays import aligned
 from .sample import ForwardSample
 from .setup import Source
 
@@ -68,9 +69,8 @@ def _wrap(cell, xy):
     import mitsuba as mi
     if mi.variant() is None or not dr.is_jit_v(mi.Float64):
         return cell.wrap(xy)
-    from .tree import _aligned
     F = mi.Float64
-    out = cell.wrap_drjit(F, F(_aligned(xy[:, 0], np.float64)), F(_aligned(xy[:, 1], np.float64)))
+    out = cell.wrap_drjit(F, F(aligned(xy[:, 0], np.float64)), F(aligned(xy[:, 1], np.float64)))
     dr.eval(out)
     wrapped, shift = np.empty((len(xy), 2)), np.empty((len(xy), 2))
     for col, v in zip((wrapped[:, 0], wrapped[:, 1], shift[:, 0], shift[:, 1]), out):
@@ -250,9 +250,8 @@ class _CellStrata:
         nt = self.translates @ self.normals.T                                # (T, edges)
         if mi.variant() is not None and dr.is_jit_v(mi.Float64) and len(nt) <= KERNEL_TRANSLATES:
             F, I = mi.Float64, mi.Int32
-            from .tree import _aligned       # aligned: the kernel compiles once (see there)
-            x, y = F(_aligned(xy[:, 0], np.float64)), F(_aligned(xy[:, 1], np.float64))
-            u = F(_aligned(u, np.float64))
+            x, y = F(aligned(xy[:, 0], np.float64)), F(aligned(xy[:, 1], np.float64))
+            u = F(aligned(u, np.float64))
             sl = [float(h) - (x * float(a) + y * float(b)) for h, (a, b) in zip(self.offsets, self.normals)]
             count = I(0)
             for row in nt:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ..jit_arrays import aligned
 from ..optics.polarization import rotation_cos_sin
 from .detection import DetectorFrame
 
@@ -149,18 +150,6 @@ class RayTree:
     index: np.ndarray | None = None
 
 
-def _aligned(values, dtype) -> np.ndarray:
-    """A copy of ``values`` in 64-byte aligned memory. Dr.Jit reads NumPy arrays in place and
-    compiles its loads for their alignment: a source chunk at another alignment than the last
-    recompiled the event kernel (~0.2 s a chunk); aligned, it is compiled once."""
-    a = np.asarray(values)
-    buf = np.empty(a.size * np.dtype(dtype).itemsize + 64, dtype=np.uint8)
-    offset = (-buf.ctypes.data) % 64
-    out = buf[offset:offset + a.size * np.dtype(dtype).itemsize].view(dtype).reshape(a.shape)
-    out[...] = a
-    return out
-
-
 def _segment(mi, lane, n, segments: int):
     """(segment, index in it) of lanes over ``segments`` back-to-back arrays of ``n`` rays
     (no integer division: LLVM has no vector one, and a scalarised one cost 60 ns a lane)."""
@@ -223,12 +212,12 @@ class TreeTracer:
         V, U = mi.Vector3f, mi.UInt32
 
         def vec(a):
-            return V(*(mi.Float(_aligned(a[:, c], np.float32)) for c in range(3)))
+            return V(*(mi.Float(aligned(a[:, c], np.float32)) for c in range(3)))
 
         return RayFront(o=vec(rays.origins_um), d=vec(rays.directions), e1=vec(rays.e1), shift=vec(rays.shift_um),
                         root=dr.arange(U, n), parent=dr.full(U, NO_RECORD, n), k=dr.zeros(U, n),
                         intensity=dr.full(mi.Float, 1.0, n) if getattr(rays, "weight", None) is None
-                        else mi.Float(_aligned(rays.weight, np.float32)))
+                        else mi.Float(aligned(rays.weight, np.float32)))
 
     # ------------------------------------------------------------------ one event
     def _event(self, f: RayFront, records, leaves, ledger):
