@@ -10,7 +10,7 @@ from calidea_mi.bragg import bragg_wavelength_nm, double_reflection_wavelength_n
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.spectrometer import (Detector, ForwardEngine, ForwardSample, MeasuredSpectrum, Source,
                                      SpectralBins, measure)
-from calidea_mi.spectrometer.forward import _gauss_legendre_nodes
+from calidea_mi.spectrometer.forward import PLAIN_SAMPLING, _gauss_legendre_nodes
 
 PAPER = cm.Stack.paper()
 BINS5 = SpectralBins.uniform(380, 780, 5)
@@ -54,23 +54,32 @@ def test_perfect_mirror_dimples_conserve_energy_over_the_hemisphere(jit):
 def test_power_balance_of_the_ray_tree(jit):
     """A bare chitin interface (R and T flat in wavelength, so band means are exact): detected
     power (hemisphere detector) + power lost into the substrate's depth = source power, with
-    every transmitted successor followed through the dips."""
+    every transmitted successor followed through the dips. The identity holds ray by ray for
+    the plain estimator; the variance levers (the flat part post-stratified with its exact
+    share, thinned, the beam drawn cell by cell) keep it only in the mean, within error bars."""
     bare = cm.Stack([], 1.0, 1.56)
     smp = ForwardSample.from_lattice(DimpleLattice.paper(), bare, triangles_per_cell=2000)
     det = Detector(polar_deg=0.0, distance_um=1e3, aperture_um=1e9, shape="disk",
                    bins=SpectralBins.uniform(400, 700, 50))
+
+    def engine(**kw):
+        return ForwardEngine(smp, Source(incidence_deg=15.0), det, collapse=0.0, max_bounces=32, **kw)
     # the tree's bookkeeping carries unpolarized (s/p-mean) powers, so balance them in that mode
-    res = ForwardEngine(smp, Source(incidence_deg=15.0), det, collapse=0.0, max_bounces=32,
-                        polarization="average").run(rays=8192, batches=2)
+    res = engine(polarization="average", **PLAIN_SAMPLING).run(rays=8192, batches=8)
     assert res.meta["transmission"] and res.meta["n_split"] > 8192
-    balance = res.values + res.meta["lost_down_flux"] + res.meta["missed_detector_flux"] \
-        + res.meta["too_many_bounces_flux"] + res.meta["collapsed_flux"]
-    np.testing.assert_allclose(balance, 1.0, atol=2e-5)
-    assert res.meta["missed_detector_flux"] < 1e-6          # the detector covers the hemisphere
+    m = res.meta
+    balance = res.values + m["lost_down_flux"] + m["missed_detector_flux"] \
+        + m["too_many_bounces_flux"] + m["collapsed_flux"] + m["absorbed_flux"]
+    np.testing.assert_allclose(balance, 1.0, atol=1e-6)     # float32 intensities, float64 sums
+    assert m["absorbed_flux"] < 1e-5           # lossless: only float32 rounding of 1 - R - T
+    assert m["missed_detector_flux"] < 1e-6          # the detector covers the hemisphere
     # light refracted into the cuticle re-emerges through the dip walls (more than two events)
     assert res.components["three_plus"].mean() > 0
+    levered = engine(polarization="average").run(rays=8192, batches=8, seed=1)
+    z = (levered.values - res.values) / np.hypot(levered.stderr, res.stderr)
+    assert np.all(np.abs(z) < 4.5), z
     # with polarization tracked, multiply reflected light is partly polarized: a different total
-    pol = ForwardEngine(smp, Source(incidence_deg=15.0), det, collapse=0.0, max_bounces=32).run(rays=8192, batches=2)
+    pol = engine(**PLAIN_SAMPLING).run(rays=8192, batches=8)
     assert abs(pol.values.mean() - res.values.mean()) > 1e-4
 
 

@@ -131,11 +131,13 @@ class FlatControl:
         exactly 1.) Where a stratum got no ray, the control-variate form
         ``mean(f) - (n_flat / n - share) v`` instead."""
         s, (p_dip, p_flat) = self.share, power
+        if p_flat > 0 and (p_dip > 0 or s >= 1.0):
+            # share (v + mean_flat(f - v)) = share mean_flat(f): written so, no cancellation
+            # (the difference form gave -1e-16 where f = 0)
+            dips = totals[:, :, 0] / p_dip if p_dip > 0 else 0.0
+            return (1.0 - s) * dips + s * (totals[:, :, 1] / p_flat)
         one = np.zeros_like(totals[:, :, 0])
         one[0], one[1] = self.v, self.v
-        if p_flat > 0 and (p_dip > 0 or s >= 1.0):
-            dips = totals[:, :, 0] / p_dip if p_dip > 0 else 0.0
-            return (1.0 - s) * dips + s * ((totals[:, :, 1] - p_flat * one) / p_flat + one)
         return (totals.sum(axis=2) - (p_flat - n * s) * one) / n
 
     @classmethod

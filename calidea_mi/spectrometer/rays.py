@@ -141,7 +141,7 @@ class SourceSampler:
         """Uniform over a primitive parallelogram of the lattice (it covers the cell once)."""
         a1, a2 = self.sample.cell.lattice_vectors_um
         p = np.empty((len(u01), 3))
-        p[:, :2] = self.sample.cell.center_um + (u01[:, :1] - 0.5) * a1 + (u01[:, 1:] - 0.5) * a2
+        p[:, :2] = self.sample.cell.center_um + (u01[:, :1] - 0.5) * a1 + (u01[:, 1:2] - 0.5) * a2
         p[:, 2] = self.sample.z_top_um
         return p, np.broadcast_to(self.source.beam_direction.astype(np.float64), (len(u01), 3))
 
