@@ -13,6 +13,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..jit_arrays import to_jit
 from .cmath import DrComplex, DrJitOps
 from .solver import Response, solve
 
@@ -151,8 +152,9 @@ def evaluate_numpy(stack, wl: np.ndarray, ang: np.ndarray, double: bool, what: s
     for m in [stack.incident, stack.substrate] + [l.material for l in stack.layers]:
         m.prepare_drjit(FloatT)
     cos0 = np.where(ang >= 90.0, 0.0, np.cos(np.deg2rad(ang))).astype(dtype)
-    wl_in = FloatT(np.broadcast_to(wl.astype(dtype), shape).ravel())
-    cos_in = FloatT(np.broadcast_to(cos0, shape).ravel())
+    # aligned: the buffer's alignment is part of the kernel's key (see jit_arrays)
+    wl_in = to_jit(FloatT, np.broadcast_to(wl, shape), dtype)
+    cos_in = to_jit(FloatT, np.broadcast_to(cos0, shape), dtype)
     # a garbage collection while dr.freeze records (one freeing Dr.Jit variables of unrelated
     # objects in reference cycles) aborts the process: none during the call
     gc_was_enabled = gc.isenabled()
