@@ -36,6 +36,28 @@ def test_split_nodes_moves_the_spectrum_by_a_fraction_of_its_error_bars(paper_ce
     assert not ForwardEngine(paper_cell, src, Detector(bins=SpectralBins.uniform(500, 540, 10))).split_nodes
 
 
+def test_a_paths_node_does_not_follow_where_its_source_ray_started():
+    """The node a multi-bounce path is evaluated at must be independent of its place: the
+    source's scrambled Sobol points (scipy, Gray-code order) put all even-numbered rays in one
+    half of the second coordinate, so the number's low bit would give that half one node only.
+    No bit of the first 11 of any coordinate may predict the node."""
+    from scipy.stats import qmc
+
+    from calidea_mi.spectrometer.path_optics import node_parity
+    n = 2 ** 14
+    index = np.arange(n)
+    u = qmc.Sobol(3, scramble=True, seed=3).random(n)
+    low = index & 1
+    assert np.all(low[u[:, 1] < 0.5] == low[u[:, 1] < 0.5][0])                  # the trap
+    parity = node_parity(index)
+    assert set(np.unique(parity)) == {0, 1}
+    for d in range(3):
+        for k in range(1, 12):
+            bit = np.floor(u[:, d] * 2 ** k).astype(np.int64) & 1
+            # uncorrelated: |r| within 4 sigma of 0 (sigma = 1 / sqrt(n))
+            assert abs(np.corrcoef(bit, parity)[0, 1]) < 4 / np.sqrt(n), (d, k)
+
+
 def test_event_and_optics_kernels_compile_once_whatever_the_chunk(paper_cell):
     """Every size, offset and count enters the kernels as an opaque value and the source rays
     are uploaded aligned: a run of another size and seed launches no event or two-bounce

@@ -354,14 +354,28 @@ class PathOptics:
 
 def _path_parity(mi, tree: RayTree, root):
     """Per path (source ray ``root``), 0 or 1: which node of the first bin it is evaluated at
-    (then alternating from bin to bin). From the source ray's number in its batch where the
-    tree has it (the same whatever the chunking), else from the path's place in the group."""
+    (then alternating from bin to bin). A hash of the source ray's number in its batch where
+    the tree has it (the same whatever the chunking), else of the path's place in the group.
+    Hashed, not the number's own low bit: the source's Sobol points put every even-numbered
+    ray in one half of the cell, which would tie the node to the place."""
     import drjit as dr
     U = mi.UInt32
     index = getattr(tree, "index", None)
     if index is None:
-        return dr.arange(U, dr.width(root)) & 1
-    return dr.gather(U, to_jit(U, np.asarray(index) & 1, np.uint32), root)
+        return to_jit(U, node_parity(np.arange(dr.width(root))), np.uint32)
+    return dr.gather(U, to_jit(U, node_parity(np.asarray(index)), np.uint32), root)
+
+
+def node_parity(index) -> np.ndarray:
+    """0 or 1 per integer ``index``: the top bit of MurmurHash3's 32-bit finalizer (every bit of
+    the index mixed into it)."""
+    h = np.asarray(index).astype(np.uint32)
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x85EBCA6B)
+    h ^= h >> np.uint32(13)
+    h *= np.uint32(0xC2B2AE35)
+    h ^= h >> np.uint32(16)
+    return h >> np.uint32(31)
 
 
 def _lane_split(mi, idx, m: int):
