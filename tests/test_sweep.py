@@ -149,12 +149,8 @@ def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_p
         xr.testing.assert_equal(resumed[var], reference[var].sel(layer_thickness_nm=[95.0]))
 
 
-def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
-    """SIGKILL the CLI once the first of two points is stored; the rerun measures only the other."""
-    store = tmp_path / "cli.zarr"
-    cmd = [sys.executable, "-m", "calidea_mi.cli", "sweep", "--incidence", "10", "40",
-           "--param", "layer_thickness_nm=85", "--rays", "2048", "--batches", "4", "--preset", "paper",
-           "--bin-nm", "20", "--out", str(store), "--quiet"]
+def _sweep_killed_after_one_point(cmd, store) -> int:
+    """Run the CLI sweep ``cmd`` and SIGKILL it once one point is stored; the points stored."""
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -166,7 +162,20 @@ def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
-    before = int(open_sweep(store)["done"].sum())
+    return int(open_sweep(store)["done"].sum())
+
+
+def test_killed_cli_sweep_resumes(reference, tmp_path, capsys):
+    """SIGKILL the CLI once the first of two points is stored; the rerun measures only the other.
+    (A loaded machine may finish both points between two polls: then it is tried again.)"""
+    for attempt in range(3):
+        store = tmp_path / f"cli{attempt}.zarr"
+        cmd = [sys.executable, "-m", "calidea_mi.cli", "sweep", "--incidence", "10", "40",
+               "--param", "layer_thickness_nm=85", "--rays", "2048", "--batches", "4", "--preset", "paper",
+               "--bin-nm", "20", "--out", str(store), "--quiet"]
+        before = _sweep_killed_after_one_point(cmd, store)
+        if before == 1:
+            break
     assert before == 1, "the sweep was not caught midway"
     from calidea_mi.cli import main                  # the rerun here: no second start-up to wait for
     capsys.readouterr()
