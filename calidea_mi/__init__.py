@@ -6,9 +6,13 @@ variant and every variant set afterwards.
 """
 from __future__ import annotations
 
-import importlib.util as _ilu
-import sys as _sys
-from pathlib import Path as _Path
+from . import _cli_interrupt as _cli_interrupt
+
+_cli_interrupt.install_if_cli()  # the calidea CLI only: Ctrl-C during the imports below is one line
+
+import importlib.util as _ilu  # noqa: E402
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -4,7 +4,8 @@ Each command lives in its own module under :mod:`calidea_mi.commands`, exposing 
 line), ``add_arguments(parser)`` and ``run(args) -> int``; what commands share is in
 :mod:`calidea_mi.commands._common`. Every error reaches the user as one line
 ``calidea COMMAND: error: ...`` (exit status 2); ``calidea --debug COMMAND ...`` shows the
-traceback instead.
+traceback instead. Ctrl-C is one line ``... interrupted`` (exit status 130) from the process's
+first instant (:mod:`calidea_mi._cli_interrupt`).
 """
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import argparse
 import importlib
 import os
 import sys
+
+from . import _cli_interrupt
 
 #: command name -> module under calidea_mi.commands
 COMMANDS = {
@@ -78,6 +81,11 @@ def _quiet_broken_pipe() -> int:
     return 141  # 128 + SIGPIPE, as a shell tool that stops on a closed pipe
 
 
+def _interrupted(name: str) -> int:
+    print(f"{name}: interrupted", file=sys.stderr)
+    return _cli_interrupt.EXIT_INTERRUPTED
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``calidea`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
@@ -87,18 +95,22 @@ def main(argv: list[str] | None = None) -> int:
         return int(e.code or 0)
     name = f"calidea {args.command}"
     try:
-        return int(args._run(args) or 0)
+        with _cli_interrupt.while_working():
+            return int(args._run(args) or 0)
     except BrokenPipeError:
         return _quiet_broken_pipe()
     except KeyboardInterrupt:
-        print(f"{name}: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted(name)
     except EXPECTED as e:
+        if _cli_interrupt.was_interrupted():  # a library turned Ctrl-C into another error
+            return _interrupted(name)
         if getattr(args, "debug", False):
             raise
         print(f"{name}: error: {one_line(e)}", file=sys.stderr)
         return 2
     except Exception as e:  # a bug: still one line, with the way to see more
+        if _cli_interrupt.was_interrupted():
+            return _interrupted(name)
         if getattr(args, "debug", False):
             raise
         print(f"{name}: internal error: {type(e).__name__}: {one_line(e)} (rerun with "

@@ -1,0 +1,89 @@
+"""Ctrl-C in the ``calidea`` CLI is one line and exit status 130, also while Mitsuba and Dr.Jit
+are still being imported (the first seconds of every run)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from calidea_mi import _cli_interrupt
+from calidea_mi.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _wait_for_library(pid: int, name: str, timeout_s: float = 60.0) -> bool:
+    """Poll /proc/PID/maps until the shared library ``name`` is mapped (the imports are under
+    way); False if the process ended or the time ran out first."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if name in Path(f"/proc/{pid}/maps").read_text():
+                return True
+        except OSError:
+            return False
+        time.sleep(0.002)
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs Linux /proc")
+def test_ctrl_c_while_importing_is_one_line(tmp_path):
+    out = tmp_path / "s.csv"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "calidea_mi.cli", "spectrum", "--rays", "1e9",
+                             "--quiet", "--out", str(out)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        # Dr.Jit's core library is mapped while `import calidea_mi` runs, seconds before the
+        # command starts: before the fix, SIGINT here printed an import traceback, or was
+        # swallowed by a library (the 1e9-ray run went on), or broke SciPy's import
+        assert _wait_for_library(proc.pid, "libdrjit-core"), "Dr.Jit never loaded"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err.decode()
+    assert err.decode() == "calidea: interrupted\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_turned_into_another_error_is_still_an_interrupt(monkeypatch, capsys):
+    """A library whose import catches the KeyboardInterrupt and fails later (SciPy: "NameError:
+    name '_ndimage_api' is not defined") is reported as the interrupt, not as a bug."""
+    from calidea_mi.commands import stack
+
+    def interrupted_import(*args, **kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass
+        raise NameError("name '_ndimage_api' is not defined")
+
+    monkeypatch.setattr(stack, "print_table", interrupted_import)
+    before = signal.getsignal(signal.SIGINT)
+    assert main(["stack"]) == 130
+    assert capsys.readouterr().err == "calidea stack: interrupted\n"
+    assert signal.getsignal(signal.SIGINT) is before  # main() leaves the caller's handler
+    monkeypatch.setattr(stack, "print_table", lambda *a, **k: (_ for _ in ()).throw(NameError("a bug")))
+    assert main(["stack"]) == 1  # without Ctrl-C the same error is a bug, with the --debug hint
+    assert "internal error: NameError: a bug" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("orig_argv, argv0, cli", [
+    (["python", "-m", "calidea_mi.cli", "stack"], "/x/calidea_mi/cli.py", True),
+    (["/venv/bin/python", "/venv/bin/calidea", "stack"], "/venv/bin/calidea", True),
+    (["python", "-m", "pytest", "tests"], "/venv/bin/pytest", False),
+    (["python", "-c", "import calidea_mi"], "-c", False),
+    (["python", "-m"], "-m", False),
+])
+def test_only_the_cli_replaces_pythons_sigint_handler(monkeypatch, orig_argv, argv0, cli):
+    monkeypatch.setattr(sys, "orig_argv", orig_argv, raising=False)
+    monkeypatch.setattr(sys, "argv", [argv0])
+    assert _cli_interrupt.started_as_cli() is cli
