@@ -255,9 +255,18 @@ BAD = [  # (argv, words the one-line error must contain)
     (["mesh", "--triangles", "1e8", "--out", "{dir}/m.ply"], ["--triangles", "GiB"]),
     (["render", "microscope", "-p", "width=0", "-o", "{dir}/r.exr"], ["width", ">= 1"]),
     (["render", "microscope", "--out", "/proc/x.exr"], ["--out", "not writable"]),
-    (["render", "microscope", "--out", "{dir}/r.exr", "--png", "{dir}/r.exr"], ["--png", "--out",
-                                                                               "same file"]),
+    (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],
+     ["--spectral-exr", "--out", "same file"]),
     (["info", "{truncated}"], ["truncated"]),
+    # an image under another tool's suffix (render -o brdf.nc replaced the BRDF table with an EXR)
+    (["render", "microscope", "-o", "{dir}/brdf.nc"], ["--out must end in .exr", "brdf.nc"]),
+    (["render", "microscope", "-o", "{dir}/r.png"], ["--out must end in .exr", "r.png'"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--png", "{dir}/p.exr"], ["--png must end in .png", "p.exr"]),
+    (["render", "microscope", "--spectral-exr", "{dir}/s.png"], ["--spectral-exr must end in .exr", "s.png"]),
+    (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "1e308"], ["--exposure", "<= 64", "1e+308"]),
+    (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4.29497e+09", "1e+12"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
 ]
 
 

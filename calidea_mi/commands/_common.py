@@ -206,6 +206,18 @@ def csv_with_plot(flag: str, path) -> tuple[Path, Path]:
     return p, p.with_suffix(".png")
 
 
+def with_suffix(flag: str, path, suffixes: tuple[str, ...], what: str = ""):
+    """``path`` if its name ends in one of ``suffixes`` (``(".exr",)``), else a ValueError naming
+    ``flag`` and the path (a file written under a wrong suffix is unreadable by name, and may
+    replace another tool's file); None stays None."""
+    if path is None:
+        return None
+    if Path(str(path)).suffix.lower() not in suffixes or not Path(str(path)).stem:
+        allowed = " or ".join(suffixes)
+        raise ValueError(f"{flag} must end in {allowed}{what}, got {str(path)!r}")
+    return path
+
+
 def per_angle(path: Path, angle_deg: float) -> Path:
     """``s.csv`` -> ``s_15deg.csv``."""
     return path.with_name(f"{path.stem}_{angle_deg:g}deg{path.suffix}")

@@ -39,7 +39,7 @@ def add_arguments(p) -> None:
                         f"{' '.join(f'{b:g}' for b in DEFAULT_BANDS_NM)}; a scene with its own "
                         "specfilm keeps its bands)")
     p.add_argument("--png", metavar="PREVIEW.png", help="also write a tone-mapped PNG preview")
-    p.add_argument("--exposure", type=float, default=0.0, metavar="STOPS",
+    p.add_argument("--exposure", default="0", metavar="STOPS",
                    help="PNG preview exposure [stops] (default 0)")
     p.add_argument("--tonemap", default="clip", choices=["clip", "reinhard"],
                    help="PNG preview tone mapping (default clip)")
@@ -67,6 +67,10 @@ def parse_params(items) -> dict:
 
 #: scene parameters that are counts (pixels, samples, path depth), checked before Mitsuba sees them
 COUNT_PARAMS = {"width": 1, "height": 1, "spp": 1, "max_depth": -1}
+#: most samples per pixel Mitsuba's samplers take (an unsigned 32-bit ``sample_count``)
+MAX_SPP = 2 ** 32 - 1
+#: most preview exposure [stops], either sign: beyond it every pixel is black or white (and 2**1e308 overflows)
+MAX_EXPOSURE_STOPS = 64.0
 #: bytes per pixel and band of a render held in memory (film, developed image, NumPy copies)
 BYTES_PER_PIXEL_BAND = 32
 
@@ -77,7 +81,7 @@ def check_params(params: dict, defaults: dict) -> dict:
     for key, value in params.items():
         flag = f"-D/--param {key}"
         if key in COUNT_PARAMS:
-            n = _common.count(flag, value, COUNT_PARAMS[key])
+            n = _common.count(flag, value, COUNT_PARAMS[key], MAX_SPP if key == "spp" else 2 ** 31 - 1)
             if key == "max_depth" and n == 0:
                 raise ValueError(f"{flag} must be -1 (no limit) or >= 1, got 0")
             params[key] = str(n)
@@ -116,11 +120,15 @@ def run(args) -> int:
         return 0
     if not (args.out or args.spectral_exr or args.png):
         raise ValueError("nothing to write: give --out IMAGE.exr (and/or --spectral-exr, --png)")
+    _common.with_suffix("--out", args.out, (".exr",), " (a linear sRGB OpenEXR image)")
+    _common.with_suffix("--spectral-exr", args.spectral_exr, (".exr",), " (a spectral OpenEXR image)")
+    _common.with_suffix("--png", args.png, (".png",))
+    exposure = _common.number("--exposure", args.exposure, -MAX_EXPOSURE_STOPS, MAX_EXPOSURE_STOPS)
     outputs = files.check_outputs({"--out": args.out, "--spectral-exr": args.spectral_exr,
                                    "--png": args.png})
     defaults = scene_defaults(args.scene)
     params = check_params(parse_params(args.param), defaults)
-    spp = None if args.spp is None else _common.count("--spp", args.spp, 1)
+    spp = None if args.spp is None else _common.count("--spp", args.spp, 1, MAX_SPP)
     seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
     if args.bands is not None:
         from ..spectral import band_grid
@@ -134,7 +142,7 @@ def run(args) -> int:
                               spectral_bands=args.bands, seed=seed, progress=not args.quiet,
                               polarized=args.polarized)
         written = result.save(outputs.get("--out"), spectral_exr=outputs.get("--spectral-exr"),
-                              png=outputs.get("--png"), exposure_stops=args.exposure,
+                              png=outputs.get("--png"), exposure_stops=exposure,
                               tonemap=args.tonemap)
     m = result.metadata
     print(f"rendered {m['scene']} ({m['width']}x{m['height']}, {m['spp']} spp, {m['variant']}, "
