@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import contextlib
 import os
 import sys
+import warnings
 
 from . import _cli_interrupt
 
@@ -81,6 +83,19 @@ def _quiet_broken_pipe() -> int:
     return 141  # 128 + SIGPIPE, as a shell tool that stops on a closed pipe
 
 
+@contextlib.contextmanager
+def one_line_warnings(name: str):
+    """While the block runs, each warning is one line ``calidea COMMAND: warning: ...`` on
+    stderr (Python's own format adds the file, line number and source line of the call)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = one_line(message) if isinstance(message, BaseException) else " ".join(str(message).split())
+        print(f"{name}: warning: {text}", file=sys.stderr if file is None else file)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def _interrupted(name: str) -> int:
     print(f"{name}: interrupted", file=sys.stderr)
     return _cli_interrupt.EXIT_INTERRUPTED
@@ -94,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # -h, or a usage error already printed on one line
         return int(e.code or 0)
     name = f"calidea {args.command}"
+    quiet_warnings = contextlib.nullcontext() if getattr(args, "debug", False) else one_line_warnings(name)
     try:
-        with _cli_interrupt.while_working():
+        with _cli_interrupt.while_working(), quiet_warnings:
             return int(args._run(args) or 0)
     except BrokenPipeError:
         return _quiet_broken_pipe()

@@ -353,3 +353,20 @@ def test_closed_stdout_exits_quietly(command, tmp_path):
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=60) == 141
     assert err == "", err
+
+
+def test_a_warning_is_one_line_naming_the_command(monkeypatch, capsys):
+    """A library warning (the fit's FitQualityWarning) reaches a CLI user as one line, not as
+    Python's "file:line: Category: message" followed by the source line of the call."""
+    import warnings
+    from calidea_mi.commands import stack
+
+    def warns(*args, **kwargs):
+        warnings.warn("fit: the model misses the data\n  by more than their error bars", UserWarning)
+
+    monkeypatch.setattr(stack, "print_table", warns)
+    assert main(["stack"]) == 0
+    assert capsys.readouterr().err == ("calidea stack: warning: fit: the model misses the data; by more "
+                                      "than their error bars\n")
+    assert main(["--debug", "stack"]) == 0  # --debug keeps Python's format, with the place
+    assert "test_cli.py" in capsys.readouterr().err
