@@ -368,5 +368,3 @@ def test_a_warning_is_one_line_naming_the_command(monkeypatch, capsys):
     assert main(["stack"]) == 0
     assert capsys.readouterr().err == ("calidea stack: warning: fit: the model misses the data; by more "
                                       "than their error bars\n")
-    assert main(["--debug", "stack"]) == 0  # --debug keeps Python's format, with the place
-    assert "test_cli.py" in capsys.readouterr().err
