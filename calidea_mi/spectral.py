@@ -16,6 +16,9 @@ __all__ = ["MITSUBA_RANGE_NM", "SpectralBins", "band_grid", "mitsuba_wavelengths
 
 #: Mitsuba's spectral range [nm] (MI_CIE_MIN, MI_CIE_MAX): bands, tables and films lie inside.
 MITSUBA_RANGE_NM = (360.0, 830.0)
+#: most bins of :meth:`SpectralBins.uniform` (0.004-nm bins over 380-780 nm): refused before the
+#: edges are allocated (a 1e-6-nm width asked for 4e8 of them and the process was killed)
+MAX_BINS = 100_000
 
 
 def mitsuba_wavelengths(step_nm: float = 1.0) -> np.ndarray:
@@ -41,8 +44,13 @@ class SpectralBins:
     def uniform(cls, start_nm: float = 380.0, stop_nm: float = 780.0, width_nm: float = 5.0) -> "SpectralBins":
         """Bins of ``width_nm`` from ``start_nm`` to ``stop_nm`` (the last one may be narrower)."""
         width_nm = finite_number("width_nm", width_nm, 0.0, strict_min=True)
+        start_nm, stop_nm = finite_number("start_nm", start_nm), finite_number("stop_nm", stop_nm)
         if not stop_nm > start_nm:
             raise ValueError(f"stop_nm must be > start_nm, got {start_nm!r}..{stop_nm!r}")
+        n_bins = math.ceil((stop_nm - start_nm) / width_nm - 1e-9)
+        if n_bins > MAX_BINS:
+            raise ValueError(f"width_nm {width_nm:g} gives {n_bins:.3g} bins over {start_nm:g}-{stop_nm:g} nm; "
+                             f"at most {MAX_BINS} (width_nm >= {(stop_nm - start_nm) / MAX_BINS:.3g})")
         edges = np.arange(start_nm, stop_nm + 1e-9 * width_nm, width_nm)
         if edges[-1] < stop_nm - 1e-9:
             edges = np.append(edges, stop_nm)

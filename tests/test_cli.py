@@ -240,6 +240,9 @@ BAD = [  # (argv, words the one-line error must contain)
     (["spectrum", "--rays", "inf"], ["--rays", "inf"]),
     (["spectrum", "--rays", "1e12"], ["--rays", "2**36"]),
     (["spectrum", "--bin-nm", "0"], ["--bin-nm"]),
+    # 4e8 bins: refused before their edges are allocated (the process was killed for memory)
+    (["spectrum", "--bin-nm", "1e-6"], ["--bin-nm 1e-06 gives 4e+08 bins", "at most 100000"]),
+    (["brdf", "--preset", "paper", "--bin-nm", "1e-6", "--out", "{dir}/b.nc"], ["--bin-nm 1e-06 gives 4e+08 bins"]),
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),
     (["spectrum", "--out", "{file}/s.csv"], ["--out", "is a file, not a folder"]),

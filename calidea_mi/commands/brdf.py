@@ -19,7 +19,8 @@ HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a tab
 #: library parameter -> CLI flag, for errors raised by the measurement
 FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
-         "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches"}
+         "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
+         "width_nm": "--bin-nm"}
 
 
 def add_arguments(p) -> None:
