@@ -254,6 +254,8 @@ BAD = [  # (argv, words the one-line error must contain)
     (["stack", "--wavelengths", "500", "520", "1e-9"], ["--wavelengths", "--wavelength-range"]),
     (["stack", "--wavelength-range", "500", "520", "1e-9"], ["--wavelength-range", "149 GiB"]),
     (["stack", "--csv", "{dir}"], ["--csv", "is a directory"]),
+    (["stack", "--csv", "{dir}/R.png"], ["--csv must end in .csv", "R.png"]),  # was written as CSV
+    (["stack", "--stack", "{dir}"], ["--stack", "is a folder; give a stack JSON file"]),  # said "does not exist"
     (["demo", "--out", "{file}"], ["--out", "is a file"]),
     (["mesh", "--triangles", "1e8", "--out", "{dir}/m.ply"], ["--triangles", "GiB"]),
     (["render", "microscope", "-p", "width=0", "-o", "{dir}/r.exr"], ["width", ">= 1"]),

@@ -212,6 +212,8 @@ def with_suffix(flag: str, path, suffixes: tuple[str, ...], what: str = ""):
     replace another tool's file); None stays None."""
     if path is None:
         return None
+    if Path(str(path)).is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a directory; give a file name ending in {suffixes[0]}")
     if Path(str(path)).suffix.lower() not in suffixes or not Path(str(path)).stem:
         allowed = " or ".join(suffixes)
         raise ValueError(f"{flag} must end in {allowed}{what}, got {str(path)!r}")

@@ -3,6 +3,7 @@ angle's peak wavelength found on a fine evaluation (not the printed grid)."""
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -57,6 +58,8 @@ def load_stack(path):
     from ..optics import Stack
     if path is None:
         return Stack.paper()
+    if Path(path).is_dir():
+        raise ValueError(f"--stack {str(path)!r} is a folder; give a stack JSON file")
     try:
         return Stack.load(path)
     except (ValueError, TypeError) as e:
@@ -110,6 +113,7 @@ def run(args) -> int:
     if args.csv is None:
         print_table(stack, wl, angles, args.polarization)
         return 0
+    _common.with_suffix("--csv", args.csv, (".csv",))
     files.check_outputs({"--csv": args.csv})
     with files.output_lock(args.csv, "--csv"):
         R, peaks = print_table(stack, wl, angles, args.polarization)
