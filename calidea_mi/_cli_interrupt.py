@@ -9,7 +9,8 @@ handler before those imports (``calidea_mi/__init__.py`` calls :func:`install_if
 thing): nothing has been written yet, so it prints ``calidea: interrupted`` and exits. When
 :func:`calidea_mi.cli.main` starts the command's work it switches to :func:`raise_interrupt`:
 a ``KeyboardInterrupt`` unwinds the work (locks and temporary files are cleaned up) and the CLI
-prints ``calidea COMMAND: interrupted``; :func:`was_interrupted` tells it that an error which
+prints ``calidea COMMAND: interrupted`` (SIGTERM, from ``kill`` or ``timeout``, likewise:
+``terminated``, exit status 143); :func:`was_interrupted` tells it that an error which
 follows a Ctrl-C (a library that turned the interrupt into another exception) is the interrupt.
 A library user (``import calidea_mi`` in Python or Jupyter) keeps Python's own handler.
 """
@@ -23,7 +24,8 @@ import sys
 #: the exit status of a process stopped by Ctrl-C (128 + SIGINT), as a shell reports it
 EXIT_INTERRUPTED = 130
 
-_interrupted = False
+#: the signal that stopped the command's work (0: none)
+_interrupted = 0
 
 
 def started_as_cli() -> bool:
@@ -45,38 +47,51 @@ def exit_now(signum=None, frame=None) -> None:
 
 
 def raise_interrupt(signum=None, frame=None) -> None:
-    """SIGINT handler while a command works: remember it and raise ``KeyboardInterrupt``."""
+    """SIGINT (or SIGTERM) handler while a command works: remember the signal and raise
+    ``KeyboardInterrupt``, so the work unwinds and its temporary files and locks go."""
     global _interrupted
-    _interrupted = True
+    _interrupted = signum or signal.SIGINT
     raise KeyboardInterrupt
 
 
 def was_interrupted() -> bool:
-    """Whether Ctrl-C was pressed while the command worked (see :func:`raise_interrupt`)."""
-    return _interrupted
+    """Whether Ctrl-C (or SIGTERM) came while the command worked (see :func:`raise_interrupt`)."""
+    return bool(_interrupted)
 
 
-def install(handler) -> None:
-    """Make ``handler`` the SIGINT handler (only the main thread may; elsewhere nothing)."""
+def exit_status() -> int:
+    """130 after Ctrl-C, 143 after SIGTERM (128 + the signal, as a shell reports it)."""
+    return 128 + int(_interrupted) if _interrupted else EXIT_INTERRUPTED
+
+
+def what() -> str:
+    """"terminated" after SIGTERM, else "interrupted"."""
+    return "terminated" if _interrupted == signal.SIGTERM else "interrupted"
+
+
+def install(handler, signum=signal.SIGINT) -> None:
+    """Make ``handler`` the handler of ``signum`` (only the main thread may; elsewhere nothing)."""
     try:
-        signal.signal(signal.SIGINT, handler)
+        signal.signal(signum, handler)
     except (ValueError, OSError):  # not the main thread, or no signals here
         pass
 
 
 @contextlib.contextmanager
 def while_working():
-    """:func:`raise_interrupt` as the SIGINT handler while the block runs (the previous one
-    restored after it); :func:`was_interrupted` answers for this block."""
+    """:func:`raise_interrupt` as the SIGINT and SIGTERM handler while the block runs (the
+    previous ones restored after it); :func:`was_interrupted` answers for this block."""
     global _interrupted
-    _interrupted = False
-    previous = signal.getsignal(signal.SIGINT)
-    install(raise_interrupt)
+    _interrupted = 0
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        install(raise_interrupt, sig)
     try:
         yield
     finally:
-        if previous is not None:
-            install(previous)
+        for sig, handler in previous.items():
+            if handler is not None:
+                install(handler, sig)
 
 
 def install_if_cli() -> None:

@@ -97,8 +97,8 @@ def one_line_warnings(name: str):
 
 
 def _interrupted(name: str) -> int:
-    print(f"{name}: interrupted", file=sys.stderr)
-    return _cli_interrupt.EXIT_INTERRUPTED
+    print(f"{name}: {_cli_interrupt.what()}", file=sys.stderr)
+    return _cli_interrupt.exit_status()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -87,3 +87,30 @@ def test_only_the_cli_replaces_pythons_sigint_handler(monkeypatch, orig_argv, ar
     monkeypatch.setattr(sys, "orig_argv", orig_argv, raising=False)
     monkeypatch.setattr(sys, "argv", [argv0])
     assert _cli_interrupt.started_as_cli() is cli
+
+
+def test_sigterm_while_working_cleans_up_and_says_terminated(monkeypatch, capsys, tmp_path):
+    """``kill`` or ``timeout`` (SIGTERM) during the work unwinds it like Ctrl-C: the CSV being
+    written is not left half-made, no temporary or lock file stays, exit status 143 (before,
+    SIGTERM killed the process where it stood, leaving its lock and temporary files)."""
+    from calidea_mi import files
+    from calidea_mi.commands import stack
+
+    def killed_while_writing(path, *args, **kwargs):
+        with files.atomic_path(path, "--csv") as tmp:
+            Path(tmp).write_text("wavelength_nm,R_15")
+            signal.raise_signal(signal.SIGTERM)
+            time.sleep(5)  # not reached: the handler raises
+
+    def not_main(signum, frame):  # without main's handler, this (not SIGTERM) ends the test
+        raise AssertionError("SIGTERM reached the caller's handler")
+
+    monkeypatch.setattr(stack, "write_csv", killed_while_writing)
+    before = signal.signal(signal.SIGTERM, not_main)
+    try:
+        assert main(["stack", "--csv", str(tmp_path / "R.csv")]) == 143
+        assert signal.getsignal(signal.SIGTERM) is not_main  # main() leaves the caller's handler
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert capsys.readouterr().err.splitlines()[-1] == "calidea stack: terminated"
+    assert list(tmp_path.iterdir()) == []
