@@ -243,6 +243,9 @@ BAD = [  # (argv, words the one-line error must contain)
     # 4e8 bins: refused before their edges are allocated (the process was killed for memory)
     (["spectrum", "--bin-nm", "1e-6"], ["--bin-nm 1e-06 gives 4e+08 bins", "at most 100000"]),
     (["brdf", "--preset", "paper", "--bin-nm", "1e-6", "--out", "{dir}/b.nc"], ["--bin-nm 1e-06 gives 4e+08 bins"]),
+    # was a Dr.Jit error: "drjit.minimum(<drjit.llvm.ad.Int>): Could not initialize element ..."
+    (["brdf", "--preset", "paper", "--theta-step", "1e-9", "--out", "{dir}/b.nc"],
+     ["--theta-step 1e-09 and --phi-step 2 give 1.62e+13 outgoing bins", "at most 1048576"]),
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),
     (["spectrum", "--out", "{file}/s.csv"], ["--out", "is a file, not a folder"]),
