@@ -261,6 +261,7 @@ BAD = [  # (argv, words the one-line error must contain)
     (["stack", "--stack", "{dir}"], ["--stack", "is a folder; give a stack JSON file"]),  # said "does not exist"
     (["demo", "--out", "{file}"], ["--out", "is a file"]),
     (["mesh", "--triangles", "1e8", "--out", "{dir}/m.ply"], ["--triangles", "GiB"]),
+    (["mesh", "--seed", "-1", "--out", "{dir}/m.ply"], ["--seed must be >= 0, got -1"]),  # said "seed"
     (["render", "microscope", "-p", "width=0", "-o", "{dir}/r.exr"], ["width", ">= 1"]),
     (["render", "microscope", "--out", "/proc/x.exr"], ["--out", "not writable"]),
     (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],

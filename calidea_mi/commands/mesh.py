@@ -50,7 +50,8 @@ def add_arguments(p) -> None:
 FLAGS = {"period_um": "--period-um", "radius_um": "--radius-um", "depth_um": "--depth-um",
          "lattice": "--lattice", "triangles_per_cell": "--triangles", "cells": "--cells",
          "corrugation_um": "--corrugation-um", "corrugation_length_um": "--corrugation-length-um",
-         "center_jitter_um": "--jitter-um", "radius_jitter_um": "--radius-jitter-um"}
+         "center_jitter_um": "--jitter-um", "radius_jitter_um": "--radius-jitter-um",
+         "seed": "--seed"}
 
 
 def _cell_count(text: str) -> int:
