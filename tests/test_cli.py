@@ -267,6 +267,8 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],
      ["--spectral-exr", "--out", "same file"]),
     (["info", "{truncated}"], ["truncated"]),
+    # 1e13 rays per point was accepted: a run of years
+    (["sweep", "--incidence", "0", "--rays", "1e13", "--out", "{dir}/s.zarr"], ["--rays 1e+13 is too many", "2**36"]),
     # an image under another tool's suffix (render -o brdf.nc replaced the BRDF table with an EXR)
     (["render", "microscope", "-o", "{dir}/brdf.nc"], ["--out must end in .exr", "brdf.nc"]),
     (["render", "microscope", "-o", "{dir}/r.png"], ["--out must end in .exr", "r.png'"]),

@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+from . import _common
+
 HELP = "measure spectra over a grid (incidence x parameters) into a resumable Zarr store"
 
 
@@ -137,8 +139,10 @@ def _settings(args, grid: dict) -> dict:
         if name in grid or name in fixed or (given[name] or default) is None:
             continue
         value = given[name] or default
-        if name in ("rays", "batches", "triangles_per_cell"):
-            value = whole_number(flag, value, {"rays": 1, "batches": 2, "triangles_per_cell": 2}[name])
+        if name == "rays":
+            value = _common.rays(value, flag)  # at most 2**36 per point, as every command
+        elif name in ("batches", "triangles_per_cell"):
+            value = whole_number(flag, value, {"batches": 2, "triangles_per_cell": 2}[name])
         fixed[name] = value
     return {**fixed, "bin_width_nm": args.bin_nm}
 
