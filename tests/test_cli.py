@@ -379,3 +379,12 @@ def test_a_warning_is_one_line_naming_the_command(monkeypatch, capsys):
     assert main(["stack"]) == 0
     assert capsys.readouterr().err == ("calidea stack: warning: fit: the model misses the data; by more "
                                       "than their error bars\n")
+
+
+def test_fit_without_an_incidence_names_the_flag_once(tmp_path, capsys):
+    csv = tmp_path / "m.csv"
+    csv.write_text("wavelength_nm,reflectance\n400,0.1\n500,0.3\n600,0.1\n")
+    assert main(["fit", str(csv), "--no-plot", "--out", str(tmp_path / "f.json")]) == 2
+    err = one_error_line(capsys, "fit")
+    assert "no '# incidence_deg=' line" in err and err.count("(--incidence)") == 1, err  # was twice
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv"]

@@ -69,7 +69,8 @@ def run(args) -> int:
     try:
         meas = as_measurements([str(f) for f in args.measured], opts.pop("incidence_deg"))
     except ValueError as e:
-        raise ValueError(f"{e}" + ("" if "incidence" not in str(e) else " (--incidence)")) from None
+        raise ValueError(f"{e}" + ("" if "incidence" not in str(e) or "--incidence" in str(e)
+                                   else " (--incidence)")) from None
     try:
         result = fit(meas, args.model, **opts)
     except ValueError as e:
