@@ -8,7 +8,11 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["finite_number", "whole_number", "one_of"]
+__all__ = ["finite_number", "whole_number", "one_of", "ray_count", "MAX_RAYS"]
+
+#: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
+#: machine at 1.2e5 rays/s. A larger job is several runs with different seeds.
+MAX_RAYS = 2 ** 36
 
 
 def finite_number(name: str, value, minimum: float | None = None, maximum: float | None = None,
@@ -40,6 +44,16 @@ def whole_number(name: str, value, minimum: int | None = None, maximum: int | No
     if maximum is not None and value > maximum:
         raise ValueError(f"{name} must be <= {maximum:.6g}, got {value:.6g}")
     return value
+
+
+def ray_count(name: str, value, minimum: int = 1) -> int:
+    """Source rays (or samples) of one run: a whole number in ``[minimum, MAX_RAYS]`` (1e20
+    rays would run for millennia; the error says so at once)."""
+    n = whole_number(name, value, minimum)
+    if n > MAX_RAYS:
+        raise ValueError(f"{name} {n:.3g} is too many for one run: at most 2**36 = {MAX_RAYS:.3g} "
+                         f"(run several with different seeds)")
+    return n
 
 
 def one_of(name: str, value, allowed) -> object:

@@ -31,3 +31,34 @@ def test_too_many_bins_are_refused_before_their_edges_exist():
     for bad, name in (("nan", "start_nm"), (float("inf"), "start_nm")):
         with pytest.raises(ValueError, match=f"{name} must be a finite number, got"):
             SpectralBins.uniform(bad, 780.0, 5.0)
+
+
+def test_validators_name_the_parameter_and_the_value():
+    from calidea_mi.validate import MAX_RAYS, ray_count, whole_number
+
+    assert ray_count("rays", "1e6") == 10 ** 6 and ray_count("rays", MAX_RAYS) == MAX_RAYS
+    with pytest.raises(ValueError, match=r"^rays 1e\+20 is too many for one run: at most 2\*\*36"):
+        ray_count("rays", 1e20)
+    with pytest.raises(ValueError, match=r"^rays must be >= 2, got 1$"):
+        ray_count("rays", 1, 2)
+    for bad in (float("nan"), float("inf"), "many", True, 2.5):
+        with pytest.raises(ValueError, match=r"^rays must be a whole number"):
+            whole_number("rays", bad)
+
+
+@pytest.mark.parametrize("call", ["measure", "brdf"])
+def test_the_api_refuses_1e20_rays_at_once(call, monkeypatch):
+    """cm.measure(rays=1e20) and cm.brdf(rays=1e20) started tracing (millennia of work)."""
+    import calidea_mi as cm
+    from calidea_mi.spectrometer.forward import ForwardEngine
+
+    def traced(*args, **kwargs):
+        raise AssertionError("the rays were being traced")
+
+    monkeypatch.setattr(ForwardEngine, "_batch_groups", traced)  # the first step of a trace
+    with pytest.raises(ValueError, match=r"rays 1e\+20 is too many for one run"):
+        if call == "measure":
+            cm.measure(15.0, rays=1e20, batches=2, preset="paper")
+        else:
+            cm.brdf(15.0, rays=1e20, batches=2, preset="paper", theta_step_deg=15, phi_step_deg=45,
+                    bin_width_nm=50)

@@ -20,11 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..validate import finite_number, whole_number
+from ..validate import finite_number, ray_count, whole_number
 
-#: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
-#: machine at 1.2e5 rays/s. A larger job is several runs with different --seed.
-MAX_RAYS = 2 ** 36
 #: most points of a printed grid (--wavelength-range, --incidence-range)
 MAX_GRID_POINTS = 100_000
 #: bytes per mesh triangle while a sample is built (measured: 150 B for build_mesh, 210 B for a
@@ -51,12 +48,11 @@ def count(flag: str, value, minimum: int = 1, maximum: int | None = None) -> int
 
 
 def rays(value, flag: str = "--rays") -> int:
-    """Source rays (or samples) of one run: 1 .. :data:`MAX_RAYS`."""
-    n = whole_number(flag, value, 1)
-    if n > MAX_RAYS:
-        raise ValueError(f"{flag} {n:.3g} is too many for one run: at most 2**36 = {MAX_RAYS:.3g} "
-                         f"(run several with different --seed)")
-    return n
+    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`."""
+    try:
+        return ray_count(flag, value, 1)
+    except ValueError as e:
+        raise ValueError(str(e).replace("different seeds", "different --seed")) from None
 
 
 def available_memory_bytes() -> int:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..optics.table import TABLE_TOLERANCE, ResponseTable
-from ..validate import finite_number, one_of, whole_number
+from ..validate import finite_number, one_of, ray_count, whole_number
 from .detection import DetectorFrame
 from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
@@ -315,7 +315,7 @@ class ForwardEngine:
         material of :meth:`run` (one bin) and of a goniometer (many). The power balance is
         checked. ``on_batch(i, results, per_batch, ledger)`` is called after each batch."""
         batches = whole_number("batches", batches, 1)
-        rays = whole_number("rays", rays, batches)
+        rays = ray_count("rays", rays, batches)
         seed = whole_number("seed", seed, 0)
         per_batch = rays // batches
         t0 = time.perf_counter()
