@@ -62,3 +62,14 @@ def test_the_api_refuses_1e20_rays_at_once(call, monkeypatch):
         else:
             cm.brdf(15.0, rays=1e20, batches=2, preset="paper", theta_step_deg=15, phi_step_deg=45,
                     bin_width_nm=50)
+
+
+def test_a_huge_patch_is_refused_before_its_cells_are_allocated():
+    """measure(cells=(100000, 100000)) was a MemoryError ("Unable to allocate 149. GiB")."""
+    import calidea_mi as cm
+    from calidea_mi.geometry import DimpleLattice
+
+    call = lambda: cm.measure(15.0, rays=4096, batches=2, preset="paper", cells=(100000, 100000))  # noqa: E731
+    assert _peak_bytes(call) < 2 ** 24
+    assert "cells (100000, 100000) is 1e+10 cells; at most 1e+06" in call.error
+    assert DimpleLattice.paper().replace(cells=(1000, 1000)).n_cells == 10 ** 6  # the limit itself

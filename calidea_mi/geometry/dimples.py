@@ -65,6 +65,10 @@ def _integer(name: str, value) -> int:
     return int(value)
 
 
+#: most cells of one finite patch (1000 x 1000): more are refused before any per-cell array exists
+MAX_CELLS = 10 ** 6
+
+
 def parse_cells(cells) -> tuple[int, int]:
     """``(n, m)`` from an int, a pair or an ``"NxM"`` string; TypeError / ValueError otherwise."""
     if isinstance(cells, str):
@@ -82,6 +86,9 @@ def parse_cells(cells) -> tuple[int, int]:
     n, m = _integer("cells[0]", n), _integer("cells[1]", m)
     if n < 1 or m < 1:
         raise ValueError(f"cells must be positive, got ({n}, {m})")
+    if n * m > MAX_CELLS:  # before the per-cell arrays are allocated (1e5 x 1e5 asked for 149 GiB)
+        raise ValueError(f"cells ({n}, {m}) is {n * m:.3g} cells; at most {MAX_CELLS:.3g} (a 1000 x 1000 "
+                         f"patch of the paper's 133-um cells is 13 cm wide)")
     return n, m
 
 
