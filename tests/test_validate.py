@@ -73,3 +73,14 @@ def test_a_huge_patch_is_refused_before_its_cells_are_allocated():
     assert _peak_bytes(call) < 2 ** 24
     assert "cells (100000, 100000) is 1e+10 cells; at most 1e+06" in call.error
     assert DimpleLattice.paper().replace(cells=(1000, 1000)).n_cells == 10 ** 6  # the limit itself
+
+
+def test_too_many_outgoing_bins_are_a_value_error_not_a_drjit_failure():
+    """cm.brdf(theta_step_deg=1e-9) failed inside Dr.Jit ("drjit.minimum(<drjit.llvm.ad.Int>):
+    Could not initialize element with a value of type 'int'")."""
+    from calidea_mi.multiscale.goniometer import MAX_OUTGOING_BINS, HemisphereBins
+
+    with pytest.raises(ValueError, match=r"^theta_step_deg 1e-09 and phi_step_deg 2 give 1.62e\+13 outgoing "
+                                         r"bins; at most 1048576"):
+        HemisphereBins(1e-9, 2.0)
+    assert len(HemisphereBins(90.0 / 1024, 360.0 / 1024)) == MAX_OUTGOING_BINS  # the limit itself

@@ -23,11 +23,6 @@ FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step
          "width_nm": "--bin-nm"}
 
 
-#: most outgoing direction bins (theta x phi) of one BRDF: --theta-step 1e-9 made Dr.Jit fail on
-#: its 32-bit bin indices ("drjit.minimum(...): Could not initialize element")
-MAX_OUTGOING_BINS = 2 ** 20
-
-
 def add_arguments(p) -> None:
     """The flags of ``calidea brdf`` (``calidea brdf -h`` lists them)."""
     _common.add_incidence(p, default=[15.0], what="; several make a table")
@@ -58,10 +53,6 @@ def _setup(args):
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
-    outgoing = (90.0 / theta) * (360.0 / phi)
-    if outgoing > MAX_OUTGOING_BINS:  # before Dr.Jit's 32-bit bin indices overflow
-        raise ValueError(f"--theta-step {theta:g} and --phi-step {phi:g} give {outgoing:.3g} outgoing bins; "
-                         f"at most {MAX_OUTGOING_BINS} (e.g. --theta-step 0.5 --phi-step 0.5)")
     with _common.flag_names(FLAGS):
         return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, flat=args.flat,
                          triangles_per_cell=tri, preset=args.preset, theta_step_deg=theta, phi_step_deg=phi,

@@ -33,6 +33,11 @@ __all__ = ["HemisphereBins", "Goniometer", "SPECULAR_COS_TOLERANCE"]
 SPECULAR_COS_TOLERANCE = 2e-6
 
 
+#: most outgoing direction bins of a goniometer: theta_step_deg=1e-9 made Dr.Jit fail on its 32-bit
+#: bin indices ("drjit.minimum(<drjit.llvm.ad.Int>): Could not initialize element ...")
+MAX_OUTGOING_BINS = 2 ** 20
+
+
 @dataclass(frozen=True)
 class HemisphereBins:
     """Outgoing-direction bins uniform in theta_o over [0, 90] and phi_o over [0, 360) [deg].
@@ -51,6 +56,10 @@ class HemisphereBins:
             n = span / getattr(self, name)
             if abs(n - round(n)) > 1e-6:
                 raise ValueError(f"{name} must divide {span:g} deg into whole bins, got {getattr(self, name)!r}")
+        n_bins = self.n_theta * self.n_phi
+        if n_bins > MAX_OUTGOING_BINS:  # before Dr.Jit's 32-bit bin indices overflow
+            raise ValueError(f"theta_step_deg {self.theta_step_deg:g} and phi_step_deg {self.phi_step_deg:g} give "
+                             f"{n_bins:.3g} outgoing bins; at most {MAX_OUTGOING_BINS} (e.g. 0.5 and 0.5 deg)")
 
     @property
     def n_theta(self) -> int:
