@@ -4,14 +4,19 @@ Each command lives in its own module under :mod:`calidea_mi.commands`, exposing 
 line), ``add_arguments(parser)`` and ``run(args) -> int``; what commands share is in
 :mod:`calidea_mi.commands._common`. Every error reaches the user as one line
 ``calidea COMMAND: error: ...`` (exit status 2); ``calidea --debug COMMAND ...`` shows the
-traceback instead.
+traceback instead. Ctrl-C is one line ``... interrupted`` (exit status 130) from the process's
+first instant (:mod:`calidea_mi._cli_interrupt`).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import contextlib
 import os
 import sys
+import warnings
+
+from . import _cli_interrupt
 
 #: command name -> module under calidea_mi.commands
 COMMANDS = {
@@ -78,6 +83,24 @@ def _quiet_broken_pipe() -> int:
     return 141  # 128 + SIGPIPE, as a shell tool that stops on a closed pipe
 
 
+@contextlib.contextmanager
+def one_line_warnings(name: str):
+    """While the block runs, each warning is one line ``calidea COMMAND: warning: ...`` on
+    stderr (Python's own format adds the file, line number and source line of the call)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = one_line(message) if isinstance(message, BaseException) else " ".join(str(message).split())
+        print(f"{name}: warning: {text}", file=sys.stderr if file is None else file)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
+def _interrupted(name: str) -> int:
+    print(f"{name}: {_cli_interrupt.what()}", file=sys.stderr)
+    return _cli_interrupt.exit_status()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``calidea`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
@@ -86,19 +109,24 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # -h, or a usage error already printed on one line
         return int(e.code or 0)
     name = f"calidea {args.command}"
+    quiet_warnings = contextlib.nullcontext() if getattr(args, "debug", False) else one_line_warnings(name)
     try:
-        return int(args._run(args) or 0)
+        with _cli_interrupt.while_working(), quiet_warnings:
+            return int(args._run(args) or 0)
     except BrokenPipeError:
         return _quiet_broken_pipe()
     except KeyboardInterrupt:
-        print(f"{name}: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted(name)
     except EXPECTED as e:
+        if _cli_interrupt.was_interrupted():  # a library turned Ctrl-C into another error
+            return _interrupted(name)
         if getattr(args, "debug", False):
             raise
         print(f"{name}: error: {one_line(e)}", file=sys.stderr)
         return 2
     except Exception as e:  # a bug: still one line, with the way to see more
+        if _cli_interrupt.was_interrupted():
+            return _interrupted(name)
         if getattr(args, "debug", False):
             raise
         print(f"{name}: internal error: {type(e).__name__}: {one_line(e)} (rerun with "

@@ -240,6 +240,12 @@ BAD = [  # (argv, words the one-line error must contain)
     (["spectrum", "--rays", "inf"], ["--rays", "inf"]),
     (["spectrum", "--rays", "1e12"], ["--rays", "2**36"]),
     (["spectrum", "--bin-nm", "0"], ["--bin-nm"]),
+    # 4e8 bins: refused before their edges are allocated (the process was killed for memory)
+    (["spectrum", "--bin-nm", "1e-6"], ["--bin-nm 1e-06 gives 4e+08 bins", "at most 100000"]),
+    (["brdf", "--preset", "paper", "--bin-nm", "1e-6", "--out", "{dir}/b.nc"], ["--bin-nm 1e-06 gives 4e+08 bins"]),
+    # was a Dr.Jit error: "drjit.minimum(<drjit.llvm.ad.Int>): Could not initialize element ..."
+    (["brdf", "--preset", "paper", "--theta-step", "1e-9", "--out", "{dir}/b.nc"],
+     ["--theta-step 1e-09 and --phi-step 2 give 1.62e+13 outgoing bins", "at most 1048576"]),
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),
     (["spectrum", "--out", "{file}/s.csv"], ["--out", "is a file, not a folder"]),
@@ -251,13 +257,27 @@ BAD = [  # (argv, words the one-line error must contain)
     (["stack", "--wavelengths", "500", "520", "1e-9"], ["--wavelengths", "--wavelength-range"]),
     (["stack", "--wavelength-range", "500", "520", "1e-9"], ["--wavelength-range", "149 GiB"]),
     (["stack", "--csv", "{dir}"], ["--csv", "is a directory"]),
+    (["stack", "--csv", "{dir}/R.png"], ["--csv must end in .csv", "R.png"]),  # was written as CSV
+    (["stack", "--stack", "{dir}"], ["--stack", "is a folder; give a stack JSON file"]),  # said "does not exist"
     (["demo", "--out", "{file}"], ["--out", "is a file"]),
     (["mesh", "--triangles", "1e8", "--out", "{dir}/m.ply"], ["--triangles", "GiB"]),
+    (["mesh", "--seed", "-1", "--out", "{dir}/m.ply"], ["--seed must be >= 0, got -1"]),  # said "seed"
     (["render", "microscope", "-p", "width=0", "-o", "{dir}/r.exr"], ["width", ">= 1"]),
     (["render", "microscope", "--out", "/proc/x.exr"], ["--out", "not writable"]),
-    (["render", "microscope", "--out", "{dir}/r.exr", "--png", "{dir}/r.exr"], ["--png", "--out",
-                                                                               "same file"]),
+    (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],
+     ["--spectral-exr", "--out", "same file"]),
     (["info", "{truncated}"], ["truncated"]),
+    # 1e13 rays per point was accepted: a run of years
+    (["sweep", "--incidence", "0", "--rays", "1e13", "--out", "{dir}/s.zarr"], ["--rays 1e+13 is too many", "2**36"]),
+    # an image under another tool's suffix (render -o brdf.nc replaced the BRDF table with an EXR)
+    (["render", "microscope", "-o", "{dir}/brdf.nc"], ["--out must end in .exr", "brdf.nc"]),
+    (["render", "microscope", "-o", "{dir}/r.png"], ["--out must end in .exr", "r.png'"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--png", "{dir}/p.exr"], ["--png must end in .png", "p.exr"]),
+    (["render", "microscope", "--spectral-exr", "{dir}/s.png"], ["--spectral-exr must end in .exr", "s.png"]),
+    (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "1e308"], ["--exposure", "<= 64", "1e+308"]),
+    (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4.29497e+09", "1e+12"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
 ]
 
 
@@ -344,3 +364,27 @@ def test_closed_stdout_exits_quietly(command, tmp_path):
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=60) == 141
     assert err == "", err
+
+
+def test_a_warning_is_one_line_naming_the_command(monkeypatch, capsys):
+    """A library warning (the fit's FitQualityWarning) reaches a CLI user as one line, not as
+    Python's "file:line: Category: message" followed by the source line of the call."""
+    import warnings
+    from calidea_mi.commands import stack
+
+    def warns(*args, **kwargs):
+        warnings.warn("fit: the model misses the data\n  by more than their error bars", UserWarning)
+
+    monkeypatch.setattr(stack, "print_table", warns)
+    assert main(["stack"]) == 0
+    assert capsys.readouterr().err == ("calidea stack: warning: fit: the model misses the data; by more "
+                                      "than their error bars\n")
+
+
+def test_fit_without_an_incidence_names_the_flag_once(tmp_path, capsys):
+    csv = tmp_path / "m.csv"
+    csv.write_text("wavelength_nm,reflectance\n400,0.1\n500,0.3\n600,0.1\n")
+    assert main(["fit", str(csv), "--no-plot", "--out", str(tmp_path / "f.json")]) == 2
+    err = one_error_line(capsys, "fit")
+    assert "no '# incidence_deg=' line" in err and err.count("(--incidence)") == 1, err  # was twice
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv"]

@@ -1,0 +1,100 @@
+"""Ctrl-C in the ``calidea`` command line, from the process's first instant: one line, exit 130.
+
+Importing calidea_mi (Mitsuba, Dr.Jit, SciPy, ...) takes seconds, and a ``KeyboardInterrupt``
+raised inside those imports either prints a long traceback, is swallowed by a library's broad
+``except`` (the run then goes on as if Ctrl-C had never been pressed), or leaves a half-imported
+module that fails later with a confusing ``NameError``. So a process started as the CLI
+(``calidea ...`` or ``python -m calidea_mi.cli ...``) installs :func:`exit_now` as its SIGINT
+handler before those imports (``calidea_mi/__init__.py`` calls :func:`install_if_cli` first
+thing): nothing has been written yet, so it prints ``calidea: interrupted`` and exits. When
+:func:`calidea_mi.cli.main` starts the command's work it switches to :func:`raise_interrupt`:
+a ``KeyboardInterrupt`` unwinds the work (locks and temporary files are cleaned up) and the CLI
+prints ``calidea COMMAND: interrupted`` (SIGTERM, from ``kill`` or ``timeout``, likewise:
+``terminated``, exit status 143); :func:`was_interrupted` tells it that an error which
+follows a Ctrl-C (a library that turned the interrupt into another exception) is the interrupt.
+A library user (``import calidea_mi`` in Python or Jupyter) keeps Python's own handler.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+
+#: the exit status of a process stopped by Ctrl-C (128 + SIGINT), as a shell reports it
+EXIT_INTERRUPTED = 130
+
+#: the signal that stopped the command's work (0: none)
+_interrupted = 0
+
+
+def started_as_cli() -> bool:
+    """Whether this process runs the ``calidea`` command line (the console script, or
+    ``python -m calidea_mi.cli``)."""
+    argv = list(getattr(sys, "orig_argv", []))
+    if "-m" in argv[:-1] and argv[argv.index("-m") + 1] == "calidea_mi.cli":
+        return True
+    script = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+    return script in ("calidea", "calidea.exe", "calidea-script.py")
+
+
+def exit_now(signum=None, frame=None) -> None:
+    """SIGINT handler while nothing is written: one line on stderr, exit 130 at once."""
+    try:
+        os.write(2, b"calidea: interrupted\n")
+    finally:
+        os._exit(EXIT_INTERRUPTED)
+
+
+def raise_interrupt(signum=None, frame=None) -> None:
+    """SIGINT (or SIGTERM) handler while a command works: remember the signal and raise
+    ``KeyboardInterrupt``, so the work unwinds and its temporary files and locks go."""
+    global _interrupted
+    _interrupted = signum or signal.SIGINT
+    raise KeyboardInterrupt
+
+
+def was_interrupted() -> bool:
+    """Whether Ctrl-C (or SIGTERM) came while the command worked (see :func:`raise_interrupt`)."""
+    return bool(_interrupted)
+
+
+def exit_status() -> int:
+    """130 after Ctrl-C, 143 after SIGTERM (128 + the signal, as a shell reports it)."""
+    return 128 + int(_interrupted) if _interrupted else EXIT_INTERRUPTED
+
+
+def what() -> str:
+    """"terminated" after SIGTERM, else "interrupted"."""
+    return "terminated" if _interrupted == signal.SIGTERM else "interrupted"
+
+
+def install(handler, signum=signal.SIGINT) -> None:
+    """Make ``handler`` the handler of ``signum`` (only the main thread may; elsewhere nothing)."""
+    try:
+        signal.signal(signum, handler)
+    except (ValueError, OSError):  # not the main thread, or no signals here
+        pass
+
+
+@contextlib.contextmanager
+def while_working():
+    """:func:`raise_interrupt` as the SIGINT and SIGTERM handler while the block runs (the
+    previous ones restored after it); :func:`was_interrupted` answers for this block."""
+    global _interrupted
+    _interrupted = 0
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        install(raise_interrupt, sig)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            if handler is not None:
+                install(handler, sig)
+
+
+def install_if_cli() -> None:
+    """:func:`exit_now` as the SIGINT handler, if this process is the CLI (see module doc)."""
+    if started_as_cli() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        install(exit_now)
