@@ -223,10 +223,12 @@ def _weight(mi, resp, ctx, si, bs, chans, selected_r, eta_ti):
     if not resp.polarized:
         R, T = chans
         return dr.select(selected_r, R, T * t_factor) / pdf
-    R_s, R_p, rr_re, rr_im, T_s, T_p, tt_re, tt_im = chans
-    M_r = mitsuba_mueller(mi, R_s, R_p, rr_re, rr_im)
-    M_t = mitsuba_mueller(mi, T_s, T_p, tt_re, tt_im)
-    weight = dr.select(selected_r, M_r, M_t * t_factor) * (1.0 / pdf)
+    # the Mueller matrix is linear in its four channels: pick the lobe's channels and scale
+    # them, then build one matrix (not two 4x4 matrices per wavelength and a select of both)
+    scale = dr.select(selected_r, 1.0, t_factor) / pdf
+    r_chans, t_chans = chans[0:4], chans[4:8]
+    picked = [dr.select(selected_r, r, t) * scale for r, t in zip(r_chans, t_chans)]
+    weight = mitsuba_mueller(mi, *picked)
     wo_hat = bs.wo if radiance else si.wi
     wi_hat = si.wi if radiance else bs.wo
     return rotate_to_mitsuba_frames(mi, weight, wo_hat, wi_hat)
