@@ -376,3 +376,27 @@ def test_design_reaches_reachable_colour_targets():
     r2 = design("period_nm", target_dominant_nm=dom)
     for a in (15.0, 45.0):
         assert abs(r2["achieved"][f"dominant@{a:g}"] - dom[a]) <= 2.0
+
+
+# ---------------------------------------------------------------- refusals of bad input
+@pytest.mark.parametrize("text, message", [
+    ("400,0.1\n410,nan\n420,0.3\n", r"bad\.csv: reflectance at line 3 is nan"),
+    ("400,0.1\n410,x\n", r"bad\.csv line 3, column reflectance: 'x' is not a number"),
+    ("400,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 3 is 400, not above the 400 before it"),
+    ("410,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 3 is 400, not above the 410"),
+    ("nan,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 2 is nan"),
+    ("400,0.1\n410\n", r"bad\.csv line 3: 1 cells, but the header has 2 columns"),
+])
+def test_a_bad_measurement_csv_names_the_file_line_and_column(tmp_path, text, message):
+    (tmp_path / "bad.csv").write_text("wavelength_nm,reflectance\n" + text)
+    with pytest.raises(ValueError, match=message):
+        Measurement.from_csv(tmp_path / "bad.csv", 15.0)
+
+
+def test_bad_measurement_arrays_name_the_array_and_index():
+    with pytest.raises(ValueError, match=r"measurement: values at index 2 is inf"):
+        Measurement([400, 410, 420], [0.1, 0.2, np.inf], None, 15.0)
+    with pytest.raises(ValueError, match=r"measurement: wavelength_nm at index 1 is nan"):
+        Measurement([400, np.nan], [0.1, 0.2], None, 15.0)
+    with pytest.raises(ValueError, match=r"measurement: stderr at index 0 is -1\.0"):
+        Measurement([400, 410], [0.1, 0.2], [-1, 0.1], 15.0)

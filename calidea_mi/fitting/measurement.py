@@ -30,22 +30,28 @@ class Measurement:
     incidence_deg: float
 
     def __post_init__(self):
+        self._check_and_set()
+
+    def _check_and_set(self, where: str = "measurement", rows=None, value_name: str = "values"):
+        """Check the arrays (naming ``where``, the column and the first bad point: ``rows`` the
+        file's line numbers, else the index) and store them as float arrays."""
         wl = np.asarray(self.wavelength_nm, dtype=np.float64).ravel()
         v = np.asarray(self.values, dtype=np.float64).ravel()
         if wl.size < 2 or v.shape != wl.shape:
-            raise ValueError(f"measurement: wavelength_nm ({wl.size}) and values ({v.size}) must be two or more "
-                             "points of the same length")
-        if not (np.all(np.isfinite(wl)) and np.all(np.isfinite(v)) and np.all(np.diff(wl) > 0) and wl[0] > 0):
-            raise ValueError("measurement: wavelength_nm must be positive and increasing, values finite")
+            raise ValueError(f"{where}: wavelength_nm ({wl.size}) and {value_name} ({v.size}) must be two or "
+                             "more points of the same length")
+        _check_points(wl, v, where, rows, value_name)
         object.__setattr__(self, "wavelength_nm", wl)
         object.__setattr__(self, "values", v)
         if self.stderr is not None:
             s = np.asarray(self.stderr, dtype=np.float64).ravel()
             if s.shape != wl.shape or np.all(np.isnan(s)):
                 s = None
-            elif not np.all(s[np.isfinite(s)] > 0) or not np.all(np.isfinite(s)):
-                raise ValueError("measurement: stderr must be positive and finite where given (drop the column "
-                                 "to estimate the noise from the residuals)")
+            else:
+                bad = np.flatnonzero(~(np.isfinite(s) & (s > 0)))
+                if bad.size:
+                    raise ValueError(f"{where}: stderr at {_at(bad[0], rows)} is {float(s[bad[0]])!r}; it must be positive "
+                                     "and finite where given (drop the column to estimate the noise from the residuals)")
             object.__setattr__(self, "stderr", s)
         finite_number("incidence_deg", self.incidence_deg, 0.0, 90.0, strict_max=True)
         object.__setattr__(self, "incidence_deg", float(self.incidence_deg))
@@ -57,7 +63,7 @@ class Measurement:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"measurement file {str(path)!r} does not exist")
-        cols, meta = _read_columns(path)
+        cols, meta, rows = _read_columns(path)
         value_key = next((k for k in ("reflectance", "value", "values") if k in cols), None)
         if "wavelength_nm" not in cols or value_key is None:
             raise ValueError(f"{path}: needs columns wavelength_nm and reflectance (or value); got {sorted(cols)}")
@@ -68,7 +74,12 @@ class Measurement:
         stderr = cols.get("stderr")
         if stderr is not None and (np.all(~np.isfinite(stderr)) or np.all(stderr == 0)):
             stderr = None
-        return cls(cols["wavelength_nm"], cols[value_key], stderr, incidence_deg)
+        m = object.__new__(cls)
+        for k, v in (("wavelength_nm", cols["wavelength_nm"]), ("values", cols[value_key]), ("stderr", stderr),
+                     ("incidence_deg", incidence_deg)):
+            object.__setattr__(m, k, v)
+        m._check_and_set(str(path), rows, value_key)
+        return m
 
     @classmethod
     def from_spectrum(cls, spectrum, incidence_deg: float | None = None) -> "Measurement":
@@ -81,24 +92,59 @@ class Measurement:
         return cls(spectrum.wavelength_nm, spectrum.values, s if ok else None, float(inc))
 
 
+def _at(i: int, rows=None) -> str:
+    """Where point ``i`` is: the file's line (``rows``) or the array index."""
+    return f"line {rows[i]}" if rows is not None else f"index {i}"
+
+
+def _check_points(wl, v, where: str, rows=None, value_name: str = "values") -> None:
+    """Refuse the first non-finite or non-positive wavelength, wavelength not above the one before
+    (unsorted or duplicate) and non-finite value, naming ``where``, the column and the point."""
+    bad = np.flatnonzero(~np.isfinite(wl) | (wl <= 0))
+    if bad.size:
+        raise ValueError(f"{where}: wavelength_nm at {_at(bad[0], rows)} is {float(wl[bad[0]])!r}; it must be positive "
+                         "and finite")
+    bad = np.flatnonzero(np.diff(wl) <= 0)
+    if bad.size:
+        i = bad[0] + 1
+        raise ValueError(f"{where}: wavelength_nm at {_at(i, rows)} is {wl[i]:g}, not above the {wl[i - 1]:g} before "
+                         "it; wavelengths must be increasing (sorted, no duplicates)")
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise ValueError(f"{where}: {value_name} at {_at(bad[0], rows)} is {float(v[bad[0]])!r}; values must be finite")
+
+
 def _read_columns(path: Path):
-    """Columns and ``# key=value`` lines of a CSV (header first or after the comments)."""
+    """Columns, ``# key=value`` lines and each data row's line number of a CSV (header first or
+    after the comments); a cell that is no number is refused naming the line and column."""
     meta, lines = {}, []
-    for line in path.read_text().splitlines():
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
         if line.startswith("#"):
             k, _, v = line[1:].strip().partition("=")
             meta[k.strip()] = v.strip()
         elif line.strip():
-            lines.append(line)
+            lines.append((lineno, line))
     if not lines:
         raise ValueError(f"{path}: no data")
-    names = [c.strip() for c in lines[0].split(",")]
-    rows = [[float(x) if x.strip() else np.nan for x in l.split(",")] for l in lines[1:]]
+    names = [c.strip() for c in lines[0][1].split(",")]
+    rows = []
+    for lineno, line in lines[1:]:
+        cells = line.split(",")
+        if len(cells) != len(names):
+            raise ValueError(f"{path} line {lineno}: {len(cells)} cells, but the header has {len(names)} columns")
+        rows.append([_cell(path, lineno, name, x) for name, x in zip(names, cells)])
+    arr = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
+    return {n: arr[:, i] for i, n in enumerate(names)}, meta, [n for n, _ in lines[1:]]
+
+
+def _cell(path: Path, lineno: int, column: str, text: str) -> float:
+    """One CSV cell as a float (blank: NaN), or a ValueError naming the file, line and column."""
+    if not text.strip():
+        return np.nan
     try:
-        arr = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
+        return float(text)
     except ValueError:
-        raise ValueError(f"{path}: rows do not match the header's {len(names)} columns") from None
-    return {n: arr[:, i] for i, n in enumerate(names)}, meta
+        raise ValueError(f"{path} line {lineno}, column {column}: {text.strip()!r} is not a number") from None
 
 
 def as_measurements(measurement, incidence_deg=None) -> list[Measurement]:
