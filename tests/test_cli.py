@@ -278,6 +278,22 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4.29497e+09", "1e+12"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
+    # a Zarr folder was written under the name x.nc (read back as a NetCDF file it is not)
+    (["sweep", "--incidence", "0", "--out", "{dir}/x.nc"], ["--out must end in .zarr", "x.nc'"]),
+    # said "sweep point {'incidence_deg': 0.0, 'radius_um': -1.0}: ..."
+    (["sweep", "--incidence", "0", "--param", "radius_um=-1", "--out", "{dir}/s.zarr"],
+     ["--param 'radius_um=-1': radius_um must be > 0, got -1"]),
+    (["sweep", "--incidence", "0", "--set", "radius_um=-1", "--out", "{dir}/s.zarr"],
+     ["--set 'radius_um=-1': radius_um must be > 0, got -1"]),
+    (["plot", "{dir}/missing.zarr"], ["store '{dir}/missing.zarr' does not exist"]),  # said "not a sweep store"
+    # said "start value of period_nm = 0 is outside its bounds"
+    (["fit", "{csv}", "--stack", "{empty_stack}", "--out", "{dir}/f.json"], ["--stack", "no layers to fit"]),
+    (["fit", "{csv}", "--starts", "1e9", "--out", "{dir}/f.json"], ["--starts must be <= 100"]),
+    (["fit", "{csv}", "--periods", ",", "--out", "{dir}/f.json"], ["--periods ','"]),
+    # said "measurement: wavelength_nm must be positive and increasing, values finite"
+    (["fit", "{nan_csv}", "--out", "{dir}/f.json"], ["nan.csv: reflectance at line 4 is nan"]),
+    # said "could not convert string to float: 'x'"
+    (["fit", "{text_csv}", "--out", "{dir}/f.json"], ["text.csv line 5, column reflectance: 'x' is not a number"]),
 ]
 
 
@@ -293,10 +309,17 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
                                                                                  dtype=np.float32))
     data = full.read_bytes()
     (tmp_path / "cut.exr").write_bytes(data[:len(data) // 2])
+    rows = "# incidence_deg=15\nwavelength_nm,reflectance\n400,0.1\n{}\n420,0.3\n"
+    for name, row in (("m.csv", "410,0.2"), ("nan.csv", "410,nan"), ("text.csv", "405,0.1\n410,x")):
+        (tmp_path / name).write_text(rows.format(row))
+    (tmp_path / "empty.json").write_text('{"incident": 1.0, "substrate": 1.56, "layers": []}')
     subs = {"{dir}": str(tmp_path), "{file}": str(tmp_path / "afile"),
-            "{truncated}": str(tmp_path / "cut.exr")}
+            "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
+            "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
+            "{empty_stack}": str(tmp_path / "empty.json")}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
+        words = [w.replace(key, value) for w in words]
     before = sorted(p.name for p in tmp_path.iterdir())
     if argv[0] in ("spectrum", "iridescence") and "--rays" not in argv:
         argv = argv + ["--rays", "4096"]

@@ -341,7 +341,7 @@ def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     assert main(["plot", str(path), "--out", str(png), "--sel", "layer_thickness_nm=95"]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["plot", str(tmp_path / "nothing.zarr")]) == 2
-    assert "is not a sweep store" in capsys.readouterr().err
+    assert f"store {str(tmp_path / 'nothing.zarr')!r} does not exist" in capsys.readouterr().err
 
 
 def test_every_parameter_has_a_unit_in_its_name():

@@ -39,6 +39,7 @@ def _outputs(out):
 
 
 def _options(args) -> dict:
+    from ..fitting.solve import MAX_PERIODS, MAX_STARTS
     from .stack import load_stack
     incidence = None
     if args.incidence:
@@ -47,9 +48,14 @@ def _options(args) -> dict:
             raise ValueError(f"--incidence: {len(incidence)} angles for {len(args.measured)} files")
     periods = None
     if args.periods:
-        periods = [_common.count("--periods", v.strip(), 1, 1000) for v in args.periods.split(",") if v.strip()]
-    opts = dict(free=args.free, stack=load_stack(args.stack), periods=periods,
-                starts=_common.count("--starts", args.starts, 1, 100),
+        periods = [_common.count("--periods", v.strip(), 1, MAX_PERIODS) for v in args.periods.split(",") if v.strip()]
+        if not periods:
+            raise ValueError(f"--periods {args.periods!r}: give numbers of periods such as 5,6,7")
+    stack = load_stack(args.stack)
+    if not stack.layers:
+        raise ValueError(f"--stack {args.stack!r}: the stack has no layers to fit")
+    opts = dict(free=args.free, stack=stack, periods=periods,
+                starts=_common.count("--starts", args.starts, 1, MAX_STARTS),
                 incidence_deg=incidence if incidence is None or len(incidence) > 1 else incidence[0])
     if args.model == "dimpled":
         opts.update(rays=_common.rays(args.rays), seed=_common.count("--seed", args.seed, 0, 2 ** 32 - 1),

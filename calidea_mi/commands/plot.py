@@ -22,6 +22,8 @@ def run(args) -> int:
     from ..studies import open_sweep
     from ..studies.maps import angle_wavelength_map, select_map
     from .sweep import _value
+    if not Path(args.store).exists():
+        raise ValueError(f"store {args.store!r} does not exist (give the folder calidea sweep wrote)")
     out = Path(args.out) if args.out else Path(args.store.rstrip("/")).with_suffix(".png")
     check_outputs({"--out": out})
     selection = {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -156,14 +157,48 @@ def _flag_error(e: ValueError, names: dict) -> ValueError:
     return e
 
 
+def _store(out):
+    """``--out``: a Zarr store folder named ``*.zarr`` (a store under another tool's suffix,
+    ``x.nc``, reads as a file it is not). An empty path or a file is left to the store's own
+    check (:func:`calidea_mi.files.check_output_folder`: "is a file; give a folder")."""
+    if out is None or not str(out).strip() or Path(str(out)).is_file():
+        return out
+    if Path(str(out)).suffix.lower() != ".zarr" or not Path(str(out)).stem:
+        raise ValueError(f"--out must end in .zarr (a Zarr store folder; rerun to resume), got {str(out)!r}")
+    return str(out)
+
+
+def _check_params(args, grid: dict, settings: dict, seed: int) -> None:
+    """Each ``--set`` and ``--param`` checked alone at the first incidence (cheap: no mesh, no
+    JIT), so that a bad value is refused naming its flag, not a point of the grid."""
+    from ..studies.sweep import sweep_definition
+    first = {"incidence_deg": grid["incidence_deg"][:1]}
+    names = {text: text.partition("=")[0].strip() for text in args.set}
+    flags_only = {k: v for k, v in settings.items() if k not in names.values()}
+    checks = [("--set", text, first, {**flags_only, name: settings[name]}) for text, name in names.items()]
+    checks += [("--param", text, {**first, text.partition("=")[0].strip(): grid[text.partition("=")[0].strip()]},
+                settings) for text in args.param]
+    sweep_definition(first, seed=seed, **flags_only)       # the flags alone
+    for flag, text, points, fixed in checks:
+        try:
+            sweep_definition(points, seed=seed, **fixed)
+        except ValueError as e:
+            raise ValueError(f"{flag} {text!r}: {str(e).partition('}: ')[2] or e}") from None
+
+
 def run(args) -> int:
     """Run ``calidea sweep`` on the parsed ``args``; returns the exit status."""
     from ..studies import open_sweep, sweep
     from ..validate import whole_number
     workers = whole_number("--workers", args.workers, 1) if args.workers is not None else None
+    args.out = _store(args.out)
     grid = _grid(args)
     settings = _settings(args, grid)
     seed = whole_number("--seed", args.seed, 0)
+    try:
+        _check_params(args, grid, settings, seed)
+    except ValueError as e:
+        raise _flag_error(e, {"seed": "--seed", "bin_width_nm": "--bin-nm"}) from None
     n_points = int(np.prod([len(v) for v in grid.values()]))
     computed = []
     t0 = time.perf_counter()

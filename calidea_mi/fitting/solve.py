@@ -7,12 +7,19 @@ import time
 import numpy as np
 
 from ..optics import Stack
+from ..validate import ray_count, whole_number
 from .measurement import as_measurements
 from .models import FlatModel
 from .params import StackParameters
 from .result import FitResult
 
-__all__ = ["fit", "least_squares_fit", "start_points", "model_error_factor", "MODEL_ERROR_ROUNDS"]
+__all__ = ["fit", "least_squares_fit", "start_points", "model_error_factor", "MODEL_ERROR_ROUNDS", "MAX_STARTS",
+           "MAX_PERIODS"]
+
+#: most starts of a multi-start search (each a full bounded fit; ``calidea fit --starts`` too)
+MAX_STARTS = 100
+#: most periods of one scanned structure (``calidea fit --periods`` too)
+MAX_PERIODS = 1000
 
 
 class _Objective:
@@ -170,8 +177,10 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
         (:func:`least_squares_fit`; the curves then carry its diagonal as ``model_stderr``).
     """
     t0 = time.perf_counter()
+    stack = Stack.paper() if stack is None else stack
+    free, starts, periods = _check_options(free, stack, starts, seed, periods, model_options)
     meas = as_measurements(measurement, incidence_deg)
-    params = StackParameters.build(Stack.paper() if stack is None else stack, free, bounds, start)
+    params = StackParameters.build(stack, free, bounds, start)
     if model == "flat":
         mdl = FlatModel(meas, bin_width_nm)
     elif model == "dimpled":
@@ -181,7 +190,7 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
         mdl = model
     else:
         raise ValueError(f"model must be 'flat', 'dimpled' or a model object, got {model!r}")
-    scan = [None] if periods is None else [int(p) for p in periods]
+    scan = [None] if periods is None else periods
     results = []
     for n_periods in scan:
         par = params if n_periods is None else params.with_periods(n_periods, unit_layers)
@@ -195,3 +204,27 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     return FitResult.build(par.free, x, obj.jacobian(x), obj.residuals(x), weighted, par.lower, par.upper,
                            _curves(mdl, par, x, meas, obj.sigma_model), par.stack_at(x), getattr(mdl, "kind", "custom"),
                            periods=n_periods, meta=meta)
+
+
+def _check_options(free, stack, starts, seed, periods, model_options):
+    """Refuse bad ``fit`` options before any work, naming the parameter: ``free`` not names,
+    a stack of no layers, ``starts`` above :data:`MAX_STARTS`, ``rays`` above
+    :data:`~calidea_mi.validate.MAX_RAYS`. Returns the checked ``free``, ``starts`` and ``periods``."""
+    free = free if isinstance(free, str) or not hasattr(free, "__iter__") else tuple(free)
+    if not isinstance(free, (str, tuple)) or not all(isinstance(f, str) for f in free):
+        raise TypeError(f"free must be a parameter name, a comma-separated string or a list of names, got {free!r}")
+    if not isinstance(stack, Stack):
+        raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
+    if not stack.layers:
+        raise ValueError("stack: it has no layers to fit (give a stack with at least one layer)")
+    starts = whole_number("starts", starts, 1, MAX_STARTS)
+    whole_number("seed", seed, 0, 2 ** 32 - 1)
+    if "rays" in model_options:
+        model_options["rays"] = ray_count("rays", model_options["rays"])
+    if periods is not None:
+        if isinstance(periods, (str, bytes)) or not hasattr(periods, "__iter__"):
+            raise TypeError(f"periods must be a list of whole numbers such as [5, 6, 7], got {periods!r}")
+        periods = [whole_number("periods", p, 1, MAX_PERIODS) for p in periods]
+        if not periods:
+            raise ValueError("periods: give at least one number of periods to scan (or None)")
+    return free, starts, periods
