@@ -400,3 +400,23 @@ def test_bad_measurement_arrays_name_the_array_and_index():
         Measurement([400, np.nan], [0.1, 0.2], None, 15.0)
     with pytest.raises(ValueError, match=r"measurement: stderr at index 0 is -1\.0"):
         Measurement([400, 410], [0.1, 0.2], [-1, 0.1], 15.0)
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(model="dimpled", rays=1e15), ValueError, r"rays 1e\+15 is too many for one run: at most 2\*\*36"),
+    (dict(starts=10 ** 9), ValueError, r"starts must be <= 100, got 1e\+09"),   # the CLI's --starts limit
+    (dict(free=42), TypeError, r"^free must be a parameter name.*got 42$"),
+    (dict(free=["period_nm", 3]), TypeError, r"^free must be .*got \('period_nm', 3\)$"),
+    (dict(periods=[0]), ValueError, r"periods must be >= 1, got 0"),
+    (dict(stack=Stack([], 1.0, 1.56)), ValueError, r"stack: it has no layers to fit"),
+])
+def test_fit_refuses_bad_options_before_any_work(kwargs, error, message, monkeypatch):
+    import calidea_mi.fitting.solve as solve
+    monkeypatch.setattr(solve, "least_squares_fit", _must_not_fit)   # refused before any fit
+    m = Measurement(WL, np.full(WL.shape, 0.1), None, 15.0)
+    with pytest.raises(error, match=message):
+        fit(m, **{"model": "flat", **kwargs})
+
+
+def _must_not_fit(*args, **kwargs):
+    raise AssertionError("fitted before the options were checked")
