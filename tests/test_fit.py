@@ -420,3 +420,25 @@ def test_fit_refuses_bad_options_before_any_work(kwargs, error, message, monkeyp
 
 def _must_not_fit(*args, **kwargs):
     raise AssertionError("fitted before the options were checked")
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(target_dominant_nm={15: np.nan}), ValueError, r"^target_dominant_nm\[15\] must be a finite number, got nan$"),
+    (dict(target_dominant_nm={15: "550"}), ValueError, r"^target_dominant_nm\[15\] must be a finite number, got '550'$"),
+    (dict(target_dominant_nm={15: 1000}), ValueError, r"^target_dominant_nm\[15\] must be <= 830"),
+    (dict(target_srgb={15: [1, 2]}), ValueError, r"^target_srgb\[15\] must be three finite numbers .*got \[1, 2\]$"),
+    (dict(target_srgb={95: [0.1, 0.2, 0.3]}), ValueError, r"^target_srgb: incidence 95 must be < 90"),
+    (dict(target_srgb=[0.1, 0.2, 0.3]), TypeError, r"^target_srgb must be a dict"),
+    # was a MemoryError (4e8 points): the grid is capped like spectral.SpectralBins' bins
+    (dict(target_dominant_nm={15: 550}, wavelength_nm=np.arange(380, 780, 1e-3)), ValueError,
+     r"^wavelength_nm has 4e\+05 points; at most 100000"),
+    (dict(target_dominant_nm={15: 550}, wavelength_nm=[500.0, 400.0]), ValueError,
+     r"^wavelength_nm must be two or more increasing"),
+    (dict(target_dominant_nm={15: 550}, free=42), TypeError, r"^free must be a parameter name.*got 42$"),
+])
+def test_design_refuses_bad_targets_before_any_work(kwargs, error, message, monkeypatch):
+    import scipy.optimize
+    from calidea_mi.fitting import design
+    monkeypatch.setattr(scipy.optimize, "least_squares", _must_not_fit)
+    with pytest.raises(error, match=message):
+        design(**{"free": "period_nm", **kwargs})

@@ -17,9 +17,12 @@ from __future__ import annotations
 import numpy as np
 
 from ..optics import Stack
+from ..spectral import MAX_BINS, MITSUBA_RANGE_NM
+from ..validate import finite_number, whole_number
 from .models import FlatModel
 from .measurement import Measurement
 from .params import StackParameters
+from .solve import check_free
 
 __all__ = ["design", "DesignResult"]
 
@@ -64,10 +67,11 @@ def design(free, stack: Stack | None = None, *, target_srgb=None, target_dominan
     ``model``: None (flat stack) or a :class:`~calidea_mi.fitting.paths.DimpledModel` traced at
     the objective's angles. Returns a :class:`DesignResult`."""
     from scipy.optimize import least_squares
-    params = StackParameters.build(Stack.paper() if stack is None else stack, free, bounds, start)
-    wl = np.arange(380.0, 781.0, 5.0) if wavelength_nm is None else np.asarray(wavelength_nm, float)
-    targets = {**{("srgb", float(a)): np.asarray(v, float) for a, v in (target_srgb or {}).items()},
-               **{("dominant", float(a)): float(v) for a, v in (target_dominant_nm or {}).items()}}
+    wl = np.arange(380.0, 781.0, 5.0) if wavelength_nm is None else _check_grid(wavelength_nm)
+    targets = _check_targets(target_srgb, target_dominant_nm)
+    whole_number("max_nfev", max_nfev, 1)
+    finite_number("keep_main", keep_main, 0.0, 1.0)
+    params = StackParameters.build(Stack.paper() if stack is None else stack, check_free(free), bounds, start)
     if not targets and not sideband:
         raise ValueError("design: give target_srgb, target_dominant_nm or sideband=True")
     if sideband and model is None:
@@ -125,6 +129,53 @@ def design(free, stack: Stack | None = None, *, target_srgb=None, target_dominan
         achieved["sideband"] = sb.value(r.x)
     return DesignResult(x=params.named(r.x.tolist()), stack=params.stack_at(r.x), objective=float(2 * r.cost),
                         achieved=achieved, spectra={a: sp[a][0] for a in angles}, wavelength_nm=grid)
+
+
+def _check_grid(wavelength_nm) -> np.ndarray:
+    """``wavelength_nm``: 2 to :data:`~calidea_mi.spectral.MAX_BINS` increasing wavelengths
+    in Mitsuba's 360-830 nm (the colour-matching functions' range), checked before any work."""
+    size = np.size(wavelength_nm)
+    if size > MAX_BINS:
+        raise ValueError(f"wavelength_nm has {size:.3g} points; at most {MAX_BINS} (give a coarser grid)")
+    try:
+        wl = np.asarray(wavelength_nm, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"wavelength_nm must be numbers [nm], got {wavelength_nm!r}") from None
+    lo, hi = MITSUBA_RANGE_NM
+    if wl.ndim != 1 or wl.size < 2 or not np.all(np.isfinite(wl)) or np.any(np.diff(wl) <= 0) \
+            or wl[0] < lo or wl[-1] > hi:
+        raise ValueError(f"wavelength_nm must be two or more increasing, finite wavelengths in {lo:g}-{hi:g} nm, "
+                         f"got {np.array2string(wl.ravel(), threshold=6)}")
+    return wl
+
+
+def _check_targets(target_srgb, target_dominant_nm) -> dict:
+    """The objectives ``{(kind, angle): goal}``: angles in [0, 90) deg, sRGB goals three finite
+    numbers, dominant wavelengths numbers in 360-830 nm (one-line errors naming the parameter)."""
+    targets = {}
+    for name, given in (("target_srgb", target_srgb), ("target_dominant_nm", target_dominant_nm)):
+        if given is None:
+            continue
+        if not isinstance(given, dict):
+            raise TypeError(f"{name} must be a dict {{incidence_deg: goal}}, got {given!r}")
+        for angle, goal in given.items():
+            a = finite_number(f"{name}: incidence {angle!r}", angle, 0.0, 90.0, strict_max=True)
+            if name == "target_dominant_nm":
+                targets[("dominant", a)] = finite_number(f"{name}[{angle!r}]", goal, *MITSUBA_RANGE_NM)
+                continue
+            rgb = np.asarray(goal, dtype=object).ravel()
+            if rgb.size != 3 or not all(_is_number(v) for v in rgb):
+                raise ValueError(f"{name}[{angle!r}] must be three finite numbers (linear r, g, b), got {goal!r}")
+            targets[("srgb", a)] = rgb.astype(np.float64)
+    return targets
+
+
+def _is_number(v) -> bool:
+    try:
+        finite_number("value", v)
+    except ValueError:
+        return False
+    return True
 
 
 def _achieved(kind, XYZ, A, white):

@@ -206,13 +206,20 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
                            periods=n_periods, meta=meta)
 
 
+def check_free(free):
+    """``free`` as a str or a tuple of str (the names :class:`StackParameters` takes), or a
+    TypeError naming ``free``."""
+    free = free if isinstance(free, str) or not hasattr(free, "__iter__") else tuple(free)
+    if not isinstance(free, (str, tuple)) or not all(isinstance(f, str) for f in free):
+        raise TypeError(f"free must be a parameter name, a comma-separated string or a list of names, got {free!r}")
+    return free
+
+
 def _check_options(free, stack, starts, seed, periods, model_options):
     """Refuse bad ``fit`` options before any work, naming the parameter: ``free`` not names,
     a stack of no layers, ``starts`` above :data:`MAX_STARTS`, ``rays`` above
     :data:`~calidea_mi.validate.MAX_RAYS`. Returns the checked ``free``, ``starts`` and ``periods``."""
-    free = free if isinstance(free, str) or not hasattr(free, "__iter__") else tuple(free)
-    if not isinstance(free, (str, tuple)) or not all(isinstance(f, str) for f in free):
-        raise TypeError(f"free must be a parameter name, a comma-separated string or a list of names, got {free!r}")
+    free = check_free(free)
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     if not stack.layers:
