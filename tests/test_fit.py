@@ -394,12 +394,16 @@ def test_a_bad_measurement_csv_names_the_file_line_and_column(tmp_path, text, me
 
 
 def test_bad_measurement_arrays_name_the_array_and_index():
+    from calidea_mi.fitting import as_measurements
     with pytest.raises(ValueError, match=r"measurement: values at index 2 is inf"):
         Measurement([400, 410, 420], [0.1, 0.2, np.inf], None, 15.0)
     with pytest.raises(ValueError, match=r"measurement: wavelength_nm at index 1 is nan"):
         Measurement([400, np.nan], [0.1, 0.2], None, 15.0)
     with pytest.raises(ValueError, match=r"measurement: stderr at index 0 is -1\.0"):
         Measurement([400, 410], [0.1, 0.2], [-1, 0.1], 15.0)
+    with pytest.raises(ValueError, match=r"a dict needs keys wavelength_nm and values .*missing values in "
+                                         r"\['reflectance', 'wavelength_nm'\]"):
+        as_measurements({"wavelength_nm": [400, 410], "reflectance": [0.1, 0.2]}, 15.0)   # was KeyError: 'values'
 
 
 @pytest.mark.parametrize("kwargs, error, message", [

@@ -162,6 +162,10 @@ def as_measurements(measurement, incidence_deg=None) -> list[Measurement]:
     if hasattr(measurement, "wavelength_nm") and hasattr(measurement, "meta"):
         return [Measurement.from_spectrum(measurement, incidence_deg)]
     if isinstance(measurement, dict):
+        missing = [k for k in ("wavelength_nm", "values") if k not in measurement]
+        if missing:
+            raise ValueError(f"measurement: a dict needs keys wavelength_nm and values (stderr, incidence_deg "
+                             f"optional); missing {', '.join(missing)} in {sorted(measurement)}")
         inc = measurement.get("incidence_deg", incidence_deg)
         return [Measurement(measurement["wavelength_nm"], measurement["values"], measurement.get("stderr"),
                             _need_incidence(inc))]
