@@ -376,3 +376,73 @@ def test_design_reaches_reachable_colour_targets():
     r2 = design("period_nm", target_dominant_nm=dom)
     for a in (15.0, 45.0):
         assert abs(r2["achieved"][f"dominant@{a:g}"] - dom[a]) <= 2.0
+
+
+# ---------------------------------------------------------------- refusals of bad input
+@pytest.mark.parametrize("text, message", [
+    ("400,0.1\n410,nan\n420,0.3\n", r"bad\.csv: reflectance at line 3 is nan"),
+    ("400,0.1\n410,x\n", r"bad\.csv line 3, column reflectance: 'x' is not a number"),
+    ("400,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 3 is 400, not above the 400 before it"),
+    ("410,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 3 is 400, not above the 410"),
+    ("nan,0.1\n400,0.2\n", r"bad\.csv: wavelength_nm at line 2 is nan"),
+    ("400,0.1\n410\n", r"bad\.csv line 3: 1 cells, but the header has 2 columns"),
+])
+def test_a_bad_measurement_csv_names_the_file_line_and_column(tmp_path, text, message):
+    (tmp_path / "bad.csv").write_text("wavelength_nm,reflectance\n" + text)
+    with pytest.raises(ValueError, match=message):
+        Measurement.from_csv(tmp_path / "bad.csv", 15.0)
+
+
+def test_bad_measurement_arrays_name_the_array_and_index():
+    from calidea_mi.fitting import as_measurements
+    with pytest.raises(ValueError, match=r"measurement: values at index 2 is inf"):
+        Measurement([400, 410, 420], [0.1, 0.2, np.inf], None, 15.0)
+    with pytest.raises(ValueError, match=r"measurement: wavelength_nm at index 1 is nan"):
+        Measurement([400, np.nan], [0.1, 0.2], None, 15.0)
+    with pytest.raises(ValueError, match=r"measurement: stderr at index 0 is -1\.0"):
+        Measurement([400, 410], [0.1, 0.2], [-1, 0.1], 15.0)
+    with pytest.raises(ValueError, match=r"a dict needs keys wavelength_nm and values .*missing values in "
+                                         r"\['reflectance', 'wavelength_nm'\]"):
+        as_measurements({"wavelength_nm": [400, 410], "reflectance": [0.1, 0.2]}, 15.0)   # was KeyError: 'values'
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(model="dimpled", rays=1e15), ValueError, r"rays 1e\+15 is too many for one run: at most 2\*\*36"),
+    (dict(starts=10 ** 9), ValueError, r"starts must be <= 100, got 1e\+09"),   # the CLI's --starts limit
+    (dict(free=42), TypeError, r"^free must be a parameter name.*got 42$"),
+    (dict(free=["period_nm", 3]), TypeError, r"^free must be .*got \('period_nm', 3\)$"),
+    (dict(periods=[0]), ValueError, r"periods must be >= 1, got 0"),
+    (dict(stack=Stack([], 1.0, 1.56)), ValueError, r"stack: it has no layers to fit"),
+])
+def test_fit_refuses_bad_options_before_any_work(kwargs, error, message, monkeypatch):
+    import calidea_mi.fitting.solve as solve
+    monkeypatch.setattr(solve, "least_squares_fit", _must_not_fit)   # refused before any fit
+    m = Measurement(WL, np.full(WL.shape, 0.1), None, 15.0)
+    with pytest.raises(error, match=message):
+        fit(m, **{"model": "flat", **kwargs})
+
+
+def _must_not_fit(*args, **kwargs):
+    raise AssertionError("fitted before the options were checked")
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(target_dominant_nm={15: np.nan}), ValueError, r"^target_dominant_nm\[15\] must be a finite number, got nan$"),
+    (dict(target_dominant_nm={15: "550"}), ValueError, r"^target_dominant_nm\[15\] must be a finite number, got '550'$"),
+    (dict(target_dominant_nm={15: 1000}), ValueError, r"^target_dominant_nm\[15\] must be <= 830"),
+    (dict(target_srgb={15: [1, 2]}), ValueError, r"^target_srgb\[15\] must be three finite numbers .*got \[1, 2\]$"),
+    (dict(target_srgb={95: [0.1, 0.2, 0.3]}), ValueError, r"^target_srgb: incidence 95 must be < 90"),
+    (dict(target_srgb=[0.1, 0.2, 0.3]), TypeError, r"^target_srgb must be a dict"),
+    # was a MemoryError (4e8 points): the grid is capped like spectral.SpectralBins' bins
+    (dict(target_dominant_nm={15: 550}, wavelength_nm=np.arange(380, 780, 1e-3)), ValueError,
+     r"^wavelength_nm has 4e\+05 points; at most 100000"),
+    (dict(target_dominant_nm={15: 550}, wavelength_nm=[500.0, 400.0]), ValueError,
+     r"^wavelength_nm must be two or more increasing"),
+    (dict(target_dominant_nm={15: 550}, free=42), TypeError, r"^free must be a parameter name.*got 42$"),
+])
+def test_design_refuses_bad_targets_before_any_work(kwargs, error, message, monkeypatch):
+    import scipy.optimize
+    from calidea_mi.fitting import design
+    monkeypatch.setattr(scipy.optimize, "least_squares", _must_not_fit)
+    with pytest.raises(error, match=message):
+        design(**{"free": "period_nm", **kwargs})
