@@ -156,9 +156,11 @@ def _sweep_killed_after_one_point(cmd, store) -> int:
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            if (store / "zarr.json").exists() and int(open_sweep(store)["done"].sum()) == 1:
+            # a point's done flag is its last write, one Zarr chunk per point (a stat, not an
+            # open of the store: fast enough to fall between two points on a loaded machine)
+            if list(store.glob("done/c/*/*")):
                 break
-            time.sleep(0.05)
+            time.sleep(0.01)
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
