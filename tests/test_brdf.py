@@ -319,6 +319,24 @@ def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch
         brdf(**kwargs)
 
 
+def test_brdf_refuses_bins_whose_spectra_would_not_fit_in_memory(monkeypatch):
+    """0.25-deg outgoing bins at 1 nm ask ~74 GiB of per-batch spectra: before, the process was
+    killed for memory (exit 137) after the mesh was built; now one line before any work. A
+    machine with 1 GiB refuses 1-deg bins (measured peak 2.3 GiB) and takes the default 2-deg
+    ones (0.8 GiB)."""
+    import importlib
+    module = importlib.import_module("calidea_mi.multiscale.brdf")
+    forward = importlib.import_module("calidea_mi.spectrometer.forward")
+    monkeypatch.setattr(module, "_measure", lambda *a, **k: pytest.fail("work started"))
+    with pytest.raises(ValueError, match=r"theta_step_deg 0.25 and phi_step_deg 0.25 with bin_width_nm 1 give "
+                                         r"518401 outgoing bins x 800 wavelength nodes"):
+        brdf(rays=2 ** 10, theta_step_deg=0.25, phi_step_deg=0.25, bin_width_nm=1.0)
+    monkeypatch.setattr(forward, "_memory_bytes", lambda: 2.0 ** 30)
+    with pytest.raises(ValueError, match="of this machine's 1 GiB"):
+        module.check_memory(BrdfSetup(theta_step_deg=1.0, phi_step_deg=1.0), 8)
+    module.check_memory(BrdfSetup(), 8)
+
+
 def test_load_refuses_folders_truncated_and_foreign_files_in_one_line(dimpled15, tmp_path):
     """load_brdf_table: a folder that is not a .zarr store (h5py's message ran over several
     lines), a .zarr name that is a file, a truncated file, an empty one, another NetCDF, no

@@ -147,7 +147,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     from ..studies import point_seed
     from ..studies.parameters import canonical_json
     from ..validate import whole_number
-    from .brdf import _check_engine_options
+    from .brdf import _check_engine_options, check_memory
     options = dict(options)
     setup = setup_with(setup, options)
     if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
@@ -157,6 +157,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
+    check_memory(setup, batches)                # every point's spectra, before any store is made
     seed = whole_number("seed", seed, 0)
     _check_engine_options(options)
     public = json.loads(canonical_json({
