@@ -36,6 +36,31 @@ def test_split_nodes_moves_the_spectrum_by_a_fraction_of_its_error_bars(paper_ce
     assert not ForwardEngine(paper_cell, src, Detector(bins=SpectralBins.uniform(500, 540, 10))).split_nodes
 
 
+def test_split_nodes_with_exact_tables_do_not_depend_on_the_node_chunking(paper_cell):
+    """With the exact recursion (no table meets a 1e-12 bound) the paths' nodes and the nodes
+    evaluated exactly must agree however the node slots are chunked: counted from a chunk's
+    start, odd-start chunks read never-evaluated (zero) nodes and every odd bin lost 20-23 % of
+    its two-bounce light, in every batch alike (no error bar saw it)."""
+    src = Source(incidence_deg=15.0)
+    bins = SpectralBins.uniform(500, 510, 1)
+    engine = ForwardEngine(paper_cell, src, Detector(bins=bins), table_bound=1e-12)
+    assert engine.split_nodes and engine.exact_tables
+    whole = engine.run(rays=4096, batches=2, seed=5)
+    engine.optics.chunk_elems = 1              # one node slot per chunk: odd slot starts
+    chunked = engine.run(rays=4096, batches=2, seed=5)
+    np.testing.assert_allclose(chunked.components["two_bounce"], whole.components["two_bounce"], rtol=1e-6)
+    np.testing.assert_allclose(chunked.values, whole.values, rtol=1e-6)
+
+
+def test_node_parity_splits_every_batch_evenly():
+    """Each pair of source rays gets one of each node, so a batch of any even size has as many
+    rays at either node (a plain hash of the number left a surplus of +523 at 2^20 in every
+    batch: each node's share off by 1e-3 the same way in all batches)."""
+    from calidea_mi.spectrometer.path_optics import node_parity
+    for n in (2 ** 12, 2 ** 18, 2 ** 20, 1000):
+        assert int(node_parity(np.arange(n)).sum()) == n // 2
+
+
 def test_a_paths_node_does_not_follow_where_its_source_ray_started():
     """The node a multi-bounce path is evaluated at must be independent of its place: the
     source's scrambled Sobol points (scipy, Gray-code order) put all even-numbered rays in one

@@ -297,7 +297,9 @@ class PathOptics:
         for start in range(0, n_slots, chunk):
             C = min(chunk, n_slots - start)
             slot, leaf = _lane_split(mi, dr.arange(U, C * M), M)
-            side = (dr.gather(U, parity, leaf) + slot) & 1 if P > 1 else None     # which node of the bin
+            # which node of the bin: counted from the first slot of all (not of this chunk), as
+            # the exact records' nodes are (_ExactRecords.values)
+            side = (dr.gather(U, parity, leaf) + dr.opaque(U, start) + slot) & 1 if P > 1 else None
             node = (dr.opaque(U, start) + slot) * P + (side if P > 1 else 0)
             values = exact.values(start * P, C * P) if exact is not None else None
             I = self._chunk_intensity(tree, sel, (L, leaf, node, dr.opaque(U, start * P)), chain, kmax, C * P, M,
@@ -367,8 +369,16 @@ def _path_parity(mi, tree: RayTree, root):
 
 
 def node_parity(index) -> np.ndarray:
-    """0 or 1 per integer ``index``: the top bit of MurmurHash3's 32-bit finalizer (every bit of
-    the index mixed into it)."""
+    """0 or 1 per integer ``index``: the top bit of MurmurHash3's 32-bit finalizer of
+    ``index >> 1``, flipped for odd indices. Each pair (2k, 2k + 1) gets one of each, so a batch's
+    rays split evenly between the nodes (a plain hash left the same surplus in every batch, a
+    bias no error bar sees), while the hash decides which of the pair gets which."""
+    index = np.asarray(index)
+    return _murmur_top_bit(index >> 1) ^ (index & 1).astype(np.uint32)
+
+
+def _murmur_top_bit(index) -> np.ndarray:
+    """The top bit of MurmurHash3's 32-bit finalizer (every bit of the index mixed into it)."""
     h = np.asarray(index).astype(np.uint32)
     h ^= h >> np.uint32(16)
     h *= np.uint32(0x85EBCA6B)
