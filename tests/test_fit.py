@@ -276,6 +276,23 @@ def test_dimpled_recovery_from_a_spectrum_of_another_seed_and_mesh(dimpled):
     assert abs(r.best["scale"] - 1.0) < 3 * r.stderr[1] + 0.03
 
 
+def test_an_unweighted_dimpled_fit_warns_that_the_models_error_is_not_in_the_weights(dimpled):
+    """Without the data's stderr the model's covariance cannot enter the weights, and the
+    residuals' white scatter understates a mostly-common-scale error: the fit says so."""
+    from calidea_mi.fitting import FitQualityWarning
+    wl = dimpled.centers_nm
+    m = Measurement(wl, 0.05 + 0.2 * np.exp(-0.5 * ((wl - 560.0) / 20.0) ** 2), None, 15.0)
+    dimpled.measurements = [m]
+    with pytest.warns(FitQualityWarning, match="no stderr"):
+        fit(m, dimpled, free="scale")
+    weighted = Measurement(m.wavelength_nm, m.values, np.full(m.values.shape, 1e-3), 15.0)
+    dimpled.measurements = [weighted]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fit(weighted, dimpled, free="scale")
+    assert not any("no stderr" in str(w.message) for w in caught)
+
+
 def test_a_models_bins_are_the_measurements_bins():
     """A spectrometer's 5-nm bins centred at 382.5 ... 777.5 nm: the model's bins are the same
     (compared bin for bin, not bin means interpolated half a bin away)."""

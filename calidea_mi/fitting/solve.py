@@ -3,6 +3,7 @@ model's exact Jacobian, several starts, and a scan over the number of periods.""
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
@@ -11,7 +12,7 @@ from ..validate import ray_count, whole_number
 from .measurement import as_measurements
 from .models import FlatModel
 from .params import StackParameters
-from .result import FitResult
+from .result import FitQualityWarning, FitResult
 
 __all__ = ["fit", "least_squares_fit", "start_points", "model_error_factor", "MODEL_ERROR_ROUNDS", "MAX_STARTS",
            "MAX_PERIODS"]
@@ -111,6 +112,11 @@ def least_squares_fit(model, params: StackParameters, measurements, starts: int 
     sigma = np.concatenate([m.stderr for m in measurements]) if weighted else np.ones_like(data)
     obj = _Objective(model, params, data, sigma)
     U = model_error_factor(model, params, params.start) if weighted else None
+    if not weighted and getattr(model, "has_batches", False):
+        warnings.warn("the data carry no stderr, so the model's own Monte Carlo error (correlated across "
+                      "wavelengths, mostly a common scale) is not in the weights: the uncertainties, from the "
+                      "residuals' scatter, may be too small; give the data's stderr", FitQualityWarning,
+                      stacklevel=3)
     points = start_points(params, starts, seed=seed)
     for _ in range(MODEL_ERROR_ROUNDS if U is not None else 1):
         obj.set_model_error(U)
