@@ -16,7 +16,7 @@ from calidea_mi.optics import ConstantIndex, Layer, Stack
 from calidea_mi.optics.schema import PLUGIN_PROPERTIES, is_stack_property
 from calidea_mi.optics.cmath import DrComplex
 from calidea_mi.optics.drjit_backend import LOOP_LAYERS, polarized_channels, stack_response, stack_response_loop
-from calidea_mi.optics.table import CHANNELS, ResponseTable, cos_squared_minus, critical_ratio
+from calidea_mi.optics.table import CHANNELS, ResponseTable, critical_ratio, snell_cos_squared
 from calidea_mi.spectral import MITSUBA_RANGE_NM, mitsuba_wavelengths
 
 #: The plugins' own parameters (the stack's are :data:`calidea_mi.optics.schema.PLUGIN_PROPERTIES`):
@@ -486,12 +486,7 @@ class LayerResponse:
         """cos theta in the exterior of light hitting the back at ``cos_abs`` (Snell), and
         whether it is totally reflected there."""
         import drjit as dr
-        ratio = self.stack.substrate.n / self.stack.incident.n
-        if ratio > 1:
-            # 1 - ratio^2 (1 - cos^2), without float32's cancellation near the critical angle
-            cos2_ext = ratio * ratio * cos_squared_minus(cos_abs, np.sqrt(1.0 - 1.0 / (ratio * ratio)))
-        else:
-            cos2_ext = 1.0 - ratio * ratio * (1.0 - cos_abs * cos_abs)
+        cos2_ext = snell_cos_squared(cos_abs, self.stack.substrate.n, self.stack.incident.n)
         return dr.safe_sqrt(cos2_ext), cos2_ext <= 0
 
     def _reciprocal_values(self, wl, cos_abs, front):

@@ -48,7 +48,7 @@ from ..spectral import MITSUBA_RANGE_NM
 from .drjit_backend import LOOP_LAYERS
 from .stack import Stack
 
-__all__ = ["ResponseTable", "CriticalAxis", "conjugate_cos", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
+__all__ = ["ResponseTable", "CriticalAxis", "conjugate_cos", "snell_cos_squared", "critical_ratio", "cos_squared_minus", "CHANNELS", "TABLE_TOLERANCE", "grid_cell", "lerp"]
 
 CHANNELS = {
     "unpolarized": ("R", "T"),
@@ -209,11 +209,21 @@ def _channels_from_response(resp, mode: str) -> np.ndarray:
 EXACT_CHUNK = 2 ** 16
 
 
+def snell_cos_squared(cos_theta, n_from: float, n_to: float):
+    """cos^2 theta in the medium of index ``n_to`` of light at ``cos_theta`` in ``n_from``
+    (Snell; <= 0 beyond the critical angle), NumPy or Dr.Jit: the one owner of that map. From
+    the denser side through :func:`cos_squared_minus` (no float32 cancellation near the
+    critical angle)."""
+    ratio = n_from / n_to
+    if ratio > 1:
+        return ratio * ratio * cos_squared_minus(cos_theta, math.sqrt(1.0 - 1.0 / (ratio * ratio)))
+    return 1.0 - ratio * ratio * (1.0 - cos_theta * cos_theta)
+
+
 def conjugate_cos(stack: Stack, cos_theta):
     """cos theta in the substrate of light at ``cos_theta`` in the incident medium (Snell;
     non-dispersive media, the substrate denser)."""
-    ratio = stack.incident.n / stack.substrate.n
-    return np.sqrt(1.0 - ratio * ratio * (1.0 - np.square(cos_theta)))
+    return np.sqrt(snell_cos_squared(np.asarray(cos_theta), stack.incident.n, stack.substrate.n))
 
 
 def exact_channels(stack: Stack, wavelength_nm, cos_theta, mode: str) -> np.ndarray:
