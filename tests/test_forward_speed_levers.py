@@ -101,6 +101,7 @@ def test_event_and_optics_kernels_compile_once_whatever_the_chunk(paper_cell):
         finally:
             dr.set_flag(dr.JitFlag.KernelHistory, False)
 
-    first = hashes(2 ** 15, 1)
+    hashes(2 ** 15, 1)        # warm-up: builds and caches the table, whatever earlier tests left
+    first = hashes(2 ** 15, 3)
     assert len(first) >= 3                        # the event kernels, the two-bounce group
     assert hashes(2 ** 14 + 77, 2) <= first

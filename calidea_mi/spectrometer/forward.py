@@ -329,6 +329,8 @@ class ForwardEngine:
         seed = whole_number("seed", seed, 0)
         per_batch = rays // batches
         t0 = time.perf_counter()
+        import drjit as dr
+        dr.eval()          # the caller's pending work must not merge into (and re-key) the engine's kernels
         results, ledger, partial = [], PowerLedger(), False
         bar = _progress_bar(progress, per_batch * batches)
         n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
