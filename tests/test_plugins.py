@@ -52,17 +52,23 @@ def test_zero_layers_reproduce_dielectric_mueller_matrices(back, mode):
     with mitsuba_variant("llvm_ad_spectral_polarized") as mi:
         ours = mi.load_dict({"type": "multilayer", "int_ior": 1.5, "ext_ior": 1.0, "method": "exact"})
         ref = mi.load_dict({"type": "dielectric", "int_ior": 1.5, "ext_ior": 1.0})
-        ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
-        theta = np.linspace(0.05, 1.5, 16)
-        si = _si(mi, theta, back)
-        for s1 in (0.01, 0.99):
-            bs1, M1 = ours.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
-            bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
-            np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
-            for i in range(4):
-                for j in range(4):
-                    np.testing.assert_allclose(_arr(M1[i][j]), _arr(M2[i][j]), atol=3e-5,
-                                               err_msg=f"Mueller entry {i}{j}, s1={s1}")
+        _assert_same_mueller_samples(mi, ours, ref, mode, back, atol=3e-5)
+
+
+def _assert_same_mueller_samples(mi, ours, ref, mode, back, atol, times_pdf=False):
+    """``ours`` and ``ref`` sample the same directions and Mueller matrices (weights, or with
+    ``times_pdf`` weight x pdf: the BSDF values) at 16 angles, for either lobe's choice."""
+    ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
+    si = _si(mi, np.linspace(0.05, 1.5, 16), back)
+    for s1 in (0.01, 0.99):
+        bs1, M1 = ours.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
+        bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
+        np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
+        p1, p2 = (_arr(bs1.pdf), _arr(bs2.pdf)) if times_pdf else (1.0, 1.0)
+        for i in range(4):
+            for j in range(4):
+                np.testing.assert_allclose(_arr(M1[i][j]) * p1, _arr(M2[i][j]) * p2, atol=atol,
+                                           err_msg=f"{mode} back={back} s1={s1} M{i}{j}")
 
 
 def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides():
@@ -74,19 +80,9 @@ def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides()
         ours = mi.load_dict({"type": "multilayer", "int_ior": 1.5, "ext_ior": 1.0, "method": "table"})
         assert ours.response.back_by_reciprocity and ours.response.tables[0].mode == "reciprocal"
         ref = mi.load_dict({"type": "dielectric", "int_ior": 1.5, "ext_ior": 1.0})
-        theta = np.linspace(0.05, 1.5, 16)
         for mode in ("Radiance", "Importance"):
-            ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
             for back in (False, True):
-                si = _si(mi, theta, back)
-                for s1 in (0.01, 0.99):
-                    bs1, M1 = ours.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
-                    bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
-                    np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
-                    for i in range(4):
-                        for j in range(4):
-                            np.testing.assert_allclose(_arr(M1[i][j]) * _arr(bs1.pdf), _arr(M2[i][j]) * _arr(bs2.pdf),
-                                                       atol=1e-4 * 1.5 ** 2, err_msg=f"{mode} back={back} M{i}{j}")
+                _assert_same_mueller_samples(mi, ours, ref, mode, back, atol=1e-4 * 1.5 ** 2, times_pdf=True)
 
 
 @pytest.mark.parametrize("method", ["exact", "table"])
