@@ -45,8 +45,8 @@ class PathOptics:
     analyzer_deg : float or None
     node_split : {1, 2}
         2: each multi-bounce path is evaluated at one of the two (equal-weight) nodes of every
-        bin (by its source ray's number, alternating from bin to bin), weighted 2 (unbiased:
-        half the work, a little noise where the two nodes differ).
+        bin (by a hash of its source ray's number, :func:`node_parity`; alternating from bin to
+        bin), weighted 2 (unbiased: half the work, a little noise where the two nodes differ).
     max_bounces : int
         The engine's longest path (the unrolled hits of the longest group).
     """
