@@ -444,9 +444,9 @@ class LayerResponse:
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
             return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False))
         if self.active_method == "table" and self.tables[side] is not None:
-            values = self._table_values(self.tables[side], wl, cos_abs)
+            values = lambda: self._table_values(self.tables[side], wl, cos_abs)  # noqa: E731
             if side == 0 or self.back_exact_below == 0.0:
-                return values
+                return values()
             tir = cos_abs < self.back_exact_below              # total reflection: exact there
             return self._exact_where(tir if mask is None else tir & mask, side, wl, cos_abs, values)
         return self._exact_where(mask, side, wl, cos_abs, None)
@@ -462,25 +462,29 @@ class LayerResponse:
         ch = polarized_channels(resp)
         return [as_value(ch[name]) for name in CHANNELS["polarized"]]
 
-    def _exact_where(self, mask, side: int, wl, cos_abs, otherwise):
-        """The exact channels on the lanes of ``mask``, ``otherwise`` (None: zeros) elsewhere: a
+    def _exact_where(self, mask, side: int, wl, cos_abs, otherwise, channels=None):
+        """The exact channels (indices ``channels``, default all) on the lanes of ``mask``,
+        ``otherwise()`` (a function giving them elsewhere; None: zeros) on the others: a
         symbolic ``if``, so that the recursion costs nothing in packets of lanes that need none
-        (plain evaluation in scalar variants, while gradients are enabled, or without a mask)."""
+        (plain evaluation in scalar variants, while gradients are enabled, or without a mask;
+        there, without ``otherwise``, on all lanes). ``otherwise`` is called
+        after the ``if``: values live across it cost even when it is not taken (spills around
+        the recursion's loop; measured ~8 % of a polarized render)."""
         import drjit as dr
         grads = any(dr.grad_enabled(v) for _, v in self._traversed())
+        picked = range(len(CHANNELS[self.mode])) if channels is None else channels
+        compute = lambda w, c: tuple(self._exact_channels(side, w, c)[k] for k in picked)  # noqa: E731
         if mask is None or self.scalar or grads:
-            exact = self._exact_channels(side, wl, cos_abs)
+            exact = compute(wl, cos_abs)
             if otherwise is None or mask is None:
-                return exact
-            return [dr.select(mask, a, b) for a, b in zip(exact, otherwise)]
+                return list(exact)             # (the callers select the masked lanes themselves)
+            return [dr.select(mask, a, b) for a, b in zip(exact, otherwise())]
         U = self.mi.UnpolarizedSpectrum
-        n_ch = len(CHANNELS[self.mode])
+        zeros = tuple(dr.zeros(U, dr.width(cos_abs)) for _ in picked)
+        exact = dr.if_stmt((wl, cos_abs), mask, compute, lambda w, c: zeros, label="calidea_mi.exact_side")
         if otherwise is None:
-            otherwise = [dr.zeros(U, dr.width(cos_abs)) for _ in range(n_ch)]
-        out = dr.if_stmt((wl, cos_abs, *otherwise), mask,
-                         lambda w, c, *_: tuple(self._exact_channels(side, w, c)),
-                         lambda w, c, *rest: tuple(rest), label="calidea_mi.exact_side")
-        return list(out)
+            return list(exact)
+        return [dr.select(mask, a, b) for a, b in zip(exact, otherwise())]
 
     def _cos_outside(self, cos_abs):
         """cos theta in the exterior of light hitting the back at ``cos_abs`` (Snell), and
@@ -502,10 +506,16 @@ class LayerResponse:
             T = self.tables[0].lookup_drjit(wl, at, channels=(1,))[0]
             T = dr.select(front | ~tir, T, 0.0)
             return [U(1.0 - T), U(T)]
+        total = ~front & tir
+        # lossless layers beyond the critical angle: R_s = R_p = 1, T = 0; r_s* r_p exactly
+        exact_re, exact_im = self._exact_where(total, 1, wl, cos_abs, None, channels=(2, 3))
         R_s, R_p, rr_re, rr_im, tt_re, tt_im, rrb_re, rrb_im = self.tables[0].lookup_drjit(wl, at)
-        values = [U(R_s), U(R_p), U(dr.select(front, rr_re, rrb_re)), U(dr.select(front, rr_im, rrb_im)),
-                  U(1.0 - R_s), U(1.0 - R_p), U(tt_re), U(tt_im)]
-        return self._exact_where(~front & tir, 1, wl, cos_abs, values)
+        one, zero = U(1.0), U(0.0)
+        return [dr.select(total, one, U(R_s)), dr.select(total, one, U(R_p)),
+                dr.select(total, exact_re, U(dr.select(front, rr_re, rrb_re))),
+                dr.select(total, exact_im, U(dr.select(front, rr_im, rrb_im))),
+                dr.select(total, zero, U(1.0 - R_s)), dr.select(total, zero, U(1.0 - R_p)),
+                dr.select(total, zero, U(tt_re)), dr.select(total, zero, U(tt_im))]
 
     def _both_sides_table(self, wl, cos_abs, front):
         """Both sides' channels from one table lookup per hit (None where a side has no
@@ -518,9 +528,9 @@ class LayerResponse:
         if self.joined is None:
             return None
         side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))
-        values = self._table_values(self.joined, wl, cos_abs, side)
+        values = lambda: self._table_values(self.joined, wl, cos_abs, side)  # noqa: E731
         if self.back_exact_below == 0.0:
-            return values
+            return values()
         tir = ~front & (cos_abs < self.back_exact_below)
         return self._exact_where(tir, 1, wl, cos_abs, values)
 
