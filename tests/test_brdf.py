@@ -326,12 +326,12 @@ def test_brdf_refuses_bins_whose_spectra_would_not_fit_in_memory(monkeypatch):
     ones (0.8 GiB)."""
     import importlib
     module = importlib.import_module("calidea_mi.multiscale.brdf")
-    forward = importlib.import_module("calidea_mi.spectrometer.forward")
+    resources = importlib.import_module("calidea_mi.resources")
     monkeypatch.setattr(module, "_measure", lambda *a, **k: pytest.fail("work started"))
     with pytest.raises(ValueError, match=r"theta_step_deg 0.25 and phi_step_deg 0.25 with bin_width_nm 1 give "
                                          r"518401 outgoing bins x 800 wavelength nodes"):
         brdf(rays=2 ** 10, theta_step_deg=0.25, phi_step_deg=0.25, bin_width_nm=1.0)
-    monkeypatch.setattr(forward, "_memory_bytes", lambda: 2.0 ** 30)
+    monkeypatch.setattr(resources, "physical_memory_bytes", lambda: 2 ** 30)
     with pytest.raises(ValueError, match="of this machine's 1 GiB"):
         module.check_memory(BrdfSetup(theta_step_deg=1.0, phi_step_deg=1.0), 8)
     module.check_memory(BrdfSetup(), 8)

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from .. import resources
 from ..validate import finite_number, ray_count, whole_number
 
 #: most points of a printed grid (--wavelength-range, --incidence-range)
@@ -55,19 +55,10 @@ def rays(value, flag: str = "--rays") -> int:
         raise ValueError(str(e).replace("different seeds", "different --seed")) from None
 
 
-def available_memory_bytes() -> int:
-    """Memory the system can give now (MemAvailable; physical memory where that is unknown)."""
-    with contextlib.suppress(OSError, ValueError):
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-
-
 def check_memory(what: str, nbytes: float) -> None:
     """Refuse work whose estimated memory ``nbytes`` exceeds 80 % of the available memory;
     ``what`` names the flags and values that ask for it."""
-    free = available_memory_bytes()
+    free = resources.available_memory_bytes()
     if nbytes > 0.8 * free:
         raise ValueError(f"{what} needs about {_gib(nbytes)} of memory, more than the "
                          f"{_gib(free)} available; ask for less")

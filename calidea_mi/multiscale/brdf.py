@@ -168,11 +168,11 @@ def check_memory(setup: BrdfSetup, batches: int) -> None:
     direction bins x wavelength nodes, float64) would not fit in 80 % of this machine's memory.
     Measured peaks (2^14 rays, 8 batches, 5 nm): 0.8 GiB at 2-deg bins, 2.3 GiB at 1 deg; the
     estimate, one copy x (batches / 2 + 2), is above both (0.9 and 4.0 GiB)."""
-    from ..spectrometer.forward import _memory_bytes
+    from .. import resources
     n_dir = len(setup.directions) + 1                    # + the goniometer's "missed" bin
     n_nodes = 2 * len(setup.spectral_bins())             # two Gauss-Legendre nodes per bin
     need = 8.0 * 4 * n_dir * n_nodes * (batches / 2 + 2)
-    have = _memory_bytes()
+    have = resources.physical_memory_bytes()
     if need > 0.8 * have:
         raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "
                          f"bin_width_nm {setup.bin_width_nm:g} give {n_dir} outgoing bins x {n_nodes} wavelength "
