@@ -51,14 +51,30 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the full traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
+    #: command name -> its parser (:func:`parse`: it reports the command's unknown options)
+    parser.commands = {}
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(f"calidea_mi.commands.{module_name}")
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        p = parser.commands[name] = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the full traceback of an error instead of one line")
         p.set_defaults(_run=module.run)
     return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``argv`` parsed by :func:`build_parser`'s ``parser``; arguments no parser knows are
+    refused by the command's own parser (``calidea spectrum: error: unrecognized arguments:
+    --bogus 1``, exit status 2), not by the top level's (which named no command), unless they
+    come before the command."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        before = argv[:argv.index(args.command)] if args.command in argv else []
+        owner = parser if any(u in before for u in unknown) else parser.commands[args.command]
+        owner.error(f"unrecognized arguments: {' '.join(unknown)}")
+    return args
 
 
 def one_line(error: BaseException) -> str:
@@ -105,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``calidea`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parse(parser, argv)
     except SystemExit as e:  # -h, or a usage error already printed on one line
         return int(e.code or 0)
     name = f"calidea {args.command}"
