@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calidea_mi import files
+from calidea_mi import files, resources
 from calidea_mi.cli import main
 from calidea_mi.commands import _common
 from calidea_mi.spectrometer.spectrum import MeasuredSpectrum
@@ -231,7 +231,7 @@ def test_render_takes_mitsubas_flags(tmp_path, capsys):
 @pytest.fixture
 def small_memory(monkeypatch):
     """8 GiB available, whatever the machine has (memory refusals must not depend on it)."""
-    monkeypatch.setattr(_common, "available_memory_bytes", lambda: 8 * 2 ** 30)
+    monkeypatch.setattr(resources, "available_memory_bytes", lambda: 8 * 2 ** 30)
 
 
 BAD = [  # (argv, words the one-line error must contain)
@@ -332,6 +332,33 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
 
 def _must_not_run(*args, **kwargs):
     raise AssertionError("rendered before the outputs were checked")
+
+
+@pytest.mark.parametrize("command", ["spectrum", "stack", "brdf"])
+def test_unknown_options_are_refused_by_their_command(command, capsys):
+    """``calidea spectrum --bogus 1`` said ``calidea: error: unrecognized arguments``, naming no
+    command; an unknown option before the command is still the top level's."""
+    assert main([command, "--bogus", "1"]) == 2
+    err = one_error_line(capsys, command)
+    assert "unrecognized arguments: --bogus 1" in err and f"calidea {command} -h" in err
+    assert main(["--bogus", command]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("calidea: error: unrecognized arguments: --bogus"), err
+
+
+def test_a_table_too_large_for_the_memory_names_the_bin_flag(monkeypatch, tmp_path, capsys):
+    """The forward engine's refusal of a response table over a quarter of the memory names the
+    --bin-nm the user chose (a 1-GiB machine, 0.5-nm bins: 0.8 GiB of table); nothing written."""
+    from collections import OrderedDict
+    from calidea_mi.spectrometer import forward
+    monkeypatch.setattr(resources, "physical_memory_bytes", lambda: 2 ** 30)
+    monkeypatch.setattr(forward, "_TABLE_CACHE", OrderedDict())
+    out = tmp_path / "s.csv"
+    assert main(["spectrum", "--flat", "--bin-nm", "0.5", "--rays", "4096", "--batches", "2", "--quiet",
+                 "--out", str(out)]) == 2
+    err = one_error_line(capsys, "spectrum")
+    assert "--bin-nm 0.5 gives 800 bins" in err and "(a larger --bin-nm)" in err, err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_second_writer_of_an_output_is_refused(tmp_path, capsys):

@@ -10,6 +10,7 @@ distant sensor's radiance is then the fraction of the source's power that reache
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Mapping
 
 import numpy as np
@@ -75,10 +76,11 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
     variant is active again on return (:func:`calidea_mi.variants.use_variant`).
     """
-    from ..validate import whole_number
+    from ..validate import boolean, whole_number
     from ..variants import use_variant
     check_spectral_variant(variant)
     seed = whole_number("seed", seed, 0)
+    components = boolean("components", components)
     if batches < 1 or spp < 1:
         raise ValueError(f"spp and batches must be >= 1, got spp={spp}, batches={batches}")
     t0 = time.perf_counter()
@@ -145,7 +147,6 @@ def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str 
     recursion per sample: for one flat BSDF that is faster than building a response table
     and free of its interpolation error (2e-5 in R, 0.2 % relative where R is 0.01).
     """
-    from ..scenes import multilayer_bsdf
     from ..variants import use_variant
     check_spectral_variant(variant)
     source = Source(incidence_deg=incidence_deg, radius_um=200.0, distance_um=1e5)
@@ -153,7 +154,33 @@ def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str 
                         bins=SpectralBins.uniform(*wavelength_range_nm, bin_width_nm))
     with use_variant(variant) as mi:
         sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5 * size_um),
-                             "bsdf": multilayer_bsdf(stack, transmission=False, method=method)}}
+                             "bsdf": _flat_bsdf(mi, stack, method)}}
         result = reciprocal_spectrum(sample, source, detector, spp=spp, batches=batches, variant=variant,
                                      seed=seed, max_depth=3, sampler="ldsampler")
     return result.wavelength_nm, result.values
+
+
+#: loaded BSDFs of :func:`flat_spectrum` kept per (variant, stack, method): a ``method="table"``
+#: BSDF builds its response table when it is loaded (~1.3 s for the paper's stack), and an
+#: angle sweep would rebuild the same table at every angle. Bounded: each holds its tables.
+FLAT_BSDF_CACHE_SIZE = 4
+_FLAT_BSDFS: "OrderedDict[tuple, object]" = OrderedDict()
+
+
+def _flat_bsdf(mi, stack, method: str):
+    """The ``multilayer`` BSDF of ``flat_spectrum`` (no transmitted lobe), loaded once per
+    (variant, stack JSON, method) and then shared (a scene only reads it); a dict (loaded
+    with the scene) for a stack without a JSON form."""
+    from ..scenes import multilayer_bsdf
+    spec = multilayer_bsdf(stack, transmission=False, method=method)
+    try:
+        key = (mi.variant(), stack.to_json(indent=None), str(method))
+    except (AttributeError, NotImplementedError, TypeError, ValueError):
+        return spec
+    bsdf = _FLAT_BSDFS.get(key)
+    if bsdf is None:
+        bsdf = _FLAT_BSDFS[key] = mi.load_dict(spec)
+        while len(_FLAT_BSDFS) > FLAT_BSDF_CACHE_SIZE:
+            _FLAT_BSDFS.popitem(last=False)
+    _FLAT_BSDFS.move_to_end(key)
+    return bsdf
