@@ -8,7 +8,9 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["finite_number", "whole_number", "one_of", "ray_count", "MAX_RAYS"]
+import numpy as np
+
+__all__ = ["finite_number", "whole_number", "one_of", "ray_count", "boolean", "MAX_RAYS"]
 
 #: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
 #: machine at 1.2e5 rays/s. A larger job is several runs with different seeds.
@@ -61,3 +63,11 @@ def one_of(name: str, value, allowed) -> object:
     if value not in tuple(allowed):
         raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
     return value
+
+
+def boolean(name: str, value) -> bool:
+    """``value`` if it is True or False (a NumPy bool too), refusing anything else with a
+    ``TypeError``: ``flat="no"`` or ``progress=1`` would otherwise be read by its truth."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise TypeError(f"{name} must be True or False, got {value!r}")

@@ -120,6 +120,25 @@ def test_bad_run_arguments_are_refused(jit):
             eng.run(**{"rays": 64, "batches": 2, **kw})
 
 
+def test_a_table_too_large_for_the_memory_names_the_bin_width(jit, monkeypatch):
+    """On a 1-GiB machine, 0.5-nm bins over 380-780 nm (800 bins, 2 x 800 wavelength nodes x
+    2048 cos samples, 8 float64 channels, x 2 sides: 0.8 GiB) are refused before the table is
+    built, in one line naming the bin width the user chose and the parameter to change; 5-nm
+    bins (0.08 GiB) are built."""
+    from collections import OrderedDict
+    from calidea_mi import resources
+    from calidea_mi.spectrometer import forward
+    monkeypatch.setattr(resources, "physical_memory_bytes", lambda: 2 ** 30)
+    monkeypatch.setattr(forward, "_TABLE_CACHE", OrderedDict())          # no table built before
+    with pytest.raises(ValueError) as info:
+        measure(15.0, flat=True, bin_width_nm=0.5, rays=4096, batches=2)
+    msg = str(info.value)
+    assert "\n" not in msg and "bin_width_nm 0.5 gives 800 bins" in msg and "1600 wavelength nodes" in msg
+    assert "use wider bins (a larger bin_width_nm)" in msg
+    assert "1.0 GiB" in msg      # the machine's memory it was compared with
+    ForwardEngine(ForwardSample.flat(cm.Stack.paper()), Source(), Detector(bins=SpectralBins.uniform(380, 780, 5)))
+
+
 def test_triangles_zero_is_refused(jit):
     with pytest.raises(ValueError, match="triangles_per_cell"):
         measure(15.0, triangles_per_cell=0, rays=64, batches=2)

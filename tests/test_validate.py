@@ -2,6 +2,7 @@
 value, before anything large is allocated."""
 from __future__ import annotations
 
+import re
 import tracemalloc
 
 import pytest
@@ -84,3 +85,38 @@ def test_too_many_outgoing_bins_are_a_value_error_not_a_drjit_failure():
                                          r"bins; at most 1048576"):
         HemisphereBins(1e-9, 2.0)
     assert len(HemisphereBins(90.0 / 1024, 360.0 / 1024)) == MAX_OUTGOING_BINS  # the limit itself
+
+
+def test_boolean_takes_bools_only():
+    import numpy as np
+    from calidea_mi.validate import boolean
+
+    assert boolean("flat", True) is True and boolean("flat", np.bool_(False)) is False
+    for bad in ("yes", "no", "False", 1, 0, None, 1.0, [True]):
+        with pytest.raises(TypeError, match=rf"^flat must be True or False, got {re.escape(repr(bad))}$"):
+            boolean("flat", bad)
+
+
+@pytest.mark.parametrize("name,kwargs", [
+    ("flat", {}), ("progress", {}),                                       # measure's own
+    ("transmission", {"flat": True}), ("flat_control", {"flat": True}),    # the forward engine's
+    ("stratify", {"flat": True}), ("split_nodes", {"flat": True}),
+    ("components", {"flat": True, "engine": "reciprocal"}),                # the reciprocal engine's
+])
+def test_measure_refuses_non_bool_flags_before_any_work(name, kwargs, monkeypatch, jit):
+    """measure(flat="no") measured the flat stack ("no" is truthy): every boolean keyword of
+    measure and of the engine options it passes on is refused in one line naming it and the
+    value, before a ray is traced or a scene rendered."""
+    import mitsuba as mi
+    import calidea_mi as cm
+    from calidea_mi.spectrometer.forward import ForwardEngine
+
+    def work(*args, **kw):
+        raise AssertionError("the measurement started")
+
+    monkeypatch.setattr(ForwardEngine, "_build_table", work)
+    monkeypatch.setattr(mi, "render", work)
+    for bad in ("no", 1):
+        with pytest.raises(TypeError) as info:
+            cm.measure(15.0, rays=4096, batches=2, preset="paper", **{**kwargs, name: bad})
+        assert str(info.value) == f"{name} must be True or False, got {bad!r}"

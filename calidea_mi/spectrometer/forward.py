@@ -25,7 +25,6 @@ source power) before it returns; truncations larger than the error bars are repo
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 import warnings
@@ -34,8 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import resources
 from ..optics.table import TABLE_TOLERANCE, ResponseTable
-from ..validate import finite_number, one_of, ray_count, whole_number
+from ..validate import boolean, finite_number, one_of, ray_count, whole_number
 from .detection import DetectorFrame
 from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
@@ -165,6 +165,10 @@ class ForwardEngine:
         self.chunk_rays = whole_number("chunk_rays", chunk_rays, 1)
         self.table_bound = finite_number("table_bound", table_bound, 0.0, strict_min=True)
         whole_number("cos_samples", cos_samples, 2)
+        if transmission is not None:
+            transmission = boolean("transmission", transmission)
+        flat_control, stratify = boolean("flat_control", flat_control), boolean("stratify", stratify)
+        split_nodes, progress = boolean("split_nodes", split_nodes), boolean("progress", progress)
         self.mi = mi
         self.sample, self.source, self.detector = sample, source, detector
         lossless = all(s.substrate.is_constant() and s.substrate.k == 0 for s in sample.stacks)
@@ -230,10 +234,9 @@ class ForwardEngine:
         n_layers = max(len(s.layers) for s in stacks)
         points = len(stacks) * len(self.nodes) * cos_samples
         need = points * 8 * 8 * 2
-        if need > _memory_bytes() / 4:
-            raise ValueError(f"the response table ({len(stacks)} stacks x {len(self.nodes)} wavelength nodes x "
-                             f"{cos_samples} cos samples) needs {need / 2 ** 30:.1f} GiB: use wider bins or "
-                             f"fewer cos_samples")
+        have = resources.physical_memory_bytes()
+        if need > have / 4:
+            raise ValueError(self._table_too_large(len(stacks), cos_samples, need, have))
         if progress and points * max(n_layers, 1) > 2e8:
             print(f"forward: building the response table ({len(stacks)} stacks x {len(self.nodes)} nodes x "
                   f"{cos_samples} cos x {n_layers} layers)...", file=sys.stderr, flush=True)
@@ -261,6 +264,17 @@ class ForwardEngine:
             mean = table.exact(t, sub[:, None], coarse[None, :]).mean(axis=0)          # (256, 8)
             self.band.values[t, 0] = np.stack([np.interp(table.cos_theta, coarse, mean[:, c])
                                                for c in range(mean.shape[1])], axis=-1)
+
+    def _table_too_large(self, n_stacks: int, cos_samples: int, need: float, have: float) -> str:
+        """The refusal of a response table over a quarter of the memory, naming the detector's
+        bin width the user chose (``bin_width_nm``: the CLI shows its ``--bin-nm``)."""
+        widths = self.detector.bins.widths_nm
+        lo, hi = float(np.min(widths)), float(np.max(widths))
+        width = f"bin_width_nm {lo:g}" if math.isclose(lo, hi, rel_tol=1e-9) else f"bins {lo:g}-{hi:g} nm wide"
+        return (f"the response table needs {need / 2 ** 30:.1f} GiB, more than a quarter of this machine's "
+                f"{have / 2 ** 30:.1f} GiB: {width} gives {len(widths)} bins x {self.per_bin} wavelengths_per_bin "
+                f"= {len(self.nodes)} wavelength nodes, x {cos_samples} cos_samples, in {n_stacks} (stack, side) "
+                f"tables; use wider bins (a larger bin_width_nm), fewer wavelengths_per_bin or fewer cos_samples")
 
     def _plan_table(self, stacks, cos_samples: int, max_bytes: float = 2 ** 28, max_work: float = 2e8):
         """cos nodes that let every stack meet the bound (pilot estimate, error ~ spacing^2)
@@ -327,6 +341,7 @@ class ForwardEngine:
         batches = whole_number("batches", batches, 1)
         rays = ray_count("rays", rays, batches)
         seed = whole_number("seed", seed, 0)
+        progress = boolean("progress", progress)
         per_batch = rays // batches
         t0 = time.perf_counter()
         import drjit as dr
@@ -474,13 +489,6 @@ def _fringes_need(stack, nodes_nm, bound: float) -> float:
                      for l in stack.layers)
     fringes = 2.0 * optical_nm / float(np.min(nodes_nm))
     return fringes * math.pi / math.sqrt(8.0 * bound)
-
-
-def _memory_bytes() -> float:
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
-        return 8.0 * 2 ** 30
 
 
 def _progress_bar(enabled: bool, total: int):

@@ -6,7 +6,7 @@ from ..optics import Stack
 from .forward import ForwardEngine
 from .reciprocal import reciprocal_spectrum
 from .sample import ForwardSample
-from ..validate import whole_number
+from ..validate import boolean, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
@@ -42,6 +42,7 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
     from ..geometry import DimpleLattice
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    flat, progress = boolean("flat", flat), boolean("progress", progress)
     stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")

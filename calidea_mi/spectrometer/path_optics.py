@@ -19,7 +19,7 @@ import numpy as np
 
 from ..jit_arrays import to_jit
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
-from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat
+from .tree import FLAG_BACK, FLAG_TRANS, NO_RECORD, RayTree, concat, split_lanes
 
 __all__ = ["PathOptics", "fast_exact_channels"]
 
@@ -296,7 +296,7 @@ class PathOptics:
         chunk = max(1, min(n_slots, self.chunk_elems // M))
         for start in range(0, n_slots, chunk):
             C = min(chunk, n_slots - start)
-            slot, leaf = _lane_split(mi, dr.arange(U, C * M), M)
+            slot, leaf = split_lanes(mi, dr.arange(U, C * M), M)
             # which node of the bin: counted from the first slot of all (not of this chunk), as
             # the exact records' nodes are (_ExactRecords.values)
             side = (dr.gather(U, parity, leaf) + dr.opaque(U, start) + slot) & 1 if P > 1 else None
@@ -386,15 +386,6 @@ def _murmur_top_bit(index) -> np.ndarray:
     h *= np.uint32(0xC2B2AE35)
     h ^= h >> np.uint32(16)
     return h >> np.uint32(31)
-
-
-def _lane_split(mi, idx, m: int):
-    """(idx // m, idx % m) with ``m`` opaque and no integer division (LLVM has no vector one):
-    the quotient from (idx + 1/2) / m in float64, exact for idx < 2^32."""
-    import drjit as dr
-    U = mi.UInt32
-    q = U(dr.floor((mi.Float64(idx) + 0.5) * dr.opaque(mi.Float64, 1.0 / m)))
-    return q, idx - q * dr.opaque(U, m)
 
 
 def fast_exact_channels(stack, wavelength_nm, cos_theta):

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..jit_arrays import aligned
 from ..optics.polarization import rotation_cos_sin
+from ..optics.table import snell_cos_squared
 from .detection import DetectorFrame
 
 __all__ = ["RayFront", "BounceRecords", "Leaves", "RayTree", "PowerLedger", "TreeTracer",
@@ -150,14 +151,30 @@ class RayTree:
     index: np.ndarray | None = None
 
 
-def _segment(mi, lane, n, segments: int):
-    """(segment, index in it) of lanes over ``segments`` back-to-back arrays of ``n`` rays
-    (no integer division: LLVM has no vector one, and a scalarised one cost 60 ns a lane)."""
+def split_lanes(mi, lane, n: int):
+    """(lane // n, lane % n): which of back-to-back arrays of ``n`` entries each ``lane``
+    (``mi.UInt32``) falls in, and its index there, with ``n`` opaque (one kernel whatever ``n``)
+    and no integer division (LLVM has no vector one, and a scalarised one cost 60 ns a lane):
+    the quotient is floor((lane + 1/2) / n) in float64, exact for lane < 2^32 (its error,
+    < 2^-20 / n, is below the 1 / (2 n) that separates (lane + 1/2) / n from an integer)."""
     import drjit as dr
-    seg = mi.UInt32(0)
-    for k in range(1, segments):
-        seg += dr.select(lane >= n * k, mi.UInt32(1), mi.UInt32(0))
-    return seg, lane - seg * n
+    U = mi.UInt32
+    q = U(dr.floor((mi.Float64(lane) + 0.5) * dr.opaque(mi.Float64, 1.0 / n)))
+    return q, lane - q * dr.opaque(U, n)
+
+
+def refracted_cos_squared(eta, stack_id, back, cos_abs):
+    """cos^2 of the refracted angle of hits at ``cos_abs`` on stack ``stack_id`` (``eta``: its
+    (exterior, substrate) indices), from the substrate where ``back``: Snell's
+    :func:`~calidea_mi.optics.table.snell_cos_squared` per stack and side (<= 0 beyond the
+    critical angle; from the denser side free of float32 cancellation near it)."""
+    import drjit as dr
+    out = None
+    for i, (n_ext, n_sub) in enumerate(eta):
+        here = dr.select(back, snell_cos_squared(cos_abs, float(n_sub), float(n_ext)),
+                         snell_cos_squared(cos_abs, float(n_ext), float(n_sub)))
+        out = here if out is None else dr.select(stack_id == i, here, out)
+    return out
 
 
 def _collect(mi, cls, parts: dict):
@@ -323,10 +340,10 @@ class TreeTracer:
             n_ext = self._per_stack(h["stack_id"], [e[0] for e in self.eta])
             n_sub = self._per_stack(h["stack_id"], [e[1] for e in self.eta])
             eta = dr.select(h["back"], n_sub / n_ext, n_ext / n_sub)
-            sin2_t = eta * eta * (1 - h["cos_abs"] * h["cos_abs"])
-            cos_t = dr.safe_sqrt(1 - sin2_t)
+            cos2_t = refracted_cos_squared(self.eta, h["stack_id"], h["back"], h["cos_abs"])
+            cos_t = dr.safe_sqrt(cos2_t)
             d_t = dr.normalize(eta * f.d + (eta * h["cos_abs"] - cos_t) * h["n_f"])
-            h["T"] = dr.select(sin2_t < 1, T, 0.0)
+            h["T"] = dr.select(cos2_t > 0, T, 0.0)              # none beyond the critical angle
             int_t = f.intensity * h["T"]
             out.append((h["bounce"] & (int_t >= self.collapse), d_t, int_t, h["flags"] | FLAG_TRANS,
                         h["p"] - h["eps"] * h["n_f"]))
@@ -354,9 +371,8 @@ class TreeTracer:
         if o_wrap is not None:
             segs.append((wrap, o_wrap, f.d, f.intensity))
         n = dr.width(f.root)
-        N = dr.opaque(U, n)
         lane = dr.arange(U, len(segs) * n)
-        seg, i = _segment(mi, lane, N, len(segs))
+        seg, i = split_lanes(mi, lane, n)
         mask = dr.gather(mi.Bool, segs[0][0], i)
         for k in range(1, len(segs)):
             mask = dr.select(seg == k, dr.gather(mi.Bool, segs[k][0], i), mask)
@@ -365,7 +381,7 @@ class TreeTracer:
         if m == 0:
             return None
         n_split = m - (n_wrap if o_wrap is not None else 0)          # successors (new records)
-        seg, src = _segment(mi, sel, N, len(segs))
+        seg, src = split_lanes(mi, sel, n)
         split = seg < len(branches)
 
         def pick(k):       # field k (1: origin, 2: direction, 3: intensity) of each lane's segment
@@ -384,7 +400,7 @@ class TreeTracer:
                        k=_take(mi, f.k, src) + dr.select(split, U(1), U(0)), intensity=pick(3))
         if n_split:
             r = dr.gather(U, sel, dr.arange(U, n_split))
-            rs, rsrc = _segment(mi, r, N, len(segs))
+            rs, rsrc = split_lanes(mi, r, n)
             trans = dr.select(rs == 1, U(FLAG_TRANS), U(0))
             for key, v in (("cos", _take(mi, h["cos_abs"], rsrc)), ("flags", _take(mi, h["flags"], rsrc) | trans),
                            ("c2", _take(mi, h["c2"], rsrc)), ("s2", _take(mi, h["s2"], rsrc)),
