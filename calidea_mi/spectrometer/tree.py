@@ -25,7 +25,7 @@ from ..optics.table import snell_cos_squared
 from .detection import DetectorFrame
 
 __all__ = ["RayFront", "BounceRecords", "Leaves", "RayTree", "PowerLedger", "TreeTracer",
-           "FLAG_BACK", "FLAG_TRANS", "NO_RECORD", "LOSSES"]
+           "split_lanes", "refracted_cos_squared", "FLAG_BACK", "FLAG_TRANS", "NO_RECORD", "LOSSES"]
 
 FLAG_BACK = 1      # hit from inside the substrate
 FLAG_TRANS = 2     # refracted (transmission branch)
