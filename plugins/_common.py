@@ -6,7 +6,6 @@ Nothing here does optics: the numbers come from :mod:`calidea_mi.optics`.
 """
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
@@ -165,7 +164,8 @@ def setup_bytes(stack: Stack, method: str, step_nm: float, cos_samples: int, mod
 
 def memory_budget() -> float:
     """A quarter of the machine's physical memory [bytes]: the most one BSDF's set-up may take."""
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 4
+    from calidea_mi import resources
+    return resources.physical_memory_bytes() / 4
 
 
 def check_setup_memory(plugin: str, stack: Stack, method: str, step_nm: float, cos_samples: int,
