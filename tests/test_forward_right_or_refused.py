@@ -35,6 +35,22 @@ def test_an_empty_stack_is_the_bare_substrate_not_the_paper(jit):
     assert res.values.min() > 0.95          # the paper's mirror has R < 0.1 off its band
 
 
+def test_dispersive_media_measure_or_are_refused_in_one_line(jit):
+    """A dispersive absorbing substrate (melanin) is measured (its refracted light is absorbed:
+    no refraction index needed; it used to crash inside the engine asking melanin for one
+    index): R_flat on the flat sample. A dispersive exterior with the transmitted light on is
+    refused, naming transmission."""
+    melanin = cm.Stack(cm.Stack.paper().layers, 1.0, cm.material("melanin_stavenga"))
+    res = measure(15.0, flat=True, stack=melanin, rays=4096, batches=4, bin_width_nm=10.0)
+    nodes, w = gauss_legendre_nodes(SpectralBins.uniform(380.0, 780.0, 10.0), 2)
+    truth = (melanin.reflectance(nodes, 15.0) * w).reshape(-1, 2).sum(axis=1)
+    np.testing.assert_allclose(res.values, truth, atol=2e-4)
+    water = cm.Stack(cm.Stack.paper().layers, cm.material("water_daimon"), 1.56)
+    with pytest.raises(ValueError, match="transmission=True needs a non-dispersive exterior") as e:
+        ForwardEngine(ForwardSample.flat(water), Source(incidence_deg=15.0), Detector(bins=BINS), transmission=True)
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("theta, radius_um", [(15.0, 1e4), (15.0, 2e4), (89.0, 200.0)])
 def test_flat_sample_under_any_beam_gives_R_flat(jit, theta, radius_um):
     """The flat sample is infinite: a 10- or 20-mm beam, or a 200-um beam at 89 deg (an 11-mm

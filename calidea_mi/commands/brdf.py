@@ -22,7 +22,7 @@ HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a tab
 FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
          "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
-         "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm"}
+         "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm", "method": "--method"}
 
 
 def add_arguments(p) -> None:
@@ -40,6 +40,11 @@ def add_arguments(p) -> None:
     p.add_argument("--phi-step", default="2", metavar="DEG", help="outgoing azimuth bin width [deg] (default 2)")
     p.add_argument("--bin-nm", default="5", metavar="NM", help="wavelength bin width [nm] (default 5)")
     p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
+    p.add_argument("--method", choices=["monte_carlo", "analytic"], default="monte_carlo",
+                   help="the forward engine on the mesh (default), or the dips' closed form (no noise; needs an "
+                        "absorbing substrate or --no-transmission)")
+    p.add_argument("--no-transmission", action="store_true",
+                   help="drop the light refracted into the substrate (what comes back out of it is not measured)")
     p.add_argument("--stack", metavar="FILE.json", help="stack JSON file (default: the paper's 12-layer mirror)")
     p.add_argument("--out", default="brdf.nc", metavar="FILE.nc", help="BRDF file, .nc or .zarr (default brdf.nc)")
     p.add_argument("--store", metavar="FOLDER", help="a table's resumable Zarr store (points saved as they finish)")
@@ -62,7 +67,7 @@ def _setup(args):
         return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, flat=args.flat,
                          triangles_per_cell=tri, preset=args.preset, theta_step_deg=theta, phi_step_deg=phi,
                          bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
-                         polarization=args.polarization)
+                         polarization=args.polarization, method=args.method)
 
 
 def _azimuths(values) -> np.ndarray:
@@ -124,6 +129,7 @@ def run(args) -> int:
         if given is not None and not table:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
+    engine = {"transmission": False} if args.no_transmission else {}
     with files.output_lock(out, "--out"), _common.flag_names(FLAGS):
         measured = []
         if table:
@@ -132,10 +138,10 @@ def run(args) -> int:
                 if not args.quiet:
                     print(f"point {done}/{total}: theta_i {t:g}, phi_i {p:g} deg", file=sys.stderr)
             ds = brdf_table(thetas, phis, rays=rays, batches=batches, seed=seed, setup=setup,
-                            store=args.store, workers=workers, scheduler=args.scheduler, on_point=tick)
+                            store=args.store, workers=workers, scheduler=args.scheduler, on_point=tick, **engine)
         else:
             ds = brdf(float(thetas[0]), float(phis[0]), rays=rays, batches=batches, seed=seed, setup=setup,
-                      progress=not args.quiet)
+                      progress=not args.quiet and args.method == "monte_carlo", **engine)
         ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
         _write(ds, out, png)
     _report(ds, out, png, len(measured) if table else None)
@@ -165,10 +171,11 @@ def _report(ds, out, png, measured_now=None) -> None:
     rel = float(np.nanmax(e[strong] / f[strong])) if strong.any() else float("nan")
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
+    kind = "quadrature error" if ds.attrs.get("method") == "analytic" else "stderr"
     print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "
-          f"flat share {float(ds.flat_share):.4f}); max rel. stderr where f > 1% of peak: {rel:.1%}",
+          f"flat share {float(ds.flat_share):.4f}); max rel. {kind} where f > 1% of peak: {rel:.1%}",
           file=sys.stderr)
     if png is not None:
         print(f"wrote {png}", file=sys.stderr)

@@ -26,11 +26,13 @@ import numpy as np
 from ..validate import finite_number, one_of, whole_number
 from .goniometer import Goniometer, HemisphereBins
 
-__all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS"]
+__all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "METHODS"]
 
 FORMAT = "calidea_mi.brdf/1"
 #: per-bounce parts of the tabulated lobe (optional variables ``brdf_<component>``)
 COMPONENTS = ("one_bounce", "two_bounce", "three_plus")
+#: how a BRDF is measured (``BrdfSetup.method``)
+METHODS = ("monte_carlo", "analytic")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,10 @@ class BrdfSetup:
     theta_step_deg, phi_step_deg : outgoing bin widths [deg] (must divide 90 and 360).
     wavelength_min_nm, wavelength_max_nm, bin_width_nm : wavelength bins [nm].
     polarization : {"stokes", "average"} the engine's model (the light is unpolarized).
+    method : {"monte_carlo", "analytic"}
+        The forward engine on the mesh (default), or the dips' closed form
+        (:mod:`~calidea_mi.multiscale.analytic`: exact spherical caps, no noise; only where no
+        light comes back out of the substrate: an absorbing one, or ``transmission=False``).
     """
 
     stack: object = None
@@ -62,6 +68,7 @@ class BrdfSetup:
     wavelength_max_nm: float = 780.0
     bin_width_nm: float = 5.0
     polarization: str = "stokes"
+    method: str = "monte_carlo"
 
     def __post_init__(self):
         from ..geometry import DimpleLattice
@@ -86,6 +93,7 @@ class BrdfSetup:
         lo = finite_number("wavelength_min_nm", self.wavelength_min_nm, 0.0, strict_min=True)
         finite_number("wavelength_max_nm", self.wavelength_max_nm, lo, strict_min=True)
         one_of("polarization", self.polarization, ("stokes", "average"))
+        one_of("method", self.method, METHODS)
         if self.normals is not None:
             one_of("normals", self.normals, ("geometric", "shading"))
 
@@ -134,7 +142,8 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     incidence_deg, azimuth_deg : float
         Direction towards the light [deg]: polar angle in [0, 90), azimuth from +x.
     rays, batches, seed : int
-        Source rays over the cell, in ``batches`` independent batches (the error bars).
+        Source rays over the cell, in ``batches`` independent batches (the error bars); not
+        used by ``method="analytic"`` (its error bars bound the quadrature's error).
     setup : BrdfSetup, optional
         Stack, surface, mesh, direction and wavelength bins, polarization model. Or give its
         fields as keywords (``preset="paper"``, ``theta_step_deg=10``, ``flat=True``, ...).
@@ -156,6 +165,9 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     batches = whole_number("batches", batches, 2)          # the error bars need two batches
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
+    if setup.method == "analytic":
+        from .analytic import analytic_brdf
+        return analytic_brdf(theta, phi, setup, components, options)
     _check_engine_options(options)
     check_memory(setup, batches)
     from ..variants import require_jit_variant, use_variant
@@ -281,5 +293,8 @@ def file_attrs(setup: BrdfSetup) -> dict:
             "radius_um": 0.0 if flat else float(s.radius_um), "period_um": 100.0 if flat else float(s.period_um),
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
+            "method": setup.method,
+            "error": ("quadrature: |change| of a bin's average at its last doubling" if setup.method == "analytic"
+                      else "standard error over the independent batches"),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -157,9 +157,13 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
-    check_memory(setup, batches)                # every point's spectra, before any store is made
     seed = whole_number("seed", seed, 0)
-    _check_engine_options(options)
+    if setup.method == "analytic":
+        from .analytic import check_analytic
+        check_analytic(setup, options)
+    else:
+        check_memory(setup, batches)            # every point's spectra, before any store is made
+        _check_engine_options(options)
     public = json.loads(canonical_json({
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__},
         "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
@@ -175,11 +179,13 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     return definition, setup
 
 
-def _variables(components: bool) -> tuple:
-    """(lobe variables over DIMS, per-wavelength variables over DIMS[:3]) of a table's point."""
+def _variables(components: bool, method: str = "monte_carlo") -> tuple:
+    """(lobe variables over DIMS, per-wavelength variables over DIMS[:3]) of a table's point (the
+    closed form has no Monte Carlo estimate of the mirror lobe)."""
     lobe = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
     lobe = tuple(v for name in lobe for v in (name, name + "_stderr"))
-    return lobe, ("delta_weight", "albedo", "albedo_stderr", "delta_weight_mc", "delta_weight_mc_stderr")
+    mc = ("delta_weight_mc", "delta_weight_mc_stderr") if method == "monte_carlo" else ()
+    return lobe, ("delta_weight", "albedo", "albedo_stderr") + mc
 
 
 #: per-point scalars a table's store keeps (the file makes them its scalar and attributes)
@@ -196,7 +202,7 @@ def run_brdf_point(settings: dict, task: tuple):
               seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
     if ds.attrs.get("partial"):                 # the forward engine returns what it has on Ctrl-C
         raise KeyboardInterrupt
-    lobe, per_wl = _variables(settings["components"])
+    lobe, per_wl = _variables(settings["components"], settings["setup"].method)
     arrays = {v: ds[v].values[0, 0] for v in lobe + per_wl}
     arrays["flat_share"] = float(ds["flat_share"])
     arrays.update({k: ds.attrs[k] for k in ("triangles_per_cell", "rays_per_incidence", "wall_s")})
@@ -211,7 +217,7 @@ def _template(definition: dict, setup: BrdfSetup):
     coords = file_coords(setup, thetas, phis)
     n = (len(thetas), len(phis))
     shape = n + tuple(len(coords[d][1]) for d in DIMS[2:])
-    lobe, per_wl = _variables(definition["settings"]["components"])
+    lobe, per_wl = _variables(definition["settings"]["components"], setup.method)
     data = {v: (DIMS, np.full(shape, np.nan, dtype=np.float32)) for v in lobe}
     data.update({v: (DIMS[:3], np.full(shape[:3], np.nan)) for v in per_wl})
     data.update({k: (DIMS[:2], np.zeros(n, dtype=t)) for k, t in POINT_SCALARS.items()})

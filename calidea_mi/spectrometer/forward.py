@@ -183,7 +183,11 @@ class ForwardEngine:
         t0 = time.perf_counter()
         self._build_table(int(cos_samples), progress)
         self.setup_s = time.perf_counter() - t0
-        eta = [(s.incident.n, s.substrate.n) for s in sample.stacks]
+        if self.transmission and not all(s.incident.is_constant() for s in sample.stacks):
+            raise ValueError("transmission=True needs a non-dispersive exterior medium (one refraction direction "
+                             "per path); a dispersive one: transmission=False")
+        # refraction indices, for the transmitted successors only (dispersive media need none)
+        eta = [(s.incident.n, s.substrate.n) for s in sample.stacks] if self.transmission else None
         #: the detector protocol the tracer tests escaping rays with (aperture or direction bins)
         self.directions = DetectorFrame(mi, detector, source) if directions is None else directions
         whole_number("directions.direction_bins", self.directions.direction_bins, 1)

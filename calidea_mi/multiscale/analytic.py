@@ -1,0 +1,339 @@
+"""The dips' reflection lobe in closed form: the BRDF of spherical-cap dips on a flat ground
+where no light comes back out of the substrate (an absorbing substrate, or the transmitted
+light switched off), without Monte Carlo noise (``BrdfSetup(method="analytic")``).
+
+Inside a sphere of radius R every reflection of a path has the same local angle theta, all its
+chords lie in one plane through the centre, and each bounce turns the direction by
+Delta = pi - 2 theta about that plane's normal. A path of k bounces from the beam's
+propagation d into the outgoing o therefore has k Delta = +-psi (mod 2 pi), psi the angle
+between d and o: a finite set of candidates, each the image of a ring of impact parameters
+b = R sin theta, with the classical cross-section
+
+    dsigma / dOmega = b |db / dpsi| / sin psi = R^2 sin(Delta) / (4 k sin psi)
+
+(one bounce: R^2 / 4, the mirror sphere's uniform scattering). A candidate exists where all its
+k hits lie on the cap (below the ground plane z = 0) and the chords before the first and after
+the last cross the plane inside the sphere (through the opening): its hits are k consecutive
+points, Delta apart, on the great circle of the plane, so this is a test on one arc. Its BRDF is
+dsigma/dOmega x I / (a_cell cos theta_i cos theta_o), with I = (R_s^k + R_p^k) / 2 for
+unpolarized light (Stokes: one plane of incidence for every bounce) or ((R_s + R_p) / 2)^k
+(``polarization="average"``). Nothing above the ground plane shadows or returns light, so the
+lattice enters only through the cell area, and the flat ground is the exact delta lobe.
+
+Each outgoing bin is cut into n x n cells in theta and phi, weighted by their exact projected
+solid angle, and averaged twice: at the cells' centres (the midpoint rule, the value) and at
+their corners (the error bar: the distance between the two). In theta, not sin^2 theta, the
+lobe's growth as 1 / cos theta_o at the horizon and as 1 / (pi - psi) at the retro-reflection
+stays integrable smoothly. n is doubled (up to ``MAX_PER_AXIS``) where the error bar exceeds
+``TOLERANCE`` of the value. The two rules' samples interleave, so an edge of a path's existence
+cutting the bin moves them independently; nested grids (n / 2 against n) do not: an edge can cut
+both at the same share of their points, and they then agree on a wrong value (measured: 10 %
+off in a ring at normal incidence, with a 0.1 % error bar). The error bar estimates the error,
+it does not bound it.
+The tests compare the
+lobe with the forward engine's (tests/test_brdf_analytic.py).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+__all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
+
+#: relative change of a bin's average below which its quadrature stops refining
+TOLERANCE = 0.01
+#: finest base grid, cells per bin axis (a caustic's bin may need it)
+MAX_PER_AXIS = 64
+#: bins below this share of the lobe's peak are not refined (their error bars say so)
+REFINE_FLOOR = 1e-3
+#: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: < 1e-5 in R)
+THETA_NODES = 1025
+#: options of the forward engine the closed form reads; the others do not apply to it
+OPTIONS = ("transmission", "max_bounces")
+
+
+def check_analytic(setup, options: dict) -> int:
+    """Refuse, before any work, what the closed form cannot measure; returns max_bounces."""
+    from ..validate import whole_number
+    bad = [k for k in options if k not in OPTIONS]
+    if bad:
+        raise TypeError(f"method='analytic' takes no option {bad[0]!r} (it has no rays; options: "
+                        f"{', '.join(OPTIONS)})")
+    sub = setup.stack.substrate
+    bins = setup.spectral_bins()
+    lossless = float(np.max(np.imag(sub.nk(np.asarray(bins.edges, dtype=np.float64))))) == 0.0
+    if lossless and options.get("transmission", True) is not False:
+        raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
+                         "substrate or the transmitted light switched off (transmission=False; calidea brdf "
+                         f"--no-transmission); this stack's substrate {sub.name} is lossless, and "
+                         "method='monte_carlo' follows the light it sends back")
+    return whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+
+
+def spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, model: str) -> np.ndarray:
+    """(max_bounces, THETA_NODES, n_bins): the power a path of k bounces keeps, per local angle
+    of the grid (uniform in [0, 90] deg) and wavelength bin: (R_s^k + R_p^k) / 2 (``"stokes"``)
+    or ((R_s + R_p) / 2)^k (``"average"``) at each node, then averaged over the bin's nodes."""
+    theta = np.linspace(0.0, 90.0, THETA_NODES)
+    Rs, Rp = (stack.reflectance(nodes_nm[None, :], theta[:, None], polarization=p) for p in ("s", "p"))
+    out = np.empty((max_bounces, THETA_NODES, n_bins))
+    for k in range(1, max_bounces + 1):
+        power = 0.5 * (Rs ** k + Rp ** k) if model == "stokes" else (0.5 * (Rs + Rp)) ** k
+        out[k - 1] = (power * weights).reshape(THETA_NODES, n_bins, -1).sum(axis=-1)
+    return out
+
+
+def _plane(d, o):
+    """Per outgoing direction: psi (angle from d), and the z components of the plane basis
+    (e_a = d, e_b = the part of o normal to d, normalized)."""
+    cos_psi = np.clip(o @ d, -1.0, 1.0)
+    w = o - cos_psi[:, None] * d
+    sin_psi = np.linalg.norm(w, axis=1)
+    e_bz = np.where(sin_psi > 0, w[:, 2] / np.maximum(sin_psi, 1e-300), 0.0)
+    return np.arctan2(sin_psi, cos_psi), sin_psi, e_bz
+
+
+def _arc(d_z, e_bz, centre_z, radius):
+    """The great circle's arc below the plane z = 0: (its start alpha, length) per direction, in
+    the plane's angle (alpha = 0 along d): z(alpha) = centre_z + R rho cos(alpha - alpha*)."""
+    rho = np.hypot(d_z, e_bz)
+    alpha_star = np.arctan2(e_bz, d_z)
+    c0 = np.clip(-centre_z / (radius * np.maximum(rho, 1e-300)), -1.0, 1.0)
+    gamma = np.arccos(c0)
+    return alpha_star + gamma, 2 * math.pi - 2 * gamma
+
+
+def _candidates(psi, k):
+    """(sense, Delta) arrays of the k-bounce candidates: k Delta = psi + 2 pi m (sense +1) or
+    2 pi m - psi (sense -1). A cap's arc below the plane is at most half the great circle (its
+    centre is not below the plane), so its k hits span (k - 1) Delta < pi: at most two
+    candidates per k (m = 0 and m = 1)."""
+    limit = math.pi if k == 1 else math.pi / (k - 1)
+    out = [(1.0, psi / k), (-1.0, (2 * math.pi - psi) / k)]
+    return [(s, delta) for s, delta in out if np.any((delta > 0) & (delta < limit))]
+
+
+def _exists(sense, delta, k, arc_start, arc_length):
+    """Whether the k hits (alpha_j = s (j - 1/2) Delta + s pi/2 + pi) lie on the arc below the
+    plane and the chords before the first and after the last leave it (through the opening)."""
+    two_pi = 2 * math.pi
+    alpha1 = sense * (0.5 * delta + 0.5 * math.pi) + math.pi
+    if sense > 0:
+        x = np.mod(alpha1 - arc_start, two_pi)                   # along +alpha from the arc's start
+    else:
+        x = np.mod(arc_start + arc_length - alpha1, two_pi)      # along -alpha from its other end
+    gap = two_pi - arc_length
+    inside = x + (k - 1) * delta < arc_length
+    enters = (x < delta) & (delta - x < gap)
+    leaves = (x + k * delta >= arc_length) & (x + k * delta - arc_length < gap)
+    return (delta > 0) & (delta < math.pi) & inside & enters & leaves
+
+
+def _means(o, weight, n_sub, d, geo, powers):
+    """(3 parts: one, two, three or more bounces; len(o) / n_sub bins, n_wl): the lobe averaged
+    over each run of ``n_sub`` rows of ``o`` with ``weight`` (summing to 1 over each run), and
+    each row's paths (a bit per bounce count and sense: where they change, a path's existence
+    has an edge). The geometry of every path goes into one sparse matrix per bounce count over
+    (run, local angle), which the spectral powers then multiply: no per-path spectra."""
+    from scipy.sparse import csr_matrix
+    radius, centre_z, cell_area, cos_i = geo
+    n_bins = len(o) // n_sub
+    psi, sin_psi, e_bz = _plane(d, o)
+    arc_start, arc_length = _arc(d[2], e_bz, centre_z, radius)
+    scale = weight / (cell_area * cos_i * o[:, 2])
+    row_of = np.arange(len(o)) // n_sub
+    step = 90.0 / (THETA_NODES - 1)
+    out = np.zeros((3, n_bins, powers.shape[-1]))
+    mask = np.zeros(len(o), dtype=np.int64)
+    for k in range(1, len(powers) + 1):
+        rows, cols, vals = [], [], []
+        for sense, delta in _candidates(psi, k):
+            ok = np.nonzero(_exists(sense, delta, k, arc_start, arc_length) & (sin_psi > 1e-9))[0]
+            if not len(ok):
+                continue
+            mask[ok] |= np.int64(1) << np.int64(2 * (k - 1) + (sense > 0))
+            dl = delta[ok]
+            weight = radius ** 2 * np.sin(dl) / (4 * k * sin_psi[ok]) * scale[ok]
+            t = np.degrees(0.5 * (math.pi - dl)) / step                  # local angle on the grid
+            i = np.minimum(t.astype(np.int64), THETA_NODES - 2)
+            w = t - i
+            rows += [row_of[ok]] * 2
+            cols += [i, i + 1]
+            vals += [weight * (1 - w), weight * w]
+        if rows:
+            W = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n_bins, THETA_NODES))
+            out[min(k, 3) - 1] += W @ powers[k - 1]
+    return out, mask
+
+
+def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
+    """Two quadratures of each bin's mean over projected solid angle on its n x n cells (theta
+    and phi uniform, each cell weighted by its exact projected solid angle): the midpoint rule
+    (the cells' centres) and the corner rule (the mean of their four corners). Their samples
+    interleave, so an edge of a path's existence that cuts the bin shifts them independently;
+    on smooth parts their errors have opposite signs, the midpoint's the smaller. Returns both,
+    (3, len(bins), n_wl) each."""
+    frac = np.arange(n + 1) / n
+    mid, corner = [], []
+    for start in range(0, len(bins), max(1, chunk // (2 * (n + 1) ** 2))):
+        sel = bins[start:start + max(1, chunk // (2 * (n + 1) ** 2))]
+        t = te[sel, 0:1] + frac * (te[sel, 1] - te[sel, 0])[:, None]                # (m, n + 1)
+        p = pe[sel, 0:1] + frac * (pe[sel, 1] - pe[sel, 0])[:, None]
+        tc, pc = 0.5 * (t[:, 1:] + t[:, :-1]), 0.5 * (p[:, 1:] + p[:, :-1])
+        weight = 0.5 * np.diff(np.sin(t) ** 2, axis=1)[:, :, None] * np.diff(p, axis=1)[:, None, :]
+        weight /= weight.sum(axis=(1, 2), keepdims=True)                           # (m, n, n)
+
+        def at(T, P):
+            T, P = np.broadcast_arrays(T[:, :, None], P[:, None, :])
+            o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1)
+            return evaluate(o.reshape(-1, 3))[0].reshape(3, *T.shape, -1)
+        centre = at(tc, pc)                                                        # (3, m, n, n, n_wl)
+        # corners weighted by sin theta cos theta (0 at the pole and the horizon, where the
+        # lobe's 1 / theta and 1 / cos theta would otherwise enter the corner rule unweighted)
+        cw = np.broadcast_to((np.sin(t) * np.cos(t))[:, :, None], (len(sel), n + 1, n + 1))[None, ..., None]
+        corners = at(t, p) * cw                                                    # (3, m, n+1, n+1, n_wl)
+        pick = lambda a: a[:, :, :-1, :-1] + a[:, :, 1:, :-1] + a[:, :, :-1, 1:] + a[:, :, 1:, 1:]  # noqa: E731
+        quad = pick(corners) / np.maximum(pick(cw), 1e-300)
+        w = weight[None, :, :, :, None]
+        mid.append((w * centre).sum(axis=(2, 3)))
+        corner.append((w * quad).sum(axis=(2, 3)))
+    return np.concatenate(mid, axis=1), np.concatenate(corner, axis=1)
+
+
+def _retro_bins(te, pe, retro, evaluate, m):
+    """Means (3, n, n_wl) of the bins that touch the retro-reflection direction ``retro``
+    (theta, phi [rad]: back towards the light), where every path of two or more bounces grows
+    as 1 / (pi - psi): each bin is cut into triangles with their apex there, and each triangle
+    is integrated in Duffy's coordinates (u along the rays from the apex, the Jacobian's u
+    cancels the singularity) with m x m Gauss-Legendre points. Returns (bins, means)."""
+    t0, p0 = retro
+    touch = np.nonzero((te[:, 0] <= t0) & (t0 <= te[:, 1]) & (pe[:, 0] <= p0) & (p0 <= pe[:, 1]))[0]
+    x, gw = np.polynomial.legendre.leggauss(m)
+    x, gw = 0.5 * (x + 1), 0.5 * gw
+    U, V = np.meshgrid(x, x, indexing="ij")
+    W = np.outer(gw, gw) * U                                        # Duffy's Jacobian (x the base)
+    means = []
+    for b in touch:
+        corners = [(te[b, 0], pe[b, 0]), (te[b, 1], pe[b, 0]), (te[b, 1], pe[b, 1]), (te[b, 0], pe[b, 1])]
+        total = 0.0
+        for (ta, pa), (tb, pb) in zip(corners, corners[1:] + corners[:1]):
+            area2 = abs((ta - t0) * (pb - p0) - (tb - t0) * (pa - p0))     # twice the triangle's area
+            if area2 <= 0:
+                continue
+            T = t0 + U * (ta + V * (tb - ta) - t0)
+            P = p0 + U * (pa + V * (pb - pa) - p0)
+            o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+            f = evaluate(o)[0].reshape(3, m, m, -1)
+            g = (W * area2 * np.sin(T) * np.cos(T))[None, :, :, None]
+            total = total + (g * f).sum(axis=(1, 2))
+        psa = 0.5 * (np.sin(te[b, 1]) ** 2 - np.sin(te[b, 0]) ** 2) * (pe[b, 1] - pe[b, 0])
+        means.append(total / psa)
+    return touch, (np.stack(means, axis=1) if means else None)
+
+
+def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
+    """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
+    grid: the midpoint rule on n x n cells, its error bar the distance to the corner rule; n
+    doubled (up to MAX_PER_AXIS) in the bins where that exceeds TOLERANCE of the value. The
+    bins touching the retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole)
+    are Duffy's (:func:`_retro_bins`, 24 points a side; error bar: the change from 12)."""
+    n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
+    te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
+    pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
+    every = np.arange(n_t * n_p)
+    fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
+    err = np.abs(fine - other)
+    peak = max(float(fine.sum(axis=0).max()), 1e-300)
+    while per_axis < MAX_PER_AXIS:
+        total, total_err = fine.sum(axis=0), err.sum(axis=0)
+        todo = np.nonzero(np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1))[0]
+        if not len(todo):
+            break
+        per_axis *= 2
+        fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
+        err[:, todo] = np.abs(fine[:, todo] - other)
+    if retro is not None:
+        touch, coarse = _retro_bins(te, pe, retro, evaluate, 12)
+        if len(touch):
+            _, fine[:, touch] = _retro_bins(te, pe, retro, evaluate, 24)
+            err[:, touch] = np.abs(fine[:, touch] - coarse)
+    shape = (3, n_t, n_p, fine.shape[-1])
+    return fine.reshape(shape).transpose(0, 3, 1, 2), err.reshape(shape).transpose(0, 3, 1, 2), per_axis
+
+
+#: lobes kept per process (a table's incidences of one theta_i share them): key -> arrays
+_LOBES: dict = {}
+LOBE_CACHE_SIZE = 4
+
+
+def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
+    """(parts, error bars (3, n_wl, n_t, n_p), finest n) of the lobe at one incidence. A dip is
+    a body of revolution, so turning the incidence by whole outgoing azimuth steps turns the
+    lobe with it: the lobe at phi_i = q step + r is the one at r rolled by q bins, computed once
+    per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process)."""
+    dirs = setup.directions
+    step = float(setup.phi_step_deg)
+    q = math.floor(phi_i_deg / step + 1e-9)
+    r = round(phi_i_deg - q * step, 9)
+    key = (setup.stack.to_json(indent=None), setup.surface.radius_um, setup.surface.period_um,
+           setup.surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
+           setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)
+    if key not in _LOBES:
+        from ..spectrometer.forward import gauss_legendre_nodes
+        surface, bins = setup.surface, setup.spectral_bins()
+        nodes, weights = gauss_legendre_nodes(bins, 2)
+        theta, phi = math.radians(theta_i_deg), math.radians(r)
+        d = -np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)])
+        R = surface.sphere_radius_um
+        geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(theta))
+        powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)
+        evaluate = lambda o: _means(o, np.ones(len(o)), 1, d, geo, powers)  # noqa: E731
+        retro = (theta, phi) if theta > 0 else None         # at the pole the theta weights suffice
+        _LOBES[key] = _adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg), evaluate, retro)
+        while len(_LOBES) > LOBE_CACHE_SIZE:
+            _LOBES.pop(next(iter(_LOBES)))
+    parts, err, per_axis = _LOBES[key]
+    return np.roll(parts, q, axis=-1), np.roll(err, q, axis=-1), per_axis
+
+
+def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict):
+    """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`)
+    from the closed form: see the module docstring."""
+    from ..spectrometer.forward import gauss_legendre_nodes
+    from .brdf import COMPONENTS, file_attrs, file_coords
+    import xarray as xr
+    t0 = time.perf_counter()
+    max_bounces = check_analytic(setup, options)
+    surface, bins = setup.surface, setup.spectral_bins()
+    nodes, weights = gauss_legendre_nodes(bins, 2)
+    n_wl = len(bins)
+    cell_area = surface.periodic_cell().area_um2
+    share = 1.0 if setup.flat else 1.0 - math.pi * surface.radius_um ** 2 / cell_area
+    dirs = setup.directions
+    if setup.flat:
+        parts = err = np.zeros((3, n_wl, len(dirs.theta_deg), len(dirs.phi_deg)))
+        per_axis = 0
+    else:
+        parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
+    psa = dirs.projected_solid_angle()
+    f, f_err = parts.sum(axis=0), err.sum(axis=0)
+    R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(n_wl, -1).sum(axis=1)
+    delta = share * R_bins
+    dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+    as5 = lambda a: (dims5, a[None, None].astype(np.float32))  # noqa: E731
+    data = {"brdf": as5(f), "brdf_stderr": as5(f_err)}
+    if components:
+        for c, name in enumerate(COMPONENTS):
+            data[f"brdf_{name}"], data[f"brdf_{name}_stderr"] = as5(parts[c]), as5(err[c])
+    data["delta_weight"] = (dims5[:3], delta[None, None])
+    data["albedo"] = (dims5[:3], (delta + (f * psa).sum(axis=(1, 2)))[None, None])
+    data["albedo_stderr"] = (dims5[:3], (f_err * psa).sum(axis=(1, 2))[None, None])
+    data["flat_share"] = ((), float(share))
+    ds = xr.Dataset(data, coords=file_coords(setup, [theta_i_deg], [phi_i_deg]))
+    ds.attrs.update(file_attrs(setup))
+    ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=0,
+                    rays_per_incidence=0, seed=0, wall_s=round(time.perf_counter() - t0, 3), partial=0)
+    return ds

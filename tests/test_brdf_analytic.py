@@ -1,0 +1,182 @@
+"""``BrdfSetup(method="analytic")``, the dips' reflection lobe in closed form
+(calidea_mi/multiscale/analytic.py), against two independent references: the forward engine on
+the 20000-triangle mesh (within the two methods' error bars, per bounce count, for hemispheres
+and a shallower cap, with the transmitted light switched off or absorbed by a melanin
+substrate), and the tests' own closed forms (/tests/dip_closed_form.py, point by point). Also its
+physics (Helmholtz reciprocity point by point), its reuse of a turned incidence, and its refusals.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import dip_closed_form as cf
+from calidea_mi.geometry import DimpleLattice
+from calidea_mi.multiscale import BrdfSetup, brdf
+from calidea_mi.multiscale import analytic
+from calidea_mi.optics import Stack, material
+from calidea_mi.spectrometer.forward import gauss_legendre_nodes
+
+BINS = dict(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
+BATCHES = 16
+CAP = DimpleLattice(depth_um=30.0)
+MELANIN = Stack(Stack.paper().layers, incident=1.0, substrate=material("melanin_stavenga"))
+
+#: (incidence, azimuth, BrdfSetup fields, engine options) compared with the forward engine
+CASES = {
+    "hemisphere, normal incidence": (0.0, 0.0, {}, {"transmission": False}),
+    "hemisphere, 45 deg off-axis": (45.0, 30.0, {}, {"transmission": False}),
+    "cap 30 of 44 um deep": (30.0, 10.0, {"surface": CAP}, {"transmission": False}),
+    "melanin substrate": (15.0, 0.0, {"stack": MELANIN}, {}),
+}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def pair(request, jit):
+    """(analytic, Monte Carlo) Datasets of one case."""
+    theta, phi, fields, options = CASES[request.param]
+    mc = brdf(theta, phi, rays=2 ** 18, batches=BATCHES, seed=3, **BINS, **fields, **options)
+    an = brdf(theta, phi, method="analytic", **BINS, **fields, **options)
+    return an, mc
+
+
+def _bound(n):
+    """Upper bound on the mean z^2 of n bins (Student's t, BATCHES - 1 dof): E + 4 sd."""
+    nu = BATCHES - 1
+    var_t2 = 2 * nu ** 2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
+    return nu / (nu - 2) + 4 * math.sqrt(var_t2 / n)
+
+
+def test_each_bounce_count_agrees_with_the_forward_engine(pair):
+    """Per part (one, two, three or more bounces) and bin above 5 % of the part's peak: z =
+    difference / combined error bar (the engine's standard error, the closed form's quadrature
+    bound) has the t law's mean z^2; each part's albedo agrees within 3 combined errors."""
+    an, mc = pair
+    psa = BrdfSetup(**BINS).directions.projected_solid_angle()
+    assert an.attrs["method"] == "analytic" and mc.attrs["method"] == "monte_carlo"
+    for part in ("one_bounce", "two_bounce", "three_plus"):
+        a, ea = an[f"brdf_{part}"].values[0, 0], an[f"brdf_{part}_stderr"].values[0, 0]
+        m, em = mc[f"brdf_{part}"].values[0, 0], mc[f"brdf_{part}_stderr"].values[0, 0]
+        sel = a > 0.05 * a.max()
+        if sel.sum() < 20:
+            continue                                  # (no three-bounce paths at some incidences)
+        z = (m - a)[sel] / np.hypot(em, ea)[sel]
+        assert np.mean(z ** 2) < _bound(sel.sum()), (part, np.mean(z ** 2), sel.sum())
+        alb_a, alb_m = (a * psa).sum(axis=(1, 2)), (m * psa).sum(axis=(1, 2))
+        err = np.hypot(np.sqrt(((em * psa) ** 2).sum(axis=(1, 2))), (ea * psa).sum(axis=(1, 2)))
+        assert np.all(np.abs(alb_a - alb_m) < 3 * err + 1e-6), (part, alb_a, alb_m, err)
+
+
+def test_the_delta_lobe_and_albedo_are_the_exact_ones(pair):
+    """delta_weight = (1 - pi r^2 / a^2) R_stack(theta_i) (the nominal circle, not the mesh's
+    polygon), and albedo = delta + the lobe's integral."""
+    an, mc = pair
+    setup = BrdfSetup(**BINS)
+    share = float(an.flat_share)
+    assert share == pytest.approx(1 - math.pi * 44.0 ** 2 / 133.0 ** 2, rel=1e-12)
+    assert abs(share - float(mc.flat_share)) < 2e-3            # the mesh's rim is a polygon
+    theta = float(an.theta_i_deg[0])
+    stack = MELANIN if "melanin" in an.attrs["stack_json"] else setup.stack
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    R = (stack.reflectance(nodes, theta) * w).reshape(-1, 2).sum(axis=1)
+    np.testing.assert_allclose(an.delta_weight.values[0, 0], share * R, rtol=1e-12)
+    lobe = (an.brdf.values[0, 0] * setup.directions.projected_solid_angle()).sum(axis=(1, 2))
+    np.testing.assert_allclose(an.albedo.values[0, 0], share * R + lobe, rtol=1e-6)
+
+
+def _geometry(surface, theta_i):
+    R = surface.sphere_radius_um
+    return R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(math.radians(theta_i))
+
+
+def _random_up(n, seed):
+    rng = np.random.default_rng(seed)
+    u, phi = rng.random(n), 2 * math.pi * rng.random(n)
+    s = np.sqrt(1 - u ** 2)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), u], axis=1)
+
+
+def test_point_values_are_the_tests_closed_forms():
+    """At 4000 random outgoing directions the one- and two-bounce values equal the tests' own
+    closed forms (rotations of direction vectors and tests on the hit points, not arcs): to
+    1e-4 of the lobe's scale (the module's spectral powers are interpolated on a 0.09-deg grid),
+    and a path exists in the same directions but for at most 0.1 % (edges within rounding)."""
+    setup = BrdfSetup(**BINS)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    for theta, phi in ((15.0, 0.0), (50.0, 70.0)):
+        o = _random_up(4000, int(theta))
+        d = cf.propagation(theta, phi)
+        ours = analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, theta), powers)[0]
+        for bounces in (1, 2):
+            ref, exists = cf.lobe(setup.stack, nodes, w, theta, phi, o, 44.0, 133.0, bounces)
+            got = ours[bounces - 1].T
+            scale = np.max(ref)
+            close = np.all(np.abs(got - ref) <= 1e-4 * scale, axis=0)
+            assert close.mean() > 0.999, (theta, bounces, close.mean())
+            assert ((got.max(axis=0) > 0) != exists).mean() < 0.001
+
+
+@pytest.mark.parametrize("surface", [DimpleLattice(), CAP], ids=["hemisphere", "cap"])
+def test_helmholtz_reciprocity_point_by_point(surface):
+    """f(i -> o) = f(o -> i) at 2000 random pairs of directions (all bounce counts summed): the
+    k-bounce paths reversed, with the same cross-section, angles and visibility."""
+    setup = BrdfSetup(surface=surface, **BINS)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    a, b = _random_up(2000, 1), _random_up(2000, 2)
+    forward = np.empty((2000, len(w) // 2))
+    backward = np.empty_like(forward)
+    for j in range(2000):
+        th_a, th_b = (math.degrees(math.acos(v[2])) for v in (a[j], b[j]))
+        forward[j] = analytic._means(b[j:j + 1], np.ones(1), 1, -a[j], _geometry(surface, th_a), powers)[0].sum(axis=0)[0]
+        backward[j] = analytic._means(a[j:j + 1], np.ones(1), 1, -b[j], _geometry(surface, th_b), powers)[0].sum(axis=0)[0]
+    assert np.count_nonzero(forward.max(axis=1)) > 500                 # many pairs have paths
+    np.testing.assert_allclose(forward, backward, rtol=1e-9, atol=1e-12 * forward.max())
+
+
+def test_a_turned_incidence_is_the_turned_lobe():
+    """phi_i = 62.5 deg is 31 outgoing steps of 2 deg plus 0.5: the lobe reused from phi_i = 0.5
+    (rolled by 31 bins) equals the lobe computed at 62.5 itself."""
+    setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=2.0, bin_width_nm=50.0)
+    analytic._LOBES.clear()
+    reused, err, _ = analytic._lobe(setup, 30.0, 62.5, 16)
+    key = next(iter(analytic._LOBES))
+    assert key[-2] == 0.5                                               # computed once, at r
+    d = cf.propagation(30.0, 62.5)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    dirs = setup.directions
+    evaluate = lambda o: analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, 30.0), powers)  # noqa: E731
+    direct, direct_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
+                                               evaluate, (math.radians(30.0), math.radians(62.5)))
+    np.testing.assert_allclose(reused, direct, rtol=1e-6, atol=1e-9 * direct.max())
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    (dict(), "no light coming back out of the substrate"),
+    (dict(transmission=False, collapse=1e-3), "takes no option 'collapse'"),
+    (dict(transmission=False, max_bounces=0), "max_bounces"),
+])
+def test_refusals_name_what_is_wrong_before_any_work(kwargs, message, monkeypatch):
+    """The paper's lossless substrate without transmission=False (its light would be missing),
+    engine options that have no meaning without rays, a bad bounce limit: one-line errors."""
+    monkeypatch.setattr(analytic, "_adaptive", lambda *a, **k: pytest.fail("work started"))
+    with pytest.raises((ValueError, TypeError), match=message) as e:
+        brdf(15.0, 0.0, method="analytic", **BINS, **kwargs)
+    assert "\n" not in str(e.value)
+
+
+def test_cli_method_analytic_refuses_the_lossless_substrate_and_writes_with_no_transmission(tmp_path, capsys):
+    from calidea_mi.cli import main
+    out = tmp_path / "a.nc"
+    assert main(["brdf", "--method", "analytic", "--out", str(out), "--quiet", "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("calidea brdf: error: --method='analytic' has no light coming back")
+    assert "--no-transmission" in err and len(err.splitlines()) == 1 and not out.exists()
+    assert main(["brdf", "--method", "analytic", "--no-transmission", "--out", str(out), "--quiet", "--no-plot",
+                 "--theta-step", "10", "--phi-step", "30", "--bin-nm", "50"]) == 0
+    from calidea_mi.multiscale.table import load_brdf_table
+    ds = load_brdf_table(out)
+    assert ds.attrs["method"] == "analytic" and "quadrature" in ds.attrs["error"]
+    assert "quadrature error" in capsys.readouterr().err
