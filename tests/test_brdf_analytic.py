@@ -41,16 +41,18 @@ def pair(request, jit):
 
 
 def _bound(n):
-    """Upper bound on the mean z^2 of n bins (Student's t, BATCHES - 1 dof): E + 4 sd."""
+    """Upper bound on the mean z^2 of n direction bins (Student's t, BATCHES - 1 dof): E + 4 sd."""
     nu = BATCHES - 1
     var_t2 = 2 * nu ** 2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
     return nu / (nu - 2) + 4 * math.sqrt(var_t2 / n)
 
 
 def test_each_bounce_count_agrees_with_the_forward_engine(pair):
-    """Per part (one, two, three or more bounces) and bin above 5 % of the part's peak: z =
-    difference / combined error bar (the engine's standard error, the closed form's quadrature
-    bound) has the t law's mean z^2; each part's albedo agrees within 3 combined errors."""
+    """Per part (one, two, three or more bounces) and direction bin above 5 % of the part's
+    peak: z = difference / combined error bar (the engine's standard error, the closed form's
+    quadrature estimate), averaged over the bin's wavelengths (the engine's noise is geometric:
+    one bin's wavelengths share it), has the t law's mean z^2 at most; each part's albedo
+    agrees within 3 combined errors."""
     an, mc = pair
     psa = BrdfSetup(**BINS).directions.projected_solid_angle()
     assert an.attrs["method"] == "analytic" and mc.attrs["method"] == "monte_carlo"
@@ -58,10 +60,12 @@ def test_each_bounce_count_agrees_with_the_forward_engine(pair):
         a, ea = an[f"brdf_{part}"].values[0, 0], an[f"brdf_{part}_stderr"].values[0, 0]
         m, em = mc[f"brdf_{part}"].values[0, 0], mc[f"brdf_{part}_stderr"].values[0, 0]
         sel = a > 0.05 * a.max()
-        if sel.sum() < 20:
-            continue                                  # (no three-bounce paths at some incidences)
-        z = (m - a)[sel] / np.hypot(em, ea)[sel]
-        assert np.mean(z ** 2) < _bound(sel.sum()), (part, np.mean(z ** 2), sel.sum())
+        z = np.where(sel, (m - a) / np.where(sel, np.hypot(em, ea), 1.0), 0.0)
+        counted = sel.sum(axis=0)
+        bins = counted > 0
+        if bins.sum() >= 4:                           # (few three-bounce bins at some incidences)
+            z_bin = z.sum(axis=0)[bins] / counted[bins]
+            assert np.mean(z_bin ** 2) < _bound(bins.sum()), (part, np.mean(z_bin ** 2), bins.sum())
         alb_a, alb_m = (a * psa).sum(axis=(1, 2)), (m * psa).sum(axis=(1, 2))
         err = np.hypot(np.sqrt(((em * psa) ** 2).sum(axis=(1, 2))), (ea * psa).sum(axis=(1, 2)))
         assert np.all(np.abs(alb_a - alb_m) < 3 * err + 1e-6), (part, alb_a, alb_m, err)

@@ -11,7 +11,8 @@ point that the average is measurably wrong inside a dimple).
 
 Compared in bins where every sub-direction of the closed form's quadrature has its path (no
 visibility edge inside the bin) and the lobe is above 5 % of its peak: z = (MC - closed form) /
-stderr over 16 batches follows Student's t with 15 degrees of freedom, mean z^2 = 15 / 13.
+stderr over 16 batches, averaged over a bin's wavelengths (which share the engine's geometric
+noise), has at most the variance of Student's t with 15 degrees of freedom, mean z^2 = 15 / 13.
 """
 import math
 
@@ -56,16 +57,21 @@ def closed_form(theta, phi, bounces, model):
 
 
 def _z(ds, name, f, full):
-    """z of the Monte Carlo lobe ``name`` against ``f`` where ``full`` and f > 5 % of its peak."""
+    """z of the Monte Carlo lobe ``name`` against ``f`` per direction bin where ``full`` and f > 5 %
+    of its peak: averaged over the bin's wavelengths (they share the engine's geometric noise,
+    so the wavelengths of one bin are not independent draws)."""
     mc, err = ds[name].values[0, 0], ds[name + "_stderr"].values[0, 0]
     sel = np.broadcast_to(full, f.shape) & (f > 0.05 * f.max())
-    assert sel.sum() >= 40, sel.sum()                      # enough bins for the pooled statistic
     assert np.all(err[sel] > 0)
-    return (mc[sel] - f[sel]) / err[sel]
+    counted = sel.sum(axis=0)
+    bins = counted > 0
+    assert bins.sum() >= 10, bins.sum()                    # enough bins for the pooled statistic
+    z = np.where(sel, (mc - f) / np.where(sel, err, 1.0), 0.0)
+    return z.sum(axis=0)[bins] / counted[bins]
 
 
 def _bound(n):
-    """Upper bound on mean z^2 over n bins: E[t^2] + 4 of its standard errors (t, 15 dof)."""
+    """Upper bound on mean z^2 over n direction bins: E[t^2] + 4 of its standard errors (t, 15 dof)."""
     nu = BATCHES - 1
     var_t2 = 2 * nu ** 2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
     return T_MEAN_SQ + 4 * math.sqrt(var_t2 / n)

@@ -46,6 +46,8 @@ __all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
 TOLERANCE = 0.01
 #: finest base grid, cells per bin axis (a caustic's bin may need it)
 MAX_PER_AXIS = 64
+#: Duffy squares per side of the triangles at the retro-reflection (4 x 4 Gauss points each)
+RETRO_SPLIT = 16
 #: bins below this share of the lobe's peak are not refined (their error bars say so)
 REFINE_FLOOR = 1e-3
 #: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: < 1e-5 in R)
@@ -203,16 +205,18 @@ def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
     return np.concatenate(mid, axis=1), np.concatenate(corner, axis=1)
 
 
-def _retro_bins(te, pe, retro, evaluate, m):
+def _retro_bins(te, pe, retro, evaluate, split, m=4):
     """Means (3, n, n_wl) of the bins that touch the retro-reflection direction ``retro``
     (theta, phi [rad]: back towards the light), where every path of two or more bounces grows
-    as 1 / (pi - psi): each bin is cut into triangles with their apex there, and each triangle
-    is integrated in Duffy's coordinates (u along the rays from the apex, the Jacobian's u
-    cancels the singularity) with m x m Gauss-Legendre points. Returns (bins, means)."""
+    as 1 / (pi - psi) and several paths' edges meet: each bin is cut into triangles with their
+    apex there, each triangle integrated in Duffy's coordinates (u along the rays from the
+    apex: the Jacobian's u cancels the singularity) on split x split squares of m x m
+    Gauss-Legendre points. Returns (bins, means)."""
     t0, p0 = retro
     touch = np.nonzero((te[:, 0] <= t0) & (t0 <= te[:, 1]) & (pe[:, 0] <= p0) & (p0 <= pe[:, 1]))[0]
     x, gw = np.polynomial.legendre.leggauss(m)
-    x, gw = 0.5 * (x + 1), 0.5 * gw
+    x = ((np.arange(split)[:, None] + 0.5 * (x + 1)) / split).ravel()         # split x m points in [0, 1]
+    gw = np.tile(0.5 * gw / split, split)
     U, V = np.meshgrid(x, x, indexing="ij")
     W = np.outer(gw, gw) * U                                        # Duffy's Jacobian (x the base)
     means = []
@@ -226,7 +230,7 @@ def _retro_bins(te, pe, retro, evaluate, m):
             T = t0 + U * (ta + V * (tb - ta) - t0)
             P = p0 + U * (pa + V * (pb - pa) - p0)
             o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
-            f = evaluate(o)[0].reshape(3, m, m, -1)
+            f = evaluate(o)[0].reshape(3, *T.shape, -1)
             g = (W * area2 * np.sin(T) * np.cos(T))[None, :, :, None]
             total = total + (g * f).sum(axis=(1, 2))
         psa = 0.5 * (np.sin(te[b, 1]) ** 2 - np.sin(te[b, 0]) ** 2) * (pe[b, 1] - pe[b, 0])
@@ -239,7 +243,8 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     grid: the midpoint rule on n x n cells, its error bar the distance to the corner rule; n
     doubled (up to MAX_PER_AXIS) in the bins where that exceeds TOLERANCE of the value. The
     bins touching the retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole)
-    are Duffy's (:func:`_retro_bins`, 24 points a side; error bar: the change from 12)."""
+    are Duffy's (:func:`_retro_bins` on RETRO_SPLIT squares a side; error bar: the change
+    from half as many)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
     te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
     pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
@@ -256,9 +261,9 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
         err[:, todo] = np.abs(fine[:, todo] - other)
     if retro is not None:
-        touch, coarse = _retro_bins(te, pe, retro, evaluate, 12)
+        touch, coarse = _retro_bins(te, pe, retro, evaluate, RETRO_SPLIT // 2)
         if len(touch):
-            _, fine[:, touch] = _retro_bins(te, pe, retro, evaluate, 24)
+            _, fine[:, touch] = _retro_bins(te, pe, retro, evaluate, RETRO_SPLIT)
             err[:, touch] = np.abs(fine[:, touch] - coarse)
     shape = (3, n_t, n_p, fine.shape[-1])
     return fine.reshape(shape).transpose(0, 3, 1, 2), err.reshape(shape).transpose(0, 3, 1, 2), per_axis
@@ -278,6 +283,8 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     step = float(setup.phi_step_deg)
     q = math.floor(phi_i_deg / step + 1e-9)
     r = round(phi_i_deg - q * step, 9)
+    if theta_i_deg == 0.0:
+        q, r = 0, 0.0                  # normal incidence: the lobe is the same at every azimuth
     key = (setup.stack.to_json(indent=None), setup.surface.radius_um, setup.surface.period_um,
            setup.surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
            setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)

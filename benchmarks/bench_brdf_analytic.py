@@ -1,0 +1,87 @@
+"""The cost of a BRDF table with ``method="analytic"`` (issue 14's target: 2.5-deg incidence
+grid, 2-deg outgoing bins, 5-nm bins, max relative error <= 2 % wherever f is above 1 % of its
+peak, <= 10 min on 2 cores), against the forward engine at one incidence in the same run.
+
+The table: theta_i = 0, 2.5, ..., 87.5 (36) x phi_i = 0, 2.5, ..., 45 (19, C4v's domain) = 684
+incidences of the paper's dips and stack with the transmitted light switched off (the closed
+form has no light coming back out of a lossless substrate; an absorbing one, e.g. melanin, costs
+the same), built by :func:`calidea_mi.multiscale.table.brdf_table` on 2 worker processes, the
+whole file in memory. Printed: wall time, the worst error bar relative to f among the bins above
+1 % of their incidence's peak, how many bins exceed 2 %, and where.
+
+The anchor: :func:`calidea_mi.multiscale.brdf` by the forward engine at 15 deg with 2^20 rays
+(8 batches), its wall time and its max relative standard error on the same bins, and the rays
+it would need for 2 % (error ~ 1 / sqrt(rays)).
+
+    .venv/bin/python benchmarks/bench_brdf_analytic.py [--quick]
+
+``--quick``: 4 x 3 incidences.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _timing import load_line, machine_line  # noqa: E402
+
+QUICK = "--quick" in sys.argv
+TARGET_ERROR = 0.02
+TARGET_MINUTES = 10.0
+
+
+def worst_errors(ds, share: float = 0.01):
+    """(max relative error bar, bins above 2 %, bins counted, where the worst is) over the bins
+    above ``share`` of their own incidence's peak."""
+    f, e = ds.brdf.values, ds.brdf_stderr.values
+    peak = np.nanmax(f, axis=(2, 3, 4), keepdims=True)
+    strong = f > share * peak
+    rel = np.where(strong, e / np.where(strong, f, 1.0), 0.0)
+    at = np.unravel_index(np.argmax(rel), rel.shape)
+    where = (float(ds.theta_i_deg[at[0]]), float(ds.phi_i_deg[at[1]]), float(ds.theta_o_deg[at[3]]),
+             float(ds.phi_o_deg[at[4]]))
+    return float(rel.max()), int((rel > TARGET_ERROR).sum()), int(strong.sum()), where
+
+
+def main():
+    from calidea_mi.multiscale import brdf
+    from calidea_mi.multiscale.table import brdf_table
+    print("# calidea_mi BRDF table by the closed form (method='analytic') vs the forward engine")
+    print(machine_line())
+    print(load_line("start"))
+    thetas = np.arange(0.0, 90.0, 2.5)[:: 9 if QUICK else 1]
+    phis = np.arange(0.0, 45.1, 2.5)[:: 9 if QUICK else 1]
+    t0 = time.perf_counter()
+    ds = brdf_table(thetas, phis, method="analytic", transmission=False, workers=2)
+    wall = time.perf_counter() - t0
+    worst, over, counted, where = worst_errors(ds)
+    n = len(thetas) * len(phis)
+    print(f"\n## table: {len(thetas)} x {len(phis)} = {n} incidences, {ds.sizes['theta_o_deg']} x "
+          f"{ds.sizes['phi_o_deg']} outgoing bins, {ds.sizes['wavelength_nm']} wavelength bins, 2 workers")
+    print(f"wall {wall:.1f} s ({wall / n:.2f} s per incidence); worst error bar / f where f > 1 % of its "
+          f"incidence's peak: {worst:.2%} at (theta_i, phi_i, theta_o, phi_o) = {where}; "
+          f"{over} of {counted} bin values above {TARGET_ERROR:.0%}")
+    scale = 684 / n
+    print(f"the full table (684 incidences): {wall * scale / 60:.1f} min" + (" (extrapolated)" if QUICK else ""))
+    t0 = time.perf_counter()
+    mc = brdf(15.0, 0.0, rays=2 ** 20, batches=8, transmission=False)
+    mc_wall = time.perf_counter() - t0
+    mc_worst, mc_over, mc_counted, mc_where = worst_errors(mc)
+    need = 2 ** 20 * (mc_worst / TARGET_ERROR) ** 2
+    print(f"\n## anchor: forward engine, 15 deg, 2^20 rays: wall {mc_wall:.1f} s, worst stderr / f "
+          f"{mc_worst:.1%} at {mc_where}; 2 % needs ~{need:.1e} rays, ~{mc_wall * need / 2 ** 20 / 60:.0f} min "
+          f"for that one incidence (the closed form: {wall / n:.2f} s per incidence, table average)")
+    minutes = wall * scale / 60
+    met = minutes <= TARGET_MINUTES and worst <= TARGET_ERROR
+    print(f"\n## Target: the table in <= {TARGET_MINUTES:g} min on 2 cores with max error <= {TARGET_ERROR:.0%}: "
+          f"{minutes:.1f} min, max {worst:.2%} -> {'MET' if met else 'MISSED'}")
+    print(load_line("end"))
+
+
+if __name__ == "__main__":
+    main()
