@@ -5,17 +5,19 @@ peak, <= 10 min on 2 cores), against the forward engine at one incidence in the 
 The table: theta_i = 0, 2.5, ..., 87.5 (36) x phi_i = 0, 2.5, ..., 45 (19, C4v's domain) = 684
 incidences of the paper's dips and stack with the transmitted light switched off (the closed
 form has no light coming back out of a lossless substrate; an absorbing one, e.g. melanin, costs
-the same), built by :func:`calidea_mi.multiscale.table.brdf_table` on 2 worker processes, the
-whole file in memory. Printed: wall time, the worst error bar relative to f among the bins above
-1 % of their incidence's peak, how many bins exceed 2 %, and where.
+the same), built by :func:`calidea_mi.multiscale.table.brdf_table` on 2 worker processes. By
+default four whole rows of it (theta_i = 0, 30, 60, 87.5 with all 19 azimuths: a row's azimuths
+share four lobes, turned) and the table's time extrapolated from their mean; ``--full`` builds
+all 36 rows (about half an hour). Printed: wall time, the worst error bar relative to f among
+the bins above 1 % of their incidence's peak, how many bins exceed 2 %, and where.
 
 The anchor: :func:`calidea_mi.multiscale.brdf` by the forward engine at 15 deg with 2^20 rays
 (8 batches), its wall time and its max relative standard error on the same bins, and the rays
 it would need for 2 % (error ~ 1 / sqrt(rays)).
 
-    .venv/bin/python benchmarks/bench_brdf_analytic.py [--quick]
+    .venv/bin/python benchmarks/bench_brdf_analytic.py [--full]
 
-``--quick``: 4 x 3 incidences.
+``--full``: the whole table.
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _timing import load_line, machine_line  # noqa: E402
 
-QUICK = "--quick" in sys.argv
+FULL = "--full" in sys.argv
 TARGET_ERROR = 0.02
 TARGET_MINUTES = 10.0
 
@@ -54,8 +56,8 @@ def main():
     print("# calidea_mi BRDF table by the closed form (method='analytic') vs the forward engine")
     print(machine_line())
     print(load_line("start"))
-    thetas = np.arange(0.0, 90.0, 2.5)[:: 9 if QUICK else 1]
-    phis = np.arange(0.0, 45.1, 2.5)[:: 9 if QUICK else 1]
+    thetas = np.arange(0.0, 90.0, 2.5) if FULL else np.array([0.0, 30.0, 60.0, 87.5])
+    phis = np.arange(0.0, 45.1, 2.5)
     t0 = time.perf_counter()
     ds = brdf_table(thetas, phis, method="analytic", transmission=False, workers=2)
     wall = time.perf_counter() - t0
@@ -67,7 +69,7 @@ def main():
           f"incidence's peak: {worst:.2%} at (theta_i, phi_i, theta_o, phi_o) = {where}; "
           f"{over} of {counted} bin values above {TARGET_ERROR:.0%}")
     scale = 684 / n
-    print(f"the full table (684 incidences): {wall * scale / 60:.1f} min" + (" (extrapolated)" if QUICK else ""))
+    print(f"the full table (684 incidences): {wall * scale / 60:.1f} min" + ("" if FULL else " (extrapolated from the rows)"))
     t0 = time.perf_counter()
     mc = brdf(15.0, 0.0, rays=2 ** 20, batches=8, transmission=False)
     mc_wall = time.perf_counter() - t0

@@ -111,7 +111,7 @@ def test_point_values_are_the_tests_closed_forms():
     for theta, phi in ((15.0, 0.0), (50.0, 70.0)):
         o = _random_up(4000, int(theta))
         d = cf.propagation(theta, phi)
-        ours = analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, theta), powers)[0]
+        ours = analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, theta), powers)
         for bounces in (1, 2):
             ref, exists = cf.lobe(setup.stack, nodes, w, theta, phi, o, 44.0, 133.0, bounces)
             got = ours[bounces - 1].T
@@ -133,10 +133,34 @@ def test_helmholtz_reciprocity_point_by_point(surface):
     backward = np.empty_like(forward)
     for j in range(2000):
         th_a, th_b = (math.degrees(math.acos(v[2])) for v in (a[j], b[j]))
-        forward[j] = analytic._means(b[j:j + 1], np.ones(1), 1, -a[j], _geometry(surface, th_a), powers)[0].sum(axis=0)[0]
-        backward[j] = analytic._means(a[j:j + 1], np.ones(1), 1, -b[j], _geometry(surface, th_b), powers)[0].sum(axis=0)[0]
+        forward[j] = analytic._means(b[j:j + 1], np.ones(1), 1, -a[j], _geometry(surface, th_a), powers).sum(axis=0)[0]
+        backward[j] = analytic._means(a[j:j + 1], np.ones(1), 1, -b[j], _geometry(surface, th_b), powers).sum(axis=0)[0]
     assert np.count_nonzero(forward.max(axis=1)) > 500                 # many pairs have paths
     np.testing.assert_allclose(forward, backward, rtol=1e-9, atol=1e-12 * forward.max())
+
+
+@pytest.mark.parametrize("surface", [DimpleLattice(), DimpleLattice(lattice="hexagonal"), CAP],
+                         ids=["square", "hexagonal", "cap"])
+def test_a_perfect_mirror_sends_back_all_the_light_entering_the_dips(surface):
+    """With R = 1 at every bounce (64 of them), every ray entering a dip's opening leaves it:
+    the lobe's integral is the dips' share of the cell, pi r^2 / a_cell (0.344 square, 0.397
+    hexagonal), within its error bars plus the grazing paths of more than 64 bounces (< 0.1 %).
+    A wrong cross-section, visibility or cell area would show here."""
+    setup = BrdfSetup(surface=surface, theta_step_deg=5.0, phi_step_deg=10.0, bin_width_nm=50.0)
+    powers = np.ones((64, analytic.THETA_NODES, 1))
+    dirs = setup.directions
+    psa = dirs.projected_solid_angle()
+    share = math.pi * surface.radius_um ** 2 / surface.periodic_cell().area_um2
+    for theta in (0.0, 35.0, 70.0):
+        d = cf.propagation(theta, 10.0)
+        geo = _geometry(surface, theta)
+        evaluate = lambda o: analytic._means(o, np.ones(len(o)), 1, d, geo, powers)  # noqa: E731
+        retro = (math.radians(theta), math.radians(10.0)) if theta > 0 else None
+        f, err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
+                                       evaluate, retro)
+        total = float((f.sum(axis=0)[0] * psa).sum())
+        bar = float((err.sum(axis=0)[0] * psa).sum())
+        assert abs(total - share) <= bar + 1e-3 * share, (theta, total, share, bar)
 
 
 def test_a_turned_incidence_is_the_turned_lobe():

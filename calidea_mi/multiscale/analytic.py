@@ -50,28 +50,51 @@ MAX_PER_AXIS = 64
 RETRO_SPLIT = 16
 #: bins below this share of the lobe's peak are not refined (their error bars say so)
 REFINE_FLOOR = 1e-3
-#: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: < 1e-5 in R)
+#: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: 1.4e-5 in R;
+#: in R^k more near 90 deg, 3e-3 at k = 16 on the last node, where such paths carry ~nothing)
 THETA_NODES = 1025
 #: options of the forward engine the closed form reads; the others do not apply to it
 OPTIONS = ("transmission", "max_bounces")
 
 
 def check_analytic(setup, options: dict) -> int:
-    """Refuse, before any work, what the closed form cannot measure; returns max_bounces."""
-    from ..validate import whole_number
+    """Refuse, before any work, what the closed form cannot measure; returns max_bounces. The
+    transmitted light: as the forward engine decides (followed by default into a non-dispersive
+    lossless substrate), the closed form cannot follow it, so it needs that light lost anyway
+    (an absorbing or dispersive substrate: the engine books it as lost) or switched off."""
+    from ..resources import available_memory_bytes
+    from ..validate import boolean, whole_number
     bad = [k for k in options if k not in OPTIONS]
     if bad:
         raise TypeError(f"method='analytic' takes no option {bad[0]!r} (it has no rays; options: "
                         f"{', '.join(OPTIONS)})")
+    transmission = options.get("transmission")
+    if transmission is not None:
+        boolean("transmission", transmission)
     sub = setup.stack.substrate
-    bins = setup.spectral_bins()
-    lossless = float(np.max(np.imag(sub.nk(np.asarray(bins.edges, dtype=np.float64))))) == 0.0
-    if lossless and options.get("transmission", True) is not False:
+    followed = sub.is_constant() and sub.k == 0 if transmission is None else bool(transmission)
+    if followed:
         raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
                          "substrate or the transmitted light switched off (transmission=False; calidea brdf "
                          f"--no-transmission); this stack's substrate {sub.name} is lossless, and "
                          "method='monte_carlo' follows the light it sends back")
+    if setup.surface.radius_jitter_um != 0:
+        raise ValueError(f"method='analytic' measures the nominal dip: radius_jitter_um must be 0, got "
+                         f"{setup.surface.radius_jitter_um:g} (method='monte_carlo' measures the jittered cell)")
+    if setup.preset is not None:
+        raise ValueError("method='analytic' uses no mesh: drop preset (and triangles_per_cell, normals)")
+    need = 8.0 * 3 * 4 * len(setup.directions) * len(setup.spectral_bins())      # parts x (value, error, 2 rules)
+    if need > 0.8 * available_memory_bytes():
+        raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "
+                         f"bin_width_nm {setup.bin_width_nm:g} need ~{need / 2 ** 30:.1f} GiB for the closed form's "
+                         f"sums: use coarser steps or wider bins")
     return whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+
+
+def towards(theta_deg: float, phi_deg: float) -> np.ndarray:
+    """Unit vector of the direction (theta, phi) [deg] (polar angle from +z, azimuth from +x)."""
+    t, p = math.radians(theta_deg), math.radians(phi_deg)
+    return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
 
 
 def spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, model: str) -> np.ndarray:
@@ -135,10 +158,9 @@ def _exists(sense, delta, k, arc_start, arc_length):
 
 def _means(o, weight, n_sub, d, geo, powers):
     """(3 parts: one, two, three or more bounces; len(o) / n_sub bins, n_wl): the lobe averaged
-    over each run of ``n_sub`` rows of ``o`` with ``weight`` (summing to 1 over each run), and
-    each row's paths (a bit per bounce count and sense: where they change, a path's existence
-    has an edge). The geometry of every path goes into one sparse matrix per bounce count over
-    (run, local angle), which the spectral powers then multiply: no per-path spectra."""
+    over each run of ``n_sub`` rows of ``o`` with ``weight`` (summing to 1 over each run). The
+    geometry of every path goes into one sparse matrix per bounce count over (run, local
+    angle), which the spectral powers then multiply: no per-path spectra."""
     from scipy.sparse import csr_matrix
     radius, centre_z, cell_area, cos_i = geo
     n_bins = len(o) // n_sub
@@ -148,14 +170,12 @@ def _means(o, weight, n_sub, d, geo, powers):
     row_of = np.arange(len(o)) // n_sub
     step = 90.0 / (THETA_NODES - 1)
     out = np.zeros((3, n_bins, powers.shape[-1]))
-    mask = np.zeros(len(o), dtype=np.int64)
     for k in range(1, len(powers) + 1):
         rows, cols, vals = [], [], []
         for sense, delta in _candidates(psi, k):
             ok = np.nonzero(_exists(sense, delta, k, arc_start, arc_length) & (sin_psi > 1e-9))[0]
             if not len(ok):
                 continue
-            mask[ok] |= np.int64(1) << np.int64(2 * (k - 1) + (sense > 0))
             dl = delta[ok]
             weight = radius ** 2 * np.sin(dl) / (4 * k * sin_psi[ok]) * scale[ok]
             t = np.degrees(0.5 * (math.pi - dl)) / step                  # local angle on the grid
@@ -168,7 +188,7 @@ def _means(o, weight, n_sub, d, geo, powers):
             W = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(n_bins, THETA_NODES))
             out[min(k, 3) - 1] += W @ powers[k - 1]
-    return out, mask
+    return out
 
 
 def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
@@ -191,7 +211,7 @@ def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
         def at(T, P):
             T, P = np.broadcast_arrays(T[:, :, None], P[:, None, :])
             o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1)
-            return evaluate(o.reshape(-1, 3))[0].reshape(3, *T.shape, -1)
+            return evaluate(o.reshape(-1, 3)).reshape(3, *T.shape, -1)
         centre = at(tc, pc)                                                        # (3, m, n, n, n_wl)
         # corners weighted by sin theta cos theta (0 at the pole and the horizon, where the
         # lobe's 1 / theta and 1 / cos theta would otherwise enter the corner rule unweighted)
@@ -205,6 +225,15 @@ def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
     return np.concatenate(mid, axis=1), np.concatenate(corner, axis=1)
 
 
+def retro_touching(te, pe, retro):
+    """Indices of the bins (theta and phi edges ``te``, ``pe`` [rad]) that touch the direction
+    ``retro`` (theta, phi [rad], phi in [0, 2 pi)), across the 0 / 360 deg seam too."""
+    t0, p0 = retro
+    in_theta = (te[:, 0] <= t0) & (t0 <= te[:, 1])
+    in_phi = ((pe[:, 0] <= p0) & (p0 <= pe[:, 1])) | ((pe[:, 0] <= p0 + 2 * math.pi) & (p0 + 2 * math.pi <= pe[:, 1]))
+    return np.nonzero(in_theta & in_phi)[0]
+
+
 def _retro_bins(te, pe, retro, evaluate, split, m=4):
     """Means (3, n, n_wl) of the bins that touch the retro-reflection direction ``retro``
     (theta, phi [rad]: back towards the light), where every path of two or more bounces grows
@@ -212,15 +241,16 @@ def _retro_bins(te, pe, retro, evaluate, split, m=4):
     apex there, each triangle integrated in Duffy's coordinates (u along the rays from the
     apex: the Jacobian's u cancels the singularity) on split x split squares of m x m
     Gauss-Legendre points. Returns (bins, means)."""
-    t0, p0 = retro
-    touch = np.nonzero((te[:, 0] <= t0) & (t0 <= te[:, 1]) & (pe[:, 0] <= p0) & (p0 <= pe[:, 1]))[0]
+    touch = retro_touching(te, pe, retro)
     x, gw = np.polynomial.legendre.leggauss(m)
     x = ((np.arange(split)[:, None] + 0.5 * (x + 1)) / split).ravel()         # split x m points in [0, 1]
     gw = np.tile(0.5 * gw / split, split)
     U, V = np.meshgrid(x, x, indexing="ij")
     W = np.outer(gw, gw) * U                                        # Duffy's Jacobian (x the base)
     means = []
+    t0 = retro[0]
     for b in touch:
+        p0 = retro[1] + (2 * math.pi if retro[1] < pe[b, 0] else 0.0)   # the bin across the 0/360 seam
         corners = [(te[b, 0], pe[b, 0]), (te[b, 1], pe[b, 0]), (te[b, 1], pe[b, 1]), (te[b, 0], pe[b, 1])]
         total = 0.0
         for (ta, pa), (tb, pb) in zip(corners, corners[1:] + corners[:1]):
@@ -230,7 +260,7 @@ def _retro_bins(te, pe, retro, evaluate, split, m=4):
             T = t0 + U * (ta + V * (tb - ta) - t0)
             P = p0 + U * (pa + V * (pb - pa) - p0)
             o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
-            f = evaluate(o)[0].reshape(3, *T.shape, -1)
+            f = evaluate(o).reshape(3, *T.shape, -1)
             g = (W * area2 * np.sin(T) * np.cos(T))[None, :, :, None]
             total = total + (g * f).sum(axis=(1, 2))
         psa = 0.5 * (np.sin(te[b, 1]) ** 2 - np.sin(te[b, 0]) ** 2) * (pe[b, 1] - pe[b, 0])
@@ -252,9 +282,13 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
     err = np.abs(fine - other)
     peak = max(float(fine.sum(axis=0).max()), 1e-300)
+    duffy = np.zeros(n_t * n_p, dtype=bool)
+    if retro is not None:
+        duffy[retro_touching(te, pe, retro)] = True       # integrated below instead
     while per_axis < MAX_PER_AXIS:
         total, total_err = fine.sum(axis=0), err.sum(axis=0)
-        todo = np.nonzero(np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1))[0]
+        wanted = np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1) & ~duffy
+        todo = np.nonzero(wanted)[0]
         if not len(todo):
             break
         per_axis *= 2
@@ -285,15 +319,16 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     r = round(phi_i_deg - q * step, 9)
     if theta_i_deg == 0.0:
         q, r = 0, 0.0                  # normal incidence: the lobe is the same at every azimuth
-    key = (setup.stack.to_json(indent=None), setup.surface.radius_um, setup.surface.period_um,
-           setup.surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
+    surface = setup.surface
+    key = (setup.stack.to_json(indent=None), surface.radius_um, surface.period_um, surface.lattice,
+           surface.periodic_cell().area_um2, surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
            setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)
     if key not in _LOBES:
         from ..spectrometer.forward import gauss_legendre_nodes
         surface, bins = setup.surface, setup.spectral_bins()
         nodes, weights = gauss_legendre_nodes(bins, 2)
         theta, phi = math.radians(theta_i_deg), math.radians(r)
-        d = -np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)])
+        d = -towards(theta_i_deg, r)
         R = surface.sphere_radius_um
         geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(theta))
         powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)

@@ -143,7 +143,7 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
         Direction towards the light [deg]: polar angle in [0, 90), azimuth from +x.
     rays, batches, seed : int
         Source rays over the cell, in ``batches`` independent batches (the error bars); not
-        used by ``method="analytic"`` (its error bars bound the quadrature's error).
+        used by ``method="analytic"`` (its error bars estimate the quadrature's error).
     setup : BrdfSetup, optional
         Stack, surface, mesh, direction and wavelength bins, polarization model. Or give its
         fields as keywords (``preset="paper"``, ``theta_step_deg=10``, ``flat=True``, ...).
@@ -156,8 +156,8 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     -------
     xarray.Dataset
         The BRDF file's variables (/BRDF_FORMAT.md) with length-1 ``theta_i_deg`` and
-        ``phi_i_deg``; also ``delta_weight_mc`` (+ stderr), the Monte Carlo's flat specular
-        share, and the forward engine's ledger in the attributes.
+        ``phi_i_deg``; by Monte Carlo also ``delta_weight_mc`` (+ stderr), its estimate of the
+        flat specular share, and the forward engine's ledger in the attributes.
     """
     setup = setup_with(setup, options)
     theta = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
@@ -294,7 +294,8 @@ def file_attrs(setup: BrdfSetup) -> dict:
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
-            "error": ("quadrature: |change| of a bin's average at its last doubling" if setup.method == "analytic"
-                      else "standard error over the independent batches"),
+            "error": ("quadrature error estimate: |midpoint rule - corner rule| on a bin's finest grid "
+                      "(Duffy's at the retro-reflection: the change from half its squares)"
+                      if setup.method == "analytic" else "standard error over the independent batches"),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -14,12 +14,16 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
 * ``delta_weight`` (theta_i, phi_i, wavelength): the exact mirror lobe's reflectance
   ``flat_share x R_stack(theta_i, lambda)``; ``albedo`` (+ ``albedo_stderr``) = delta_weight +
   sum(brdf x projected solid angle), the escaping power per unit incident power;
-  ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check);
-  ``point_seed`` (theta_i, phi_i): each incidence's seed; ``flat_share`` (scalar);
+  ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
+  Monte Carlo files only); ``point_seed`` (theta_i, phi_i): each incidence's seed;
+  ``flat_share`` (scalar);
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
-  ``seed``, ``illumination = "cell"``, ``polarization = "unpolarized"``, ``calidea_mi_version``,
-  ``created_utc``.
+  ``seed``, ``illumination = "cell"``, ``polarization = "unpolarized"``, ``method``
+  (``"monte_carlo"``, or ``"analytic"``: :mod:`~calidea_mi.multiscale.analytic`, no rays, no
+  mesh: ``triangles_per_cell = rays_per_incidence = 0``), ``error`` (what ``*_stderr`` holds:
+  the standard error over independent batches, or the closed form's quadrature error
+  estimate), ``calidea_mi_version``, ``created_utc``.
 
 A bin's projected solid angle is ``0.5 (sin^2 theta_1 - sin^2 theta_0) (phi_1 - phi_0)``.
 Directions point away from the surface (the incident one towards the light); the specular
@@ -165,7 +169,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
     public = json.loads(canonical_json({
-        "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__},
+        # (method left out for the Monte Carlo: a store begun before it existed still resumes)
+        "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__
+                                              if not (f == "method" and setup.method == "monte_carlo")},
         "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
         "seed": seed, "components": bool(components), "options": options}))
     tasks = []
@@ -179,7 +185,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     return definition, setup
 
 
-def _variables(components: bool, method: str = "monte_carlo") -> tuple:
+def _variables(components: bool, method: str) -> tuple:
     """(lobe variables over DIMS, per-wavelength variables over DIMS[:3]) of a table's point (the
     closed form has no Monte Carlo estimate of the mirror lobe)."""
     lobe = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
