@@ -34,7 +34,9 @@ def test_a_sweep_builds_the_table_once_and_measures_what_a_fresh_one_does(monkey
     n = len(built)
     again = [cm.flat_spectrum(cm.Stack.paper(), theta, **KW)[1] for theta in (15.0, 30.0, 45.0)]
     assert len(built) == n                           # an equal stack: no new table
-    np.testing.assert_array_equal(again[0], first)   # the same seeds, the same BSDF
+    # the same seeds, the same BSDF: equal but for the order of the film's float32 sums over
+    # Dr.Jit's threads (2e-7 seen under pytest-xdist); another table would differ by far more
+    np.testing.assert_allclose(again[0], first, rtol=1e-6, atol=0)
     reciprocal._FLAT_BSDFS.clear()
     fresh = cm.flat_spectrum(paper, 45.0, **KW)[1]
     assert len(built) > n
