@@ -208,3 +208,17 @@ def test_cli_method_analytic_refuses_the_lossless_substrate_and_writes_with_no_t
     ds = load_brdf_table(out)
     assert ds.attrs["method"] == "analytic" and "quadrature" in ds.attrs["error"]
     assert "quadrature error" in capsys.readouterr().err
+    assert main(["brdf", "--method", "analytic", "--no-transmission", "--preset", "paper", "--out",
+                 str(tmp_path / "b.nc"), "--quiet", "--no-plot"]) == 2
+    assert "drop --preset" in capsys.readouterr().err
+
+
+def test_the_flat_sample_is_the_delta_lobe_alone(jit):
+    """flat=True: no dips, so nothing comes back into the lobe even over a lossless substrate
+    (no refusal); the lobe is 0 and the delta weight, R_stack itself."""
+    ds = brdf(30.0, 0.0, method="analytic", flat=True, **BINS)
+    setup = BrdfSetup(**BINS)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    R = (setup.stack.reflectance(nodes, 30.0) * w).reshape(-1, 2).sum(axis=1)
+    assert float(ds.flat_share) == 1.0 and np.all(ds.brdf.values == 0)
+    np.testing.assert_allclose(ds.delta_weight.values[0, 0], R, rtol=1e-12)

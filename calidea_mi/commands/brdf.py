@@ -22,7 +22,8 @@ HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a tab
 FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
          "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
-         "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm", "method": "--method"}
+         "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm", "method": "--method",
+         "preset": "--preset"}
 
 
 def add_arguments(p) -> None:

@@ -73,7 +73,7 @@ def check_analytic(setup, options: dict) -> int:
         boolean("transmission", transmission)
     sub = setup.stack.substrate
     followed = sub.is_constant() and sub.k == 0 if transmission is None else bool(transmission)
-    if followed:
+    if followed and not setup.flat:                 # (light refracted into a flat sample never returns)
         raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
                          "substrate or the transmitted light switched off (transmission=False; calidea brdf "
                          f"--no-transmission); this stack's substrate {sub.name} is lossless, and "
