@@ -47,6 +47,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -135,6 +136,8 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     """
     from ..studies.sweep import run_points
     definition, setup = table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options)
+    if setup.method == "analytic" and workers:
+        definition["tasks"] = lobe_order(definition["tasks"], setup.phi_step_deg, int(workers))
     tick = None
     if on_point is not None:
         def tick(point, done, total):
@@ -142,6 +145,27 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     ds = run_points(definition, _template(definition, setup), run_brdf_point, store=store, workers=workers,
                     scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick)
     return _as_file(ds, definition)
+
+
+def lobe_order(tasks: list, phi_step_deg: float, workers: int) -> list:
+    """The closed form's points in an order for ``workers`` processes that take the next point
+    as they finish: the azimuths of one theta_i share a lobe per remainder of phi_i by the
+    outgoing step (turned, :mod:`~calidea_mi.multiscale.analytic`), so ``workers`` lobes are
+    interleaved point by point: each worker computes one and then finds it kept, instead of two
+    workers computing the same one. Only the order changes (each point keeps its index)."""
+    groups: dict = {}
+    for task in tasks:
+        theta, phi = task[1]["incidence_deg"], task[1]["azimuth_deg"]
+        r = 0.0 if theta == 0 else round(phi - math.floor(phi / phi_step_deg + 1e-9) * phi_step_deg, 9)
+        groups.setdefault(theta, {}).setdefault(r, []).append(task)
+    out = []
+    for lobes in groups.values():
+        lists = list(lobes.values())
+        for start in range(0, len(lists), workers):
+            batch = lists[start:start + workers]
+            for k in range(max(len(b) for b in batch)):
+                out.extend(b[k] for b in batch if k < len(b))
+    return out
 
 
 def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options) -> tuple:
