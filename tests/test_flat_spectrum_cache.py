@@ -40,7 +40,7 @@ def test_a_sweep_builds_the_table_once_and_measures_what_a_fresh_one_does(monkey
     reciprocal._FLAT_BSDFS.clear()
     fresh = cm.flat_spectrum(paper, 45.0, **KW)[1]
     assert len(built) > n
-    np.testing.assert_array_equal(fresh, again[2])
+    np.testing.assert_allclose(fresh, again[2], rtol=1e-6, atol=0)   # (the film's sums, as above)
     # and it is the flat stack's R (bin means), within the table's and the sampling's error
     ref = cm.SpectralBins.uniform(380, 780, 20.0).average(lambda w: paper.reflectance(w, 45.0))
     np.testing.assert_allclose(again[2], ref, atol=0.02)
