@@ -29,9 +29,10 @@ stays integrable smoothly. n is doubled (up to ``MAX_PER_AXIS``) where the error
 cutting the bin moves them independently; nested grids (n / 2 against n) do not: an edge can cut
 both at the same share of their points, and they then agree on a wrong value (measured: 10 %
 off in a ring at normal incidence, with a 0.1 % error bar). The error bar estimates the error,
-it does not bound it.
-The tests compare the
-lobe with the forward engine's (tests/test_brdf_analytic.py).
+it does not bound it. The bins touching the retro-reflection are integrated on Duffy triangles
+with their apex there. A dip is a body of revolution: a lobe turned by whole outgoing steps is
+the same lobe rolled, so a table's azimuths share few lobes (kept per process). The tests
+compare the lobe with the forward engine's (tests/test_brdf_analytic.py).
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ import numpy as np
 
 __all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
 
-#: relative change of a bin's average below which its quadrature stops refining
+#: error bar (relative to the value) below which a bin's quadrature stops refining
 TOLERANCE = 0.01
 #: finest base grid, cells per bin axis (a caustic's bin may need it)
 MAX_PER_AXIS = 64
