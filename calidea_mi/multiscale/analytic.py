@@ -304,6 +304,15 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     return fine.reshape(shape).transpose(0, 3, 1, 2), err.reshape(shape).transpose(0, 3, 1, 2), per_axis
 
 
+def turn(theta_i_deg: float, phi_i_deg: float, step_deg: float) -> tuple:
+    """(q, r): the incidence's lobe is the one at azimuth r in [0, step) rolled by q outgoing
+    azimuth steps (normal incidence: every azimuth has the lobe of r = 0, unrolled)."""
+    if theta_i_deg == 0.0:
+        return 0, 0.0
+    q = math.floor(phi_i_deg / step_deg + 1e-9)
+    return q, round(phi_i_deg - q * step_deg, 9)
+
+
 #: lobes kept per process (a table's incidences of one theta_i share them): key -> arrays
 _LOBES: dict = {}
 LOBE_CACHE_SIZE = 4
@@ -316,10 +325,7 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process)."""
     dirs = setup.directions
     step = float(setup.phi_step_deg)
-    q = math.floor(phi_i_deg / step + 1e-9)
-    r = round(phi_i_deg - q * step, 9)
-    if theta_i_deg == 0.0:
-        q, r = 0, 0.0                  # normal incidence: the lobe is the same at every azimuth
+    q, r = turn(theta_i_deg, phi_i_deg, step)
     surface = setup.surface
     key = (setup.stack.to_json(indent=None), surface.radius_um, surface.period_um, surface.lattice,
            surface.periodic_cell().area_um2, surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
@@ -346,8 +352,7 @@ def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict
     """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`)
     from the closed form: see the module docstring."""
     from ..spectrometer.forward import gauss_legendre_nodes
-    from .brdf import COMPONENTS, file_attrs, file_coords
-    import xarray as xr
+    from .brdf import COMPONENTS, one_incidence
     t0 = time.perf_counter()
     max_bounces = check_analytic(setup, options)
     surface, bins = setup.surface, setup.spectral_bins()
@@ -364,19 +369,10 @@ def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict
     psa = dirs.projected_solid_angle()
     f, f_err = parts.sum(axis=0), err.sum(axis=0)
     R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(n_wl, -1).sum(axis=1)
-    delta = share * R_bins
-    dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
-    as5 = lambda a: (dims5, a[None, None].astype(np.float32))  # noqa: E731
-    data = {"brdf": as5(f), "brdf_stderr": as5(f_err)}
+    lobes = {"brdf": (f, f_err)}
     if components:
-        for c, name in enumerate(COMPONENTS):
-            data[f"brdf_{name}"], data[f"brdf_{name}_stderr"] = as5(parts[c]), as5(err[c])
-    data["delta_weight"] = (dims5[:3], delta[None, None])
-    data["albedo"] = (dims5[:3], (delta + (f * psa).sum(axis=(1, 2)))[None, None])
-    data["albedo_stderr"] = (dims5[:3], (f_err * psa).sum(axis=(1, 2))[None, None])
-    data["flat_share"] = ((), float(share))
-    ds = xr.Dataset(data, coords=file_coords(setup, [theta_i_deg], [phi_i_deg]))
-    ds.attrs.update(file_attrs(setup))
+        lobes.update({f"brdf_{name}": (parts[c], err[c]) for c, name in enumerate(COMPONENTS)})
+    ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share, (f_err * psa).sum(axis=(1, 2)))
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=0,
                     rays_per_incidence=0, seed=0, wall_s=round(time.perf_counter() - t0, 3), partial=0)
     return ds

@@ -240,35 +240,41 @@ def _ledger_attrs(run) -> dict:
 
 
 def _dataset(run, setup: BrdfSetup, theta, phi, delta, share, components):
-    """The one-incidence Dataset of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`."""
-    import xarray as xr
+    """The one-incidence Dataset of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`: its
+    batches merged into means and standard errors (:func:`one_incidence`)."""
     from ..spectrometer.spectrum import merge_batches
     dirs = setup.directions
-    psa = dirs.projected_solid_angle()                                    # (n_t, n_p)
     tot = np.asarray(run.totals, dtype=np.float64)                        # (B, 4, n_dir + 1, n_wl)
     B, n_wl = tot.shape[0], tot.shape[-1]
     lobe = tot[:, :, :-1].reshape(B, 4, dirs.n_theta, dirs.n_phi, n_wl).transpose(0, 1, 4, 2, 3)
-    f = lobe / psa                                                        # (B, 4, n_wl, n_t, n_p)
+    f = lobe / dirs.projected_solid_angle()                               # (B, 4, n_wl, n_t, n_p)
+    names = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
+    lobes = {name: merge_batches(f[:, c]) for c, name in enumerate(names)}
+    delta_mc = merge_batches(tot[:, 0, -1])
+    extra = {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}
+    return one_incidence(setup, theta, phi, lobes, delta, share, merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1],
+                         extra)
+
+
+def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, extra=None):
+    """The BRDF file's Dataset of one incidence, whatever measured it: ``lobes`` name -> (mean,
+    error) arrays (n_wl, n_t, n_p) (``brdf`` and optionally its components), ``delta`` the
+    mirror lobe's weight (n_wl), ``albedo = delta + sum(brdf x projected solid angle)`` with
+    ``albedo_stderr``; ``extra`` per-wavelength variables (n_wl) of the method."""
+    import xarray as xr
     dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     dims3 = dims5[:3]
     data = {}
-
-    def put5(name, per_batch):
-        mean, err = merge_batches(per_batch)
-        data[name] = (dims5, mean[None, None].astype(np.float32))
-        data[name + "_stderr"] = (dims5, err[None, None].astype(np.float32))
-
-    put5("brdf", f[:, 0])
-    if components:
-        for c, name in enumerate(COMPONENTS, start=1):
-            put5(f"brdf_{name}", f[:, c])
-    lobe_albedo = merge_batches(lobe[:, 0].sum(axis=(2, 3)))
-    delta_mc = merge_batches(tot[:, 0, -1])
-    data["delta_weight"] = (dims3, np.asarray(delta, dtype=np.float64)[None, None])
-    data["albedo"] = (dims3, (delta + lobe_albedo[0])[None, None])
-    data["albedo_stderr"] = (dims3, lobe_albedo[1][None, None])
-    data["delta_weight_mc"] = (dims3, delta_mc[0][None, None])
-    data["delta_weight_mc_stderr"] = (dims3, delta_mc[1][None, None])
+    for name, (mean, err) in lobes.items():
+        data[name] = (dims5, np.asarray(mean)[None, None].astype(np.float32))
+        data[name + "_stderr"] = (dims5, np.asarray(err)[None, None].astype(np.float32))
+    delta = np.asarray(delta, dtype=np.float64)
+    albedo = delta + (np.asarray(lobes["brdf"][0]) * setup.directions.projected_solid_angle()).sum(axis=(1, 2))
+    data["delta_weight"] = (dims3, delta[None, None])
+    data["albedo"] = (dims3, albedo[None, None])
+    data["albedo_stderr"] = (dims3, np.asarray(albedo_stderr)[None, None])
+    for name, values in (extra or {}).items():
+        data[name] = (dims3, np.asarray(values)[None, None])
     data["flat_share"] = ((), float(share))
     ds = xr.Dataset(data, coords=file_coords(setup, [theta], [phi]))
     ds.attrs.update(file_attrs(setup))

@@ -47,7 +47,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -153,10 +152,11 @@ def lobe_order(tasks: list, phi_step_deg: float, workers: int) -> list:
     outgoing step (turned, :mod:`~calidea_mi.multiscale.analytic`), so ``workers`` lobes are
     interleaved point by point: each worker computes one and then finds it kept, instead of two
     workers computing the same one. Only the order changes (each point keeps its index)."""
+    from .analytic import turn
     groups: dict = {}
     for task in tasks:
         theta, phi = task[1]["incidence_deg"], task[1]["azimuth_deg"]
-        r = 0.0 if theta == 0 else round(phi - math.floor(phi / phi_step_deg + 1e-9) * phi_step_deg, 9)
+        r = turn(theta, phi, phi_step_deg)[1]
         groups.setdefault(theta, {}).setdefault(r, []).append(task)
     out = []
     for lobes in groups.values():
