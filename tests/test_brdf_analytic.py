@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import dip_closed_form as cf
+from student_t import mean_t_squared_bound
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale import analytic
@@ -41,10 +42,9 @@ def pair(request, jit):
 
 
 def _bound(n):
-    """Upper bound on the mean z^2 of n direction bins (Student's t, BATCHES - 1 dof): E + 4 sd."""
-    nu = BATCHES - 1
-    var_t2 = 2 * nu ** 2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
-    return nu / (nu - 2) + 4 * math.sqrt(var_t2 / n)
+    """Upper bound on the mean z^2 of n direction bins (Student's t, BATCHES - 1 dof): exceeded
+    by chance with probability 1e-4."""
+    return mean_t_squared_bound(int(n), BATCHES - 1)
 
 
 def test_each_bounce_count_agrees_with_the_forward_engine(pair):
@@ -154,7 +154,7 @@ def test_a_perfect_mirror_sends_back_all_the_light_entering_the_dips(surface):
     for theta in (0.0, 35.0, 70.0):
         d = cf.propagation(theta, 10.0)
         geo = _geometry(surface, theta)
-        evaluate = lambda o: analytic._means(o, np.ones(len(o)), 1, d, geo, powers)  # noqa: E731
+        evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
         retro = (math.radians(theta), math.radians(10.0)) if theta > 0 else None
         f, err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                        evaluate, retro)
@@ -175,10 +175,56 @@ def test_a_turned_incidence_is_the_turned_lobe():
     nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
     powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
     dirs = setup.directions
-    evaluate = lambda o: analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, 30.0), powers)  # noqa: E731
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, _geometry(setup.surface, 30.0), powers)  # noqa: E731
     direct, direct_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                                evaluate, (math.radians(30.0), math.radians(62.5)))
     np.testing.assert_allclose(reused, direct, rtol=1e-6, atol=1e-9 * direct.max())
+
+
+def test_normal_incidence_repeats_one_column_of_azimuth_bins():
+    """Lit along its axis a dip is a body of revolution: every azimuth bin of a theta row has the
+    same mean, so the lobe computes one column and repeats it. That equals the lobe computed
+    over every bin."""
+    setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
+    analytic._LOBES.clear()
+    column, column_err, _ = analytic._lobe(setup, 0.0, 0.0, 16)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo, dirs = cf.propagation(0.0, 0.0), _geometry(setup.surface, 0.0), setup.directions
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    full, full_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
+                                           evaluate, None)
+    assert column.shape == full.shape and full.max() > 0
+    np.testing.assert_allclose(full, np.broadcast_to(full[..., :1], full.shape), rtol=1e-6, atol=1e-9 * full.max())
+    np.testing.assert_allclose(column, full, rtol=1e-6, atol=1e-9 * full.max())
+    assert column_err.shape == full_err.shape
+
+
+def test_the_grazing_retro_reflection_bin_agrees_with_an_independent_rule():
+    """At 87.5 deg (2-deg bins) the lobe peaks in the retro-reflection bin. Near that apex a
+    path's plane, and so its existence, depends on the direction of approach only, so its edges
+    run along Duffy's u and the rule is refined along v. Its value must agree with the midpoint
+    rule on 1024 x 1024 cells, Richardson-extrapolated from 512 (that rule converges as h
+    there), within its error bar plus a quarter of the midpoint rule's last change; the error
+    bar must meet TOLERANCE. Duffy's 16 x 16 squares alone were 3 % off at 410 nm, with a
+    0.2 % error bar (the change from 8 x 8: both grids cut the same edges)."""
+    theta, phi = 87.5, 1.5
+    setup = BrdfSetup(theta_step_deg=2.0, phi_step_deg=2.0, bin_width_nm=50.0)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo, dirs = cf.propagation(theta, phi), _geometry(setup.surface, theta), setup.directions
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    t_edges, p_edges = np.radians(dirs.theta_edges_deg), np.radians(dirs.phi_edges_deg)
+    te = np.repeat(np.stack([t_edges[:-1], t_edges[1:]], 1), len(p_edges) - 1, axis=0)
+    pe = np.tile(np.stack([p_edges[:-1], p_edges[1:]], 1), (len(t_edges) - 1, 1))
+    retro = (math.radians(theta), math.radians(phi))
+    (b,) = analytic.retro_touching(te, pe, retro)
+    f, err = (a.sum(axis=0) for a in analytic._retro_bin(te, pe, b, retro, evaluate, 1e-300))
+    mid_512, mid_1024 = (analytic._bin_rules(te, pe, np.array([b]), n, evaluate)[0].sum(axis=0)[0]
+                         for n in (512, 1024))
+    extrapolated, change = 2 * mid_1024 - mid_512, np.abs(mid_1024 - mid_512)
+    assert np.all(np.abs(f - extrapolated) <= err + 0.25 * change), (f, extrapolated, err, change)
+    assert np.all(err <= analytic.TOLERANCE * f), err / f
 
 
 @pytest.mark.parametrize("kwargs,message", [

@@ -14,18 +14,17 @@ visibility edge inside the bin) and the lobe is above 5 % of its peak: z = (MC -
 stderr over 16 batches, averaged over a bin's wavelengths (which share the engine's geometric
 noise), has at most the variance of Student's t with 15 degrees of freedom, mean z^2 = 15 / 13.
 """
-import math
 
 import numpy as np
 import pytest
 
 import dip_closed_form as cf
+from student_t import mean_t_squared_bound
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.spectrometer.forward import gauss_legendre_nodes
 
 BINS = dict(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
 BATCHES = 16
-T_MEAN_SQ = (BATCHES - 1) / (BATCHES - 3)                   # E[t^2] for 15 degrees of freedom
 PER_AXIS = 12                                               # closed-form quadrature per bin axis
 
 
@@ -71,10 +70,9 @@ def _z(ds, name, f, full):
 
 
 def _bound(n):
-    """Upper bound on mean z^2 over n direction bins: E[t^2] + 4 of its standard errors (t, 15 dof)."""
-    nu = BATCHES - 1
-    var_t2 = 2 * nu ** 2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
-    return T_MEAN_SQ + 4 * math.sqrt(var_t2 / n)
+    """Upper bound on mean z^2 over n direction bins (t, 15 dof): exceeded by chance with
+    probability 1e-4."""
+    return mean_t_squared_bound(int(n), BATCHES - 1)
 
 
 @pytest.mark.parametrize("theta,phi", [(15.0, 0.0), (45.0, 30.0)])

@@ -30,8 +30,11 @@ cutting the bin moves them independently; nested grids (n / 2 against n) do not:
 both at the same share of their points, and they then agree on a wrong value (measured: 10 %
 off in a ring at normal incidence, with a 0.1 % error bar). The error bar estimates the error,
 it does not bound it. The bins touching the retro-reflection are integrated on Duffy triangles
-with their apex there. A dip is a body of revolution: a lobe turned by whole outgoing steps is
-the same lobe rolled, so a table's azimuths share few lobes (kept per process). The tests
+with their apex there, refined across the rays from the apex: near it a path's existence
+depends on the direction of approach only, so its edges run along those rays. A dip is a body
+of revolution: a lobe turned by whole outgoing steps is the same lobe rolled, so a table's
+azimuths share few lobes (kept per process), and at normal incidence one column of azimuth
+bins serves all. The tests
 compare the lobe with the forward engine's (tests/test_brdf_analytic.py).
 """
 from __future__ import annotations
@@ -46,9 +49,12 @@ __all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
 #: error bar (relative to the value) below which a bin's quadrature stops refining
 TOLERANCE = 0.01
 #: finest base grid, cells per bin axis (a caustic's bin may need it)
-MAX_PER_AXIS = 64
+MAX_PER_AXIS = 256
 #: Duffy squares per side of the triangles at the retro-reflection (4 x 4 Gauss points each)
+#: to begin with, and the most squares a triangle (an axis doubled while the error bar exceeds
+#: TOLERANCE)
 RETRO_SPLIT = 16
+MAX_RETRO_SQUARES = 16 * 1024
 #: bins below this share of the lobe's peak are not refined (their error bars say so)
 REFINE_FLOOR = 1e-3
 #: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: 1.4e-5 in R;
@@ -192,37 +198,41 @@ def _means(o, weight, n_sub, d, geo, powers):
     return out
 
 
-def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 16):
+def _directions(T, P):
+    """Unit vectors (N, 3) of the polar angles ``T`` and azimuths ``P`` [rad] (broadcast, raveled)."""
+    T, P = np.broadcast_arrays(T, P)
+    return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+
+
+def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 17):
     """Two quadratures of each bin's mean over projected solid angle on its n x n cells (theta
     and phi uniform, each cell weighted by its exact projected solid angle): the midpoint rule
-    (the cells' centres) and the corner rule (the mean of their four corners). Their samples
-    interleave, so an edge of a path's existence that cuts the bin shifts them independently;
-    on smooth parts their errors have opposite signs, the midpoint's the smaller. Returns both,
+    (the cells' centres) and the corner rule (each cell's four corners, weighted by
+    sin theta cos theta: 0 at the pole and the horizon, where the lobe's 1 / theta and
+    1 / cos theta would otherwise enter it unweighted). Their samples interleave, so an edge of
+    a path's existence that cuts the bin shifts them independently; on smooth parts their
+    errors have opposite signs, the midpoint's the smaller. The rules' weights go into
+    ``evaluate`` (which sums them per bin), so no per-sample spectra are formed. Returns both,
     (3, len(bins), n_wl) each."""
     frac = np.arange(n + 1) / n
+    per = max(1, chunk // (2 * (n + 1) ** 2))
     mid, corner = [], []
-    for start in range(0, len(bins), max(1, chunk // (2 * (n + 1) ** 2))):
-        sel = bins[start:start + max(1, chunk // (2 * (n + 1) ** 2))]
+    for start in range(0, len(bins), per):
+        sel = bins[start:start + per]
         t = te[sel, 0:1] + frac * (te[sel, 1] - te[sel, 0])[:, None]                # (m, n + 1)
         p = pe[sel, 0:1] + frac * (pe[sel, 1] - pe[sel, 0])[:, None]
         tc, pc = 0.5 * (t[:, 1:] + t[:, :-1]), 0.5 * (p[:, 1:] + p[:, :-1])
         weight = 0.5 * np.diff(np.sin(t) ** 2, axis=1)[:, :, None] * np.diff(p, axis=1)[:, None, :]
         weight /= weight.sum(axis=(1, 2), keepdims=True)                           # (m, n, n)
-
-        def at(T, P):
-            T, P = np.broadcast_arrays(T[:, :, None], P[:, None, :])
-            o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1)
-            return evaluate(o.reshape(-1, 3)).reshape(3, *T.shape, -1)
-        centre = at(tc, pc)                                                        # (3, m, n, n, n_wl)
-        # corners weighted by sin theta cos theta (0 at the pole and the horizon, where the
-        # lobe's 1 / theta and 1 / cos theta would otherwise enter the corner rule unweighted)
-        cw = np.broadcast_to((np.sin(t) * np.cos(t))[:, :, None], (len(sel), n + 1, n + 1))[None, ..., None]
-        corners = at(t, p) * cw                                                    # (3, m, n+1, n+1, n_wl)
-        pick = lambda a: a[:, :, :-1, :-1] + a[:, :, 1:, :-1] + a[:, :, :-1, 1:] + a[:, :, 1:, 1:]  # noqa: E731
-        quad = pick(corners) / np.maximum(pick(cw), 1e-300)
-        w = weight[None, :, :, :, None]
-        mid.append((w * centre).sum(axis=(2, 3)))
-        corner.append((w * quad).sum(axis=(2, 3)))
+        mid.append(evaluate(_directions(tc[:, :, None], pc[:, None, :]), weight.ravel(), n * n))
+        cw = np.broadcast_to((np.sin(t) * np.cos(t))[:, :, None], (len(sel), n + 1, n + 1))
+        cell_cw = cw[:, :-1, :-1] + cw[:, 1:, :-1] + cw[:, :-1, 1:] + cw[:, 1:, 1:]
+        share = weight / np.maximum(cell_cw, 1e-300)
+        spread = np.zeros(cw.shape)
+        for a in (slice(None, -1), slice(1, None)):
+            for b in (slice(None, -1), slice(1, None)):
+                spread[:, a, b] += share
+        corner.append(evaluate(_directions(t[:, :, None], p[:, None, :]), (cw * spread).ravel(), (n + 1) ** 2))
     return np.concatenate(mid, axis=1), np.concatenate(corner, axis=1)
 
 
@@ -235,38 +245,61 @@ def retro_touching(te, pe, retro):
     return np.nonzero(in_theta & in_phi)[0]
 
 
-def _retro_bins(te, pe, retro, evaluate, split, m=4):
-    """Means (3, n, n_wl) of the bins that touch the retro-reflection direction ``retro``
+def _retro_mean(te, pe, b, retro, evaluate, split_u, split_v, m=4):
+    """Mean (3, n_wl) of bin ``b``, which touches the retro-reflection direction ``retro``
     (theta, phi [rad]: back towards the light), where every path of two or more bounces grows
-    as 1 / (pi - psi) and several paths' edges meet: each bin is cut into triangles with their
-    apex there, each triangle integrated in Duffy's coordinates (u along the rays from the
-    apex: the Jacobian's u cancels the singularity) on split x split squares of m x m
-    Gauss-Legendre points. Returns (bins, means)."""
-    touch = retro_touching(te, pe, retro)
+    as 1 / (pi - psi): the bin is cut into triangles with their apex there, each integrated in
+    Duffy's coordinates (u along the rays from the apex: the Jacobian's u cancels the
+    singularity; v across them) on split_u x split_v squares of m x m Gauss-Legendre points.
+    Near the apex a path's plane, and so its existence, depends on the direction of approach
+    only: the edges there run along u, and v is the axis that needs the points."""
     x, gw = np.polynomial.legendre.leggauss(m)
-    x = ((np.arange(split)[:, None] + 0.5 * (x + 1)) / split).ravel()         # split x m points in [0, 1]
-    gw = np.tile(0.5 * gw / split, split)
-    U, V = np.meshgrid(x, x, indexing="ij")
-    W = np.outer(gw, gw) * U                                        # Duffy's Jacobian (x the base)
-    means = []
+    nodes = lambda n: (((np.arange(n)[:, None] + 0.5 * (x + 1)) / n).ravel(), np.tile(0.5 * gw / n, n))  # noqa: E731
+    (xu, wu), (xv, wv) = nodes(split_u), nodes(split_v)
+    U, V = np.meshgrid(xu, xv, indexing="ij")
+    W = np.outer(wu, wv) * U                                        # Duffy's Jacobian (x the base)
     t0 = retro[0]
-    for b in touch:
-        p0 = retro[1] + (2 * math.pi if retro[1] < pe[b, 0] else 0.0)   # the bin across the 0/360 seam
-        corners = [(te[b, 0], pe[b, 0]), (te[b, 1], pe[b, 0]), (te[b, 1], pe[b, 1]), (te[b, 0], pe[b, 1])]
-        total = 0.0
-        for (ta, pa), (tb, pb) in zip(corners, corners[1:] + corners[:1]):
-            area2 = abs((ta - t0) * (pb - p0) - (tb - t0) * (pa - p0))     # twice the triangle's area
-            if area2 <= 0:
-                continue
-            T = t0 + U * (ta + V * (tb - ta) - t0)
-            P = p0 + U * (pa + V * (pb - pa) - p0)
-            o = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
-            f = evaluate(o).reshape(3, *T.shape, -1)
-            g = (W * area2 * np.sin(T) * np.cos(T))[None, :, :, None]
-            total = total + (g * f).sum(axis=(1, 2))
-        psa = 0.5 * (np.sin(te[b, 1]) ** 2 - np.sin(te[b, 0]) ** 2) * (pe[b, 1] - pe[b, 0])
-        means.append(total / psa)
-    return touch, (np.stack(means, axis=1) if means else None)
+    p0 = retro[1] + (2 * math.pi if retro[1] < pe[b, 0] else 0.0)   # the bin across the 0/360 seam
+    corners = [(te[b, 0], pe[b, 0]), (te[b, 1], pe[b, 0]), (te[b, 1], pe[b, 1]), (te[b, 0], pe[b, 1])]
+    psa = 0.5 * (np.sin(te[b, 1]) ** 2 - np.sin(te[b, 0]) ** 2) * (pe[b, 1] - pe[b, 0])
+    o, g = [], []
+    for (ta, pa), (tb, pb) in zip(corners, corners[1:] + corners[:1]):
+        area2 = abs((ta - t0) * (pb - p0) - (tb - t0) * (pa - p0))     # twice the triangle's area
+        if area2 <= 0:
+            continue
+        T = t0 + U * (ta + V * (tb - ta) - t0)
+        P = p0 + U * (pa + V * (pb - pa) - p0)
+        o.append(_directions(T, P))
+        g.append((W * area2 * np.sin(T) * np.cos(T) / psa).ravel())
+    return evaluate(np.concatenate(o), np.concatenate(g), sum(len(w) for w in g))[:, 0]
+
+
+def _retro_bin(te, pe, b, retro, evaluate, peak):
+    """(mean, error bar), each (3, n_wl), of the retro-reflection bin ``b`` by
+    :func:`_retro_mean`: the error bar is the sum of the changes from halving the squares along
+    u and along v; the axis with the larger change is doubled while the error bar exceeds
+    TOLERANCE (up to MAX_RETRO_SQUARES squares a triangle)."""
+    mean = lambda su, sv: _retro_mean(te, pe, b, retro, evaluate, su, sv)  # noqa: E731
+    su = sv = RETRO_SPLIT
+    f, f_u, f_v = mean(su, sv), mean(su // 2, sv), mean(su, sv // 2)
+    while True:
+        change_u, change_v = np.abs(f - f_u), np.abs(f - f_v)
+        err = change_u + change_v
+        if 2 * su * sv > MAX_RETRO_SQUARES or not len(_unsettled(f[:, None], err[:, None], np.arange(1), peak)):
+            return f, err
+        if change_u.sum() > change_v.sum():
+            su, f_u = 2 * su, f
+            f, f_v = mean(su, sv), mean(su, sv // 2)
+        else:
+            sv, f_v = 2 * sv, f
+            f, f_u = mean(su, sv), mean(su // 2, sv)
+
+
+def _unsettled(fine, err, bins, peak):
+    """Those of ``bins`` whose error bar exceeds TOLERANCE of the value at some wavelength,
+    where the value is above REFINE_FLOOR of the lobe's peak."""
+    total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
+    return bins[np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1)]
 
 
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
@@ -274,8 +307,7 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     grid: the midpoint rule on n x n cells, its error bar the distance to the corner rule; n
     doubled (up to MAX_PER_AXIS) in the bins where that exceeds TOLERANCE of the value. The
     bins touching the retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole)
-    are Duffy's (:func:`_retro_bins` on RETRO_SPLIT squares a side; error bar: the change
-    from half as many)."""
+    are Duffy's (:func:`_retro_bin`)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
     te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
     pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
@@ -283,23 +315,15 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
     err = np.abs(fine - other)
     peak = max(float(fine.sum(axis=0).max()), 1e-300)
-    duffy = np.zeros(n_t * n_p, dtype=bool)
-    if retro is not None:
-        duffy[retro_touching(te, pe, retro)] = True       # integrated below instead
-    while per_axis < MAX_PER_AXIS:
-        total, total_err = fine.sum(axis=0), err.sum(axis=0)
-        wanted = np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1) & ~duffy
-        todo = np.nonzero(wanted)[0]
-        if not len(todo):
-            break
+    touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
+    todo = np.setdiff1d(_unsettled(fine, err, every, peak), touch)     # (Duffy's integrated below)
+    while per_axis < MAX_PER_AXIS and len(todo):
         per_axis *= 2
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
         err[:, todo] = np.abs(fine[:, todo] - other)
-    if retro is not None:
-        touch, coarse = _retro_bins(te, pe, retro, evaluate, RETRO_SPLIT // 2)
-        if len(touch):
-            _, fine[:, touch] = _retro_bins(te, pe, retro, evaluate, RETRO_SPLIT)
-            err[:, touch] = np.abs(fine[:, touch] - coarse)
+        todo = _unsettled(fine, err, todo, peak)
+    for b in touch:
+        fine[:, b], err[:, b] = _retro_bin(te, pe, b, retro, evaluate, peak)
     shape = (3, n_t, n_p, fine.shape[-1])
     return fine.reshape(shape).transpose(0, 3, 1, 2), err.reshape(shape).transpose(0, 3, 1, 2), per_axis
 
@@ -322,7 +346,8 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     """(parts, error bars (3, n_wl, n_t, n_p), finest n) of the lobe at one incidence. A dip is
     a body of revolution, so turning the incidence by whole outgoing azimuth steps turns the
     lobe with it: the lobe at phi_i = q step + r is the one at r rolled by q bins, computed once
-    per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process)."""
+    per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process); at normal incidence one column
+    of azimuth bins serves all."""
     dirs = setup.directions
     step = float(setup.phi_step_deg)
     q, r = turn(theta_i_deg, phi_i_deg, step)
@@ -339,9 +364,15 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
         R = surface.sphere_radius_um
         geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(theta))
         powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)
-        evaluate = lambda o: _means(o, np.ones(len(o)), 1, d, geo, powers)  # noqa: E731
-        retro = (theta, phi) if theta > 0 else None         # at the pole the theta weights suffice
-        _LOBES[key] = _adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg), evaluate, retro)
+        evaluate = lambda o, weight, n_sub: _means(o, weight, n_sub, d, geo, powers)  # noqa: E731
+        theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
+        if theta > 0:
+            _LOBES[key] = _adaptive(theta_edges, phi_edges, evaluate, (theta, phi))
+        else:   # lit along its axis, the dip's lobe has every azimuth bin alike: one column, repeated
+            # (at the pole the theta weights suffice: no Duffy bins)
+            column, column_err, per_axis = _adaptive(theta_edges, phi_edges[:2], evaluate, None)
+            n_phi = len(phi_edges) - 1
+            _LOBES[key] = (np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis)
         while len(_LOBES) > LOBE_CACHE_SIZE:
             _LOBES.pop(next(iter(_LOBES)))
     parts, err, per_axis = _LOBES[key]
