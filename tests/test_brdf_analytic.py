@@ -227,6 +227,43 @@ def test_the_grazing_retro_reflection_bin_agrees_with_an_independent_rule():
     assert np.all(err <= analytic.TOLERANCE * f), err / f
 
 
+@pytest.mark.parametrize("theta,phi,theta_edges,phi_edges", [
+    (87.5, 1.5, (86.0, 88.0), (64.0, 66.0, 68.0, 70.0, 72.0)),
+    (60.0, 0.0, (54.0, 56.0), (10.0, 12.0)),
+    (60.0, 0.0, (68.0, 70.0), (88.0, 90.0)),
+], ids=["grazing, 87.5 deg", "60 deg, error fell 65x", "60 deg, error fell 19x"])
+def test_error_bars_cover_the_error_where_the_rules_agree_by_chance(theta, phi, theta_edges, phi_edges):
+    """Features of many-bounce paths can hide from both rules on a coarse grid:
+    * at 87.5 deg near the horizon, at 16 cells a side the rules agreed to 6e-5 while 0.9 %
+      off (error bar 51x too small; 13x two bins away);
+    * at 60 deg, the error bar fell from 3.7e-2 to 5.7e-4 on halving the cells to 8 a side
+      (and from 7e-2 to 4e-3 in the other bin), while 0.9 % (1.7 %) off: 20x (13x).
+    The error bars (the rules' distance or a third of the change from n / 2; a bin settles only
+    where its error bar fell at most MAX_FALL in a halving; bins this grazing refined to 16 cells
+    at least; the widest relative error bar over the wavelengths) must cover the distance to
+    the midpoint rule on 512 x 512 cells within 3 of them (plus that rule's own, and 1e-4 of the
+    value), at each wavelength above 1 % of these bins' peak. (At 87.5 deg the bin at
+    phi_o 72-74 deg was still 3.1 error bars off, 1.5 %, before MAX_FALL.)"""
+    setup = BrdfSetup()
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo = cf.propagation(theta, phi), _geometry(setup.surface, theta)
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    theta_edges, phi_edges = np.array(theta_edges), np.array(phi_edges)
+    f, err, _ = analytic._adaptive(theta_edges, phi_edges, evaluate, None)
+    f, err = f.sum(axis=0)[:, 0], err.sum(axis=0)[:, 0]                       # (n_wl, bins)
+    te = np.radians(np.repeat(theta_edges[None], len(phi_edges) - 1, axis=0))
+    pe = np.radians(np.stack([phi_edges[:-1], phi_edges[1:]], 1))
+    mid, corner = analytic._bin_rules(te, pe, np.arange(len(pe)), 512, evaluate)
+    ref, ref_err = mid.sum(axis=0).T, np.abs(mid - corner).sum(axis=0).T
+    counted = f > 0.01 * f.max()
+    assert counted.sum() > 20
+    deviation = np.abs(f - ref)
+    bar = 3 * (err + ref_err) + 1e-4 * f              # (1e-4: the reference's accuracy, 512 against 1024)
+    assert np.all(deviation[counted] <= bar[counted]), np.max((deviation / bar)[counted])
+    assert np.max(deviation[counted] / f[counted]) > 1e-4          # (the bins have an error worth covering)
+
+
 @pytest.mark.parametrize("kwargs,message", [
     (dict(), "no light coming back out of the substrate"),
     (dict(transmission=False, collapse=1e-3), "takes no option 'collapse'"),

@@ -28,8 +28,11 @@ stays integrable smoothly. n is doubled (up to ``MAX_PER_AXIS``) where the error
 ``TOLERANCE`` of the value. The two rules' samples interleave, so an edge of a path's existence
 cutting the bin moves them independently; nested grids (n / 2 against n) do not: an edge can cut
 both at the same share of their points, and they then agree on a wrong value (measured: 10 %
-off in a ring at normal incidence, with a 0.1 % error bar). The error bar estimates the error,
-it does not bound it. The bins touching the retro-reflection are integrated on Duffy triangles
+off in a ring at normal incidence, with a 0.1 % error bar). Interleaved rules can agree by
+chance too, so the error bar is the larger of their distance and a third of the change from
+n / 2, at the bin's widest relative one over its wavelengths. It estimates the error, it does
+not bound it: a feature thinner than the grid can hide from every rule (near the horizon at
+grazing incidence: those bins start from 16 cells a side). The bins touching the retro-reflection are integrated on Duffy triangles
 with their apex there, refined across the rays from the apex: near it a path's existence
 depends on the direction of approach only, so its edges run along those rays. A dip is a body
 of revolution: a lobe turned by whole outgoing steps is the same lobe rolled, so a table's
@@ -55,6 +58,14 @@ MAX_PER_AXIS = 256
 #: TOLERANCE)
 RETRO_SPLIT = 16
 MAX_RETRO_SQUARES = 16 * 1024
+#: outgoing bins reaching beyond this polar angle [deg] are refined to at least
+#: GRAZING_PER_AXIS cells a side, whatever their first error bar says: near the horizon the
+#: paths of many bounces make features thinner than the first grid, which both rules can miss
+#: (measured at 87.5 deg incidence: 2 % of a bin, with both rules agreeing to 2e-4 at 4 and 8)
+GRAZING_DEG = 80.0
+GRAZING_PER_AXIS = 16
+#: the most an error bar may fall in one halving of the cells for its bin to settle
+MAX_FALL = 16.0
 #: bins below this share of the lobe's peak are not refined (their error bars say so)
 REFINE_FLOOR = 1e-3
 #: local-angle nodes of the spectral powers' grid (0.09 deg; linear interpolation: 1.4e-5 in R;
@@ -295,35 +306,76 @@ def _retro_bin(te, pe, b, retro, evaluate, peak):
             f, f_u = mean(su, sv), mean(su // 2, sv)
 
 
+def _relative_error(fine, err, bins, peak):
+    """Per bin of ``bins``, its largest error bar relative to the value over the wavelengths
+    where the value is above REFINE_FLOOR of the lobe's peak (0 where none is)."""
+    total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
+    counted = total > REFINE_FLOOR * peak
+    return np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1)
+
+
 def _unsettled(fine, err, bins, peak):
     """Those of ``bins`` whose error bar exceeds TOLERANCE of the value at some wavelength,
     where the value is above REFINE_FLOOR of the lobe's peak."""
-    total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
-    return bins[np.any((total_err > TOLERANCE * total) & (total > REFINE_FLOOR * peak), axis=1)]
+    return bins[_relative_error(fine, err, bins, peak) > TOLERANCE]
+
+
+def _error_bar(mid, corner, coarse):
+    """The error bar of the midpoint rule ``mid`` on n x n cells: its distance to the corner
+    rule, or a third of its change from n / 2 (the midpoint rule's error falls 4x per halving
+    where the lobe is smooth), whichever is larger. Either alone can vanish by chance where an
+    edge of a path's existence cuts the bin (measured: both rules within 6e-5 of each other,
+    0.9 % off, at 16 cells a side)."""
+    return np.maximum(np.abs(mid - corner), np.abs(mid - coarse) / 3.0)
+
+
+def _widest_over_wavelengths(fine, err, peak):
+    """Error bars (3, n_bins, n_wl) at least each bin's largest relative one (of the total, over
+    the wavelengths where it is above REFINE_FLOOR of the peak) times the part's value. The
+    quadrature's error is geometric, but the paths of a bin carry different spectra, so the
+    two rules' difference can cross zero at some wavelength and understate the error there
+    (measured at 30 deg: 3 of 150 strong bins off by 5 to 16 error bars, at most 0.6 %). The
+    refinement already held that largest one to TOLERANCE (:func:`_unsettled`)."""
+    total, total_err = fine.sum(axis=0), err.sum(axis=0)
+    counted = total > REFINE_FLOOR * peak
+    rel = np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
+    return np.maximum(err, rel[None] * fine)
 
 
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
-    grid: the midpoint rule on n x n cells, its error bar the distance to the corner rule; n
-    doubled (up to MAX_PER_AXIS) in the bins where that exceeds TOLERANCE of the value. The
+    grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
+    MAX_PER_AXIS; at least to GRAZING_PER_AXIS near the horizon) in the bins where that exceeds
+    TOLERANCE of the value, then each bin's widest relative error bar over its wavelengths. The
     bins touching the retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole)
     are Duffy's (:func:`_retro_bin`)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
     te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
     pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
     every = np.arange(n_t * n_p)
+    coarse = _bin_rules(te, pe, every, per_axis // 2, evaluate)[0]
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
-    err = np.abs(fine - other)
+    err = _error_bar(fine, other, coarse)
     peak = max(float(fine.sum(axis=0).max()), 1e-300)
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
+    grazing = every[te[:, 1] > math.radians(GRAZING_DEG)]
     todo = np.setdiff1d(_unsettled(fine, err, every, peak), touch)     # (Duffy's integrated below)
     while per_axis < MAX_PER_AXIS and len(todo):
         per_axis *= 2
+        if per_axis <= GRAZING_PER_AXIS:
+            todo = np.setdiff1d(np.union1d(todo, grazing), touch)
+        before = _relative_error(fine, err, todo, peak)
+        coarse = fine[:, todo]
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
-        err[:, todo] = np.abs(fine[:, todo] - other)
-        todo = _unsettled(fine, err, todo, peak)
+        err[:, todo] = _error_bar(fine[:, todo], other, coarse)
+        after = _relative_error(fine, err, todo, peak)
+        # a bin settles only where its error bar fell plausibly (a halving of the cells divides a
+        # smooth bin's error by 4, an edge's by 2): a fall of more than MAX_FALL means that this
+        # grid missed what the last one saw (measured: 7e-2 -> 4e-3 at 8 cells, still 1.7 % off)
+        todo = todo[(after > TOLERANCE) | (after * MAX_FALL < before)]
     for b in touch:
         fine[:, b], err[:, b] = _retro_bin(te, pe, b, retro, evaluate, peak)
+    err = _widest_over_wavelengths(fine, err, peak)
     shape = (3, n_t, n_p, fine.shape[-1])
     return fine.reshape(shape).transpose(0, 3, 1, 2), err.reshape(shape).transpose(0, 3, 1, 2), per_axis
 
