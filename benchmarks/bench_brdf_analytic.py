@@ -107,9 +107,9 @@ def main():
           f"not the retro-reflection's)")
     for theta_i, phi_i in ((30.0, 0.0), (60.0, 2.5), (87.5, 5.0)):
         t0 = time.perf_counter()
-        off, checked, worst = error_bar_check(ds, theta_i, phi_i)
+        off, checked, farthest = error_bar_check(ds, theta_i, phi_i)
         print(f"theta_i {theta_i:4.1f}, phi_i {phi_i:3.1f}: {off} of {checked} bins off by more than 3 error bars "
-              f"(and 0.1 %); largest distance / f {worst:.2%} ({time.perf_counter() - t0:.0f} s)")
+              f"(and 0.1 %); largest distance / f {farthest:.2%} ({time.perf_counter() - t0:.0f} s)")
     t0 = time.perf_counter()
     mc = brdf(15.0, 0.0, rays=2 ** 20, batches=8, transmission=False)
     mc_wall = time.perf_counter() - t0

@@ -64,6 +64,9 @@ MAX_RETRO_SQUARES = 16 * 1024
 #: (measured at 87.5 deg incidence: 2 % of a bin, with both rules agreeing to 2e-4 at 4 and 8)
 GRAZING_DEG = 80.0
 GRAZING_PER_AXIS = 16
+#: the wavelengths above this share of the lobe's peak set a bin's relative error bar at all of
+#: its wavelengths (:func:`_widest_over_wavelengths`)
+WIDEST_FLOOR = 1e-2
 #: the most an error bar may fall in one halving of the cells for its bin to settle
 MAX_FALL = 16.0
 #: bins below this share of the lobe's peak are not refined (their error bars say so)
@@ -331,14 +334,13 @@ def _error_bar(mid, corner, coarse):
 
 def _widest_over_wavelengths(fine, err, peak):
     """Error bars (3, n_bins, n_wl) at least each bin's largest relative one (of the total, over
-    the wavelengths where it is above REFINE_FLOOR of the peak) times the part's value. The
+    the wavelengths where it is above WIDEST_FLOOR of the peak) times the part's value. The
     quadrature's error is geometric, but the paths of a bin carry different spectra, so the
     two rules' difference can cross zero at some wavelength and understate the error there
-    (measured at 30 deg: 3 of 150 strong bins off by 5 to 16 error bars, at most 0.6 %). The
-    refinement already held that largest one to TOLERANCE (:func:`_unsettled`)."""
-    total, total_err = fine.sum(axis=0), err.sum(axis=0)
-    counted = total > REFINE_FLOOR * peak
-    rel = np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
+    (measured at 30 deg: 3 of 150 strong bins off by 5 to 16 error bars, at most 0.6 %)."""
+    total = fine.sum(axis=0)
+    counted = total > WIDEST_FLOOR * peak
+    rel = np.where(counted, err.sum(axis=0) / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
     return np.maximum(err, rel[None] * fine)
 
 
