@@ -52,7 +52,7 @@ __all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
 #: error bar (relative to the value) below which a bin's quadrature stops refining
 TOLERANCE = 0.01
 #: finest base grid, cells per bin axis (a caustic's bin may need it)
-MAX_PER_AXIS = 256
+MAX_PER_AXIS = 512
 #: Duffy squares per side of the triangles at the retro-reflection (4 x 4 Gauss points each)
 #: to begin with, and the most squares a triangle (an axis doubled while the error bar exceeds
 #: TOLERANCE)
@@ -333,15 +333,18 @@ def _error_bar(mid, corner, coarse):
 
 
 def _widest_over_wavelengths(fine, err, peak):
-    """Error bars (3, n_bins, n_wl) at least each bin's largest relative one (of the total, over
-    the wavelengths where it is above WIDEST_FLOOR of the peak) times the part's value. The
-    quadrature's error is geometric, but the paths of a bin carry different spectra, so the
-    two rules' difference can cross zero at some wavelength and understate the error there
-    (measured at 30 deg: 3 of 150 strong bins off by 5 to 16 error bars, at most 0.6 %)."""
-    total = fine.sum(axis=0)
+    """Error bars (3, n_bins, n_wl) raised so that the total's is at least the bin's largest
+    relative one (over the wavelengths where it is above WIDEST_FLOOR of the peak) times the
+    value, the raise shared among the parts by their values (the total's largest relative error
+    bar stays the one refinement held to TOLERANCE). The quadrature's error is geometric, but
+    the paths of a bin carry different spectra, so the two rules' difference can cross zero at
+    some wavelength and understate the error there (measured at 30 deg: 3 of 150 strong bins
+    off by 5 to 16 error bars, at most 0.6 %)."""
+    total, total_err = fine.sum(axis=0), err.sum(axis=0)
     counted = total > WIDEST_FLOOR * peak
-    rel = np.where(counted, err.sum(axis=0) / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
-    return np.maximum(err, rel[None] * fine)
+    rel = np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
+    deficit = np.maximum(rel * total - total_err, 0.0)          # shared among the parts by value
+    return err + deficit[None] * fine / np.where(total > 0, total, 1.0)[None]
 
 
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
