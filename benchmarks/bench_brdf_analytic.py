@@ -10,8 +10,9 @@ whole table (about 10 minutes); ``--quick``: four whole rows of it (theta_i = 0,
 with all 19 azimuths: a row's azimuths share four lobes, turned), the table's time
 extrapolated from their mean (biased: rows differ in cost). Printed: wall time, the worst error
 bar relative to f among the bins above 1 % of their incidence's peak, how many bins exceed 2 %,
-and where. Then the error bars' honesty: at three incidences, 40 random bins above 1 % of the
-peak against the midpoint rule on 512 x 512 cells (the bins off by more than 3 error bars).
+and where. Then the error bars' honesty: at three incidences, 20 random bins above 1 % of the
+peak against the midpoint rule on cells twice finer than the closed form's finest (the bins off
+by more than 3 error bars).
 
 The anchor: :func:`calidea_mi.multiscale.brdf` by the forward engine at 15 deg with 2^20 rays
 (8 batches), its wall time and its max relative standard error on the same bins, and the rays
@@ -50,37 +51,42 @@ def worst_errors(ds, share: float = 0.01):
     return float(rel.max()), int((rel > TARGET_ERROR).sum()), int(strong.sum()), where
 
 
-def error_bar_check(ds, theta_i, phi_i, n_bins=40, per_axis=512, seed=0):
+def error_bar_check(ds, theta_i_deg, phi_i_deg, n_bins=20, seed=0):
     """Are the error bars honest? ``n_bins`` random bins above 1 % of the peak of the table's
-    incidence (theta_i, phi_i) against the midpoint rule on per_axis x per_axis cells: how many
-    are off by more than 3 error bars (of both) and 0.1 %, and the largest distance / f."""
+    incidence (theta_i, phi_i), not touching the retro-reflection, against the midpoint rule
+    on cells twice finer than the closed form's finest (2 x MAX_PER_AXIS a side): how many are
+    off by more than 3 error bars (of both) and 0.1 %, and the largest distance / f."""
     from calidea_mi.multiscale import BrdfSetup, analytic
     from calidea_mi.spectrometer.forward import gauss_legendre_nodes
     setup = BrdfSetup()
-    it, ip = int(np.argmin(np.abs(ds.theta_i_deg.values - theta_i))), int(np.argmin(np.abs(ds.phi_i_deg.values - phi_i)))
+    it = int(np.argmin(np.abs(ds.theta_i_deg.values - theta_i_deg)))
+    ip = int(np.argmin(np.abs(ds.phi_i_deg.values - phi_i_deg)))
     f, e = ds.brdf.values[it, ip], ds.brdf_stderr.values[it, ip]
     peak = np.nanmax(f)
     nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
     powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
     R = setup.surface.sphere_radius_um
-    geo = (R, R - setup.surface.dip_depth_um, setup.surface.periodic_cell().area_um2, np.cos(np.radians(theta_i)))
-    d = -analytic.towards(theta_i, phi_i)
+    geo = (R, R - setup.surface.dip_depth_um, setup.surface.periodic_cell().area_um2,
+           np.cos(np.radians(theta_i_deg)))
+    d = -analytic.towards(theta_i_deg, phi_i_deg)
     evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
     t_edges, p_edges = np.radians(setup.directions.theta_edges_deg), np.radians(setup.directions.phi_edges_deg)
-    retro = np.radians([theta_i, phi_i])
-    strong = [(a, b) for a, b in np.argwhere(np.any(f > 0.01 * peak, axis=0))
-              if not (t_edges[a] <= retro[0] <= t_edges[a + 1] and p_edges[b] <= retro[1] <= p_edges[b + 1])]
-    pick = np.random.default_rng(seed).choice(len(strong), min(n_bins, len(strong)), replace=False)
-    off, worst = 0, 0.0
-    for a, b in (strong[k] for k in pick):
-        mid, corner = analytic._bin_rules(t_edges[a:a + 2][None], p_edges[b:b + 2][None], np.array([0]), per_axis,
-                                          evaluate)
+    n_p = len(p_edges) - 1
+    te = np.repeat(np.stack([t_edges[:-1], t_edges[1:]], 1), n_p, axis=0)
+    pe = np.tile(np.stack([p_edges[:-1], p_edges[1:]], 1), (len(t_edges) - 1, 1))
+    retro = set(analytic.retro_touching(te, pe, np.radians([theta_i_deg, phi_i_deg])).tolist())
+    strong = [k for k in np.nonzero(np.any(f > 0.01 * peak, axis=0).ravel())[0] if k not in retro]
+    pick = np.random.default_rng(seed).choice(strong, min(n_bins, len(strong)), replace=False)
+    off, farthest = 0, 0.0
+    for k in pick:
+        mid, corner = analytic._bin_rules(te, pe, np.array([k]), 2 * analytic.MAX_PER_AXIS, evaluate)
         ref, ref_err = mid.sum(axis=0)[0], np.abs(mid - corner).sum(axis=0)[0]
+        a, b = divmod(int(k), n_p)
         sel = f[:, a, b] > 0.01 * peak
         dev = np.abs(f[:, a, b] - ref)[sel]
         off += bool(np.any((dev > 3 * (e[:, a, b][sel] + ref_err[sel])) & (dev > 1e-3 * f[:, a, b][sel])))
-        worst = max(worst, float(np.max(dev / f[:, a, b][sel])))
-    return off, len(pick), worst
+        farthest = max(farthest, float(np.max(dev / f[:, a, b][sel])))
+    return off, len(pick), farthest
 
 
 def main():
@@ -103,8 +109,9 @@ def main():
           f"{over} of {counted} bin values above {TARGET_ERROR:.0%}")
     scale = 684 / n
     print(f"the full table (684 incidences): {wall * scale / 60:.1f} min" + ("" if FULL else " (extrapolated from the rows)"))
-    print(f"\n## error bars against the midpoint rule on 512 x 512 cells (random bins above 1 % of the peak, "
-          f"not the retro-reflection's)")
+    from calidea_mi.multiscale.analytic import MAX_PER_AXIS
+    print(f"\n## error bars against the midpoint rule on {2 * MAX_PER_AXIS} x {2 * MAX_PER_AXIS} cells (random "
+          f"bins above 1 % of the peak, not the retro-reflection's)")
     for theta_i, phi_i in ((30.0, 0.0), (60.0, 2.5), (87.5, 5.0)):
         t0 = time.perf_counter()
         off, checked, farthest = error_bar_check(ds, theta_i, phi_i)

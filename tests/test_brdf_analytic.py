@@ -184,7 +184,8 @@ def test_a_turned_incidence_is_the_turned_lobe():
 def test_normal_incidence_repeats_one_column_of_azimuth_bins():
     """Lit along its axis a dip is a body of revolution: every azimuth bin of a theta row has the
     same mean, so the lobe computes one column and repeats it. That equals the lobe computed
-    over every bin."""
+    over every bin, to 1e-5 (a bin whose error bar sits at TOLERANCE may be refined once more
+    in some columns than in others, by rounding at its edges: 2e-6 seen on the 2-deg grid)."""
     setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
     analytic._LOBES.clear()
     column, column_err, _ = analytic._lobe(setup, 0.0, 0.0, 16)
@@ -195,9 +196,9 @@ def test_normal_incidence_repeats_one_column_of_azimuth_bins():
     full, full_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                            evaluate, None)
     assert column.shape == full.shape and full.max() > 0
-    np.testing.assert_allclose(full, np.broadcast_to(full[..., :1], full.shape), rtol=1e-6, atol=1e-9 * full.max())
-    np.testing.assert_allclose(column, full, rtol=1e-6, atol=1e-9 * full.max())
-    assert column_err.shape == full_err.shape
+    np.testing.assert_allclose(full, np.broadcast_to(full[..., :1], full.shape), rtol=1e-5, atol=1e-9 * full.max())
+    np.testing.assert_allclose(column, full, rtol=1e-5, atol=1e-9 * full.max())
+    np.testing.assert_allclose(column_err.sum(axis=0), full_err.sum(axis=0), rtol=0.1, atol=1e-6 * full.max())
 
 
 def test_the_grazing_retro_reflection_bin_agrees_with_an_independent_rule():
@@ -262,6 +263,22 @@ def test_error_bars_cover_the_error_where_the_rules_agree_by_chance(theta, phi, 
     bar = 3 * (err + ref_err) + 1e-4 * f              # (1e-4: the reference's accuracy, 512 against 1024)
     assert np.all(deviation[counted] <= bar[counted]), np.max((deviation / bar)[counted])
     assert np.max(deviation[counted] / f[counted]) > 1e-4          # (the bins have an error worth covering)
+
+
+def test_bins_near_the_horizon_are_refined_even_where_every_first_error_bar_is_small():
+    """Bins reaching beyond GRAZING_DEG go to GRAZING_PER_AXIS cells a side at least, also when
+    no bin of the grid asks for refinement (a lone lit bin at theta_o 80-86 deg, 75 deg
+    incidence: its first error bar is below TOLERANCE)."""
+    setup = BrdfSetup()
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo = cf.propagation(75.0, 1.0), _geometry(setup.surface, 75.0)
+    calls = []
+    evaluate = lambda o, w, n: calls.append(n) or analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    f, _, finest = analytic._adaptive(np.array([80.0, 86.0]), np.array([200.0, 206.0]), evaluate, None)
+    assert f.max() > 0
+    assert finest >= analytic.GRAZING_PER_AXIS
+    assert max(calls) >= analytic.GRAZING_PER_AXIS ** 2
 
 
 @pytest.mark.parametrize("kwargs,message", [

@@ -22,22 +22,25 @@ lattice enters only through the cell area, and the flat ground is the exact delt
 
 Each outgoing bin is cut into n x n cells in theta and phi, weighted by their exact projected
 solid angle, and averaged twice: at the cells' centres (the midpoint rule, the value) and at
-their corners (the error bar: the distance between the two). In theta, not sin^2 theta, the
-lobe's growth as 1 / cos theta_o at the horizon and as 1 / (pi - psi) at the retro-reflection
-stays integrable smoothly. n is doubled (up to ``MAX_PER_AXIS``) where the error bar exceeds
-``TOLERANCE`` of the value. The two rules' samples interleave, so an edge of a path's existence
-cutting the bin moves them independently; nested grids (n / 2 against n) do not: an edge can cut
-both at the same share of their points, and they then agree on a wrong value (measured: 10 %
-off in a ring at normal incidence, with a 0.1 % error bar). Interleaved rules can agree by
-chance too, so the error bar is the larger of their distance and a third of the change from
-n / 2, at the bin's widest relative one over its wavelengths. It estimates the error, it does
-not bound it: a feature thinner than the grid can hide from every rule (near the horizon at
-grazing incidence: those bins start from 16 cells a side). The bins touching the retro-reflection are integrated on Duffy triangles
-with their apex there, refined across the rays from the apex: near it a path's existence
-depends on the direction of approach only, so its edges run along those rays. A dip is a body
-of revolution: a lobe turned by whole outgoing steps is the same lobe rolled, so a table's
-azimuths share few lobes (kept per process), and at normal incidence one column of azimuth
-bins serves all. The tests
+their corners. In theta, not sin^2 theta, the lobe's growth as 1 / cos theta_o at the horizon
+and as 1 / (pi - psi) at the retro-reflection stays integrable smoothly. The two rules' samples
+interleave, so an edge of a path's existence cutting the bin moves them independently; nested
+grids (n / 2 against n) alone do not: an edge can cut both at the same share of their points,
+and they then agree on a wrong value (measured: 10 % off in a ring at normal incidence, with a
+0.1 % error bar). Interleaved rules can agree by chance too, so the error bar is the larger of
+their distance and a third of the change from n / 2 (a third: the midpoint rule's error on
+smooth parts; across an edge it can understate the error up to 3x), raised to the bin's widest
+relative one over its wavelengths. n is doubled (up to ``MAX_PER_AXIS``) where the error bar
+exceeds ``TOLERANCE`` of the value, and where it fell more than ``MAX_FALL`` in one halving (the
+finer grid saw less than the coarser one); bins reaching beyond ``GRAZING_DEG`` go to at least
+``GRAZING_PER_AXIS`` cells a side. The error bar estimates the error, it does not bound it: a
+feature thinner than the grid can hide from every rule (benchmarks/bench_brdf_analytic.py
+checks random bins against a finer rule). The bins touching the retro-reflection are
+integrated on Duffy triangles with their apex there, refined across the rays from the apex:
+near it a path's existence depends on the direction of approach only, so its edges run along
+those rays. A dip is a body of revolution: a lobe turned by whole outgoing steps is the same
+lobe rolled, so a table's azimuths share few lobes (kept per process), and at normal incidence
+one column of azimuth bins serves all. The tests
 compare the lobe with the forward engine's (tests/test_brdf_analytic.py).
 """
 from __future__ import annotations
@@ -53,10 +56,10 @@ __all__ = ["analytic_brdf", "check_analytic", "TOLERANCE", "MAX_PER_AXIS"]
 TOLERANCE = 0.01
 #: finest base grid, cells per bin axis (a caustic's bin may need it)
 MAX_PER_AXIS = 512
-#: Duffy squares per side of the triangles at the retro-reflection (4 x 4 Gauss points each)
-#: to begin with, and the most squares a triangle (an axis doubled while the error bar exceeds
-#: TOLERANCE)
+#: Duffy squares per side of the triangles at the retro-reflection to begin with (4 x 4 Gauss
+#: points each)
 RETRO_SPLIT = 16
+#: the most Duffy squares a triangle (an axis doubled while the error bar exceeds TOLERANCE)
 MAX_RETRO_SQUARES = 16 * 1024
 #: outgoing bins reaching beyond this polar angle [deg] are refined to at least
 #: GRAZING_PER_AXIS cells a side, whatever their first error bar says: near the horizon the
@@ -104,7 +107,7 @@ def check_analytic(setup, options: dict) -> int:
                          f"{setup.surface.radius_jitter_um:g} (method='monte_carlo' measures the jittered cell)")
     if setup.preset is not None:
         raise ValueError("method='analytic' uses no mesh: drop preset (and triangles_per_cell, normals)")
-    need = 8.0 * 3 * 4 * len(setup.directions) * len(setup.spectral_bins())      # parts x (value, error, 2 rules)
+    need = 8.0 * 3 * 6 * len(setup.directions) * len(setup.spectral_bins())      # parts x (value, error, 3 rules, widening)
     if need > 0.8 * available_memory_bytes():
         raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "
                          f"bin_width_nm {setup.bin_width_nm:g} need ~{need / 2 ** 30:.1f} GiB for the closed form's "
@@ -161,20 +164,31 @@ def _candidates(psi, k):
     return [(s, delta) for s, delta in out if np.any((delta > 0) & (delta < limit))]
 
 
-def _exists(sense, delta, k, arc_start, arc_length):
-    """Whether the k hits (alpha_j = s (j - 1/2) Delta + s pi/2 + pi) lie on the arc below the
-    plane and the chords before the first and after the last leave it (through the opening)."""
+def _arc_offsets(arc_start, arc_length):
+    """Per direction and sense (+1, -1), c in [0, 2 pi) such that the first hit's place on the
+    arc (along the sense, from the arc's end it enters by) is x = c + Delta / 2 (mod 2 pi): the
+    first hit is at alpha_1 = s (Delta / 2 + pi / 2) + pi."""
     two_pi = 2 * math.pi
-    alpha1 = sense * (0.5 * delta + 0.5 * math.pi) + math.pi
-    if sense > 0:
-        x = np.mod(alpha1 - arc_start, two_pi)                   # along +alpha from the arc's start
-    else:
-        x = np.mod(arc_start + arc_length - alpha1, two_pi)      # along -alpha from its other end
-    gap = two_pi - arc_length
-    inside = x + (k - 1) * delta < arc_length
-    enters = (x < delta) & (delta - x < gap)
-    leaves = (x + k * delta >= arc_length) & (x + k * delta - arc_length < gap)
-    return (delta > 0) & (delta < math.pi) & inside & enters & leaves
+    return {1.0: np.mod(1.5 * math.pi - arc_start, two_pi),
+            -1.0: np.mod(arc_start + arc_length - 0.5 * math.pi, two_pi)}
+
+
+def _existing(c, delta, k, arc_length):
+    """Indices of the directions whose k hits (Delta apart from x = c + Delta / 2 along the
+    arc, :func:`_arc_offsets`) lie on the arc below the plane, with the chords before the first
+    and after the last leaving it (through the opening). The first test (the entry chord starts
+    within one Delta of the arc's end: x < Delta) passes few directions at high k, and needs no
+    wrap: the others are tested on those only."""
+    two_pi = 2 * math.pi
+    half = 0.5 * delta
+    idx = np.nonzero((c < half) | (c >= two_pi - half))[0]
+    x, delta, arc = c[idx] + half[idx], delta[idx], arc_length[idx]
+    x = np.where(x >= two_pi, x - two_pi, x)
+    gap = two_pi - arc
+    last = x + k * delta
+    ok = (delta > 0) & (delta < math.pi) & (delta - x < gap) & (x + (k - 1) * delta < arc) & (last >= arc) \
+        & (last - arc < gap)
+    return idx[ok]
 
 
 def _means(o, weight, n_sub, d, geo, powers):
@@ -187,6 +201,7 @@ def _means(o, weight, n_sub, d, geo, powers):
     n_bins = len(o) // n_sub
     psi, sin_psi, e_bz = _plane(d, o)
     arc_start, arc_length = _arc(d[2], e_bz, centre_z, radius)
+    offsets = _arc_offsets(arc_start, arc_length)
     scale = weight / (cell_area * cos_i * o[:, 2])
     row_of = np.arange(len(o)) // n_sub
     step = 90.0 / (THETA_NODES - 1)
@@ -194,17 +209,18 @@ def _means(o, weight, n_sub, d, geo, powers):
     for k in range(1, len(powers) + 1):
         rows, cols, vals = [], [], []
         for sense, delta in _candidates(psi, k):
-            ok = np.nonzero(_exists(sense, delta, k, arc_start, arc_length) & (sin_psi > 1e-9))[0]
+            ok = _existing(offsets[sense], delta, k, arc_length)
+            ok = ok[sin_psi[ok] > 1e-9]
             if not len(ok):
                 continue
             dl = delta[ok]
-            weight = radius ** 2 * np.sin(dl) / (4 * k * sin_psi[ok]) * scale[ok]
+            value = radius ** 2 * np.sin(dl) / (4 * k * sin_psi[ok]) * scale[ok]
             t = np.degrees(0.5 * (math.pi - dl)) / step                  # local angle on the grid
             i = np.minimum(t.astype(np.int64), THETA_NODES - 2)
             w = t - i
             rows += [row_of[ok]] * 2
             cols += [i, i + 1]
-            vals += [weight * (1 - w), weight * w]
+            vals += [value * (1 - w), value * w]
         if rows:
             W = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(n_bins, THETA_NODES))
@@ -350,10 +366,11 @@ def _widest_over_wavelengths(fine, err, peak):
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
     grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
-    MAX_PER_AXIS; at least to GRAZING_PER_AXIS near the horizon) in the bins where that exceeds
-    TOLERANCE of the value, then each bin's widest relative error bar over its wavelengths. The
-    bins touching the retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole)
-    are Duffy's (:func:`_retro_bin`)."""
+    MAX_PER_AXIS; at least to GRAZING_PER_AXIS beyond GRAZING_DEG) in the bins where that
+    exceeds TOLERANCE of the value or fell more than MAX_FALL in the last halving, then each
+    bin's widest relative error bar over its wavelengths. The bins touching the
+    retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
+    (:func:`_retro_bin`)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
     te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
     pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
@@ -363,12 +380,13 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     err = _error_bar(fine, other, coarse)
     peak = max(float(fine.sum(axis=0).max()), 1e-300)
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
-    grazing = every[te[:, 1] > math.radians(GRAZING_DEG)]
+    grazing = np.setdiff1d(every[te[:, 1] > math.radians(GRAZING_DEG)], touch)
     todo = np.setdiff1d(_unsettled(fine, err, every, peak), touch)     # (Duffy's integrated below)
-    while per_axis < MAX_PER_AXIS and len(todo):
+    fell_from = fell_to = np.zeros(len(todo))
+    while per_axis < MAX_PER_AXIS and (len(todo) or (per_axis < GRAZING_PER_AXIS and len(grazing))):
         per_axis *= 2
         if per_axis <= GRAZING_PER_AXIS:
-            todo = np.setdiff1d(np.union1d(todo, grazing), touch)
+            todo = np.union1d(todo, grazing)
         before = _relative_error(fine, err, todo, peak)
         coarse = fine[:, todo]
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
@@ -377,7 +395,11 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
         # a bin settles only where its error bar fell plausibly (a halving of the cells divides a
         # smooth bin's error by 4, an edge's by 2): a fall of more than MAX_FALL means that this
         # grid missed what the last one saw (measured: 7e-2 -> 4e-3 at 8 cells, still 1.7 % off)
-        todo = todo[(after > TOLERANCE) | (after * MAX_FALL < before)]
+        keep = (after > TOLERANCE) | (after * MAX_FALL < before)
+        todo, fell_from, fell_to = todo[keep], before[keep], after[keep]
+    if len(todo):       # left at MAX_PER_AXIS: an error bar that fell too far keeps a MAX_FALL share
+        raise_by = np.maximum(1.0, fell_from / MAX_FALL / np.maximum(fell_to, 1e-300))
+        err[:, todo] *= raise_by[None, :, None]
     for b in touch:
         fine[:, b], err[:, b] = _retro_bin(te, pe, b, retro, evaluate, peak)
     err = _widest_over_wavelengths(fine, err, peak)
