@@ -61,6 +61,10 @@ MAX_PER_AXIS = 512
 RETRO_SPLIT = 16
 #: the most Duffy squares a triangle (an axis doubled while the error bar exceeds TOLERANCE)
 MAX_RETRO_SQUARES = 16 * 1024
+#: every bin is refined to at least this many cells a side (so that its error bar's fall from
+#: the first grid is checked: MAX_FALL); measured at normal incidence, theta_o 12-14 deg, where
+#: an existence edge meets the 4-cell grid's points: 1.9 % off with a 0.5 % error bar at 4
+MIN_PER_AXIS = 8
 #: outgoing bins reaching beyond this polar angle [deg] are refined to at least
 #: GRAZING_PER_AXIS cells a side, whatever their first error bar says: near the horizon the
 #: paths of many bounces make features thinner than the first grid, which both rules can miss
@@ -366,7 +370,7 @@ def _widest_over_wavelengths(fine, err, peak):
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
     grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
-    MAX_PER_AXIS; at least to GRAZING_PER_AXIS beyond GRAZING_DEG) in the bins where that
+    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to GRAZING_PER_AXIS beyond GRAZING_DEG) in the bins where that
     exceeds TOLERANCE of the value or fell more than MAX_FALL in the last halving, then each
     bin's widest relative error bar over its wavelengths. The bins touching the
     retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
@@ -383,10 +387,11 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     grazing = np.setdiff1d(every[te[:, 1] > math.radians(GRAZING_DEG)], touch)
     todo = np.setdiff1d(_unsettled(fine, err, every, peak), touch)     # (Duffy's integrated below)
     fell_from = fell_to = np.zeros(len(todo))
-    while per_axis < MAX_PER_AXIS and (len(todo) or (per_axis < GRAZING_PER_AXIS and len(grazing))):
+    forced = lambda n: np.setdiff1d(every, touch) if n <= MIN_PER_AXIS else grazing if n <= GRAZING_PER_AXIS \
+        else every[:0]  # noqa: E731
+    while per_axis < MAX_PER_AXIS and (len(todo) or len(forced(2 * per_axis))):
         per_axis *= 2
-        if per_axis <= GRAZING_PER_AXIS:
-            todo = np.union1d(todo, grazing)
+        todo = np.union1d(todo, forced(per_axis))
         before = _relative_error(fine, err, todo, peak)
         coarse = fine[:, todo]
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
