@@ -265,6 +265,26 @@ def test_error_bars_cover_the_error_where_the_rules_agree_by_chance(theta, phi, 
     assert np.max(deviation[counted] / f[counted]) > 1e-4          # (the bins have an error worth covering)
 
 
+def test_an_existence_edge_on_the_first_grid_points_is_caught():
+    """At normal incidence an edge of the hemisphere's rim paths meets the 4-cell grid's points
+    in the bin theta_o 12-14 deg: there the rules' difference said 0.5 % while the value was
+    1.9 % off (which side the tied points count on is rounding). Every bin goes to MIN_PER_AXIS
+    cells, where the fall of its error bar is checked: the value must be within 3 error bars
+    (and 1e-4) of the midpoint rule on 997 x 997 cells (a prime: no point on the same edge)."""
+    setup = BrdfSetup()
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo = cf.propagation(0.0, 0.0), _geometry(setup.surface, 0.0)
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    f, err, finest = analytic._adaptive(np.array([12.0, 14.0]), np.array([0.0, 2.0]), evaluate, None)
+    f, err = f.sum(axis=0)[:, 0, 0], err.sum(axis=0)[:, 0, 0]
+    mid, _ = analytic._bin_rules(np.radians([[12.0, 14.0]]), np.radians([[0.0, 2.0]]), np.array([0]), 997, evaluate)
+    ref = mid.sum(axis=0)[0]
+    assert finest >= analytic.MIN_PER_AXIS
+    assert np.max(np.abs(f - ref) / ref) > 1e-3                   # (an error worth covering)
+    assert np.all(np.abs(f - ref) <= 3 * err + 1e-4 * ref), np.max(np.abs(f - ref) / err)
+
+
 def test_bins_near_the_horizon_are_refined_even_where_every_first_error_bar_is_small():
     """Bins reaching beyond GRAZING_DEG go to GRAZING_PER_AXIS cells a side at least, also when
     no bin of the grid asks for refinement (a lone lit bin at theta_o 80-86 deg, 75 deg
