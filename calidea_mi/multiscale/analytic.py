@@ -32,16 +32,16 @@ their distance and a third of the change from n / 2 (a third: the midpoint rule'
 smooth parts; across an edge it can understate the error up to 3x), raised to the bin's widest
 relative one over its wavelengths. n is doubled (up to ``MAX_PER_AXIS``) where the error bar
 exceeds ``TOLERANCE`` of the value, and where it fell more than ``MAX_FALL`` in one halving (the
-finer grid saw less than the coarser one); bins reaching beyond ``GRAZING_DEG`` go to at least
-``GRAZING_PER_AXIS`` cells a side. The error bar estimates the error, it does not bound it: a
-feature thinner than the grid can hide from every rule (benchmarks/bench_brdf_analytic.py
-checks random bins against a finer rule). The bins touching the retro-reflection are
-integrated on Duffy triangles with their apex there, refined across the rays from the apex:
-near it a path's existence depends on the direction of approach only, so its edges run along
-those rays. A dip is a body of revolution: a lobe turned by whole outgoing steps is the same
-lobe rolled, so a table's azimuths share few lobes (kept per process), and at normal incidence
-one column of azimuth bins serves all. The tests
-compare the lobe with the forward engine's (tests/test_brdf_analytic.py).
+finer grid saw less than the coarser one); every bin goes to at least ``MIN_PER_AXIS`` cells a
+side, those reaching beyond ``GRAZING_DEG`` to ``GRAZING_PER_AXIS``. The error bar estimates the
+error, it does not bound it: a feature thinner than the grid can hide from every rule
+(benchmarks/bench_brdf_analytic.py checks random bins against a finer rule). The bins touching
+the retro-reflection are integrated on Duffy triangles with their apex there, refined across
+the rays from the apex: near it a path's existence depends on the direction of approach only,
+so its edges run along those rays. A dip is a body of revolution: a lobe turned by whole
+outgoing steps is the same lobe rolled, so a table's azimuths share few lobes (kept per
+process), and at normal incidence one column of azimuth bins serves all. The tests compare the
+lobe with the forward engine's (tests/test_brdf_analytic.py).
 """
 from __future__ import annotations
 
@@ -370,9 +370,9 @@ def _widest_over_wavelengths(fine, err, peak):
 def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
     grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
-    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to GRAZING_PER_AXIS beyond GRAZING_DEG) in the bins where that
-    exceeds TOLERANCE of the value or fell more than MAX_FALL in the last halving, then each
-    bin's widest relative error bar over its wavelengths. The bins touching the
+    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to GRAZING_PER_AXIS beyond GRAZING_DEG) in the
+    bins where that exceeds TOLERANCE of the value or fell more than MAX_FALL in the last
+    halving, then each bin's widest relative error bar over its wavelengths. The bins touching the
     retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
     (:func:`_retro_bin`)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
