@@ -6,7 +6,7 @@ The table: theta_i = 0, 2.5, ..., 87.5 (36) x phi_i = 0, 2.5, ..., 45 (19, C4v's
 incidences of the paper's dips and stack with the transmitted light switched off (the closed
 form has no light coming back out of a lossless substrate; an absorbing one, e.g. melanin, costs
 the same), built by :func:`calidea_mi.multiscale.table.brdf_table` on 2 worker processes: the
-whole table (about 10 minutes); ``--quick``: four whole rows of it (theta_i = 0, 30, 60, 87.5
+whole table (about 9 minutes); ``--quick``: four whole rows of it (theta_i = 0, 30, 60, 87.5
 with all 19 azimuths: a row's azimuths share four lobes, turned), the table's time
 extrapolated from their mean (biased: rows differ in cost). Printed: wall time, the worst error
 bar relative to f among the bins above 1 % of their incidence's peak, how many bins exceed 2 %,
