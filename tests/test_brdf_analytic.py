@@ -185,7 +185,8 @@ def test_normal_incidence_repeats_one_column_of_azimuth_bins():
     """Lit along its axis a dip is a body of revolution: every azimuth bin of a theta row has the
     same mean, so the lobe computes one column and repeats it. That equals the lobe computed
     over every bin, to 1e-5 (a bin whose error bar sits at TOLERANCE may be refined once more
-    in some columns than in others, by rounding at its edges: 2e-6 seen on the 2-deg grid)."""
+    in some columns than in others, by rounding at its edges: 2e-6 seen on the 2-deg grid), and
+    the error bars within 10 % (such a bin's moved by 2 %)."""
     setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
     analytic._LOBES.clear()
     column, column_err, _ = analytic._lobe(setup, 0.0, 0.0, 16)
@@ -207,7 +208,7 @@ def test_the_grazing_retro_reflection_bin_agrees_with_an_independent_rule():
     run along Duffy's u and the rule is refined along v. Its value must agree with the midpoint
     rule on 1024 x 1024 cells, Richardson-extrapolated from 512 (that rule converges as h
     there), within its error bar plus a quarter of the midpoint rule's last change; the error
-    bar must meet TOLERANCE. Duffy's 16 x 16 squares alone were 3 % off at 410 nm, with a
+    bar must meet TOLERANCE. Duffy's 16 x 16 squares alone were 3 % off at 410-460 nm, with a
     0.2 % error bar (the change from 8 x 8: both grids cut the same edges)."""
     theta, phi = 87.5, 1.5
     setup = BrdfSetup(theta_step_deg=2.0, phi_step_deg=2.0, bin_width_nm=50.0)
