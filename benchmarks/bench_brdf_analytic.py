@@ -57,23 +57,14 @@ def error_bar_check(ds, theta_i_deg, phi_i_deg, n_bins=20, seed=0):
     on cells twice finer than the closed form's finest (2 x MAX_PER_AXIS a side): how many are
     off by more than 3 error bars (of both) and 0.1 %, and the largest distance / f."""
     from calidea_mi.multiscale import BrdfSetup, analytic
-    from calidea_mi.spectrometer.forward import gauss_legendre_nodes
     setup = BrdfSetup()
     it = int(np.argmin(np.abs(ds.theta_i_deg.values - theta_i_deg)))
     ip = int(np.argmin(np.abs(ds.phi_i_deg.values - phi_i_deg)))
     f, e = ds.brdf.values[it, ip], ds.brdf_stderr.values[it, ip]
     peak = np.nanmax(f)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    R = setup.surface.sphere_radius_um
-    geo = (R, R - setup.surface.dip_depth_um, setup.surface.periodic_cell().area_um2,
-           np.cos(np.radians(theta_i_deg)))
-    d = -analytic.towards(theta_i_deg, phi_i_deg)
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
-    t_edges, p_edges = np.radians(setup.directions.theta_edges_deg), np.radians(setup.directions.phi_edges_deg)
-    n_p = len(p_edges) - 1
-    te = np.repeat(np.stack([t_edges[:-1], t_edges[1:]], 1), n_p, axis=0)
-    pe = np.tile(np.stack([p_edges[:-1], p_edges[1:]], 1), (len(t_edges) - 1, 1))
+    evaluate = analytic.lobe_evaluator(setup, theta_i_deg, phi_i_deg)
+    te, pe = analytic.bin_edges_rad(setup.directions.theta_edges_deg, setup.directions.phi_edges_deg)
+    n_p = setup.directions.n_phi
     retro = set(analytic.retro_touching(te, pe, np.radians([theta_i_deg, phi_i_deg])).tolist())
     strong = [k for k in np.nonzero(np.any(f > 0.01 * peak, axis=0).ravel())[0] if k not in retro]
     pick = np.random.default_rng(seed).choice(strong, min(n_bins, len(strong)), replace=False)

@@ -93,6 +93,15 @@ def _geometry(surface, theta_i):
     return R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(math.radians(theta_i))
 
 
+def _evaluator(setup, theta_i, phi_i):
+    """The lobe's ``evaluate(o, weight, n_sub)`` at one incidence from the tests' own propagation
+    and geometry (16 bounces, Stokes powers of ``setup``'s stack and bins)."""
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    d, geo = cf.propagation(theta_i, phi_i), _geometry(setup.surface, theta_i)
+    return lambda o, weight, n_sub: analytic._means(o, weight, n_sub, d, geo, powers)
+
+
 def _random_up(n, seed):
     rng = np.random.default_rng(seed)
     u, phi = rng.random(n), 2 * math.pi * rng.random(n)
@@ -171,11 +180,7 @@ def test_a_turned_incidence_is_the_turned_lobe():
     reused, err, _ = analytic._lobe(setup, 30.0, 62.5, 16)
     key = next(iter(analytic._LOBES))
     assert key[-2] == 0.5                                               # computed once, at r
-    d = cf.propagation(30.0, 62.5)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    dirs = setup.directions
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, _geometry(setup.surface, 30.0), powers)  # noqa: E731
+    dirs, evaluate = setup.directions, _evaluator(setup, 30.0, 62.5)
     direct, direct_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                                evaluate, (math.radians(30.0), math.radians(62.5)))
     np.testing.assert_allclose(reused, direct, rtol=1e-6, atol=1e-9 * direct.max())
@@ -190,10 +195,7 @@ def test_normal_incidence_repeats_one_column_of_azimuth_bins():
     setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
     analytic._LOBES.clear()
     column, column_err, _ = analytic._lobe(setup, 0.0, 0.0, 16)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    d, geo, dirs = cf.propagation(0.0, 0.0), _geometry(setup.surface, 0.0), setup.directions
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    dirs, evaluate = setup.directions, _evaluator(setup, 0.0, 0.0)
     full, full_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                            evaluate, None)
     assert column.shape == full.shape and full.max() > 0
@@ -212,13 +214,8 @@ def test_the_grazing_retro_reflection_bin_agrees_with_an_independent_rule():
     0.2 % error bar (the change from 8 x 8: both grids cut the same edges)."""
     theta, phi = 87.5, 1.5
     setup = BrdfSetup(theta_step_deg=2.0, phi_step_deg=2.0, bin_width_nm=50.0)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    d, geo, dirs = cf.propagation(theta, phi), _geometry(setup.surface, theta), setup.directions
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
-    t_edges, p_edges = np.radians(dirs.theta_edges_deg), np.radians(dirs.phi_edges_deg)
-    te = np.repeat(np.stack([t_edges[:-1], t_edges[1:]], 1), len(p_edges) - 1, axis=0)
-    pe = np.tile(np.stack([p_edges[:-1], p_edges[1:]], 1), (len(t_edges) - 1, 1))
+    dirs, evaluate = setup.directions, _evaluator(setup, theta, phi)
+    te, pe = analytic.bin_edges_rad(dirs.theta_edges_deg, dirs.phi_edges_deg)
     retro = (math.radians(theta), math.radians(phi))
     (b,) = analytic.retro_touching(te, pe, retro)
     f, err = (a.sum(axis=0) for a in analytic._retro_bin(te, pe, b, retro, evaluate, 1e-300))
@@ -246,16 +243,11 @@ def test_error_bars_cover_the_error_where_the_rules_agree_by_chance(theta, phi, 
     the midpoint rule on 512 x 512 cells within 3 of them (plus that rule's own, and 1e-4 of the
     value), at each wavelength above 1 % of these bins' peak. (At 87.5 deg the bin at
     phi_o 72-74 deg was still 3.1 error bars off, 1.5 %, before MAX_FALL.)"""
-    setup = BrdfSetup()
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    d, geo = cf.propagation(theta, phi), _geometry(setup.surface, theta)
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    evaluate = _evaluator(BrdfSetup(), theta, phi)
     theta_edges, phi_edges = np.array(theta_edges), np.array(phi_edges)
     f, err, _ = analytic._adaptive(theta_edges, phi_edges, evaluate, None)
     f, err = f.sum(axis=0)[:, 0], err.sum(axis=0)[:, 0]                       # (n_wl, bins)
-    te = np.radians(np.repeat(theta_edges[None], len(phi_edges) - 1, axis=0))
-    pe = np.radians(np.stack([phi_edges[:-1], phi_edges[1:]], 1))
+    te, pe = analytic.bin_edges_rad(theta_edges, phi_edges)
     mid, corner = analytic._bin_rules(te, pe, np.arange(len(pe)), 512, evaluate)
     ref, ref_err = mid.sum(axis=0).T, np.abs(mid - corner).sum(axis=0).T
     counted = f > 0.01 * f.max()
@@ -272,11 +264,7 @@ def test_an_existence_edge_on_the_first_grid_points_is_caught():
     1.9 % off (which side the tied points count on is rounding). Every bin goes to MIN_PER_AXIS
     cells, where the fall of its error bar is checked: the value must be within 3 error bars
     (and 1e-4) of the midpoint rule on 997 x 997 cells (a prime: no point on the same edge)."""
-    setup = BrdfSetup()
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    d, geo = cf.propagation(0.0, 0.0), _geometry(setup.surface, 0.0)
-    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    evaluate = _evaluator(BrdfSetup(), 0.0, 0.0)
     f, err, finest = analytic._adaptive(np.array([12.0, 14.0]), np.array([0.0, 2.0]), evaluate, None)
     f, err = f.sum(axis=0)[:, 0, 0], err.sum(axis=0)[:, 0, 0]
     mid, _ = analytic._bin_rules(np.radians([[12.0, 14.0]]), np.radians([[0.0, 2.0]]), np.array([0]), 997, evaluate)
@@ -290,12 +278,8 @@ def test_bins_near_the_horizon_are_refined_even_where_every_first_error_bar_is_s
     """Bins reaching beyond GRAZING_DEG go to GRAZING_PER_AXIS cells a side at least, also when
     no bin of the grid asks for refinement (a lone lit bin at theta_o 80-86 deg, 75 deg
     incidence: its first error bar is below TOLERANCE)."""
-    setup = BrdfSetup()
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
-    d, geo = cf.propagation(75.0, 1.0), _geometry(setup.surface, 75.0)
-    calls = []
-    evaluate = lambda o, w, n: calls.append(n) or analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    lobe, calls = _evaluator(BrdfSetup(), 75.0, 1.0), []
+    evaluate = lambda o, w, n: calls.append(n) or lobe(o, w, n)  # noqa: E731
     f, _, finest = analytic._adaptive(np.array([80.0, 86.0]), np.array([200.0, 206.0]), evaluate, None)
     assert f.max() > 0
     assert finest >= analytic.GRAZING_PER_AXIS

@@ -270,6 +270,16 @@ def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 17):
     return np.concatenate(mid, axis=1), np.concatenate(corner, axis=1)
 
 
+def bin_edges_rad(theta_edges_deg, phi_edges_deg):
+    """(theta edges, phi edges) [rad], (n_t n_p, 2) each, of the bins of a theta x phi grid,
+    bin k = i_theta n_phi + i_phi (the goniometer's order)."""
+    theta_edges_deg, phi_edges_deg = np.asarray(theta_edges_deg, float), np.asarray(phi_edges_deg, float)
+    n_t, n_p = len(theta_edges_deg) - 1, len(phi_edges_deg) - 1
+    te = np.repeat(np.stack([theta_edges_deg[:-1], theta_edges_deg[1:]], 1), n_p, axis=0)
+    pe = np.tile(np.stack([phi_edges_deg[:-1], phi_edges_deg[1:]], 1), (n_t, 1))
+    return np.radians(te), np.radians(pe)
+
+
 def retro_touching(te, pe, retro):
     """Indices of the bins (theta and phi edges ``te``, ``pe`` [rad]) that touch the direction
     ``retro`` (theta, phi [rad], phi in [0, 2 pi)), across the 0 / 360 deg seam too."""
@@ -329,11 +339,11 @@ def _retro_bin(te, pe, b, retro, evaluate, peak):
             f, f_u = mean(su, sv), mean(su // 2, sv)
 
 
-def _relative_error(fine, err, bins, peak):
+def _relative_error(fine, err, bins, peak, floor=REFINE_FLOOR):
     """Per bin of ``bins``, its largest error bar relative to the value over the wavelengths
-    where the value is above REFINE_FLOOR of the lobe's peak (0 where none is)."""
+    where the value is above ``floor`` of the lobe's peak (0 where none is)."""
     total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
-    counted = total > REFINE_FLOOR * peak
+    counted = total > floor * peak
     return np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1)
 
 
@@ -361,8 +371,7 @@ def _widest_over_wavelengths(fine, err, peak):
     some wavelength and understate the error there (measured at 30 deg: 3 of 150 strong bins
     off by 5 to 16 error bars, at most 0.6 %)."""
     total, total_err = fine.sum(axis=0), err.sum(axis=0)
-    counted = total > WIDEST_FLOOR * peak
-    rel = np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1, keepdims=True)
+    rel = _relative_error(fine, err, np.arange(fine.shape[1]), peak, WIDEST_FLOOR)[:, None]
     deficit = np.maximum(rel * total - total_err, 0.0)          # shared among the parts by value
     return err + deficit[None] * fine / np.where(total > 0, total, 1.0)[None]
 
@@ -376,19 +385,18 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
     (:func:`_retro_bin`)."""
     n_t, n_p = len(theta_edges) - 1, len(phi_edges) - 1
-    te = np.radians(np.repeat(np.stack([theta_edges[:-1], theta_edges[1:]], 1), n_p, axis=0))
-    pe = np.radians(np.tile(np.stack([phi_edges[:-1], phi_edges[1:]], 1), (n_t, 1)))
+    te, pe = bin_edges_rad(theta_edges, phi_edges)
     every = np.arange(n_t * n_p)
     coarse = _bin_rules(te, pe, every, per_axis // 2, evaluate)[0]
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
     err = _error_bar(fine, other, coarse)
     peak = max(float(fine.sum(axis=0).max()), 1e-300)
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
-    grazing = np.setdiff1d(every[te[:, 1] > math.radians(GRAZING_DEG)], touch)
-    todo = np.setdiff1d(_unsettled(fine, err, every, peak), touch)     # (Duffy's integrated below)
+    regular = np.setdiff1d(every, touch)                               # (Duffy's integrated below)
+    grazing = regular[te[regular, 1] > math.radians(GRAZING_DEG)]
+    todo = _unsettled(fine, err, regular, peak)
     fell_from = fell_to = np.zeros(len(todo))
-    forced = lambda n: np.setdiff1d(every, touch) if n <= MIN_PER_AXIS else grazing if n <= GRAZING_PER_AXIS \
-        else every[:0]  # noqa: E731
+    forced = lambda n: regular if n <= MIN_PER_AXIS else grazing if n <= GRAZING_PER_AXIS else every[:0]  # noqa: E731
     while per_axis < MAX_PER_AXIS and (len(todo) or len(forced(2 * per_axis))):
         per_axis *= 2
         todo = np.union1d(todo, forced(per_axis))
@@ -426,6 +434,20 @@ _LOBES: dict = {}
 LOBE_CACHE_SIZE = 4
 
 
+def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int = 16):
+    """``evaluate(o, weight, n_sub)``: the lobe of ``setup``'s dips at one incidence, averaged
+    over runs of ``n_sub`` directions ``o`` with ``weight`` (:func:`_means`), its spectral
+    powers computed once."""
+    from ..spectrometer.forward import gauss_legendre_nodes
+    surface, bins = setup.surface, setup.spectral_bins()
+    nodes, weights = gauss_legendre_nodes(bins, 2)
+    R = surface.sphere_radius_um
+    geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(math.radians(theta_i_deg)))
+    powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)
+    d = -towards(theta_i_deg, phi_i_deg)
+    return lambda o, weight, n_sub: _means(o, weight, n_sub, d, geo, powers)
+
+
 def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     """(parts, error bars (3, n_wl, n_t, n_p), finest n) of the lobe at one incidence. A dip is
     a body of revolution, so turning the incidence by whole outgoing azimuth steps turns the
@@ -440,15 +462,8 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
            surface.periodic_cell().area_um2, surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
            setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)
     if key not in _LOBES:
-        from ..spectrometer.forward import gauss_legendre_nodes
-        surface, bins = setup.surface, setup.spectral_bins()
-        nodes, weights = gauss_legendre_nodes(bins, 2)
         theta, phi = math.radians(theta_i_deg), math.radians(r)
-        d = -towards(theta_i_deg, r)
-        R = surface.sphere_radius_um
-        geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(theta))
-        powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)
-        evaluate = lambda o, weight, n_sub: _means(o, weight, n_sub, d, geo, powers)  # noqa: E731
+        evaluate = lobe_evaluator(setup, theta_i_deg, r, max_bounces)
         theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
         if theta > 0:
             _LOBES[key] = _adaptive(theta_edges, phi_edges, evaluate, (theta, phi))

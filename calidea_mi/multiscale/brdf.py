@@ -300,8 +300,10 @@ def file_attrs(setup: BrdfSetup) -> dict:
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
-            "error": ("quadrature error estimate: |midpoint rule - corner rule| on a bin's finest grid "
-                      "(Duffy's at the retro-reflection: the change from half its squares)"
+            "error": ("quadrature error estimate on a bin's finest grid: the larger of |midpoint rule - corner "
+                      "rule| and a third of the midpoint rule's change from half the cells, raised to the bin's "
+                      "largest relative one over its wavelengths (Duffy's at the retro-reflection: the changes "
+                      "from half its squares along each axis)"
                       if setup.method == "analytic" else "standard error over the independent batches"),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
