@@ -280,6 +280,23 @@ def test_disk_polygon_area_and_the_flat_share_are_exact():
     mc = in_flat_part(cell.wrap(p)[0], [(0, 0, 44)]).mean()
     assert abs(share - mc) < 4 * math.sqrt(mc * (1 - mc) / len(p))
     assert abs(share - flat_share([(0, 0, 44)], cell)) > 0.01       # the beam is not the cell average
+    # a footprint inside the dip: no flat part, and never a negative share (rounding gave -2.2e-16)
+    for centre in ([1.0, 2.0], [-3.0, 5.0], [10.0, -7.0]):
+        small = np.column_stack([np.cos(a), np.sin(a)]) * 10.0 + centre
+        assert 0.0 <= flat_share([(0, 0, 44)], cell, small) < 1e-12
+
+
+def test_a_beam_inside_one_dip_gives_no_negative_spectrum(jit):
+    """A 10-um beam at 65 degrees lands inside one dip: the flat part's exact share is 0, so
+    its control variate adds nothing, and no bin is negative (found by the random-setup test:
+    a share of -2.2e-16 made every bin -4e-17)."""
+    stack = cm.Stack.periodic([(2.0, 20.0), (1.0, 20.0)], 0, 1.0, (2.0, 0.0))
+    src = Source(incidence_deg=65.0625, azimuth_deg=1.0, radius_um=10.0)
+    det = Detector(aperture_um=5e4, shape="disk", bins=SpectralBins.uniform(400, 700, 30))
+    smp = ForwardSample.from_lattice(DimpleLattice.paper(), stack, preset="paper")
+    res = ForwardEngine(smp, src, det).run(rays=2048, batches=2)
+    assert 0.0 <= res.meta["flat_share"] < 1e-12
+    assert np.all(res.values >= 0)
 
 
 def test_flat_control_keeps_the_spectrum_and_cuts_the_one_bounce_noise(jit):

@@ -63,7 +63,7 @@ def flat_share(dips, cell, footprint=None) -> float:
     the dips repeating with the cell's lattice."""
     dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
     if footprint is None:
-        return 1.0 - float(np.sum(math.pi * dips[:, 2] ** 2)) / cell.area_um2
+        return _share(1.0 - float(np.sum(math.pi * dips[:, 2] ** 2)) / cell.area_um2)
     fp = np.asarray(footprint, dtype=np.float64)
     x, y = fp.T
     area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
@@ -82,7 +82,16 @@ def flat_share(dips, cell, footprint=None) -> float:
                 c = np.array([x0, y0]) + t
                 if np.all(fp.min(axis=0) <= c + r) and np.all(c - r <= fp.max(axis=0)):
                     covered += disk_polygon_area(c, r, fp)
-    return 1.0 - covered / area
+    return _share(1.0 - covered / area)
+
+
+def _share(x: float) -> float:
+    """``x`` as a share in [0, 1]: a footprint inside one dip gave 1 - covered / area =
+    -2.2e-16, and the control variate then made the whole spectrum negative. Anything beyond
+    rounding is a bug (overlapping dips), not clipped."""
+    if not -1e-9 <= x <= 1.0 + 1e-9:
+        raise RuntimeError(f"flat share {x!r} outside [0, 1]: do the dips overlap?")
+    return min(max(x, 0.0), 1.0)
 
 
 def _flat_point(dips, cell) -> np.ndarray:
