@@ -27,10 +27,11 @@ out; beyond the critical angle the plugin runs the exact recursion where the tab
 bound) and the error at 805 angles packed within +-0.02 in cos of the critical angle.
 
 ``--levers`` adds, to the same interleaved rounds, the table configuration (transmission on)
-with one of its levers undone at load time: ``float32`` storage instead of 16-bit codes,
+with one of its levers undone at load time: ``bilinear`` interpolation in wavelength instead
+of stochastic (two rows gathered per wavelength instead of one), ``float32`` storage instead of 16-bit codes,
 nodes uniform in ``wavelength`` (1881) instead of in wavenumber (817), and (polarized) a
 ``joined back table`` (the substrate side's own CriticalAxis table) instead of the front table
-by reciprocity, and ``all three`` (the plugin as it was before them); ``unaligned``: the table uploaded from
+by reciprocity, and ``all`` (the plugin as it was before them); ``unaligned``: the table uploaded from
 NumPy's own buffer instead of 64-byte aligned memory (:mod:`calidea_mi.jit_arrays`). The table section prints each table's size against the L2 cache.
 
 ``--quick`` (about 2 minutes on 2 shared cores): 128 x 128, 3 rounds, the table and built-in
@@ -126,11 +127,11 @@ def lever_undone(lever):
     def wavelength_grid(*a, **k):
         return {**saved[1](*a, **k), "table_wavelength_axis": "wavelength"}
     try:
-        if lever in ("float32", "all three"):
+        if lever in ("float32", "all"):
             ResponseTable.quantize = lambda self: self
-        if lever in ("wavelength", "all three"):
+        if lever in ("wavelength", "all"):
             multilayer.parse_stack = wavelength_grid
-        if lever == "joined back table" or (lever == "all three" and mi.is_polarized):
+        if lever == "joined back table" or (lever == "all" and mi.is_polarized):
             common.LayerResponse._reciprocal_possible = lambda self: False
         if lever == "unaligned":      # NumPy's own (16-byte aligned) buffer, as before jit_arrays
             table_module.to_jit = lambda array_type, v, dtype=np.float32: array_type(
@@ -141,7 +142,7 @@ def lever_undone(lever):
         ResponseTable.quantize, multilayer.parse_stack, common.LayerResponse._reciprocal_possible = saved
 
 
-LEVERS = ("float32", "wavelength", "joined back table", "all three", "unaligned")
+LEVERS = ("bilinear", "float32", "wavelength", "joined back table", "all", "unaligned")
 
 
 def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
@@ -159,7 +160,9 @@ def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
             configs.append((f"multilayer {method}, T {'on' if trans else 'off'}",
                             lambda m=method, t=trans: multilayer_bsdf(stack, method=m, transmission=t)))
     for lever in LEVERS if levers else ():
-        configs.append((f"T on, {lever}", lambda: multilayer_bsdf(stack, method="table", transmission=True)))
+        interpolation = "bilinear" if lever in ("bilinear", "all") else "stochastic"
+        configs.append((f"T on, {lever}", lambda i=interpolation: {
+            **multilayer_bsdf(stack, method="table", transmission=True), "table_interpolation": i}))
     results = {}
     for variant in variants:
         mi.set_variant(variant)
@@ -201,8 +204,26 @@ def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
     return results
 
 
-#: Per core of the benchmark machine (lscpu: 4 MiB L2 in 2 instances); L3 480 MiB.
-L2_BYTES = 2 * 2 ** 20
+def l2_bytes_per_core() -> int:
+    """This machine's level-2 cache per core (Linux sysfs; 1 MiB when it cannot be read): the
+    table sizes are printed against it, as lookups beyond it miss (sessions ran on machines with
+    1 and 2 MiB)."""
+    base = "/sys/devices/system/cpu/cpu0/cache"
+    try:
+        for index in sorted(os.listdir(base)):
+            with open(os.path.join(base, index, "level")) as f:
+                if f.read().strip() != "2":
+                    continue
+            with open(os.path.join(base, index, "size")) as f:
+                text = f.read().strip().upper()
+            scale = {"K": 2 ** 10, "M": 2 ** 20}.get(text[-1], 1)
+            return int(text.rstrip("KM")) * scale
+    except (OSError, ValueError):
+        pass
+    return 2 ** 20
+
+
+L2_BYTES = l2_bytes_per_core()
 
 
 def bench_table(quick):

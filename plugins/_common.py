@@ -380,11 +380,12 @@ class LayerResponse:
             return (1,) if self.back_by_reciprocity else (0, 1) if self.transmission else (0,)
         return tuple(range(8)) if self.transmission else (0, 1, 2, 3)
 
-    def _table_values(self, table, wl, cos_abs, side=0):
+    def _table_values(self, table, wl, cos_abs, side=0, samples=None):
         """All channels (``UnpolarizedSpectrum``) from ``table``, gathering only
         :attr:`table_channels` (the others, unused by the lobes, are 0)."""
         U = self.mi.UnpolarizedSpectrum
-        got = dict(zip(self.table_channels, table.lookup_drjit(wl, cos_abs, side, self.table_channels)))
+        looked_up = table.lookup_drjit(wl, cos_abs, side, self.table_channels, samples)
+        got = dict(zip(self.table_channels, looked_up))
         return [U(got[c]) if c in got else U(0.0) for c in range(len(CHANNELS[self.mode]))]
 
     def _reversed(self) -> Stack:
@@ -435,16 +436,17 @@ class LayerResponse:
         return stack_response(stack_side, wl, cos_abs, thickness_nm=thickness, nk=nk, transmission=want_t,
                               double=False)
 
-    def _side(self, side: int, wl, cos_abs, mask=None):
+    def _side(self, side: int, wl, cos_abs, mask=None, samples=None):
         """Channels for one side (0 front, 1 back) as a list of ``UnpolarizedSpectrum``; the
-        exact recursion runs only on the lanes of ``mask`` (None: all) that need it."""
+        exact recursion runs only on the lanes of ``mask`` (None: all) that need it
+        (``samples``: see :meth:`evaluate`)."""
         U = self.mi.UnpolarizedSpectrum
         if self.active_method == "table" and not self.spectral:
             return self._rgb_table(side, cos_abs)
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
-            return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False))
+            return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False), samples)
         if self.active_method == "table" and self.tables[side] is not None:
-            values = lambda: self._table_values(self.tables[side], wl, cos_abs)  # noqa: E731
+            values = lambda: self._table_values(self.tables[side], wl, cos_abs, 0, samples)  # noqa: E731
             if side == 0 or self.back_exact_below == 0.0:
                 return values()
             tir = cos_abs < self.back_exact_below              # total reflection: exact there
@@ -493,7 +495,7 @@ class LayerResponse:
         cos2_ext = snell_cos_squared(cos_abs, self.stack.substrate.n, self.stack.incident.n)
         return dr.safe_sqrt(cos2_ext), cos2_ext <= 0
 
-    def _reciprocal_values(self, wl, cos_abs, front):
+    def _reciprocal_values(self, wl, cos_abs, front, samples=None):
         """Both sides from the front table (lossless layers, see :meth:`_build_tables`): the
         substrate side at the exterior angle, R = 1 - T; polarized, the reversed stack's
         r_s* r_p from its own channels, and the exact recursion beyond the critical angle
@@ -503,13 +505,14 @@ class LayerResponse:
         cos_ext, tir = self._cos_outside(cos_abs)
         at = dr.select(front, cos_abs, cos_ext)
         if not self.polarized:
-            T = self.tables[0].lookup_drjit(wl, at, channels=(1,))[0]
+            T = self.tables[0].lookup_drjit(wl, at, channels=(1,), samples=samples)[0]
             T = dr.select(front | ~tir, T, 0.0)
             return [U(1.0 - T), U(T)]
         total = ~front & tir
         # lossless layers beyond the critical angle: R_s = R_p = 1, T = 0; r_s* r_p exactly
         exact_re, exact_im = self._exact_where(total, 1, wl, cos_abs, None, channels=(2, 3))
-        R_s, R_p, rr_re, rr_im, tt_re, tt_im, rrb_re, rrb_im = self.tables[0].lookup_drjit(wl, at)
+        R_s, R_p, rr_re, rr_im, tt_re, tt_im, rrb_re, rrb_im = self.tables[0].lookup_drjit(
+            wl, at, samples=samples)
         one, zero = U(1.0), U(0.0)
         return [dr.select(total, one, U(R_s)), dr.select(total, one, U(R_p)),
                 dr.select(total, exact_re, U(dr.select(front, rr_re, rrb_re))),
@@ -517,18 +520,18 @@ class LayerResponse:
                 dr.select(total, zero, U(1.0 - R_s)), dr.select(total, zero, U(1.0 - R_p)),
                 dr.select(total, zero, U(tt_re)), dr.select(total, zero, U(tt_im))]
 
-    def _both_sides_table(self, wl, cos_abs, front):
+    def _both_sides_table(self, wl, cos_abs, front, samples=None):
         """Both sides' channels from one table lookup per hit (None where a side has no
         table): the front table at the hit's or, by reciprocity, at the exterior angle; or the
         joined front and back tables (the exact recursion beyond the critical angle where the
         back table misses the bound there)."""
         import drjit as dr
         if self.back_by_reciprocity:
-            return self._reciprocal_values(wl, cos_abs, front)
+            return self._reciprocal_values(wl, cos_abs, front, samples)
         if self.joined is None:
             return None
         side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))
-        values = lambda: self._table_values(self.joined, wl, cos_abs, side)  # noqa: E731
+        values = lambda: self._table_values(self.joined, wl, cos_abs, side, samples)  # noqa: E731
         if self.back_exact_below == 0.0:
             return values()
         tir = ~front & (cos_abs < self.back_exact_below)
@@ -565,21 +568,24 @@ class LayerResponse:
         Color = self.mi.UnpolarizedSpectrum
         return [Color(*[p[0] for p in pairs]), Color(*[p[1] for p in pairs])]
 
-    def evaluate(self, wavelengths, cos_abs, front):
-        """Channel values (``UnpolarizedSpectrum`` each) for hits on the front or back side."""
+    def evaluate(self, wavelengths, cos_abs, front, samples=None):
+        """Channel values (``UnpolarizedSpectrum`` each) for hits on the front or back side.
+        ``samples`` (two uniform ``Float`` per path; spectral tables only): interpolate the
+        tables stochastically (:meth:`ResponseTable.lookup_drjit`: unbiased, a half or a
+        quarter of the gathers); None: bilinear."""
         import drjit as dr
         if not self.spectral and self.active_method == "exact":
             return self._rgb_exact(cos_abs, front)
         wl = wavelengths if self.spectral else None
         if self.active_method == "table" and self.spectral and self.transmission and not self.scalar:
-            values = self._both_sides_table(wl, cos_abs, front)
+            values = self._both_sides_table(wl, cos_abs, front, samples)
             if values is not None:
                 return values
-        front_vals = self._side(0, wl, cos_abs, front)
+        front_vals = self._side(0, wl, cos_abs, front, samples)
         if not self.transmission:
             # no transmitted lobe: nothing is ever inside; a back-side hit is absorbed
             return [dr.select(front, v, 0.0) for v in front_vals]
-        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front)
+        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front, samples)
         return [dr.select(front, a, b) for a, b in zip(front_vals, back_vals)]
 
     def _rgb_exact(self, cos_abs, front):

@@ -86,6 +86,13 @@ matrices; tested).
      - integer
      - RGB/mono with ``exact``: quadrature points (default 16)
      -
+   * - ``table_interpolation``
+     - string
+     - spectral tables: ``stochastic`` (default: each path takes the wavelength row, and the
+       cos node where nodes are separate gathers, above or below its point with the lerp's
+       probabilities, from ``sample2``; unbiased, half or a quarter of the gathers) or
+       ``bilinear`` (deterministic weights)
+     -
 
 Give the stack one way: inline ``layer_<i>_*`` (+ ``repeat``), ``stack_json`` or ``stack``.
 ``ext_ior`` and ``int_ior`` must be non-dispersive (one refraction direction per path); put
@@ -110,6 +117,16 @@ such a hit skip it). Otherwise (absorbing layers) the substrate side has its own
 the front's. Tables hold 16-bit values (two channels per 32-bit word) on nodes uniform in
 1 / wavelength, and a hit gathers only the channels its lobes need (spectral: T, or R without
 the transmitted lobe): 1.6 MiB spectral, 6.4 MiB polarized for the paper's stack.
+
+Stochastic interpolation (``table_interpolation``, default ``stochastic``): a delta BSDF has
+no use for ``sample2``, so each path uses it to pick, per wavelength, the table row above
+its wavelength with probability w (the lerp's weight) or the row below, and likewise the cos
+node where the two nodes are separate gathers (polarized). The lobe's probability and weight
+come from the same picked values, so the mean over ``sample2`` is the bilinear table's: the
+render stays unbiased (tested: the mean over a grid of ``sample2`` equals the bilinear value),
+with half the gathers spectral and a quarter polarized. Each sample deviates from the bilinear
+value by up to the change between neighbouring nodes (the paper's stack: a pixel's standard
+deviation over seeds changed by 1e-4 of itself); ``bilinear`` gives deterministic weights.
 
 Many layers: above 8 layers (JIT variants, no gradients) the exact recursion is one symbolic
 loop over the layers, so a 1000-layer stack loads in 0.2 s and compiles one small kernel; a
@@ -139,9 +156,11 @@ from __future__ import annotations
 
 from calidea_mi.optics.polarization import mitsuba_mueller, rotate_to_mitsuba_frames
 
-from ._common import LayerResponse, lobe_flags, parse_stack
+from ._common import LayerResponse, PluginError, lobe_flags, parse_stack
 
 PLUGIN = "multilayer"
+EXTRA = {"table_interpolation": "stochastic or bilinear"}
+INTERPOLATIONS = ("stochastic", "bilinear")
 
 
 def make(mi):
@@ -151,12 +170,14 @@ def make(mi):
     class MultilayerBSDF(mi.BSDF):
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
-            cfg = parse_stack(PLUGIN, props, {})
+            cfg = parse_stack(PLUGIN, props, EXTRA)
+            self.stochastic = _interpolation(cfg) == "stochastic"
             self.response = LayerResponse(mi, PLUGIN, cfg)
             self.m_components, self.m_flags = lobe_flags(mi, "Delta", cfg["transmission"])
 
         def sample(self, ctx, si, sample1, sample2, active=True):
-            return _sample(mi, self.response, ctx, si, sample1, active)
+            samples = (sample2.x, sample2.y) if self.stochastic else None  # (unused by a delta lobe)
+            return _sample(mi, self.response, ctx, si, sample1, active, samples)
 
         def eval(self, ctx, si, wo, active=True):
             return dr.zeros(mi.Spectrum)
@@ -180,9 +201,20 @@ def make(mi):
     return MultilayerBSDF
 
 
-def _sample(mi, resp, ctx, si, sample1, active):
+def _interpolation(cfg) -> str:
+    """The ``table_interpolation`` property, checked."""
+    value = cfg.get("table_interpolation", "stochastic")
+    if value not in INTERPOLATIONS:
+        raise PluginError(f"{PLUGIN}: parameter 'table_interpolation' must be 'stochastic' or 'bilinear', "
+                          f"got {value!r}")
+    return value
+
+
+def _sample(mi, resp, ctx, si, sample1, active, samples=None):
     """One delta lobe per path (probability: the mean of R over the path's wavelengths) and its
-    weight (R / p or T / (1 - p) x eta^2 in radiance transport; Mueller matrices if polarized)."""
+    weight (R / p or T / (1 - p) x eta^2 in radiance transport; Mueller matrices if polarized).
+    The lobe's probability and weight come from the same looked-up values (with ``samples``,
+    interpolated stochastically), so the estimate's mean is the bilinear table's."""
     import drjit as dr
     cos_i = mi.Frame3f.cos_theta(si.wi)
     front = cos_i >= 0
@@ -193,7 +225,7 @@ def _sample(mi, resp, ctx, si, sample1, active):
     bs = dr.zeros(mi.BSDFSample3f)
     if not (has_r or has_t):
         return bs, dr.zeros(mi.Spectrum)
-    chans = resp.evaluate(si.wavelengths, dr.abs(cos_i), front)
+    chans = resp.evaluate(si.wavelengths, dr.abs(cos_i), front, samples)
     R = 0.5 * (chans[0] + chans[1]) if resp.polarized else chans[0]
     if has_r and has_t:
         p_r = dr.clip(dr.detach(dr.mean(R)), 0.0, 1.0)  # one lobe choice per path, for all its wavelengths

@@ -27,6 +27,25 @@ def _arr(x):
     return np.array(x, dtype=np.float64)
 
 
+def _sample_mean(mi, bsdf, ctx, si, s1, k):
+    """``bsdf.sample`` at every lane of ``si`` for each ``sample2`` of a k x k grid
+    ((a + 1/2) / k, (b + 1/2) / k) (k = 1: (0.5, 0.5)): the sample of the first grid point and
+    the mean over the grid of weight x pdf (the lobe's value; with stochastic interpolation both
+    vary with ``sample2``, their product's mean is the bilinear table's), arrays shaped as the
+    weight (spectral: (4, lanes); polarized: (4, 4, 4, lanes))."""
+    import drjit as dr
+    n = dr.width(si.wi)
+    idx = mi.UInt32(np.repeat(np.arange(n), k * k))
+    wide = dr.gather(type(si), si, idx)
+    grid = (np.arange(k) + 0.5) / k
+    s2 = mi.Point2f(np.tile(np.repeat(grid, k), n), np.tile(np.tile(grid, k), n))
+    bs, w = bsdf.sample(ctx, wide, s1, s2)
+    pdf = _arr(bs.pdf)
+    value = _arr(w) * pdf
+    first = dr.gather(type(bs), bs, mi.UInt32(np.arange(n) * k * k))
+    return first, value.reshape(value.shape[:-1] + (n, k * k)).mean(axis=-1), pdf.reshape(n, k * k).mean(axis=-1)
+
+
 @pytest.mark.parametrize("method", ["exact", "table"])
 @pytest.mark.parametrize("mode", ["Radiance", "Importance"])
 @pytest.mark.parametrize("back", [False, True])
@@ -55,42 +74,57 @@ def test_zero_layers_reproduce_dielectric_mueller_matrices(back, mode):
         _assert_same_mueller_samples(mi, ours, ref, mode, back, atol=3e-5)
 
 
-def _assert_same_mueller_samples(mi, ours, ref, mode, back, atol, times_pdf=False):
-    """``ours`` and ``ref`` sample the same directions and Mueller matrices (weights, or with
-    ``times_pdf`` weight x pdf: the BSDF values) at 16 angles, for either lobe's choice."""
+def _assert_same_mueller_samples(mi, ours, ref, mode, back, atol):
+    """``ours`` and ``ref`` sample the same directions and Mueller matrices (weights) at 16
+    angles, for either lobe's choice."""
     ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
     si = _si(mi, np.linspace(0.05, 1.5, 16), back)
     for s1 in (0.01, 0.99):
         bs1, M1 = ours.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
         bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
         np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
-        p1, p2 = (_arr(bs1.pdf), _arr(bs2.pdf)) if times_pdf else (1.0, 1.0)
         for i in range(4):
             for j in range(4):
-                np.testing.assert_allclose(_arr(M1[i][j]) * p1, _arr(M2[i][j]) * p2, atol=atol,
+                np.testing.assert_allclose(_arr(M1[i][j]), _arr(M2[i][j]), atol=atol,
                                            err_msg=f"{mode} back={back} s1={s1} M{i}{j}")
 
 
-def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides():
+@pytest.mark.parametrize("interpolation, k", [("bilinear", 1), ("stochastic", 64)])
+def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides(interpolation, k):
     """The polarized table (both sides from the front table by reciprocity: the back side's
     r_s* r_p from its own channels, T = 1 - R) gives the dielectric's Mueller values (weight x
     pdf) within the table bound (x eta^2 for radiance through the interface), and the same
-    directions."""
+    directions: per sample when bilinear; stochastic (cos nodes picked by sample2), as the mean
+    over a k x k grid of sample2, within the bound plus the grid's bias (at most a cell's
+    change / 2k: measured up to 5e-5 from the bilinear values here)."""
     with mitsuba_variant("llvm_ad_spectral_polarized") as mi:
-        ours = mi.load_dict({"type": "multilayer", "int_ior": 1.5, "ext_ior": 1.0, "method": "table"})
+        ours = mi.load_dict({"type": "multilayer", "int_ior": 1.5, "ext_ior": 1.0, "method": "table",
+                             "table_interpolation": interpolation})
         assert ours.response.back_by_reciprocity and ours.response.tables[0].mode == "reciprocal"
         ref = mi.load_dict({"type": "dielectric", "int_ior": 1.5, "ext_ior": 1.0})
         for mode in ("Radiance", "Importance"):
+            ctx = mi.BSDFContext(getattr(mi.TransportMode, mode))
             for back in (False, True):
-                _assert_same_mueller_samples(mi, ours, ref, mode, back, atol=1e-4 * 1.5 ** 2, times_pdf=True)
+                si = _si(mi, np.linspace(0.05, 1.5, 16), back)
+                for s1 in (0.01, 0.99):
+                    bs1, value, _ = _sample_mean(mi, ours, ctx, si, s1, k)
+                    bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
+                    np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
+                    np.testing.assert_allclose(value, _arr(M2) * _arr(bs2.pdf), atol=1e-4 * 1.5 ** 2 + 1e-4,
+                                               err_msg=f"{mode} back={back} s1={s1}")
 
 
-@pytest.mark.parametrize("method", ["exact", "table"])
-def test_paper_stack_weights_equal_the_optics_core(method):
+@pytest.mark.parametrize("method, interpolation, k", [("exact", None, 1), ("table", "bilinear", 1),
+                                                    ("table", "stochastic", 128)])
+def test_paper_stack_weights_equal_the_optics_core(method, interpolation, k):
     """Reflection: weight x pdf = R(lambda) for each lane; transmission: T (x eta^2 in radiance
-    transport); from the back side the stack is reversed."""
+    transport); from the back side the stack is reversed. Per sample (exact, bilinear table);
+    the stochastic table (wavelength rows picked by sample2) as the mean over a k x k grid of
+    sample2, within the same 2e-4 (the grid's bias, at most a row's change / 2k: measured up to
+    3e-5 from the bilinear values here)."""
     with mitsuba_variant("llvm_ad_spectral") as mi:
-        bsdf = mi.load_dict(multilayer_bsdf(PAPER, method=method))
+        extra = {} if interpolation is None else {"table_interpolation": interpolation}
+        bsdf = mi.load_dict({**multilayer_bsdf(PAPER, method=method), **extra})
         for back in (False, True):
             si = _si(mi, THETA, back)
             stack = PAPER.reversed() if back else PAPER
@@ -99,9 +133,7 @@ def test_paper_stack_weights_equal_the_optics_core(method):
             T = np.array([stack.transmittance(w, angles) for w in LANES])
             eta = 1.56 if not back else 1 / 1.56
             for s1, lobe in ((1e-6, "R"), (1 - 1e-6, "T")):
-                bs, w = bsdf.sample(mi.BSDFContext(), si, s1, mi.Point2f(0.5, 0.5))
-                pdf = _arr(bs.pdf)
-                value = _arr(w) * pdf
+                bs, value, pdf = _sample_mean(mi, bsdf, mi.BSDFContext(), si, s1, k)
                 p_r = R.mean(axis=0)
                 if lobe == "R":
                     np.testing.assert_allclose(pdf, p_r, atol=2e-4)
@@ -293,6 +325,7 @@ def test_traverse_exposes_layers_and_differentiates():
      "exactly one|goes with"),
     ({"int_k": 0.3, "transmission": True}, "'transmission' cannot be true with an absorbing substrate"),
     ({"method": "magic"}, "'method' must be 'table' or 'exact'"),
+    ({"table_interpolation": "nearest"}, "'table_interpolation' must be 'stochastic' or 'bilinear', got 'nearest'"),
     ({"repeat": -1}, "'repeat' must be an integer >= 0, got -1"),
     ({"stack": "/nonexistent.json"}, "does not exist"),
 ])

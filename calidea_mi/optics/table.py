@@ -87,6 +87,21 @@ def grid_cell(x, n: int, lo: float = 0.0, hi: float = 1.0):
     return i, t - i
 
 
+def _picked(values, indices) -> list:
+    """The entries ``indices`` of ``values``."""
+    return [values[k] for k in indices]
+
+
+def _nodes(values_at, node, w, u=None) -> list:
+    """The values (``values_at(node)``, a list) lerped between ``node`` and ``node + 1`` with
+    weight ``w``; with a uniform sample ``u``: those of node + 1 where u < w, else of node
+    (stochastic interpolation: the same mean, one gather instead of two)."""
+    if u is None:
+        return [lerp(a, b, w) for a, b in zip(values_at(node), values_at(node + 1))]
+    import drjit as dr
+    return values_at(dr.select(u < w, node + 1, node))
+
+
 def lerp(a, b, w):
     """a (1 - w) + b w, for NumPy and Dr.Jit values alike."""
     return a + (b - a) * w
@@ -564,35 +579,49 @@ class ResponseTable:
         return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + n_ch + c), w)
                 for c in channels]
 
-    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None):
+    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None, samples=None):
         """Bilinear interpolation in a kernel (uniform-grid tables): a list of the ``channels``
         (indices, default all) shaped like ``wavelength_nm`` (``Float`` or a Mitsuba
         ``Spectrum``, lanes one by one); ``table`` an int or a ``UInt32`` array. A quantized
-        table gathers only the words holding ``channels``."""
+        table gathers only the words holding ``channels``.
+
+        ``samples`` (a pair of ``Float`` uniform in [0, 1), one pair per path): stochastic
+        interpolation. The first picks the wavelength row above with probability w (the
+        lerp's weight), else the row below; the second picks the cos node likewise where
+        the two nodes are separate gathers (several channels; one channel's word holds both
+        nodes, lerped). The mean over ``samples`` is the bilinear value, so a Monte Carlo
+        estimate stays unbiased, with half or a quarter of the gathers; each sample deviates
+        from the bilinear value by up to the change between neighbouring nodes."""
         import drjit as dr
         chans = tuple(range(len(self.channels)) if channels is None else channels)
         cell = self.cell(cos_theta, table)               # once for all lanes
+        lane = lambda wl: self._lookup_lane(wl, cell, table, chans, samples)  # noqa: E731
         if dr.depth_v(wavelength_nm) > 1:
-            lanes = [self._lookup_lane(wavelength_nm[i], cell, table, chans) for i in range(len(wavelength_nm))]
+            lanes = [lane(wavelength_nm[i]) for i in range(len(wavelength_nm))]
             Spectrum = type(wavelength_nm)
-            return [Spectrum(*[lane[c] for lane in lanes]) for c in range(len(chans))]
-        return self._lookup_lane(wavelength_nm, cell, table, chans)
+            return [Spectrum(*[values[c] for values in lanes]) for c in range(len(chans))]
+        return lane(wavelength_nm)
 
-    def _lookup_lane(self, wavelength_nm, cell, table, chans):
+    def _lookup_lane(self, wavelength_nm, cell, table, chans, samples=None):
         """:meth:`lookup_drjit` of one ``Float`` of wavelengths, at the cos cell ``cell``."""
+        import drjit as dr
         Float = type(wavelength_nm)
-        n_wl = len(self.wavelength_nm)
         i, wi = self.wavelength_cell(wavelength_nm)
         j, wj = cell
-        row = table * n_wl + i
+        row = table * len(self.wavelength_nm) + i
+        u_cos = None if samples is None else samples[1]
         if self.quantized:
-            below = self._gather_codes(Float, row, j, wj, chans)
-            above = self._gather_codes(Float, row + 1, j, wj, chans)
-            lo, step = self._quant_grid()
-            return [float(lo[c]) + float(step[c]) * lerp(a, b, wi) for c, a, b in zip(chans, below, above)]
-        below = self._gather_nodes(Float, row, j, wj)
-        above = self._gather_nodes(Float, row + 1, j, wj)
-        return [lerp(below[c], above[c], wi) for c in chans]
+            gather = lambda r: self._gather_codes(Float, r, j, wj, chans, u_cos)  # noqa: E731
+        else:
+            gather = lambda r: _picked(self._gather_nodes(Float, r, j, wj, u_cos), chans)  # noqa: E731
+        if samples is not None:
+            values = gather(dr.select(samples[0] < wi, row + 1, row))
+        else:
+            values = [lerp(a, b, wi) for a, b in zip(gather(row), gather(row + 1))]
+        if not self.quantized:
+            return values
+        lo, step = self._quant_grid()
+        return [float(lo[c]) + float(step[c]) * v for c, v in zip(chans, values)]
 
     def _packed(self, UInt32, chans):
         """The 16-bit codes of ``chans`` as a flat ``UInt32`` array (once per type and
@@ -615,30 +644,34 @@ class ResponseTable:
             dr.eval(self._drjit[key])
         return self._drjit[key]
 
-    def _gather_codes(self, Float, row, j, w, chans):
+    def _gather_codes(self, Float, row, j, w, chans, u=None):
         """The 16-bit codes of ``chans`` at flat row ``row``, lerped in cos between nodes j and
-        j + 1 (as ``Float``): one gather per row for one channel, else a packet per node."""
+        j + 1 (as ``Float``): one gather per row for one channel, else a packet per node (one
+        node, picked by ``u``, with stochastic interpolation: see :func:`_nodes`)."""
         import sys
 
         import drjit as dr
         module = sys.modules[Float.__module__]
         data = self._packed(module.UInt32, chans)
         node = row * self.n_cos + j
-        code = lambda word, half: Float(word >> 16) if half else Float(word & 0xFFFF)
+        code = lambda word, half: Float(word >> 16) if half else Float(word & 0xFFFF)  # noqa: E731
         if len(chans) == 1:
             word = dr.gather(module.UInt32, data, node)
             return [lerp(code(word, 0), code(word, 1), w)]
         m = (len(chans) + 1) // 2
-        lo = dr.gather(module.ArrayXu, data, node, shape=(m, dr.width(node)))
-        hi = dr.gather(module.ArrayXu, data, node + 1, shape=(m, dr.width(node)))
-        return [lerp(code(lo[k // 2], k % 2), code(hi[k // 2], k % 2), w) for k in range(len(chans))]
 
-    def _gather_nodes(self, Float, row, j, w):
+        def codes_at(n):
+            words = dr.gather(module.ArrayXu, data, n, shape=(m, dr.width(n)))
+            return [code(words[k // 2], k % 2) for k in range(len(chans))]
+        return _nodes(codes_at, node, w, u)
+
+    def _gather_nodes(self, Float, row, j, w, u=None):
         """All channels at flat row ``row`` (table * n_wl + wavelength), lerped in cos between
-        nodes j and j + 1. A node's channels are contiguous: one packet gather per node
-        (Dr.Jit's ``PacketOps``: aligned loads and a transpose, not one gather per channel;
-        measured: the polarized lookup ~1.4x faster). A layout with a grid cell's four corners
-        contiguous (4x the memory, one packet per lookup) measured no faster."""
+        nodes j and j + 1 (or one node picked by ``u``: see :func:`_nodes`). A node's channels
+        are contiguous: one packet gather per node (Dr.Jit's ``PacketOps``: aligned loads and a
+        transpose, not one gather per channel; measured: the polarized lookup ~1.4x faster). A
+        layout with a grid cell's four corners contiguous (4x the memory, one packet per
+        lookup) measured no faster."""
         import sys
 
         import drjit as dr
@@ -647,10 +680,8 @@ class ResponseTable:
         n_ch = self.values.shape[-1]
         ArrayXf = sys.modules[Float.__module__].ArrayXf
         node = row * self.n_cos + j
-        width = dr.width(node)
-        lo = dr.gather(ArrayXf, data, node, shape=(n_ch, width))
-        hi = dr.gather(ArrayXf, data, node + 1, shape=(n_ch, width))
-        return [lerp(lo[c], hi[c], w) for c in range(n_ch)]
+        packet_at = lambda n: list(dr.gather(ArrayXf, data, n, shape=(n_ch, dr.width(n))))  # noqa: E731
+        return _nodes(packet_at, node, w, u)
 
     def lookup_node_drjit(self, node, cos_theta, table=0, channels=None, channel_offset=0):
         """Interpolation in cos(theta) at wavelength node indices in a kernel: a list of the
