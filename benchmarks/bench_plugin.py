@@ -14,7 +14,7 @@ completion). A second anchor, the built-in ``conductor`` with eta 1.56, k 0, ref
 dielectric without a transmitted lobe: the fair comparison for ``transmission`` off. Mpaths/s = 512 x 512 x 32
 camera paths / best render time; ``x diel`` = render time / the dielectric's (the target:
 <= 1.3 for the table path). ``kernel ops`` is the size of the render megakernel (Dr.Jit kernel
-history), and ``sides`` tells how the plugin evaluates the front / back side (a side's table is
+history) with only that configuration's scene alive (see :func:`alone_kernel_ops`), and ``sides`` tells how the plugin evaluates the front / back side (a side's table is
 refused when its measured interpolation error exceeds the plugin's tolerance).
 
 Also: the ResponseTable of ``Stack.paper()`` (build time, measured max interpolation error), and
@@ -87,6 +87,23 @@ def render_s(scene, spp, seed):
     return time.perf_counter() - t0, arr
 
 
+def alone_kernel_ops(make, lever) -> int:
+    """The render megakernel's size for the BSDF ``make()`` with no other scene alive: a
+    virtual call traces every live instance of its domain, so while all configurations are
+    loaded (the timed rounds) each megakernel holds the code of every BSDF (all configurations
+    pay alike; only the size shown here is the configuration's own)."""
+    import gc
+    with lever_undone(lever):
+        scene = mi.load_dict(scene_dict(make(), 16, 1))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    render_s(scene, 1, 0)
+    ops = megakernel_ops()
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    del scene
+    gc.collect()
+    return ops
+
+
 def megakernel_ops() -> int:
     hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
     return max((int(k.get("operation_count", 0)) for k in hist), default=0)
@@ -145,6 +162,11 @@ def lever_undone(lever):
 LEVERS = ("bilinear", "float32", "wavelength", "joined back table", "all", "unaligned")
 
 
+def lever_of(name: str) -> str | None:
+    """The lever a configuration named ``name`` undoes (None: the plugin as it is)."""
+    return next((x for x in LEVERS if name.endswith(", " + x)), None)
+
+
 def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
     """All configurations of a variant are loaded and warmed up first, then timed in
     interleaved rounds (one render of each per round, new seed each round), so that a slow
@@ -167,19 +189,18 @@ def bench_renders(res, spp, quick, variants, levers=False, rounds=3):
     for variant in variants:
         mi.set_variant(variant)
         cm.register_plugins(variant)
+        # unpolarized: the back side came by reciprocity already before the joined table's lever
+        kept = [(name, make) for name, make in configs
+                if not (name.endswith("joined back table") and not variant.endswith("polarized"))]
+        ops = {name: alone_kernel_ops(make, lever_of(name)) for name, make in kept}
         loaded = []
-        for name, make in configs:
-            if name.endswith("joined back table") and not variant.endswith("polarized"):
-                continue          # unpolarized: the back side came by reciprocity already before
+        for name, make in kept:
             t0 = time.perf_counter()
-            with lever_undone(next((x for x in LEVERS if name.endswith(", " + x)), None)):
+            with lever_undone(lever_of(name)):
                 scene = mi.load_dict(scene_dict(make(), res, spp))
             t_load = time.perf_counter() - t0
-            dr.set_flag(dr.JitFlag.KernelHistory, True)
             t_first, _ = render_s(scene, spp, 0)
-            ops = megakernel_ops()
-            dr.set_flag(dr.JitFlag.KernelHistory, False)
-            loaded.append(dict(name=name, scene=scene, load=t_load, first=t_first, ops=ops, times=[], img=None))
+            loaded.append(dict(name=name, scene=scene, load=t_load, first=t_first, ops=ops[name], times=[], img=None))
         for r in range(rounds):
             for c in loaded:
                 dt, c["img"] = render_s(c["scene"], spp, 1 + r)
