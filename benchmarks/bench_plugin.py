@@ -8,14 +8,15 @@ built-in ``dielectric`` (int_ior 1.56, the anchor) or ``multilayer`` with ``Stac
 ``method`` = table / exact, ``transmission`` on / off.
 
 Each configuration: load the scene (the plugin builds its tables here), render once to compile
-(same spp and resolution); then every configuration of the variant is rendered once per round,
-3 (``--rounds``) interleaved rounds with new seeds, best round kept (``np.asarray`` of the image forces
-completion). A second anchor, the built-in ``conductor`` with eta 1.56, k 0, reflects like the
-dielectric without a transmitted lobe: the fair comparison for ``transmission`` off. Mpaths/s = 512 x 512 x 32
-camera paths / best render time; ``x diel`` = render time / the dielectric's (the target:
-<= 1.3 for the table path). ``kernel ops`` is the size of the render megakernel (Dr.Jit kernel
-history) with only that configuration's scene alive (see :func:`alone_kernel_ops`), and ``sides`` tells how the plugin evaluates the front / back side (a side's table is
-refused when its measured interpolation error exceeds the plugin's tolerance).
+(same spp and resolution); then every configuration of the variant is rendered once per round, 3
+(``--rounds``) interleaved rounds with new seeds, best round kept (``np.asarray`` of the image
+forces completion). A second anchor, the built-in ``conductor`` with eta 1.56, k 0, reflects
+like the dielectric without a transmitted lobe: the fair comparison for ``transmission`` off.
+Mpaths/s = 512 x 512 x 32 camera paths / best render time; ``x diel`` = render time / the
+dielectric's (the target: <= 1.3 for the table path). ``kernel ops`` is the size of the render
+megakernel (Dr.Jit kernel history) with only that configuration's scene alive (see
+:func:`alone_kernel_ops`), and ``sides`` tells how the plugin evaluates the front / back side (a
+side's table is refused when its measured interpolation error exceeds the plugin's tolerance).
 
 Also: the ResponseTable of ``Stack.paper()`` (build time, measured max interpolation error), and
 ``calidea_mi.flat_spectrum(Stack.paper(), 15, spp=N)`` for N = 2^12 .. 2^18: wall time (cold:

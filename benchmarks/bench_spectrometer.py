@@ -6,8 +6,8 @@ per-event cost); then the error against time for both illuminations (the paper's
 ``illumination="cell"``), as a table and a PNG; time against the mesh size (352 .. 1e5
 triangles) and against the ray count; the peak RSS.
 
-    .venv/bin/python benchmarks/bench_spectrometer.py            # ~2 min on 2 idle cores
-    .venv/bin/python benchmarks/bench_spectrometer.py --quick    # ~2 min (make device-check)
+    .venv/bin/python benchmarks/bench_spectrometer.py            # ~40 s on 2 idle cores
+    .venv/bin/python benchmarks/bench_spectrometer.py --quick    # ~15 s (make device-check)
     .venv/bin/python benchmarks/bench_spectrometer.py --variant cuda_ad_rgb --png out.png
 
 Targets (issue 13): >= 5e5 source rays/s (stretch 1.5e6: per ray-event within 2x the bare cast);
@@ -38,7 +38,7 @@ STRETCH_ERR, STRETCH_S = 7e-7, 60.0
 
 def _args(argv):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="small ray counts (~2 min)")
+    p.add_argument("--quick", action="store_true", help="small ray counts (~15 s)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba JIT variant (default llvm_ad_rgb)")
     p.add_argument("--png", default=os.path.join(HERE, "out", "bench_spectrometer_error_vs_time.png"),
                    help="where the error-versus-time plot goes")
@@ -159,15 +159,15 @@ def triangles(quick, mi):
           f"{'us/event':>8} {'us/event - cast':>15}")
     meshes = (352, 2000, 20000, 100000)
     engines = {n: _engine(_sample(n)) for n in meshes}
-    runs = {n: [] for n in meshes}
+    runs, bares = {n: [] for n in meshes}, {n: [] for n in meshes}
     for k in range(3):                      # interleaved rounds: a drift of the machine biases no mesh
         for n in meshes:
             runs[n].append(_timed(engines[n], rays, seed=1 + k))
+            bares[n].append(_bare_cast(mi, engines[n], rays))
     for n in meshes:
-        eng = engines[n]
-        dt = min(t for t, _ in runs[n])
-        events = runs[n][0][1].meta["n_ray_events"]
-        bare = _bare_cast(mi, eng, rays)
+        dt, res = min(runs[n], key=lambda run: run[0])          # the best run, and its own events
+        events = res.meta["n_ray_events"]
+        bare = max(bares[n])
         per_event = dt / events
         rows.append((n, rays / dt, per_event))
         print(f"{n:>9} {rays / dt:>9.3g} {events / rays:>10.2f} {events / dt:>9.3g} {bare:>12.3g} "
@@ -175,7 +175,8 @@ def triangles(quick, mi):
     rate_spread = max(r for _, r, _ in rows) / min(r for _, r, _ in rows)
     event_spread = max(e for *_, e in rows) / min(e for *_, e in rows)
     print(f"max/min over the meshes: rays/s {rate_spread:.2f}, time per ray-event {event_spread:.2f} (flat = near 1; "
-          "the paper's faceted cell has fewer events per ray and no normals to interpolate)")
+          "the check is on the time per ray-event: the paper's faceted cell has fewer events per ray, "
+          "and no normals to interpolate)")
     return rate_spread, event_spread
 
 

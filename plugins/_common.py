@@ -380,11 +380,11 @@ class LayerResponse:
             return (1,) if self.back_by_reciprocity else (0, 1) if self.transmission else (0,)
         return tuple(range(8)) if self.transmission else (0, 1, 2, 3)
 
-    def _table_values(self, table, wl, cos_abs, side=0, samples=None):
+    def _table_values(self, table, wl, cos_abs, side=0, *, samples=None):
         """All channels (``UnpolarizedSpectrum``) from ``table``, gathering only
         :attr:`table_channels` (the others, unused by the lobes, are 0)."""
         U = self.mi.UnpolarizedSpectrum
-        looked_up = table.lookup_drjit(wl, cos_abs, side, self.table_channels, samples)
+        looked_up = table.lookup_drjit(wl, cos_abs, side, self.table_channels, samples=samples)
         got = dict(zip(self.table_channels, looked_up))
         return [U(got[c]) if c in got else U(0.0) for c in range(len(CHANNELS[self.mode]))]
 
@@ -436,7 +436,7 @@ class LayerResponse:
         return stack_response(stack_side, wl, cos_abs, thickness_nm=thickness, nk=nk, transmission=want_t,
                               double=False)
 
-    def _side(self, side: int, wl, cos_abs, mask=None, samples=None):
+    def _side(self, side: int, wl, cos_abs, mask=None, *, samples=None):
         """Channels for one side (0 front, 1 back) as a list of ``UnpolarizedSpectrum``; the
         exact recursion runs only on the lanes of ``mask`` (None: all) that need it
         (``samples``: see :meth:`evaluate`)."""
@@ -444,9 +444,9 @@ class LayerResponse:
         if self.active_method == "table" and not self.spectral:
             return self._rgb_table(side, cos_abs)
         if self.active_method == "table" and side == 1 and self.back_by_reciprocity:
-            return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False), samples)
+            return self._reciprocal_values(wl, cos_abs, self.mi.Bool(False), samples=samples)
         if self.active_method == "table" and self.tables[side] is not None:
-            values = lambda: self._table_values(self.tables[side], wl, cos_abs, 0, samples)  # noqa: E731
+            values = lambda: self._table_values(self.tables[side], wl, cos_abs, 0, samples=samples)  # noqa: E731
             if side == 0 or self.back_exact_below == 0.0:
                 return values()
             tir = cos_abs < self.back_exact_below              # total reflection: exact there
@@ -495,7 +495,7 @@ class LayerResponse:
         cos2_ext = snell_cos_squared(cos_abs, self.stack.substrate.n, self.stack.incident.n)
         return dr.safe_sqrt(cos2_ext), cos2_ext <= 0
 
-    def _reciprocal_values(self, wl, cos_abs, front, samples=None):
+    def _reciprocal_values(self, wl, cos_abs, front, *, samples=None):
         """Both sides from the front table (lossless layers, see :meth:`_build_tables`): the
         substrate side at the exterior angle, R = 1 - T; polarized, the reversed stack's
         r_s* r_p from its own channels, and the exact recursion beyond the critical angle
@@ -520,18 +520,18 @@ class LayerResponse:
                 dr.select(total, zero, U(1.0 - R_s)), dr.select(total, zero, U(1.0 - R_p)),
                 dr.select(total, zero, U(tt_re)), dr.select(total, zero, U(tt_im))]
 
-    def _both_sides_table(self, wl, cos_abs, front, samples=None):
+    def _both_sides_table(self, wl, cos_abs, front, *, samples=None):
         """Both sides' channels from one table lookup per hit (None where a side has no
         table): the front table at the hit's or, by reciprocity, at the exterior angle; or the
         joined front and back tables (the exact recursion beyond the critical angle where the
         back table misses the bound there)."""
         import drjit as dr
         if self.back_by_reciprocity:
-            return self._reciprocal_values(wl, cos_abs, front, samples)
+            return self._reciprocal_values(wl, cos_abs, front, samples=samples)
         if self.joined is None:
             return None
         side = dr.select(front, self.mi.UInt32(0), self.mi.UInt32(1))
-        values = lambda: self._table_values(self.joined, wl, cos_abs, side, samples)  # noqa: E731
+        values = lambda: self._table_values(self.joined, wl, cos_abs, side, samples=samples)  # noqa: E731
         if self.back_exact_below == 0.0:
             return values()
         tir = ~front & (cos_abs < self.back_exact_below)
@@ -568,24 +568,24 @@ class LayerResponse:
         Color = self.mi.UnpolarizedSpectrum
         return [Color(*[p[0] for p in pairs]), Color(*[p[1] for p in pairs])]
 
-    def evaluate(self, wavelengths, cos_abs, front, samples=None):
+    def evaluate(self, wavelengths, cos_abs, front, *, samples=None):
         """Channel values (``UnpolarizedSpectrum`` each) for hits on the front or back side.
         ``samples`` (two uniform ``Float`` per path; spectral tables only): interpolate the
-        tables stochastically (:meth:`ResponseTable.lookup_drjit`: unbiased, a half or a
-        quarter of the gathers); None: bilinear."""
+        tables stochastically (:meth:`ResponseTable.lookup_drjit`: unbiased, half the gathers
+        for one channel, a quarter for several); None: bilinear."""
         import drjit as dr
         if not self.spectral and self.active_method == "exact":
             return self._rgb_exact(cos_abs, front)
         wl = wavelengths if self.spectral else None
         if self.active_method == "table" and self.spectral and self.transmission and not self.scalar:
-            values = self._both_sides_table(wl, cos_abs, front, samples)
+            values = self._both_sides_table(wl, cos_abs, front, samples=samples)
             if values is not None:
                 return values
-        front_vals = self._side(0, wl, cos_abs, front, samples)
+        front_vals = self._side(0, wl, cos_abs, front, samples=samples)
         if not self.transmission:
             # no transmitted lobe: nothing is ever inside; a back-side hit is absorbed
             return [dr.select(front, v, 0.0) for v in front_vals]
-        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front, samples)
+        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front, samples=samples)
         return [dr.select(front, a, b) for a, b in zip(front_vals, back_vals)]
 
     def _rgb_exact(self, cos_abs, front):

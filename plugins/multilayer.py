@@ -91,7 +91,8 @@ matrices; tested).
      - spectral tables: ``stochastic`` (default: each path takes the wavelength row, and the
        cos node where nodes are separate gathers, above or below its point with the lerp's
        probabilities, from ``sample2``; unbiased, half or a quarter of the gathers) or
-       ``bilinear`` (deterministic weights)
+       ``bilinear`` (deterministic weights); no effect with ``exact`` or in RGB / mono
+       variants
      -
 
 Give the stack one way: inline ``layer_<i>_*`` (+ ``repeat``), ``stack_json`` or ``stack``.
@@ -121,10 +122,12 @@ the transmitted lobe): 1.6 MiB spectral, 6.4 MiB polarized for the paper's stack
 Stochastic interpolation (``table_interpolation``, default ``stochastic``): a delta BSDF has
 no use for ``sample2``, so each path uses it to pick, per wavelength, the table row above
 its wavelength with probability w (the lerp's weight) or the row below, and likewise the cos
-node where the two nodes are separate gathers (polarized). The lobe's probability and weight
-come from the same picked values, so the mean over ``sample2`` is the bilinear table's: the
-render stays unbiased (tested: the mean over a grid of ``sample2`` equals the bilinear value),
-with half the gathers spectral and a quarter polarized. Each sample deviates from the bilinear
+node where the two nodes are separate gathers (several channels: polarized, or R and T with
+absorbing layers; one channel's word holds both nodes, lerped). The lobe's probability and
+weight come from the same picked values, so the mean over ``sample2`` is the bilinear table's:
+the render stays unbiased (tested: the mean over a grid of ``sample2`` is the bilinear value at
+the grid's frequencies), with half the gathers for one channel (spectral, lossless layers) and
+a quarter for several. Each sample deviates from the bilinear
 value by up to the change between neighbouring nodes (the paper's stack: a pixel's standard
 deviation over seeds changed by 1e-4 of itself); ``bilinear`` gives deterministic weights.
 
@@ -195,7 +198,8 @@ def make(mi):
             self.response.parameters_changed(keys)
 
         def to_string(self):
-            return f"MultilayerBSDF[\n{self.response.describe()}\n]"
+            mode = "stochastic" if self.stochastic else "bilinear"
+            return f"MultilayerBSDF[\n{self.response.describe()},\n  table_interpolation = {mode}\n]"
 
     MultilayerBSDF.__name__ = MultilayerBSDF.__qualname__ = "MultilayerBSDF"
     return MultilayerBSDF
@@ -205,8 +209,8 @@ def _interpolation(cfg) -> str:
     """The ``table_interpolation`` property, checked."""
     value = cfg.get("table_interpolation", "stochastic")
     if value not in INTERPOLATIONS:
-        raise PluginError(f"{PLUGIN}: parameter 'table_interpolation' must be 'stochastic' or 'bilinear', "
-                          f"got {value!r}")
+        names = " or ".join(repr(name) for name in INTERPOLATIONS)
+        raise PluginError(f"{PLUGIN}: parameter 'table_interpolation' must be {names}, got {value!r}")
     return value
 
 
@@ -225,7 +229,7 @@ def _sample(mi, resp, ctx, si, sample1, active, samples=None):
     bs = dr.zeros(mi.BSDFSample3f)
     if not (has_r or has_t):
         return bs, dr.zeros(mi.Spectrum)
-    chans = resp.evaluate(si.wavelengths, dr.abs(cos_i), front, samples)
+    chans = resp.evaluate(si.wavelengths, dr.abs(cos_i), front, samples=samples)
     R = 0.5 * (chans[0] + chans[1]) if resp.polarized else chans[0]
     if has_r and has_t:
         p_r = dr.clip(dr.detach(dr.mean(R)), 0.0, 1.0)  # one lobe choice per path, for all its wavelengths

@@ -29,10 +29,11 @@ def _arr(x):
 
 def _sample_mean(mi, bsdf, ctx, si, s1, k):
     """``bsdf.sample`` at every lane of ``si`` for each ``sample2`` of a k x k grid
-    ((a + 1/2) / k, (b + 1/2) / k) (k = 1: (0.5, 0.5)): the sample of the first grid point and
-    the mean over the grid of weight x pdf (the lobe's value; with stochastic interpolation both
-    vary with ``sample2``, their product's mean is the bilinear table's), arrays shaped as the
-    weight (spectral: (4, lanes); polarized: (4, 4, 4, lanes))."""
+    ((a + 1/2) / k, (b + 1/2) / k) (k = 1: (0.5, 0.5)): the sample of the first grid point, the
+    mean over the grid of weight x pdf (the lobe's value; with stochastic interpolation both
+    vary with ``sample2``, their product's mean is the bilinear table's), shaped as the weight
+    (spectral: (4, lanes); polarized: (4, 4, lanes)), the mean pdf, and the largest spread
+    (max - min over the grid) of weight x pdf."""
     import drjit as dr
     n = dr.width(si.wi)
     idx = mi.UInt32(np.repeat(np.arange(n), k * k))
@@ -43,7 +44,9 @@ def _sample_mean(mi, bsdf, ctx, si, s1, k):
     pdf = _arr(bs.pdf)
     value = _arr(w) * pdf
     first = dr.gather(type(bs), bs, mi.UInt32(np.arange(n) * k * k))
-    return first, value.reshape(value.shape[:-1] + (n, k * k)).mean(axis=-1), pdf.reshape(n, k * k).mean(axis=-1)
+    per_grid = value.reshape(value.shape[:-1] + (n, k * k))
+    spread = float(np.max(np.ptp(per_grid, axis=-1)))
+    return first, per_grid.mean(axis=-1), pdf.reshape(n, k * k).mean(axis=-1), spread
 
 
 @pytest.mark.parametrize("method", ["exact", "table"])
@@ -107,7 +110,9 @@ def test_zero_layer_table_reproduces_dielectric_mueller_values_from_both_sides(i
             for back in (False, True):
                 si = _si(mi, np.linspace(0.05, 1.5, 16), back)
                 for s1 in (0.01, 0.99):
-                    bs1, value, _ = _sample_mean(mi, ours, ctx, si, s1, k)
+                    bs1, value, _, spread = _sample_mean(mi, ours, ctx, si, s1, k)
+                    # stochastic: the weights do vary with sample2 (from the cos nodes here)
+                    assert spread > 1e-4 if interpolation == "stochastic" else spread == 0.0
                     bs2, M2 = ref.sample(ctx, si, s1, mi.Point2f(0.5, 0.5))
                     np.testing.assert_allclose(_arr(bs1.wo), _arr(bs2.wo), atol=1e-6)
                     np.testing.assert_allclose(value, _arr(M2) * _arr(bs2.pdf), atol=1e-4 * 1.5 ** 2 + 1e-4,
@@ -133,7 +138,9 @@ def test_paper_stack_weights_equal_the_optics_core(method, interpolation, k):
             T = np.array([stack.transmittance(w, angles) for w in LANES])
             eta = 1.56 if not back else 1 / 1.56
             for s1, lobe in ((1e-6, "R"), (1 - 1e-6, "T")):
-                bs, value, pdf = _sample_mean(mi, bsdf, mi.BSDFContext(), si, s1, k)
+                bs, value, pdf, spread = _sample_mean(mi, bsdf, mi.BSDFContext(), si, s1, k)
+                # stochastic: the weights do vary with sample2 (from the wavelength rows here)
+                assert spread > 1e-4 if interpolation == "stochastic" else spread == 0.0
                 p_r = R.mean(axis=0)
                 if lobe == "R":
                     np.testing.assert_allclose(pdf, p_r, atol=2e-4)
@@ -149,7 +156,7 @@ def test_paper_stack_weights_equal_the_optics_core(method, interpolation, k):
 def test_absorbing_substrate_drops_transmission():
     with mitsuba_variant("llvm_ad_spectral") as mi:
         bsdf = mi.load_dict({"type": "multilayer", "layer_0_index": 1.56, "layer_0_thickness_nm": 90.0,
-                             "int_ior": 1.56, "int_k": 0.5})
+                             "int_ior": 1.56, "int_k": 0.5, "table_interpolation": "bilinear"})
         assert not mi.has_flag(bsdf.flags(), mi.BSDFFlags.DeltaTransmission)
         si = _si(mi, THETA)
         bs, w = bsdf.sample(mi.BSDFContext(), si, 0.999, mi.Point2f(0.5, 0.5))
@@ -552,8 +559,9 @@ def test_layer_counts_in_every_variant_family(variant):
             # table where its measured error meets the bound (few layers) and falls back to the
             # exact recursion where it does not (predicted hopeless: not even built); the default
             # grid's built-then-refused fallback is the render below.
+            # bilinear: each sample is the table's value, held to the optics core per sample
             opts = ({"method": "exact", "rgb_wavelengths": 4} if n >= 100 and not mi.is_spectral else
-                    {"table_step_nm": 1.0, "table_cos_samples": 128})
+                    {"table_step_nm": 1.0, "table_cos_samples": 128, "table_interpolation": "bilinear"})
             bsdf = mi.load_dict(multilayer_bsdf(stack, **opts))
             for back in (False, True):
                 if scalar:

@@ -284,6 +284,11 @@ def test_disk_polygon_area_and_the_flat_share_are_exact():
     for centre in ([1.0, 2.0], [-3.0, 5.0], [10.0, -7.0]):
         small = np.column_stack([np.cos(a), np.sin(a)]) * 10.0 + centre
         assert 0.0 <= flat_share([(0, 0, 44)], cell, small) < 1e-12
+    # the share subtracts the disks' areas: only disjoint disks (lattice images included) qualify
+    from calidea_mi.spectrometer.flat_part import disks_overlap
+    assert not disks_overlap([(0, 0, 44)], cell) and not disks_overlap([(0, 0, 66.4)], cell)
+    assert disks_overlap([(0, 0, 66.6)], cell)                     # touches its neighbours' images
+    assert disks_overlap([(0, 0, 20), (30, 0, 15)], cell) and not disks_overlap([(0, 0, 20), (40, 0, 15)], cell)
 
 
 def test_a_beam_inside_one_dip_gives_no_negative_spectrum(jit):
@@ -346,3 +351,27 @@ def test_beam_drawn_cell_by_cell_is_the_same_beam_with_less_noise(jit):
     assert np.all(np.abs(strat.values - plain.values) <= 4 * np.hypot(strat.stderr, plain.stderr))
     assert strat.stderr.max() < 0.8 * plain.stderr.max()
     assert abs(strat.meta["unaccounted_flux"]) < 1e-5
+
+
+def test_ldsampler_leaves_the_stochastic_table_unbiased():
+    """flat_spectrum's reciprocal form runs ``ldsampler`` (much quieter there), and the plugin's
+    stochastic table draws its rows from sample2: those dimensions must not be tied to the
+    wavelength sample (``ldsampler`` ties the 1D ones: the lobe choice was once 15 % off). The
+    same measurement with the bilinear table agrees within its error bars, bin by bin (z from
+    4 batches) and in the mean over all bins."""
+    from calidea_mi.scenes import multilayer_bsdf
+    from calidea_mi.spectrometer.reciprocal import reciprocal_spectrum
+    from calidea_mi.variants import use_variant
+    source = Source(incidence_deg=15.0, radius_um=200.0, distance_um=1e5)
+    detector = Detector(distance_um=1e5, aperture_um=5e4, bins=SpectralBins.uniform(500, 600, 5))
+    runs = {}
+    for mode in ("stochastic", "bilinear"):
+        bsdf = {**multilayer_bsdf(PAPER, transmission=False, method="table"), "table_interpolation": mode}
+        with use_variant("llvm_ad_spectral") as mi:
+            sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(1000.0), "bsdf": bsdf}}
+        runs[mode] = reciprocal_spectrum(sample, source, detector, spp=2 ** 14, batches=4, max_depth=3,
+                                         sampler="ldsampler", seed=11 if mode == "stochastic" else 23)
+    a, b = runs["stochastic"], runs["bilinear"]
+    z = (a.values - b.values) / np.hypot(a.stderr, b.stderr)
+    assert np.all(np.abs(z) < 5), z
+    assert abs(np.mean(z)) * math.sqrt(len(z)) < 4, z

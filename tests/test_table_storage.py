@@ -66,40 +66,55 @@ def test_wavenumber_grid_meets_the_bound_with_fewer_nodes():
         ResponseTable(PAPER, wavelength_axis="frequency", **SMALL)
 
 
-@pytest.mark.parametrize("channels, quantized", [((1,), True), (tuple(range(8)), True), ((0, 1, 2, 3), False)])
+@pytest.mark.parametrize("channels, quantized", [((1,), True), ((0, 1), True), (tuple(range(8)), True),
+                                                ((0, 1), False), ((0, 1, 2, 3), False)])
 def test_stochastic_lookup_averages_to_the_bilinear_one(channels, quantized):
     """Stochastic interpolation picks the wavelength row above with probability w (the lerp
-    weight) and, where a cos cell's two nodes are separate gathers (several channels), the cos
-    node likewise. Over a K x K grid of samples (k + 1/2) / K the row above is taken with
-    frequency f = floor(w K + 1/2) / K, so the mean is exactly the bilinear value at weights
-    f (one channel: its word holds both cos nodes, so the cos weight stays w)."""
+    weight) and, where a cos cell's two nodes are separate gathers (a float table, or several
+    quantized channels), the cos node likewise. Over a K x K grid of samples (k + 1/2) / K the
+    row above is taken with frequency f = floor(w K + 1/2) / K, so the mean is exactly the
+    bilinear value at weights f (one quantized channel: its word holds both cos nodes, so the
+    cos weight stays w). From either table of a joined pair (a table id per lane), up to the
+    last wavelength cell (w = 1 at 430 nm); a Spectrum of wavelengths gets each lane's value."""
     mode = "polarized" if max(channels) > 1 else "unpolarized"
-    table = ResponseTable(PAPER, mode=mode, wavelength_axis="wavenumber", **SMALL)
+    tables = [ResponseTable(s, mode=mode, wavelength_axis="wavenumber", **SMALL) for s in (PAPER, PAPER.reversed())]
     if quantized:
-        table.quantize()
+        tables = [t.quantize() for t in tables]
+    table = ResponseTable.joined(tables)
     rng = np.random.default_rng(7)
     n, k = 60, 32
     wl, cos = rng.uniform(400.0, 430.0, n), rng.uniform(0.0, 1.0, n)
+    wl[:5] = 430.0
+    side = rng.integers(0, 2, n)
     grid = (np.arange(k) + 0.5) / k
     u, v = np.tile(np.repeat(grid, k), n), np.tile(np.tile(grid, k), n)       # K x K per point
+    rep = lambda x: np.repeat(x, k * k)  # noqa: E731
     with mitsuba_variant("llvm_ad_spectral") as mi:
         table.prepare_drjit(mi.Float, channels if quantized else None)
-        got = table.lookup_drjit(mi.Float(np.repeat(wl, k * k)), mi.Float(np.repeat(cos, k * k)), 0, channels,
-                                 samples=(mi.Float(u), mi.Float(v)))
+        samples = (mi.Float(u), mi.Float(v))
+        got = table.lookup_drjit(mi.Float(rep(wl)), mi.Float(rep(cos)), mi.UInt32(rep(side)), channels,
+                                 samples=samples)
         got = np.stack([np.array(g, dtype=np.float64) for g in got], axis=-1).reshape(n, k * k, -1)
         # the cells and weights as the kernel computes them (float32)
         (i, wi), (j, wj) = [(np.array(c), np.array(w, dtype=np.float64)) for c, w in
                             (table.wavelength_cell(mi.Float(wl)), table.cell(mi.Float(cos)))]
+        lanes = mi.Spectrum(*[mi.Float(rep(x)) for x in (wl, wl[::-1], cos * 30 + 400, wl)])
+        spectrum = table.lookup_drjit(lanes, mi.Float(rep(cos)), mi.UInt32(rep(side)), channels, samples=samples)
+        lane1 = table.lookup_drjit(mi.Float(rep(wl[::-1])), mi.Float(rep(cos)), mi.UInt32(rep(side)), channels,
+                                   samples=samples)
+        for c in range(len(channels)):
+            np.testing.assert_array_equal(np.array(spectrum[c])[1], np.array(lane1[c]))
     ties = lambda w: np.abs(w * k + 0.5 - np.round(w * k + 0.5)) < 1e-4  # noqa: E731
     keep = ~ties(wi) & ~ties(wj)
     freq = lambda w: np.floor(w * k + 0.5) / k  # noqa: E731
     f_cos = wj if len(channels) == 1 and quantized else freq(wj)
-    vals = table.values[0][..., list(channels)]
+    vals = table.values[side][..., list(channels)]            # (n, n_wl, n_cos, channels)
+    at = lambda a, b: vals[np.arange(n), a, b]  # noqa: E731
     lerp = lambda a, b, w: a + (b - a) * w[:, None]  # noqa: E731
-    below = lerp(vals[i, j], vals[i, j + 1], f_cos)
-    above = lerp(vals[i + 1, j], vals[i + 1, j + 1], f_cos)
+    below = lerp(at(i, j), at(i, j + 1), f_cos)
+    above = lerp(at(i + 1, j), at(i + 1, j + 1), f_cos)
     expected = lerp(below, above, freq(wi))
-    assert keep.sum() > 50
+    assert keep.sum() > 50 and keep[:5].all()
     np.testing.assert_allclose(got.mean(axis=1)[keep], expected[keep], atol=1e-6)
     # and the samples really are spread: some lanes differ from their mean by more than 1e-3
     assert np.max(np.abs(got - got.mean(axis=1, keepdims=True))) > 1e-3

@@ -579,19 +579,20 @@ class ResponseTable:
         return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + n_ch + c), w)
                 for c in channels]
 
-    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None, samples=None):
-        """Bilinear interpolation in a kernel (uniform-grid tables): a list of the ``channels``
-        (indices, default all) shaped like ``wavelength_nm`` (``Float`` or a Mitsuba
-        ``Spectrum``, lanes one by one); ``table`` an int or a ``UInt32`` array. A quantized
-        table gathers only the words holding ``channels``.
+    def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None, *, samples=None):
+        """Interpolation in a kernel (uniform-grid tables), bilinear or stochastic: a list of
+        the ``channels`` (indices, default all) shaped like ``wavelength_nm`` (``Float`` or a
+        Mitsuba ``Spectrum``, lanes one by one); ``table`` an int or a ``UInt32`` array. A
+        quantized table gathers only the words holding ``channels``.
 
         ``samples`` (a pair of ``Float`` uniform in [0, 1), one pair per path): stochastic
-        interpolation. The first picks the wavelength row above with probability w (the
-        lerp's weight), else the row below; the second picks the cos node likewise where
-        the two nodes are separate gathers (several channels; one channel's word holds both
-        nodes, lerped). The mean over ``samples`` is the bilinear value, so a Monte Carlo
-        estimate stays unbiased, with half or a quarter of the gathers; each sample deviates
-        from the bilinear value by up to the change between neighbouring nodes."""
+        interpolation. The first picks the wavelength row above with probability w (the lerp's
+        weight), else the row below; the second picks the cos node likewise where the two nodes
+        are separate gathers (a float table, or several quantized channels; one quantized
+        channel's word holds both nodes, lerped). The mean over ``samples`` is the bilinear
+        value, so a Monte Carlo estimate stays unbiased, with half or a quarter of the gathers;
+        each sample deviates from the bilinear value by up to the change between neighbouring
+        nodes."""
         import drjit as dr
         chans = tuple(range(len(self.channels)) if channels is None else channels)
         cell = self.cell(cos_theta, table)               # once for all lanes

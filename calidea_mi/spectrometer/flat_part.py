@@ -88,10 +88,28 @@ def flat_share(dips, cell, footprint=None) -> float:
 def _share(x: float) -> float:
     """``x`` as a share in [0, 1]: a footprint inside one dip gave 1 - covered / area =
     -2.2e-16, and the control variate then made the whole spectrum negative. Anything beyond
-    rounding is a bug (overlapping dips), not clipped."""
+    rounding is a bug, not clipped (overlapping disks are refused before: :func:`disks_overlap`)."""
     if not -1e-9 <= x <= 1.0 + 1e-9:
-        raise RuntimeError(f"flat share {x!r} outside [0, 1]: do the dips overlap?")
+        raise RuntimeError(f"flat share {x!r} outside [0, 1] (internal error)")
     return min(max(x, 0.0), 1.0)
+
+
+def disks_overlap(dips, cell) -> bool:
+    """Whether any two of the disks ``dips`` (K, 3: x, y, r), repeated with the cell's lattice,
+    overlap: the flat share subtracts their areas, so it holds only for disjoint disks."""
+    dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
+    A = cell.lattice_vectors_um
+    reach = 2.0 * float(dips[:, 2].max(initial=0.0)) + float(np.max(np.abs(cell.polygon_um))) * 2
+    n = int(math.ceil(reach / min(np.linalg.norm(A, axis=1)))) + 1
+    shifts = np.array([(i, j) for i in range(-n, n + 1) for j in range(-n, n + 1)], dtype=np.float64) @ A
+    for a in range(len(dips)):
+        for b in range(len(dips)):
+            d = np.hypot(*(dips[b, :2] + shifts - dips[a, :2]).T)
+            if a == b:
+                d = d[np.any(shifts != 0.0, axis=1)]                  # its own images only
+            if np.any(d < dips[a, 2] + dips[b, 2]):
+                return True
+    return False
 
 
 def _flat_point(dips, cell) -> np.ndarray:
@@ -176,6 +194,8 @@ class FlatControl:
         d = src.beam_direction
         margin = 1.01 * max(smp.z_top_um, 0.0) * math.hypot(d[0], d[1]) / abs(d[2]) + 1e-3
         dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3) + [0.0, 0.0, margin]
+        if disks_overlap(dips, smp.cell):          # the rims (with the margin) touch: no exact share
+            return None
         share = flat_share(dips, smp.cell, footprint)
         y = _flat_point(dips, smp.cell)
         _, shift = smp.cell.wrap(true_xy - y + smp.cell.center_um)

@@ -70,7 +70,10 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     ``batches`` renders with different seeds give the standard error. The default
     ``independent`` sampler keeps the BSDF's lobe choice uncorrelated with the wavelength
     sample (``ldsampler`` correlates those dimensions and biased the transmitted lobe by 15 %
-    in a test here); without a transmitted lobe ``ldsampler`` is safe and much quieter.
+    in a test here); without a transmitted lobe ``ldsampler`` is safe and much quieter (its 2D
+    dimensions, from which the ``multilayer`` table's stochastic interpolation draws, are not
+    tied to the wavelength sample: tests/test_spectrometer.py compares it with the bilinear
+    table).
     ``components`` adds the split into paths with one, two and three or more reflections, each
     with its standard error (``component_stderr``): see :func:`_depth_components`. ``flat`` (a
     Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
