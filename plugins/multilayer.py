@@ -127,9 +127,9 @@ absorbing layers; one channel's word holds both nodes, lerped). The lobe's proba
 weight come from the same picked values, so the mean over ``sample2`` is the bilinear table's:
 the render stays unbiased (tested: the mean over a grid of ``sample2`` is the bilinear value at
 the grid's frequencies), with half the gathers for one channel (spectral, lossless layers) and
-a quarter for several. Each sample deviates from the bilinear
-value by up to the change between neighbouring nodes (the paper's stack: a pixel's standard
-deviation over seeds changed by 1e-4 of itself); ``bilinear`` gives deterministic weights.
+a quarter for several. Each sample deviates from the bilinear value by up to the change between
+neighbouring nodes (the paper's stack: a pixel's standard deviation over seeds changed by 1e-4
+of itself); ``bilinear`` gives deterministic weights.
 
 Many layers: above 8 layers (JIT variants, no gradients) the exact recursion is one symbolic
 loop over the layers, so a 1000-layer stack loads in 0.2 s and compiles one small kernel; a
