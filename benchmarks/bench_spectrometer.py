@@ -148,9 +148,9 @@ def throughput(mi, quick):
 
 
 def triangles(quick, mi):
-    """Source rays/s and the cost of one ray-event against the mesh size, best of 3 runs each,
-    beside Mitsuba's bare ray cast on the same mesh (its BVH's own growth). Returns the spreads
-    (max / min) of rays/s and of the time per ray-event."""
+    """Source rays/s and the cost of one ray-event against the mesh size, best of 3 interleaved
+    rounds, beside Mitsuba's bare ray cast on the same mesh (its BVH's own growth). Returns the
+    spreads (max / min) of rays/s and of the time per ray-event."""
     print("\n## time against the mesh (the paper's beam, 15 deg; 352 = the paper's faceted cell; best of 3 "
           "interleaved rounds)")
     rays = 2 ** 16 if quick else 2 ** 18
