@@ -32,7 +32,7 @@ def _sample_mean(mi, bsdf, ctx, si, s1, k):
     ((a + 1/2) / k, (b + 1/2) / k) (k = 1: (0.5, 0.5)): the sample of the first grid point, the
     mean over the grid of weight x pdf (the lobe's value; with stochastic interpolation both
     vary with ``sample2``, their product's mean is the bilinear table's), shaped as the weight
-    (spectral: (4, lanes); polarized: (4, 4, lanes)), the mean pdf, and the largest spread
+    (spectral: (4, lanes); polarized: (4, 4, 4, lanes)), the mean pdf, and the largest spread
     (max - min over the grid) of weight x pdf."""
     import drjit as dr
     n = dr.width(si.wi)
