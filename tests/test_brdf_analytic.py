@@ -343,3 +343,20 @@ def test_lobe_order_interleaves_the_lobes_a_row_shares_and_keeps_every_point():
     changes = sum(1 for a, b in zip(row, row[1:]) if a != b)
     assert changes >= 14                          # interleaved, not one lobe's points in a run
     assert {t[1]["azimuth_deg"] for t in ordered[:19]} == set(np.arange(0.0, 45.1, 2.5))   # theta 0 first
+
+
+def test_spectral_powers_are_kept_per_stack_and_model():
+    """The powers are computed once per process and reused by every lobe: a second stack, a
+    second model or another bounce count gets its own, and each equals a fresh computation."""
+    from calidea_mi.multiscale.analytic import _spectral_powers, spectral_powers
+    nodes, weights = np.array([450.0, 460.0, 540.0, 550.0]), np.array([0.5, 0.5, 0.5, 0.5])
+    paper, thin = Stack.paper(), Stack.paper(n_layers=4)
+    cases = [(paper, 3, "stokes"), (thin, 3, "stokes"), (paper, 3, "average"), (paper, 2, "stokes")]
+    got = [spectral_powers(s, nodes, weights, 2, k, m) for s, k, m in cases]
+    again = [spectral_powers(s, nodes, weights, 2, k, m) for s, k, m in cases]
+    for (s, k, m), a, b in zip(cases, got, again):
+        assert a is b                                            # served from the cache
+        np.testing.assert_array_equal(a, _spectral_powers(s, nodes, weights, 2, k, m))
+        assert not a.flags.writeable
+    assert not np.allclose(got[0], got[1]) and not np.allclose(got[0][1:], got[2][1:])
+    assert got[3].shape[0] == 2 and np.array_equal(got[3], got[0][:2])

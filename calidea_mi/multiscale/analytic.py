@@ -125,10 +125,29 @@ def towards(theta_deg: float, phi_deg: float) -> np.ndarray:
     return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
 
 
+#: spectral powers kept per process (every lobe of a table shares them): key -> array
+_POWERS: dict = {}
+
+
 def spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, model: str) -> np.ndarray:
     """(max_bounces, THETA_NODES, n_bins): the power a path of k bounces keeps, per local angle
     of the grid (uniform in [0, 90] deg) and wavelength bin: (R_s^k + R_p^k) / 2 (``"stokes"``)
-    or ((R_s + R_p) / 2)^k (``"average"``) at each node, then averaged over the bin's nodes."""
+    or ((R_s + R_p) / 2)^k (``"average"``) at each node, then averaged over the bin's nodes.
+    They do not depend on the incidence: computed once per process and stack (the last few
+    kept; a read-only array)."""
+    nodes_nm, weights = np.asarray(nodes_nm, dtype=np.float64), np.asarray(weights, dtype=np.float64)
+    key = (stack.to_json(indent=None), nodes_nm.tobytes(), weights.tobytes(), n_bins, max_bounces, model)
+    if key not in _POWERS:
+        out = _spectral_powers(stack, nodes_nm, weights, n_bins, max_bounces, model)
+        out.flags.writeable = False
+        _POWERS[key] = out
+        while len(_POWERS) > LOBE_CACHE_SIZE:
+            _POWERS.pop(next(iter(_POWERS)))
+    return _POWERS[key]
+
+
+def _spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, model: str) -> np.ndarray:
+    """:func:`spectral_powers`, computed."""
     theta = np.linspace(0.0, 90.0, THETA_NODES)
     Rs, Rp = (stack.reflectance(nodes_nm[None, :], theta[:, None], polarization=p) for p in ("s", "p"))
     out = np.empty((max_bounces, THETA_NODES, n_bins))
@@ -233,9 +252,12 @@ def _means(o, weight, n_sub, d, geo, powers):
 
 
 def _directions(T, P):
-    """Unit vectors (N, 3) of the polar angles ``T`` and azimuths ``P`` [rad] (broadcast, raveled)."""
-    T, P = np.broadcast_arrays(T, P)
-    return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+    """Unit vectors (N, 3) of the polar angles ``T`` and azimuths ``P`` [rad] (broadcast, raveled).
+    The sines and cosines are taken before broadcasting: a bin's n x n cells need 2n of them,
+    not 4 n^2 (the same values)."""
+    sin_t, cos_t, sin_p, cos_p = np.sin(T), np.cos(T), np.sin(P), np.cos(P)
+    x, y = sin_t * cos_p, sin_t * sin_p
+    return np.stack([x, y, np.broadcast_to(cos_t, x.shape)], axis=-1).reshape(-1, 3)
 
 
 def _bin_rules(te, pe, bins, n, evaluate, chunk=1 << 17):
