@@ -58,6 +58,15 @@ def _number(plugin, props, key, default, minimum, integer=False):
     return int(value) if integer else float(value)
 
 
+def choice(plugin: str, key: str, value, allowed: tuple):
+    """``value`` of the string option ``key`` if it is one of ``allowed``, else a PluginError
+    naming the plugin, the parameter, the allowed values and the value."""
+    if value not in allowed:
+        names = " or ".join(repr(name) for name in allowed)
+        raise PluginError(f"{plugin}: parameter '{key}' must be {names}, got {value!r}")
+    return value
+
+
 def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     """Read and validate a multilayer description from Mitsuba ``Properties``.
 
@@ -83,9 +92,7 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
     if transmission and absorbing:
         raise PluginError(f"{plugin}: 'transmission' cannot be true with an absorbing substrate "
                           f"(int_k = {stack.substrate.k}): refraction into an absorber is not a ray")
-    method = props["method"] if "method" in keys else "table"
-    if method not in ("table", "exact"):
-        raise PluginError(f"{plugin}: parameter 'method' must be 'table' or 'exact', got {method!r}")
+    method = choice(plugin, "method", props["method"] if "method" in keys else "table", ("table", "exact"))
     lo, hi = MITSUBA_RANGE_NM
     for m in _unique_materials(stack, media=False):
         try:

@@ -159,7 +159,7 @@ from __future__ import annotations
 
 from calidea_mi.optics.polarization import mitsuba_mueller, rotate_to_mitsuba_frames
 
-from ._common import LayerResponse, PluginError, lobe_flags, parse_stack
+from ._common import LayerResponse, choice, lobe_flags, parse_stack
 
 PLUGIN = "multilayer"
 EXTRA = {"table_interpolation": "stochastic or bilinear"}
@@ -174,7 +174,9 @@ def make(mi):
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
             cfg = parse_stack(PLUGIN, props, EXTRA)
-            self.stochastic = _interpolation(cfg) == "stochastic"
+            interpolation = choice(PLUGIN, "table_interpolation", cfg.get("table_interpolation", "stochastic"),
+                                   INTERPOLATIONS)
+            self.stochastic = interpolation == "stochastic"
             self.response = LayerResponse(mi, PLUGIN, cfg)
             self.m_components, self.m_flags = lobe_flags(mi, "Delta", cfg["transmission"])
 
@@ -203,15 +205,6 @@ def make(mi):
 
     MultilayerBSDF.__name__ = MultilayerBSDF.__qualname__ = "MultilayerBSDF"
     return MultilayerBSDF
-
-
-def _interpolation(cfg) -> str:
-    """The ``table_interpolation`` property, checked."""
-    value = cfg.get("table_interpolation", "stochastic")
-    if value not in INTERPOLATIONS:
-        names = " or ".join(repr(name) for name in INTERPOLATIONS)
-        raise PluginError(f"{PLUGIN}: parameter 'table_interpolation' must be {names}, got {value!r}")
-    return value
 
 
 def _sample(mi, resp, ctx, si, sample1, active, samples=None):

@@ -55,7 +55,7 @@ XML::
 """
 from __future__ import annotations
 
-from ._common import LayerResponse, PluginError, lobe_flags, parse_stack
+from ._common import LayerResponse, PluginError, choice, lobe_flags, parse_stack
 
 PLUGIN = "rough_multilayer"
 EXTRA = {"alpha": "roughness", "distribution": "ggx or beckmann"}
@@ -120,10 +120,7 @@ def _roughness(cfg) -> tuple[float, str]:
     alpha = cfg.get("alpha", 0.1)
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not (0 < alpha < 10):
         raise PluginError(f"{PLUGIN}: parameter 'alpha' must be a number in (0, 10), got {alpha!r}")
-    dist = cfg.get("distribution", "ggx")
-    if dist not in ("ggx", "beckmann"):
-        raise PluginError(f"{PLUGIN}: parameter 'distribution' must be 'ggx' or 'beckmann', got {dist!r}")
-    return float(alpha), dist
+    return float(alpha), choice(PLUGIN, "distribution", cfg.get("distribution", "ggx"), ("ggx", "beckmann"))
 
 
 def _lobe_prob(mi, R, has_r, has_t):

@@ -137,23 +137,28 @@ def spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, mod
     kept; a read-only array)."""
     nodes_nm, weights = np.asarray(nodes_nm, dtype=np.float64), np.asarray(weights, dtype=np.float64)
     key = (stack.to_json(indent=None), nodes_nm.tobytes(), weights.tobytes(), n_bins, max_bounces, model)
-    if key not in _POWERS:
-        out = _spectral_powers(stack, nodes_nm, weights, n_bins, max_bounces, model)
-        out.flags.writeable = False
-        _POWERS[key] = out
-        while len(_POWERS) > LOBE_CACHE_SIZE:
-            _POWERS.pop(next(iter(_POWERS)))
-    return _POWERS[key]
+    return _kept(_POWERS, key, lambda: _spectral_powers(stack, nodes_nm, weights, n_bins, max_bounces, model))
+
+
+def _kept(cache: dict, key, compute):
+    """``cache[key]``, computed by ``compute()`` the first time; the cache keeps the last
+    ``LOBE_CACHE_SIZE`` entries (this process's lobes and spectral powers)."""
+    if key not in cache:
+        cache[key] = compute()
+        while len(cache) > LOBE_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+    return cache[key]
 
 
 def _spectral_powers(stack, nodes_nm, weights, n_bins: int, max_bounces: int, model: str) -> np.ndarray:
-    """:func:`spectral_powers`, computed."""
+    """:func:`spectral_powers`, computed (read-only: the cache shares it)."""
     theta = np.linspace(0.0, 90.0, THETA_NODES)
     Rs, Rp = (stack.reflectance(nodes_nm[None, :], theta[:, None], polarization=p) for p in ("s", "p"))
     out = np.empty((max_bounces, THETA_NODES, n_bins))
     for k in range(1, max_bounces + 1):
         power = 0.5 * (Rs ** k + Rp ** k) if model == "stokes" else (0.5 * (Rs + Rp)) ** k
         out[k - 1] = (power * weights).reshape(THETA_NODES, n_bins, -1).sum(axis=-1)
+    out.flags.writeable = False
     return out
 
 
@@ -476,28 +481,27 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     lobe with it: the lobe at phi_i = q step + r is the one at r rolled by q bins, computed once
     per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process); at normal incidence one column
     of azimuth bins serves all."""
-    dirs = setup.directions
     step = float(setup.phi_step_deg)
     q, r = turn(theta_i_deg, phi_i_deg, step)
     surface = setup.surface
     key = (setup.stack.to_json(indent=None), surface.radius_um, surface.period_um, surface.lattice,
            surface.periodic_cell().area_um2, surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
            setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)
-    if key not in _LOBES:
-        theta, phi = math.radians(theta_i_deg), math.radians(r)
-        evaluate = lobe_evaluator(setup, theta_i_deg, r, max_bounces)
-        theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
-        if theta > 0:
-            _LOBES[key] = _adaptive(theta_edges, phi_edges, evaluate, (theta, phi))
-        else:   # lit along its axis, the dip's lobe has every azimuth bin alike: one column, repeated
-            # (at the pole the theta weights suffice: no Duffy bins)
-            column, column_err, per_axis = _adaptive(theta_edges, phi_edges[:2], evaluate, None)
-            n_phi = len(phi_edges) - 1
-            _LOBES[key] = (np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis)
-        while len(_LOBES) > LOBE_CACHE_SIZE:
-            _LOBES.pop(next(iter(_LOBES)))
-    parts, err, per_axis = _LOBES[key]
+    parts, err, per_axis = _kept(_LOBES, key, lambda: _lobe_at(setup, theta_i_deg, r, max_bounces))
     return np.roll(parts, q, axis=-1), np.roll(err, q, axis=-1), per_axis
+
+
+def _lobe_at(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
+    """:func:`_lobe` computed, unturned; lit along its axis, the dip's lobe has every azimuth
+    bin alike: one column, repeated (at the pole the theta weights suffice: no Duffy bins)."""
+    dirs = setup.directions
+    evaluate = lobe_evaluator(setup, theta_i_deg, phi_i_deg, max_bounces)
+    theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
+    if theta_i_deg > 0:
+        return _adaptive(theta_edges, phi_edges, evaluate, (math.radians(theta_i_deg), math.radians(phi_i_deg)))
+    column, column_err, per_axis = _adaptive(theta_edges, phi_edges[:2], evaluate, None)
+    n_phi = len(phi_edges) - 1
+    return np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis
 
 
 def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict):
