@@ -329,20 +329,19 @@ def test_the_flat_sample_is_the_delta_lobe_alone(jit):
     np.testing.assert_allclose(ds.delta_weight.values[0, 0], R, rtol=1e-12)
 
 
-def test_lobe_order_interleaves_the_lobes_a_row_shares_and_keeps_every_point():
-    """For 2 workers: the 19 azimuths of a row (4 lobes: remainders 0, 0.5, 1, 1.5 of phi_i by
-    the 2-deg step) come as lobe A, lobe B, A, B, ... then C, D, ...; every point once, with its
-    index; normal incidence is one lobe."""
-    from calidea_mi.multiscale.table import lobe_order
+def test_a_rows_azimuths_run_as_one_job_per_lobe():
+    """The 19 azimuths of a row share 4 lobes (remainders 0, 0.5, 1, 1.5 of phi_i by the 2-deg
+    step): 4 jobs, each the points of one remainder; normal incidence is one lobe, one job."""
+    from calidea_mi.multiscale.table import lobe_of
+    from calidea_mi.studies.sweep import jobs_of
     tasks = [((i, j), {"incidence_deg": t, "azimuth_deg": p}, 0)
              for i, t in enumerate((0.0, 30.0)) for j, p in enumerate(np.arange(0.0, 45.1, 2.5))]
-    ordered = lobe_order(tasks, 2.0, 2)
-    assert sorted(t[0] for t in ordered) == sorted(t[0] for t in tasks)
-    row = [t[1]["azimuth_deg"] % 2.0 for t in ordered if t[1]["incidence_deg"] == 30.0]
-    assert row[:4] == [0.0, 0.5, 0.0, 0.5]
-    changes = sum(1 for a, b in zip(row, row[1:]) if a != b)
-    assert changes >= 14                          # interleaved, not one lobe's points in a run
-    assert {t[1]["azimuth_deg"] for t in ordered[:19]} == set(np.arange(0.0, 45.1, 2.5))   # theta 0 first
+    jobs = jobs_of(tasks, lambda t: lobe_of(t, 2.0))
+    assert sorted(t[0] for job in jobs for t in job) == sorted(t[0] for t in tasks)
+    assert len(jobs) == 5 and len(jobs[0]) == 19 and {t[1]["incidence_deg"] for t in jobs[0]} == {0.0}
+    for job in jobs[1:]:
+        assert len({t[1]["azimuth_deg"] % 2.0 for t in job}) == 1
+    assert sorted(len(job) for job in jobs[1:]) == [4, 5, 5, 5]
 
 
 def test_spectral_powers_are_kept_per_stack_and_model():

@@ -127,6 +127,33 @@ def test_pool_and_dask_cluster_give_the_in_process_dataset(reference, pool_store
     assert dask_client.status == "running"
 
 
+def _pid_of_worker(settings, task):
+    """A run of the executors (imported by name in a spawned worker): the worker's pid, after a
+    pause long enough for the other worker to take the next job."""
+    time.sleep(0.05)
+    return task[0], os.getpid(), task[2]
+
+
+def test_a_jobs_tasks_run_in_one_worker_in_order():
+    """Tasks of one ``together`` key form one job, run by one pool worker; handed out one by
+    one, two workers would each take half of them (the closed form's lobes computed twice)."""
+    from calidea_mi.studies.executors import process_pool
+    from calidea_mi.studies.sweep import jobs_of
+    tasks = [((i,), {}, 0) for i in range(12)]
+    jobs = jobs_of(tasks, lambda t: t[0][0] % 3)
+    assert [[t[0][0] for t in job] for job in jobs] == [[0, 3, 6, 9], [1, 4, 7, 10], [2, 5, 8, 11]]
+    assert jobs_of(tasks) == [(t,) for t in tasks]
+    ran = list(process_pool({}, jobs, 2, run=_pid_of_worker))
+    assert sorted(index for index, _, _ in ran) == [(i,) for i in range(12)]
+    pid = dict((index, p) for index, p, _ in ran)
+    for job in jobs:
+        assert len({pid[t[0]] for t in job}) == 1
+    assert len(set(pid.values())) == 2                   # both workers took jobs
+    order = [index for index, _, _ in ran]               # a job's results in its order
+    for job in jobs:
+        assert [i for i in order if i in {t[0] for t in job}] == [t[0] for t in job]
+
+
 def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_path):
     """Two of the reference's points (point seeds depend on the point only): stopped after the
     first, the rerun measures only the second, and the result is the uninterrupted one."""

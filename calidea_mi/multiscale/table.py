@@ -20,10 +20,12 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
   ``seed``, ``illumination = "cell"``, ``polarization = "unpolarized"``, ``method``
-  (``"monte_carlo"``, or ``"analytic"``: :mod:`~calidea_mi.multiscale.analytic`, no rays, no
-  mesh: ``triangles_per_cell = rays_per_incidence = 0``), ``error`` (what ``*_stderr`` holds:
-  the standard error over independent batches, or the closed form's quadrature error
-  estimate), ``calidea_mi_version``, ``created_utc``.
+  (``"monte_carlo"``; ``"analytic"``: :mod:`~calidea_mi.multiscale.analytic`, no rays, no
+  mesh: ``triangles_per_cell = rays_per_incidence = 0``; ``"hybrid"``:
+  :mod:`~calidea_mi.multiscale.hybrid`, the closed form plus the Monte Carlo of the substrate
+  light), ``error`` (what ``*_stderr`` holds: the standard error over independent batches, the
+  closed form's quadrature error estimate, or the two added in quadrature),
+  ``calidea_mi_version``, ``created_utc``.
 
 A bin's projected solid angle is ``0.5 (sin^2 theta_1 - sin^2 theta_0) (phi_1 - phi_0)``.
 Directions point away from the surface (the incident one towards the light); the specular
@@ -135,37 +137,28 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     """
     from ..studies.sweep import run_points
     definition, setup = table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options)
-    if setup.method == "analytic" and workers:
-        definition["tasks"] = lobe_order(definition["tasks"], setup.phi_step_deg, int(workers))
+    together = None
+    if setup.method in ("analytic", "hybrid"):             # (the closed-form lobe is kept per worker)
+        step = setup.phi_step_deg
+        together = lambda task: lobe_of(task, step)       # noqa: E731 (run here, never pickled)
     tick = None
     if on_point is not None:
         def tick(point, done, total):
             on_point(point["incidence_deg"], point["azimuth_deg"], done, total)
     ds = run_points(definition, _template(definition, setup), run_brdf_point, store=store, workers=workers,
-                    scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick)
+                    scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick,
+                    together=together)
     return _as_file(ds, definition)
 
 
-def lobe_order(tasks: list, phi_step_deg: float, workers: int) -> list:
-    """The closed form's points in an order for ``workers`` processes that take the next point
-    as they finish: the azimuths of one theta_i share a lobe per remainder of phi_i by the
-    outgoing step (turned, :mod:`~calidea_mi.multiscale.analytic`), so ``workers`` lobes are
-    interleaved point by point: each worker computes one and then finds it kept, instead of two
-    workers computing the same one. Only the order changes (each point keeps its index)."""
+def lobe_of(task: tuple, phi_step_deg: float) -> tuple:
+    """The closed form's lobe a table point uses: ``(theta_i, r)``, r the remainder of phi_i by
+    the outgoing step (the azimuths of one theta_i share a lobe per r, turned: see
+    :func:`~calidea_mi.multiscale.analytic.turn`). A table's points of one lobe run in one
+    worker (``run_points(together=...)``), which computes it once and finds it kept."""
     from .analytic import turn
-    groups: dict = {}
-    for task in tasks:
-        theta, phi = task[1]["incidence_deg"], task[1]["azimuth_deg"]
-        r = turn(theta, phi, phi_step_deg)[1]
-        groups.setdefault(theta, {}).setdefault(r, []).append(task)
-    out = []
-    for lobes in groups.values():
-        lists = list(lobes.values())
-        for start in range(0, len(lists), workers):
-            batch = lists[start:start + workers]
-            for k in range(max(len(b) for b in batch)):
-                out.extend(b[k] for b in batch if k < len(b))
-    return out
+    theta, phi = task[1]["incidence_deg"], task[1]["azimuth_deg"]
+    return theta, turn(theta, phi, phi_step_deg)[1]
 
 
 def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options) -> tuple:
@@ -192,6 +185,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     else:
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
+    if setup.method == "hybrid":
+        from .hybrid import check_hybrid
+        check_hybrid(setup, options)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__

@@ -8,6 +8,11 @@ copies a running Dr.Jit (threads, LLVM) into a child, which can deadlock. Each w
 runs Dr.Jit on ``jit_threads`` threads (default 1: one process per core is the recipe); the
 numbers do not depend on it (the forward engine is deterministic whatever the thread count).
 
+Every executor takes *jobs*: tuples of tasks that one worker runs in order, one after the other
+(a point alone is a job of one). Points that share work a worker keeps (the closed-form BRDF's
+lobes) go in one job: handed out one by one, two workers each took the next point as they
+finished and both computed most lobes of a row.
+
 Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (its default
 ``distributed.nanny.pre-spawn-environ``; a pool spawned after a ``LocalCluster`` inherits it).
 Setting that variable also freezes glibc's mmap threshold at 128 KiB, so every NumPy temporary
@@ -22,7 +27,7 @@ import multiprocessing
 import signal
 from typing import Iterator
 
-__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster", "call_point"]
+__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster", "call_job"]
 
 _WORKER_THREADS = None
 _MALLOC_TUNED = False
@@ -85,27 +90,29 @@ def run_point(settings: dict, task: tuple, jit_threads=None):
     return index, point_arrays(spectrum), seed
 
 
-def call_point(run, settings: dict, task: tuple, jit_threads=None):
-    """``run(settings, task)`` in a worker set up for ``jit_threads`` (None: as it is)."""
+def call_job(run, settings: dict, job: tuple, jit_threads=None) -> list:
+    """``[run(settings, task) for task in job]`` in a worker set up for ``jit_threads`` (None:
+    as it is)."""
     if jit_threads is not None:
         _setup_worker(jit_threads)
-    return run(settings, task)
+    return [run(settings, task) for task in job]
 
 
-def in_process(settings, tasks, run=run_point) -> Iterator[tuple]:
+def in_process(settings, jobs, run=run_point) -> Iterator[tuple]:
     """The embedded default: points one after the other, here (``run(settings, task)``)."""
-    for task in tasks:
-        yield run(settings, task)
+    for job in jobs:
+        for task in job:
+            yield run(settings, task)
 
 
-def process_pool(settings, tasks, workers: int, jit_threads: int = 1, run=run_point) -> Iterator[tuple]:
-    """Points on ``workers`` spawned processes, results as they finish."""
+def process_pool(settings, jobs, workers: int, jit_threads: int = 1, run=run_point) -> Iterator[tuple]:
+    """Jobs on ``workers`` spawned processes, each job's results as it finishes."""
     ctx = multiprocessing.get_context("spawn")
     pool = ctx.Pool(workers, initializer=_pool_init, initargs=(jit_threads,))
     ok = False
     try:
-        for result in pool.imap_unordered(_PoolTask(settings, run), tasks):
-            yield result
+        for results in pool.imap_unordered(_PoolJob(settings, run), jobs):
+            yield from results
         ok = True
     finally:
         if ok:
@@ -115,14 +122,14 @@ def process_pool(settings, tasks, workers: int, jit_threads: int = 1, run=run_po
         pool.join()
 
 
-class _PoolTask:
-    """A picklable ``task -> run(settings, task)``."""
+class _PoolJob:
+    """A picklable ``job -> [run(settings, task) for task in job]``."""
 
     def __init__(self, settings, run=run_point):
         self.settings, self.run = settings, run
 
-    def __call__(self, task):
-        return self.run(self.settings, task)
+    def __call__(self, job):
+        return call_job(self.run, self.settings, job)
 
 
 #: how long connecting to a Dask scheduler may take [s]
@@ -173,18 +180,18 @@ def dask_client(scheduler) -> Iterator:
         client.close()
 
 
-def dask_cluster(settings, tasks, client, jit_threads: int = 1, key_prefix: str = "calidea-point",
+def dask_cluster(settings, jobs, client, jit_threads: int = 1, key_prefix: str = "calidea-point",
                  run=run_point) -> Iterator[tuple]:
-    """Points on a Dask distributed cluster through ``client`` (see :func:`dask_client`),
-    each ``run(settings, task)``. Results come back to this process as they finish."""
+    """Jobs on a Dask distributed cluster through ``client`` (see :func:`dask_client`), each
+    task ``run(settings, task)``. A job's results come back to this process as it finishes."""
     from distributed import as_completed
     futures = []
     try:
         settings_future = client.scatter(settings, broadcast=True, hash=False)
-        futures = [client.submit(call_point, run, settings_future, task, jit_threads, pure=False,
-                                 key=f"{key_prefix}-{i}") for i, task in enumerate(tasks)]
+        futures = [client.submit(call_job, run, settings_future, job, jit_threads, pure=False,
+                                 key=f"{key_prefix}-{i}") for i, job in enumerate(jobs)]
         for future in as_completed(futures, loop=client.loop):   # no default Client needed
-            yield future.result()
+            yield from future.result()
         futures = []
     finally:
         if futures:

@@ -110,15 +110,27 @@ def _jsonable(obj):
     return json.loads(canonical_json(obj))
 
 
-def _executor(definition, tasks, workers, client, jit_threads, run):
+def jobs_of(tasks, together=None) -> list:
+    """The tasks as jobs (:mod:`~calidea_mi.studies.executors`): each alone, or those of one
+    ``together(task)`` key in one job, in their order (jobs in the order of their first task)."""
+    if together is None:
+        return [(task,) for task in tasks]
+    jobs: dict = {}
+    for task in tasks:
+        jobs.setdefault(together(task), []).append(task)
+    return [tuple(job) for job in jobs.values()]
+
+
+def _executor(definition, tasks, workers, client, jit_threads, run, together):
     from . import executors
     settings = definition["settings"]
+    jobs = jobs_of(tasks, together)
     if client is not None:
         prefix = f"calidea-{definition['id'][:8]}-{uuid.uuid4().hex[:8]}"
-        return executors.dask_cluster(settings, tasks, client, jit_threads, key_prefix=prefix, run=run)
+        return executors.dask_cluster(settings, jobs, client, jit_threads, key_prefix=prefix, run=run)
     if workers is None:
-        return executors.in_process(settings, tasks, run)
-    return executors.process_pool(settings, tasks, workers, jit_threads, run)
+        return executors.in_process(settings, jobs, run)
+    return executors.process_pool(settings, jobs, workers, jit_threads, run)
 
 
 def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, workers: int | None = None,
@@ -176,13 +188,15 @@ def _check_where(workers, scheduler):
 
 
 def run_points(definition: dict, template, run, *, store=None, workers=None, scheduler=None,
-               jit_threads: int = 1, progress: bool = False, on_point=None, name: str = "store"):
+               jit_threads: int = 1, progress: bool = False, on_point=None, name: str = "store",
+               together=None):
     """Run the tasks of ``definition`` (``id``, ``public``, ``settings``, ``tasks``: ``(index,
     point, seed)``) with ``run(settings, task) -> (index, arrays, seed)`` (a module-level
     function: workers import it) on the executor that ``workers`` / ``scheduler`` choose
     (see :func:`sweep`), into ``template`` (the result's Dataset, filled in place: every point NaN and its
     ``done`` False; its attributes ``sweep_id`` and ``sweep_definition`` identify a store), or
-    into the Zarr ``store`` (resumed where it stopped; another's refused). Returns the Dataset."""
+    into the Zarr ``store`` (resumed where it stopped; another's refused). Tasks of one
+    ``together(task)`` key run in one worker, in order (:func:`jobs_of`). Returns the Dataset."""
     from ..files import check_output_folder
     from .executors import dask_client
     workers = _check_where(workers, scheduler)
@@ -191,11 +205,11 @@ def run_points(definition: dict, template, run, *, store=None, workers=None, sch
     with dask_client(scheduler) as client:      # connected before the store is touched
         if store is None:
             ds = template                  # filled in place
-            _run(definition, definition["tasks"], workers, client, jit_threads, progress, on_point, run,
-                 lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
+            _run(definition, definition["tasks"], (workers, client, jit_threads, run, together), progress,
+                 on_point, lambda index, arrays, s: _fill(ds, index, arrays, s), 0)
             return ds
-        return _into_store(definition, template, store, workers, client, jit_threads, progress, on_point,
-                           run, name)
+        return _into_store(definition, template, store, (workers, client, jit_threads, run, together), progress,
+                           on_point, name)
 
 
 def _fill(ds, index, arrays, seed):
@@ -205,7 +219,7 @@ def _fill(ds, index, arrays, seed):
     ds["done"].values[index] = True
 
 
-def _into_store(definition, template, path, workers, client, jit_threads, progress, on_point, run, name):
+def _into_store(definition, template, path, where, progress, on_point, name):
     from ..files import output_lock
     from . import store as st
     with output_lock(path, name):
@@ -214,19 +228,21 @@ def _into_store(definition, template, path, workers, client, jit_threads, progre
         group = st.open_store(path, definition, name)
         done = st.finished_mask(group)
         todo = [t for t in definition["tasks"] if not done[t[0]]]
-        _run(definition, todo, workers, client, jit_threads, progress, on_point, run,
+        _run(definition, todo, where, progress, on_point,
              lambda index, arrays, s: st.write_point(group, index, arrays, s), int(done.sum()))
     return st.read_store(path, name)
 
 
-def _run(definition, tasks, workers, client, jit_threads, progress, on_point, run, save, done_before):
+def _run(definition, tasks, where, progress, on_point, save, done_before):
+    """Run ``tasks`` where ``where = (workers, client, jit_threads, run, together)`` says,
+    ``save`` each result as it comes."""
     from tqdm import tqdm
     total = len(definition["tasks"])
     points = {t[0]: t[1] for t in tasks}
     bar = tqdm(total=total, initial=done_before, unit="point", desc="sweep", disable=not progress)
     done = done_before
     try:
-        with contextlib.closing(_executor(definition, tasks, workers, client, jit_threads, run)) as results:
+        with contextlib.closing(_executor(definition, tasks, *where)) as results:
             for index, arrays, s in results:
                 save(tuple(index), arrays, s)
                 done += 1
