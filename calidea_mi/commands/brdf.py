@@ -41,9 +41,10 @@ def add_arguments(p) -> None:
     p.add_argument("--phi-step", default="2", metavar="DEG", help="outgoing azimuth bin width [deg] (default 2)")
     p.add_argument("--bin-nm", default="5", metavar="NM", help="wavelength bin width [nm] (default 5)")
     p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
-    p.add_argument("--method", choices=["monte_carlo", "analytic"], default="monte_carlo",
-                   help="the forward engine on the mesh (default), or the dips' closed form (no noise; needs an "
-                        "absorbing substrate or --no-transmission)")
+    p.add_argument("--method", choices=["monte_carlo", "analytic", "hybrid"], default="monte_carlo",
+                   help="the forward engine on the mesh (default), the dips' closed form (no noise; needs an "
+                        "absorbing substrate or --no-transmission), or for a lossless substrate the closed form "
+                        "plus the engine's Monte Carlo of the light that went through the substrate")
     p.add_argument("--no-transmission", action="store_true",
                    help="drop the light refracted into the substrate (what comes back out of it is not measured)")
     p.add_argument("--stack", metavar="FILE.json", help="stack JSON file (default: the paper's 12-layer mirror)")
@@ -142,7 +143,7 @@ def run(args) -> int:
                             store=args.store, workers=workers, scheduler=args.scheduler, on_point=tick, **engine)
         else:
             ds = brdf(float(thetas[0]), float(phis[0]), rays=rays, batches=batches, seed=seed, setup=setup,
-                      progress=not args.quiet and args.method == "monte_carlo", **engine)
+                      progress=not args.quiet and args.method != "analytic", **engine)
         ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
         _write(ds, out, png)
     _report(ds, out, png, len(measured) if table else None)
@@ -172,7 +173,7 @@ def _report(ds, out, png, measured_now=None) -> None:
     rel = float(np.nanmax(e[strong] / f[strong])) if strong.any() else float("nan")
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
-    kind = "quadrature error" if ds.attrs.get("method") == "analytic" else "stderr"
+    kind = {"analytic": "quadrature error", "hybrid": "error"}.get(ds.attrs.get("method"), "stderr")
     print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "

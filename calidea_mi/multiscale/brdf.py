@@ -32,7 +32,15 @@ FORMAT = "calidea_mi.brdf/1"
 #: per-bounce parts of the tabulated lobe (optional variables ``brdf_<component>``)
 COMPONENTS = ("one_bounce", "two_bounce", "three_plus")
 #: how a BRDF is measured (``BrdfSetup.method``)
-METHODS = ("monte_carlo", "analytic")
+METHODS = ("monte_carlo", "analytic", "hybrid")
+_QUADRATURE = ("quadrature error estimate on a bin's finest grid: the larger of |midpoint rule - corner rule| and "
+               "a third of the midpoint rule's change from half the cells, raised to the bin's largest relative one "
+               "over its wavelengths (Duffy's at the retro-reflection: the changes from half its squares along "
+               "each axis)")
+#: what a file's ``*_stderr`` variables are, per method (its ``error`` attribute)
+ERRORS = {"monte_carlo": "standard error over the independent batches", "analytic": _QUADRATURE,
+          "hybrid": "the closed form's air light: " + _QUADRATURE + "; added in quadrature to the substrate "
+                    "light's standard error over the independent batches of the Monte Carlo"}
 
 
 @dataclass(frozen=True)
@@ -50,10 +58,12 @@ class BrdfSetup:
     theta_step_deg, phi_step_deg : outgoing bin widths [deg] (must divide 90 and 360).
     wavelength_min_nm, wavelength_max_nm, bin_width_nm : wavelength bins [nm].
     polarization : {"stokes", "average"} the engine's model (the light is unpolarized).
-    method : {"monte_carlo", "analytic"}
-        The forward engine on the mesh (default), or the dips' closed form
+    method : {"monte_carlo", "analytic", "hybrid"}
+        The forward engine on the mesh (default), the dips' closed form
         (:mod:`~calidea_mi.multiscale.analytic`: exact spherical caps, no noise; only where no
-        light comes back out of the substrate: an absorbing one, or ``transmission=False``).
+        light comes back out of the substrate: an absorbing one, or ``transmission=False``), or
+        for a lossless substrate the closed form plus the engine's Monte Carlo of the light that
+        went through the substrate (:mod:`~calidea_mi.multiscale.hybrid`).
     """
 
     stack: object = None
@@ -168,6 +178,9 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     if setup.method == "analytic":
         from .analytic import analytic_brdf
         return analytic_brdf(theta, phi, setup, components, options)
+    if setup.method == "hybrid":
+        from .hybrid import hybrid_brdf
+        return hybrid_brdf(theta, phi, rays, batches, seed, setup, components, progress, options)
     _check_engine_options(options)
     check_memory(setup, batches)
     from ..variants import require_jit_variant, use_variant
@@ -210,21 +223,33 @@ def _check_engine_options(options: dict) -> None:
                         f"options ({', '.join(allowed)})")
 
 
-def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, progress, options):
+def engine_for(theta, phi, setup: BrdfSetup, options: dict, progress: bool = False) -> tuple:
+    """(the forward engine measuring ``setup``'s BRDF at one incidence, the mesh's flat share,
+    triangles per cell): a
+    wide beam over one cell (``illumination="cell"``) into a goniometer of ``setup``'s
+    outgoing bins; ``options`` go to the engine. In the active JIT variant."""
     from ..spectrometer.forward import ForwardEngine
     from ..spectrometer.setup import Detector, Source
-    t0 = time.perf_counter()
     sample, share, triangles = setup.sample()
     source = Source(incidence_deg=theta, azimuth_deg=phi, polarization="unpolarized")
     a = source.axis
     gonio = Goniometer(setup.directions, (-a[0], -a[1], a[2]), flat_z_um=0.0)
-    detector = Detector(bins=setup.spectral_bins())
-    engine = ForwardEngine(sample, source, detector, directions=gonio, illumination="cell",
-                           polarization=setup.polarization, progress=progress, **options)
+    engine = ForwardEngine(sample, source, Detector(bins=setup.spectral_bins()), directions=gonio,
+                           illumination="cell", polarization=setup.polarization, progress=progress, **options)
+    return engine, share, triangles
+
+
+def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, progress, options):
+    from ..spectrometer.spectrum import merge_batches
+    t0 = time.perf_counter()
+    engine, share, triangles = engine_for(theta, phi, setup, options, progress)
     run = engine.run_binned(rays, batches, seed, progress=progress)
-    n_wl = len(detector.bins)
+    n_wl = len(setup.spectral_bins())
     R = (setup.stack.reflectance(engine.nodes, theta) * engine.node_weights).reshape(n_wl, -1).sum(axis=1)
-    ds = _dataset(run, setup, theta, phi, share * R, share, components)
+    lobes, albedo_stderr = lobes_of_run(run, setup, components)
+    delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
+    ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr,
+                       {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]})
     ds.attrs.update(triangles_per_cell=triangles, rays_per_incidence=int(run.rays), seed=int(seed),
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
     return ds
@@ -239,9 +264,10 @@ def _ledger_attrs(run) -> dict:
     return out
 
 
-def _dataset(run, setup: BrdfSetup, theta, phi, delta, share, components):
-    """The one-incidence Dataset of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`: its
-    batches merged into means and standard errors (:func:`one_incidence`)."""
+def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
+    """(``{"brdf": (mean, stderr), "brdf_<component>": ...}`` (n_wl, n_t, n_p), the albedo's
+    standard error (n_wl)) of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`: its
+    batches merged (:func:`~calidea_mi.spectrometer.spectrum.merge_batches`)."""
     from ..spectrometer.spectrum import merge_batches
     dirs = setup.directions
     tot = np.asarray(run.totals, dtype=np.float64)                        # (B, 4, n_dir + 1, n_wl)
@@ -249,11 +275,8 @@ def _dataset(run, setup: BrdfSetup, theta, phi, delta, share, components):
     lobe = tot[:, :, :-1].reshape(B, 4, dirs.n_theta, dirs.n_phi, n_wl).transpose(0, 1, 4, 2, 3)
     f = lobe / dirs.projected_solid_angle()                               # (B, 4, n_wl, n_t, n_p)
     names = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
-    lobes = {name: merge_batches(f[:, c]) for c, name in enumerate(names)}
-    delta_mc = merge_batches(tot[:, 0, -1])
-    extra = {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}
-    return one_incidence(setup, theta, phi, lobes, delta, share, merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1],
-                         extra)
+    return ({name: merge_batches(f[:, c]) for c, name in enumerate(names)},
+            merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
 
 
 def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, extra=None):
@@ -300,10 +323,6 @@ def file_attrs(setup: BrdfSetup) -> dict:
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
-            "error": ("quadrature error estimate on a bin's finest grid: the larger of |midpoint rule - corner "
-                      "rule| and a third of the midpoint rule's change from half the cells, raised to the bin's "
-                      "largest relative one over its wavelengths (Duffy's at the retro-reflection: the changes "
-                      "from half its squares along each axis)"
-                      if setup.method == "analytic" else "standard error over the independent batches"),
+            "error": ERRORS[setup.method],
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

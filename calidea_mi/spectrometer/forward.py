@@ -39,11 +39,11 @@ from ..validate import boolean, finite_number, one_of, ray_count, whole_number
 from .detection import DetectorFrame
 from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
-from .rays import ILLUMINATIONS, SourceRays, SourceSampler
+from .rays import ILLUMINATIONS, EntryDensity, SourceRays, SourceSampler
 from .sample import ForwardSample
 from .setup import Detector, Source
 from .spectrum import MeasuredSpectrum, merge_batches
-from .tree import LOSSES, PowerLedger, TreeTracer
+from .tree import LOSSES, PATHS, PowerLedger, TreeTracer, only_paths
 
 __all__ = ["ForwardEngine", "BinnedRun", "forward_spectrum", "AccuracyWarning", "gauss_legendre_nodes", "PLAIN_SAMPLING"]
 
@@ -145,6 +145,17 @@ class ForwardEngine:
         With two wavelength nodes per bin and bins up to ``SPLIT_MAX_BIN_NM`` wide: evaluate
         each multi-bounce path at one of them (by its source ray), weighted 2 (unbiased; half
         the multi-bounce optics, error bars the same to 1e-4 at 1-nm bins).
+    paths : {"all", "air", "substrate"}
+        Which detected light is measured: all of it (default), only the paths that stayed in
+        the exterior medium, or only those that went through the substrate (a refraction on
+        the way). The two parts of one run's rays add up to ``"all"``; the power ledger is the
+        whole trace's. ``method="hybrid"`` BRDFs measure ``"substrate"`` beside the closed form.
+    entry_density : array (G, G) or None
+        With ``illumination="cell"``: draw the rays' entry points from this density over the
+        cell's primitive parallelogram (G x G equal cells in its lattice coordinates, values
+        >= 0, positive somewhere; normalized here), each ray weighted by the uniform density
+        over it: the same expectation, less noise where the density follows what is measured
+        (importance sampling; a cell of density 0 is never measured: give every cell some).
     """
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
@@ -152,10 +163,15 @@ class ForwardEngine:
                  collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
                  chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
-                 stratify: bool = True, split_nodes: bool = True, progress: bool = False):
+                 stratify: bool = True, split_nodes: bool = True, paths: str = "all", entry_density=None,
+                 progress: bool = False):
         import mitsuba as mi
         self.polarization = one_of("polarization", polarization, ("stokes", "average"))
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
+        self.paths = one_of("paths", paths, PATHS)
+        self.entry_density = None if entry_density is None else EntryDensity(entry_density)
+        if self.entry_density is not None and illumination != "cell":
+            raise ValueError("entry_density needs illumination='cell' (entry points over one cell of the lattice)")
         if illumination == "cell" and sample.cell is None:
             raise ValueError("illumination='cell' needs a periodic sample (ForwardSample.cell)")
         self.max_bounces = whole_number("max_bounces", max_bounces, 1, 64)
@@ -200,6 +216,8 @@ class ForwardEngine:
                                  detector.analyzer_deg, table_bound=self.table_bound,
                                  node_split=2 if self.split_nodes else 1, max_bounces=self.max_bounces)
         self.flat_control = FlatControl.build(self) if flat_control else None
+        if self.flat_control is not None and self.paths == "substrate":
+            self.flat_control.v = np.zeros_like(self.flat_control.v)    # the flat part's mirror light is air light
         self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
         self.stratify = bool(stratify)
 
@@ -393,8 +411,8 @@ class ForwardEngine:
     def _batches(self, n: int, seeds: list, bar):
         """Batches of ``n`` rays (one per seed): per batch the per-node totals (4, direction
         bins, n_nodes), and their power ledger, traced in bounded chunks."""
-        samplers = [SourceSampler(self.source, self.sample, self.illumination, s, stratify=self.stratify)
-                    for s in seeds]
+        samplers = [SourceSampler(self.source, self.sample, self.illumination, s, stratify=self.stratify,
+                                  entry=self.entry_density) for s in seeds]
         n_dir, fc, G = self.directions.direction_bins, self.flat_control, len(seeds)
         S = 1 if fc is None else 2     # per stratum (0: dips, 1: flat part) where the flat part is exact
         totals = np.zeros((G, 4, n_dir, S, len(self.nodes)))
@@ -414,7 +432,7 @@ class ForwardEngine:
                     label = flat.astype(np.uint32)
                 parts.append(rays)
                 labels.append(label + np.uint32(S * len(labels)))
-            tree = self.tracer.trace(SourceRays.concat(parts))
+            tree = only_paths(self.mi, self.tracer.trace(SourceRays.concat(parts)), self.paths, self.max_bounces + 1)
             L = len(parts)
             if L * S > 1 and len(tree.leaves):      # stratum and batch ride along as more bin indices
                 import drjit as dr
@@ -454,7 +472,8 @@ class ForwardEngine:
                 "setup_s": round(self.setup_s, 3), "table_error": float(f"{self.table_error:.3g}"),
                 "exact_tables": len(self.exact_tables), "partial": partial,
                 "flat_share": None if self.flat_control is None else self.flat_control.share,
-                "split_nodes": self.split_nodes,
+                "split_nodes": self.split_nodes, "paths": self.paths,
+                "entry_density": self.entry_density is not None,
                 "stratified": self.stratify and SourceSampler(self.source, self.sample, self.illumination, 0,
                                                               stratify=True).strata is not None}
         meta.update({f"n_{k}": v for k, v in ledger.counts.items()})

@@ -17,7 +17,7 @@ from ..jit_arrays import aligned
 from .sample import ForwardSample
 from .setup import Source
 
-__all__ = ["SourceRays", "SourceSampler", "ILLUMINATIONS"]
+__all__ = ["SourceRays", "SourceSampler", "EntryDensity", "ILLUMINATIONS"]
 
 ILLUMINATIONS = ("source", "cell")
 
@@ -78,13 +78,53 @@ def _wrap(cell, xy):
     return wrapped, shift
 
 
+class EntryDensity:
+    """A piecewise-constant density of entry points over the unit square (a cell's primitive
+    parallelogram in its lattice coordinates): ``values`` (G1, G2), >= 0, normalized here.
+    :meth:`warp` maps uniform points onto it row by row (the first coordinate picks a row by
+    its marginal, the second a column by the row's conditional, each rescaled inside the
+    chosen interval: continuous within a row, so low-discrepancy points stay well spread) and
+    gives each point the weight uniform / density, so that weighted sums keep the uniform
+    expectation (importance sampling)."""
+
+    def __init__(self, values):
+        v = np.array(values, dtype=np.float64)
+        if v.ndim != 2 or min(v.shape) < 1 or not np.all(np.isfinite(v)) or np.any(v < 0) or not v.sum() > 0:
+            raise ValueError(f"entry_density must be a 2-D array of finite values >= 0, positive somewhere, got "
+                             f"shape {v.shape}")
+        self.p = v / v.sum()
+        self.rows = self.p.sum(axis=1)
+        self._row_cdf = np.concatenate([[0.0], np.cumsum(self.rows)])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cond = np.where(self.rows[:, None] > 0, self.p / self.rows[:, None], 0.0)
+        self._col_cdf = np.concatenate([np.zeros((len(v), 1)), np.cumsum(cond, axis=1)], axis=1)
+
+    def warp(self, u01) -> tuple:
+        """(points (N, 2) in [0, 1)^2 drawn from the density, their weights 1 / (G1 G2 p))."""
+        G1, G2 = self.p.shape
+        u, v = u01[:, 0], u01[:, 1]
+        i = np.clip(np.searchsorted(self._row_cdf, u, side="right") - 1, 0, G1 - 1)
+        i = np.where(self.rows[i] > 0, i, np.argmax(self.rows))     # (u on a zero row's edge)
+        x = (i + np.clip((u - self._row_cdf[i]) / self.rows[i], 0.0, np.nextafter(1.0, 0.0))) / G1
+        cdf = self._col_cdf[i]
+        j = np.clip((cdf <= v[:, None]).sum(axis=1) - 1, 0, G2 - 1)
+        pij = self.p[i, j]
+        j = np.where(pij > 0, j, np.argmax(self.p[i], axis=1))
+        pij = self.p[i, j]
+        y = (j + np.clip((v - cdf[np.arange(len(v)), j]) * self.rows[i] / pij, 0.0, np.nextafter(1.0, 0.0))) / G2
+        return np.column_stack([x, y]), 1.0 / (G1 * G2 * pij)
+
+
 class SourceSampler:
-    """Draws the rays of one batch chunk by chunk (``next(n)``), from the batch's seed."""
+    """Draws the rays of one batch chunk by chunk (``next(n)``), from the batch's seed;
+    ``entry`` (an :class:`EntryDensity`, ``illumination="cell"`` only) warps the entry points
+    and weights the rays."""
 
     def __init__(self, source: Source, sample: ForwardSample, illumination: str, seed: int,
-                 stratify: bool = False):
+                 stratify: bool = False, entry: EntryDensity | None = None):
         from scipy.stats import qmc
         self.source, self.sample, self.illumination = source, sample, illumination
+        self.entry = entry if illumination == "cell" else None
         self.strata = _CellStrata.of(source, sample) if stratify and illumination == "source" else None
         self._sobol = qmc.Sobol(2 if self.strata is None else 3, scramble=True, seed=int(seed))
         self._drawn = 0
@@ -99,6 +139,9 @@ class SourceSampler:
         self._drawn += n
         if self.strata is not None:
             return self._stratified_rays(u01, index)
+        weight = None
+        if self.entry is not None:
+            u01, weight = self.entry.warp(u01)
         if self.illumination == "cell":
             p, d = self._cell_rays(u01)
         else:
@@ -112,7 +155,7 @@ class SourceSampler:
         else:
             e1 = self._reference_axes(d)
             S1, S2 = self._stokes(d, e1)
-        return SourceRays(p, d, shift, e1, S1, S2, None, index)
+        return SourceRays(p, d, shift, e1, S1, S2, weight, index)
 
     def _stratified_rays(self, u01, index) -> SourceRays:
         """The beam's rays drawn cell by cell (see :class:`_CellStrata`)."""

@@ -25,12 +25,15 @@ from ..optics.table import snell_cos_squared
 from .detection import DetectorFrame
 
 __all__ = ["RayFront", "BounceRecords", "Leaves", "RayTree", "PowerLedger", "TreeTracer",
-           "split_lanes", "refracted_cos_squared", "FLAG_BACK", "FLAG_TRANS", "NO_RECORD", "LOSSES"]
+           "split_lanes", "refracted_cos_squared", "only_paths", "FLAG_BACK", "FLAG_TRANS", "NO_RECORD", "LOSSES",
+           "PATHS"]
 
 FLAG_BACK = 1      # hit from inside the substrate
 FLAG_TRANS = 2     # refracted (transmission branch)
 NO_RECORD = 0xFFFFFFFF
 
+#: Which detected paths a run measures (:func:`only_paths`)
+PATHS = ("all", "air", "substrate")
 #: Where undetected power goes (band-mean), in the order of :class:`PowerLedger`.
 LOSSES = ("lost_down", "missed_sample", "missed_detector", "absorbed", "collapsed",
           "too_many_bounces", "unfinished")
@@ -149,6 +152,29 @@ class RayTree:
     weight: np.ndarray | None = None
     #: each source ray's number in its batch (NumPy, ``SourceRays.index``), None: unknown
     index: np.ndarray | None = None
+
+
+def only_paths(mi, tree: RayTree, which: str, depth: int) -> RayTree:
+    """``tree`` with only the leaves of ``which`` paths (:data:`PATHS`): ``"substrate"``, those
+    with a refraction among their records (into the substrate: every path back out of it has
+    one), ``"air"`` the others, ``"all"`` the tree itself. ``depth``: the longest path (records
+    followed from each leaf up to its source ray)."""
+    import dataclasses
+
+    import drjit as dr
+    if which == "all" or not len(tree.leaves):
+        return tree
+    U = mi.UInt32
+    cur, through = U(tree.leaves.parent), dr.zeros(mi.Bool, len(tree.leaves))
+    for _ in range(depth):
+        live = cur != NO_RECORD
+        flags = dr.gather(U, tree.records.flags, cur, live)
+        through |= live & ((flags & FLAG_TRANS) != 0)
+        cur = dr.select(live, dr.gather(U, tree.records.parent, cur, live), U(NO_RECORD))
+    keep = dr.compress(through if which == "substrate" else ~through)
+    leaves = Leaves(**{f.name: dr.gather(type(getattr(tree.leaves, f.name)), getattr(tree.leaves, f.name), keep)
+                       for f in fields(Leaves)})
+    return dataclasses.replace(tree, leaves=leaves)
 
 
 def split_lanes(mi, lane, n: int):

@@ -1,0 +1,141 @@
+"""The dips' BRDF where light comes back out of a lossless substrate (the paper's own chitin),
+as the sum of two disjoint parts (``BrdfSetup(method="hybrid")``):
+
+- the light that stays in the air (reflections inside one dip): the closed form of
+  :mod:`~calidea_mi.multiscale.analytic`, without noise;
+- the light that went through the substrate (into it through a wall, back out through a
+  neighbour's wall or the ground): the forward engine on the mesh with ``paths="substrate"``.
+
+Every detected path either has a refraction among its hits or not, so the two parts add up to
+the whole lobe (the engine's own two parts of one run add up to its ``paths="all"`` exactly).
+At the paper's 15 deg, the substrate light is 2 % of the lobe's albedo, but all of it beyond
+70 deg: the Monte Carlo's noise is left only where that light is.
+
+That light starts from a small part of the cell (at 15 deg: rings of the opening that send
+their reflections into the wall at the angles that reach a neighbour, ~3 % of it). A pilot run
+of ``PILOT_RAYS`` uniform entry points counts, on a ``PILOT_GRID`` x ``PILOT_GRID`` grid over
+the cell, where the substrate paths' source rays entered; the measurement then draws its entry
+points from that density mixed with a ``UNIFORM_SHARE`` of the uniform one (every entry point
+keeps a chance, so the estimate stays unbiased whatever the pilot missed), each ray weighted
+by uniform / density (:class:`~calidea_mi.spectrometer.rays.EntryDensity`). The pilot is seeded
+apart from the batches, which stay independent: the standard error over them is honest.
+
+The error bar of a bin is the closed form's (an estimate of its quadrature error) and the
+Monte Carlo's standard error added in quadrature. The air part is measured on exact spherical
+caps, the substrate part on the engine's mesh (20 000 triangles, interpolated normals: its
+r* t T paths' albedo 3.687e-4 against 3.688e-4 traced on exact spheres).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+__all__ = ["hybrid_brdf", "check_hybrid", "substrate_entry_density", "PILOT_RAYS", "PILOT_GRID",
+           "UNIFORM_SHARE"]
+
+#: uniform entry points of the pilot run that finds where the substrate light starts
+PILOT_RAYS = 2 ** 17
+#: cells per side of the entry density over the cell's parallelogram (4.2 um at the paper's 133)
+PILOT_GRID = 32
+#: share of the entry points drawn uniformly over the cell (the rest where the pilot saw them)
+UNIFORM_SHARE = 0.1
+#: engine options the hybrid sets itself
+_FIXED = ("paths", "entry_density", "transmission")
+
+
+def check_hybrid(setup, options: dict) -> int:
+    """Refuse, before any work, what the hybrid cannot measure (the closed form's own limits;
+    a substrate that sends no light back: then it is ``method="analytic"``); returns
+    max_bounces (both parts follow paths up to it)."""
+    from .analytic import check_analytic
+    from .brdf import _check_engine_options
+    if "transmission" in options:
+        raise ValueError("method='hybrid' follows the transmitted light itself (the substrate's light is its "
+                         "Monte Carlo part): drop transmission (calidea brdf --no-transmission); without that "
+                         "light, method='analytic' measures the rest")
+    fixed = [k for k in options if k in _FIXED]
+    if fixed:
+        raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part)")
+    sub = setup.stack.substrate
+    if setup.flat or not (sub.is_constant() and sub.k == 0):
+        what = "the flat stack" if setup.flat else f"this stack's substrate {sub.name}"
+        raise ValueError(f"method='hybrid' adds the light that comes back out of a lossless substrate; {what} "
+                         f"sends none back: use method='analytic'")
+    _check_engine_options(options)
+    closed = {k: v for k, v in options.items() if k == "max_bounces"}
+    return check_analytic(setup, dict(closed, transmission=False))
+
+
+def _uv(rays, cell) -> np.ndarray:
+    """Entry points (N, 2) of source rays in the lattice coordinates of the cell's primitive
+    parallelogram, [0, 1)^2 (the sampler's own coordinates, before the wrap into the cell)."""
+    a = np.asarray(cell.lattice_vectors_um, dtype=np.float64)
+    xy = rays.origins_um[:, :2] - np.asarray(cell.center_um, dtype=np.float64)    # (mod 1: the wrap drops out)
+    return np.mod(np.linalg.solve(a.T, xy.T).T + 0.5, 1.0)
+
+
+def substrate_entry_density(engine, seed: int, rays: int = PILOT_RAYS, grid: int = PILOT_GRID,
+                            uniform_share: float = UNIFORM_SHARE) -> np.ndarray:
+    """The entry density (grid, grid) over the cell's parallelogram for ``engine``'s substrate
+    paths: where the detected substrate paths of ``rays`` uniform source rays entered (counted
+    per source ray, once), mixed with ``uniform_share`` of the uniform density; uniform where
+    the pilot saw no such path. Values average to 1."""
+    import drjit as dr
+
+    from ..spectrometer.rays import SourceSampler
+    from ..spectrometer.tree import only_paths
+    sampler = SourceSampler(engine.source, engine.sample, "cell", seed)
+    counts = np.zeros((grid, grid))
+    for start in range(0, rays, engine.chunk_rays):
+        chunk = sampler.next(min(engine.chunk_rays, rays - start))
+        tree = only_paths(engine.mi, engine.tracer.trace(chunk), "substrate", engine.max_bounces + 1)
+        if not len(tree.leaves):
+            continue
+        roots = np.unique(np.asarray(tree.leaves.root, dtype=np.int64))
+        cell = np.minimum((_uv(chunk.subset(roots), engine.sample.cell) * grid).astype(np.int64), grid - 1)
+        np.add.at(counts, (cell[:, 0], cell[:, 1]), 1.0)
+        dr.eval()
+    if counts.sum() == 0:
+        return np.ones((grid, grid))
+    return (1.0 - uniform_share) * counts / counts.mean() + uniform_share
+
+
+def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: bool, progress: bool,
+                options: dict):
+    """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`):
+    the closed form's air lobe plus the forward engine's substrate lobe (module docstring)."""
+    from ..spectrometer.forward import gauss_legendre_nodes
+    from ..spectrometer.rays import EntryDensity
+    from ..variants import require_jit_variant, use_variant
+    from .analytic import _lobe
+    from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
+    t0 = time.perf_counter()
+    max_bounces = check_hybrid(setup, options)
+    with use_variant(require_jit_variant()):
+        engine, _, triangles = engine_for(theta_i_deg, phi_i_deg, setup, dict(options, paths="substrate"), progress)
+        density = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=PILOT_RAYS,
+                                          uniform_share=UNIFORM_SHARE)
+        engine.entry_density = EntryDensity(density)
+        run = engine.run_binned(rays, batches, seed, progress=progress)
+    mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
+    parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
+    f = parts.sum(axis=0) + mc["brdf"][0]
+    f_err = np.hypot(err.sum(axis=0), mc["brdf"][1])
+    lobes = {"brdf": (f, f_err)}
+    if components:
+        lobes.update({f"brdf_{name}": (parts[c] + mc[f"brdf_{name}"][0], np.hypot(err[c], mc[f"brdf_{name}"][1]))
+                      for c, name in enumerate(COMPONENTS)})
+    bins = setup.spectral_bins()
+    nodes, weights = gauss_legendre_nodes(bins, 2)
+    surface = setup.surface
+    share = 1.0 - math.pi * surface.radius_um ** 2 / surface.periodic_cell().area_um2
+    R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(len(bins), -1).sum(axis=1)
+    closed_err = (err.sum(axis=0) * setup.directions.projected_solid_angle()).sum(axis=(1, 2))
+    ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
+                       np.hypot(closed_err, mc_albedo_stderr))
+    ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
+                    rays_per_incidence=int(run.rays), seed=int(seed), wall_s=round(time.perf_counter() - t0, 3),
+                    **_ledger_attrs(run))
+    return ds

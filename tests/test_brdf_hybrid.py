@@ -1,0 +1,134 @@
+"""``BrdfSetup(method="hybrid")`` (calidea_mi/multiscale/hybrid.py): the paper's lossless dips
+as the closed form's air lobe plus the forward engine's substrate light. Its pieces: the
+engine's ``paths`` (the air and substrate parts of one run add up to the whole), the entry
+density's warp and weights (importance sampling, unbiased); then the hybrid against the forward
+engine alone on the same lossless dips (two methods that must agree), the physics of the
+substrate light (near the horizon), and its refusals."""
+import numpy as np
+import pytest
+
+from student_t import mean_t_squared_bound
+from calidea_mi.multiscale import BrdfSetup, brdf
+from calidea_mi.multiscale.brdf import engine_for
+from calidea_mi.optics import Stack, material
+from calidea_mi.spectrometer.rays import EntryDensity
+
+BINS = dict(theta_step_deg=10.0, phi_step_deg=30.0, wavelength_min_nm=400.0, wavelength_max_nm=700.0,
+            bin_width_nm=50.0)
+BATCHES = 16
+
+
+def _totals(jit, paths, entry=None, rays=2 ** 15, seed=5):
+    engine, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {"paths": paths})
+    if entry is not None:
+        engine.entry_density = EntryDensity(entry)
+    run = engine.run_binned(rays, 8, seed)
+    return np.asarray(run.totals, dtype=np.float64)          # (batches, 4, bins + 1, n_wl)
+
+
+def test_air_and_substrate_paths_add_up_to_all_of_one_run(jit):
+    """Same rays, same trees: each detected path is air or substrate, so the two tallies add up
+    to ``paths="all"`` per batch, part and bin; the substrate part is there and lies near the
+    horizon (its rays re-enter the air through a neighbour's wall), the air part is most."""
+    every, air, sub = (_totals(jit, p) for p in ("all", "air", "substrate"))
+    np.testing.assert_allclose(air + sub, every, rtol=2e-6, atol=1e-12)
+    n_theta = 9
+    per_ring = sub[:, 0, :-1].sum(axis=(0, 2)).reshape(n_theta, -1).sum(axis=1)
+    assert 0 < sub[:, 0].sum() < 0.1 * every[:, 0].sum()
+    assert per_ring[7:].sum() > 0.5 * per_ring.sum()           # beyond 70 deg
+
+
+def test_entry_density_draws_its_cells_and_weights_them_back_to_uniform():
+    """Uniform points warped onto a density land in its cells in proportion (chi^2), never in a
+    cell of density 0, each weighted 1 / (G1 G2 p) so that the weighted count of any region is
+    its area; bad densities are refused in one line."""
+    rng = np.random.default_rng(1)
+    values = 0.2 + rng.random((4, 6)) ** 2        # (a cell of tiny density: rare, heavy weights)
+    values[1, 2] = values[3, :] = 0.0
+    d = EntryDensity(values)
+    u = rng.random((200_000, 2))
+    xy, w = d.warp(u)
+    assert np.all((xy >= 0) & (xy < 1))
+    i, j = (xy[:, 0] * 4).astype(int), (xy[:, 1] * 6).astype(int)
+    counts = np.zeros((4, 6))
+    np.add.at(counts, (i, j), 1)
+    p = values / values.sum()
+    assert counts[1, 2] == 0 and counts[3].sum() == 0
+    expect = p * len(u)
+    live = expect > 0
+    chi2 = ((counts - expect)[live] ** 2 / expect[live]).sum()
+    assert chi2 < live.sum() + 6 * np.sqrt(2 * live.sum())
+    np.testing.assert_allclose(w, 1.0 / (24 * p[i, j]))
+    inside = (xy[:, 0] < 0.3) & (xy[:, 1] > 0.55)        # a region cutting cells, none of density 0
+    assert abs(np.sum(w * inside) / len(u) - 0.3 * 0.45) < 0.01
+    for bad in (np.zeros((2, 2)), -np.ones((2, 2)), np.ones(4), np.full((2, 2), np.nan)):
+        with pytest.raises(ValueError, match="entry_density must be a 2-D array"):
+            EntryDensity(bad)
+
+
+def test_importance_sampled_substrate_light_has_the_uniform_expectation(jit):
+    """The substrate part with entry points drawn from a lopsided density (every cell some)
+    agrees with the uniform one within their error bars, per wavelength bin."""
+    rng = np.random.default_rng(7)
+    lopsided = 0.2 + rng.random((16, 16)) * np.linspace(0.0, 4.0, 16)[:, None]
+    uniform, weighted = _totals(jit, "substrate", rays=2 ** 16), _totals(jit, "substrate", lopsided, rays=2 ** 16)
+    a, b = uniform[:, 0, :-1].sum(axis=1), weighted[:, 0, :-1].sum(axis=1)       # (batches, n_wl)
+    se = np.hypot(a.std(axis=0, ddof=1), b.std(axis=0, ddof=1)) / np.sqrt(len(a))
+    z = (a.mean(axis=0) - b.mean(axis=0)) / se
+    assert np.mean(z ** 2) < mean_t_squared_bound(len(z), len(a) - 1), z
+
+
+@pytest.fixture(scope="module")
+def pair(jit):
+    """(hybrid, forward engine alone) at the paper's 15 deg on its lossless dips."""
+    hybrid = brdf(15.0, 0.0, method="hybrid", rays=2 ** 16, batches=BATCHES, seed=3, **BINS)
+    mc = brdf(15.0, 0.0, rays=2 ** 18, batches=BATCHES, seed=4, **BINS)
+    return hybrid, mc
+
+
+def test_hybrid_agrees_with_the_forward_engine_alone(pair):
+    """Per direction bin above 1 % of the lobe's peak, z (difference over the combined error
+    bar, averaged over the bin's wavelengths) has the t law's mean z^2 at most; the albedo per
+    wavelength bin agrees within 3 combined errors; the delta lobe is the closed form's."""
+    hybrid, mc = pair
+    assert hybrid.attrs["method"] == "hybrid" and hybrid.attrs["rays_per_incidence"] == 2 ** 16
+    h, eh = hybrid.brdf.values[0, 0], hybrid.brdf_stderr.values[0, 0]
+    m, em = mc.brdf.values[0, 0], mc.brdf_stderr.values[0, 0]
+    sel = h > 0.01 * h.max()
+    z = np.where(sel, (m - h) / np.where(sel, np.hypot(em, eh), 1.0), 0.0)
+    counted = sel.sum(axis=0)
+    bins = counted > 0
+    z_bin = z.sum(axis=0)[bins] / counted[bins]
+    assert np.mean(z_bin ** 2) < mean_t_squared_bound(int(bins.sum()), BATCHES - 1), np.mean(z_bin ** 2)
+    err = np.hypot(hybrid.albedo_stderr.values[0, 0], mc.albedo_stderr.values[0, 0])
+    diff = hybrid.albedo.values[0, 0] - mc.albedo.values[0, 0]
+    assert np.all(np.abs(diff) < 3 * err), (diff, err)      # (without the substrate light: 7e-4, 40 errors)
+
+
+def test_hybrid_minus_the_closed_form_is_the_substrate_light_near_the_horizon(pair):
+    """The hybrid less the closed form without transmission: positive light, 1-5 % of the
+    lobe's albedo at 15 deg (measured 2.3 %), most of it beyond 70 deg, where the closed form
+    alone has almost none."""
+    hybrid, _ = pair
+    closed = brdf(15.0, 0.0, method="analytic", transmission=False, **BINS)
+    psa = BrdfSetup(**BINS).directions.projected_solid_angle()
+    extra = ((hybrid.brdf - closed.brdf).values[0, 0] * psa).sum(axis=(0, 2))     # per theta_o ring
+    lobe = (closed.brdf.values[0, 0] * psa).sum(axis=(0, 2))
+    assert 0.01 < extra.sum() / lobe.sum() < 0.05
+    assert extra[7:].sum() > 0.5 * extra.sum() and extra[7:].sum() > 5 * lobe[7:].sum()
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    ({"stack": Stack(Stack.paper().layers, incident=1.0, substrate=material("melanin_stavenga"))}, ValueError,
+     "sends none back: use method='analytic'"),
+    ({"flat": True}, ValueError, "the flat stack sends none back"),
+    ({"transmission": False}, ValueError, "drop transmission"),
+    ({"paths": "air"}, TypeError, "sets paths itself"),
+    ({"preset": "paper"}, ValueError, "drop preset"),
+    ({"max_bounces": 0}, ValueError, "max_bounces"),
+    ({"collapse_typo": 1e-6}, TypeError, "unknown or fixed option 'collapse_typo'"),
+])
+def test_hybrid_refusals_are_one_line(kwargs, error, message):
+    with pytest.raises(error, match=message) as e:
+        brdf(15.0, 0.0, method="hybrid", rays=2 ** 10, **BINS, **kwargs)
+    assert "\n" not in str(e.value)
