@@ -38,6 +38,54 @@ def test_air_and_substrate_paths_add_up_to_all_of_one_run(jit):
     assert per_ring[7:].sum() > 0.5 * per_ring.sum()           # beyond 70 deg
 
 
+def _trans_per_leaf(tree):
+    """Refractions (FLAG_TRANS records) on each leaf's path, followed up its parent chain."""
+    from calidea_mi.spectrometer.tree import FLAG_TRANS, NO_RECORD
+    flags, parent = (np.asarray(getattr(tree.records, k)).astype(np.int64) for k in ("flags", "parent"))
+    cur = np.asarray(tree.leaves.parent).astype(np.int64)
+    count = np.zeros(len(cur), dtype=np.int64)
+    live = cur != NO_RECORD
+    while live.any():
+        count[live] += (flags[cur[live]] & FLAG_TRANS) != 0
+        cur[live] = parent[cur[live]]
+        live = cur != NO_RECORD
+    return count
+
+
+def test_substrate_paths_are_those_refracted_in_and_out(jit):
+    """On the traced tree: every substrate leaf's path has two refractions or more (into the
+    substrate and back out), every air leaf's none; with the transmitted light switched off no
+    path is a substrate one."""
+    from calidea_mi.spectrometer.rays import SourceSampler
+    from calidea_mi.spectrometer.tree import only_paths
+    engine, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {})
+    rays = SourceSampler(engine.source, engine.sample, "cell", 3).next(2 ** 15)
+    tree = engine.tracer.trace(rays)
+    sub, air = (_trans_per_leaf(only_paths(jit, tree, p, 17)) for p in ("substrate", "air"))
+    assert len(sub) > 20 and len(sub) + len(air) == len(tree.leaves)
+    assert sub.min() >= 2 and air.max() == 0
+    closed, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {"transmission": False})
+    assert len(only_paths(jit, closed.tracer.trace(rays), "substrate", 17).leaves) == 0
+
+
+def test_a_rays_weight_does_not_change_which_paths_are_traced(jit):
+    """The collapse level is relative to a path's own source ray: the same rays weighted 2^-10
+    (a cell importance sampling favours 1000-fold; a power of 2 scales float32 exactly) make the
+    same tree, leaves and records, every power scaled by the weight (against an absolute level,
+    such rays collapsed 1000 times earlier)."""
+    import dataclasses
+    from calidea_mi.spectrometer.rays import SourceSampler
+    engine, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {"collapse": 1e-4})
+    rays = SourceSampler(engine.source, engine.sample, "cell", 3).next(2 ** 14)
+    plain = engine.tracer.trace(rays)
+    light = engine.tracer.trace(dataclasses.replace(rays, weight=np.full(len(rays), 2.0 ** -10)))
+    assert len(light.leaves) == len(plain.leaves) and plain.ledger.counts["collapsed"] > 0
+    assert light.ledger.counts == plain.ledger.counts
+    np.testing.assert_array_equal(np.asarray(light.leaves.bin), np.asarray(plain.leaves.bin))
+    for k, v in plain.ledger.flux.items():
+        assert light.ledger.flux[k] == pytest.approx(2.0 ** -10 * v, rel=1e-6, abs=1e-15), k
+
+
 def test_entry_density_draws_its_cells_and_weights_them_back_to_uniform():
     """Uniform points warped onto a density land in its cells in proportion (chi^2), never in a
     cell of density 0, each weighted 1 / (G1 G2 p) so that the weighted count of any region is
@@ -61,17 +109,33 @@ def test_entry_density_draws_its_cells_and_weights_them_back_to_uniform():
     np.testing.assert_allclose(w, 1.0 / (24 * p[i, j]))
     inside = (xy[:, 0] < 0.3) & (xy[:, 1] > 0.55)        # a region cutting cells, none of density 0
     assert abs(np.sum(w * inside) / len(u) - 0.3 * 0.45) < 0.01
-    for bad in (np.zeros((2, 2)), -np.ones((2, 2)), np.ones(4), np.full((2, 2), np.nan)):
-        with pytest.raises(ValueError, match="entry_density must be a 2-D array"):
+    for bad, message in ((np.zeros((2, 2)), "positive somewhere, got all zeros"),
+                         (-np.ones((2, 2)), r"finite and >= 0, got -1.0 at \(0, 0\)"),
+                         (np.ones(4), r"a 2-D array \(G1, G2\), got shape \(4,\)"),
+                         (np.array([[1.0, np.nan]]), r"finite and >= 0, got nan at \(0, 1\)")):
+        with pytest.raises(ValueError, match="entry_density must be " + message):
             EntryDensity(bad)
+    np.testing.assert_array_equal(EntryDensity(d).p, d.p)          # a density given as one
 
 
 def test_importance_sampled_substrate_light_has_the_uniform_expectation(jit):
-    """The substrate part with entry points drawn from a lopsided density (every cell some)
-    agrees with the uniform one within their error bars, per wavelength bin."""
+    """The substrate part with entry points drawn from the pilot's density with only 2 % left
+    uniform (weights from ~1/20 where the substrate light starts to 50 elsewhere) agrees with
+    the uniform one within their error bars, per wavelength bin; so does a lopsided density
+    that follows nothing."""
+    from calidea_mi.multiscale.hybrid import substrate_entry_density
+    engine, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {"paths": "substrate"})
+    peaked = substrate_entry_density(engine, seed=11, rays=2 ** 15, uniform_share=0.02)
+    assert peaked.max() > 10 and peaked.min() == pytest.approx(0.02)
+    uniform = _totals(jit, "substrate", rays=2 ** 16)
     rng = np.random.default_rng(7)
     lopsided = 0.2 + rng.random((16, 16)) * np.linspace(0.0, 4.0, 16)[:, None]
-    uniform, weighted = _totals(jit, "substrate", rays=2 ** 16), _totals(jit, "substrate", lopsided, rays=2 ** 16)
+    for density in (peaked, lopsided):
+        _agree(uniform, _totals(jit, "substrate", density, rays=2 ** 16))
+
+
+def _agree(uniform, weighted):
+    """Two runs' substrate albedo per wavelength bin agree (mean z^2 within the t law's)."""
     a, b = uniform[:, 0, :-1].sum(axis=1), weighted[:, 0, :-1].sum(axis=1)       # (batches, n_wl)
     se = np.hypot(a.std(axis=0, ddof=1), b.std(axis=0, ddof=1)) / np.sqrt(len(a))
     z = (a.mean(axis=0) - b.mean(axis=0)) / se

@@ -85,11 +85,12 @@ THETA_NODES = 1025
 OPTIONS = ("transmission", "max_bounces")
 
 
-def check_analytic(setup, options: dict) -> int:
+def check_analytic(setup, options: dict, method: str = "analytic") -> int:
     """Refuse, before any work, what the closed form cannot measure; returns max_bounces. The
     transmitted light: as the forward engine decides (followed by default into a non-dispersive
     lossless substrate), the closed form cannot follow it, so it needs that light lost anyway
-    (an absorbing or dispersive substrate: the engine books it as lost) or switched off."""
+    (an absorbing or dispersive substrate: the engine books it as lost) or switched off.
+    ``method`` names the caller in the messages (the hybrid checks its closed-form part here)."""
     from ..resources import available_memory_bytes
     from ..validate import boolean, whole_number
     bad = [k for k in options if k not in OPTIONS]
@@ -105,12 +106,16 @@ def check_analytic(setup, options: dict) -> int:
         raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
                          "substrate or the transmitted light switched off (transmission=False; calidea brdf "
                          f"--no-transmission); this stack's substrate {sub.name} is lossless, and "
-                         "method='monte_carlo' follows the light it sends back")
+                         "method='hybrid' (the closed form plus that light by Monte Carlo) or 'monte_carlo' "
+                         "follows the light it sends back")
     if setup.surface.radius_jitter_um != 0:
-        raise ValueError(f"method='analytic' measures the nominal dip: radius_jitter_um must be 0, got "
+        raise ValueError(f"method={method!r} measures the nominal dip: radius_jitter_um must be 0, got "
                          f"{setup.surface.radius_jitter_um:g} (method='monte_carlo' measures the jittered cell)")
     if setup.preset is not None:
-        raise ValueError("method='analytic' uses no mesh: drop preset (and triangles_per_cell, normals)")
+        raise ValueError("method='analytic' uses no mesh: drop preset (and triangles_per_cell, normals)"
+                         if method == "analytic" else
+                         f"method={method!r} measures the air light on exact spheres: drop preset (its Monte Carlo "
+                         f"part takes triangles_per_cell)")
     need = 8.0 * 3 * 6 * len(setup.directions) * len(setup.spectral_bins())      # parts x (value, error, 3 rules, widening)
     if need > 0.8 * available_memory_bytes():
         raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "

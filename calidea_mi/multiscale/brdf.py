@@ -206,7 +206,8 @@ def check_memory(setup: BrdfSetup, batches: int) -> None:
 
 
 #: forward-engine options the measurement sets itself
-_FIXED_OPTIONS = ("sample", "source", "detector", "directions", "illumination", "polarization", "progress")
+_FIXED_OPTIONS = ("sample", "source", "detector", "directions", "illumination", "polarization", "progress", "paths",
+                  "entry_density")
 
 
 def _check_engine_options(options: dict) -> None:
@@ -256,9 +257,11 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
 
 
 def _ledger_attrs(run) -> dict:
-    """The power ledger's shares (per source ray) as ``ledger_<fate>`` attributes."""
+    """The power ledger's shares (of the traced source power: the rays' weights) as
+    ``ledger_<fate>`` attributes."""
     n = max(run.rays, 1)
-    out = {f"ledger_{k}": float(v) / n for k, v in run.ledger.flux.items()}
+    power = run.ledger.source_power(n)
+    out = {f"ledger_{k}": float(v) / power for k, v in run.ledger.flux.items()}
     out["ledger_unaccounted"] = float(run.ledger.unaccounted(n))
     out["partial"] = int(bool(run.partial))
     return out

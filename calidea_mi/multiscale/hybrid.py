@@ -35,7 +35,8 @@ import numpy as np
 __all__ = ["hybrid_brdf", "check_hybrid", "substrate_entry_density", "PILOT_RAYS", "PILOT_GRID",
            "UNIFORM_SHARE"]
 
-#: uniform entry points of the pilot run that finds where the substrate light starts
+#: uniform entry points of the pilot run that finds where the substrate light starts (at most;
+#: no more than the measurement's own rays)
 PILOT_RAYS = 2 ** 17
 #: cells per side of the entry density over the cell's parallelogram (4.2 um at the paper's 133)
 PILOT_GRID = 32
@@ -45,12 +46,12 @@ UNIFORM_SHARE = 0.1
 _FIXED = ("paths", "entry_density", "transmission")
 
 
-def check_hybrid(setup, options: dict) -> int:
+def check_hybrid(setup, options: dict, batches: int) -> int:
     """Refuse, before any work, what the hybrid cannot measure (the closed form's own limits;
     a substrate that sends no light back: then it is ``method="analytic"``); returns
     max_bounces (both parts follow paths up to it)."""
     from .analytic import check_analytic
-    from .brdf import _check_engine_options
+    from .brdf import _check_engine_options, check_memory
     if "transmission" in options:
         raise ValueError("method='hybrid' follows the transmitted light itself (the substrate's light is its "
                          "Monte Carlo part): drop transmission (calidea brdf --no-transmission); without that "
@@ -65,7 +66,9 @@ def check_hybrid(setup, options: dict) -> int:
                          f"sends none back: use method='analytic'")
     _check_engine_options(options)
     closed = {k: v for k, v in options.items() if k == "max_bounces"}
-    return check_analytic(setup, dict(closed, transmission=False))
+    max_bounces = check_analytic(setup, dict(closed, transmission=False), method="hybrid")
+    check_memory(setup, batches)
+    return max_bounces
 
 
 def _uv(rays, cell) -> np.ndarray:
@@ -81,7 +84,9 @@ def substrate_entry_density(engine, seed: int, rays: int = PILOT_RAYS, grid: int
     """The entry density (grid, grid) over the cell's parallelogram for ``engine``'s substrate
     paths: where the detected substrate paths of ``rays`` uniform source rays entered (counted
     per source ray, once), mixed with ``uniform_share`` of the uniform density; uniform where
-    the pilot saw no such path. Values average to 1."""
+    the pilot saw no such path. Values average to 1. (Weighting each path by 1 / the pilot's
+    paths into its outgoing bin, to even out the bins, measured no better: the worst bin's
+    error bar at 15 and 45 deg went from 3.9 and 14 % to 4.6 and 15 %.)"""
     import drjit as dr
 
     from ..spectrometer.rays import SourceSampler
@@ -112,10 +117,11 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     from .analytic import _lobe
     from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
     t0 = time.perf_counter()
-    max_bounces = check_hybrid(setup, options)
+    max_bounces = check_hybrid(setup, options, batches)
+    pilot = min(PILOT_RAYS, rays)
     with use_variant(require_jit_variant()):
         engine, _, triangles = engine_for(theta_i_deg, phi_i_deg, setup, dict(options, paths="substrate"), progress)
-        density = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=PILOT_RAYS,
+        density = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
                                           uniform_share=UNIFORM_SHARE)
         engine.entry_density = EntryDensity(density)
         run = engine.run_binned(rays, batches, seed, progress=progress)
@@ -136,6 +142,6 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr))
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
-                    rays_per_incidence=int(run.rays), seed=int(seed), wall_s=round(time.perf_counter() - t0, 3),
+                    rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed), wall_s=round(time.perf_counter() - t0, 3),
                     **_ledger_attrs(run))
     return ds

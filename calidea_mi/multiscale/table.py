@@ -138,7 +138,7 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     from ..studies.sweep import run_points
     definition, setup = table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options)
     together = None
-    if setup.method in ("analytic", "hybrid"):             # (the closed-form lobe is kept per worker)
+    if setup.method == "analytic":      # (a hybrid's points are Monte Carlo runs: nothing shared to group)
         step = setup.phi_step_deg
         together = lambda task: lobe_of(task, step)       # noqa: E731 (run here, never pickled)
     tick = None
@@ -187,7 +187,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         _check_engine_options(options)
     if setup.method == "hybrid":
         from .hybrid import check_hybrid
-        check_hybrid(setup, options)
+        check_hybrid(setup, options, batches)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__

@@ -88,10 +88,17 @@ class EntryDensity:
     expectation (importance sampling)."""
 
     def __init__(self, values):
+        if isinstance(values, EntryDensity):
+            values = values.p
         v = np.array(values, dtype=np.float64)
-        if v.ndim != 2 or min(v.shape) < 1 or not np.all(np.isfinite(v)) or np.any(v < 0) or not v.sum() > 0:
-            raise ValueError(f"entry_density must be a 2-D array of finite values >= 0, positive somewhere, got "
-                             f"shape {v.shape}")
+        if v.ndim != 2 or min(v.shape) < 1:
+            raise ValueError(f"entry_density must be a 2-D array (G1, G2), got shape {v.shape}")
+        bad = np.argwhere(~(np.isfinite(v) & (v >= 0)))
+        if len(bad):
+            raise ValueError(f"entry_density must be finite and >= 0, got {float(v[tuple(bad[0])])!r} at "
+                             f"{tuple(int(i) for i in bad[0])}")
+        if not v.sum() > 0:
+            raise ValueError("entry_density must be positive somewhere, got all zeros")
         self.p = v / v.sum()
         self.rows = self.p.sum(axis=1)
         self._row_cdf = np.concatenate([[0.0], np.cumsum(self.rows)])

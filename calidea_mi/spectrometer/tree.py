@@ -221,6 +221,7 @@ class TreeTracer:
         self.band_mean, self.eta = band_mean, eta
         self.transmission, self.max_bounces = transmission, max_bounces
         self.collapse = max(float(collapse), 1e-30)
+        self._level = None           # per source ray of the chunk being traced (weighted rays)
         self.max_events = max_events
         shapes = sample.scene.shapes()
         self._shape_ptrs = [mi.ShapePtr(s) for s in shapes] if len(sample.stacks) > 1 else None
@@ -229,6 +230,10 @@ class TreeTracer:
         import drjit as dr
         mi = self.mi
         front = self._front(rays)
+        weight = getattr(rays, "weight", None)
+        # the collapse level is relative to a path's own source ray: a weighted ray (importance
+        # sampling, thinning) collapses where its unweighted twin would, whatever its weight
+        self._level = None if weight is None else mi.Float(aligned(self.collapse * weight, np.float32))
         records = {f.name: [] for f in fields(BounceRecords)}
         leaves = {f.name: [] for f in fields(Leaves)}
         ledger = PowerLedger()
@@ -243,7 +248,7 @@ class TreeTracer:
         if front is not None and dr.width(front.root):
             ledger.counts["unfinished"] += dr.width(front.root)
             ledger.flux["unfinished"] += float(dr.sum(mi.Float64(front.intensity))[0])
-        weight = getattr(rays, "weight", None)
+        self._level = None
         ledger.source = float(np.sum(weight, dtype=np.float64)) if weight is not None else float(len(rays))
         return RayTree(_collect(mi, BounceRecords, records), _collect(mi, Leaves, leaves),
                        rays.S1, rays.S2, len(rays), ledger, weight, getattr(rays, "index", None))
@@ -360,7 +365,8 @@ class TreeTracer:
         R, T = self.band_mean(h["stack_id"], h["back"], h["cos_abs"])
         d_r = dr.normalize(f.d + 2 * h["cos_abs"] * h["n_f"])
         int_r = f.intensity * R
-        out = [(h["bounce"] & (int_r >= self.collapse), d_r, int_r, h["flags"], h["p"] + h["eps"] * h["n_f"])]
+        level = self.collapse if self._level is None else dr.gather(mi.Float, self._level, f.root)
+        out = [(h["bounce"] & (int_r >= level), d_r, int_r, h["flags"], h["p"] + h["eps"] * h["n_f"])]
         h["R"], h["T"] = R, T
         if self.transmission:
             n_ext = self._per_stack(h["stack_id"], [e[0] for e in self.eta])
@@ -371,7 +377,7 @@ class TreeTracer:
             d_t = dr.normalize(eta * f.d + (eta * h["cos_abs"] - cos_t) * h["n_f"])
             h["T"] = dr.select(cos2_t > 0, T, 0.0)              # none beyond the critical angle
             int_t = f.intensity * h["T"]
-            out.append((h["bounce"] & (int_t >= self.collapse), d_t, int_t, h["flags"] | FLAG_TRANS,
+            out.append((h["bounce"] & (int_t >= level), d_t, int_t, h["flags"] | FLAG_TRANS,
                         h["p"] - h["eps"] * h["n_f"]))
         return out
 
