@@ -378,6 +378,27 @@ def test_cli_brdf_leaves_nothing_when_the_plot_fails(tmp_path, jit, capsys, monk
     assert list(tmp_path.iterdir()) == []
 
 
+def test_cli_brdf_interrupted_says_partial_and_exits_130(tmp_path, jit, capsys, monkeypatch):
+    """Ctrl-C during a measurement: the engine returns the batches it finished (``partial``);
+    the CLI writes them, says so on its summary line and exits 130, as ``calidea spectrum`` does
+    (it said nothing and exited 0)."""
+    import calidea_mi.multiscale as multiscale
+    from calidea_mi.cli import main
+    measure = multiscale.brdf
+
+    def interrupted(*args, **kwargs):
+        ds = measure(*args, **kwargs)
+        ds.attrs["partial"] = 1
+        return ds
+    monkeypatch.setattr(multiscale, "brdf", interrupted)
+    out = tmp_path / "b.nc"
+    fast = ["--preset", "paper", "--theta-step", "30", "--phi-step", "90", "--bin-nm", "200",
+            "--rays", "1024", "--batches", "2", "--quiet", "--no-plot"]
+    assert main(["brdf", "--incidence", "20", "--out", str(out)] + fast) == 130
+    err = capsys.readouterr().err
+    assert f"wrote {out} (PARTIAL: interrupted, 1024 rays)" in err and out.exists(), err
+
+
 @pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (30.0, 90.0)])
 def test_projected_solid_angle_is_the_integral_of_cos_theta(theta_step, phi_step):
     """A bin's projected solid angle is the integral of cos(theta) sin(theta) dtheta dphi over

@@ -329,6 +329,27 @@ def test_the_flat_sample_is_the_delta_lobe_alone(jit):
     np.testing.assert_allclose(ds.delta_weight.values[0, 0], R, rtol=1e-12)
 
 
+def test_a_grazing_incidences_lobe_in_its_thin_band_is_found(jit):
+    """At 89.9 deg the whole lobe lies within ~0.3 deg of the horizon: 10-deg bins on 16 cells a
+    side saw none of it (55 % of the lobe missed, with a 0.5 % error bar); the grazing bins' cells
+    now follow the band, and the lobe's albedo agrees with the forward engine's. Where no grid
+    of MAX_PER_AXIS cells can, the incidence is refused in one line before any work."""
+    coarse = dict(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=100.0, wavelength_min_nm=400.0,
+                  wavelength_max_nm=700.0)
+    psa = BrdfSetup(**coarse).directions.projected_solid_angle()
+    an = brdf(89.9, 0.0, method="analytic", transmission=False, **coarse)
+    mc = brdf(89.9, 0.0, rays=2 ** 16, batches=BATCHES, seed=2, transmission=False, **coarse)
+    a, ea = ((an[v].values[0, 0] * psa).sum(axis=(1, 2)) for v in ("brdf", "brdf_stderr"))
+    m = (mc.brdf.values[0, 0] * psa).sum(axis=(1, 2))
+    em = np.sqrt(((mc.brdf_stderr.values[0, 0] * psa) ** 2).sum(axis=(1, 2)))
+    assert np.all(np.abs(a - m) < 3 * np.hypot(ea, em)) and np.all(m > 0.005), (a, ea, m, em)
+    assert an.attrs["max_per_axis"] == 512 and analytic.grazing_cells(87.5, 2.0) == analytic.GRAZING_PER_AXIS
+    with pytest.raises(ValueError, match=r"incidence_deg 89.99 is too grazing .* theta_step_deg <= 2.6 or "
+                                         r"incidence_deg <= 89.96") as e:
+        brdf(89.99, 0.0, method="analytic", transmission=False, **coarse)
+    assert "\n" not in str(e.value)
+
+
 def test_a_rows_azimuths_run_as_one_job_per_lobe():
     """The 19 azimuths of a row share 4 lobes (remainders 0, 0.5, 1, 1.5 of phi_i by the 2-deg
     step): 4 jobs, each the points of one remainder; normal incidence is one lobe, one job."""

@@ -125,7 +125,8 @@ def test_importance_sampled_substrate_light_has_the_uniform_expectation(jit):
     that follows nothing."""
     from calidea_mi.multiscale.hybrid import substrate_entry_density
     engine, _, _ = engine_for(15.0, 0.0, BrdfSetup(**BINS), {"paths": "substrate"})
-    peaked = substrate_entry_density(engine, seed=11, rays=2 ** 15, uniform_share=0.02)
+    peaked, seen = substrate_entry_density(engine, seed=11, rays=2 ** 15, uniform_share=0.02)
+    assert seen > 300                                  # (~2 % of the rays at 15 deg)
     assert peaked.max() > 10 and peaked.min() == pytest.approx(0.02)
     uniform = _totals(jit, "substrate", rays=2 ** 16)
     rng = np.random.default_rng(7)
@@ -184,11 +185,14 @@ def test_hybrid_minus_the_closed_form_is_the_substrate_light_near_the_horizon(pa
 
 @pytest.mark.parametrize("kwargs, error, message", [
     ({"stack": Stack(Stack.paper().layers, incident=1.0, substrate=material("melanin_stavenga"))}, ValueError,
-     "sends none back: use method='analytic'"),
+     "absorbs it: use method='analytic'"),
     ({"flat": True}, ValueError, "the flat stack sends none back"),
-    ({"transmission": False}, ValueError, "drop transmission"),
+    ({"transmission": False}, ValueError, "leave transmission unset, got False"),
     ({"paths": "air"}, TypeError, "sets paths itself"),
     ({"preset": "paper"}, ValueError, "drop preset"),
+    ({"triangles_per_cell": 500}, ValueError, "triangles_per_cell must be >= 2000"),
+    ({"stack": Stack(Stack.paper().layers, incident=1.0, substrate=material("bk7"))}, ValueError,
+     "is dispersive"),
     ({"max_bounces": 0}, ValueError, "max_bounces"),
     ({"collapse_typo": 1e-6}, TypeError, "unknown or fixed option 'collapse_typo'"),
 ])

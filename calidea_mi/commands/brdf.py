@@ -146,8 +146,9 @@ def run(args) -> int:
                       progress=not args.quiet and args.method != "analytic", **engine)
         ds.attrs.update({k: str(v) for k, v in _common.settings_meta(args).items()})
         _write(ds, out, png)
-    _report(ds, out, png, len(measured) if table else None)
-    return 0
+    partial = bool(int(ds.attrs.get("partial", 0)))       # Ctrl-C: the batches measured so far
+    _report(ds, out, png, len(measured) if table else None, partial)
+    return 130 if partial else 0
 
 
 def _write(ds, out, png) -> None:
@@ -164,7 +165,7 @@ def _write(ds, out, png) -> None:
         write_brdf(ds, out, name="--out")
 
 
-def _report(ds, out, png, measured_now=None) -> None:
+def _report(ds, out, png, measured_now=None, partial: bool = False) -> None:
     """Summary lines: the grid (for a table: how many points were measured now, the rest came
     from the store), albedo and delta share, the worst error bar, files."""
     f, e = ds.brdf.values, ds.brdf_stderr.values
@@ -174,7 +175,8 @@ def _report(ds, out, png, measured_now=None) -> None:
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
     kind = {"analytic": "quadrature error", "hybrid": "error"}.get(ds.attrs.get("method"), "stderr")
-    print(f"wrote {out}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
+    status = f" (PARTIAL: interrupted, {ds.attrs.get('rays_per_incidence')} rays)" if partial else ""
+    print(f"wrote {out}{status}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "
           f"flat share {float(ds.flat_share):.4f}); max rel. {kind} where f > 1% of peak: {rel:.1%}",

@@ -71,6 +71,12 @@ MIN_PER_AXIS = 8
 #: (measured at 87.5 deg incidence: 2 % of a bin, with both rules agreeing to 2e-4 at 4 and 8)
 GRAZING_DEG = 80.0
 GRAZING_PER_AXIS = 16
+#: near grazing incidence the whole lobe lies within ~3 (90 - theta_i) of the horizon (measured
+#: by the forward engine in 0.5-deg rows: 85-90 deg at theta_i 87.5, 87-90 at 89, 88.5-90 at 89.5,
+#: 89.5-90 at 89.9), a band every rule of a coarser grid can miss entirely (10-deg bins at 89.9:
+#: 16 cells a side saw none of it, 55 % of the lobe, with a 0.5 % error bar); so the grazing bins'
+#: cells are at most this share of (90 - theta_i) tall (:func:`grazing_cells`)
+GRAZING_BAND_SHARE = 0.5
 #: the wavelengths above this share of the lobe's peak set a bin's relative error bar at all of
 #: its wavelengths (:func:`_widest_over_wavelengths`)
 WIDEST_FLOOR = 1e-2
@@ -122,6 +128,22 @@ def check_analytic(setup, options: dict, method: str = "analytic") -> int:
                          f"bin_width_nm {setup.bin_width_nm:g} need ~{need / 2 ** 30:.1f} GiB for the closed form's "
                          f"sums: use coarser steps or wider bins")
     return whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+
+
+def grazing_cells(theta_i_deg: float, theta_step_deg: float) -> int:
+    """Cells a side (a power of 2, at least GRAZING_PER_AXIS) the bins reaching beyond
+    GRAZING_DEG need at incidence ``theta_i_deg`` for outgoing bins ``theta_step_deg`` tall: a
+    cell at most GRAZING_BAND_SHARE x (90 - theta_i) tall. A ValueError naming both where that
+    takes more than MAX_PER_AXIS."""
+    band = GRAZING_BAND_SHARE * (90.0 - float(theta_i_deg))
+    need = max(GRAZING_PER_AXIS, 2 ** math.ceil(math.log2(max(theta_step_deg / band, 1.0))))
+    if need > MAX_PER_AXIS:
+        raise ValueError(f"incidence_deg {theta_i_deg:g} is too grazing for the closed form with theta_step_deg "
+                         f"{theta_step_deg:g}: its lobe lies within ~{3 * (90.0 - theta_i_deg):.2g} deg of the horizon, "
+                         f"thinner than {MAX_PER_AXIS} cells of a bin resolve; use theta_step_deg <= "
+                         f"{MAX_PER_AXIS * band:.2g} or incidence_deg <= "
+                         f"{90.0 - theta_step_deg / (MAX_PER_AXIS * GRAZING_BAND_SHARE):.4g}")
+    return need
 
 
 def towards(theta_deg: float, phi_deg: float) -> np.ndarray:
@@ -408,10 +430,10 @@ def _widest_over_wavelengths(fine, err, peak):
     return err + deficit[None] * fine / np.where(total > 0, total, 1.0)[None]
 
 
-def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
+def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, grazing_per_axis=GRAZING_PER_AXIS):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
     grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
-    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to GRAZING_PER_AXIS beyond GRAZING_DEG) in the
+    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to ``grazing_per_axis`` beyond GRAZING_DEG) in the
     bins where that exceeds TOLERANCE of the value or fell more than MAX_FALL in the last
     halving, then each bin's widest relative error bar over its wavelengths. The bins touching the
     retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
@@ -428,7 +450,7 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4):
     grazing = regular[te[regular, 1] > math.radians(GRAZING_DEG)]
     todo = _unsettled(fine, err, regular, peak)
     fell_from = fell_to = np.zeros(len(todo))
-    forced = lambda n: regular if n <= MIN_PER_AXIS else grazing if n <= GRAZING_PER_AXIS else every[:0]  # noqa: E731
+    forced = lambda n: regular if n <= MIN_PER_AXIS else grazing if n <= grazing_per_axis else every[:0]  # noqa: E731
     while per_axis < MAX_PER_AXIS and (len(todo) or len(forced(2 * per_axis))):
         per_axis *= 2
         todo = np.union1d(todo, forced(per_axis))
@@ -503,7 +525,8 @@ def _lobe_at(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     evaluate = lobe_evaluator(setup, theta_i_deg, phi_i_deg, max_bounces)
     theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
     if theta_i_deg > 0:
-        return _adaptive(theta_edges, phi_edges, evaluate, (math.radians(theta_i_deg), math.radians(phi_i_deg)))
+        return _adaptive(theta_edges, phi_edges, evaluate, (math.radians(theta_i_deg), math.radians(phi_i_deg)),
+                         grazing_per_axis=grazing_cells(theta_i_deg, setup.theta_step_deg))
     column, column_err, per_axis = _adaptive(theta_edges, phi_edges[:2], evaluate, None)
     n_phi = len(phi_edges) - 1
     return np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis
@@ -516,6 +539,8 @@ def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict
     from .brdf import COMPONENTS, one_incidence
     t0 = time.perf_counter()
     max_bounces = check_analytic(setup, options)
+    if not setup.flat:
+        grazing_cells(theta_i_deg, setup.theta_step_deg)        # (refuses before any work)
     surface, bins = setup.surface, setup.spectral_bins()
     nodes, weights = gauss_legendre_nodes(bins, 2)
     n_wl = len(bins)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..validate import finite_number, one_of, whole_number
+from ..validate import boolean, finite_number, one_of, whole_number
 from .goniometer import Goniometer, HemisphereBins
 
 __all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "METHODS"]
@@ -175,6 +175,7 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     batches = whole_number("batches", batches, 2)          # the error bars need two batches
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
+    components = boolean("components", components)
     if setup.method == "analytic":
         from .analytic import analytic_brdf
         return analytic_brdf(theta, phi, setup, components, options)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 
@@ -42,6 +43,12 @@ PILOT_RAYS = 2 ** 17
 PILOT_GRID = 32
 #: share of the entry points drawn uniformly over the cell (the rest where the pilot saw them)
 UNIFORM_SHARE = 0.1
+#: the coarsest mesh whose substrate light goes with the exact spheres' air light (the paper's
+#: lattice: its flat share 7.5e-4 above the sphere's; 20000 triangles: 8e-5; 20: 0.034)
+MIN_TRIANGLES = 2000
+#: fewer substrate paths than this seen by the pilot: the substrate part's error bars are
+#: unreliable (a bin's few hits can all fall in one batch, or none at all), and it says so
+MIN_PILOT_PATHS = 100
 #: engine options the hybrid sets itself
 _FIXED = ("paths", "entry_density", "transmission")
 
@@ -53,17 +60,25 @@ def check_hybrid(setup, options: dict, batches: int) -> int:
     from .analytic import check_analytic
     from .brdf import _check_engine_options, check_memory
     if "transmission" in options:
-        raise ValueError("method='hybrid' follows the transmitted light itself (the substrate's light is its "
-                         "Monte Carlo part): drop transmission (calidea brdf --no-transmission); without that "
-                         "light, method='analytic' measures the rest")
+        raise ValueError(f"method='hybrid' follows the transmitted light itself (the substrate's light is its "
+                         f"Monte Carlo part): leave transmission unset, got {options['transmission']!r} (calidea "
+                         f"brdf: no --no-transmission); without that light, method='analytic' measures the rest")
     fixed = [k for k in options if k in _FIXED]
     if fixed:
         raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part)")
     sub = setup.stack.substrate
-    if setup.flat or not (sub.is_constant() and sub.k == 0):
-        what = "the flat stack" if setup.flat else f"this stack's substrate {sub.name}"
-        raise ValueError(f"method='hybrid' adds the light that comes back out of a lossless substrate; {what} "
-                         f"sends none back: use method='analytic'")
+    if setup.flat or not (sub.is_constant() and np.imag(sub.nk(500.0)) == 0):
+        what = ("the flat stack sends none back" if setup.flat else
+                f"this stack's substrate {sub.name} absorbs it" if np.any(np.imag(sub.nk(
+                    setup.spectral_bins().centers_nm)) > 0) else
+                f"this stack's substrate {sub.name} is dispersive (the engine follows one refraction direction "
+                f"per path, into a non-dispersive substrate only, and books the rest as lost)")
+        raise ValueError(f"method='hybrid' adds the light that comes back out of a lossless substrate; {what}: "
+                         f"use method='analytic'")
+    if setup.preset is None and setup.triangles_per_cell < MIN_TRIANGLES:
+        raise ValueError(f"method='hybrid' adds a mesh's substrate light to exact spheres' air light: "
+                         f"triangles_per_cell must be >= {MIN_TRIANGLES} (a coarser rim's flat share is off the "
+                         f"sphere's), got {setup.triangles_per_cell}")
     _check_engine_options(options)
     closed = {k: v for k, v in options.items() if k == "max_bounces"}
     max_bounces = check_analytic(setup, dict(closed, transmission=False), method="hybrid")
@@ -80,11 +95,12 @@ def _uv(rays, cell) -> np.ndarray:
 
 
 def substrate_entry_density(engine, seed: int, rays: int = PILOT_RAYS, grid: int = PILOT_GRID,
-                            uniform_share: float = UNIFORM_SHARE) -> np.ndarray:
-    """The entry density (grid, grid) over the cell's parallelogram for ``engine``'s substrate
-    paths: where the detected substrate paths of ``rays`` uniform source rays entered (counted
-    per source ray, once), mixed with ``uniform_share`` of the uniform density; uniform where
-    the pilot saw no such path. Values average to 1. (Weighting each path by 1 / the pilot's
+                            uniform_share: float = UNIFORM_SHARE) -> tuple:
+    """(the entry density (grid, grid) over the cell's parallelogram for ``engine``'s substrate
+    paths, the source rays whose substrate paths were detected): where the detected substrate
+    paths of ``rays`` uniform source rays entered (counted per source ray, once), mixed with
+    ``uniform_share`` of the uniform density; uniform where the pilot saw no such path. Values
+    average to 1. (Weighting each path by 1 / the pilot's
     paths into its outgoing bin, to even out the bins, measured no better: the worst bin's
     error bar at 15 and 45 deg went from 3.9 and 14 % to 4.6 and 15 %.)"""
     import drjit as dr
@@ -102,31 +118,38 @@ def substrate_entry_density(engine, seed: int, rays: int = PILOT_RAYS, grid: int
         cell = np.minimum((_uv(chunk.subset(roots), engine.sample.cell) * grid).astype(np.int64), grid - 1)
         np.add.at(counts, (cell[:, 0], cell[:, 1]), 1.0)
         dr.eval()
-    if counts.sum() == 0:
-        return np.ones((grid, grid))
-    return (1.0 - uniform_share) * counts / counts.mean() + uniform_share
+    seen = int(counts.sum())
+    if seen == 0:
+        return np.ones((grid, grid)), 0
+    return (1.0 - uniform_share) * counts / counts.mean() + uniform_share, seen
 
 
 def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: bool, progress: bool,
                 options: dict):
     """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`):
     the closed form's air lobe plus the forward engine's substrate lobe (module docstring)."""
-    from ..spectrometer.forward import gauss_legendre_nodes
+    from ..spectrometer.forward import AccuracyWarning, gauss_legendre_nodes
     from ..spectrometer.rays import EntryDensity
     from ..variants import require_jit_variant, use_variant
     from .analytic import _lobe
     from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
     t0 = time.perf_counter()
     max_bounces = check_hybrid(setup, options, batches)
-    pilot = min(PILOT_RAYS, rays)
+    pilot = min(PILOT_RAYS, rays // batches * batches)
+    parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
+    psa = setup.directions.projected_solid_angle()
+    closed_floor = float(np.max(err.sum(axis=0) * psa))         # the closed form's largest error bar [power]
     with use_variant(require_jit_variant()):
         engine, _, triangles = engine_for(theta_i_deg, phi_i_deg, setup, dict(options, paths="substrate"), progress)
-        density = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
-                                          uniform_share=UNIFORM_SHARE)
+        density, seen = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
+                                                uniform_share=UNIFORM_SHARE)
+        if seen < MIN_PILOT_PATHS:
+            warnings.warn(f"method='hybrid': the pilot's {pilot} rays brought back substrate light on {seen} paths "
+                          f"only: the substrate part's error bars are unreliable with rays {rays} (a bin's few hits "
+                          f"can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
         engine.entry_density = EntryDensity(density)
-        run = engine.run_binned(rays, batches, seed, progress=progress)
+        run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor)
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
-    parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
     f = parts.sum(axis=0) + mc["brdf"][0]
     f_err = np.hypot(err.sum(axis=0), mc["brdf"][1])
     lobes = {"brdf": (f, f_err)}
@@ -138,7 +161,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     surface = setup.surface
     share = 1.0 - math.pi * surface.radius_um ** 2 / surface.periodic_cell().area_um2
     R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(len(bins), -1).sum(axis=1)
-    closed_err = (err.sum(axis=0) * setup.directions.projected_solid_angle()).sum(axis=(1, 2))
+    closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr))
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,

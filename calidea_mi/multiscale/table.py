@@ -179,6 +179,10 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
+    if setup.method in ("analytic", "hybrid") and not setup.flat:
+        from .analytic import grazing_cells
+        for theta in thetas:
+            grazing_cells(float(theta), setup.theta_step_deg)
     if setup.method == "analytic":
         from .analytic import check_analytic
         check_analytic(setup, options)

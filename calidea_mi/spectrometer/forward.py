@@ -355,11 +355,14 @@ class ForwardEngine:
                               run.partial)
 
     def run_binned(self, rays: int = 2 ** 20, batches: int = 8, seed: int = 0, progress: bool = False,
-                   on_batch=None) -> "BinnedRun":
+                   on_batch=None, error_floor: float = 0.0) -> "BinnedRun":
         """Trace ``rays`` rays in ``batches`` independent batches and keep the detected
         intensity per batch, component and direction bin (see :class:`BinnedRun`): the raw
         material of :meth:`run` (one bin) and of a goniometer (many). The power balance is
-        checked. ``on_batch(i, results, per_batch, ledger)`` is called after each batch."""
+        checked. ``on_batch(i, results, per_batch, ledger)`` is called after each batch.
+        ``error_floor``: a bin's error bar (power per source ray) the result will carry at
+        least, where this run is one part of it (a hybrid BRDF's closed form has its own):
+        truncations are reported above 3 x the larger of it and this run's standard errors."""
         batches = whole_number("batches", batches, 1)
         rays = ray_count("rays", rays, batches)
         seed = whole_number("seed", seed, 0)
@@ -388,7 +391,7 @@ class ForwardEngine:
             if bar is not None:
                 bar.close()
         n_rays = len(results) * per_batch
-        self._check_power(ledger, n_rays, merge_batches(np.array(results)[:, 0])[1])
+        self._check_power(ledger, n_rays, np.maximum(merge_batches(np.array(results)[:, 0])[1], error_floor))
         return BinnedRun(np.array(results), ledger, n_rays, partial,
                          self._meta(len(results), n_rays, seed, t0, ledger, partial))
 
