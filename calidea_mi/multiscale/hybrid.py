@@ -65,7 +65,8 @@ def check_hybrid(setup, options: dict, batches: int) -> int:
                          f"brdf: no --no-transmission); without that light, method='analytic' measures the rest")
     fixed = [k for k in options if k in _FIXED]
     if fixed:
-        raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part)")
+        raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part), "
+                        f"got {fixed[0]}={options[fixed[0]]!r}")
     sub = setup.stack.substrate
     if setup.flat or not (sub.is_constant() and np.imag(sub.nk(500.0)) == 0):
         what = ("the flat stack sends none back" if setup.flat else

@@ -186,12 +186,12 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     if setup.method == "analytic":
         from .analytic import check_analytic
         check_analytic(setup, options)
+    elif setup.method == "hybrid":
+        from .hybrid import check_hybrid
+        check_hybrid(setup, options, batches)   # (its options and memory: as one incidence checks them)
     else:
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
-    if setup.method == "hybrid":
-        from .hybrid import check_hybrid
-        check_hybrid(setup, options, batches)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__

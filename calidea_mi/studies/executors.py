@@ -11,7 +11,9 @@ numbers do not depend on it (the forward engine is deterministic whatever the th
 Every executor takes *jobs*: tuples of tasks that one worker runs in order, one after the other
 (a point alone is a job of one). Points that share work a worker keeps (the closed-form BRDF's
 lobes) go in one job: handed out one by one, two workers each took the next point as they
-finished and both computed most lobes of a row.
+finished and both computed most lobes of a row. A job's results come back when it finishes, so
+an interrupted job is measured again on resuming a store: jobs of many points suit only
+points as quick as the closed form's (a row's ~10 s).
 
 Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (its default
 ``distributed.nanny.pre-spawn-environ``; a pool spawned after a ``LocalCluster`` inherits it).
