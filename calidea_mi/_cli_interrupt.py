@@ -30,8 +30,12 @@ _interrupted = 0
 
 def started_as_cli() -> bool:
     """Whether this process runs the ``calidea`` command line (the console script, or
-    ``python -m calidea_mi.cli``)."""
+    ``python -m calidea_mi.cli``); not a worker it spawned (``--workers``, Dask), which gets the
+    command's ``sys.argv`` too: there Ctrl-C is the pool's (a worker printed its own
+    ``calidea: interrupted`` beside the command's when Ctrl-C came while it started)."""
     argv = list(getattr(sys, "orig_argv", []))
+    if "--multiprocessing-fork" in argv:
+        return False
     if "-m" in argv[:-1] and argv[argv.index("-m") + 1] == "calidea_mi.cli":
         return True
     script = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""

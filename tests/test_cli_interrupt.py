@@ -82,6 +82,8 @@ def test_ctrl_c_turned_into_another_error_is_still_an_interrupt(monkeypatch, cap
     (["python", "-m", "pytest", "tests"], "/venv/bin/pytest", False),
     (["python", "-c", "import calidea_mi"], "-c", False),
     (["python", "-m"], "-m", False),
+    (["/venv/bin/python", "-c", "from multiprocessing.spawn import spawn_main; spawn_main(tracker_fd=5, "
+      "pipe_handle=7)", "--multiprocessing-fork"], "/venv/bin/calidea", False),   # a --workers child
 ])
 def test_only_the_cli_replaces_pythons_sigint_handler(monkeypatch, orig_argv, argv0, cli):
     monkeypatch.setattr(sys, "orig_argv", orig_argv, raising=False)
