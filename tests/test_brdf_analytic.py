@@ -343,11 +343,14 @@ def test_a_grazing_incidences_lobe_in_its_thin_band_is_found(jit):
     m = (mc.brdf.values[0, 0] * psa).sum(axis=(1, 2))
     em = np.sqrt(((mc.brdf_stderr.values[0, 0] * psa) ** 2).sum(axis=(1, 2)))
     assert np.all(np.abs(a - m) < 3 * np.hypot(ea, em)) and np.all(m > 0.005), (a, ea, m, em)
-    assert an.attrs["max_per_axis"] == 512 and analytic.grazing_cells(87.5, 2.0) == analytic.GRAZING_PER_AXIS
-    with pytest.raises(ValueError, match=r"incidence_deg 89.99 is too grazing .* theta_step_deg <= 2.6 or "
-                                         r"incidence_deg <= 89.96") as e:
+    assert analytic.grazing_cells(89.9, 10.0) == 256                      # 0.05-deg cells
+    assert analytic.grazing_cells(87.5, 2.0) == analytic.GRAZING_PER_AXIS   # the table: as before
+    with pytest.raises(ValueError, match=r"incidence_deg 89.99 is too grazing .* use theta_step_deg 2.5 \(or a "
+                                         r"smaller divisor of 90\) or incidence_deg <= 89.9609") as e:
         brdf(89.99, 0.0, method="analytic", transmission=False, **coarse)
     assert "\n" not in str(e.value)
+    analytic.grazing_cells(89.99, 2.5)                 # what it suggests works
+    analytic.grazing_cells(89.9609, 10.0)
 
 
 def test_a_rows_azimuths_run_as_one_job_per_lobe():

@@ -183,6 +183,33 @@ def test_hybrid_minus_the_closed_form_is_the_substrate_light_near_the_horizon(pa
     assert extra[7:].sum() > 0.5 * extra.sum() and extra[7:].sum() > 5 * lobe[7:].sum()
 
 
+def test_too_few_rays_for_the_substrate_light_are_said(jit):
+    """A pilot that sees under MIN_PILOT_PATHS substrate paths warns that the substrate part's
+    error bars are unreliable (at 2^9 rays its bins are 0 +- 0 where the light is)."""
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    with pytest.warns(AccuracyWarning, match=r"of the pilot's 512 rays, \d+ only brought back substrate light"):
+        brdf(15.0, 0.0, method="hybrid", rays=2 ** 9, batches=4, **BINS)
+
+
+def test_a_hybrid_table_from_the_cli_is_written_and_read_back(tmp_path, jit, capsys):
+    """``calidea brdf --method hybrid`` over two azimuths: the BRDF file of the hybrid (its
+    error attribute, no Monte Carlo delta estimate), the same numbers as ``brdf()`` point by
+    point."""
+    from calidea_mi.cli import main
+    from calidea_mi.multiscale.table import load_brdf_table
+    out = tmp_path / "h.nc"
+    argv = ["brdf", "--incidence", "15", "--azimuth", "0", "10", "--method", "hybrid", "--rays", "16384",
+            "--batches", "4", "--theta-step", "10", "--phi-step", "30", "--bin-nm", "100", "--quiet", "--no-plot",
+            "--out", str(out)]
+    assert main(argv) == 0, capsys.readouterr().err
+    ds = load_brdf_table(out)
+    assert ds.attrs["method"] == "hybrid" and "added in quadrature" in ds.attrs["error"]
+    assert "delta_weight_mc" not in ds and ds.sizes["phi_i_deg"] == 2
+    one = brdf(15.0, 10.0, method="hybrid", rays=16384, batches=4, seed=int(ds.point_seed.values[0, 1]),
+               theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=100.0)
+    np.testing.assert_array_equal(ds.brdf.values[0, 1], one.brdf.values[0, 0])
+
+
 @pytest.mark.parametrize("kwargs, error, message", [
     ({"stack": Stack(Stack.paper().layers, incident=1.0, substrate=material("melanin_stavenga"))}, ValueError,
      "absorbs it: use method='analytic'"),

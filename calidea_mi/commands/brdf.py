@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 
+from .. import _cli_interrupt
 from . import _common
 
 HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
@@ -148,7 +149,7 @@ def run(args) -> int:
         _write(ds, out, png)
     partial = bool(int(ds.attrs.get("partial", 0)))       # Ctrl-C: the batches measured so far
     _report(ds, out, png, len(measured) if table else None, partial)
-    return 130 if partial else 0
+    return _cli_interrupt.exit_status() if partial else 0
 
 
 def _write(ds, out, png) -> None:
@@ -175,7 +176,7 @@ def _report(ds, out, png, measured_now=None, partial: bool = False) -> None:
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
     kind = {"analytic": "quadrature error", "hybrid": "error"}.get(ds.attrs.get("method"), "stderr")
-    status = f" (PARTIAL: interrupted, {ds.attrs.get('rays_per_incidence')} rays)" if partial else ""
+    status = f" (PARTIAL: {_cli_interrupt.what()}, {ds.attrs.get('rays_per_incidence')} rays)" if partial else ""
     print(f"wrote {out}{status}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "

@@ -9,6 +9,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import _cli_interrupt
 from . import _common
 
 HELP = "measure the reflection spectrum of the dimpled shield (or the flat stack) -> CSV + PNG"
@@ -135,7 +136,7 @@ def measure_and_write(angle_deg: float, csv: Path, png: Path | None, settings: S
 
 def report(result, csv, png, flat: bool) -> None:
     """The summary lines: peaks (a component's only if significant), errors, files."""
-    status = " (PARTIAL: interrupted)" if result.partial else ""
+    status = f" (PARTIAL: {_cli_interrupt.what()})" if result.partial else ""
     flat_peak = f" (flat {result.peak_nm('flat'):.1f} nm)" if result.flat is not None else ""
     print(f"wrote {csv}{status}: {len(result.wavelength_nm)} bins, peak {result.peak_nm():.1f} nm"
           f"{flat_peak}, max stderr {result.stderr.max():.2e}, {result.meta.get('wall_s')} s",
@@ -160,4 +161,4 @@ def run(args) -> int:
         partial = partial or result.partial
         if result.partial:
             break
-    return 130 if partial else 0
+    return _cli_interrupt.exit_status() if partial else 0

@@ -77,6 +77,9 @@ GRAZING_PER_AXIS = 16
 #: 16 cells a side saw none of it, 55 % of the lobe, with a 0.5 % error bar); so the grazing bins'
 #: cells are at most this share of (90 - theta_i) tall (:func:`grazing_cells`)
 GRAZING_BAND_SHARE = 0.5
+#: the bins held to that reach above 90 - GRAZING_BAND_REACH x (90 - theta_i) deg (the others
+#: keep GRAZING_PER_AXIS: at 89.99 deg all of 80-88 had been pushed to 512 cells, 13x the time)
+GRAZING_BAND_REACH = 6.0
 #: the wavelengths above this share of the lobe's peak set a bin's relative error bar at all of
 #: its wavelengths (:func:`_widest_over_wavelengths`)
 WIDEST_FLOOR = 1e-2
@@ -131,19 +134,27 @@ def check_analytic(setup, options: dict, method: str = "analytic") -> int:
 
 
 def grazing_cells(theta_i_deg: float, theta_step_deg: float) -> int:
-    """Cells a side (a power of 2, at least GRAZING_PER_AXIS) the bins reaching beyond
-    GRAZING_DEG need at incidence ``theta_i_deg`` for outgoing bins ``theta_step_deg`` tall: a
-    cell at most GRAZING_BAND_SHARE x (90 - theta_i) tall. A ValueError naming both where that
-    takes more than MAX_PER_AXIS."""
+    """Cells a side (a power of 2, at least GRAZING_PER_AXIS) the bins near the horizon
+    (:func:`band_deg`) need at incidence ``theta_i_deg`` for outgoing bins ``theta_step_deg``
+    tall: a cell at most GRAZING_BAND_SHARE x (90 - theta_i) tall. A ValueError naming both,
+    and a step (a divisor of 90) and an incidence that work, where that takes more than
+    MAX_PER_AXIS."""
     band = GRAZING_BAND_SHARE * (90.0 - float(theta_i_deg))
     need = max(GRAZING_PER_AXIS, 2 ** math.ceil(math.log2(max(theta_step_deg / band, 1.0))))
     if need > MAX_PER_AXIS:
+        step = 90.0 / math.ceil(90.0 / (MAX_PER_AXIS * band))
+        theta = math.floor((90.0 - theta_step_deg / (MAX_PER_AXIS * GRAZING_BAND_SHARE)) * 1e4) / 1e4
         raise ValueError(f"incidence_deg {theta_i_deg:g} is too grazing for the closed form with theta_step_deg "
                          f"{theta_step_deg:g}: its lobe lies within ~{3 * (90.0 - theta_i_deg):.2g} deg of the horizon, "
-                         f"thinner than {MAX_PER_AXIS} cells of a bin resolve; use theta_step_deg <= "
-                         f"{MAX_PER_AXIS * band:.2g} or incidence_deg <= "
-                         f"{90.0 - theta_step_deg / (MAX_PER_AXIS * GRAZING_BAND_SHARE):.4g}")
+                         f"thinner than {MAX_PER_AXIS} cells of a bin resolve; use theta_step_deg {step:g} (or a "
+                         f"smaller divisor of 90) or incidence_deg <= {theta:.4f}")
     return need
+
+
+def band_deg(theta_i_deg: float) -> float:
+    """The polar angle [deg] beyond which the lobe's grazing band may lie: GRAZING_BAND_REACH x
+    (90 - theta_i) from the horizon (twice the ~3 x measured)."""
+    return 90.0 - GRAZING_BAND_REACH * (90.0 - float(theta_i_deg))
 
 
 def towards(theta_deg: float, phi_deg: float) -> np.ndarray:
@@ -430,10 +441,11 @@ def _widest_over_wavelengths(fine, err, peak):
     return err + deficit[None] * fine / np.where(total > 0, total, 1.0)[None]
 
 
-def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, grazing_per_axis=GRAZING_PER_AXIS):
+def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, band=(GRAZING_PER_AXIS, 90.0)):
     """Bin averages of the three parts (3, n_wl, n_t, n_p), their error bars and the finest
     grid: the midpoint rule on n x n cells, its error bar :func:`_error_bar`; n doubled (up to
-    MAX_PER_AXIS; at least to MIN_PER_AXIS, and to ``grazing_per_axis`` beyond GRAZING_DEG) in the
+    MAX_PER_AXIS; at least to MIN_PER_AXIS, to GRAZING_PER_AXIS beyond GRAZING_DEG, and to
+    ``band = (cells, polar angle [deg])`` for the bins reaching beyond that angle) in the
     bins where that exceeds TOLERANCE of the value or fell more than MAX_FALL in the last
     halving, then each bin's widest relative error bar over its wavelengths. The bins touching the
     retro-reflection ``retro`` (theta, phi [rad]; None: none off the pole) are Duffy's
@@ -448,9 +460,11 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, grazing_
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
     regular = np.setdiff1d(every, touch)                               # (Duffy's integrated below)
     grazing = regular[te[regular, 1] > math.radians(GRAZING_DEG)]
+    in_band = regular[te[regular, 1] > math.radians(band[1])]
     todo = _unsettled(fine, err, regular, peak)
     fell_from = fell_to = np.zeros(len(todo))
-    forced = lambda n: regular if n <= MIN_PER_AXIS else grazing if n <= grazing_per_axis else every[:0]  # noqa: E731
+    forced = lambda n: (regular if n <= MIN_PER_AXIS else grazing if n <= GRAZING_PER_AXIS  # noqa: E731
+                        else in_band if n <= band[0] else every[:0])
     while per_axis < MAX_PER_AXIS and (len(todo) or len(forced(2 * per_axis))):
         per_axis *= 2
         todo = np.union1d(todo, forced(per_axis))
@@ -526,7 +540,7 @@ def _lobe_at(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     theta_edges, phi_edges = np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg)
     if theta_i_deg > 0:
         return _adaptive(theta_edges, phi_edges, evaluate, (math.radians(theta_i_deg), math.radians(phi_i_deg)),
-                         grazing_per_axis=grazing_cells(theta_i_deg, setup.theta_step_deg))
+                         band=(grazing_cells(theta_i_deg, setup.theta_step_deg), band_deg(theta_i_deg)))
     column, column_err, per_axis = _adaptive(theta_edges, phi_edges[:2], evaluate, None)
     n_phi = len(phi_edges) - 1
     return np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis

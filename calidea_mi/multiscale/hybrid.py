@@ -132,10 +132,11 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     from ..spectrometer.forward import AccuracyWarning, gauss_legendre_nodes
     from ..spectrometer.rays import EntryDensity
     from ..variants import require_jit_variant, use_variant
-    from .analytic import _lobe
+    from .analytic import _lobe, grazing_cells
     from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
     t0 = time.perf_counter()
     max_bounces = check_hybrid(setup, options, batches)
+    grazing_cells(theta_i_deg, setup.theta_step_deg)         # (refuses before any work)
     pilot = min(PILOT_RAYS, rays // batches * batches)
     parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
     psa = setup.directions.projected_solid_angle()
@@ -145,8 +146,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
         density, seen = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
                                                 uniform_share=UNIFORM_SHARE)
         if seen < MIN_PILOT_PATHS:
-            warnings.warn(f"method='hybrid': the pilot's {pilot} rays brought back substrate light on {seen} paths "
-                          f"only: the substrate part's error bars are unreliable with rays {rays} (a bin's few hits "
+            warnings.warn(f"method='hybrid': of the pilot's {pilot} rays, {seen} only brought back substrate light: the substrate part's error bars are unreliable with rays {rays} (a bin's few hits "
                           f"can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
         engine.entry_density = EntryDensity(density)
         run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor)

@@ -138,7 +138,7 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     from ..studies.sweep import run_points
     definition, setup = table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components, options)
     together = None
-    if setup.method == "analytic":      # (a hybrid's points are Monte Carlo runs: nothing shared to group)
+    if setup.method == "analytic":      # (a hybrid's points are Monte Carlo runs: grouped, a row would be serial)
         step = setup.phi_step_deg
         together = lambda task: lobe_of(task, step)       # noqa: E731 (run here, never pickled)
     tick = None
@@ -179,10 +179,6 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
-    if setup.method in ("analytic", "hybrid") and not setup.flat:
-        from .analytic import grazing_cells
-        for theta in thetas:
-            grazing_cells(float(theta), setup.theta_step_deg)
     if setup.method == "analytic":
         from .analytic import check_analytic
         check_analytic(setup, options)
@@ -192,6 +188,10 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     else:
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
+    if setup.method in ("analytic", "hybrid") and not setup.flat:
+        from .analytic import grazing_cells
+        for theta in thetas:
+            grazing_cells(float(theta), setup.theta_step_deg)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__
