@@ -33,7 +33,9 @@ smooth parts; across an edge it can understate the error up to 3x), raised to th
 relative one over its wavelengths. n is doubled (up to ``MAX_PER_AXIS``) where the error bar
 exceeds ``TOLERANCE`` of the value, and where it fell more than ``MAX_FALL`` in one halving (the
 finer grid saw less than the coarser one); every bin goes to at least ``MIN_PER_AXIS`` cells a
-side, those reaching beyond ``GRAZING_DEG`` to ``GRAZING_PER_AXIS``. The error bar estimates the
+side, those reaching beyond ``GRAZING_DEG`` to ``GRAZING_PER_AXIS`` (and near grazing incidence,
+where the whole lobe lies within ~3 (90 - theta_i) of the horizon, those within twice that to
+cells (90 - theta_i) / 2 tall: :func:`grazing_cells`). The error bar estimates the
 error, it does not bound it: a feature thinner than the grid can hide from every rule
 (benchmarks/bench_brdf_analytic.py checks random bins against a finer rule). The bins touching
 the retro-reflection are integrated on Duffy triangles with their apex there, refined across
@@ -145,9 +147,9 @@ def grazing_cells(theta_i_deg: float, theta_step_deg: float) -> int:
         step = 90.0 / math.ceil(90.0 / (MAX_PER_AXIS * band))
         theta = math.floor((90.0 - theta_step_deg / (MAX_PER_AXIS * GRAZING_BAND_SHARE)) * 1e4) / 1e4
         raise ValueError(f"incidence_deg {theta_i_deg:g} is too grazing for the closed form with theta_step_deg "
-                         f"{theta_step_deg:g}: its lobe lies within ~{3 * (90.0 - theta_i_deg):.2g} deg of the horizon, "
-                         f"thinner than {MAX_PER_AXIS} cells of a bin resolve; use theta_step_deg {step:g} (or a "
-                         f"smaller divisor of 90) or incidence_deg <= {theta:.4f}")
+                         f"{theta_step_deg:g}: its lobe lies within ~{3 * (90.0 - theta_i_deg):.2g} deg of the "
+                         f"horizon, thinner than {MAX_PER_AXIS} cells of a bin resolve; use theta_step_deg {step:g} "
+                         f"(or a smaller divisor of 90) or incidence_deg <= {theta:.4f}")
     return need
 
 

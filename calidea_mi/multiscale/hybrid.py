@@ -8,7 +8,7 @@ as the sum of two disjoint parts (``BrdfSetup(method="hybrid")``):
 
 Every detected path either has a refraction among its hits or not, so the two parts add up to
 the whole lobe (the engine's own two parts of one run add up to its ``paths="all"`` exactly).
-At the paper's 15 deg, the substrate light is 2 % of the lobe's albedo, but all of it beyond
+At the paper's 15 deg, the substrate light is 2 % of the lobe's albedo, 65 % of it beyond
 70 deg: the Monte Carlo's noise is left only where that light is.
 
 That light starts from a small part of the cell (at 15 deg: rings of the opening that send
@@ -101,9 +101,9 @@ def substrate_entry_density(engine, seed: int, rays: int = PILOT_RAYS, grid: int
     paths, the source rays whose substrate paths were detected): where the detected substrate
     paths of ``rays`` uniform source rays entered (counted per source ray, once), mixed with
     ``uniform_share`` of the uniform density; uniform where the pilot saw no such path. Values
-    average to 1. (Weighting each path by 1 / the pilot's
-    paths into its outgoing bin, to even out the bins, measured no better: the worst bin's
-    error bar at 15 and 45 deg went from 3.9 and 14 % to 4.6 and 15 %.)"""
+    average to 1. (Weighting each path by 1 / the pilot's paths into its outgoing bin, to even
+    out the bins, measured no better: the worst bin's error bar at 15 and 45 deg went from 3.9
+    and 14 % to 4.6 and 15 %; nor did a 4x larger pilot: 3.6 % at 15 deg.)"""
     import drjit as dr
 
     from ..spectrometer.rays import SourceSampler
@@ -146,8 +146,9 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
         density, seen = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
                                                 uniform_share=UNIFORM_SHARE)
         if seen < MIN_PILOT_PATHS:
-            warnings.warn(f"method='hybrid': of the pilot's {pilot} rays, {seen} only brought back substrate light: the substrate part's error bars are unreliable with rays {rays} (a bin's few hits "
-                          f"can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
+            warnings.warn(f"method='hybrid': of the pilot's {pilot} rays, {seen} only brought back substrate "
+                          f"light: the substrate part's error bars are unreliable with rays {rays} (a bin's few "
+                          f"hits can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
         engine.entry_density = EntryDensity(density)
         run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor)
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
@@ -166,6 +167,6 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr))
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
-                    rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed), wall_s=round(time.perf_counter() - t0, 3),
-                    **_ledger_attrs(run))
+                    rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed),
+                    wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
     return ds

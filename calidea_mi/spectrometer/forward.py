@@ -150,9 +150,9 @@ class ForwardEngine:
         the exterior medium, or only those that went through the substrate (a refraction on
         the way). The two parts of one run's rays add up to ``"all"``; the power ledger is the
         whole trace's. ``method="hybrid"`` BRDFs measure ``"substrate"`` beside the closed form.
-    entry_density : array (G, G) or None
+    entry_density : array (G1, G2) or None
         With ``illumination="cell"``: draw the rays' entry points from this density over the
-        cell's primitive parallelogram (G x G equal cells in its lattice coordinates, values
+        cell's primitive parallelogram (G1 x G2 equal cells in its lattice coordinates, values
         >= 0, positive somewhere; normalized here), each ray weighted by the uniform density
         over it: the same expectation, less noise where the density follows what is measured
         (importance sampling; a cell of density 0 is never measured: give every cell some).
