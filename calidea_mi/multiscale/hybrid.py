@@ -23,7 +23,11 @@ apart from the batches, which stay independent: the standard error over them is 
 The error bar of a bin is the closed form's (an estimate of its quadrature error) and the
 Monte Carlo's standard error added in quadrature. The air part is measured on exact spherical
 caps, the substrate part on the engine's mesh (20 000 triangles, interpolated normals: its
-r* t T paths' albedo 3.687e-4 against 3.688e-4 traced on exact spheres).
+r* t T paths' albedo 3.687e-4 against 3.688e-4 traced on exact spheres). Both parts stop at
+``max_bounces`` (default 16; a refraction counts as one). The air paths beyond it carry ~1e-7
+of the power, the substrate paths ~1.6e-6 at 45 deg, which the engine may report as more than
+the error bars: ``max_bounces=24`` cuts that 30x for ~30 % more time (measured at 45 deg, 2^20
+rays).
 """
 from __future__ import annotations
 
