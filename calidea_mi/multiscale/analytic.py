@@ -96,12 +96,13 @@ THETA_NODES = 1025
 OPTIONS = ("transmission", "max_bounces")
 
 
-def check_analytic(setup, options: dict, method: str = "analytic") -> int:
+def check_analytic(setup, options: dict, method: str = "analytic", incidences_deg=()) -> int:
     """Refuse, before any work, what the closed form cannot measure; returns max_bounces. The
     transmitted light: as the forward engine decides (followed by default into a non-dispersive
     lossless substrate), the closed form cannot follow it, so it needs that light lost anyway
     (an absorbing or dispersive substrate: the engine books it as lost) or switched off.
-    ``method`` names the caller in the messages (the hybrid checks its closed-form part here)."""
+    ``method`` names the caller in the messages (the hybrid checks its closed-form part here);
+    each of ``incidences_deg`` must not be too grazing for the bins (:func:`grazing_cells`)."""
     from ..resources import available_memory_bytes
     from ..validate import boolean, whole_number
     bad = [k for k in options if k not in OPTIONS]
@@ -132,7 +133,10 @@ def check_analytic(setup, options: dict, method: str = "analytic") -> int:
         raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "
                          f"bin_width_nm {setup.bin_width_nm:g} need ~{need / 2 ** 30:.1f} GiB for the closed form's "
                          f"sums: use coarser steps or wider bins")
-    return whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+    max_bounces = whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+    for theta in () if setup.flat else incidences_deg:
+        grazing_cells(float(theta), setup.theta_step_deg)
+    return max_bounces
 
 
 def grazing_cells(theta_i_deg: float, theta_step_deg: float) -> int:
@@ -548,20 +552,22 @@ def _lobe_at(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     return np.repeat(column, n_phi, axis=-1), np.repeat(column_err, n_phi, axis=-1), per_axis
 
 
+def nominal_flat_share(setup) -> float:
+    """The flat ground's share of the cell with exact circular openings, 1 - pi r^2 / a_cell
+    (1 for the flat stack): the closed form's, not the mesh's polygon."""
+    surface = setup.surface
+    return 1.0 if setup.flat else 1.0 - math.pi * surface.radius_um ** 2 / surface.periodic_cell().area_um2
+
+
 def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict):
     """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`)
     from the closed form: see the module docstring."""
-    from ..spectrometer.forward import gauss_legendre_nodes
+    from ..spectrometer.forward import bin_mean_reflectance
     from .brdf import COMPONENTS, one_incidence
     t0 = time.perf_counter()
-    max_bounces = check_analytic(setup, options)
-    if not setup.flat:
-        grazing_cells(theta_i_deg, setup.theta_step_deg)        # (refuses before any work)
-    surface, bins = setup.surface, setup.spectral_bins()
-    nodes, weights = gauss_legendre_nodes(bins, 2)
-    n_wl = len(bins)
-    cell_area = surface.periodic_cell().area_um2
-    share = 1.0 if setup.flat else 1.0 - math.pi * surface.radius_um ** 2 / cell_area
+    max_bounces = check_analytic(setup, options, incidences_deg=(theta_i_deg,))
+    n_wl = len(setup.spectral_bins())
+    share = nominal_flat_share(setup)
     dirs = setup.directions
     if setup.flat:
         parts = err = np.zeros((3, n_wl, len(dirs.theta_deg), len(dirs.phi_deg)))
@@ -570,7 +576,7 @@ def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict
         parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
     psa = dirs.projected_solid_angle()
     f, f_err = parts.sum(axis=0), err.sum(axis=0)
-    R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(n_wl, -1).sum(axis=1)
+    R_bins = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta_i_deg)
     lobes = {"brdf": (f, f_err)}
     if components:
         lobes.update({f"brdf_{name}": (parts[c], err[c]) for c, name in enumerate(COMPONENTS)})

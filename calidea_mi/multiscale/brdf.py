@@ -242,12 +242,12 @@ def engine_for(theta, phi, setup: BrdfSetup, options: dict, progress: bool = Fal
 
 
 def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, progress, options):
+    from ..spectrometer.forward import bin_mean_reflectance
     from ..spectrometer.spectrum import merge_batches
     t0 = time.perf_counter()
     engine, share, triangles = engine_for(theta, phi, setup, options, progress)
     run = engine.run_binned(rays, batches, seed, progress=progress)
-    n_wl = len(setup.spectral_bins())
-    R = (setup.stack.reflectance(engine.nodes, theta) * engine.node_weights).reshape(n_wl, -1).sum(axis=1)
+    R = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta, engine.per_bin)
     lobes, albedo_stderr = lobes_of_run(run, setup, components)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr,

@@ -31,7 +31,6 @@ rays).
 """
 from __future__ import annotations
 
-import math
 import time
 import warnings
 
@@ -54,13 +53,13 @@ MIN_TRIANGLES = 2000
 #: unreliable (a bin's few hits can all fall in one batch, or none at all), and it says so
 MIN_PILOT_PATHS = 100
 #: engine options the hybrid sets itself
-_FIXED = ("paths", "entry_density", "transmission")
+_FIXED = ("paths", "entry_density")
 
 
-def check_hybrid(setup, options: dict, batches: int) -> int:
-    """Refuse, before any work, what the hybrid cannot measure (the closed form's own limits;
-    a substrate that sends no light back: then it is ``method="analytic"``); returns
-    max_bounces (both parts follow paths up to it)."""
+def check_hybrid(setup, options: dict, batches: int, incidences_deg=()) -> int:
+    """Refuse, before any work, what the hybrid cannot measure at ``incidences_deg`` (the
+    closed form's own limits; a substrate that sends no light back: then it is
+    ``method="analytic"``); returns max_bounces (both parts follow paths up to it)."""
     from .analytic import check_analytic
     from .brdf import _check_engine_options, check_memory
     if "transmission" in options:
@@ -86,7 +85,8 @@ def check_hybrid(setup, options: dict, batches: int) -> int:
                          f"sphere's), got {setup.triangles_per_cell}")
     _check_engine_options(options)
     closed = {k: v for k, v in options.items() if k == "max_bounces"}
-    max_bounces = check_analytic(setup, dict(closed, transmission=False), method="hybrid")
+    max_bounces = check_analytic(setup, dict(closed, transmission=False), method="hybrid",
+                                 incidences_deg=incidences_deg)
     check_memory(setup, batches)
     return max_bounces
 
@@ -133,14 +133,13 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
                 options: dict):
     """One incidence of the BRDF file (the layout of :func:`~calidea_mi.multiscale.brdf.brdf`):
     the closed form's air lobe plus the forward engine's substrate lobe (module docstring)."""
-    from ..spectrometer.forward import AccuracyWarning, gauss_legendre_nodes
+    from ..spectrometer.forward import AccuracyWarning, bin_mean_reflectance
     from ..spectrometer.rays import EntryDensity
     from ..variants import require_jit_variant, use_variant
-    from .analytic import _lobe, grazing_cells
+    from .analytic import _lobe, nominal_flat_share
     from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
     t0 = time.perf_counter()
-    max_bounces = check_hybrid(setup, options, batches)
-    grazing_cells(theta_i_deg, setup.theta_step_deg)         # (refuses before any work)
+    max_bounces = check_hybrid(setup, options, batches, (theta_i_deg,))
     pilot = min(PILOT_RAYS, rays // batches * batches)
     parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
     psa = setup.directions.projected_solid_angle()
@@ -162,11 +161,8 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     if components:
         lobes.update({f"brdf_{name}": (parts[c] + mc[f"brdf_{name}"][0], np.hypot(err[c], mc[f"brdf_{name}"][1]))
                       for c, name in enumerate(COMPONENTS)})
-    bins = setup.spectral_bins()
-    nodes, weights = gauss_legendre_nodes(bins, 2)
-    surface = setup.surface
-    share = 1.0 - math.pi * surface.radius_um ** 2 / surface.periodic_cell().area_um2
-    R_bins = (setup.stack.reflectance(nodes, theta_i_deg) * weights).reshape(len(bins), -1).sum(axis=1)
+    share = nominal_flat_share(setup)
+    R_bins = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta_i_deg)
     closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr))

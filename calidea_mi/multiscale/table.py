@@ -181,17 +181,13 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     seed = whole_number("seed", seed, 0)
     if setup.method == "analytic":
         from .analytic import check_analytic
-        check_analytic(setup, options)
+        check_analytic(setup, options, incidences_deg=thetas)
     elif setup.method == "hybrid":
         from .hybrid import check_hybrid
-        check_hybrid(setup, options, batches)   # (its options and memory: as one incidence checks them)
+        check_hybrid(setup, options, batches, thetas)   # (its options and memory: as one incidence's)
     else:
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
-    if setup.method in ("analytic", "hybrid") and not setup.flat:
-        from .analytic import grazing_cells
-        for theta in thetas:
-            grazing_cells(float(theta), setup.theta_step_deg)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__

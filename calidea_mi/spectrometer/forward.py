@@ -94,6 +94,14 @@ def gauss_legendre_nodes(bins, per_bin: int):
 _gauss_legendre_nodes = gauss_legendre_nodes  # the name the tests have used
 
 
+def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int = 2) -> np.ndarray:
+    """The stack's unpolarized R at ``incidence_deg`` averaged over each wavelength bin
+    (``per_bin`` Gauss-Legendre nodes, the engine's): the flat stack's spectrum, the weight of a
+    BRDF's mirror lobe per unit flat share."""
+    nodes, weights = gauss_legendre_nodes(bins, per_bin)
+    return (stack.reflectance(nodes, incidence_deg) * weights).reshape(len(bins), per_bin).sum(axis=1)
+
+
 class ForwardEngine:
     """The paper's forward Monte Carlo, source -> sample -> detector.
 
@@ -461,8 +469,7 @@ class ForwardEngine:
         parts = [merge_batches(arr[:, i + 1]) for i in range(3)]
         n_rays = len(results) * per_batch
         meta = self._meta(len(results), n_rays, seed, t0, ledger, partial)
-        flat = (self.sample.stacks[0].reflectance(self.nodes, self.source.incidence_deg)
-                * self.node_weights).reshape(len(bins), self.per_bin).sum(axis=1)
+        flat = bin_mean_reflectance(self.sample.stacks[0], bins, self.source.incidence_deg, self.per_bin)
         return MeasuredSpectrum(bins.centers_nm, values, stderr, flat, {k: p[0] for k, p in zip(names, parts)},
                                 meta, {k: p[1] for k, p in zip(names, parts)})
 
