@@ -729,3 +729,25 @@ def test_periodic_cell_wraps_exactly_however_far(lattice, cells, rng):
 def test_periodic_cell_refuses_a_zigzag_patch():
     with pytest.raises(ValueError, match="zigzag"):
         DimpleLattice(lattice="hexagonal", cells=(3, 2)).periodic_cell()
+
+
+@pytest.mark.parametrize("polygon", [
+    [[66.5, -66.5], [66.5, 66.5], [-66.5, 66.5], [-66.5, -66.5]],                # square
+    [[76.8, 0], [38.4, 66.5], [-38.4, 66.5], [-76.8, 0], [-38.4, -66.5], [38.4, -66.5]],  # hexagon
+    [[60.0, -10.0], [140.0, 40.0], [-60.0, 10.0], [-140.0, -40.0]],               # a thin skewed one
+])
+def test_periodic_cell_translates_within_finds_every_neighbour(polygon, rng):
+    """The lattice translations within a reach, against brute force over a wide index range:
+    none missing, none beyond the reach, for skewed lattices too (where a bound on the index
+    from the shortest lattice vector alone is too small)."""
+    from calidea_mi.geometry.periodic import PeriodicCell
+    cell = PeriodicCell(np.array(polygon, dtype=float))
+    A = cell.lattice_vectors_um
+    ij = np.array([(i, j) for i in range(-80, 81) for j in range(-80, 81)], dtype=float)
+    every = ij @ A
+    for _ in range(12):
+        point, reach = rng.uniform(-400, 400, 2), rng.uniform(0, 900)
+        t = cell.translates_within(point, reach)
+        want = every[np.linalg.norm(cell.center_um + every - point, axis=1) <= reach]
+        assert sorted(map(tuple, np.round(t, 6))) == sorted(map(tuple, np.round(want, 6)))
+    assert cell.translates_within(cell.center_um, 0.0).tolist() == [[0.0, 0.0]]

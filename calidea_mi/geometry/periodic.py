@@ -79,6 +79,22 @@ class PeriodicCell:
         x, y = self.polygon_um.T
         return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
+    def translates_within(self, point_um, reach_um: float) -> np.ndarray:
+        """Every lattice translation t (M, 2) that brings the cell's centre within ``reach_um``
+        of ``point_um`` (|c + t - point| <= reach), lattice index i-major then j. One owner for
+        the searches over neighbouring cells: the index ranges follow from the inverse lattice
+        (|k_i - k0_i| <= reach |column i of A^-1|), exact for skewed (hexagonal) lattices too."""
+        A = self.lattice_vectors_um
+        inv = np.linalg.inv(A)
+        rel = np.asarray(point_um, dtype=np.float64) - self.center_um
+        k0 = rel @ inv
+        span = float(reach_um) * np.linalg.norm(inv, axis=0)
+        lo, hi = np.floor(k0 - span).astype(int), np.ceil(k0 + span).astype(int)
+        ij = np.array([(i, j) for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)],
+                      dtype=np.float64).reshape(-1, 2)
+        t = ij @ A
+        return t[np.linalg.norm(t - rel, axis=1) <= reach_um]
+
     def contains(self, xy) -> np.ndarray:
         n, h, _ = self.edges()
         return np.all(np.asarray(xy) @ n.T <= h[None, :] + 1e-9, axis=-1)

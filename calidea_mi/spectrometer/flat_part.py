@@ -69,20 +69,22 @@ def flat_share(dips, cell, footprint=None) -> float:
     area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     if area < 0:
         fp, area = fp[::-1], -area
-    A = cell.lattice_vectors_um
-    reach = np.max(np.linalg.norm(fp - fp.mean(axis=0), axis=1)) + np.max(np.abs(cell.polygon_um)) * 2
-    n = int(math.ceil(reach / min(np.linalg.norm(A, axis=1)))) + 2
     c0 = fp.mean(axis=0)
-    k0 = np.round((c0 - cell.center_um) @ np.linalg.inv(A))
+    # a translated disk meets the footprint only if its centre is within r of it
+    reach = float(np.max(np.linalg.norm(fp - c0, axis=1)) + _disk_reach(dips, cell))
     covered = 0.0
-    for i in range(-n, n + 1):
-        for j in range(-n, n + 1):
-            t = (k0 + (i, j)) @ A
-            for x0, y0, r in dips:
-                c = np.array([x0, y0]) + t
-                if np.all(fp.min(axis=0) <= c + r) and np.all(c - r <= fp.max(axis=0)):
-                    covered += disk_polygon_area(c, r, fp)
+    for t in cell.translates_within(c0, reach):
+        for x0, y0, r in dips:
+            c = np.array([x0, y0]) + t
+            if np.all(fp.min(axis=0) <= c + r) and np.all(c - r <= fp.max(axis=0)):
+                covered += disk_polygon_area(c, r, fp)
     return _share(1.0 - covered / area)
+
+
+def _disk_reach(dips, cell) -> float:
+    """How far from the cell's centre the disks ``dips`` reach (0 without disks)."""
+    return float(np.max(np.hypot(dips[:, 0] - cell.center_um[0], dips[:, 1] - cell.center_um[1])
+                        + dips[:, 2], initial=0.0))
 
 
 def _share(x: float) -> float:
@@ -98,10 +100,7 @@ def disks_overlap(dips, cell) -> bool:
     """Whether any two of the disks ``dips`` (K, 3: x, y, r), repeated with the cell's lattice,
     overlap: the flat share subtracts their areas, so it holds only for disjoint disks."""
     dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
-    A = cell.lattice_vectors_um
-    reach = 2.0 * float(dips[:, 2].max(initial=0.0)) + float(np.max(np.abs(cell.polygon_um))) * 2
-    n = int(math.ceil(reach / min(np.linalg.norm(A, axis=1)))) + 1
-    shifts = np.array([(i, j) for i in range(-n, n + 1) for j in range(-n, n + 1)], dtype=np.float64) @ A
+    shifts = cell.translates_within(cell.center_um, 2.0 * _disk_reach(dips, cell))
     for a in range(len(dips)):
         for b in range(len(dips)):
             d = np.hypot(*(dips[b, :2] + shifts - dips[a, :2]).T)

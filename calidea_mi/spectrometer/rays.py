@@ -265,14 +265,9 @@ class _CellStrata:
         edge = np.roll(fp, -1, axis=0) - fp
         self.normals = np.column_stack([edge[:, 1], -edge[:, 0]])
         self.offsets = np.einsum("ij,ij->i", self.normals, fp)
-        A = cell.lattice_vectors_um
         reach = np.max(np.linalg.norm(fp - fp.mean(axis=0), axis=1)) + 2 * np.max(np.linalg.norm(cell.polygon_um
                                                                                                  - cell.center_um, axis=1))
-        k0 = np.round((fp.mean(axis=0) - cell.center_um) @ np.linalg.inv(A))
-        m = int(np.ceil(reach / np.min(np.linalg.norm(A, axis=1)))) + 1
-        ij = np.array([(i, j) for i in range(-m, m + 1) for j in range(-m, m + 1)]) + k0
-        t = ij @ A
-        self.translates = t[np.linalg.norm(t + cell.center_um - fp.mean(axis=0), axis=1) <= reach]
+        self.translates = cell.translates_within(fp.mean(axis=0), reach)
         self.cell_area = cell.area_um2
 
     @classmethod
