@@ -19,10 +19,13 @@ from __future__ import annotations
 from contextlib import contextmanager
 from typing import Iterator
 
-__all__ = ["use_variant", "require_jit_variant", "check_variant", "is_jit", "DEFAULT_JIT_VARIANT"]
+__all__ = ["use_variant", "require_jit_variant", "check_variant", "check_spectral_variant", "spectral_variant",
+           "is_jit", "DEFAULT_JIT_VARIANT", "POLARIZATIONS"]
 
 #: The JIT variant :func:`require_jit_variant` picks when the active one is scalar (or none).
 DEFAULT_JIT_VARIANT = "llvm_ad_rgb"
+#: How a measurement models the polarization of unpolarized light (:func:`spectral_variant`)
+POLARIZATIONS = ("stokes", "average")
 
 
 def is_jit(variant: str | None) -> bool:
@@ -74,3 +77,35 @@ def require_jit_variant(default: str = DEFAULT_JIT_VARIANT) -> str:
 
     active = mi.variant()
     return check_variant(active if is_jit(active) else default)
+
+
+def check_spectral_variant(variant: str) -> str:
+    """``variant`` if it is a spectral Mitsuba variant (the detector bins need wavelengths)."""
+    if not isinstance(variant, str) or not variant.endswith(("_spectral", "_spectral_polarized")):
+        raise ValueError(f"variant must be a spectral Mitsuba variant (spectra need wavelengths), got {variant!r}")
+    return variant
+
+
+def spectral_variant(polarization: str = "stokes", variant: str | None = None) -> str:
+    """The spectral Mitsuba variant of a measurement that models ``polarization`` (one owner
+    for that choice):
+
+    - ``"stokes"``: Stokes vectors through every reflection, exact for unpolarized light (k
+      reflections in one plane give (R_s^k + R_p^k) / 2): ``llvm_ad_spectral_polarized``;
+    - ``"average"``: each reflection's (R_s + R_p) / 2, the paper's "polarization effects
+      discarded" (k reflections: ((R_s + R_p) / 2)^k; the dip's two reflections at 45 deg come
+      out 17 % low on the blue sideband): ``llvm_ad_spectral``.
+
+    An explicit ``variant`` (another back end: ``cuda_ad_spectral_polarized``) must be spectral
+    and agree with ``polarization``: a one-line ValueError otherwise."""
+    from .validate import one_of
+    polarization = one_of("polarization", polarization, POLARIZATIONS)
+    stokes = polarization == "stokes"
+    if variant is None:
+        return "llvm_ad_spectral_polarized" if stokes else "llvm_ad_spectral"
+    check_spectral_variant(variant)
+    if variant.endswith("_polarized") != stokes:
+        fix = variant + "_polarized" if stokes else variant[: -len("_polarized")]
+        raise ValueError(f"variant {variant!r} does not model polarization={polarization!r}: use variant={fix!r}, "
+                         f"or polarization={POLARIZATIONS[stokes]!r}")
+    return variant

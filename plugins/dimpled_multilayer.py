@@ -510,9 +510,9 @@ class _Lobes:
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def sample_tab(self, fold, per_node, T, u_node, sample2):
-        """A direction from the tabulated lobe and its bin: a node (u_node), a bin (sample2.x,
-        through the node's alias table), a point uniform in projected solid angle inside it (the
-        alias step's remainder in sin^2 theta, sample2.y in phi)."""
+        """A direction from the tabulated lobe: a node (u_node), a bin (sample2.x, through the
+        node's alias table), a point uniform in projected solid angle inside it (the alias
+        step's remainder in sin^2 theta, sample2.y in phi)."""
         import drjit as dr
         mi = self.mi
         node, c = per_node[0][0], mi.Float(0.0)
@@ -532,7 +532,7 @@ class _Lobes:
         s2 = dr.lerp(dr.gather(mi.Float, self.sin2_edges, bt), dr.gather(mi.Float, self.sin2_edges, bt + 1), u_t)
         phi = self.unfold_out(fold, (mi.Float(bp) + sample2.y) * self.dphi_deg)
         sin_t = dr.safe_sqrt(s2)
-        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2)), b
+        return mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), dr.safe_sqrt(1.0 - s2))
 
     def sample(self, ctx, si, sample1, sample2, active=True):
         """Delta lobe with probability p_delta, else the tabulated lobe (see sample_tab)."""
@@ -544,7 +544,7 @@ class _Lobes:
         p_d, T, per_node = self.p_delta(ctx, nodes)
         pick_d = sample1 < p_d
         u_node = dr.clip((sample1 - p_d) / dr.select(p_d < 1, 1.0 - p_d, 1.0), 0.0, 1.0)
-        wo_tab, b = self.sample_tab(fold, per_node, T, u_node, sample2)
+        wo_tab = self.sample_tab(fold, per_node, T, u_node, sample2)
         bs.wo = dr.select(pick_d, mi.reflect(si.wi), wo_tab)
         bs.eta = 1.0
         bs.sampled_component = dr.select(pick_d, mi.UInt32(0), mi.UInt32(1))
@@ -552,6 +552,9 @@ class _Lobes:
                                     mi.UInt32(+mi.BSDFFlags.GlossyReflection))
         if ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 1):
             cos_o = mi.Frame3f.cos_theta(bs.wo)
+            # the bin of the direction as eval and pdf see it (not the one drawn: a float32
+            # direction drawn on a bin's edge can round into the neighbour, 2 in 2^18 samples)
+            b = self.out_bin(fold, bs.wo)
             value, pdf = self.tab_eval_pdf(si, b, active & ~pick_d & (cos_o > 0), cos_o, (nodes, cell), p_d, T)
         else:
             value, pdf = dr.zeros(mi.Spectrum), mi.Float(0.0)

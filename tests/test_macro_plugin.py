@@ -88,16 +88,21 @@ def test_tabulated_lobe_passes_chi2(chi2_table_file, theta_deg, phi_deg):
 
 
 def test_pdf_of_a_sample_is_the_pdf_of_its_direction_and_integrates_to_the_lobe_share(table_file):
-    """bs.pdf of tabulated samples equals pdf(wo); pdf integrates over the hemisphere to
-    1 - p_delta (the delta lobe's probability a_d / (a_d + a_t), from the closed forms)."""
+    """bs.pdf of tabulated samples equals pdf(wo), every one of 2^18 at three incidences (a
+    tester found 2 in 2^18 drawn on a bin's edge that had rounded into the neighbour, with its
+    neighbour's pdf); pdf integrates over the hemisphere to 1 - p_delta (the delta lobe's
+    probability a_d / (a_d + a_t), from the closed forms)."""
     with mitsuba_variant("llvm_ad_spectral") as mi:
         bsdf = _bsdf(mi, table_file)
-        wi = _direction(20.0, 0.0)
         ctx = _ctx(mi)
-        bs, _ = _sample_weights(mi, bsdf, wi, 4096, ctx)
-        glossy = np.array(bs.sampled_component) == 1
-        pdf = _spec(bsdf.pdf(ctx, _si(mi, wi, 4096), bs.wo))
-        np.testing.assert_allclose(_spec(bs.pdf)[glossy], pdf[glossy], rtol=1e-4)
+        n = 2 ** 18
+        for wi in (_direction(20.0, 0.0), _direction(35.0, 22.5), _direction(70.0, 10.0)):
+            bs, _ = _sample_weights(mi, bsdf, wi, n, ctx, seed=11)
+            glossy = np.array(bs.sampled_component) == 1
+            pdf = _spec(bsdf.pdf(ctx, _si(mi, wi, n), bs.wo))
+            assert glossy.sum() > n / 2
+            np.testing.assert_allclose(_spec(bs.pdf)[glossy], pdf[glossy], rtol=1e-4)
+        wi = _direction(20.0, 0.0)
         # midpoint quadrature of pdf over the hemisphere in (cos^2 theta, phi)
         n = 256
         u = (np.arange(n) + 0.5) / n

@@ -95,7 +95,8 @@ def test_oracle_paths_are_the_papers():
 
 # ---------------------------------------------------------------- agreement
 def test_flat_ground_equals_the_flat_stack(fine_cell):
-    r = probe(60.0, 60.0, 15.0, 30.0, sample=fine_cell(), z_um=0.0, bins=BINS, spp=SPP, batches=BATCHES)
+    r = probe(60.0, 60.0, 15.0, 30.0, sample=fine_cell(), z_um=0.0, bins=BINS, spp=SPP, batches=BATCHES,
+              polarization="average")
     assert_within_noise(r, BINS.average(lambda wl: STACK.reflectance(wl, 15.0)))
 
 
@@ -114,7 +115,8 @@ def test_dip_bottom_equals_r_at_the_local_incidence(fine_cell, xy, incidence_deg
     origin, direction = probe_ray(x, y, z, incidence_deg)
     hits, _ = sphere_path(_crossing_z0(origin, direction), direction)
     assert len(hits) == 1
-    r = probe(x, y, incidence_deg, sample=fine_cell(), z_um=z, bins=BINS, spp=SPP, batches=BATCHES)
+    r = probe(x, y, incidence_deg, sample=fine_cell(), z_um=z, bins=BINS, spp=SPP, batches=BATCHES,
+              polarization="average")
     assert_within_noise(r, expected_path(hits))
     # a different angle is distinguishable: the test can fail
     assert np.max(np.abs(r.values - BINS.average(lambda wl: STACK.reflectance(wl, hits[0][0] + 5)))) > 0.05
@@ -126,12 +128,14 @@ def _crossing_z0(origin, direction):
 
 
 def test_ring_ray_reflects_twice_and_gives_the_product(fine_cell):
-    """At rho = R / sqrt(2) a vertical ray reflects twice at 45 deg (paper, Eq. 4, theta = 0)."""
+    """At rho = R / sqrt(2) a vertical ray reflects twice at 45 deg (paper, Eq. 4, theta = 0):
+    the paper's polarization-free model gives the product of the unpolarized R."""
     rho, phi = R_UM / np.sqrt(2), 0.5
     x, y = rho * np.cos(phi), rho * np.sin(phi)
     hits, out = sphere_path((x, y), (0, 0, -1))
     assert len(hits) == 2
-    r = probe(x, y, 0.0, sample=fine_cell(), z_um=-rho, bins=BINS, spp=SPP, batches=BATCHES, components=True)
+    r = probe(x, y, 0.0, sample=fine_cell(), z_um=-rho, bins=BINS, spp=SPP, batches=BATCHES, components=True,
+              polarization="average")
     expected = expected_path(hits)
     assert_within_noise(r, expected)
     assert np.max(r.components["two_bounce"]) > 0.2 and np.max(np.abs(r.components["one_bounce"])) == 0
@@ -140,13 +144,15 @@ def test_ring_ray_reflects_twice_and_gives_the_product(fine_cell):
 
 
 def test_ring_ray_polarized_keeps_s_and_p_apart(fine_cell):
-    """Both reflections share the meridian plane: s stays s, so a polarized variant gives
-    (Rs1 Rs2 + Rp1 Rp2) / 2, not the product of the averages (larger by ~25 % at the peak)."""
+    """Both reflections share the meridian plane: s stays s, so the unpolarized light gives
+    (Rs1 Rs2 + Rp1 Rp2) / 2, not the product of the averages (larger by ~25 % at the peak).
+    That is the probe's default (a tester found the default had been the s/p average, 200
+    standard errors low at the blue sideband)."""
     rho = R_UM / np.sqrt(2)
     hits, _ = sphere_path((0.0, rho), (0, 0, -1))
-    variant = "llvm_ad_spectral_polarized"
-    r = probe(0.0, rho, 0.0, sample=fine_cell(variant), z_um=-rho, bins=BINS, spp=SPP, batches=BATCHES,
-              variant=variant)
+    r = probe(0.0, rho, 0.0, sample=fine_cell("llvm_ad_spectral_polarized"), z_um=-rho, bins=BINS, spp=SPP,
+              batches=BATCHES)
+    assert r.meta["variant"] == "llvm_ad_spectral_polarized"
     assert_within_noise(r, expected_path(hits, "stokes"))
     unpolarized = expected_path(hits)
     assert np.max(r.values - unpolarized) > 20 * np.max(r.stderr)
@@ -162,7 +168,7 @@ def test_probe_equals_the_forward_engine_with_a_pencil_beam(fine_cell, variant, 
     rho = R_UM / np.sqrt(2)
     point = (rho * np.cos(2.0), rho * np.sin(2.0), -rho)
     r = probe(*point[:2], 0.0, sample=fine_cell(variant), z_um=point[2], bins=BINS, spp=SPP,
-              batches=BATCHES, variant=variant)
+              batches=BATCHES, variant=variant, polarization=polarization)
     sample = ForwardSample.from_lattice(DimpleLattice.paper(cells=(1, 1)), STACK, triangles_per_cell=20000,
                                         smooth_normals=True)
     source = Source(incidence_deg=0.0, azimuth_deg=0.0, radius_um=0.05, target_um=point)
@@ -181,7 +187,7 @@ def test_oblique_ring_ray_on_the_lateral_side(fine_cell):
     origin, direction = probe_ray(x, y, z, inc)
     hits, out = sphere_path(_crossing_z0(origin, direction), direction)
     assert len(hits) >= 1 and out[2] > 0
-    r = probe(x, y, inc, sample=fine_cell(), z_um=z, bins=BINS, spp=SPP, batches=BATCHES)
+    r = probe(x, y, inc, sample=fine_cell(), z_um=z, bins=BINS, spp=SPP, batches=BATCHES, polarization="average")
     assert_within_noise(r, expected_path(hits))
 
 
@@ -197,7 +203,7 @@ def test_xml_scene_equals_the_api_on_the_shipped_mesh():
     runs = np.array([np.asarray(mi.render(scene, seed=s)).reshape(-1) / 10.0 for s in range(4)])
     xml = runs.mean(axis=0)
     xml_err = runs.std(axis=0, ddof=1) / 2
-    api = probe(rho, 0.0, 0.0, bins=bins10, spp=2 ** 16, batches=4, seed=5)
+    api = probe(rho, 0.0, 0.0, bins=bins10, spp=2 ** 16, batches=4, seed=5, polarization="average")
     assert api.meta["z_um"] == pytest.approx(-rho)
     z = (xml - api.values) / np.maximum(np.hypot(xml_err, api.stderr), 1e-6)
     assert np.max(np.abs(z)) < 5.0
@@ -226,6 +232,9 @@ def test_xml_flat_ground_default_parameters():
     (dict(sample="sphere"), "sample must be one of"),
     (dict(spp=0), "spp and batches"),
     (dict(variant="llvm_ad_rgb"), "spectral Mitsuba variant"),
+    (dict(polarization="linear"), "polarization must be one of"),
+    (dict(variant="llvm_ad_spectral"), "does not model polarization='stokes'.*llvm_ad_spectral_polarized"),
+    (dict(variant="llvm_ad_spectral_polarized", polarization="average"), "does not model polarization='average'"),
 ])
 def test_bad_probe_parameters_are_refused(kwargs, match):
     args = dict(x_um=0.0, y_um=0.0)

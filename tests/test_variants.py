@@ -72,3 +72,23 @@ def test_calls_from_no_variant_work_and_leave_the_used_one():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("ok True")
+
+
+def test_one_owner_picks_the_variant_that_models_the_polarization():
+    """'stokes' runs polarized, 'average' unpolarized; an explicit variant that contradicts the
+    polarization, a bad polarization or a non-spectral variant is one line naming them (before,
+    measure(engine="reciprocal", polarization="linear") silently ran the s/p average)."""
+    from calidea_mi.variants import spectral_variant
+    assert spectral_variant() == "llvm_ad_spectral_polarized"
+    assert spectral_variant("average") == "llvm_ad_spectral"
+    assert spectral_variant("stokes", "cuda_ad_spectral_polarized") == "cuda_ad_spectral_polarized"
+    with pytest.raises(ValueError, match=r"variant 'llvm_ad_spectral' does not model polarization='stokes': use "
+                                         r"variant='llvm_ad_spectral_polarized', or polarization='average'"):
+        spectral_variant("stokes", "llvm_ad_spectral")
+    with pytest.raises(ValueError, match="use variant='llvm_ad_spectral', or polarization='stokes'"):
+        spectral_variant("average", "llvm_ad_spectral_polarized")
+    with pytest.raises(ValueError, match="spectral Mitsuba variant"):
+        spectral_variant("stokes", "llvm_ad_rgb_polarized")
+    for engine in ("forward", "reciprocal"):
+        with pytest.raises(ValueError, match="polarization must be one of 'stokes', 'average', got 'linear'"):
+            cm.measure(15.0, engine=engine, polarization="linear", flat=True, rays=64, batches=2)

@@ -31,7 +31,9 @@ def add_arguments(p) -> None:
     p.add_argument("--variant", "-m", default=DEFAULT_VARIANT,
                    help=f"Mitsuba variant (default {DEFAULT_VARIANT})")
     p.add_argument("--polarized", action="store_true",
-                   help="use the variant's _polarized sibling (llvm_ad_spectral_polarized)")
+                   help="use the variant's _polarized sibling (llvm_ad_spectral_polarized): light reflected "
+                        "twice or more keeps s and p apart (unpolarized variants average them at each "
+                        "reflection: the dips' blue ring ~17 %% too dark)")
     p.add_argument("--spectral-exr", metavar="BANDS.exr",
                    help="also write the spectral image (one T.<wavelength>nm channel per band; S0..S3 if polarized)")
     p.add_argument("--bands", type=float, nargs=3, metavar=("START", "STOP", "STEP"),

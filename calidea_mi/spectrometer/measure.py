@@ -6,7 +6,7 @@ from ..optics import Stack
 from .forward import ForwardEngine
 from .reciprocal import reciprocal_spectrum
 from .sample import ForwardSample
-from ..validate import boolean, whole_number
+from ..validate import boolean, one_of, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
@@ -38,10 +38,16 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
         for a finite patch); reciprocal: a finite patch (default 7 x 7 cells, which contains
         the paper's 200-um beam).
     triangles_per_cell, preset : mesh resolution (``preset="paper"``: 352 triangles).
+    polarization : {"stokes", "average"}
+        Stokes vectors along each path (exact for the unpolarized source) or each reflection's
+        s/p average (the paper's "polarization effects discarded"); the reciprocal engine runs
+        in the variant that models it (:func:`~calidea_mi.variants.spectral_variant`).
     """
     from ..geometry import DimpleLattice
+    from ..variants import POLARIZATIONS
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    polarization = one_of("polarization", polarization, POLARIZATIONS)
     flat, progress = boolean("flat", flat), boolean("progress", progress)
     stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
     if not isinstance(stack, Stack):
@@ -58,8 +64,8 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
         with use_variant(require_jit_variant()):
             return _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
                             polarization, rays, batches, seed, progress, on_batch, engine_options)
-    variant = engine_options.pop("variant", "llvm_ad_spectral_polarized" if polarization == "stokes"
-                                 else "llvm_ad_spectral")
+    from ..variants import spectral_variant
+    variant = spectral_variant(polarization, engine_options.pop("variant", None))
     with use_variant(variant):
         return _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
                            rays, batches, seed, variant, engine_options)

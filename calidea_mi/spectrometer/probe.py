@@ -6,8 +6,11 @@ flat cuticle; its ``specfilm`` records the radiance in box bands. The scene is l
 ``constant`` environment of uniform spectral radiance 1 (``{'type': 'uniform', 'value': 1}``:
 a float or RGB radiance would become D65 in a spectral variant), so the recorded radiance is
 the reflection factor of that one specular path: the product of the multilayer's R at each of
-its reflections (paper, Eq. 4 for two). Noise comes only from the wavelength samples within a
-band.
+its reflections (paper, Eq. 4 for two). With ``polarization="stokes"`` (the default, a
+polarized variant) the unpolarized light keeps s and p apart along the path, as it does: k
+reflections in one plane give (R_s^k + R_p^k) / 2; ``"average"`` is the paper's polarization-free
+model, each reflection's (R_s + R_p) / 2, whose product is ~17 % low at the ring's two
+reflections at 45 deg. Noise comes only from the wavelength samples within a band.
 
 Why the spectrometer (:mod:`~calidea_mi.spectrometer.reciprocal`) uses a ``distant`` sensor
 and the probe a ``radiancemeter``: the paper's spectrometer illuminates a 200-um spot with a
@@ -82,8 +85,8 @@ def probe_scene(mi, sample: dict, origin, direction, bins: SpectralBins, spp: in
 def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: float = 0.0, *,
           z_um: float | None = None, sample="dimples", stack: Stack | None = None,
           bins: SpectralBins | None = None, spp: int = 2 ** 16, batches: int = 4, seed: int = 0,
-          max_depth: int = 16, components: bool = False,
-          variant: str = "llvm_ad_spectral") -> MeasuredSpectrum:
+          max_depth: int = 16, components: bool = False, polarization: str = "stokes",
+          variant: str | None = None) -> MeasuredSpectrum:
     """The specular spectrum seen along one ray aimed at the point (x, y) of the surface.
 
     Parameters
@@ -112,6 +115,10 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
         sample): 1.7 % for 80 bands at the default 2^16.
     components : bool
         Add the split into paths of one, two and three or more reflections.
+    polarization : {"stokes", "average"}
+        Stokes vectors along the path (exact for unpolarized light) or each reflection's s/p
+        average (the paper's model); ``variant`` (default the one that models it,
+        :func:`~calidea_mi.variants.spectral_variant`) must agree.
 
     Returns
     -------
@@ -119,9 +126,9 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
         Band means of the reflection factor; ``flat`` holds the flat stack's R at
         ``incidence_deg`` (where ``stack`` is known); ``meta`` the ray.
     """
-    from ..variants import use_variant
-    from .reciprocal import check_spectral_variant
-    with use_variant(check_spectral_variant(variant)) as mi:
+    from ..variants import spectral_variant, use_variant
+    variant = spectral_variant(polarization, variant)
+    with use_variant(variant) as mi:
         return _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins, spp, batches,
                       seed, max_depth, components, variant)
 

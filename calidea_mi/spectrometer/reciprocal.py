@@ -15,19 +15,13 @@ from typing import Mapping
 
 import numpy as np
 
+from ..variants import check_spectral_variant
 from .setup import Detector, SpectralBins, Source
 from .spectrum import MeasuredSpectrum, merge_batches
 
 __all__ = ["reciprocal_spectrum", "flat_spectrum", "reciprocal_scene"]
 
 UNIFORM_ONE = {"type": "uniform", "value": 1.0}
-
-
-def check_spectral_variant(variant: str) -> str:
-    """``variant`` if it is a spectral Mitsuba variant (the detector bins need wavelengths)."""
-    if not isinstance(variant, str) or not variant.endswith(("_spectral", "_spectral_polarized")):
-        raise ValueError(f"variant must be a spectral Mitsuba variant (spectra need wavelengths), got {variant!r}")
-    return variant
 
 
 def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, max_depth: int = 16,
