@@ -44,8 +44,14 @@ def whole_number(name: str, value, minimum: int | None = None, maximum: int | No
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be <= {maximum:.6g}, got {value:.6g}")
+        raise ValueError(f"{name} must be <= {_whole_text(maximum)}, got {_whole_text(value)}")
     return value
+
+
+def _whole_text(n: int) -> str:
+    """A whole number as it reads best: every digit up to 1e12 (2^32 - 1 = 4294967295, not
+    4.29497e+09 both for the limit and the value refused), then 6 significant digits."""
+    return str(n) if abs(n) < 10 ** 12 else f"{n:.6g}"
 
 
 def ray_count(name: str, value, minimum: int = 1) -> int:

@@ -45,6 +45,11 @@ def check_variant(name: str, who: str = "variant") -> str:
                          f"got {name!r}")
     if name.startswith("llvm_"):
         check_llvm(strict=True)
+    if name.startswith("cuda_"):
+        import drjit as dr
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            raise RuntimeError(f"{who} {name!r} needs an NVIDIA GPU with CUDA, which this machine lacks: use its "
+                               f"llvm_ sibling {'llvm_' + name[len('cuda_'):]!r}")
     return name
 
 

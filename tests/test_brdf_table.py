@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from calidea_mi.multiscale.brdf import brdf
 from calidea_mi.multiscale.table import brdf_table, load_brdf_table
 from calidea_mi.studies import open_sweep
 
@@ -135,3 +136,18 @@ def test_cli_refuses_workers_for_one_incidence(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and f"{flag} is for a table" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_files_say_which_engine_options_made_them(reference):
+    """A tester found that transmission=False (the substrate's light left out of the lobe) left
+    no trace in the file: the engine options are now the ``engine_options`` attribute, of a
+    table and of one incidence, by every method."""
+    import json
+    assert json.loads(reference.attrs["engine_options"]) == {}
+    one = brdf(15.0, 0.0, **TINY, transmission=False, max_bounces=8)
+    assert json.loads(one.attrs["engine_options"]) == {"transmission": False, "max_bounces": 8}
+    closed = brdf(15.0, 0.0, method="analytic", theta_step_deg=30.0, phi_step_deg=90.0, bin_width_nm=200.0,
+                  transmission=False)
+    assert json.loads(closed.attrs["engine_options"]) == {"transmission": False}
+    table = brdf_table([15.0], [0.0], **TINY, transmission=False)
+    assert json.loads(table.attrs["engine_options"]) == {"transmission": False}

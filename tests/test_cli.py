@@ -276,7 +276,7 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--spectral-exr", "{dir}/s.png"], ["--spectral-exr must end in .exr", "s.png"]),
     (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "1e308"], ["--exposure", "<= 64", "1e+308"]),
     (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
-    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4.29497e+09", "1e+12"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4294967295", "1e+12"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
     # a Zarr folder was written under the name x.nc (read back as a NetCDF file it is not)
     (["sweep", "--incidence", "0", "--out", "{dir}/x.nc"], ["--out must end in .zarr", "x.nc'"]),

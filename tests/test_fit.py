@@ -425,7 +425,7 @@ def test_bad_measurement_arrays_name_the_array_and_index():
 
 @pytest.mark.parametrize("kwargs, error, message", [
     (dict(model="dimpled", rays=1e15), ValueError, r"rays 1e\+15 is too many for one run: at most 2\*\*36"),
-    (dict(starts=10 ** 9), ValueError, r"starts must be <= 100, got 1e\+09"),   # the CLI's --starts limit
+    (dict(starts=10 ** 9), ValueError, "starts must be <= 100, got 1000000000"),   # the CLI's --starts limit
     (dict(free=42), TypeError, r"^free must be a parameter name.*got 42$"),
     (dict(free=["period_nm", 3]), TypeError, r"^free must be .*got \('period_nm', 3\)$"),
     (dict(periods=[0]), ValueError, r"periods must be >= 1, got 0"),

@@ -121,3 +121,18 @@ def test_no_nan_or_inf_over_a_wide_sweep(rng):
             for f in ("R_s", "R_p", "T_s", "T_p"):
                 v = getattr(a, f)
                 assert np.all((v >= -1e-6) & (v <= 1 + 1e-5)), (f, backend, v.min(), v.max())
+
+
+def test_empty_inputs_give_empty_answers_on_every_back_end():
+    """No wavelengths (or no angles) is an empty answer of the broadcast shape; on the Dr.Jit
+    back end it had aborted the whole process ("jit_var(r0): unknown variable", exit 134)."""
+    stack = Stack.paper()
+    for backend, precision in (("numpy", "double"), ("drjit", "single"), ("drjit", "double")):
+        assert stack.reflectance([], 15.0, backend=backend, precision=precision).shape == (0,)
+        assert stack.transmittance([[500.0], [600.0], [700.0]], np.zeros(0), backend=backend,
+                                   precision=precision).shape == (3, 0)
+        assert stack.amplitudes([], [], backend, precision).r_p.dtype == complex
+    with pytest.raises(ValueError, match="double precision only"):
+        stack.reflectance([], 15.0, backend="numpy", precision="single")
+    with pytest.raises(ValueError, match=r"wavelength_nm \(shape \(2,\)\) and angle_deg \(shape \(3,\)\) must broadcast"):
+        stack.reflectance([500.0, 600.0], [0.0, 10.0, 20.0])

@@ -232,6 +232,9 @@ def test_xml_flat_ground_default_parameters():
     (dict(sample="sphere"), "sample must be one of"),
     (dict(spp=0), "spp and batches"),
     (dict(variant="llvm_ad_rgb"), "spectral Mitsuba variant"),
+    (dict(seed=5000 * 10 ** 6), "seed must be <= 4294967295"),     # beyond 4294 it crashed in Mitsuba
+    (dict(seed=-1), "seed must be >= 0"),
+    (dict(x_um=1e30), "x_um must be"),
     (dict(polarization="linear"), "polarization must be one of"),
     (dict(variant="llvm_ad_spectral"), "does not model polarization='stokes'.*llvm_ad_spectral_polarized"),
     (dict(variant="llvm_ad_spectral_polarized", polarization="average"), "does not model polarization='average'"),
@@ -241,3 +244,20 @@ def test_bad_probe_parameters_are_refused(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         probe(**args)
+
+
+def test_a_point_beyond_the_shipped_patch_is_the_same_point_of_the_lattice():
+    """The paper's lattice is periodic: aiming three cells out (399 um) probes the dip's bottom
+    as (0, 0) does (it had traced the 5 x 5 patch as given, missed it and reported the sky, 1.0);
+    a ray that misses a custom sample is refused rather than measured."""
+    import mitsuba as mi
+    near = probe(0.0, 0.0, 15.0, bins=BINS, spp=2 ** 10, batches=2)
+    far = probe(399.0, -133.0 * 7, 15.0, bins=BINS, spp=2 ** 10, batches=2)
+    np.testing.assert_array_equal(far.values, near.values)
+    assert far.meta["x_um"] == 399.0 and np.max(near.values) < 0.6
+    mi.set_variant("llvm_ad_spectral_polarized")
+    small = {"patch": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(10.0),
+                       "bsdf": {"type": "diffuse"}}}
+    assert probe(5.0, 0.0, 0.0, sample=small, z_um=0.0, bins=BINS, spp=64, batches=2).meta["x_um"] == 5.0
+    with pytest.raises(ValueError, match=r"aimed at \(x_um, y_um, z_um\) = \(50.0, 0.0, 0.0\) misses"):
+        probe(50.0, 0.0, 0.0, sample=small, z_um=0.0, bins=BINS, spp=64, batches=2)

@@ -282,6 +282,46 @@ def test_merge_refuses_different_points():
         cm.MeasuredSpectrum.merge(a, d)
 
 
+def test_merge_refuses_what_its_flat_reference_cannot_tell_apart():
+    """A tester merged a 352-triangle run with a 2000-triangle one, Stokes with the s/p average,
+    a merge with one of its own runs (counted twice: a too small error bar) and reciprocal runs
+    that did not record their rays (weighted 1 : 1 whatever their samples): all refused now;
+    runs of the same point (15 and 15.0, other seeds, rays, timings) still merge."""
+    def run(seed, rays=100, **meta):
+        return cm.MeasuredSpectrum([500.0, 520.0], [0.1, 0.2], [0.01, 0.01], flat=[0.3, 0.3],
+                                   meta={"engine": "forward", "sample": "352 triangles", "polarization": "stokes",
+                                         "incidence_deg": 15, "seed": seed, "rays": rays, "wall_s": seed,
+                                         "n_detected": seed, "detected_flux": 0.1 * seed, **meta})
+    a, b = run(1), run(2, incidence_deg=15.0, rays=300)
+    m = cm.MeasuredSpectrum.merge(a, b)
+    assert m.meta["rays"] == 400 and m.meta["seeds"] == "1 2"
+    for other, what in ((run(3, sample="2000 triangles"), "sample='352 triangles' against '2000 triangles'"),
+                        (run(3, polarization="average"), "polarization="),
+                        (run(3, incidence_deg=15.5), "incidence_deg="),
+                        (run(3, engine="reciprocal"), "engine=")):
+        with pytest.raises(ValueError, match=f"measured different points: {what}"):
+            cm.MeasuredSpectrum.merge(a, other)
+    with pytest.raises(ValueError, match=r"same seed.*\['1', '2', 1\]"):
+        cm.MeasuredSpectrum.merge(m, a)
+    no_rays = run(3)
+    del no_rays.meta["rays"]
+    with pytest.raises(ValueError, match="record its rays"):
+        cm.MeasuredSpectrum.merge(a, no_rays)
+
+
+def test_reciprocal_runs_merge_by_their_samples():
+    """The reciprocal engine records rays = spp x batches, so a run of 4x the samples weighs
+    4x (it had none: both weighed 1; a tester's 256- and 4096-sample runs merged to an error
+    bar of 0.0040 against 0.0014)."""
+    kw = dict(engine="reciprocal", flat=True, batches=2, bin_width_nm=20.0, components=False)
+    small, big = cm.measure(30.0, rays=256, seed=1, **kw), cm.measure(30.0, rays=1024, seed=2, **kw)
+    assert (small.meta["rays"], big.meta["rays"]) == (256, 1024)
+    m = cm.MeasuredSpectrum.merge(small, big)
+    np.testing.assert_allclose(m.values, 0.2 * small.values + 0.8 * big.values, rtol=1e-12)
+    with pytest.raises(ValueError, match="seed must be <= 4294967295, got 4294967296"):
+        cm.measure(30.0, rays=256, seed=2 ** 32, **kw)       # it was folded onto seed 0
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(grid={"thickness": [90.0]}), "unknown sweep parameter 'thickness'"),
     (dict(grid={"incidence_deg": [10.0]}, incidence_deg=20.0), "incidence_deg is both swept and fixed"),

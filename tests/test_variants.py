@@ -92,3 +92,15 @@ def test_one_owner_picks_the_variant_that_models_the_polarization():
     for engine in ("forward", "reciprocal"):
         with pytest.raises(ValueError, match="polarization must be one of 'stokes', 'average', got 'linear'"):
             cm.measure(15.0, engine=engine, polarization="linear", flat=True, rays=64, batches=2)
+
+
+def test_a_cuda_variant_without_cuda_is_one_line():
+    """Without an NVIDIA GPU a cuda_* variant is refused before Mitsuba is touched, naming the
+    llvm_ sibling (it was an 'internal error: ImportError: jit_init_thread_state()')."""
+    import drjit as dr
+    from calidea_mi.variants import check_variant
+    if dr.has_backend(dr.JitBackend.CUDA):
+        assert check_variant("cuda_ad_rgb") == "cuda_ad_rgb"
+        return
+    with pytest.raises(RuntimeError, match="'cuda_ad_spectral' needs an NVIDIA GPU with CUDA.*'llvm_ad_spectral'"):
+        check_variant("cuda_ad_spectral")

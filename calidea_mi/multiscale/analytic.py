@@ -580,7 +580,8 @@ def analytic_brdf(theta_i_deg, phi_i_deg, setup, components: bool, options: dict
     lobes = {"brdf": (f, f_err)}
     if components:
         lobes.update({f"brdf_{name}": (parts[c], err[c]) for c, name in enumerate(COMPONENTS)})
-    ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share, (f_err * psa).sum(axis=(1, 2)))
+    ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share, (f_err * psa).sum(axis=(1, 2)),
+                       options)
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=0,
                     rays_per_incidence=0, seed=0, wall_s=round(time.perf_counter() - t0, 3), partial=0)
     return ds

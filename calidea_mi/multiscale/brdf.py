@@ -250,7 +250,7 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     R = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta, engine.per_bin)
     lobes, albedo_stderr = lobes_of_run(run, setup, components)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
-    ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr,
+    ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
                        {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]})
     ds.attrs.update(triangles_per_cell=triangles, rays_per_incidence=int(run.rays), seed=int(seed),
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
@@ -283,11 +283,13 @@ def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
             merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
 
 
-def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, extra=None):
+def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, options: dict,
+                  extra=None):
     """The BRDF file's Dataset of one incidence, whatever measured it: ``lobes`` name -> (mean,
     error) arrays (n_wl, n_t, n_p) (``brdf`` and optionally its components), ``delta`` the
     mirror lobe's weight (n_wl), ``albedo = delta + sum(brdf x projected solid angle)`` with
-    ``albedo_stderr``; ``extra`` per-wavelength variables (n_wl) of the method."""
+    ``albedo_stderr``; ``options`` the engine options it was measured with; ``extra``
+    per-wavelength variables (n_wl) of the method."""
     import xarray as xr
     dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     dims3 = dims5[:3]
@@ -304,7 +306,7 @@ def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albed
         data[name] = (dims3, np.asarray(values)[None, None])
     data["flat_share"] = ((), float(share))
     ds = xr.Dataset(data, coords=file_coords(setup, [theta], [phi]))
-    ds.attrs.update(file_attrs(setup))
+    ds.attrs.update(file_attrs(setup, options))
     return ds
 
 
@@ -318,7 +320,11 @@ def file_coords(setup: BrdfSetup, theta_i_deg, phi_i_deg) -> dict:
     return {k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()}
 
 
-def file_attrs(setup: BrdfSetup) -> dict:
+def file_attrs(setup: BrdfSetup, options: dict) -> dict:
+    """The BRDF file's attributes: what it was measured from, how, with which engine options
+    (``engine_options``, JSON: ``transmission=False`` drops the substrate's light from the lobe,
+    and a file must say so)."""
+    import json
     from .. import __version__
     s = setup.surface
     flat = setup.flat
@@ -328,5 +334,6 @@ def file_attrs(setup: BrdfSetup) -> dict:
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
             "error": ERRORS[setup.method],
+            "engine_options": json.dumps(dict(options), sort_keys=True, default=str),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -165,7 +165,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     R_bins = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta_i_deg)
     closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
-                       np.hypot(closed_err, mc_albedo_stderr))
+                       np.hypot(closed_err, mc_albedo_stderr), options)
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
                     rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed),
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))

@@ -249,7 +249,7 @@ def _template(definition: dict, setup: BrdfSetup):
     data.update({k: (DIMS[:2], np.zeros(n, dtype=t)) for k, t in POINT_SCALARS.items()})
     data["seed"] = (DIMS[:2], np.zeros(n, dtype=np.int64))
     data["done"] = (DIMS[:2], np.zeros(n, dtype=bool))
-    attrs = {**file_attrs(setup), "sweep_id": definition["id"],
+    attrs = {**file_attrs(setup, definition["settings"]["options"]), "sweep_id": definition["id"],
              "sweep_definition": json.dumps(definition["public"], sort_keys=True)}
     return xr.Dataset(data, coords=coords, attrs=attrs)
 

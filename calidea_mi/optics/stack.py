@@ -249,14 +249,22 @@ class Stack:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if backend == "numpy" and precision != "double":
+            raise ValueError("backend='numpy' computes in double precision only; "
+                             "use backend='drjit' for precision='single'")
+        try:
+            empty = np.broadcast_shapes(wl.shape, ang.shape)
+        except ValueError:
+            raise ValueError(f"wavelength_nm (shape {wl.shape}) and angle_deg (shape {ang.shape}) must broadcast "
+                             f"to one shape") from None
+        if 0 in empty:             # nothing to compute (a width-0 Dr.Jit kernel aborts the process)
+            return Response(*(np.zeros(empty, dtype=complex if f[0] in "rt" else float)
+                              for f in Response.__dataclass_fields__))
         if backend == "drjit":
             from .drjit_backend import evaluate_numpy
             out = evaluate_numpy(self, wl, ang, double=(precision == "double"), what=what)
             zeros = np.zeros(np.broadcast_shapes(wl.shape, ang.shape))
             return Response(*(out.get(f, zeros) for f in Response.__dataclass_fields__))
-        if precision != "double":
-            raise ValueError("backend='numpy' computes in double precision only; "
-                             "use backend='drjit' for precision='single'")
         shape = np.broadcast_shapes(wl.shape, ang.shape)
         n0 = self.incident_index(wl)
         if self.incident.is_constant():

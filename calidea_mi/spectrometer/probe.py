@@ -136,19 +136,25 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
 def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins, spp, batches, seed,
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
+    from ..validate import whole_number
+    from .reciprocal import MAX_SEED, batch_seed
     if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
         raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
+    seed = whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins
+    x_mesh, y_mesh = _aim_on_mesh(sample, x_um, y_um)
     if z_um is None:
-        z_um = _surface_height(sample, x_um, y_um)
-    origin, direction = probe_ray(x_um, y_um, z_um, incidence_deg, azimuth_deg)
+        z_um = _surface_height(sample, x_mesh, y_mesh)
+    origin, direction = probe_ray(x_mesh, y_mesh, z_um, incidence_deg, azimuth_deg)
     shapes = _sample_shapes(mi, sample, stack)
     t0 = time.perf_counter()
 
     def run(depth):
         scene = mi.load_dict(probe_scene(mi, shapes, origin, direction, bins, spp, depth))
-        return np.array([np.asarray(mi.render(scene, spp=int(spp), seed=seed * 1000003 + b * 7919),
+        if depth == max_depth:
+            _check_the_ray_hits(mi, scene, origin, direction, (x_um, y_um, z_um))
+        return np.array([np.asarray(mi.render(scene, spp=int(spp), seed=batch_seed(seed, b)),
                                     dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
                          for b in range(int(batches))])
 
@@ -162,9 +168,39 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
     flat = None if isinstance(sample, dict) else bins.average(lambda wl: stack.reflectance(wl, incidence_deg))
     meta = {"engine": "probe", "variant": variant, "sample": "custom" if isinstance(sample, dict) else sample,
             "x_um": float(x_um), "y_um": float(y_um), "z_um": float(z_um),
-            "incidence_deg": float(incidence_deg), "azimuth_deg": float(azimuth_deg), "spp": int(spp),
+            "incidence_deg": float(incidence_deg), "azimuth_deg": float(azimuth_deg),
+            "rays": int(spp) * int(batches), "spp": int(spp),
             "batches": int(batches), "seed": seed, "wall_s": round(time.perf_counter() - t0, 3)}
     return MeasuredSpectrum(bins.centers_nm, values, stderr, flat, comps, meta)
+
+
+#: how far from the origin the probe may aim [um] (float64 keeps the point to 1e-7 um there)
+MAX_AIM_UM = 1e9
+
+
+def _aim_on_mesh(sample, x_um, y_um) -> tuple:
+    """The point of a named sample's mesh equivalent to (x, y): the lattice's translate in the
+    shipped 5 x 5 patch's central cell (the paper's lattice is periodic: a point three cells out
+    is the same point; aimed as given, the ray missed the patch and saw the sky, a value of 1),
+    the origin on the flat sample; a custom sample's point as given."""
+    from ..validate import finite_number
+    x = finite_number("x_um", x_um, -MAX_AIM_UM, MAX_AIM_UM)
+    y = finite_number("y_um", y_um, -MAX_AIM_UM, MAX_AIM_UM)
+    if sample == "flat":
+        return 0.0, 0.0
+    if sample == "dimples":
+        from ..geometry import DimpleLattice
+        (xw, yw), _ = DimpleLattice.paper().periodic_cell().wrap(np.array([x, y]))
+        return float(xw), float(yw)
+    return x, y
+
+
+def _check_the_ray_hits(mi, scene, origin, direction, aim):
+    """Refuse a probe ray that misses every shape of the sample (it would report the sky)."""
+    ray = mi.Ray3f(mi.Point3f(*map(float, origin)), mi.Vector3f(*map(float, direction)))
+    if not bool(np.asarray(scene.ray_intersect_preliminary(ray).is_valid())[0]):
+        raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {tuple(float(v) for v in aim)} misses the "
+                         f"sample's shapes (it would measure the sky): aim at a point of the sample")
 
 
 def _surface_height(sample, x_um, y_um) -> float:

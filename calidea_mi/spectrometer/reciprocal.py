@@ -55,6 +55,17 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     return scene
 
 
+#: the largest seed of the Mitsuba-based measurements (Mitsuba's render seed is 32 bits)
+MAX_SEED = 2 ** 32 - 1
+
+
+def batch_seed(seed: int, batch: int) -> int:
+    """Mitsuba's render seed of batch ``batch`` of a run seeded ``seed`` (0 <= seed <= MAX_SEED):
+    within 32 bits, and distinct for distinct seeds at the same batch (1000003 is odd, so
+    invertible modulo 2^32)."""
+    return (int(seed) * 1000003 + int(batch) * 7919) % 2 ** 32
+
+
 def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, spp: int = 2 ** 16,
                         batches: int = 8, variant: str = "llvm_ad_spectral", seed: int = 0,
                         max_depth: int = 16, sampler: str = "independent",
@@ -76,7 +87,7 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     from ..validate import boolean, whole_number
     from ..variants import use_variant
     check_spectral_variant(variant)
-    seed = whole_number("seed", seed, 0)
+    seed = whole_number("seed", seed, 0, MAX_SEED)
     components = boolean("components", components)
     if batches < 1 or spp < 1:
         raise ValueError(f"spp and batches must be >= 1, got spp={spp}, batches={batches}")
@@ -85,9 +96,8 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     with use_variant(variant) as mi:
         def run(depth):
             scene = mi.load_dict(reciprocal_scene(mi, sample, source, detector, depth, sampler))
-            # the same seeds at every depth: a depth-limited pass traces the same path prefixes;
-            # Mitsuba's seed is 32 bits (unchanged below 2^32, distinct for seeds < 2^32)
-            return np.array([np.asarray(mi.render(scene, spp=spp, seed=(seed * 1000003 + b * 7919) % 2 ** 32),
+            # the same seeds at every depth: a depth-limited pass traces the same path prefixes
+            return np.array([np.asarray(mi.render(scene, spp=spp, seed=batch_seed(seed, b)),
                                         dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
                              for b in range(batches)])
 
@@ -97,7 +107,8 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     flat_values = None
     if flat is not None:
         flat_values = bins.average(lambda wl: flat.reflectance(wl, source.incidence_deg))
-    meta = {"engine": "reciprocal", "variant": variant, "spp": spp, "batches": batches, "seed": seed,
+    meta = {"engine": "reciprocal", "variant": variant, "rays": spp * batches, "spp": spp, "batches": batches,
+            "seed": seed,
             "sampler": sampler, "incidence_deg": source.incidence_deg,
             "wall_s": round(time.perf_counter() - t0, 3)}
     return MeasuredSpectrum(bins.centers_nm, values, stderr, flat_values, comps, meta, comp_err)

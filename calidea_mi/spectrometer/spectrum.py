@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -163,7 +164,10 @@ class MeasuredSpectrum:
         each run's rays, with ``stderr = sqrt(sum_i (n_i / N)^2 stderr_i^2)`` (independent runs).
 
         k runs of N rays give the same estimate, statistically, as one run of kN rays. The runs
-        must share the wavelength grid and the flat reference; ``meta['seeds']`` lists the seeds.
+        must share the wavelength grid, the flat reference and every ``meta`` entry that
+        defines the measurement (all but :data:`RUN_META`: engine, polarization, sample, ...),
+        must each say how many rays they traced, and must not share a seed (merged runs
+        included: ``meta['seeds']`` lists them), so that none is counted twice.
         """
         if len(spectra) == 1 and not isinstance(spectra[0], MeasuredSpectrum):
             spectra = tuple(spectra[0])
@@ -176,9 +180,14 @@ class MeasuredSpectrum:
             if (s.flat is None) != (first.flat is None) or (
                     s.flat is not None and not np.allclose(s.flat, first.flat, rtol=1e-9, atol=1e-12)):
                 raise ValueError("merge: the spectra have different flat references (not the same point)")
-        seeds = [s.meta.get("seed") for s in spectra]
+            _check_same_point(first.meta, s.meta)
+        seeds = [seed for s in spectra for seed in _run_seeds(s.meta)]
         if len(spectra) > 1 and None not in seeds and len(set(map(str, seeds))) < len(seeds):
-            raise ValueError(f"merge: runs with the same seed are not independent, got seeds {seeds}")
+            raise ValueError(f"merge: runs with the same seed are not independent (a run merged twice?), got "
+                             f"seeds {seeds}")
+        if len(spectra) > 1 and not all("rays" in s.meta for s in spectra):
+            raise ValueError("merge: every run must record its rays (meta 'rays') to be weighted by them, got "
+                             f"{[s.meta.get('rays') for s in spectra]}")
         rays = np.array([float(s.meta.get("rays", 1)) for s in spectra])
         w = rays / rays.sum()
 
@@ -201,6 +210,39 @@ class MeasuredSpectrum:
                     partial=any(s.partial for s in spectra))
         meta.pop("seed", None)
         return cls(first.wavelength_nm, values, stderr, first.flat, comps, meta, comp_err)
+
+
+#: ``meta`` entries that describe one run rather than the point measured (a merge sums or lists
+#: them); so do the ledger's counts (``n_*``) and fluxes (``*_flux``)
+RUN_META = frozenset({"rays", "batches", "spp", "seed", "seeds", "merged", "partial", "wall_s", "setup_s"})
+
+
+def _is_run_meta(key: str) -> bool:
+    return key in RUN_META or key.startswith("n_") or key.endswith("_flux")
+
+
+def _check_same_point(a: dict, b: dict) -> None:
+    """Refuse to merge runs whose meta says they measured different things (a mesh, the
+    polarization model, the engine: a flat reference alone does not depend on them)."""
+    for key in sorted((set(a) | set(b)) - {k for k in set(a) | set(b) if _is_run_meta(k)}):
+        if key not in a or key not in b or not _same_value(a[key], b[key]):
+            raise ValueError(f"merge: the runs measured different points: {key}={a.get(key)!r} against "
+                             f"{b.get(key)!r}")
+
+
+def _same_value(x, y) -> bool:
+    """Meta values alike: numbers by value (15 and 15.0; a CSV round trip to 1e-9), else as text."""
+    if isinstance(x, numbers.Real) and isinstance(y, numbers.Real) and not isinstance(x, bool) \
+            and not isinstance(y, bool):
+        return math.isclose(float(x), float(y), rel_tol=1e-9, abs_tol=0.0) or float(x) == float(y)
+    return str(x) == str(y)
+
+
+def _run_seeds(meta: dict) -> list:
+    """The seeds of the runs in one spectrum (``seeds`` of a merge, else its ``seed``)."""
+    if "seeds" in meta:
+        return str(meta["seeds"]).split()
+    return [meta.get("seed")]
 
 
 def _meta_value(text: str):
