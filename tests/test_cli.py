@@ -253,6 +253,15 @@ BAD = [  # (argv, words the one-line error must contain)
     (["spectrum", "--out", ""], ["--out", "file path"]),
     (["spectrum", "--out", "{dir}/s.png"], ["--out", ".csv"]),
     (["spectrum", "--incidence", "15", "--incidence-range", "0", "30", "10"], ["not allowed with"]),
+    # both wrote s_15deg.csv, the second replacing the first, and exited 0
+    (["spectrum", "--incidence", "15", "15", "--out", "{dir}/s.csv"], ["--incidence repeats 15"]),
+    (["spectrum", "--incidence", "15", "15.000001", "--out", "{dir}/s.csv"],
+     ["--incidence 15 and 15.000001 both give the file name 's_15deg.csv'"]),
+    # the CSV had the columns R_15deg, R_30deg: one angle silently lost
+    (["stack", "--incidence", "15", "15.00001", "30", "--wavelengths", "500", "--csv", "{dir}/b.csv"],
+     ["--incidence 15 and 15.00001 both give the CSV column 'R_15deg'"]),
+    (["stack", "--incidence-range", "15", "15.0000002", "1e-7", "--wavelengths", "500", "--csv", "{dir}/b.csv"],
+     ["--incidence-range 15 and 15.0000001 both give the CSV column 'R_15deg'"]),
     (["iridescence", "--incidence", "95"], ["--incidence", "[0, 90)"]),
     (["stack", "--wavelengths", "500", "520", "1e-9"], ["--wavelengths", "--wavelength-range"]),
     (["stack", "--wavelength-range", "500", "520", "1e-9"], ["--wavelength-range", "149 GiB"]),

@@ -107,8 +107,17 @@ def add_incidence(p, default: list, range_default: list | None = None, what: str
     p.set_defaults(_incidence_default=default, _incidence_range_default=range_default)
 
 
+def incidence_flag(args) -> str:
+    """The flag that gave the angles: ``--incidence-range`` if it (or its default) did."""
+    if args.incidence is None and (args.incidence_range is not None
+                                   or args._incidence_range_default is not None):
+        return "--incidence-range"
+    return "--incidence"
+
+
 def incidence_angles(args) -> np.ndarray:
-    """The angles [deg] of ``--incidence`` or ``--incidence-range``, each in [0, 90)."""
+    """The angles [deg] of ``--incidence`` or ``--incidence-range``, each in [0, 90), none
+    given twice."""
     if args.incidence is not None:
         flag, angles = "--incidence", [number("--incidence", a) for a in args.incidence]
     elif args.incidence_range is not None:
@@ -121,7 +130,22 @@ def incidence_angles(args) -> np.ndarray:
     bad = angles[(angles < 0) | (angles >= 90)]
     if bad.size:
         raise ValueError(f"{flag} angles must be in [0, 90) deg, got {bad[0]:g}")
+    distinct_angles(flag, angles)
     return angles
+
+
+def distinct_angles(flag: str, angles, label=float, what: str = "") -> None:
+    """Refuse an angle given twice, and two angles with the same ``label(angle)`` (the file or
+    column ``what`` named with ``{angle:g}``): one output would silently replace the other."""
+    seen: dict = {}
+    for a in map(float, angles):
+        key = label(a)
+        if key in seen and seen[key] == a:
+            raise ValueError(f"{flag} repeats {a:g}: give each angle once")
+        if key in seen:
+            raise ValueError(f"{flag} {seen[key]:.10g} and {a:.10g} both give the {what} {key!r}: "
+                             f"give angles that differ in their first 6 significant digits")
+        seen[key] = a
 
 
 def add_wavelengths(p, range_default: list) -> None:

@@ -74,18 +74,21 @@ def settings_from_args(args) -> Settings:
                     stack=load_stack(args.stack) if args.stack else None)
 
 
-def outputs(out, angles_deg, plot: bool = True) -> list[tuple[float, Path, Path | None]]:
-    """(angle, CSV, PNG or None) of each angle; refused (naming --out) if they collide or cannot
-    be written. One angle writes ``out`` itself, several ``out`` with ``_<angle>deg``."""
+def outputs(out, angles_deg, plot: bool = True, flag: str = "--incidence") -> list[tuple[float, Path, Path | None]]:
+    """(angle, CSV, PNG or None) of each angle; refused (naming --out, or ``flag`` for angles
+    whose file names collide) if they collide or cannot be written. One angle writes ``out``
+    itself, several ``out`` with ``_<angle>deg``."""
     from .. import files
 
     csv, _ = _common.csv_with_plot("--out", out)
+    if len(angles_deg) > 1:
+        _common.distinct_angles(flag, angles_deg, lambda a: _common.per_angle(csv, a).name, "file name")
     plan, check = [], {}
     for a in angles_deg:
         path = csv if len(angles_deg) == 1 else _common.per_angle(csv, a)
         png = path.with_suffix(".png") if plot else None
         plan.append((float(a), path, png))
-        check[f"--out ({a:g} deg)" if len(angles_deg) > 1 else "--out"] = path
+        check[f"--out ({path.name})" if len(angles_deg) > 1 else "--out"] = path
         check[f"the plot of {path.name}"] = png
         check[f"the partial file of {path.name}"] = partial_path(path)
     files.check_outputs(check)
@@ -152,7 +155,7 @@ def run(args) -> int:
     """Run ``calidea spectrum`` on the parsed ``args``; returns the exit status."""
     angles = _common.incidence_angles(args)
     settings = settings_from_args(args)
-    plan = outputs(args.out, angles, plot=not args.no_plot)
+    plan = outputs(args.out, angles, plot=not args.no_plot, flag=_common.incidence_flag(args))
     meta = _common.settings_meta(args)
     partial = False
     for angle, csv, png in plan:

@@ -91,14 +91,19 @@ def print_table(stack, wavelengths_nm, angles_deg, polarization: str = "unpolari
     return R, peaks
 
 
+def column_name(angle_deg: float) -> str:
+    """The CSV column of an angle: ``R_22p5deg`` (a name pandas and genfromtxt keep as it is)."""
+    return f"R_{angle_deg:g}deg".replace(".", "p").replace("-", "m")
+
+
 def write_csv(path, wavelengths_nm, angles_deg, R, peaks_nm, meta: dict | None = None):
-    """The table as CSV through :func:`calidea_mi.files.write_table_csv`, the peaks in its header."""
+    """The table as CSV through :func:`calidea_mi.files.write_table_csv`, the peaks in its header
+    (one column per angle: :func:`run` refuses angles whose columns collide)."""
     from .. import files
     columns = {"wavelength_nm": wavelengths_nm}
-    # R_22p5deg: names pandas and genfromtxt keep as they are
-    columns.update({f"R_{a:g}deg".replace(".", "p").replace("-", "m"): R[:, i] for i, a in enumerate(angles_deg)})
+    columns.update({column_name(a): R[:, i] for i, a in enumerate(angles_deg)})
     meta = dict(meta or {})
-    meta.update({f"peak_nm_{a:g}deg".replace(".", "p"): f"{p:.3f}" for a, p in zip(angles_deg, peaks_nm)})
+    meta.update({"peak_nm_" + column_name(a)[2:]: f"{p:.3f}" for a, p in zip(angles_deg, peaks_nm)})
     return files.write_table_csv(path, columns, meta=meta, name="--csv")
 
 
@@ -114,6 +119,7 @@ def run(args) -> int:
         print_table(stack, wl, angles, args.polarization)
         return 0
     _common.with_suffix("--csv", args.csv, (".csv",))
+    _common.distinct_angles(_common.incidence_flag(args), angles, column_name, "CSV column")
     files.check_outputs({"--csv": args.csv})
     with files.output_lock(args.csv, "--csv"):
         R, peaks = print_table(stack, wl, angles, args.polarization)
