@@ -295,6 +295,10 @@ BAD = [  # (argv, words the one-line error must contain)
     (["sweep", "--incidence", "0", "--set", "radius_um=-1", "--out", "{dir}/s.zarr"],
      ["--set 'radius_um=-1': radius_um must be > 0, got -1"]),
     (["plot", "{dir}/missing.zarr"], ["store '{dir}/missing.zarr' does not exist"]),  # said "not a sweep store"
+    # PNG bytes were written under these names (replacing e.g. a BRDF file)
+    (["plot", "{store}", "--out", "{dir}/brdf.nc"], ["--out must end in .png", "brdf.nc"]),
+    (["plot", "{store}", "--out", "{dir}/x.pdf"], ["--out must end in .png", "x.pdf"]),
+    (["plot", "{store}", "--out", "{dir}/noext"], ["--out must end in .png", "noext"]),
     # said "start value of period_nm = 0 is outside its bounds"
     (["fit", "{csv}", "--stack", "{empty_stack}", "--out", "{dir}/f.json"], ["--stack", "no layers to fit"]),
     (["fit", "{csv}", "--starts", "1e9", "--out", "{dir}/f.json"], ["--starts must be <= 100"]),
@@ -322,10 +326,11 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
     for name, row in (("m.csv", "410,0.2"), ("nan.csv", "410,nan"), ("text.csv", "405,0.1\n410,x")):
         (tmp_path / name).write_text(rows.format(row))
     (tmp_path / "empty.json").write_text('{"incident": 1.0, "substrate": 1.56, "layers": []}')
+    (tmp_path / "st.zarr").mkdir()  # a store's name: the checks of --out come before it is read
     subs = {"{dir}": str(tmp_path), "{file}": str(tmp_path / "afile"),
             "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
-            "{empty_stack}": str(tmp_path / "empty.json")}
+            "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr")}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]

@@ -366,6 +366,11 @@ def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     assert "fix it with --sel layer_thickness_nm=85.0" in capsys.readouterr().err
     assert main(["plot", str(path), "--out", str(png), "--sel", "layer_thickness_nm=95"]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = tmp_path / "brdf.nc"                     # PNG bytes replaced a BRDF file of that name
+    table.write_bytes(b"CDF\x01 a BRDF table")
+    assert main(["plot", str(path), "--out", str(table), "--sel", "layer_thickness_nm=95"]) == 2
+    assert f"--out must end in .png (the map is a PNG image), got {str(table)!r}" in capsys.readouterr().err
+    assert table.read_bytes() == b"CDF\x01 a BRDF table"
     assert main(["plot", str(tmp_path / "nothing.zarr")]) == 2
     assert f"store {str(tmp_path / 'nothing.zarr')!r} does not exist" in capsys.readouterr().err
 

@@ -21,9 +21,11 @@ def run(args) -> int:
     from ..files import atomic_path, check_outputs
     from ..studies import open_sweep
     from ..studies.maps import angle_wavelength_map, select_map
+    from . import _common
     from .sweep import _value
     if not Path(args.store).exists():
         raise ValueError(f"store {args.store!r} does not exist (give the folder calidea sweep wrote)")
+    _common.with_suffix("--out", args.out, (".png",), " (the map is a PNG image)")
     out = Path(args.out) if args.out else Path(args.store.rstrip("/")).with_suffix(".png")
     check_outputs({"--out": out})
     selection = {}
