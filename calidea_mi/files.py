@@ -33,7 +33,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 __all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "check_output_folder", "output_folder", "output_lock", "write_table_csv",
-           "read_table_csv", "OutputError"]
+           "read_table_csv", "same_file", "OutputError"]
 
 
 class OutputError(ValueError):
@@ -51,12 +51,13 @@ def _destination(path: Any, name: str) -> Path:
     return Path(path)
 
 
-def check_outputs(outputs: Mapping[str, Any]) -> dict[str, Path]:
+def check_outputs(outputs: Mapping[str, Any], inputs: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Check output paths before any work: ``{flag or parameter name: path or None}``.
 
     Refuses an empty path, a directory, a parent that is a file or cannot be created or
-    written, and two names that point at the same file. Returns ``{name: Path}`` for the
-    given (non-None) paths. Parent folders are created.
+    written, two names that point at the same file, and an output that is one of the
+    ``inputs`` (``{flag: path, a list of paths, or None}``: the files the command reads).
+    Returns ``{name: Path}`` for the given (non-None) paths. Parent folders are created.
     """
     seen: dict[Path, str] = {}
     out = {}
@@ -79,7 +80,31 @@ def check_outputs(outputs: Mapping[str, Any]) -> dict[str, Path]:
                               f"overwrite each other")
         seen[key] = name
         out[name] = p
+    _not_an_input(out, inputs or {})
     return out
+
+
+def _not_an_input(outputs: Mapping[str, Path], inputs: Mapping[str, Any]) -> None:
+    """Refuse an output that is one of ``inputs`` (the same path, or the same file through a
+    link): it would be replaced by what was computed from it."""
+    for in_name, paths in inputs.items():
+        for given in paths if isinstance(paths, (list, tuple)) else [paths]:
+            if given is None or str(given).strip() == "":
+                continue
+            for name, p in outputs.items():
+                if same_file(p, Path(given)):
+                    raise OutputError(f"{name} {str(p)!r} is the input {in_name} {str(given)!r}; an output "
+                                      f"never replaces an input: choose another name")
+
+
+def same_file(a: Any, b: Any) -> bool:
+    """Whether two paths name one file: the same file (:func:`os.path.samefile`) if both
+    exist, else the same resolved path."""
+    a, b = Path(a), Path(b)
+    with contextlib.suppress(OSError):
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
 
 
 def check_output_folder(path: Any, name: str = "path") -> Path:

@@ -303,6 +303,14 @@ BAD = [  # (argv, words the one-line error must contain)
     (["fit", "{csv}", "--stack", "{empty_stack}", "--out", "{dir}/f.json"], ["--stack", "no layers to fit"]),
     (["fit", "{csv}", "--starts", "1e9", "--out", "{dir}/f.json"], ["--starts must be <= 100"]),
     (["fit", "{csv}", "--periods", ",", "--out", "{dir}/f.json"], ["--periods ','"]),
+    # the fit report replaced the --stack file it started from (outputs were checked only
+    # against each other)
+    (["fit", "{csv}", "--stack", "{stack}", "--out", "{stack}"],
+     ["--out '{stack}' is the input --stack '{stack}'", "never replaces an input"]),
+    (["fit", "{csv}", "--stack", "{dir}/m.png", "--out", "{dir}/m.json"],   # the plot beside it: m.png
+     ["--out (plot) '{dir}/m.png' is the input --stack '{dir}/m.png'"]),
+    (["spectrum", "--stack", "{dir}/s.png", "--out", "{dir}/s.csv"], ["the plot of s.csv", "is the input --stack"]),
+    (["stack", "--stack", "{dir}/R.csv", "--csv", "{dir}/R.csv"], ["--csv '{dir}/R.csv' is the input --stack"]),
     # said "measurement: wavelength_nm must be positive and increasing, values finite"
     (["fit", "{nan_csv}", "--out", "{dir}/f.json"], ["nan.csv: reflectance at line 4 is nan"]),
     # said "could not convert string to float: 'x'"
@@ -326,11 +334,15 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
     for name, row in (("m.csv", "410,0.2"), ("nan.csv", "410,nan"), ("text.csv", "405,0.1\n410,x")):
         (tmp_path / name).write_text(rows.format(row))
     (tmp_path / "empty.json").write_text('{"incident": 1.0, "substrate": 1.56, "layers": []}')
+    for name in ("stack.json", "m.png", "s.png", "R.csv"):  # stack files, whatever their names
+        (tmp_path / name).write_text('{"incident": 1.0, "substrate": 1.56, "layers": [{"index": 1.5, '
+                                     '"thickness_nm": 100}]}')
     (tmp_path / "st.zarr").mkdir()  # a store's name: the checks of --out come before it is read
     subs = {"{dir}": str(tmp_path), "{file}": str(tmp_path / "afile"),
             "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
-            "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr")}
+            "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr"),
+            "{stack}": str(tmp_path / "stack.json")}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]

@@ -202,6 +202,21 @@ def test_check_outputs_accepts_and_creates_folders(tmp_path):
     assert list((tmp_path / "new").iterdir()) == []  # the probe file is gone
 
 
+def test_check_outputs_refuses_an_input(tmp_path):
+    """An output that is one of the command's inputs (the same path, another spelling of it, or
+    a link to it) is refused naming both flags; the input is left as it was."""
+    (tmp_path / "in.json").write_text("{}")
+    (tmp_path / "link.json").symlink_to(tmp_path / "in.json")
+    for given in (tmp_path / "in.json", str(tmp_path / "sub" / ".." / "in.json"), tmp_path / "link.json"):
+        with pytest.raises(OutputError, match=r"^--out '.*in.json' is the input --stack '.*json'; an output "
+                                              r"never replaces an input"):
+            check_outputs({"--out": tmp_path / "in.json"}, inputs={"--stack": given, "--other": None})
+    with pytest.raises(OutputError, match="--out .* is the input FILE.csv .*b.csv"):
+        check_outputs({"--out": tmp_path / "b.csv"}, inputs={"FILE.csv": [tmp_path / "a.csv", tmp_path / "b.csv"]})
+    assert check_outputs({"--out": tmp_path / "out.json"}, inputs={"--stack": tmp_path / "in.json"})
+    assert (tmp_path / "in.json").read_text() == "{}"
+
+
 # --------------------------------------------------------------------------------------------
 # locks
 # --------------------------------------------------------------------------------------------

@@ -31,11 +31,14 @@ def add_arguments(p) -> None:
     p.add_argument("--no-plot", action="store_true")
 
 
-def _outputs(out):
+def _outputs(args):
+    """The report and its plot, checked before any work: never a measured file nor --stack."""
     from .. import files
+    out = args.out
     if out is None or str(out).strip() == "" or Path(out).suffix.lower() != ".json":
         raise ValueError(f"--out must end in .json (a PNG plot is written beside it), got {out!r}")
-    return files.check_outputs({"--out": out, "--out (plot)": Path(out).with_suffix(".png")})
+    return files.check_outputs({"--out": out, "--out (plot)": Path(out).with_suffix(".png")},
+                               inputs={"FILE.csv": list(args.measured), "--stack": args.stack})
 
 
 def _options(args) -> dict:
@@ -67,7 +70,7 @@ def run(args) -> int:
     """Run ``calidea fit`` on the parsed ``args``; returns the exit status."""
     from ..fitting import fit
     from ..fitting.measurement import as_measurements
-    paths = _outputs(args.out)
+    paths = _outputs(args)
     opts = _options(args)
     for f in args.measured:
         if not Path(f).is_file():

@@ -27,7 +27,7 @@ def run(args) -> int:
         raise ValueError(f"store {args.store!r} does not exist (give the folder calidea sweep wrote)")
     _common.with_suffix("--out", args.out, (".png",), " (the map is a PNG image)")
     out = Path(args.out) if args.out else Path(args.store.rstrip("/")).with_suffix(".png")
-    check_outputs({"--out": out})
+    check_outputs({"--out": out}, inputs={"store": args.store})
     selection = {}
     for text in args.sel:
         key, eq, value = text.partition("=")

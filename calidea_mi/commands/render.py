@@ -125,7 +125,7 @@ def run(args) -> int:
     _common.with_suffix("--png", args.png, (".png",))
     exposure = _common.number("--exposure", args.exposure, -MAX_EXPOSURE_STOPS, MAX_EXPOSURE_STOPS)
     outputs = files.check_outputs({"--out": args.out, "--spectral-exr": args.spectral_exr,
-                                   "--png": args.png})
+                                   "--png": args.png}, inputs={"the scene": args.scene})
     defaults = scene_defaults(args.scene)
     params = check_params(parse_params(args.param), defaults)
     spp = None if args.spp is None else _common.count("--spp", args.spp, 1, MAX_SPP)

@@ -74,10 +74,11 @@ def settings_from_args(args) -> Settings:
                     stack=load_stack(args.stack) if args.stack else None)
 
 
-def outputs(out, angles_deg, plot: bool = True, flag: str = "--incidence") -> list[tuple[float, Path, Path | None]]:
+def outputs(out, angles_deg, plot: bool = True, flag: str = "--incidence",
+            inputs: dict | None = None) -> list[tuple[float, Path, Path | None]]:
     """(angle, CSV, PNG or None) of each angle; refused (naming --out, or ``flag`` for angles
-    whose file names collide) if they collide or cannot be written. One angle writes ``out``
-    itself, several ``out`` with ``_<angle>deg``."""
+    whose file names collide) if they collide, are one of ``inputs`` (``{flag: path}``) or
+    cannot be written. One angle writes ``out`` itself, several ``out`` with ``_<angle>deg``."""
     from .. import files
 
     csv, _ = _common.csv_with_plot("--out", out)
@@ -91,7 +92,7 @@ def outputs(out, angles_deg, plot: bool = True, flag: str = "--incidence") -> li
         check[f"--out ({path.name})" if len(angles_deg) > 1 else "--out"] = path
         check[f"the plot of {path.name}"] = png
         check[f"the partial file of {path.name}"] = partial_path(path)
-    files.check_outputs(check)
+    files.check_outputs(check, inputs)
     return plan
 
 
@@ -155,7 +156,8 @@ def run(args) -> int:
     """Run ``calidea spectrum`` on the parsed ``args``; returns the exit status."""
     angles = _common.incidence_angles(args)
     settings = settings_from_args(args)
-    plan = outputs(args.out, angles, plot=not args.no_plot, flag=_common.incidence_flag(args))
+    plan = outputs(args.out, angles, plot=not args.no_plot, flag=_common.incidence_flag(args),
+                   inputs={"--stack": args.stack})
     meta = _common.settings_meta(args)
     partial = False
     for angle, csv, png in plan:

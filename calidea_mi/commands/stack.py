@@ -120,7 +120,7 @@ def run(args) -> int:
         return 0
     _common.with_suffix("--csv", args.csv, (".csv",))
     _common.distinct_angles(_common.incidence_flag(args), angles, column_name, "CSV column")
-    files.check_outputs({"--csv": args.csv})
+    files.check_outputs({"--csv": args.csv}, inputs={"--stack": args.stack})
     with files.output_lock(args.csv, "--csv"):
         R, peaks = print_table(stack, wl, angles, args.polarization)
         write_csv(args.csv, wl, angles, R, peaks, meta=_common.settings_meta(args))
