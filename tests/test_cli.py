@@ -311,6 +311,10 @@ BAD = [  # (argv, words the one-line error must contain)
      ["--out (plot) '{dir}/m.png' is the input --stack '{dir}/m.png'"]),
     (["spectrum", "--stack", "{dir}/s.png", "--out", "{dir}/s.csv"], ["the plot of s.csv", "is the input --stack"]),
     (["stack", "--stack", "{dir}/R.csv", "--csv", "{dir}/R.csv"], ["--csv '{dir}/R.csv' is the input --stack"]),
+    # the same file twice was fitted as two independent measurements (error bars / sqrt(2))
+    (["fit", "{csv}", "{dir}/../{dirname}/m.csv", "--out", "{dir}/f.json"],
+     ["FILE.csv: the file '{dir}/../{dirname}/m.csv' is given twice"]),
+    (["fit", "{csv}", "--periods", "5,6,5", "--out", "{dir}/f.json"], ["--periods repeats 5"]),  # was accepted
     # said "measurement: wavelength_nm must be positive and increasing, values finite"
     (["fit", "{nan_csv}", "--out", "{dir}/f.json"], ["nan.csv: reflectance at line 4 is nan"]),
     # said "could not convert string to float: 'x'"
@@ -342,7 +346,7 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
             "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
             "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr"),
-            "{stack}": str(tmp_path / "stack.json")}
+            "{stack}": str(tmp_path / "stack.json"), "{dirname}": tmp_path.name}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calidea_mi.optics import Stack
-from calidea_mi.fitting import BoundWarning, CorrelationWarning, Measurement, StackParameters, fit
+from calidea_mi.fitting import BoundWarning, CorrelationWarning, Measurement, StackParameters, as_measurements, fit
 from calidea_mi.fitting.ad import response_and_jacobian
 
 WL = np.linspace(420.0, 700.0, 141)
@@ -423,12 +423,29 @@ def test_bad_measurement_arrays_name_the_array_and_index():
         as_measurements({"wavelength_nm": [400, 410], "reflectance": [0.1, 0.2]}, 15.0)   # was KeyError: 'values'
 
 
+def test_a_measurement_given_twice_is_refused(tmp_path, monkeypatch):
+    """The same file (however spelled) or object twice was fitted as two independent
+    measurements: error bars 1/sqrt(2) too small."""
+    import calidea_mi.fitting.solve as solve
+    monkeypatch.setattr(solve, "least_squares_fit", _must_not_fit)
+    path = tmp_path / "m.csv"
+    path.write_text("# incidence_deg=15\nwavelength_nm,reflectance\n400,0.1\n410,0.2\n420,0.3\n")
+    again = tmp_path / "sub" / ".." / "m.csv"
+    with pytest.raises(ValueError, match=r"^measurement: the file '.*/sub/\.\./m.csv' is given twice"):
+        fit([str(path), again])
+    m = Measurement(WL, np.full(WL.shape, 0.1), None, 15.0)
+    with pytest.raises(ValueError, match=r"^measurement: item 1 \(the same object as an earlier one\) is given twice"):
+        fit([m, m])
+    assert len(as_measurements([str(path), m])) == 2
+
+
 @pytest.mark.parametrize("kwargs, error, message", [
     (dict(model="dimpled", rays=1e15), ValueError, r"rays 1e\+15 is too many for one run: at most 2\*\*36"),
     (dict(starts=10 ** 9), ValueError, r"starts must be <= 100, got 1e\+09"),   # the CLI's --starts limit
     (dict(free=42), TypeError, r"^free must be a parameter name.*got 42$"),
     (dict(free=["period_nm", 3]), TypeError, r"^free must be .*got \('period_nm', 3\)$"),
     (dict(periods=[0]), ValueError, r"periods must be >= 1, got 0"),
+    (dict(periods=[5, 6, 5]), ValueError, r"^periods repeats 5: give each number of periods once"),  # was accepted
     (dict(stack=Stack([], 1.0, 1.56)), ValueError, r"stack: it has no layers to fit"),
 ])
 def test_fit_refuses_bad_options_before_any_work(kwargs, error, message, monkeypatch):

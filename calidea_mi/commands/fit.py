@@ -76,7 +76,7 @@ def run(args) -> int:
         if not Path(f).is_file():
             raise ValueError(f"FILE.csv {f!r} does not exist")
     try:
-        meas = as_measurements([str(f) for f in args.measured], opts.pop("incidence_deg"))
+        meas = as_measurements([str(f) for f in args.measured], opts.pop("incidence_deg"), name="FILE.csv")
     except ValueError as e:
         raise ValueError(f"{e}" + ("" if "incidence" not in str(e) or "--incidence" in str(e)
                                    else " (--incidence)")) from None
@@ -86,6 +86,8 @@ def run(args) -> int:
         msg = str(e)
         if msg.startswith("free:") or "not in free" in msg or "start value" in msg:
             raise ValueError(f"--free {args.free!r}: {msg}") from None
+        if msg.startswith("periods "):                 # the API's check of the list (repeats)
+            raise ValueError(f"--{msg}") from None
         raise
     with _common.locks({"--out": paths["--out"]}):
         result.save_json(paths["--out"], name="--out")

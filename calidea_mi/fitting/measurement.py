@@ -147,13 +147,15 @@ def _cell(path: Path, lineno: int, column: str, text: str) -> float:
         raise ValueError(f"{path} line {lineno}, column {column}: {text.strip()!r} is not a number") from None
 
 
-def as_measurements(measurement, incidence_deg=None) -> list[Measurement]:
+def as_measurements(measurement, incidence_deg=None, name: str = "measurement") -> list[Measurement]:
     """One or several measurements from Measurement, MeasuredSpectrum, a CSV path, a
-    ``(wavelength, value[, stderr])`` tuple, a dict with those keys, or a list of these."""
+    ``(wavelength, value[, stderr])`` tuple, a dict with those keys, or a list of these; a
+    list that gives one file (or object) twice is refused, naming ``name``."""
     if isinstance(measurement, list):
         incs = incidence_deg if isinstance(incidence_deg, (list, tuple)) else [incidence_deg] * len(measurement)
         if len(incs) != len(measurement):
             raise ValueError(f"incidence_deg: {len(incs)} angles for {len(measurement)} measurements")
+        _given_once(measurement, name)
         return [m for x, inc in zip(measurement, incs) for m in as_measurements(x, inc)]
     if isinstance(measurement, Measurement):
         return [measurement]
@@ -174,6 +176,19 @@ def as_measurements(measurement, incidence_deg=None) -> list[Measurement]:
                             _need_incidence(incidence_deg))]
     raise TypeError(f"measurement must be a Measurement, MeasuredSpectrum, CSV path, (wavelength, value[, stderr]) "
                     f"tuple or a list of them, got {type(measurement).__name__}")
+
+
+def _given_once(items: list, name: str) -> None:
+    """Refuse a file (the same file, however spelled) or an object given twice: counted as two
+    independent measurements, its error bars would shrink by 1/sqrt(2) for nothing."""
+    from ..files import same_file
+    for j, b in enumerate(items):
+        for a in items[:j]:
+            paths = isinstance(a, (str, Path)) and isinstance(b, (str, Path))
+            if (paths and same_file(a, b)) or a is b:
+                shown = f"the file {str(b)!r}" if paths else f"item {j} (the same object as an earlier one)"
+                raise ValueError(f"{name}: {shown} is given twice; each measurement counts once "
+                                 f"(twice would shrink the error bars as if it were new data)")
 
 
 def _need_incidence(inc):

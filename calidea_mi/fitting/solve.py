@@ -240,4 +240,8 @@ def _check_options(free, stack, starts, seed, periods, model_options):
         periods = [whole_number("periods", p, 1, MAX_PERIODS) for p in periods]
         if not periods:
             raise ValueError("periods: give at least one number of periods to scan (or None)")
+        twice = sorted({p for p in periods if periods.count(p) > 1})
+        if twice:
+            raise ValueError(f"periods repeats {', '.join(map(str, twice))}: give each number of periods once, "
+                             f"got {periods}")
     return free, starts, periods
