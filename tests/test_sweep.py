@@ -318,6 +318,11 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
     (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
     (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
+    # accepted, the count recorded in the store and ignored (spectrum and brdf refuse it)
+    (["--incidence", "10", "--preset", "paper", "--triangles", "5000"],
+     "--preset paper fixes the mesh (352 triangles per cell); drop --triangles"),
+    (["--incidence", "10", "--set", "preset=paper", "--set", "triangles_per_cell=5000"],
+     "--set preset paper fixes the mesh (352 triangles per cell); drop --set triangles_per_cell"),
     (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be in [0, 90), got 0 to 90"),
     (["--incidence-range", "-10", "20", "10"], "--incidence-range: angles must be in [0, 90), got -10 to 20"),
 ])
@@ -356,6 +361,18 @@ def test_cli_flag_defaults_give_way_to_a_swept_parameter():
     settings = _settings(args, grid)
     assert grid == {"incidence_deg": [10.0], "rays": [1000, 2000], "engine": ["forward", "reciprocal"]}
     assert settings == {"batches": 4, "triangles_per_cell": 20000, "bin_width_nm": 5.0}
+
+
+def test_cli_sweep_records_the_presets_mesh_not_a_default_count():
+    """--preset paper recorded triangles_per_cell=20000 (the flag's default) beside the
+    352-triangle preset it measured."""
+    from calidea_mi.cli import build_parser
+    from calidea_mi.commands.sweep import _grid, _settings
+    for flags in (["--preset", "paper"], ["--set", "preset=paper"]):
+        args = build_parser().parse_args(["sweep", "--incidence", "10", *flags])
+        settings = _settings(args, _grid(args))
+        assert settings == {"rays": 1000000, "batches": 8, "engine": "forward", "preset": "paper",
+                            "bin_width_nm": 5.0}, flags
 
 
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):

@@ -80,6 +80,13 @@ def triangles(value, cells: int = 1, lattice: str = "square", flag: str = "--tri
     return n
 
 
+def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--preset") -> None:
+    """Refuse a mesh ``preset`` together with a triangle count (``triangles_flag``: the flag that
+    gave one, or None): the preset fixes the mesh, so the count would be ignored."""
+    if preset and triangles_flag:
+        raise ValueError(f"{preset_flag} {preset} fixes the mesh (352 triangles per cell); drop {triangles_flag}")
+
+
 def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
     """``(start, stop, step)`` -> START, START + STEP, ... <= STOP (STOP included when it falls
     on the grid within 1e-9 of a step)."""

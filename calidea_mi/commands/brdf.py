@@ -61,8 +61,7 @@ def add_arguments(p) -> None:
 def _setup(args):
     from ..multiscale import BrdfSetup
     from .stack import load_stack
-    if args.preset and args.triangles is not None:
-        raise ValueError("--preset paper fixes the mesh (352 triangles per cell); drop --triangles")
+    _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)

@@ -61,8 +61,7 @@ def settings_from_args(args) -> Settings:
     """Check the CLI values (each error names its flag)."""
     from .stack import load_stack
 
-    if args.preset and args.triangles is not None:
-        raise ValueError("--preset paper fixes the mesh (352 triangles per cell); drop --triangles")
+    _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
     return Settings(rays=_common.rays(args.rays), engine=args.engine, flat=args.flat,

@@ -134,10 +134,18 @@ def _settings(args, grid: dict) -> dict:
         if given.get(name) is not None:
             raise ValueError(f"--set {text!r}: {name} is also given by {_FLAGS[name][0]}; give it once")
         fixed[name] = values[0]
+    preset = given["preset"] or fixed.get("preset")
+    if preset:                  # the preset's mesh: a triangle count would be recorded and ignored
+        tri = next((f for f, on in (("--triangles", given["triangles_per_cell"] is not None),
+                                    ("--set triangles_per_cell", "triangles_per_cell" in fixed),
+                                    ("--param triangles_per_cell", "triangles_per_cell" in grid)) if on), None)
+        _common.check_preset(preset, tri, "--preset" if given["preset"] else "--set preset")
     for name, (flag, default) in _FLAGS.items():
         if name in grid and given[name] is not None:
             raise ValueError(f"{flag} {given[name]}: {name} is also swept by --param; give it once")
         if name in grid or name in fixed or (given[name] or default) is None:
+            continue
+        if name == "triangles_per_cell" and preset:
             continue
         value = given[name] or default
         if name == "rays":
