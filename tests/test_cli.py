@@ -287,6 +287,8 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4.29497e+09", "1e+12"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "4", "-D", "spp=64"],   # silently used 4
+     ["--spp 4 and -D/--param spp=64 both set the samples per pixel"]),
     # a Zarr folder was written under the name x.nc (read back as a NetCDF file it is not)
     (["sweep", "--incidence", "0", "--out", "{dir}/x.nc"], ["--out must end in .zarr", "x.nc'"]),
     # said "sweep point {'incidence_deg': 0.0, 'radius_um': -1.0}: ..."

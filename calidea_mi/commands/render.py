@@ -129,6 +129,8 @@ def run(args) -> int:
     defaults = scene_defaults(args.scene)
     params = check_params(parse_params(args.param), defaults)
     spp = None if args.spp is None else _common.count("--spp", args.spp, 1, MAX_SPP)
+    if spp is not None and "spp" in params:  # render_scene lets --spp win: -D spp was ignored
+        raise ValueError(f"--spp {spp} and -D/--param spp={params['spp']} both set the samples per pixel; give one")
     seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
     if args.bands is not None:
         from ..spectral import band_grid
