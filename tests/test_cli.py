@@ -247,6 +247,11 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--preset", "paper", "--theta-step", "1e-9", "--out", "{dir}/b.nc"],
      ["--theta-step 1e-09 and --phi-step 2 give 1.62e+13 outgoing bins", "at most 1048576"]),
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
+    # said "rays must be >= 8, got 4" and "rays must be >= 1000000000, got 4096" (no flag)
+    (["spectrum", "--rays", "4"], ["--rays 4 is fewer than --batches 8: every batch needs at least one ray"]),
+    (["spectrum", "--batches", "1e9", "--rays", "4096"], ["--rays 4096 is fewer than --batches 1e+09"]),
+    # was a Dr.Jit error: "jit_var_loop_end(): loop state variable ... was presumed to be constant"
+    (["spectrum", "--engine", "reciprocal", "--preset", "paper", "--rays", "4"], ["--rays 4 is fewer than --batches 8"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),
     (["spectrum", "--out", "{file}/s.csv"], ["--out", "is a file, not a folder"]),
     (["spectrum", "--out", "/proc/s.csv"], ["--out", "not writable"]),

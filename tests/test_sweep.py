@@ -318,6 +318,9 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
     (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
     (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
+    # said "rays must be >= 8, got 4" (no flag) after making the store
+    (["--incidence", "10", "--rays", "4"], "--rays 4 is fewer than --batches 8: every batch needs at least one ray"),
+    (["--incidence", "10", "--set", "rays=4"], "--set rays 4 is fewer than --batches 8"),
     # accepted, the count recorded in the store and ignored (spectrum and brdf refuse it)
     (["--incidence", "10", "--preset", "paper", "--triangles", "5000"],
      "--preset paper fixes the mesh (352 triangles per cell); drop --triangles"),

@@ -47,12 +47,17 @@ def count(flag: str, value, minimum: int = 1, maximum: int | None = None) -> int
     return whole_number(flag, value, minimum, maximum)
 
 
-def rays(value, flag: str = "--rays") -> int:
-    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`."""
+def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches") -> int:
+    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and at
+    least one per batch where ``batches`` (the checked count of ``batches_flag``) is given."""
     try:
-        return ray_count(flag, value, 1)
+        n = ray_count(flag, value, 1)
     except ValueError as e:
         raise ValueError(str(e).replace("different seeds", "different --seed")) from None
+    if batches is not None and n < batches:
+        raise ValueError(f"{flag} {n:.6g} is fewer than {batches_flag} {batches:.6g}: every batch needs at least "
+                         f"one ray (give more {flag} or fewer {batches_flag})")
+    return n
 
 
 def check_memory(what: str, nbytes: float) -> None:

@@ -123,8 +123,8 @@ def run(args) -> int:
     phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
     setup = _setup(args)
-    rays = _common.rays(args.rays)
     batches = _common.count("--batches", args.batches, 2)
+    rays = _common.rays(args.rays, batches=batches)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
     workers = None if args.workers is None else _common.count("--workers", args.workers, 1, 1024)
     for flag, given in (("--store", args.store), ("--workers", args.workers), ("--scheduler", args.scheduler)):

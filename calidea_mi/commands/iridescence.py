@@ -74,8 +74,8 @@ def run(args) -> int:
     from .. import files, plots
 
     angles = _common.incidence_angles(args)
-    rays = _common.rays(args.rays)
     batches = _common.count("--batches", args.batches, 2)
+    rays = _common.rays(args.rays, batches=batches)
     triangles = _common.triangles(args.triangles)
     seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
     csv, png = _common.csv_with_plot("--out", args.out)

@@ -64,8 +64,9 @@ def settings_from_args(args) -> Settings:
     _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
-    return Settings(rays=_common.rays(args.rays), engine=args.engine, flat=args.flat,
-                    batches=_common.count("--batches", args.batches, 2),
+    batches = _common.count("--batches", args.batches, 2)
+    return Settings(rays=_common.rays(args.rays, batches=batches), engine=args.engine, flat=args.flat,
+                    batches=batches,
                     seed=_common.count("--seed", args.seed, 0, 2 ** 32 - 1), triangles=tri,
                     preset=args.preset,
                     bin_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),

@@ -153,6 +153,10 @@ def _settings(args, grid: dict) -> dict:
         elif name in ("batches", "triangles_per_cell"):
             value = whole_number(flag, value, {"batches": 2, "triangles_per_cell": 2}[name])
         fixed[name] = value
+    if isinstance(fixed.get("rays"), int) and isinstance(fixed.get("batches"), int):
+        by = {name: f"--set {name}" if any(t.partition("=")[0].strip() == name for t in args.set) else _FLAGS[name][0]
+              for name in ("rays", "batches")}
+        _common.rays(fixed["rays"], by["rays"], fixed["batches"], by["batches"])
     return {**fixed, "bin_width_nm": args.bin_nm}
 
 
