@@ -516,6 +516,8 @@ def _open(path: Any, header_only: bool):
     """An ``OpenEXR.File``; one ValueError line for a file that is truncated or not an EXR."""
     OpenEXR = _openexr()
     path = _path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{str(path)!r} is a folder, not an EXR file")
     if not path.is_file():
         raise FileNotFoundError(f"no such EXR file: {str(path)!r}")
     with _captured_output() as printed:

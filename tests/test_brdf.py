@@ -422,6 +422,8 @@ def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
     from calidea_mi.cli import main
     with pytest.raises(ValueError, match="theta_i_deg repeats 10: give each incidence once"):
         brdf_table([10.0, 20.0, 10.0], rays=64, batches=2)
+    with pytest.raises(ValueError, match=r"theta_i_deg must be finite values in \[0, 90\), got \[\] \(no values\)$"):
+        brdf_table([], [0.0])                                       # said "..., got " (blank)
     assert main(["brdf", "--incidence", "10", "10", "--rays", "64", "--quiet", "--out", str(tmp_path / "t.nc")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--incidence repeats 10" in err, err

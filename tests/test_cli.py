@@ -281,6 +281,10 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],
      ["--spectral-exr", "--out", "same file"]),
     (["info", "{truncated}"], ["truncated"]),
+    (["info", "{dir}"], ["'{dir}' is a folder, not an EXR file"]),  # said "no such EXR file"
+    # said "--method='analytic' uses no mesh: drop --preset" (flag_names rewrote method='analytic')
+    (["brdf", "--method", "analytic", "--no-transmission", "--preset", "paper", "--out", "{dir}/a.nc"],
+     ["--method analytic uses no mesh: drop --preset"]),
     # 1e13 rays per point was accepted: a run of years
     (["sweep", "--incidence", "0", "--rays", "1e13", "--out", "{dir}/s.zarr"], ["--rays 1e+13 is too many", "2**36"]),
     # an image under another tool's suffix (render -o brdf.nc replaced the BRDF table with an EXR)
@@ -365,6 +369,33 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
     for w in words:
         assert w in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+
+
+def test_flag_names_read_as_the_user_typed_them():
+    """``name='value'`` becomes ``--flag value`` (was ``--flag='value'``), ``name=[a, b]``
+    ``--flag a b``; a ``leading`` name is replaced only at the start of the message."""
+    def renamed(message, mapping, leading=None):
+        with pytest.raises(ValueError) as err, _common.flag_names(mapping, leading):
+            raise ValueError(message)
+        return str(err.value)
+
+    assert renamed("method='analytic' uses no mesh: drop preset", {"method": "--method", "preset": "--preset"}) \
+        == "--method analytic uses no mesh: drop --preset"
+    assert renamed("spectral_bands=[400.0, 700.0, 10.0] needs a spectral variant", {"spectral_bands": "--bands"}) \
+        == "--bands 400.0 700.0 10.0 needs a spectral variant"
+    assert renamed("store 'st.zarr' holds another sweep; a store of this table", {}, {"store": "--store"}) \
+        == "--store 'st.zarr' holds another sweep; a store of this table"
+
+
+def test_brdf_names_the_store_of_another_sweep(tmp_path, capsys):
+    """Said "store 'st.zarr' holds another sweep" (no flag)."""
+    import zarr
+    store = tmp_path / "st.zarr"
+    zarr.open_group(str(store), mode="w").attrs.update(sweep_id="another", sweep_definition="{}")
+    assert main(["brdf", "--incidence", "0", "10", "--preset", "paper", "--rays", "64", "--batches", "2",
+                 "--store", str(store), "--out", str(tmp_path / "t.nc"), "--quiet"]) == 2
+    assert f"--store {str(store)!r} holds another sweep" in one_error_line(capsys, "brdf")
+    assert not (tmp_path / "t.nc").exists()
 
 
 def _must_not_run(*args, **kwargs):

@@ -104,7 +104,7 @@ def test_shipped_meshes_are_small_and_regenerate_identically(tmp_path):
 def test_band_grid():
     c, w = band_grid((400, 700, 10))
     assert len(c) == 31 and c[0] == 400 and c[-1] == 700 and np.all(w == 10)
-    for bad in [(400, 700, 0), (700, 400, 10), (400, 705, 10), (355, 700, 10), (400, 830, 10),
+    for bad in [(400, 700, 0), (700, 400, 10), (400, 705, 10), (355, 700, 10), (400, 830, 10), (400, 400, 10),
                 (float("nan"), 700, 10)]:
         with pytest.raises(ValueError, match="spectral_bands"):
             band_grid(bad)
@@ -225,7 +225,12 @@ def test_cli_render_writes_exr_spectral_exr_and_png(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--out", "x.exr", "--param", "width"], "--param expects KEY=VALUE"),
     (["--out", "x.exr", "--param", "nosuch=1"], "unknown scene parameter 'nosuch'"),
-    (["--out", "x.exr", "--bands", "400", "700", "0"], "spectral_bands"),
+    (["--out", "x.exr", "--bands", "400", "700", "0"], "--bands must have finite start <= stop and step > 0"),
+    # said "wavelength_nm must be a 1-D array of at least 2 wavelengths" after rendering the image
+    (["--out", "x.exr", "--bands", "400", "400", "10"], "--bands [400.0, 400.0, 10.0] give one band; at least 2"),
+    # said "spectral_bands=[400.0, 700.0, 10.0] needs a spectral variant"
+    (["--out", "x.exr", "-m", "llvm_ad_rgb", "--bands", "400", "700", "10"],
+     "--bands 400.0 700.0 10.0 needs a spectral variant"),
     ([], "nothing to write"),
 ])
 def test_cli_render_errors(tmp_path, capsys, argv, message):

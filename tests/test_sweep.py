@@ -378,6 +378,15 @@ def test_cli_sweep_records_the_presets_mesh_not_a_default_count():
                             "bin_width_nm": 5.0}, flags
 
 
+def test_a_selection_on_a_map_without_other_dimensions_says_so():
+    """Said "(fixable: )": an empty list."""
+    from calidea_mi.studies.maps import select_map
+    ds = xr.Dataset(coords={"incidence_deg": [0.0, 10.0], "wavelength_nm": [500.0, 510.0]})
+    with pytest.raises(ValueError, match=r"^--sel x=1: not a swept dimension to fix \(its dimensions are "
+                                         r"incidence_deg, wavelength_nm, the map's axes: nothing to fix\)$"):
+        select_map(ds, {"x": 1}, "--sel")
+
+
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     from calidea_mi.cli import main
     path, _ = pool_store

@@ -193,15 +193,21 @@ def wavelengths_nm(args) -> np.ndarray:
 
 
 @contextlib.contextmanager
-def flag_names(mapping: dict):
+def flag_names(mapping: dict, leading: dict | None = None):
     """Re-raise a library's ValueError/TypeError with its parameter names replaced by the CLI
-    flags of ``mapping`` (``{"width_nm": "--bin-nm"}``): the library keeps its checks, the user
-    reads the flags they typed."""
+    flags of ``mapping`` (``{"width_nm": "--bin-nm"}``; ``method='analytic'`` reads
+    ``--method analytic``, as typed), and those of ``leading`` only where the message begins
+    with them (``{"store": "--store"}``: a word used in other messages too): the library keeps
+    its checks, the user reads the flags they typed."""
     try:
         yield
     except (ValueError, TypeError) as e:
         text = str(e)
+        for name, flag in (leading or {}).items():
+            text = re.sub(rf"^{re.escape(name)}(?=[\s:=])", flag, text)
         for name, flag in mapping.items():
+            text = re.sub(rf"(?<![\w-]){re.escape(name)}=(?:'([^']*)'|\[([^\]]*)\]|(?=\S))",
+                          lambda m: f"{flag} " + (m.group(1) or (m.group(2) or "").replace(",", "")), text)
             text = re.sub(rf"(?<![\w-]){re.escape(name)}(?!\w)", flag, text)
         if text == str(e):
             raise

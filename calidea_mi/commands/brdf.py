@@ -132,7 +132,7 @@ def run(args) -> int:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
     engine = {"transmission": False} if args.no_transmission else {}
-    with files.output_lock(out, "--out"), _common.flag_names(FLAGS):
+    with files.output_lock(out, "--out"), _common.flag_names(FLAGS, leading={"store": "--store"}):
         measured = []
         if table:
             def tick(t, p, done, total):

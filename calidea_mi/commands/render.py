@@ -132,14 +132,13 @@ def run(args) -> int:
     if spp is not None and "spp" in params:  # render_scene lets --spp win: -D spp was ignored
         raise ValueError(f"--spp {spp} and -D/--param spp={params['spp']} both set the samples per pixel; give one")
     seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
+    bands = {"spectral_bands": "--bands"}
     if args.bands is not None:
         from ..spectral import band_grid
-        try:
+        with _common.flag_names(bands):
             band_grid(args.bands)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"--bands: {e}") from None
     check_memory(params, defaults, args.bands)
-    with _common.locks(outputs):
+    with _common.locks(outputs), _common.flag_names(bands):
         result = render_scene(args.scene, spp=spp, variant=args.variant, params=params,
                               spectral_bands=args.bands, seed=seed, progress=not args.quiet,
                               polarized=args.polarized)

@@ -102,7 +102,7 @@ def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
         twice = sorted({float(x) for x in given if np.count_nonzero(given == x) > 1})
         raise ValueError(f"{name} repeats {', '.join(f'{x:g}' for x in twice)}: give each incidence once")
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
-        shown = ", ".join(f"{x:g}" for x in np.asarray(values, dtype=np.float64).ravel())
+        shown = ", ".join(f"{x:g}" for x in given) if given.size else "[] (no values)"
         raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
     return v
 

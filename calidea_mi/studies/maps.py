@@ -38,8 +38,10 @@ def select_map(ds, selection: dict, name: str = "selection"):
                          f"an angle-wavelength map needs one")
     for key, value in selection.items():
         if key not in ds.dims or key in ("incidence_deg", "wavelength_nm"):
-            raise ValueError(f"{name} {key}={value}: not a swept dimension to fix "
-                             f"(fixable: {', '.join(d for d in ds.dims if d not in ('incidence_deg', 'wavelength_nm'))})")
+            fixable = [d for d in ds.dims if d not in ("incidence_deg", "wavelength_nm")]
+            what = f"fixable: {', '.join(fixable)}" if fixable else \
+                f"its dimensions are {', '.join(ds.dims)}, the map's axes: nothing to fix"
+            raise ValueError(f"{name} {key}={value}: not a swept dimension to fix ({what})")
         if value not in ds[key].values:
             raise ValueError(f"{name} {key}={value}: not in the sweep ({', '.join(map(str, ds[key].values))})")
     ds = ds.sel(selection)
