@@ -247,12 +247,26 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--preset", "paper", "--theta-step", "1e-9", "--out", "{dir}/b.nc"],
      ["--theta-step 1e-09 and --phi-step 2 give 1.62e+13 outgoing bins", "at most 1048576"]),
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
+    # said "rays must be >= 8, got 4" and "rays must be >= 1000000000, got 4096" (no flag)
+    (["spectrum", "--rays", "4"], ["--rays 4 is fewer than --batches 8: every batch needs at least one ray"]),
+    (["spectrum", "--batches", "1e9", "--rays", "4096"], ["--rays 4096 is fewer than --batches 1e+09"]),
+    # was a Dr.Jit error: "jit_var_loop_end(): loop state variable ... was presumed to be constant"
+    (["spectrum", "--engine", "reciprocal", "--preset", "paper", "--rays", "4"], ["--rays 4 is fewer than --batches 8"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),
     (["spectrum", "--out", "{file}/s.csv"], ["--out", "is a file, not a folder"]),
     (["spectrum", "--out", "/proc/s.csv"], ["--out", "not writable"]),
     (["spectrum", "--out", ""], ["--out", "file path"]),
     (["spectrum", "--out", "{dir}/s.png"], ["--out", ".csv"]),
     (["spectrum", "--incidence", "15", "--incidence-range", "0", "30", "10"], ["not allowed with"]),
+    # both wrote s_15deg.csv, the second replacing the first, and exited 0
+    (["spectrum", "--incidence", "15", "15", "--out", "{dir}/s.csv"], ["--incidence repeats 15"]),
+    (["spectrum", "--incidence", "15", "15.000001", "--out", "{dir}/s.csv"],
+     ["--incidence 15 and 15.000001 both give the file name 's_15deg.csv'"]),
+    # the CSV had the columns R_15deg, R_30deg: one angle silently lost
+    (["stack", "--incidence", "15", "15.00001", "30", "--wavelengths", "500", "--csv", "{dir}/b.csv"],
+     ["--incidence 15 and 15.00001 both give the CSV column 'R_15deg'"]),
+    (["stack", "--incidence-range", "15", "15.0000002", "1e-7", "--wavelengths", "500", "--csv", "{dir}/b.csv"],
+     ["--incidence-range 15 and 15.0000001 both give the CSV column 'R_15deg'"]),
     (["iridescence", "--incidence", "95"], ["--incidence", "[0, 90)"]),
     (["stack", "--wavelengths", "500", "520", "1e-9"], ["--wavelengths", "--wavelength-range"]),
     (["stack", "--wavelength-range", "500", "520", "1e-9"], ["--wavelength-range", "149 GiB"]),
@@ -267,6 +281,10 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--out", "{dir}/r.exr", "--spectral-exr", "{dir}/r.exr"],
      ["--spectral-exr", "--out", "same file"]),
     (["info", "{truncated}"], ["truncated"]),
+    (["info", "{dir}"], ["'{dir}' is a folder, not an EXR file"]),  # said "no such EXR file"
+    # said "--method='analytic' uses no mesh: drop --preset" (flag_names rewrote method='analytic')
+    (["brdf", "--method", "analytic", "--no-transmission", "--preset", "paper", "--out", "{dir}/a.nc"],
+     ["--method analytic uses no mesh: drop --preset"]),
     # 1e13 rays per point was accepted: a run of years
     (["sweep", "--incidence", "0", "--rays", "1e13", "--out", "{dir}/s.zarr"], ["--rays 1e+13 is too many", "2**36"]),
     # an image under another tool's suffix (render -o brdf.nc replaced the BRDF table with an EXR)
@@ -278,6 +296,8 @@ BAD = [  # (argv, words the one-line error must contain)
     (["render", "microscope", "--png", "{dir}/p.png", "--exposure", "nan"], ["--exposure", "nan"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "1e12"], ["--spp", "<= 4294967295", "1e+12"]),
     (["render", "microscope", "-o", "{dir}/r.exr", "-D", "spp=1e12"], ["-D/--param spp", "1e+12"]),
+    (["render", "microscope", "-o", "{dir}/r.exr", "--spp", "4", "-D", "spp=64"],   # silently used 4
+     ["--spp 4 and -D/--param spp=64 both set the samples per pixel"]),
     # a Zarr folder was written under the name x.nc (read back as a NetCDF file it is not)
     (["sweep", "--incidence", "0", "--out", "{dir}/x.nc"], ["--out must end in .zarr", "x.nc'"]),
     # said "sweep point {'incidence_deg': 0.0, 'radius_um': -1.0}: ..."
@@ -286,10 +306,26 @@ BAD = [  # (argv, words the one-line error must contain)
     (["sweep", "--incidence", "0", "--set", "radius_um=-1", "--out", "{dir}/s.zarr"],
      ["--set 'radius_um=-1': radius_um must be > 0, got -1"]),
     (["plot", "{dir}/missing.zarr"], ["store '{dir}/missing.zarr' does not exist"]),  # said "not a sweep store"
+    # PNG bytes were written under these names (replacing e.g. a BRDF file)
+    (["plot", "{store}", "--out", "{dir}/brdf.nc"], ["--out must end in .png", "brdf.nc"]),
+    (["plot", "{store}", "--out", "{dir}/x.pdf"], ["--out must end in .png", "x.pdf"]),
+    (["plot", "{store}", "--out", "{dir}/noext"], ["--out must end in .png", "noext"]),
     # said "start value of period_nm = 0 is outside its bounds"
     (["fit", "{csv}", "--stack", "{empty_stack}", "--out", "{dir}/f.json"], ["--stack", "no layers to fit"]),
     (["fit", "{csv}", "--starts", "1e9", "--out", "{dir}/f.json"], ["--starts must be <= 100"]),
     (["fit", "{csv}", "--periods", ",", "--out", "{dir}/f.json"], ["--periods ','"]),
+    # the fit report replaced the --stack file it started from (outputs were checked only
+    # against each other)
+    (["fit", "{csv}", "--stack", "{stack}", "--out", "{stack}"],
+     ["--out '{stack}' is the input --stack '{stack}'", "never replaces an input"]),
+    (["fit", "{csv}", "--stack", "{dir}/m.png", "--out", "{dir}/m.json"],   # the plot beside it: m.png
+     ["--out (plot) '{dir}/m.png' is the input --stack '{dir}/m.png'"]),
+    (["spectrum", "--stack", "{dir}/s.png", "--out", "{dir}/s.csv"], ["the plot of s.csv", "is the input --stack"]),
+    (["stack", "--stack", "{dir}/R.csv", "--csv", "{dir}/R.csv"], ["--csv '{dir}/R.csv' is the input --stack"]),
+    # the same file twice was fitted as two independent measurements (error bars / sqrt(2))
+    (["fit", "{csv}", "{dir}/../{dirname}/m.csv", "--out", "{dir}/f.json"],
+     ["FILE.csv: the file '{dir}/../{dirname}/m.csv' is given twice"]),
+    (["fit", "{csv}", "--periods", "5,6,5", "--out", "{dir}/f.json"], ["--periods repeats 5"]),  # was accepted
     # said "measurement: wavelength_nm must be positive and increasing, values finite"
     (["fit", "{nan_csv}", "--out", "{dir}/f.json"], ["nan.csv: reflectance at line 4 is nan"]),
     # said "could not convert string to float: 'x'"
@@ -313,10 +349,15 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
     for name, row in (("m.csv", "410,0.2"), ("nan.csv", "410,nan"), ("text.csv", "405,0.1\n410,x")):
         (tmp_path / name).write_text(rows.format(row))
     (tmp_path / "empty.json").write_text('{"incident": 1.0, "substrate": 1.56, "layers": []}')
+    for name in ("stack.json", "m.png", "s.png", "R.csv"):  # stack files, whatever their names
+        (tmp_path / name).write_text('{"incident": 1.0, "substrate": 1.56, "layers": [{"index": 1.5, '
+                                     '"thickness_nm": 100}]}')
+    (tmp_path / "st.zarr").mkdir()  # a store's name: the checks of --out come before it is read
     subs = {"{dir}": str(tmp_path), "{file}": str(tmp_path / "afile"),
             "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
-            "{empty_stack}": str(tmp_path / "empty.json")}
+            "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr"),
+            "{stack}": str(tmp_path / "stack.json"), "{dirname}": tmp_path.name}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]
@@ -328,6 +369,33 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
     for w in words:
         assert w in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+
+
+def test_flag_names_read_as_the_user_typed_them():
+    """``name='value'`` becomes ``--flag value`` (was ``--flag='value'``), ``name=[a, b]``
+    ``--flag a b``; a ``leading`` name is replaced only at the start of the message."""
+    def renamed(message, mapping, leading=None):
+        with pytest.raises(ValueError) as err, _common.flag_names(mapping, leading):
+            raise ValueError(message)
+        return str(err.value)
+
+    assert renamed("method='analytic' uses no mesh: drop preset", {"method": "--method", "preset": "--preset"}) \
+        == "--method analytic uses no mesh: drop --preset"
+    assert renamed("spectral_bands=[400.0, 700.0, 10.0] needs a spectral variant", {"spectral_bands": "--bands"}) \
+        == "--bands 400.0 700.0 10.0 needs a spectral variant"
+    assert renamed("store 'st.zarr' holds another sweep; a store of this table", {}, {"store": "--store"}) \
+        == "--store 'st.zarr' holds another sweep; a store of this table"
+
+
+def test_brdf_names_the_store_of_another_sweep(tmp_path, capsys):
+    """Said "store 'st.zarr' holds another sweep" (no flag)."""
+    import zarr
+    store = tmp_path / "st.zarr"
+    zarr.open_group(str(store), mode="w").attrs.update(sweep_id="another", sweep_definition="{}")
+    assert main(["brdf", "--incidence", "0", "10", "--preset", "paper", "--rays", "64", "--batches", "2",
+                 "--store", str(store), "--out", str(tmp_path / "t.nc"), "--quiet"]) == 2
+    assert f"--store {str(store)!r} holds another sweep" in one_error_line(capsys, "brdf")
+    assert not (tmp_path / "t.nc").exists()
 
 
 def _must_not_run(*args, **kwargs):

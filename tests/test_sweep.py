@@ -358,6 +358,14 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     (["--incidence", "nan"], "--incidence must be a finite number, got nan"),
     (["--incidence", "10", "95"], "--incidence must be < 90, got 95.0"),
     (["--incidence", "10", "10"], "--incidence 10 10: an angle is given twice"),
+    # said "rays must be >= 8, got 4" (no flag) after making the store
+    (["--incidence", "10", "--rays", "4"], "--rays 4 is fewer than --batches 8: every batch needs at least one ray"),
+    (["--incidence", "10", "--set", "rays=4"], "--set rays 4 is fewer than --batches 8"),
+    # accepted, the count recorded in the store and ignored (spectrum and brdf refuse it)
+    (["--incidence", "10", "--preset", "paper", "--triangles", "5000"],
+     "--preset paper fixes the mesh (352 triangles per cell); drop --triangles"),
+    (["--incidence", "10", "--set", "preset=paper", "--set", "triangles_per_cell=5000"],
+     "--set preset paper fixes the mesh (352 triangles per cell); drop --set triangles_per_cell"),
     (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be in [0, 90), got 0 to 90"),
     (["--incidence-range", "-10", "20", "10"], "--incidence-range: angles must be in [0, 90), got -10 to 20"),
 ])
@@ -398,6 +406,27 @@ def test_cli_flag_defaults_give_way_to_a_swept_parameter():
     assert settings == {"batches": 4, "triangles_per_cell": 20000, "bin_width_nm": 5.0}
 
 
+def test_cli_sweep_records_the_presets_mesh_not_a_default_count():
+    """--preset paper recorded triangles_per_cell=20000 (the flag's default) beside the
+    352-triangle preset it measured."""
+    from calidea_mi.cli import build_parser
+    from calidea_mi.commands.sweep import _grid, _settings
+    for flags in (["--preset", "paper"], ["--set", "preset=paper"]):
+        args = build_parser().parse_args(["sweep", "--incidence", "10", *flags])
+        settings = _settings(args, _grid(args))
+        assert settings == {"rays": 1000000, "batches": 8, "engine": "forward", "preset": "paper",
+                            "bin_width_nm": 5.0}, flags
+
+
+def test_a_selection_on_a_map_without_other_dimensions_says_so():
+    """Said "(fixable: )": an empty list."""
+    from calidea_mi.studies.maps import select_map
+    ds = xr.Dataset(coords={"incidence_deg": [0.0, 10.0], "wavelength_nm": [500.0, 510.0]})
+    with pytest.raises(ValueError, match=r"^--sel x=1: not a swept dimension to fix \(its dimensions are "
+                                         r"incidence_deg, wavelength_nm, the map's axes: nothing to fix\)$"):
+        select_map(ds, {"x": 1}, "--sel")
+
+
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     from calidea_mi.cli import main
     path, _ = pool_store
@@ -406,6 +435,11 @@ def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     assert "fix it with --sel layer_thickness_nm=85.0" in capsys.readouterr().err
     assert main(["plot", str(path), "--out", str(png), "--sel", "layer_thickness_nm=95"]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = tmp_path / "brdf.nc"                     # PNG bytes replaced a BRDF file of that name
+    table.write_bytes(b"CDF\x01 a BRDF table")
+    assert main(["plot", str(path), "--out", str(table), "--sel", "layer_thickness_nm=95"]) == 2
+    assert f"--out must end in .png (the map is a PNG image), got {str(table)!r}" in capsys.readouterr().err
+    assert table.read_bytes() == b"CDF\x01 a BRDF table"
     assert main(["plot", str(tmp_path / "nothing.zarr")]) == 2
     assert f"store {str(tmp_path / 'nothing.zarr')!r} does not exist" in capsys.readouterr().err
 

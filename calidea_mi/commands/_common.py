@@ -47,12 +47,17 @@ def count(flag: str, value, minimum: int = 1, maximum: int | None = None) -> int
     return whole_number(flag, value, minimum, maximum)
 
 
-def rays(value, flag: str = "--rays") -> int:
-    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`."""
+def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches") -> int:
+    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and at
+    least one per batch where ``batches`` (the checked count of ``batches_flag``) is given."""
     try:
-        return ray_count(flag, value, 1)
+        n = ray_count(flag, value, 1)
     except ValueError as e:
         raise ValueError(str(e).replace("different seeds", "different --seed")) from None
+    if batches is not None and n < batches:
+        raise ValueError(f"{flag} {n:.6g} is fewer than {batches_flag} {batches:.6g}: every batch needs at least "
+                         f"one ray (give more {flag} or fewer {batches_flag})")
+    return n
 
 
 def check_memory(what: str, nbytes: float) -> None:
@@ -78,6 +83,13 @@ def triangles(value, cells: int = 1, lattice: str = "square", flag: str = "--tri
     check_memory(f"{flag} {n:.3g}" + (f" x {cells} cells" if cells > 1 else ""),
                  float(n) * cells * BYTES_PER_TRIANGLE)
     return n
+
+
+def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--preset") -> None:
+    """Refuse a mesh ``preset`` together with a triangle count (``triangles_flag``: the flag that
+    gave one, or None): the preset fixes the mesh, so the count would be ignored."""
+    if preset and triangles_flag:
+        raise ValueError(f"{preset_flag} {preset} fixes the mesh (352 triangles per cell); drop {triangles_flag}")
 
 
 def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
@@ -107,8 +119,17 @@ def add_incidence(p, default: list, range_default: list | None = None, what: str
     p.set_defaults(_incidence_default=default, _incidence_range_default=range_default)
 
 
+def incidence_flag(args) -> str:
+    """The flag that gave the angles: ``--incidence-range`` if it (or its default) did."""
+    if args.incidence is None and (args.incidence_range is not None
+                                   or args._incidence_range_default is not None):
+        return "--incidence-range"
+    return "--incidence"
+
+
 def incidence_angles(args) -> np.ndarray:
-    """The angles [deg] of ``--incidence`` or ``--incidence-range``, each in [0, 90)."""
+    """The angles [deg] of ``--incidence`` or ``--incidence-range``, each in [0, 90), none
+    given twice."""
     if args.incidence is not None:
         flag, angles = "--incidence", [number("--incidence", a) for a in args.incidence]
     elif args.incidence_range is not None:
@@ -121,7 +142,22 @@ def incidence_angles(args) -> np.ndarray:
     bad = angles[(angles < 0) | (angles >= 90)]
     if bad.size:
         raise ValueError(f"{flag} angles must be in [0, 90) deg, got {bad[0]:g}")
+    distinct_angles(flag, angles)
     return angles
+
+
+def distinct_angles(flag: str, angles, label=float, what: str = "") -> None:
+    """Refuse an angle given twice, and two angles with the same ``label(angle)`` (the file or
+    column ``what`` named with ``{angle:g}``): one output would silently replace the other."""
+    seen: dict = {}
+    for a in map(float, angles):
+        key = label(a)
+        if key in seen and seen[key] == a:
+            raise ValueError(f"{flag} repeats {a:g}: give each angle once")
+        if key in seen:
+            raise ValueError(f"{flag} {seen[key]:.10g} and {a:.10g} both give the {what} {key!r}: "
+                             f"give angles that differ in their first 6 significant digits")
+        seen[key] = a
 
 
 def add_wavelengths(p, range_default: list) -> None:
@@ -157,15 +193,21 @@ def wavelengths_nm(args) -> np.ndarray:
 
 
 @contextlib.contextmanager
-def flag_names(mapping: dict):
+def flag_names(mapping: dict, leading: dict | None = None):
     """Re-raise a library's ValueError/TypeError with its parameter names replaced by the CLI
-    flags of ``mapping`` (``{"width_nm": "--bin-nm"}``): the library keeps its checks, the user
-    reads the flags they typed."""
+    flags of ``mapping`` (``{"width_nm": "--bin-nm"}``; ``method='analytic'`` reads
+    ``--method analytic``, as typed), and those of ``leading`` only where the message begins
+    with them (``{"store": "--store"}``: a word used in other messages too): the library keeps
+    its checks, the user reads the flags they typed."""
     try:
         yield
     except (ValueError, TypeError) as e:
         text = str(e)
+        for name, flag in (leading or {}).items():
+            text = re.sub(rf"^{re.escape(name)}(?=[\s:=])", flag, text)
         for name, flag in mapping.items():
+            text = re.sub(rf"(?<![\w-]){re.escape(name)}=(?:'([^']*)'|\[([^\]]*)\]|(?=\S))",
+                          lambda m: f"{flag} " + (m.group(1) or (m.group(2) or "").replace(",", "")), text)
             text = re.sub(rf"(?<![\w-]){re.escape(name)}(?!\w)", flag, text)
         if text == str(e):
             raise

@@ -61,8 +61,7 @@ def add_arguments(p) -> None:
 def _setup(args):
     from ..multiscale import BrdfSetup
     from .stack import load_stack
-    if args.preset and args.triangles is not None:
-        raise ValueError("--preset paper fixes the mesh (352 triangles per cell); drop --triangles")
+    _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
@@ -124,8 +123,8 @@ def run(args) -> int:
     phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
     setup = _setup(args)
-    rays = _common.rays(args.rays)
     batches = _common.count("--batches", args.batches, 2)
+    rays = _common.rays(args.rays, batches=batches)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
     workers = None if args.workers is None else _common.count("--workers", args.workers, 1, 1024)
     for flag, given in (("--store", args.store), ("--workers", args.workers), ("--scheduler", args.scheduler)):
@@ -133,7 +132,7 @@ def run(args) -> int:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
     engine = {"transmission": False} if args.no_transmission else {}
-    with files.output_lock(out, "--out"), _common.flag_names(FLAGS):
+    with files.output_lock(out, "--out"), _common.flag_names(FLAGS, leading={"store": "--store"}):
         measured = []
         if table:
             def tick(t, p, done, total):

@@ -127,19 +127,20 @@ def run(args) -> int:
     _common.with_suffix("--png", args.png, (".png",))
     exposure = _common.number("--exposure", args.exposure, -MAX_EXPOSURE_STOPS, MAX_EXPOSURE_STOPS)
     outputs = files.check_outputs({"--out": args.out, "--spectral-exr": args.spectral_exr,
-                                   "--png": args.png})
+                                   "--png": args.png}, inputs={"the scene": args.scene})
     defaults = scene_defaults(args.scene)
     params = check_params(parse_params(args.param), defaults)
     spp = None if args.spp is None else _common.count("--spp", args.spp, 1, MAX_SPP)
+    if spp is not None and "spp" in params:  # render_scene lets --spp win: -D spp was ignored
+        raise ValueError(f"--spp {spp} and -D/--param spp={params['spp']} both set the samples per pixel; give one")
     seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
+    bands = {"spectral_bands": "--bands"}
     if args.bands is not None:
         from ..spectral import band_grid
-        try:
+        with _common.flag_names(bands):
             band_grid(args.bands)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"--bands: {e}") from None
     check_memory(params, defaults, args.bands)
-    with _common.locks(outputs):
+    with _common.locks(outputs), _common.flag_names(bands):
         result = render_scene(args.scene, spp=spp, variant=args.variant, params=params,
                               spectral_bands=args.bands, seed=seed, progress=not args.quiet,
                               polarized=args.polarized)

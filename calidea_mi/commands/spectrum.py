@@ -61,12 +61,12 @@ def settings_from_args(args) -> Settings:
     """Check the CLI values (each error names its flag)."""
     from .stack import load_stack
 
-    if args.preset and args.triangles is not None:
-        raise ValueError("--preset paper fixes the mesh (352 triangles per cell); drop --triangles")
+    _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
-    return Settings(rays=_common.rays(args.rays), engine=args.engine, flat=args.flat,
-                    batches=_common.count("--batches", args.batches, 2),
+    batches = _common.count("--batches", args.batches, 2)
+    return Settings(rays=_common.rays(args.rays, batches=batches), engine=args.engine, flat=args.flat,
+                    batches=batches,
                     seed=_common.count("--seed", args.seed, 0, 2 ** 32 - 1), triangles=tri,
                     preset=args.preset,
                     bin_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
@@ -74,21 +74,25 @@ def settings_from_args(args) -> Settings:
                     stack=load_stack(args.stack) if args.stack else None)
 
 
-def outputs(out, angles_deg, plot: bool = True) -> list[tuple[float, Path, Path | None]]:
-    """(angle, CSV, PNG or None) of each angle; refused (naming --out) if they collide or cannot
-    be written. One angle writes ``out`` itself, several ``out`` with ``_<angle>deg``."""
+def outputs(out, angles_deg, plot: bool = True, flag: str = "--incidence",
+            inputs: dict | None = None) -> list[tuple[float, Path, Path | None]]:
+    """(angle, CSV, PNG or None) of each angle; refused (naming --out, or ``flag`` for angles
+    whose file names collide) if they collide, are one of ``inputs`` (``{flag: path}``) or
+    cannot be written. One angle writes ``out`` itself, several ``out`` with ``_<angle>deg``."""
     from .. import files
 
     csv, _ = _common.csv_with_plot("--out", out)
+    if len(angles_deg) > 1:
+        _common.distinct_angles(flag, angles_deg, lambda a: _common.per_angle(csv, a).name, "file name")
     plan, check = [], {}
     for a in angles_deg:
         path = csv if len(angles_deg) == 1 else _common.per_angle(csv, a)
         png = path.with_suffix(".png") if plot else None
         plan.append((float(a), path, png))
-        check[f"--out ({a:g} deg)" if len(angles_deg) > 1 else "--out"] = path
+        check[f"--out ({path.name})" if len(angles_deg) > 1 else "--out"] = path
         check[f"the plot of {path.name}"] = png
         check[f"the partial file of {path.name}"] = partial_path(path)
-    files.check_outputs(check)
+    files.check_outputs(check, inputs)
     return plan
 
 
@@ -152,7 +156,8 @@ def run(args) -> int:
     """Run ``calidea spectrum`` on the parsed ``args``; returns the exit status."""
     angles = _common.incidence_angles(args)
     settings = settings_from_args(args)
-    plan = outputs(args.out, angles, plot=not args.no_plot)
+    plan = outputs(args.out, angles, plot=not args.no_plot, flag=_common.incidence_flag(args),
+                   inputs={"--stack": args.stack})
     meta = _common.settings_meta(args)
     partial = False
     for angle, csv, png in plan:

@@ -134,10 +134,18 @@ def _settings(args, grid: dict) -> dict:
         if given.get(name) is not None:
             raise ValueError(f"--set {text!r}: {name} is also given by {_FLAGS[name][0]}; give it once")
         fixed[name] = values[0]
+    preset = given["preset"] or fixed.get("preset")
+    if preset:                  # the preset's mesh: a triangle count would be recorded and ignored
+        tri = next((f for f, on in (("--triangles", given["triangles_per_cell"] is not None),
+                                    ("--set triangles_per_cell", "triangles_per_cell" in fixed),
+                                    ("--param triangles_per_cell", "triangles_per_cell" in grid)) if on), None)
+        _common.check_preset(preset, tri, "--preset" if given["preset"] else "--set preset")
     for name, (flag, default) in _FLAGS.items():
         if name in grid and given[name] is not None:
             raise ValueError(f"{flag} {given[name]}: {name} is also swept by --param; give it once")
         if name in grid or name in fixed or (given[name] or default) is None:
+            continue
+        if name == "triangles_per_cell" and preset:
             continue
         value = given[name] or default
         if name == "rays":
@@ -145,6 +153,10 @@ def _settings(args, grid: dict) -> dict:
         elif name in ("batches", "triangles_per_cell"):
             value = whole_number(flag, value, {"batches": 2, "triangles_per_cell": 2}[name])
         fixed[name] = value
+    if isinstance(fixed.get("rays"), int) and isinstance(fixed.get("batches"), int):
+        by = {name: f"--set {name}" if any(t.partition("=")[0].strip() == name for t in args.set) else _FLAGS[name][0]
+              for name in ("rays", "batches")}
+        _common.rays(fixed["rays"], by["rays"], fixed["batches"], by["batches"])
     return {**fixed, "bin_width_nm": args.bin_nm}
 
 
