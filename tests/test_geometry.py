@@ -751,3 +751,44 @@ def test_periodic_cell_translates_within_finds_every_neighbour(polygon, rng):
         want = every[np.linalg.norm(cell.center_um + every - point, axis=1) <= reach]
         assert sorted(map(tuple, np.round(t, 6))) == sorted(map(tuple, np.round(want, 6)))
     assert cell.translates_within(cell.center_um, 0.0).tolist() == [[0.0, 0.0]]
+
+
+@pytest.mark.parametrize("polygon", [
+    [[66.5, -66.5], [66.5, 66.5], [-66.5, 66.5], [-66.5, -66.5]],                # square
+    [[76.8, 0], [38.4, 66.5], [-38.4, 66.5], [-76.8, 0], [-38.4, -66.5], [38.4, -66.5]],  # hexagon
+])
+def test_periodic_cell_translates_near_a_polygon_are_every_neighbour_within_the_margin(polygon, rng):
+    """Lattice translations within a margin of a convex polygon (grazing footprints: long thin
+    hexagons at any azimuth, clockwise or not), against brute force: none within the margin
+    missing, none beyond the edges moved out by it; None above the limit."""
+    from matplotlib.path import Path
+    from calidea_mi.geometry.periodic import PeriodicCell
+    cell = PeriodicCell(np.array(polygon, dtype=float))
+    ij = np.array([(i, j) for i in range(-70, 71) for j in range(-70, 71)], dtype=float)
+    every = ij @ cell.lattice_vectors_um + cell.center_um
+    a = np.arange(6) * np.pi / 3
+    for length, azimuth, margin, turn in ((1.0, 0.0, 0.0, 1), (40.0, 0.0, 90.0, 1), (25.0, 0.7, 60.0, -1),
+                                          (3.0, 2.0, 150.0, 1), (1.0, 0.3, 400.0, -1)):
+        fp = np.column_stack([np.cos(a) * length, np.sin(a)]) * 200.0
+        fp = fp @ np.array([[np.cos(azimuth), np.sin(azimuth)], [-np.sin(azimuth), np.cos(azimuth)]])
+        fp = (fp + rng.uniform(-300, 300, 2))[::turn]
+        got = cell.translates_near_polygon(fp, margin, 10 ** 6) + cell.center_um
+        inside = Path(fp).contains_points(every)
+        dist = np.min([_segment_distance(every, p, q) for p, q in zip(fp, np.roll(fp, -1, axis=0))], axis=0)
+        want = every[inside | (dist <= margin)]
+        got_set, want_set = set(map(tuple, np.round(got, 6))), set(map(tuple, np.round(want, 6)))
+        assert want_set <= got_set, (length, azimuth, margin)
+        # and none beyond the edges moved out: a corner of interior angle A moves by margin / sin(A / 2)
+        u = np.roll(fp, -1, axis=0) - fp
+        v = np.roll(fp, 1, axis=0) - fp
+        angle = np.arccos(np.einsum("ij,ij->i", u, v) / np.linalg.norm(u, axis=1) / np.linalg.norm(v, axis=1))
+        reach = margin / np.sin(angle.min() / 2) + 1e-6
+        far = {t for t, d, i in zip(map(tuple, np.round(every, 6)), dist, inside) if d > reach and not i}
+        assert not (got_set & far) and len(got) == len(got_set)
+        assert cell.translates_near_polygon(fp, margin, len(got) - 1) is None
+
+
+def _segment_distance(points, p, q):
+    d = q - p
+    t = np.clip(((points - p) @ d) / (d @ d), 0.0, 1.0)
+    return np.linalg.norm(points - (p + t[:, None] * d), axis=1)

@@ -90,10 +90,42 @@ class PeriodicCell:
         k0 = rel @ inv
         span = float(reach_um) * np.linalg.norm(inv, axis=0)
         lo, hi = np.floor(k0 - span).astype(int), np.ceil(k0 + span).astype(int)
-        ij = np.array([(i, j) for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)],
-                      dtype=np.float64).reshape(-1, 2)
-        t = ij @ A
+        i, j = np.meshgrid(np.arange(lo[0], hi[0] + 1.0), np.arange(lo[1], hi[1] + 1.0), indexing="ij")
+        t = np.column_stack([i.ravel(), j.ravel()]) @ A
         return t[np.linalg.norm(t - rel, axis=1) <= reach_um]
+
+    def translates_near_polygon(self, polygon_um, margin_um: float, limit: int) -> np.ndarray | None:
+        """The lattice translations t (M, 2) whose cell centre c + t lies within ``margin_um``
+        of the convex polygon ``polygon_um`` (N, 2) (a superset: its edges moved out by the
+        margin), row by row of the lattice (the paper's beam at 89.99 deg: a footprint 17 000
+        cells long, 44 000 of them, where the disk around it holds 2.3e8); None when there
+        would be more than ``limit``."""
+        p = np.asarray(polygon_um, dtype=np.float64)
+        x, y = p.T
+        if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
+            p = p[::-1]
+        e = np.roll(p, -1, axis=0) - p
+        n = np.column_stack([e[:, 1], -e[:, 0]]) / np.hypot(e[:, 0], e[:, 1])[:, None]   # outward
+        h = np.einsum("ij,ij->i", n, p) + float(margin_um) - n @ self.center_um
+        A = self.lattice_vectors_um
+        k = (p - self.center_um) @ np.linalg.inv(A)
+        span = float(margin_um) * np.linalg.norm(np.linalg.inv(A), axis=0)
+        rows = np.arange(np.floor(k[:, 0].min() - span[0]), np.ceil(k[:, 0].max() + span[0]) + 1.0)
+        a1, a2 = n @ A[0], n @ A[1]                  # edge e: a1 i + a2 j <= h
+        rhs = h[None, :] - rows[:, None] * a1[None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / a2[None, :]
+        flat = np.abs(a2) < 1e-12 * np.abs(A).max()
+        lo = np.max(np.where(a2 < 0, bound, -np.inf)[:, ~flat], axis=1, initial=-np.inf)
+        hi = np.min(np.where(a2 > 0, bound, np.inf)[:, ~flat], axis=1, initial=np.inf)
+        ok = np.all(rhs[:, flat] >= 0, axis=1) & np.isfinite(lo) & np.isfinite(hi)
+        lo, hi = np.ceil(np.where(ok, lo, 0.0)), np.floor(np.where(ok, hi, -1.0))
+        count = np.maximum(hi - lo + 1, 0).astype(np.int64)
+        if count.sum() > limit:
+            return None
+        i = np.repeat(rows, count)
+        j = np.repeat(lo, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+        return np.column_stack([i, j]) @ A
 
     def contains(self, xy) -> np.ndarray:
         n, h, _ = self.edges()

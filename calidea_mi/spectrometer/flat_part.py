@@ -57,10 +57,16 @@ def in_flat_part(xy, dips) -> np.ndarray:
     return flat
 
 
-def flat_share(dips, cell, footprint=None) -> float:
+#: the most cells a footprint's exact flat share visits (one by one, in Python: ~1 s); a beam
+#: over more (the paper's 200-um beam beyond ~89.997 deg) is sampled without the control variate
+MAX_FOOTPRINT_CELLS = 200_000
+
+
+def flat_share(dips, cell, footprint=None) -> float | None:
     """Exact expected fraction of source rays on the flat part: over the cell (``footprint``
     None, ``illumination="cell"``) or over a convex footprint polygon (N, 2) of true positions,
-    the dips repeating with the cell's lattice."""
+    the dips repeating with the cell's lattice; None for a footprint over more than
+    ``MAX_FOOTPRINT_CELLS`` cells."""
     dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
     if footprint is None:
         return _share(1.0 - float(np.sum(math.pi * dips[:, 2] ** 2)) / cell.area_um2)
@@ -69,15 +75,16 @@ def flat_share(dips, cell, footprint=None) -> float:
     area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     if area < 0:
         fp, area = fp[::-1], -area
-    c0 = fp.mean(axis=0)
     # a translated disk meets the footprint only if its centre is within r of it
-    reach = float(np.max(np.linalg.norm(fp - c0, axis=1)) + _disk_reach(dips, cell))
+    translates = cell.translates_near_polygon(fp, _disk_reach(dips, cell), MAX_FOOTPRINT_CELLS)
+    if translates is None:
+        return None
+    lo, hi = fp.min(axis=0), fp.max(axis=0)
     covered = 0.0
-    for t in cell.translates_within(c0, reach):
-        for x0, y0, r in dips:
-            c = np.array([x0, y0]) + t
-            if np.all(fp.min(axis=0) <= c + r) and np.all(c - r <= fp.max(axis=0)):
-                covered += disk_polygon_area(c, r, fp)
+    for x0, y0, r in dips:
+        centres = translates + (x0, y0)
+        near = np.all((lo <= centres + r) & (centres - r <= hi), axis=1)   # the disk's box meets the footprint's
+        covered += sum(disk_polygon_area(c, r, fp) for c in centres[near])
     return _share(1.0 - covered / area)
 
 
@@ -196,6 +203,8 @@ class FlatControl:
         if disks_overlap(dips, smp.cell):          # the rims (with the margin) touch: no exact share
             return None
         share = flat_share(dips, smp.cell, footprint)
+        if share is None:                          # a footprint over too many cells
+            return None
         y = _flat_point(dips, smp.cell)
         _, shift = smp.cell.wrap(true_xy - y + smp.cell.center_um)
         k = len(shift)

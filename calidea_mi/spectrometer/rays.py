@@ -282,6 +282,9 @@ class _CellStrata:
         d = source.beam_direction
         corners = source.outline_um()
         footprint = (corners + ((sample.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
+        x, y = footprint.T
+        if abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2 > MAX_TRANSLATES * sample.cell.area_um2:
+            return None        # more cells than translates allowed (89.9 deg: ~900; their search took 1 s)
         strata = cls(footprint, sample.cell)
         if not sample.cell.area_um2 <= strata.area or len(strata.translates) > MAX_TRANSLATES:
             return None        # a beam narrower than a cell, or one over very many cells
