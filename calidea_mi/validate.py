@@ -10,11 +10,15 @@ import numbers
 
 import numpy as np
 
-__all__ = ["finite_number", "whole_number", "one_of", "ray_count", "boolean", "MAX_RAYS"]
+__all__ = ["finite_number", "whole_number", "whole_text", "one_of", "ray_count", "boolean", "MAX_RAYS", "MAX_SEED"]
 
 #: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
 #: machine at 1.2e5 rays/s. A larger job is several runs with different seeds.
 MAX_RAYS = 2 ** 36
+
+
+#: the largest seed of a measurement (Mitsuba's render seed is 32 bits; every engine takes it)
+MAX_SEED = 2 ** 32 - 1
 
 
 def finite_number(name: str, value, minimum: float | None = None, maximum: float | None = None,
@@ -44,11 +48,11 @@ def whole_number(name: str, value, minimum: int | None = None, maximum: int | No
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be <= {_whole_text(maximum)}, got {_whole_text(value)}")
+        raise ValueError(f"{name} must be <= {whole_text(maximum)}, got {whole_text(value)}")
     return value
 
 
-def _whole_text(n: int) -> str:
+def whole_text(n: int) -> str:
     """A whole number as it reads best: every digit up to 1e12 (2^32 - 1 = 4294967295, not
     4.29497e+09 both for the limit and the value refused), then 6 significant digits."""
     return str(n) if abs(n) < 10 ** 12 else f"{n:.6g}"

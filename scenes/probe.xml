@@ -5,7 +5,10 @@
   cuticle normal (+z), towards azimuth azimuth_deg (0: the probe on the +x side). The scene is lit
   by a `constant` environment of uniform spectral radiance 1 (a float or RGB radiance would become
   D65 in a spectral variant), so the radiance the probe records is the reflection factor of that
-  one specular path: the product of the multilayer's R at each reflection (paper, Eq. 4 for two).
+  one specular path. In llvm_ad_spectral_polarized (as calidea_mi's probe() by default) s and p
+  stay apart along it, as they do for unpolarized light: k reflections in one plane give
+  (R_s^k + R_p^k) / 2. In llvm_ad_spectral it is the product of the unpolarized R at each
+  reflection, the paper's polarization-free model (Eq. 4 for two): ~17 % low on the ring.
 
   Points on the shipped mesh (dip of radius R = 44 um centred at the origin, lattice 133 um):
     dip bottom        x_um=0      y_um=0   z_um=-44      (one reflection at the local incidence)
@@ -24,7 +27,9 @@
   band mean. Noise comes only from the wavelength samples within a band (~1 / sqrt(spp / 40)).
 
   Units: micrometres, nm, degrees. Load with `import calidea_mi; mi.load_file("scenes/probe.xml",
-  x_um=60, y_um=60, z_um=0, incidence_deg=15)` in a spectral variant.
+  x_um=60, y_um=60, z_um=0, incidence_deg=15)` in a spectral variant. Aim within the central cell
+  at a point the ray reaches (probe() checks both: it brings the ray onto the patch and refuses a
+  hidden point; here a ray past the patch's edge measures the sky or a wall's back).
 -->
 <scene version="3.0.0">
     <default name="spp" value="65536"/>

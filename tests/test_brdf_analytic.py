@@ -305,7 +305,7 @@ def test_cli_method_analytic_refuses_the_lossless_substrate_and_writes_with_no_t
     out = tmp_path / "a.nc"
     assert main(["brdf", "--method", "analytic", "--out", str(out), "--quiet", "--no-plot"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("calidea brdf: error: --method='analytic' has no light coming back")
+    assert err.startswith("calidea brdf: error: --method analytic has no light coming back")
     assert "--no-transmission" in err and len(err.splitlines()) == 1 and not out.exists()
     assert main(["brdf", "--method", "analytic", "--no-transmission", "--out", str(out), "--quiet", "--no-plot",
                  "--theta-step", "10", "--phi-step", "30", "--bin-nm", "50"]) == 0

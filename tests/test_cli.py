@@ -249,7 +249,7 @@ BAD = [  # (argv, words the one-line error must contain)
     (["spectrum", "--batches", "1"], ["--batches", ">= 2"]),
     # said "rays must be >= 8, got 4" and "rays must be >= 1000000000, got 4096" (no flag)
     (["spectrum", "--rays", "4"], ["--rays 4 is fewer than --batches 8: every batch needs at least one ray"]),
-    (["spectrum", "--batches", "1e9", "--rays", "4096"], ["--rays 4096 is fewer than --batches 1e+09"]),
+    (["spectrum", "--batches", "1e9", "--rays", "4096"], ["--rays 4096 is fewer than --batches 1000000000"]),
     # was a Dr.Jit error: "jit_var_loop_end(): loop state variable ... was presumed to be constant"
     (["spectrum", "--engine", "reciprocal", "--preset", "paper", "--rays", "4"], ["--rays 4 is fewer than --batches 8"]),
     (["spectrum", "--out", "{dir}"], ["--out", "is a directory"]),

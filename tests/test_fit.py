@@ -439,6 +439,26 @@ def test_a_measurement_given_twice_is_refused(tmp_path, monkeypatch):
     assert len(as_measurements([str(path), m])) == 2
 
 
+def test_an_incidence_other_than_the_files_is_warned(tmp_path):
+    """A tester fitted a file whose header says 15 deg at --incidence 45, silently: the given
+    incidence is still used (the README documents the override), with a warning that says so;
+    the same incidence, or a file without one, is quiet."""
+    import warnings
+    path = tmp_path / "m.csv"
+    path.write_text("# incidence_deg=15\nwavelength_nm,reflectance\n400,0.1\n410,0.2\n420,0.3\n")
+    with pytest.warns(UserWarning, match=r"m.csv records incidence_deg=15; fitting it at the incidence given, 45 deg"):
+        assert Measurement.from_csv(path, 45.0).incidence_deg == 45.0
+    from calidea_mi.spectrometer import MeasuredSpectrum
+    spectrum = MeasuredSpectrum(WL, np.full(WL.shape, 0.1), np.full(WL.shape, 0.01), meta={"incidence_deg": 15})
+    with pytest.warns(UserWarning, match="the spectrum records incidence_deg=15"):
+        Measurement.from_spectrum(spectrum, 30.0)
+    bare = tmp_path / "bare.csv"
+    bare.write_text("wavelength_nm,reflectance\n400,0.1\n410,0.2\n420,0.3\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Measurement.from_csv(path, 15.0), Measurement.from_csv(bare, 45.0), Measurement.from_spectrum(spectrum, 15)
+
+
 @pytest.mark.parametrize("kwargs, error, message", [
     (dict(model="dimpled", rays=1e15), ValueError, r"rays 1e\+15 is too many for one run: at most 2\*\*36"),
     (dict(starts=10 ** 9), ValueError, "starts must be <= 100, got 1000000000"),   # the CLI's --starts limit

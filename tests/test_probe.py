@@ -253,7 +253,7 @@ def test_a_point_beyond_the_shipped_patch_is_the_same_point_of_the_lattice():
     import mitsuba as mi
     near = probe(0.0, 0.0, 15.0, bins=BINS, spp=2 ** 10, batches=2)
     far = probe(399.0, -133.0 * 7, 15.0, bins=BINS, spp=2 ** 10, batches=2)
-    np.testing.assert_array_equal(far.values, near.values)
+    np.testing.assert_allclose(far.values, near.values, rtol=1e-6)     # the same ray, to float32 rounding
     assert far.meta["x_um"] == 399.0 and np.max(near.values) < 0.6
     mi.set_variant("llvm_ad_spectral_polarized")
     small = {"patch": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(10.0),
@@ -261,3 +261,30 @@ def test_a_point_beyond_the_shipped_patch_is_the_same_point_of_the_lattice():
     assert probe(5.0, 0.0, 0.0, sample=small, z_um=0.0, bins=BINS, spp=64, batches=2).meta["x_um"] == 5.0
     with pytest.raises(ValueError, match=r"aimed at \(x_um, y_um, z_um\) = \(50.0, 0.0, 0.0\) misses"):
         probe(50.0, 0.0, 0.0, sample=small, z_um=0.0, bins=BINS, spp=64, batches=2)
+
+
+@pytest.mark.parametrize("x_um, incidence_deg", [(0.0, 85.0), (0.0, 88.0), (30.0, 60.0)])
+def test_a_point_hidden_from_the_incidence_is_refused(x_um, incidence_deg):
+    """A reviewer found that the dip's bottom probed from 85 deg gave 0 +- 0: the ray passed
+    under the 5 x 5 patch's edge into a wall's back. The bottom is hidden from there (the ray
+    descends 44 um over 503 um of ground), so the probe now refuses it, naming where the ray
+    meets the surface first; a point the ray does reach still measures (the far wall at 60 deg:
+    the probe looks from +x)."""
+    with pytest.raises(ValueError, match=r"meets the sample first at .*hidden from this incidence_deg"):
+        probe(x_um, 0.0, incidence_deg, bins=BINS, spp=64, batches=2)
+    seen = probe(-30.0, 0.0, 60.0, bins=BINS, spp=256, batches=2)
+    assert np.max(seen.values) > 0.05
+
+
+def test_shapes_of_another_variant_and_scalar_variants():
+    """Shapes made in llvm_ad_spectral given to the (polarized) default were dropped by Mitsuba:
+    now one line naming both variants. A scalar variant measures as the JIT one does."""
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_spectral")
+    shapes = {"patch": mi.load_dict({"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(100.0),
+                                     "bsdf": {"type": "diffuse"}})}
+    with pytest.raises(ValueError, match="sample 'patch' was made in Mitsuba variant 'llvm_ad_spectral', the probe "
+                                         "runs in 'llvm_ad_spectral_polarized'"):
+        probe(5.0, 0.0, 0.0, sample=shapes, z_um=0.0, bins=BINS, spp=64, batches=2)
+    scalar = probe(60.0, 60.0, 15.0, sample="flat", bins=BINS, spp=256, batches=4, variant="scalar_spectral_polarized")
+    assert_within_noise(scalar, scalar.flat)             # (it raised an IndexError in the ray check)

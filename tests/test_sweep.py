@@ -509,3 +509,21 @@ def test_unreachable_scheduler_is_one_line_and_leaves_no_store(tmp_path, capsys)
     assert list(tmp_path.iterdir()) == []           # no store, no lock, no temporary folder
     with pytest.raises(ValueError, match=r"^scheduler must be a Dask scheduler address .* got 8786$"):
         sweep({"incidence_deg": [10.0]}, **SETTINGS, scheduler=8786)
+
+
+def test_cli_runs_merge_with_each_other_and_with_an_in_memory_run(tmp_path):
+    """The README's merge of runs of one point: two `calidea spectrum` CSVs of other seeds (their
+    command lines differ: refused by the first version of the point check), and an in-memory run
+    with a CSV (its 9-digit flat reference: refused at rtol 1e-9 before)."""
+    from calidea_mi.cli import main
+    args = ["spectrum", "--flat", "--rays", "2000", "--batches", "2", "--bin-nm", "50", "--no-plot", "--quiet"]
+    for seed in (1, 2):
+        assert main(args + ["--seed", str(seed), "--out", str(tmp_path / f"s{seed}.csv")]) == 0
+    a, b = (cm.MeasuredSpectrum.from_csv(tmp_path / f"s{seed}.csv") for seed in (1, 2))
+    m = cm.MeasuredSpectrum.merge(a, b)
+    assert m.meta["rays"] == 4000 and m.meta["seeds"] == "1 2"
+    live = cm.measure(15.0, flat=True, rays=2000, batches=2, bin_width_nm=50.0, seed=3)
+    assert cm.MeasuredSpectrum.merge(live, a).meta["seeds"] == "3 1"
+    other = cm.measure(15.0, flat=True, rays=2000, batches=2, bin_width_nm=50.0, seed=4, polarization="average")
+    with pytest.raises(ValueError, match="measured different points: polarization='stokes' against 'average'"):
+        cm.MeasuredSpectrum.merge(a, other)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import resources
-from ..validate import finite_number, ray_count, whole_number
+from ..validate import MAX_SEED, finite_number, ray_count, whole_number, whole_text
 
 #: most points of a printed grid (--wavelength-range, --incidence-range)
 MAX_GRID_POINTS = 100_000
@@ -47,6 +47,11 @@ def count(flag: str, value, minimum: int = 1, maximum: int | None = None) -> int
     return whole_number(flag, value, minimum, maximum)
 
 
+def seed(value, flag: str = "--seed") -> int:
+    """A run's seed: a whole number in [0, :data:`calidea_mi.validate.MAX_SEED`]."""
+    return whole_number(flag, value, 0, MAX_SEED)
+
+
 def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches") -> int:
     """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and at
     least one per batch where ``batches`` (the checked count of ``batches_flag``) is given."""
@@ -55,8 +60,8 @@ def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: 
     except ValueError as e:
         raise ValueError(str(e).replace("different seeds", "different --seed")) from None
     if batches is not None and n < batches:
-        raise ValueError(f"{flag} {n:.6g} is fewer than {batches_flag} {batches:.6g}: every batch needs at least "
-                         f"one ray (give more {flag} or fewer {batches_flag})")
+        raise ValueError(f"{flag} {whole_text(n)} is fewer than {batches_flag} {whole_text(batches)}: every batch "
+                         f"needs at least one ray (give more {flag} or fewer {batches_flag})")
     return n
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import _cli_interrupt
 from . import _common
+from ..variants import POLARIZATIONS
 
 HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
 
@@ -41,7 +42,7 @@ def add_arguments(p) -> None:
     p.add_argument("--theta-step", default="2", metavar="DEG", help="outgoing polar bin width [deg] (default 2)")
     p.add_argument("--phi-step", default="2", metavar="DEG", help="outgoing azimuth bin width [deg] (default 2)")
     p.add_argument("--bin-nm", default="5", metavar="NM", help="wavelength bin width [nm] (default 5)")
-    p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
+    p.add_argument("--polarization", choices=list(POLARIZATIONS), default="stokes")
     p.add_argument("--method", choices=["monte_carlo", "analytic", "hybrid"], default="monte_carlo",
                    help="the forward engine on the mesh (default), the dips' closed form (no noise; needs an "
                         "absorbing substrate or --no-transmission), or for a lossless substrate the closed form "

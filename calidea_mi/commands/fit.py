@@ -61,7 +61,7 @@ def _options(args) -> dict:
                 starts=_common.count("--starts", args.starts, 1, MAX_STARTS),
                 incidence_deg=incidence if incidence is None or len(incidence) > 1 else incidence[0])
     if args.model == "dimpled":
-        opts.update(rays=_common.rays(args.rays), seed=_common.count("--seed", args.seed, 0, 2 ** 32 - 1),
+        opts.update(rays=_common.rays(args.rays), seed=_common.seed(args.seed),
                     bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 100, strict_min=True))
     return opts
 

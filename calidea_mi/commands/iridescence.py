@@ -77,7 +77,7 @@ def run(args) -> int:
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches)
     triangles = _common.triangles(args.triangles)
-    seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
+    seed = _common.seed(args.seed)
     csv, png = _common.csv_with_plot("--out", args.out)
     files.check_outputs({"--out": csv, "the plot of --out": png})
     with files.output_lock(csv, "--out"):

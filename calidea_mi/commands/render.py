@@ -133,7 +133,7 @@ def run(args) -> int:
     spp = None if args.spp is None else _common.count("--spp", args.spp, 1, MAX_SPP)
     if spp is not None and "spp" in params:  # render_scene lets --spp win: -D spp was ignored
         raise ValueError(f"--spp {spp} and -D/--param spp={params['spp']} both set the samples per pixel; give one")
-    seed = _common.count("--seed", args.seed, 0, 2 ** 32 - 1)
+    seed = _common.seed(args.seed)
     bands = {"spectral_bands": "--bands"}
     if args.bands is not None:
         from ..spectral import band_grid

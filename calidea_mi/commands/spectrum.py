@@ -11,6 +11,7 @@ from pathlib import Path
 
 from .. import _cli_interrupt
 from . import _common
+from ..variants import POLARIZATIONS
 
 HELP = "measure the reflection spectrum of the dimpled shield (or the flat stack) -> CSV + PNG"
 
@@ -31,7 +32,7 @@ def add_arguments(p) -> None:
     p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000)")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle cell")
     p.add_argument("--bin-nm", default="1", metavar="NM", help="detector bin width [nm] (default 1)")
-    p.add_argument("--polarization", choices=["stokes", "average"], default="stokes")
+    p.add_argument("--polarization", choices=list(POLARIZATIONS), default="stokes")
     p.add_argument("--stack", metavar="FILE.json", help="stack JSON file (default: the paper's 12-layer mirror)")
     p.add_argument("--out", default="spectrum.csv", metavar="FILE.csv",
                    help="CSV path, .csv (a PNG plot is written beside it; default spectrum.csv)")
@@ -67,7 +68,7 @@ def settings_from_args(args) -> Settings:
     batches = _common.count("--batches", args.batches, 2)
     return Settings(rays=_common.rays(args.rays, batches=batches), engine=args.engine, flat=args.flat,
                     batches=batches,
-                    seed=_common.count("--seed", args.seed, 0, 2 ** 32 - 1), triangles=tri,
+                    seed=_common.seed(args.seed), triangles=tri,
                     preset=args.preset,
                     bin_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
                     polarization=args.polarization,

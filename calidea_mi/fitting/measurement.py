@@ -71,6 +71,8 @@ class Measurement:
             if "incidence_deg" not in meta:
                 raise ValueError(f"{path}: no '# incidence_deg=' line; give the incidence (--incidence)")
             incidence_deg = float(meta["incidence_deg"])
+        else:
+            _warn_if_other_incidence(str(path), incidence_deg, meta.get("incidence_deg"))
         stderr = cols.get("stderr")
         if stderr is not None and (np.all(~np.isfinite(stderr)) or np.all(stderr == 0)):
             stderr = None
@@ -85,11 +87,26 @@ class Measurement:
     def from_spectrum(cls, spectrum, incidence_deg: float | None = None) -> "Measurement":
         """From a :class:`~calidea_mi.spectrometer.MeasuredSpectrum` (its meta's incidence)."""
         inc = incidence_deg if incidence_deg is not None else spectrum.meta.get("incidence_deg")
+        if incidence_deg is not None:
+            _warn_if_other_incidence("the spectrum", incidence_deg, spectrum.meta.get("incidence_deg"))
         if inc is None:
             raise ValueError("measurement: the spectrum's meta has no incidence_deg; pass incidence_deg")
         s = np.asarray(spectrum.stderr, dtype=np.float64)
         ok = np.all(np.isfinite(s)) and np.all(s > 0)
         return cls(spectrum.wavelength_nm, spectrum.values, s if ok else None, float(inc))
+
+
+def _warn_if_other_incidence(what: str, given, recorded) -> None:
+    """Warn where an incidence given for a measurement differs from the one it records (a fit at
+    45 deg of a spectrum measured at 15 is silently another fit)."""
+    try:
+        differs = recorded is not None and abs(float(given) - float(recorded)) > 1e-9
+    except (TypeError, ValueError):
+        return                                  # the given one is checked (and refused) later
+    if differs:
+        import warnings
+        warnings.warn(f"{what} records incidence_deg={float(recorded):g}; fitting it at the incidence given, "
+                      f"{float(given):g} deg", stacklevel=3)
 
 
 def _at(i: int, rows=None) -> str:

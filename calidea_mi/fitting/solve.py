@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 
 from ..optics import Stack
-from ..validate import ray_count, whole_number
+from ..validate import MAX_SEED, ray_count, whole_number
 from .measurement import as_measurements
 from .models import FlatModel
 from .params import StackParameters
@@ -231,7 +231,7 @@ def _check_options(free, stack, starts, seed, periods, model_options):
     if not stack.layers:
         raise ValueError("stack: it has no layers to fit (give a stack with at least one layer)")
     starts = whole_number("starts", starts, 1, MAX_STARTS)
-    whole_number("seed", seed, 0, 2 ** 32 - 1)
+    whole_number("seed", seed, 0, MAX_SEED)
     if "rays" in model_options:
         model_options["rays"] = ray_count("rays", model_options["rays"])
     if periods is not None:

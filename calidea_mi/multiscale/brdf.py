@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..validate import boolean, finite_number, one_of, whole_number
+from ..variants import POLARIZATIONS
 from .goniometer import Goniometer, HemisphereBins
 
 __all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "METHODS"]
@@ -102,7 +103,7 @@ class BrdfSetup:
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
         lo = finite_number("wavelength_min_nm", self.wavelength_min_nm, 0.0, strict_min=True)
         finite_number("wavelength_max_nm", self.wavelength_max_nm, lo, strict_min=True)
-        one_of("polarization", self.polarization, ("stokes", "average"))
+        one_of("polarization", self.polarization, POLARIZATIONS)
         one_of("method", self.method, METHODS)
         if self.normals is not None:
             one_of("normals", self.normals, ("geometric", "shading"))
@@ -324,8 +325,8 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
     """The BRDF file's attributes: what it was measured from, how, with which engine options
     (``engine_options``, JSON: ``transmission=False`` drops the substrate's light from the lobe,
     and a file must say so)."""
-    import json
     from .. import __version__
+    from ..studies.parameters import canonical_json
     s = setup.surface
     flat = setup.flat
     return {"format": FORMAT, "symmetry": "C4v", "stack_json": setup.stack.to_json(indent=None),
@@ -334,6 +335,6 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
             "error": ERRORS[setup.method],
-            "engine_options": json.dumps(dict(options), sort_keys=True, default=str),
+            "engine_options": canonical_json(dict(options)),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

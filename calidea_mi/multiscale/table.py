@@ -258,11 +258,14 @@ def _as_file(ds, definition: dict):
     """The BRDF file's Dataset of a finished table sweep: per-point seeds as ``point_seed``, the
     flat share as the scalar it is, the mesh and ray count as attributes; no store encodings."""
     import time
+    from .brdf import file_attrs
     if not bool(ds["done"].all()):
         raise RuntimeError("the BRDF table has unmeasured points")   # run_points raised before
     first = {k: ds[k].values.flat[0] for k in POINT_SCALARS}
     attrs = {k: v for k, v in ds.attrs.items() if k not in ("sweep_id", "sweep_definition", "created_utc")}
-    attrs.update(seed=int(definition["seed"]), triangles_per_cell=int(first["triangles_per_cell"]),
+    attrs.update(engine_options=file_attrs(definition["settings"]["setup"], definition["settings"]["options"])
+                 ["engine_options"],           # (a store made before the attribute resumes without it)
+                 seed=int(definition["seed"]), triangles_per_cell=int(first["triangles_per_cell"]),
                  rays_per_incidence=int(first["rays_per_incidence"]),
                  wall_s=round(float(ds["wall_s"].sum()), 3),
                  created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))

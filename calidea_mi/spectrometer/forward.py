@@ -36,6 +36,7 @@ import numpy as np
 from .. import resources
 from ..optics.table import TABLE_TOLERANCE, ResponseTable
 from ..validate import boolean, finite_number, one_of, ray_count, whole_number
+from ..variants import POLARIZATIONS
 from .detection import DetectorFrame
 from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
@@ -174,7 +175,7 @@ class ForwardEngine:
                  stratify: bool = True, split_nodes: bool = True, paths: str = "all", entry_density=None,
                  progress: bool = False):
         import mitsuba as mi
-        self.polarization = one_of("polarization", polarization, ("stokes", "average"))
+        self.polarization = one_of("polarization", polarization, POLARIZATIONS)
         self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
         self.paths = one_of("paths", paths, PATHS)
         self.entry_density = None if entry_density is None else EntryDensity(entry_density)

@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from ..optics import Stack
+from ..validate import finite_number
 from .setup import SpectralBins
 from .spectrum import MeasuredSpectrum, merge_batches
 
@@ -43,7 +44,6 @@ _ORIGIN_HEIGHT_UM = 1000.0  # the probe's origin above the aimed point (any heig
 def probe_ray(x_um: float, y_um: float, z_um: float, incidence_deg: float, azimuth_deg: float = 0.0):
     """Origin and unit direction of the probe ray through (x, y, z) [um], coming from polar angle
     ``incidence_deg`` off +z towards azimuth ``azimuth_deg`` (0: the probe on the +x side)."""
-    from ..validate import finite_number
     x, y, z = (finite_number(n, v) for n, v in (("x_um", x_um), ("y_um", y_um), ("z_um", z_um)))
     theta = np.radians(finite_number("incidence_deg", incidence_deg, 0.0, 89.0))
     phi = np.radians(finite_number("azimuth_deg", azimuth_deg))
@@ -137,23 +137,26 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
     from ..validate import whole_number
-    from .reciprocal import MAX_SEED, batch_seed
+    from ..validate import MAX_SEED
+    from .reciprocal import batch_seed
     if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
         raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
     seed = whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins
-    x_mesh, y_mesh = _aim_on_mesh(sample, x_um, y_um)
+    x_um, y_um = (finite_number(n, v, -MAX_AIM_UM, MAX_AIM_UM) for n, v in (("x_um", x_um), ("y_um", y_um)))
     if z_um is None:
-        z_um = _surface_height(sample, x_mesh, y_mesh)
-    origin, direction = probe_ray(x_mesh, y_mesh, z_um, incidence_deg, azimuth_deg)
-    shapes = _sample_shapes(mi, sample, stack)
+        z_um = _surface_height(sample, x_um, y_um)
+    origin, direction = probe_ray(x_um, y_um, z_um, incidence_deg, azimuth_deg)
+    shift = _onto_mesh(sample, origin, direction)
+    origin = origin - shift
+    shapes = _check_variant_of(mi, _sample_shapes(mi, sample, stack))
     t0 = time.perf_counter()
 
     def run(depth):
         scene = mi.load_dict(probe_scene(mi, shapes, origin, direction, bins, spp, depth))
         if depth == max_depth:
-            _check_the_ray_hits(mi, scene, origin, direction, (x_um, y_um, z_um))
+            _check_the_ray_meets_the_point(mi, scene, origin, direction, np.array([x_um, y_um, z_um]), shift)
         return np.array([np.asarray(mi.render(scene, spp=int(spp), seed=batch_seed(seed, b)),
                                     dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
                          for b in range(int(batches))])
@@ -178,29 +181,59 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
 MAX_AIM_UM = 1e9
 
 
-def _aim_on_mesh(sample, x_um, y_um) -> tuple:
-    """The point of a named sample's mesh equivalent to (x, y): the lattice's translate in the
-    shipped 5 x 5 patch's central cell (the paper's lattice is periodic: a point three cells out
-    is the same point; aimed as given, the ray missed the patch and saw the sky, a value of 1),
-    the origin on the flat sample; a custom sample's point as given."""
-    from ..validate import finite_number
-    x = finite_number("x_um", x_um, -MAX_AIM_UM, MAX_AIM_UM)
-    y = finite_number("y_um", y_um, -MAX_AIM_UM, MAX_AIM_UM)
+def _onto_mesh(sample, origin, direction) -> np.ndarray:
+    """The lattice translation (3,) that brings the probe ray onto a named sample's mesh: where
+    it crosses the surface plane z = 0 (its first contact: nothing stands above it) goes into
+    the shipped 5 x 5 patch's central cell, or to the flat square's centre. The paper's lattice
+    is periodic, so that is the same ray (aimed as given three cells out, it had missed the patch
+    and measured the sky, 1.0; at 85 deg, passed under the patch's edge into a wall's back).
+    A custom sample's ray stays as given."""
+    if isinstance(sample, dict):
+        return np.zeros(3)
+    crossing = origin - origin[2] / direction[2] * direction
     if sample == "flat":
-        return 0.0, 0.0
-    if sample == "dimples":
-        from ..geometry import DimpleLattice
-        (xw, yw), _ = DimpleLattice.paper().periodic_cell().wrap(np.array([x, y]))
-        return float(xw), float(yw)
-    return x, y
+        return np.array([crossing[0], crossing[1], 0.0])
+    from ..geometry import DimpleLattice
+    _, shift = DimpleLattice.paper().periodic_cell().wrap(crossing[:2])
+    return np.array([shift[0], shift[1], 0.0])
 
 
-def _check_the_ray_hits(mi, scene, origin, direction, aim):
-    """Refuse a probe ray that misses every shape of the sample (it would report the sky)."""
+def _check_variant_of(mi, shapes: dict) -> dict:
+    """Refuse Mitsuba objects of another variant among the sample's shapes (Mitsuba drops them
+    silently: the probe then saw no sample)."""
+    import sys
+    for key, shape in shapes.items():
+        if isinstance(shape, mi.Object) and not isinstance(shape, (mi.Shape, mi.BSDF)):
+            made = [v for v in mi.variants() if f"mitsuba.{v}" in sys.modules
+                    and isinstance(shape, (sys.modules[f"mitsuba.{v}"].Shape, sys.modules[f"mitsuba.{v}"].BSDF))]
+            where = f"Mitsuba variant {made[0]!r}" if made else "another Mitsuba variant"
+            raise ValueError(f"sample {key!r} was made in {where}, the probe runs in {mi.variant()!r}: make it "
+                             f"there (or give polarization / variant to match)")
+    return shapes
+
+
+#: how far the probe ray's first hit may lie from the aimed point [um]: a facet of the shipped
+#: mesh (2 000 triangles a cell) displaces it by ~0.1 um along the normal, more along a ray
+#: that grazes the wall
+HIT_TOLERANCE_UM = 2.0
+
+
+def _check_the_ray_meets_the_point(mi, scene, origin, direction, aim, shift):
+    """Refuse a probe ray whose first hit is not the aimed point ``aim`` (the ray is traced
+    moved by ``shift``): it misses the sample (it would measure the sky), or meets the surface
+    elsewhere first (the point is hidden from that incidence, or ``z_um`` is not the surface's
+    height there)."""
     ray = mi.Ray3f(mi.Point3f(*map(float, origin)), mi.Vector3f(*map(float, direction)))
-    if not bool(np.asarray(scene.ray_intersect_preliminary(ray).is_valid())[0]):
-        raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {tuple(float(v) for v in aim)} misses the "
-                         f"sample's shapes (it would measure the sky): aim at a point of the sample")
+    si = scene.ray_intersect(ray)
+    where = tuple(round(float(v), 3) for v in aim)
+    if not bool(np.asarray(si.is_valid()).ravel()[0]):
+        raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {where} misses the sample's shapes (it would "
+                         f"measure the sky): aim at a point of the sample")
+    hit = np.array([float(np.asarray(c).ravel()[0]) for c in (si.p.x, si.p.y, si.p.z)]) + shift
+    if np.linalg.norm(hit - aim) > HIT_TOLERANCE_UM:
+        raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {where} meets the sample first at "
+                         f"{tuple(round(float(v), 3) for v in hit)}: that point is hidden from this incidence_deg, "
+                         f"or z_um is not the surface's height there")
 
 
 def _surface_height(sample, x_um, y_um) -> float:

@@ -15,6 +15,7 @@ from typing import Mapping
 
 import numpy as np
 
+from ..validate import MAX_SEED
 from ..variants import check_spectral_variant
 from .setup import Detector, SpectralBins, Source
 from .spectrum import MeasuredSpectrum, merge_batches
@@ -53,10 +54,6 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
             raise ValueError(f"sample shape key {key!r} clashes with the scene's own keys")
         scene[key] = shape
     return scene
-
-
-#: the largest seed of the Mitsuba-based measurements (Mitsuba's render seed is 32 bits)
-MAX_SEED = 2 ** 32 - 1
 
 
 def batch_seed(seed: int, batch: int) -> int:

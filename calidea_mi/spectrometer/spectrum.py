@@ -175,10 +175,11 @@ class MeasuredSpectrum:
             raise TypeError("merge needs one or more MeasuredSpectrum")
         first = spectra[0]
         for s in spectra[1:]:
-            if s.wavelength_nm.shape != first.wavelength_nm.shape or np.any(s.wavelength_nm != first.wavelength_nm):
+            if s.wavelength_nm.shape != first.wavelength_nm.shape or not np.allclose(
+                    s.wavelength_nm, first.wavelength_nm, rtol=ROUND_TRIP, atol=0.0):
                 raise ValueError("merge: the spectra have different wavelength grids")
             if (s.flat is None) != (first.flat is None) or (
-                    s.flat is not None and not np.allclose(s.flat, first.flat, rtol=1e-9, atol=1e-12)):
+                    s.flat is not None and not np.allclose(s.flat, first.flat, rtol=ROUND_TRIP, atol=1e-12)):
                 raise ValueError("merge: the spectra have different flat references (not the same point)")
             _check_same_point(first.meta, s.meta)
         seeds = [seed for s in spectra for seed in _run_seeds(s.meta)]
@@ -212,13 +213,20 @@ class MeasuredSpectrum:
         return cls(first.wavelength_nm, values, stderr, first.flat, comps, meta, comp_err)
 
 
+#: how far two copies of one number may differ after a CSV round trip (9 significant digits:
+#: 1.4e-9 measured on a flat reference), or both rounded
+ROUND_TRIP = 1e-8
+
 #: ``meta`` entries that describe one run rather than the point measured (a merge sums or lists
-#: them); so do the ledger's counts (``n_*``) and fluxes (``*_flux``)
-RUN_META = frozenset({"rays", "batches", "spp", "seed", "seeds", "merged", "partial", "wall_s", "setup_s"})
+#: them); so do the ledger's counts (``n_*``) and fluxes (``*_flux``), and the command line of a
+#: CLI run (``command``, ``cli.*``: its --out and --seed differ by design; the point's own
+#: entries say what it measured)
+RUN_META = frozenset({"rays", "batches", "spp", "seed", "seeds", "merged", "partial", "wall_s", "setup_s",
+                      "command"})
 
 
 def _is_run_meta(key: str) -> bool:
-    return key in RUN_META or key.startswith("n_") or key.endswith("_flux")
+    return key in RUN_META or key.startswith(("n_", "cli.")) or key.endswith("_flux")
 
 
 def _check_same_point(a: dict, b: dict) -> None:
@@ -231,17 +239,18 @@ def _check_same_point(a: dict, b: dict) -> None:
 
 
 def _same_value(x, y) -> bool:
-    """Meta values alike: numbers by value (15 and 15.0; a CSV round trip to 1e-9), else as text."""
+    """Meta values alike: numbers by value (15 and 15.0; a CSV round trip to ``ROUND_TRIP``),
+    else as text."""
     if isinstance(x, numbers.Real) and isinstance(y, numbers.Real) and not isinstance(x, bool) \
             and not isinstance(y, bool):
-        return math.isclose(float(x), float(y), rel_tol=1e-9, abs_tol=0.0) or float(x) == float(y)
+        return math.isclose(float(x), float(y), rel_tol=ROUND_TRIP, abs_tol=0.0) or float(x) == float(y)
     return str(x) == str(y)
 
 
 def _run_seeds(meta: dict) -> list:
     """The seeds of the runs in one spectrum (``seeds`` of a merge, else its ``seed``)."""
     if "seeds" in meta:
-        return str(meta["seeds"]).split()
+        return [None if s == "None" else s for s in str(meta["seeds"]).split()]
     return [meta.get("seed")]
 
 
