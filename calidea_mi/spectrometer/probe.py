@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from ..optics import Stack
-from ..validate import finite_number
+from ..validate import MAX_SEED, finite_number, whole_number
 from .setup import SpectralBins
 from .spectrum import MeasuredSpectrum, merge_batches
 
@@ -136,8 +136,6 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
 def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins, spp, batches, seed,
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
-    from ..validate import whole_number
-    from ..validate import MAX_SEED
     from .reciprocal import batch_seed
     if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
         raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
@@ -214,7 +212,8 @@ def _check_variant_of(mi, shapes: dict) -> dict:
 
 #: how far the probe ray's first hit may lie from the aimed point [um]: a facet of the shipped
 #: mesh (2 000 triangles a cell) displaces it by ~0.1 um along the normal, more along a ray
-#: that grazes the wall
+#: that grazes the wall (60 random points of a dip at 0-89 deg: the visible ones within 0.54 um,
+#: the hidden ones 5.8 um and more)
 HIT_TOLERANCE_UM = 2.0
 
 
