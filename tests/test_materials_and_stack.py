@@ -165,3 +165,20 @@ def test_plugin_properties_round_trip_and_one_layer_check():
     assert named.substrate.n == pytest.approx(1.5046, abs=1e-6) and named.substrate.is_constant()
     assert named.layers[0].material == material("bk7")
     assert len(MITSUBA_IORS) == 23 and MITSUBA_IORS["diamond"] == pytest.approx(2.419, abs=1e-6)
+
+
+def test_a_material_named_like_a_built_in_keeps_its_own_values_in_json():
+    """A tester's ConstantIndex(1.7, name="chitin") was saved as "chitin" and came back as the
+    built-in n = 1.56: R at 550 nm 0.409 against 0.772. Only the built-in itself is saved by
+    name."""
+    import json
+    from calidea_mi.optics.materials import ConstantIndex, material
+    own = Stack([Layer(ConstantIndex(1.7, name="chitin"), 90.0), Layer(1.4, 90.0)] * 6, 1.0,
+                ConstantIndex(1.3, name="melanin_stavenga"))
+    back = Stack.from_dict(json.loads(own.to_json()))
+    np.testing.assert_allclose(back.reflectance([450.0, 550.0], 15.0), own.reflectance([450.0, 550.0], 15.0),
+                               rtol=1e-12)
+    assert own.to_dict()["layers"][0] == {"index": 1.7, "thickness_nm": 90.0} and own.to_dict()["substrate"] == 1.3
+    built_in = Stack([Layer(material("chitin_leertouwer"), 90.0)], 1.0, material("melanin_stavenga"))
+    assert built_in.to_dict() == {"incident": 1.0, "substrate": "melanin_stavenga",
+                                  "layers": [{"material": "chitin_leertouwer", "thickness_nm": 90.0}]}

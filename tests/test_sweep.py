@@ -332,6 +332,8 @@ def test_reciprocal_runs_merge_by_their_samples():
     (dict(grid={"incidence_deg": [10.0]}, workers=2, scheduler="tcp://127.0.0.1:1"), "not both"),
     (dict(grid={"incidence_deg": [10.0]}, workers=0), "workers must be >= 1"),
     (dict(grid={"incidence_deg": [10.0]}, frobnicate=1), "unknown sweep setting 'frobnicate'"),
+    (dict(grid={"flat": [True, False]}), "grid: flat cannot be swept: every point already holds"),  # xarray crashed
+    (dict(points=[{"flat": True}]), "points.*flat cannot be swept"),
 ])
 def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
     with pytest.raises(ValueError, match=message) as info:
@@ -527,3 +529,13 @@ def test_cli_runs_merge_with_each_other_and_with_an_in_memory_run(tmp_path):
     other = cm.measure(15.0, flat=True, rays=2000, batches=2, bin_width_nm=50.0, seed=4, polarization="average")
     with pytest.raises(ValueError, match="measured different points: polarization='stokes' against 'average'"):
         cm.MeasuredSpectrum.merge(a, other)
+
+
+def test_a_sweep_of_a_given_stack_reads_its_stack_back():
+    """The stack attribute is the Stack's own JSON (a raw dataclass dump had been stored, and
+    every plot of such a sweep failed: "unknown material type ''")."""
+    from calidea_mi.studies.maps import sweep_stack
+    stack = cm.Stack.paper(thickness_nm=100.0)
+    ds = sweep({"incidence_deg": [0.0, 30.0]}, **SETTINGS, stack=stack)
+    back = sweep_stack(ds)
+    np.testing.assert_array_equal(back.reflectance([500.0, 600.0], 15.0), stack.reflectance([500.0, 600.0], 15.0))

@@ -63,15 +63,26 @@ class Layer:
 
     def to_dict(self) -> dict:
         mat = self.material
-        key = "material" if (mat.name in _builtin_set() or not mat.is_constant()) else "index"
-        value = mat.name if mat.name in _builtin_set() else mat.to_json()
-        return {key: value, "thickness_nm": self.thickness_nm}
+        key = "material" if (_is_builtin(mat) or not mat.is_constant()) else "index"
+        return {key: _medium_json(mat), "thickness_nm": self.thickness_nm}
 
 
 @functools.lru_cache(maxsize=1)
 def _builtin_set() -> frozenset:
     from .materials import builtin_names
     return frozenset(builtin_names())
+
+
+def _is_builtin(m: Material) -> bool:
+    """Whether ``m`` is the built-in material of its name (not merely named like one: a
+    ConstantIndex(1.7, name="chitin") saved as "chitin" came back as n = 1.56)."""
+    from .materials import material
+    return m.name in _builtin_set() and material(m.name) is m
+
+
+def _medium_json(m: Material):
+    """A material in the JSON form: a built-in's name, else its values."""
+    return m.name if _is_builtin(m) else m.to_json()
 
 
 @dataclass(frozen=True, init=False)
@@ -134,9 +145,7 @@ class Stack:
 
     # ------------------------------------------------------------------ JSON form
     def to_dict(self) -> dict:
-        def medium(m: Material):
-            return m.name if m.name in _builtin_set() else m.to_json()
-        return {"incident": medium(self.incident), "substrate": medium(self.substrate),
+        return {"incident": _medium_json(self.incident), "substrate": _medium_json(self.substrate),
                 "layers": [layer.to_dict() for layer in self.layers]}
 
     @classmethod

@@ -142,10 +142,13 @@ def canonical_json(obj) -> str:
 
 
 def _jsonable(obj):
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
+    """The JSON form of a definition's object: its own (``to_dict``: a Stack in the form
+    ``Stack.from_dict`` reads back; a raw dataclass dump of it could not be plotted), else its
+    dataclass fields, list or number."""
     if hasattr(obj, "to_dict"):
         return obj.to_dict()
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
     if hasattr(obj, "tolist"):
         return obj.tolist()
     if isinstance(obj, numbers.Number):

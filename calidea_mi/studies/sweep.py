@@ -17,6 +17,9 @@ def _check_name(name: str, where: str) -> None:
     if name not in PARAMETERS:
         known = ", ".join(sorted(PARAMETERS))
         raise ValueError(f"{where}: unknown sweep parameter {name!r}; known: {known}")
+    if name == "flat":          # (its coordinate would clash with the variable; xarray refused it)
+        raise ValueError(f"{where}: flat cannot be swept: every point already holds the flat stack's R as its "
+                         f"'flat' variable (give flat=True as a setting to measure the flat stack alone)")
 
 
 def _grid_axes(grid: dict) -> dict:
