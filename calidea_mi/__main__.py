@@ -3,4 +3,5 @@ import sys
 
 from .cli import main
 
-sys.exit(main())
+if __name__ == "__main__":          # (imported by Sphinx's autosummary, it must not run)
+    sys.exit(main())

@@ -93,13 +93,13 @@ def bin_directions(theta_edges_deg, phi_edges_deg, per_axis: int):
 
 
 def lobe(stack, nodes_nm, weights, theta_i_deg, phi_i_deg, o, radius_um, period_um, bounces: int,
-         model: str = "stokes"):
+         model: str = "stokes", per_bin: int = 2):
     """Bin-averaged BRDF (n_bins, n_dirs) of the ``bounces`` (1 or 2) lobe at the rows of ``o``,
-    and whether a path exists there (n_dirs,); ``nodes_nm`` and ``weights``: two nodes per
-    wavelength bin (the engine's default rule), weights summing to 1 in each bin."""
+    and whether a path exists there (n_dirs,); ``nodes_nm`` and ``weights``: ``per_bin`` nodes
+    per wavelength bin, weights summing to 1 in each bin."""
     d = propagation(theta_i_deg, phi_i_deg)
     paths = [one_bounce_paths(d, o, radius_um)] if bounces == 1 else two_bounce_paths(d, o, radius_um)
-    total = np.zeros((len(weights) // 2, len(o)))
+    total = np.zeros((len(weights) // per_bin, len(o)))
     exists = np.zeros(len(o), dtype=bool)
     for cos_theta, sigma, ok in paths:
         theta_deg = np.degrees(np.arccos(np.clip(cos_theta, 0.0, 1.0)))
@@ -109,7 +109,7 @@ def lobe(stack, nodes_nm, weights, theta_i_deg, phi_i_deg, o, radius_um, period_
             power = 0.5 * (Rs ** bounces + Rp ** bounces)
         else:
             power = (0.5 * (Rs + Rp)) ** bounces
-        per_bin = (power * weights).reshape(len(o), -1, 2).sum(axis=-1)          # (n_dirs, n_bins)
-        total += (np.where(ok, sigma, 0.0)[:, None] * per_bin).T
+        binned = (power * weights).reshape(len(o), -1, per_bin).sum(axis=-1)     # (n_dirs, n_bins)
+        total += (np.where(ok, sigma, 0.0)[:, None] * binned).T
         exists |= ok
     return total / (period_um ** 2 * math.cos(math.radians(theta_i_deg)) * o[:, 2]), exists

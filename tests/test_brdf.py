@@ -21,10 +21,10 @@ def dimpled15(jit):
 
 
 def _R_bins(stack, theta_deg, setup: BrdfSetup):
-    """The stack's unpolarized R averaged over each wavelength bin (the engine's 2-node rule)."""
-    from calidea_mi.spectrometer.forward import gauss_legendre_nodes
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    return (stack.reflectance(nodes, theta_deg) * w).reshape(-1, 2).sum(axis=1)
+    """The stack's unpolarized R averaged over each wavelength bin (the engine's node rule)."""
+    from calidea_mi.spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    return (stack.reflectance(nodes, theta_deg) * w).reshape(-1, nodes_per_bin(setup.spectral_bins())).sum(axis=1)
 
 
 def test_flat_sample_has_only_the_delta_lobe(jit):

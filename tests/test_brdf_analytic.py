@@ -16,7 +16,7 @@ from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale import analytic
 from calidea_mi.optics import Stack, material
-from calidea_mi.spectrometer.forward import gauss_legendre_nodes
+from calidea_mi.spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
 
 BINS = dict(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
 BATCHES = 16
@@ -81,8 +81,8 @@ def test_the_delta_lobe_and_albedo_are_the_exact_ones(pair):
     assert abs(share - float(mc.flat_share)) < 2e-3            # the mesh's rim is a polygon
     theta = float(an.theta_i_deg[0])
     stack = MELANIN if "melanin" in an.attrs["stack_json"] else setup.stack
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    R = (stack.reflectance(nodes, theta) * w).reshape(-1, 2).sum(axis=1)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    R = (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(setup.spectral_bins())).sum(axis=1)
     np.testing.assert_allclose(an.delta_weight.values[0, 0], share * R, rtol=1e-12)
     lobe = (an.brdf.values[0, 0] * setup.directions.projected_solid_angle()).sum(axis=(1, 2))
     np.testing.assert_allclose(an.albedo.values[0, 0], share * R + lobe, rtol=1e-6)
@@ -96,8 +96,8 @@ def _geometry(surface, theta_i):
 def _evaluator(setup, theta_i, phi_i):
     """The lobe's ``evaluate(o, weight, n_sub)`` at one incidence from the tests' own propagation
     and geometry (16 bounces, Stokes powers of ``setup``'s stack and bins)."""
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(setup.spectral_bins()), 16, "stokes")
     d, geo = cf.propagation(theta_i, phi_i), _geometry(setup.surface, theta_i)
     return lambda o, weight, n_sub: analytic._means(o, weight, n_sub, d, geo, powers)
 
@@ -115,14 +115,15 @@ def test_point_values_are_the_tests_closed_forms():
     1e-4 of the lobe's scale (the module's spectral powers are interpolated on a 0.09-deg grid),
     and a path exists in the same directions but for at most 0.1 % (edges within rounding)."""
     setup = BrdfSetup(**BINS)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(setup.spectral_bins()), 16, "stokes")
     for theta, phi in ((15.0, 0.0), (50.0, 70.0)):
         o = _random_up(4000, int(theta))
         d = cf.propagation(theta, phi)
         ours = analytic._means(o, np.ones(len(o)), 1, d, _geometry(setup.surface, theta), powers)
         for bounces in (1, 2):
-            ref, exists = cf.lobe(setup.stack, nodes, w, theta, phi, o, 44.0, 133.0, bounces)
+            ref, exists = cf.lobe(setup.stack, nodes, w, theta, phi, o, 44.0, 133.0, bounces,
+                                  per_bin=nodes_per_bin(setup.spectral_bins()))
             got = ours[bounces - 1].T
             scale = np.max(ref)
             close = np.all(np.abs(got - ref) <= 1e-4 * scale, axis=0)
@@ -135,10 +136,10 @@ def test_helmholtz_reciprocity_point_by_point(surface):
     """f(i -> o) = f(o -> i) at 2000 random pairs of directions (all bounce counts summed): the
     k-bounce paths reversed, with the same cross-section, angles and visibility."""
     setup = BrdfSetup(surface=surface, **BINS)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    powers = analytic.spectral_powers(setup.stack, nodes, w, len(w) // 2, 16, "stokes")
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    powers = analytic.spectral_powers(setup.stack, nodes, w, len(setup.spectral_bins()), 16, "stokes")
     a, b = _random_up(2000, 1), _random_up(2000, 2)
-    forward = np.empty((2000, len(w) // 2))
+    forward = np.empty((2000, len(setup.spectral_bins())))
     backward = np.empty_like(forward)
     for j in range(2000):
         th_a, th_b = (math.degrees(math.acos(v[2])) for v in (a[j], b[j]))
@@ -323,8 +324,8 @@ def test_the_flat_sample_is_the_delta_lobe_alone(jit):
     (no refusal); the lobe is 0 and the delta weight, R_stack itself."""
     ds = brdf(30.0, 0.0, method="analytic", flat=True, **BINS)
     setup = BrdfSetup(**BINS)
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
-    R = (setup.stack.reflectance(nodes, 30.0) * w).reshape(-1, 2).sum(axis=1)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
+    R = (setup.stack.reflectance(nodes, 30.0) * w).reshape(-1, nodes_per_bin(setup.spectral_bins())).sum(axis=1)
     assert float(ds.flat_share) == 1.0 and np.all(ds.brdf.values == 0)
     np.testing.assert_allclose(ds.delta_weight.values[0, 0], R, rtol=1e-12)
 

@@ -21,7 +21,7 @@ import pytest
 import dip_closed_form as cf
 from student_t import mean_t_squared_bound
 from calidea_mi.multiscale import BrdfSetup, brdf
-from calidea_mi.spectrometer.forward import gauss_legendre_nodes
+from calidea_mi.spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
 
 BINS = dict(theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=50.0)
 BATCHES = 16
@@ -44,12 +44,12 @@ def closed_form(theta, phi, bounces, model):
     (both (n_t, n_p)))."""
     setup = BrdfSetup(**BINS)
     dirs = setup.directions
-    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), 2)
+    nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
     o = cf.bin_directions(dirs.theta_edges_deg, dirs.phi_edges_deg, PER_AXIS)
     n_t, n_p, k, _ = o.shape
     surface = setup.surface
     f, exists = cf.lobe(setup.stack, nodes, w, theta, phi, o.reshape(-1, 3), surface.radius_um,
-                        surface.period_um, bounces, model)
+                        surface.period_um, bounces, model, nodes_per_bin(setup.spectral_bins()))
     f = f.reshape(-1, n_t, n_p, k).mean(axis=-1)
     exists = exists.reshape(n_t, n_p, k)
     return f, exists.all(axis=-1), ~exists.any(axis=-1)

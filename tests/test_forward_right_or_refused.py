@@ -14,15 +14,15 @@ from hypothesis import strategies as st
 import calidea_mi as cm
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.spectrometer import Detector, ForwardEngine, ForwardSample, Source, SpectralBins, measure
-from calidea_mi.spectrometer.forward import AccuracyWarning, gauss_legendre_nodes
+from calidea_mi.spectrometer.forward import AccuracyWarning, gauss_legendre_nodes, nodes_per_bin
 
 BINS = SpectralBins.uniform(400, 700, 10)
 
 
 
 def _flat_truth(stack, theta, bins=BINS):
-    nodes, w = gauss_legendre_nodes(bins, 2)
-    return (stack.reflectance(nodes, theta) * w).reshape(-1, 2).sum(1)
+    nodes, w = gauss_legendre_nodes(bins, nodes_per_bin(bins))
+    return (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(bins)).sum(1)
 
 
 def test_an_empty_stack_is_the_bare_substrate_not_the_paper(jit):
@@ -185,7 +185,24 @@ def test_power_balance_and_flat_truth_hold_for_random_setups(jit, stack, theta, 
     assert abs(res.meta["unaccounted_flux"]) < 1e-4
     assert np.all(res.values >= 0) and np.all(res.values <= 1 + 1e-5)
     if flat:
-        nodes, w = gauss_legendre_nodes(det.bins, 2)
-        truth = (stack.reflectance(nodes, theta) * w).reshape(-1, 2).sum(1)
+        nodes, w = gauss_legendre_nodes(det.bins, nodes_per_bin(det.bins))
+        truth = (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(det.bins)).sum(1)
         # the engine's response table errs by up to its measured max (meta), within its bound
         np.testing.assert_allclose(res.values, truth, atol=5e-6 + res.meta["table_error"] + 3 * res.stderr.max())
+
+
+@pytest.mark.parametrize("width_nm", [5.0, 20.0, 50.0, 100.0, 400.0])
+def test_wide_bins_get_enough_wavelength_nodes(width_nm):
+    """A bin's mean needs nodes no further apart than ~5 nm: the flat paper stack measured on
+    bins of 5 to 400 nm equals its bin means by a 2001-point rule to 2e-5 (a tester found the
+    BRDF's two nodes 13 % off in a dark 50-nm bin: 0.0472 against 0.0416)."""
+    stack = cm.Stack.paper()
+    bins = SpectralBins.uniform(380.0, 780.0, width_nm)
+    e = bins.edges
+    truth = np.array([np.trapezoid(stack.reflectance(np.linspace(a, b, 2001), 15.0), np.linspace(a, b, 2001))
+                      / (b - a) for a, b in zip(e[:-1], e[1:])])
+    res = measure(15.0, flat=True, rays=64, batches=2, bin_width_nm=width_nm)
+    np.testing.assert_allclose(res.values, truth, atol=2e-5)
+    if width_nm == 50.0:                  # two nodes a bin, as before: off by far more
+        nodes, w = gauss_legendre_nodes(bins, 2)
+        assert np.max(np.abs((stack.reflectance(nodes, 15.0) * w).reshape(-1, 2).sum(1) - truth)) > 5e-3

@@ -10,7 +10,7 @@ from calidea_mi.bragg import bragg_wavelength_nm, double_reflection_wavelength_n
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.spectrometer import (Detector, ForwardEngine, ForwardSample, MeasuredSpectrum, Source,
                                      SpectralBins, measure)
-from calidea_mi.spectrometer.forward import PLAIN_SAMPLING, _gauss_legendre_nodes
+from calidea_mi.spectrometer.forward import PLAIN_SAMPLING, _gauss_legendre_nodes, nodes_per_bin
 
 PAPER = cm.Stack.paper()
 BINS5 = SpectralBins.uniform(380, 780, 5)
@@ -26,8 +26,8 @@ def test_flat_sample_gives_R_flat_exactly(jit):
     for theta in (15.0, 45.0):
         src, det = _setup(theta)
         res = ForwardEngine(ForwardSample.flat(PAPER), src, det).run(rays=4096, batches=4)
-        nodes, w = _gauss_legendre_nodes(det.bins, 2)
-        exact = (PAPER.reflectance(nodes, theta) * w).reshape(-1, 2).sum(1)
+        nodes, w = _gauss_legendre_nodes(det.bins, nodes_per_bin(det.bins))
+        exact = (PAPER.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(det.bins)).sum(1)
         assert np.all(res.stderr == 0)
         np.testing.assert_allclose(res.values, exact, atol=2e-6)
         np.testing.assert_allclose(res.components["one_bounce"], res.values)
@@ -201,8 +201,8 @@ def test_analyzer_follows_malus(jit):
     for ang, expect in ((0.0, lambda wl: PAPER.reflectance(wl, 30.0, "s")), (90.0, lambda wl: 0 * wl)):
         det = Detector(bins=bins, analyzer_deg=ang)
         res = ForwardEngine(ForwardSample.flat(PAPER), src, det).run(rays=1024, batches=2)
-        nodes, w = _gauss_legendre_nodes(bins, 2)
-        np.testing.assert_allclose(res.values, (expect(nodes) * w).reshape(-1, 2).sum(1), atol=2e-6)
+        nodes, w = _gauss_legendre_nodes(bins, nodes_per_bin(bins))
+        np.testing.assert_allclose(res.values, (expect(nodes) * w).reshape(-1, nodes_per_bin(bins)).sum(1), atol=2e-6)
 
 
 def test_interrupted_run_returns_partial_batches(jit):

@@ -512,9 +512,9 @@ def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int
     """``evaluate(o, weight, n_sub)``: the lobe of ``setup``'s dips at one incidence, averaged
     over runs of ``n_sub`` directions ``o`` with ``weight`` (:func:`_means`), its spectral
     powers computed once."""
-    from ..spectrometer.forward import gauss_legendre_nodes
+    from ..spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
     surface, bins = setup.surface, setup.spectral_bins()
-    nodes, weights = gauss_legendre_nodes(bins, 2)
+    nodes, weights = gauss_legendre_nodes(bins, nodes_per_bin(bins))
     R = surface.sphere_radius_um
     geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(math.radians(theta_i_deg)))
     powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)

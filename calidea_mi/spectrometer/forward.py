@@ -83,6 +83,22 @@ class BinnedRun:
     meta: dict
 
 
+#: the widest spacing [nm] of a bin's wavelength nodes: the paper's stack's bin means are within
+#: 2e-5 of a 2001-point rule at 10-nm spacing, but 7e-3 off (13 % of a dark bin) at 25 nm, two
+#: nodes in a 50-nm bin (a tester's find: the BRDF had always used two)
+NODE_SPACING_NM = 5.0
+
+
+#: the most nodes a bin may have (a 400-nm bin at the default spacing has 80)
+MAX_NODES_PER_BIN = 256
+
+
+def nodes_per_bin(bins) -> int:
+    """Gauss-Legendre nodes per wavelength bin: 2 (exact for cubic variation), more where the
+    widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10)."""
+    return max(2, math.ceil(float(np.max(bins.widths_nm)) / NODE_SPACING_NM - 1e-9))
+
+
 def gauss_legendre_nodes(bins, per_bin: int):
     """Wavelength nodes [nm] and weights so that sum_j w_j f(l_j) over a bin = the bin mean."""
     x, w = np.polynomial.legendre.leggauss(per_bin)
@@ -95,10 +111,11 @@ def gauss_legendre_nodes(bins, per_bin: int):
 _gauss_legendre_nodes = gauss_legendre_nodes  # the name the tests have used
 
 
-def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int = 2) -> np.ndarray:
+def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None = None) -> np.ndarray:
     """The stack's unpolarized R at ``incidence_deg`` averaged over each wavelength bin
-    (``per_bin`` Gauss-Legendre nodes, the engine's): the flat stack's spectrum, the weight of a
-    BRDF's mirror lobe per unit flat share."""
+    (``per_bin`` Gauss-Legendre nodes, the engine's; default :func:`nodes_per_bin`): the flat
+    stack's spectrum, the weight of a BRDF's mirror lobe per unit flat share."""
+    per_bin = nodes_per_bin(bins) if per_bin is None else per_bin
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
     return (stack.reflectance(nodes, incidence_deg) * weights).reshape(len(bins), per_bin).sum(axis=1)
 
@@ -120,8 +137,9 @@ class ForwardEngine:
         Longest path kept (reflections + refractions).
     collapse : float
         The paper's i_c: a ray whose band-mean intensity falls below it is suppressed.
-    wavelengths_per_bin : int
-        Gauss-Legendre nodes per detector bin (2 is exact for cubic variation in a bin).
+    wavelengths_per_bin : int or None
+        Gauss-Legendre nodes per detector bin (2 is exact for cubic variation in a bin); default
+        :func:`nodes_per_bin`, 2 for bins up to 10 nm, more for wider ones.
     cos_samples : int
         Nodes of the response table in cos(theta); refined automatically where the table
         cannot meet ``table_bound`` (``meta['table_error']``), exact recursion where that
@@ -169,7 +187,7 @@ class ForwardEngine:
 
     def __init__(self, sample: ForwardSample, source: Source, detector: Detector, *,
                  polarization: str = "stokes", transmission: bool | None = None, max_bounces: int = 16,
-                 collapse: float = 1e-6, wavelengths_per_bin: int = 2, cos_samples: int = 2048,
+                 collapse: float = 1e-6, wavelengths_per_bin: int | None = None, cos_samples: int = 2048,
                  illumination: str = "source", max_events: int = 4096, table_bound: float = TABLE_TOLERANCE,
                  chunk_rays: int = CHUNK_RAYS, directions=None, flat_control: bool = True, flat_thinning: int = 16,
                  stratify: bool = True, split_nodes: bool = True, paths: str = "all", entry_density=None,
@@ -185,7 +203,8 @@ class ForwardEngine:
             raise ValueError("illumination='cell' needs a periodic sample (ForwardSample.cell)")
         self.max_bounces = whole_number("max_bounces", max_bounces, 1, 64)
         self.collapse = finite_number("collapse", collapse, 0.0, 1.0, strict_max=True)
-        self.per_bin = whole_number("wavelengths_per_bin", wavelengths_per_bin, 1, 16)
+        self.per_bin = (nodes_per_bin(detector.bins) if wavelengths_per_bin is None
+                        else whole_number("wavelengths_per_bin", wavelengths_per_bin, 1, MAX_NODES_PER_BIN))
         self.max_events = whole_number("max_events", max_events, 1)
         self.chunk_rays = whole_number("chunk_rays", chunk_rays, 1)
         self.table_bound = finite_number("table_bound", table_bound, 0.0, strict_min=True)
