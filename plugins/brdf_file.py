@@ -12,17 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from calidea_mi.multiscale.goniometer import projected_solid_angle
 from calidea_mi.multiscale.table import DIMS, BrdfFileError, load_brdf_table
 from calidea_mi.optics import Stack
 
 __all__ = ["BrdfFileError", "BrdfTable", "projected_solid_angle"]
-
-
-def projected_solid_angle(theta_edge_deg, phi_edge_deg) -> np.ndarray:
-    """Projected solid angle (n_to, n_po) of the outgoing bins [sr]."""
-    s2 = np.sin(np.radians(np.asarray(theta_edge_deg, dtype=np.float64))) ** 2
-    dphi = np.radians(np.diff(np.asarray(phi_edge_deg, dtype=np.float64)))
-    return 0.5 * np.diff(s2)[:, None] * dphi[None, :]
 
 
 class BrdfTable:

@@ -92,13 +92,13 @@ def _config(props) -> dict:
 
 
 def delta_shares(table: BrdfTable) -> np.ndarray:
-    """(n_ti, n_pi) visible flat share per incidence node: delta_weight / R_stack, the ratio of
-    their sums over the table's wavelengths (0 where there is no delta lobe)."""
-    if table.stack is None:
+    """(n_ti, n_pi) visible flat share per incidence node: the file's flat_share (every part of
+    the flat ground is lit and seen; the file check holds delta_weight to flat_share x the
+    stack's bin-mean R). Its delta_weight over R at the bin centres had been 6 % off with 50-nm
+    bins. 0 without a delta lobe."""
+    if table.stack is None or not np.any(table.delta_weight > 0):
         return np.zeros(table.delta_weight.shape[:2])
-    R = table.stack.reflectance(table.wavelength_nm[None, :], table.theta_i_deg[:, None])   # (n_ti, n_wl)
-    R_sum = np.maximum(R.sum(axis=-1), 1e-300)
-    return table.delta_weight.sum(axis=-1) / R_sum[:, None]
+    return np.full(table.delta_weight.shape[:2], table.flat_share)
 
 
 def _sampling_arrays(table: BrdfTable):

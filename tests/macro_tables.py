@@ -88,7 +88,9 @@ def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0,
     te = np.linspace(0, 90, n_theta_o + 1) if theta_o_edge_deg is None else np.asarray(theta_o_edge_deg, float)
     pe = np.linspace(0, 360, n_phi_o + 1)
     brdf = (reciprocal_brdf if reciprocal else analytic_brdf)(ti, pi_, wl, te, pe)
-    R = stack.reflectance(wl[None, :], ti[:, None])                       # (n_ti, n_wl)
+    # the format's delta lobe: flat_share x R averaged over each wavelength bin (201 points)
+    fine = we[:-1, None] + (we[1:] - we[:-1])[:, None] * np.linspace(0.0, 1.0, 201)[None, :]   # (n_wl, 201)
+    R = np.trapezoid(stack.reflectance(fine[None], ti[:, None, None]), fine[None], axis=-1) / np.diff(we)[None, :]
     delta = np.broadcast_to(flat_share * R[:, None, :], (len(ti), len(pi_), len(wl))).copy()
     psa = 0.5 * np.diff(np.sin(np.radians(te)) ** 2)[:, None] * np.radians(np.diff(pe))[None, :]
     albedo = delta + np.einsum("abwtp,tp->abw", brdf, psa)

@@ -123,8 +123,8 @@ def test_cli_refuses_bad_workers_and_scheduler_in_one_line(argv, message, tmp_pa
     from calidea_mi.cli import main
     store, out = tmp_path / "s.zarr", tmp_path / "t.nc"
     assert main(["brdf", *CLI_TINY, *argv, "--store", str(store), "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err, err
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "warning:" not in line]
+    assert len(err) == 1 and message in err[0], err       # (the preset's C4v warning may come first)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -151,3 +151,19 @@ def test_files_say_which_engine_options_made_them(reference):
     assert json.loads(closed.attrs["engine_options"]) == {"transmission": False}
     table = brdf_table([15.0], [0.0], **TINY, transmission=False)
     assert json.loads(table.attrs["engine_options"]) == {"transmission": False}
+
+
+def test_a_faceted_table_is_warned_and_files_say_their_normals(jit):
+    """A tester found the preset's tables far from C4v-symmetric (mirror images at 30 deg: mean
+    z^2 836) while the file says C4v and the plugin folds by it: such a table warns, and every
+    file says which normals it was measured with."""
+    with pytest.warns(UserWarning, match="geometric normals is not C4v-symmetric"):
+        table = brdf_table([15.0], [0.0], **TINY)
+    assert table.attrs["normals"] == "geometric"
+    smooth = brdf(15.0, 0.0, rays=2 ** 10, batches=2, triangles_per_cell=2000, theta_step_deg=30.0,
+                  phi_step_deg=90.0, bin_width_nm=200.0)
+    assert smooth.attrs["normals"] == "shading"
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        brdf_table([15.0], [0.0], **{**TINY, "normals": "shading"})

@@ -438,3 +438,30 @@ def test_polarized_and_scalar_variants_are_refused_in_one_line(table_file, varia
             _bsdf(mi, table_file)
         last = str(e.value).strip().splitlines()[-1]
         assert f"dimpled_multilayer: variant '{mi.variant()}' is not supported" in last, last
+
+
+def test_files_that_contradict_themselves_are_refused(tmp_path):
+    """A tester's edited files all loaded: a symmetry the plugin does not fold by, an unknown
+    method, an albedo that is not delta + the lobe's integral, a surface sending back more light
+    than it receives, and a stack_json that is not the stack the delta lobe was measured with
+    (the plugin then evaluated the mirror lobe of another stack) or not a stack at all."""
+    from calidea_mi.multiscale.table import load_brdf_table
+    ds = synthetic_dataset()
+    other = Stack.paper(thickness_nm=120.0).to_json(indent=None)
+    cases = {"C2v": (ds.assign_attrs(symmetry="C2v"), "symmetry must be 'C4v'"),
+             "magic": (ds.assign_attrs(method="magic"), "method must be one of monte_carlo"),
+             "albedo": (ds.assign(albedo=2 * ds.albedo), "albedo .* is not delta_weight \\+ sum"),
+             "bright": (ds.assign(brdf=100 * ds.brdf, albedo=ds.delta_weight + 100 * (ds.albedo - ds.delta_weight)),
+                        "sends back more light than it receives"),
+             "stack": (ds.assign_attrs(stack_json=other), "is not flat_share x the R of its stack_json"),
+             "junk": (ds.assign_attrs(stack_json="{layers"), "stack_json is not a stack")}
+    assert load_brdf_table(_write(ds, tmp_path / "good.nc")).attrs["format"] == "calidea_mi.brdf/1"
+    for name, (bad, match) in cases.items():
+        with pytest.raises(ValueError, match=match) as e:
+            load_brdf_table(_write(bad, tmp_path / f"{name}.nc"))
+        assert "\n" not in str(e.value)
+
+
+def _write(ds, path):
+    ds.to_netcdf(path, engine="h5netcdf")
+    return path

@@ -116,6 +116,11 @@ class BrdfSetup:
         from ..spectral import SpectralBins
         return SpectralBins.uniform(self.wavelength_min_nm, self.wavelength_max_nm, self.bin_width_nm)
 
+    @property
+    def mesh_normals(self) -> str:
+        """The mesh's normals as used: ``normals``, else shading, geometric for a preset."""
+        return self.normals or ("geometric" if self.preset else "shading")
+
     def sample(self):
         """(ForwardSample, flat share of the cell, triangles per cell) in the active JIT variant."""
         from ..spectrometer.sample import ForwardSample
@@ -124,7 +129,7 @@ class BrdfSetup:
         from ..geometry import build_mesh
         from ..geometry.mesh import FLAT, mesh_info
         kw = {"preset": self.preset} if self.preset else {"triangles_per_cell": self.triangles_per_cell}
-        smooth = self.preset is None if self.normals is None else self.normals == "shading"
+        smooth = self.mesh_normals == "shading"
         sample = ForwardSample.from_lattice(self.surface, self.stack, smooth_normals=smooth, **kw)
         mesh = build_mesh(self.surface, smooth_normals=smooth, **kw)
         part = mesh_info(mesh)["face_part"]
@@ -260,7 +265,9 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
 
 def _ledger_attrs(run) -> dict:
     """The power ledger's shares (of the traced source power: the rays' weights) as
-    ``ledger_<fate>`` attributes."""
+    ``ledger_<fate>`` attributes. The ledger books each ray's band-mean intensity, the one its
+    collapse test uses: exact for one reflection, the product of band means for more, so it
+    is not the spectral albedo (15 deg, 50-nm bins: detected 0.099 against 0.107)."""
     n = max(run.rays, 1)
     power = run.ledger.source_power(n)
     out = {f"ledger_{k}": float(v) / power for k, v in run.ledger.flux.items()}
@@ -334,6 +341,7 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,
             "method": setup.method,
+            "normals": "exact spheres" if setup.method == "analytic" or flat else setup.mesh_normals,
             "error": ERRORS[setup.method],
             "engine_options": canonical_json(dict(options)),
             "calidea_mi_version": __version__,

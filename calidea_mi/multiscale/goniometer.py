@@ -38,6 +38,13 @@ SPECULAR_COS_TOLERANCE = 2e-6
 MAX_OUTGOING_BINS = 2 ** 20
 
 
+def projected_solid_angle(theta_edge_deg, phi_edge_deg) -> np.ndarray:
+    """(n_theta, n_phi) projected solid angle [sr] of the outgoing bins between these edges:
+    (sin^2 of the theta edges' difference) / 2 x the azimuth width."""
+    s2 = np.sin(np.radians(np.asarray(theta_edge_deg, dtype=np.float64))) ** 2
+    return np.outer(0.5 * np.diff(s2), np.diff(np.radians(np.asarray(phi_edge_deg, dtype=np.float64))))
+
+
 @dataclass(frozen=True)
 class HemisphereBins:
     """Outgoing-direction bins uniform in theta_o over [0, 90] and phi_o over [0, 360) [deg].
@@ -92,8 +99,7 @@ class HemisphereBins:
 
     def projected_solid_angle(self) -> np.ndarray:
         """(n_theta, n_phi) projected solid angle of each bin [sr]; they sum to pi."""
-        s2 = np.sin(np.radians(self.theta_edges_deg)) ** 2
-        return np.outer(0.5 * np.diff(s2), np.diff(np.radians(self.phi_edges_deg)))
+        return projected_solid_angle(self.theta_edges_deg, self.phi_edges_deg)
 
     def index(self, theta_deg, phi_deg) -> tuple[np.ndarray, np.ndarray]:
         """(i_theta, i_phi) of directions (NumPy): phi taken modulo 360, theta clipped to [0, 90]."""

@@ -188,6 +188,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     else:
         check_memory(setup, batches)            # every point's spectra, before any store is made
         _check_engine_options(options)
+    _warn_if_faceted(setup)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__
@@ -233,6 +234,18 @@ def run_brdf_point(settings: dict, task: tuple):
     arrays["flat_share"] = float(ds["flat_share"])
     arrays.update({k: ds.attrs[k] for k in ("triangles_per_cell", "rays_per_incidence", "wall_s")})
     return index, arrays, seed
+
+
+def _warn_if_faceted(setup: BrdfSetup) -> None:
+    """Warn that a table measured on a mesh with geometric (facet) normals is not C4v-symmetric,
+    whereas its file says so and the plugin folds its incidences by it: the triangulation is
+    not, and its flat facets are mirrors (a tester: mirror images of the paper preset's lobe
+    at 30 deg differ by mean z^2 836, 20 000 triangles 3.0, shading normals 0.6-1.3)."""
+    if setup.method != "analytic" and not setup.flat and setup.mesh_normals == "geometric":
+        import warnings
+        warnings.warn(f"a BRDF table on {'the ' + setup.preset + ' preset' if setup.preset else 'a mesh'} with "
+                      f"geometric normals is not C4v-symmetric, but the plugin folds its incidences as if it were: "
+                      f"for a macro material use shading normals (the default mesh)", stacklevel=3)
 
 
 def _template(definition: dict, setup: BrdfSetup):
@@ -346,6 +359,7 @@ def load_brdf_table(path, name: str = "BRDF file"):
         raise BrdfFileError(f"{where}: is not a readable BRDF file ({type(e).__name__}: {first})") from None
     _validate(ds, where)
     _validate_values(ds, where)
+    _validate_physics(ds, where)
     return ds
 
 
@@ -400,6 +414,72 @@ def _validate_values(ds, where: str) -> None:
         raise BrdfFileError(f"{where}: flat_share must be in [0, 1], got {share!r}")
     if not ds.attrs.get("stack_json") and np.any(ds["delta_weight"].values > 0):
         raise BrdfFileError(f"{where}: has a delta lobe but no stack_json attribute (the stack to evaluate it)")
+
+
+#: how far a file's delta lobe may lie from flat_share x its stack's bin-mean R, relative to the
+#: largest (files made with two wavelength nodes a bin: 7e-3 of R at 50-nm bins)
+DELTA_TOLERANCE = 0.02
+
+
+def _validate_physics(ds, where: str) -> None:
+    """What the plugin relies on and a file could get wrong (a tester's edits all loaded): the
+    C4v symmetry it folds by, a known method, an albedo that is the delta lobe plus the lobe's
+    integral and at most 1 (within its error bar), and a stack_json that is the stack whose
+    reflectance the delta lobe holds (the plugin evaluates it at every path's wavelength)."""
+    from .brdf import METHODS
+    from .goniometer import projected_solid_angle
+
+    def fail(what):
+        raise BrdfFileError(f"{where}: {what}")
+    if ds.attrs.get("symmetry", "C4v") != "C4v":
+        fail(f"symmetry must be 'C4v' (its incidences are folded by the square lattice's), got "
+             f"{ds.attrs['symmetry']!r}")
+    if ds.attrs.get("method", METHODS[0]) not in METHODS:
+        fail(f"method must be one of {', '.join(METHODS)}, got {ds.attrs['method']!r}")
+    psa = projected_solid_angle(ds["theta_o_edge_deg"].values, ds["phi_o_edge_deg"].values)
+    brdf = ds["brdf"].transpose(*DIMS).values.astype(np.float64)
+    total = ds["delta_weight"].transpose(*DIMS[:3]).values + np.einsum("abwtp,tp->abw", brdf, psa)
+    if "albedo" in ds.variables:
+        albedo = ds["albedo"].transpose(*DIMS[:3]).values
+        k = np.unravel_index(np.argmax(np.abs(albedo - total)), total.shape)
+        if abs(albedo[k] - total[k]) > 1e-4 * max(abs(total[k]), 1e-3):
+            fail(f"albedo {albedo[k]:.6g} is not delta_weight + sum(brdf x projected solid angle) "
+                 f"{total[k]:.6g} at {_where(ds, k)}")
+    err = ds["albedo_stderr"].transpose(*DIMS[:3]).values if "albedo_stderr" in ds.variables else 0.0
+    k = np.unravel_index(np.argmax(total - 5 * err), total.shape)
+    if total[k] - 5 * np.broadcast_to(err, total.shape)[k] > 1.0 + 1e-6:
+        fail(f"sends back more light than it receives: albedo {total[k]:.6g} at {_where(ds, k)}")
+    _validate_delta_stack(ds, fail)
+
+
+def _validate_delta_stack(ds, fail) -> None:
+    """stack_json reads as a stack, and the delta lobe is flat_share x its bin-mean R."""
+    from ..optics import Stack
+    from ..spectral import SpectralBins
+    from ..spectrometer.forward import bin_mean_reflectance
+    text = ds.attrs.get("stack_json")
+    if not text:
+        return
+    try:
+        stack = Stack.from_json(text)
+    except (ValueError, TypeError, KeyError) as e:
+        fail(f"stack_json is not a stack ({(str(e).splitlines() or [''])[0]})")
+    delta = ds["delta_weight"].transpose(*DIMS[:3]).values
+    if not np.any(delta > 0):
+        return
+    bins = SpectralBins(tuple(ds["wavelength_edge_nm"].values))
+    R = np.array([bin_mean_reflectance(stack, bins, t) for t in ds["theta_i_deg"].values])
+    want = float(ds["flat_share"]) * R[:, None, :]
+    k = np.unravel_index(np.argmax(np.abs(delta - want)), delta.shape)
+    if abs(delta[k] - want[k]) > DELTA_TOLERANCE * float(np.max(want)) + 1e-6:
+        fail(f"delta_weight {delta[k]:.6g} is not flat_share x the R of its stack_json {want[k]:.6g} at "
+             f"{_where(ds, k)}: stack_json is not the stack it was measured with")
+
+
+def _where(ds, k) -> str:
+    """An incidence-wavelength index as text."""
+    return (f"theta_i {float(ds['theta_i_deg'][k[0]]):g}, phi_i {float(ds['phi_i_deg'][k[1]]):g} deg, "
+            f"{float(ds['wavelength_nm'][k[2]]):g} nm")
 
 
 def _shown(values) -> str:
