@@ -6,6 +6,7 @@ napoleon); the plugin pages from the plugin modules' docstrings; the notebooks a
 """
 from __future__ import annotations
 
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -56,3 +57,17 @@ def _copy_notebooks() -> None:
 
 
 _copy_notebooks()
+
+
+_LITERAL = re.compile(r"(``.*?``)")
+
+
+def _escape_bars(app, what, name, obj, options, lines) -> None:
+    """Docstrings write |x| for an absolute value, which reST reads as a substitution (25
+    "Undefined substitution" errors, red text on 14 pages): escape it outside literals."""
+    for i, line in enumerate(lines):
+        lines[i] = "".join(p if p.startswith("``") else p.replace("|", r"\|") for p in _LITERAL.split(line))
+
+
+def setup(app):
+    app.connect("autodoc-process-docstring", _escape_bars)

@@ -392,7 +392,7 @@ def test_brdf_names_the_store_of_another_sweep(tmp_path, capsys):
     import zarr
     store = tmp_path / "st.zarr"
     zarr.open_group(str(store), mode="w").attrs.update(sweep_id="another", sweep_definition="{}")
-    assert main(["brdf", "--incidence", "0", "10", "--preset", "paper", "--rays", "64", "--batches", "2",
+    assert main(["brdf", "--incidence", "0", "10", "--triangles", "2000", "--rays", "64", "--batches", "2",
                  "--store", str(store), "--out", str(tmp_path / "t.nc"), "--quiet"]) == 2
     assert f"--store {str(store)!r} holds another sweep" in one_error_line(capsys, "brdf")
     assert not (tmp_path / "t.nc").exists()
