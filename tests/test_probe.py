@@ -231,6 +231,7 @@ def test_xml_flat_ground_default_parameters():
     (dict(incidence_deg=float("nan")), "incidence_deg"),
     (dict(sample="sphere"), "sample must be one of"),
     (dict(spp=0), "spp and batches"),
+    (dict(spp=1), "spp must be >= 2 in the polarized variant"),   # crashed inside Dr.Jit
     (dict(variant="llvm_ad_rgb"), "spectral Mitsuba variant"),
     (dict(seed=5000 * 10 ** 6), "seed must be <= 4294967295"),     # beyond 4294 it crashed in Mitsuba
     (dict(seed=-1), "seed must be >= 0"),

@@ -242,6 +242,9 @@ def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
     (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), polarization="jones"), "polarization"),
     (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), max_bounces=0), "max_bounces"),
     (lambda: measure(15.0, engine="raytrace"), "engine must be one of"),
+    # 1 spp per batch crashed inside Dr.Jit; rays=0 was run as 1 spp per batch
+    (lambda: measure(15.0, engine="reciprocal", rays=8, batches=8), r"spp must be >= 2 .*rays=8, batches=8"),
+    (lambda: measure(15.0, engine="reciprocal", rays=0), "rays must be >= 8, got 0"),
 ])
 def test_bad_settings_are_refused(make, match, jit):
     with pytest.raises((ValueError, TypeError), match=match):

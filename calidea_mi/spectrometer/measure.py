@@ -64,8 +64,13 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
         with use_variant(require_jit_variant()):
             return _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
                             polarization, rays, batches, seed, progress, on_batch, engine_options)
+    from ..validate import ray_count
     from ..variants import spectral_variant
+    from .reciprocal import check_spp
     variant = spectral_variant(polarization, engine_options.pop("variant", None))
+    batches = whole_number("batches", batches, 1)
+    rays = ray_count("rays", rays, batches)
+    check_spp(variant, rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
     with use_variant(variant):
         return _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
                            rays, batches, seed, variant, engine_options)
@@ -97,7 +102,7 @@ def _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cel
         kw = {"preset": preset} if preset else {"triangles_per_cell": triangles_per_cell}
         mesh = build_mesh(s, smooth_normals=preset is None, **kw)
         shapes = {"sample": to_mitsuba(mesh, bsdf=bsdf, name="sample")}
-    spp = max(1, int(rays) // batches)
+    spp = rays // batches
     return reciprocal_spectrum(shapes, source, detector, spp=spp, batches=batches, variant=variant, seed=seed,
                                components=engine_options.pop("components", True), flat=stack,
                                **engine_options)

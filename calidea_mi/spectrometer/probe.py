@@ -136,9 +136,10 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
 def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins, spp, batches, seed,
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
-    from .reciprocal import batch_seed
+    from .reciprocal import batch_seed, check_spp
     if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
         raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
+    check_spp(variant, int(spp))
     seed = whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins

@@ -56,6 +56,20 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     return scene
 
 
+#: the fewest samples per render of a one-pixel film (probe, reciprocal engine) in a polarized
+#: variant: a one-lane wavefront there makes Dr.Jit 1.5 abort its loop recording ("loop state
+#: variable ... presumed to be constant"); render_scene's 1 x 1 film at spp=1 fails alike
+MIN_POLARIZED_SPP = 2
+
+
+def check_spp(variant: str, spp: int, what: str = "") -> None:
+    """Refuse fewer than :data:`MIN_POLARIZED_SPP` samples per render in a polarized ``variant``
+    (``what``: how the caller's own parameters gave ``spp``)."""
+    if "polarized" in variant and spp < MIN_POLARIZED_SPP:
+        raise ValueError(f"spp must be >= {MIN_POLARIZED_SPP} in the polarized variant {variant!r}{what}, got "
+                         f"spp={spp} (a one-sample render crashes inside Dr.Jit; polarization='average' takes 1)")
+
+
 def batch_seed(seed: int, batch: int) -> int:
     """Mitsuba's render seed of batch ``batch`` of a run seeded ``seed`` (0 <= seed <= MAX_SEED):
     within 32 bits, and distinct for distinct seeds at the same batch (1000003 is odd, so
@@ -81,13 +95,13 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
     variant is active again on return (:func:`calidea_mi.variants.use_variant`).
     """
-    from ..validate import boolean, whole_number
+    from ..validate import boolean, ray_count, whole_number
     from ..variants import use_variant
     check_spectral_variant(variant)
     seed = whole_number("seed", seed, 0, MAX_SEED)
     components = boolean("components", components)
-    if batches < 1 or spp < 1:
-        raise ValueError(f"spp and batches must be >= 1, got spp={spp}, batches={batches}")
+    batches, spp = whole_number("batches", batches, 1), ray_count("spp", spp)
+    check_spp(variant, spp)
     t0 = time.perf_counter()
     bins = detector.bins
     with use_variant(variant) as mi:
