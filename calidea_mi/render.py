@@ -462,8 +462,25 @@ def _load_error(path: Path, loaded_params: dict, error: RuntimeError) -> str:
     return f"Mitsuba could not load {str(path)!r} with params {loaded_params}: {text}"
 
 
+#: bytes per pixel and band of a render held in memory (film, developed image, NumPy copies)
+BYTES_PER_PIXEL_BAND = 32
+
+
+def check_film_size(width: int, height: int, n_bands: int, what: str) -> None:
+    """Refuse a film of no pixels, or one whose pixels (``n_bands`` bands, plus 4 channels)
+    would need more than 80 % of the available memory; ``what`` names where the size came from."""
+    from . import resources
+    if width < 1 or height < 1:
+        raise ValueError(f"{what}: the film is {width} x {height} pixels; width and height must be >= 1")
+    nbytes = float(width) * height * (n_bands + 4) * BYTES_PER_PIXEL_BAND
+    free = resources.available_memory_bytes()
+    if nbytes > 0.8 * free:
+        raise ValueError(f"{what}: a film of {width} x {height} pixels with {n_bands} bands needs about "
+                         f"{nbytes / 2 ** 30:.3g} GiB of memory, more than the {free / 2 ** 30:.3g} GiB available")
+
+
 def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp, seed: int,
-                     progress: bool):
+                     progress: bool, n_bands: int = 3):
     """Load the (edited) scene in the active variant and render it in passes; returns the
     image (H, W, C) float64 and (load_s, render_s, spp, width, height, pass plan)."""
     from . import register_plugins
@@ -480,6 +497,8 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     total_spp = int(spp) if spp is not None else int(mi_sensor.sampler().sample_count())
     size = mi_sensor.film().crop_size()
     W, H = int(size[0]), int(size[1])
+    given = [f"{k}={loaded_params[k]}" for k in ("width", "height") if k in loaded_params]
+    check_film_size(W, H, n_bands, f"scene {path.name}" + (f" with params {', '.join(given)}" if given else ""))
     plan = _pass_plan(total_spp, W * H)
     bar = _Progress(mi, f"Rendering {path.stem}", progress)
     bar.update(0.0)
@@ -557,7 +576,8 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
                          f"variant {variant!r}")
     film = _prepare_film(root, path, spectral, spectral_bands)
     with use_variant(variant):
-        image, stokes_mean, scene_info = _load_and_render(mi, path, root, loaded_params, spp, seed, progress)
+        image, stokes_mean, scene_info = _load_and_render(mi, path, root, loaded_params, spp, seed, progress,
+                                                          3 if film["centres"] is None else len(film["centres"]))
     return _result(mi, path, variant, seed, loaded_params, film, image, stokes_mean, scene_info, t_start)
 
 

@@ -123,6 +123,11 @@ def test_band_grid():
     (lambda: render_scene("microscope", seed=-1), "seed must be"),
     (lambda: render_scene("microscope", params={"width": "wide"}, progress=False),
      "Mitsuba could not load"),
+    # both crashed inside Dr.Jit
+    (lambda: render_scene("microscope", spp=4, params={"width": 0, "height": 16}, progress=False),
+     r"params width=0, height=16: the film is 0 x 16 pixels; width and height must be >= 1"),
+    (lambda: render_scene("microscope", spp=4, params={"width": 10 ** 6, "height": 10 ** 6}, progress=False),
+     r"params width=1000000, height=1000000: a film of 1000000 x 1000000 pixels .* more than the"),
 ])
 def test_render_scene_errors_name_the_parameter(call, match):
     with pytest.raises((ValueError, TypeError), match=match):

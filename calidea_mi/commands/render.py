@@ -73,8 +73,6 @@ COUNT_PARAMS = {"width": 1, "height": 1, "spp": 1, "max_depth": -1}
 MAX_SPP = 2 ** 32 - 1
 #: most preview exposure [stops], either sign: beyond it every pixel is black or white (and 2**1e308 overflows)
 MAX_EXPOSURE_STOPS = 64.0
-#: bytes per pixel and band of a render held in memory (film, developed image, NumPy copies)
-BYTES_PER_PIXEL_BAND = 32
 
 
 def check_params(params: dict, defaults: dict) -> dict:
@@ -102,7 +100,7 @@ def _is_number(text) -> bool:
 
 def check_memory(params: dict, defaults: dict, bands) -> None:
     """Refuse an image whose pixels would not fit in memory (naming -D width / height)."""
-    from ..render import DEFAULT_BANDS_NM
+    from ..render import BYTES_PER_PIXEL_BAND, DEFAULT_BANDS_NM
 
     w, h = (int(float(params.get(k, defaults.get(k, 0)) or 0)) for k in ("width", "height"))
     start, stop, step = bands or DEFAULT_BANDS_NM
