@@ -500,3 +500,12 @@ def test_design_refuses_bad_targets_before_any_work(kwargs, error, message, monk
     monkeypatch.setattr(scipy.optimize, "least_squares", _must_not_fit)
     with pytest.raises(error, match=message):
         design(**{"free": "period_nm", **kwargs})
+
+
+@pytest.mark.parametrize("model, match", [
+    ("flat", r"unknown option\(s\) bogus for model='flat'; it takes: none"),          # was ignored
+    ("dimpled", r"unknown option\(s\) bogus for model='dimpled'; it takes: .*rays"),   # refused after the mesh
+])
+def test_unknown_model_options_are_refused(model, match):
+    with pytest.raises(TypeError, match=match):
+        fit((WL, _noisy(TRUE, 15.0, 7)), model, "period_nm", incidence_deg=15, bogus=3)

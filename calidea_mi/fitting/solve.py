@@ -184,6 +184,7 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     """
     t0 = time.perf_counter()
     stack = Stack.paper() if stack is None else stack
+    _check_model_options(model, model_options)
     free, starts, periods = _check_options(free, stack, starts, seed, periods, model_options)
     meas = as_measurements(measurement, incidence_deg)
     params = StackParameters.build(stack, free, bounds, start)
@@ -219,6 +220,26 @@ def check_free(free):
     if not isinstance(free, (str, tuple)) or not all(isinstance(f, str) for f in free):
         raise TypeError(f"free must be a parameter name, a comma-separated string or a list of names, got {free!r}")
     return free
+
+
+def _check_model_options(model, model_options) -> None:
+    """Refuse ``fit`` keywords the model does not take (the flat model and a model object take
+    none; the dimpled one :class:`~calidea_mi.fitting.paths.DimpledModel`'s and its engine's),
+    naming them and the allowed ones: they were ignored, or refused after the mesh was built."""
+    import inspect
+    allowed = set()
+    if isinstance(model, str) and model == "dimpled":
+        from ..spectrometer import ForwardEngine
+        from .paths import DimpledModel
+        own = {"incidences_deg", "stack", "sample", "source", "detector", "seed", "bin_width_nm"}  # fit's or given
+        for cls in (DimpledModel, ForwardEngine):
+            allowed |= {n for n, p in inspect.signature(cls).parameters.items()
+                        if p.kind is not p.VAR_KEYWORD and n not in own}
+    unknown = sorted(set(model_options) - allowed)
+    if unknown:
+        takes = ", ".join(sorted(allowed)) if allowed else "none (the model's settings are fit's own keywords)"
+        name = repr(model) if isinstance(model, str) else type(model).__name__
+        raise TypeError(f"unknown option(s) {', '.join(unknown)} for model={name}; it takes: {takes}")
 
 
 def _check_options(free, stack, starts, seed, periods, model_options):
