@@ -245,6 +245,13 @@ def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
     # 1 spp per batch crashed inside Dr.Jit; rays=0 was run as 1 spp per batch
     (lambda: measure(15.0, engine="reciprocal", rays=8, batches=8), r"spp must be >= 2 .*rays=8, batches=8"),
     (lambda: measure(15.0, engine="reciprocal", rays=0), "rays must be >= 8, got 0"),
+    # these were ignored: measured at the source's 15 deg, the detector's 5-nm bins, no callback
+    (lambda: measure(45.0, source=_setup(15.0)[0], detector=_setup(15.0)[1]),
+     r"incidence_deg=45.0 contradicts the source given \(incidence_deg=15.0\)"),
+    (lambda: measure(15.0, detector=_setup(15.0)[1], bin_width_nm=1.0),
+     r"bin_width_nm=1.0 contradicts the detector given \(bins \[5.0\] nm wide\)"),
+    (lambda: measure(15.0, engine="reciprocal", on_batch=print), "on_batch=.*the reciprocal engine reports neither"),
+    (lambda: measure(15.0, engine="reciprocal", progress=True), "progress=True.*the reciprocal engine reports neither"),
 ])
 def test_bad_settings_are_refused(make, match, jit):
     with pytest.raises((ValueError, TypeError), match=match):

@@ -2,6 +2,8 @@
 flat stack), with either engine."""
 from __future__ import annotations
 
+import numpy as np
+
 from ..optics import Stack
 from .forward import ForwardEngine
 from .reciprocal import reciprocal_spectrum
@@ -15,10 +17,10 @@ __all__ = ["measure", "ENGINES"]
 ENGINES = ("forward", "reciprocal")
 
 
-def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
+def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
             seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
             triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
-            bin_width_nm: float = 1.0, polarization: str = "stokes", progress: bool = False,
+            bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
             source: Source | None = None, detector: Detector | None = None, on_batch=None,
             **engine_options) -> MeasuredSpectrum:
     """The reflection-factor spectrum of the paper's setup (Sec. V).
@@ -26,7 +28,14 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
     Parameters
     ----------
     incidence_deg : float
-        Polar angle of the source [deg]; the detector is specular.
+        Polar angle of the source [deg] (default 15, or ``source``'s); the detector is specular.
+    bin_width_nm : float
+        Width of the detector's bins [nm] (default 1, or ``detector``'s).
+    source, detector : Source, Detector, optional
+        Default those of :func:`~calidea_mi.spectrometer.setup.paper_setup`; ``incidence_deg`` and
+        ``bin_width_nm`` given with them must agree with them.
+    progress, on_batch : forward engine only
+        A progress bar, and ``on_batch(i, partial_result)`` after each batch.
     engine : {"forward", "reciprocal"}
         The paper's forward Monte Carlo, or Mitsuba's path tracer in reciprocal form.
     rays : int
@@ -53,10 +62,10 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
-    if source is None or detector is None:
-        src, det = paper_setup(incidence_deg, bin_width_nm=bin_width_nm)
-        source = src if source is None else source
-        detector = det if detector is None else detector
+    if engine == "reciprocal" and (progress or on_batch is not None):
+        raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports neither "
+                         f"(it renders all batches in Mitsuba); use engine='forward' or drop them")
+    source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
     surface = DimpleLattice.paper() if surface is None else surface
     from ..variants import require_jit_variant, use_variant
     if engine == "forward":
@@ -74,6 +83,25 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
     with use_variant(variant):
         return _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
                            rays, batches, seed, variant, engine_options)
+
+
+def _setup(incidence_deg, bin_width_nm, source, detector):
+    """The source and detector: those given, else the paper's at ``incidence_deg`` (15 deg) and
+    ``bin_width_nm`` (1 nm); a value given with a source / detector must agree with it (it was
+    ignored)."""
+    from ..validate import finite_number
+    if source is not None and incidence_deg is not None:
+        if finite_number("incidence_deg", incidence_deg) != source.incidence_deg:
+            raise ValueError(f"incidence_deg={incidence_deg!r} contradicts the source given (incidence_deg="
+                             f"{source.incidence_deg!r}): give one of them")
+    if detector is not None and bin_width_nm is not None:
+        w = finite_number("bin_width_nm", bin_width_nm)
+        if not np.allclose(detector.bins.widths_nm, w, rtol=1e-9, atol=0.0):
+            raise ValueError(f"bin_width_nm={bin_width_nm!r} contradicts the detector given (bins "
+                             f"{np.unique(np.round(detector.bins.widths_nm, 9)).tolist()} nm wide): give one of them")
+    src, det = paper_setup(15.0 if incidence_deg is None else incidence_deg,
+                           bin_width_nm=1.0 if bin_width_nm is None else bin_width_nm)
+    return (src if source is None else source), (det if detector is None else detector)
 
 
 def _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset, polarization,
