@@ -421,6 +421,8 @@ def XYZ_to_srgb(XYZ: Any, white_xy: Any = SRGB_WHITE_XY, encoded: bool = False,
     numpy.ndarray, shape (..., 3)
         Out-of-gamut colours have components < 0 or > 1 unless ``clip``.
     """
+    from .validate import boolean
+    encoded, clip = boolean("encoded", encoded), boolean("clip", clip)
     XYZ = _spectra(XYZ, 3, "XYZ")
     white = np.asarray(white_xy, dtype=np.float64)
     if white.shape != (2,) or not np.isfinite(white).all():
@@ -445,6 +447,8 @@ def spectrum_to_srgb(wavelength_nm: Any, values: Any, illuminant: Any = "D65",
     gives (1, 1, 1) and a flat reflectance ``r`` gives (r, r, r) in linear sRGB. Other
     parameters as in :func:`XYZ_to_srgb`.
     """
+    from .validate import boolean
+    encoded, clip = boolean("encoded", encoded), boolean("clip", clip)
     XYZ = spectrum_to_XYZ(wavelength_nm, values, illuminant, observer, method)
     white = white_point(illuminant, observer, wavelength_nm, method)
     white_xy = white[:2] / white.sum()

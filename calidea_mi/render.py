@@ -218,9 +218,10 @@ def resolve_variant(variant: str = DEFAULT_VARIANT, polarized: bool = False) -> 
     ``polarized``; ValueError naming the variant if Mitsuba does not have it."""
     import mitsuba as mi
 
+    from .validate import boolean
     if not isinstance(variant, str) or not variant:
         raise TypeError(f"variant must be a Mitsuba variant name (str), got {variant!r}")
-    if polarized and not variant.endswith("_polarized"):
+    if boolean("polarized", polarized) and not variant.endswith("_polarized"):
         variant = variant + "_polarized"
     if variant not in mi.variants():
         raise ValueError(f"variant {variant!r} is not available; Mitsuba has: "
@@ -562,7 +563,9 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
 
     from .variants import use_variant
 
+    from .validate import boolean
     t_start = time.perf_counter()
+    progress = boolean("progress", progress)
     path = _scene_file(path_or_name)
     variant = resolve_variant(variant, polarized)
     _check_seed_spp(seed, spp)

@@ -350,3 +350,14 @@ def test_half_integer_band_centres_integrate():
     f = lambda w: np.exp(-0.5 * ((w - 530.0) / 30.0) ** 2)
     fine = np.arange(383.0, 778.0, 1.0)
     np.testing.assert_allclose(cc.spectrum_to_XYZ(centres, f(centres)), cc.spectrum_to_XYZ(fine, f(fine)), atol=3e-3)
+
+
+@pytest.mark.parametrize("kwargs", [dict(encoded="no"), dict(clip="no")])
+def test_srgb_flags_must_be_booleans(kwargs):
+    """A string was read by its truth: encoded="no" encoded."""
+    wl = GRIDS["10nm_400_700"]
+    name = next(iter(kwargs))
+    with pytest.raises(TypeError, match=f"{name} must be True or False, got 'no'"):
+        cc.XYZ_to_srgb(np.ones(3), **kwargs)
+    with pytest.raises(TypeError, match=f"{name} must be True or False, got 'no'"):
+        cc.spectrum_to_srgb(wl, np.full(wl.size, 0.5), **kwargs)

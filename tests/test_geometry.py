@@ -792,3 +792,9 @@ def _segment_distance(points, p, q):
     d = q - p
     t = np.clip(((points - p) @ d) / (d @ d), 0.0, 1.0)
     return np.linalg.norm(points - (p + t[:, None] * d), axis=1)
+
+
+def test_build_mesh_smooth_normals_must_be_a_boolean():
+    """smooth_normals="no" was read by its truth (smooth normals)."""
+    with pytest.raises(TypeError, match="smooth_normals must be True or False, got 'no'"):
+        build_mesh(preset="paper", smooth_normals="no")

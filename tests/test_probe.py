@@ -247,6 +247,11 @@ def test_bad_probe_parameters_are_refused(kwargs, match):
         probe(**args)
 
 
+def test_probe_components_must_be_a_boolean():
+    with pytest.raises(TypeError, match="components must be True or False, got 'no'"):   # read by its truth
+        probe(0.0, 0.0, spp=16, batches=1, components="no")
+
+
 def test_a_point_beyond_the_shipped_patch_is_the_same_point_of_the_lattice():
     """The paper's lattice is periodic: aiming three cells out (399 um) probes the dip's bottom
     as (0, 0) does (it had traced the 5 x 5 patch as given, missed it and reported the sky, 1.0);

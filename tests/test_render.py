@@ -123,6 +123,10 @@ def test_band_grid():
     (lambda: render_scene("microscope", seed=-1), "seed must be"),
     (lambda: render_scene("microscope", params={"width": "wide"}, progress=False),
      "Mitsuba could not load"),
+    (lambda: render_scene("microscope", spp=1, params={"width": 4, "height": 4}, progress=False, polarized="no"),
+     "polarized must be True or False, got 'no'"),    # read by its truth: rendered polarized
+    (lambda: render_scene("microscope", spp=1, params={"width": 4, "height": 4}, progress="no"),
+     "progress must be True or False, got 'no'"),
     # both crashed inside Dr.Jit
     (lambda: render_scene("microscope", spp=4, params={"width": 0, "height": 16}, progress=False),
      r"params width=0, height=16: the film is 0 x 16 pixels; width and height must be >= 1"),

@@ -539,3 +539,12 @@ def test_a_sweep_of_a_given_stack_reads_its_stack_back():
     ds = sweep({"incidence_deg": [0.0, 30.0]}, **SETTINGS, stack=stack)
     back = sweep_stack(ds)
     np.testing.assert_array_equal(back.reflectance([500.0, 600.0], 15.0), stack.reflectance([500.0, 600.0], 15.0))
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(progress="no"), TypeError, "progress must be True or False, got 'no'"),   # read by its truth
+    (dict(jit_threads="x"), ValueError, "jit_threads must be a whole number such as 1e6, got 'x'"),  # ignored
+])
+def test_sweep_run_options_are_checked(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        sweep({"incidence_deg": [15.0]}, **SETTINGS, **kwargs)

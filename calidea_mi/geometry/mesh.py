@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from ..validate import one_of
+from ..validate import boolean, one_of
 from .dimples import DimpleLattice, _smootherstep
 
 #: Named resolutions: triangles per cell.
@@ -488,9 +488,10 @@ def build_mesh(surface: DimpleLattice | None = None, *, triangles_per_cell: int 
     352
     >>> m9 = build_mesh(cells=(3, 3), triangles_per_cell=2000, smooth_normals=True)
     """
+    smooth_normals = boolean("smooth_normals", smooth_normals)
     surface = _resolve_surface(surface, surface_fields)
     plan = plan_cell(surface, _resolve_triangles(preset, triangles_per_cell))
-    tpl = _template(surface, plan, split_rim=bool(smooth_normals))
+    tpl = _template(surface, plan, split_rim=smooth_normals)
     pos, nrm, kind, cell_of_vertex, faces = _tile(surface, tpl)
     boundary = kind == BOUNDARY
     rep = _weld_boundary(surface, plan, pos, boundary)

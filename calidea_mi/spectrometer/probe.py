@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from ..optics import Stack
-from ..validate import MAX_SEED, finite_number, whole_number
+from ..validate import MAX_SEED, boolean, finite_number, whole_number
 from .setup import SpectralBins
 from .spectrum import MeasuredSpectrum, merge_batches
 
@@ -140,6 +140,7 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
     if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
         raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
     check_spp(variant, int(spp))
+    components = boolean("components", components)
     seed = whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins

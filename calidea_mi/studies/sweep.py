@@ -201,8 +201,10 @@ def run_points(definition: dict, template, run, *, store=None, workers=None, sch
     into the Zarr ``store`` (resumed where it stopped; another's refused). Tasks of one
     ``together(task)`` key run in one worker, in order (:func:`jobs_of`). Returns the Dataset."""
     from ..files import check_output_folder
+    from ..validate import boolean, whole_number
     from .executors import dask_client
     workers = _check_where(workers, scheduler)
+    progress, jit_threads = boolean("progress", progress), whole_number("jit_threads", jit_threads, 1)
     if store is not None:
         store = check_output_folder(store, name)      # before connecting: no wait to hear it
     with dask_client(scheduler) as client:      # connected before the store is touched
