@@ -587,9 +587,9 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
 def _check_seed_spp(seed, spp) -> None:
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32:
         raise ValueError(f"seed must be an integer in [0, 2^32), got {seed!r}")
-    if spp is not None and (isinstance(spp, bool) or not isinstance(spp, numbers.Integral)
-                            or spp < 1):
-        raise ValueError(f"spp must be a positive integer, got {spp!r}")
+    from .validate import MAX_SPP, whole_number
+    if spp is not None:
+        whole_number("spp", spp, 1, MAX_SPP)
 
 
 def _prepare_film(root: ET.Element, path: Path, spectral: bool, spectral_bands) -> dict:

@@ -10,7 +10,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["finite_number", "whole_number", "whole_text", "one_of", "ray_count", "boolean", "MAX_RAYS", "MAX_SEED"]
+__all__ = ["finite_number", "whole_number", "whole_text", "one_of", "ray_count", "boolean", "MAX_RAYS", "MAX_SEED", "MAX_SPP"]
 
 #: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
 #: machine at 1.2e5 rays/s. A larger job is several runs with different seeds.
@@ -19,6 +19,9 @@ MAX_RAYS = 2 ** 36
 
 #: the largest seed of a measurement (Mitsuba's render seed is 32 bits; every engine takes it)
 MAX_SEED = 2 ** 32 - 1
+
+#: the most samples per pixel of one Mitsuba render (its samplers' unsigned 32-bit ``sample_count``)
+MAX_SPP = 2 ** 32 - 1
 
 
 def finite_number(name: str, value, minimum: float | None = None, maximum: float | None = None,

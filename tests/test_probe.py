@@ -230,7 +230,12 @@ def test_xml_flat_ground_default_parameters():
     (dict(incidence_deg=90.0), "incidence_deg must be <= 89"),
     (dict(incidence_deg=float("nan")), "incidence_deg"),
     (dict(sample="sphere"), "sample must be one of"),
-    (dict(spp=0), "spp and batches"),
+    (dict(spp=0), "spp must be >= 1, got 0"),
+    (dict(spp=10 ** 13), "spp must be <= 4294967295, got 1e"),       # Mitsuba's multi-line parser error
+    (dict(max_depth=2.5), "max_depth must be a whole number, got 2.5"),
+    (dict(max_depth=-1), "max_depth must be >= 2, got -1"),
+    (dict(max_depth=1), "max_depth must be >= 2, got 1"),             # 0 and 1 returned zeros
+    (dict(batches=0), "batches must be >= 1, got 0"),
     (dict(spp=1), "spp must be >= 2 in the polarized variant"),   # crashed inside Dr.Jit
     (dict(variant="llvm_ad_rgb"), "spectral Mitsuba variant"),
     (dict(seed=5000 * 10 ** 6), "seed must be <= 4294967295"),     # beyond 4294 it crashed in Mitsuba
@@ -245,6 +250,15 @@ def test_bad_probe_parameters_are_refused(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         probe(**args)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(stack="paper"), "stack must be a Stack .*got 'paper'"),                  # AttributeError
+    (dict(bins=(380, 780, 5)), r"bins must be a SpectralBins .*got \(380, 780, 5\)"),   # AttributeError
+])
+def test_probe_stack_and_bins_types(kwargs, match):
+    with pytest.raises(TypeError, match=match):
+        probe(0.0, 0.0, spp=16, batches=1, **kwargs)
 
 
 def test_probe_components_must_be_a_boolean():

@@ -120,6 +120,7 @@ def test_band_grid():
     (lambda: render_scene("microscope", variant="llvm_ad_rgb", spectral_bands=(400, 700, 10)),
      "needs a spectral variant"),
     (lambda: render_scene("microscope", spp=0), "spp must be"),
+    (lambda: render_scene("microscope", spp=2 ** 32, progress=False), "spp must be <= 4294967295, got 4294967296"),
     (lambda: render_scene("microscope", seed=-1), "seed must be"),
     (lambda: render_scene("microscope", params={"width": "wide"}, progress=False),
      "Mitsuba could not load"),

@@ -15,6 +15,7 @@ sRGB image is computed from the spectra through :mod:`calidea_mi.color` (see
 """
 from __future__ import annotations
 
+from ..validate import MAX_SPP  # noqa: F401  (one owner; the CLI's --spp, -D spp)
 from . import _common
 
 HELP = "render an XML scene (bundled name or file) to a linear sRGB EXR, spectral EXR and PNG"
@@ -69,8 +70,6 @@ def parse_params(items) -> dict:
 
 #: scene parameters that are counts (pixels, samples, path depth), checked before Mitsuba sees them
 COUNT_PARAMS = {"width": 1, "height": 1, "spp": 1, "max_depth": -1}
-#: most samples per pixel Mitsuba's samplers take (an unsigned 32-bit ``sample_count``)
-MAX_SPP = 2 ** 32 - 1
 #: most preview exposure [stops], either sign: beyond it every pixel is black or white (and 2**1e308 overflows)
 MAX_EXPOSURE_STOPS = 64.0
 

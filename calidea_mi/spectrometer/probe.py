@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from ..optics import Stack
-from ..validate import MAX_SEED, boolean, finite_number, whole_number
+from ..validate import MAX_SEED, MAX_SPP, boolean, finite_number, whole_number
 from .setup import SpectralBins
 from .spectrum import MeasuredSpectrum, merge_batches
 
@@ -113,6 +113,8 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
         seed. The path is deterministic: the noise is that of the wavelength samples falling
         in each band, a relative error ~ sqrt(bands / (4 spp)) per batch (4 wavelengths per
         sample): 1.7 % for 80 bands at the default 2^16.
+    max_depth : int
+        Longest path in Mitsuba's vertices (2: one reflection; at least 2).
     components : bool
         Add the split into paths of one, two and three or more reflections.
     polarization : {"stokes", "average"}
@@ -137,13 +139,17 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
     from .reciprocal import batch_seed, check_spp
-    if isinstance(spp, bool) or int(spp) != spp or spp < 1 or int(batches) != batches or batches < 1:
-        raise ValueError(f"spp and batches must be whole numbers >= 1, got spp={spp!r}, batches={batches!r}")
-    check_spp(variant, int(spp))
+    spp, batches = whole_number("spp", spp, 1, MAX_SPP), whole_number("batches", batches, 1)
+    max_depth = whole_number("max_depth", max_depth, 2)     # 1 sees the sky only: the ray meets the sample
+    check_spp(variant, spp)
     components = boolean("components", components)
     seed = whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
+    if not isinstance(stack, Stack):
+        raise TypeError(f"stack must be a Stack (e.g. Stack.paper()), got {stack!r}")
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins
+    if not isinstance(bins, SpectralBins):
+        raise TypeError(f"bins must be a SpectralBins (e.g. SpectralBins.uniform(380, 780, 5)), got {bins!r}")
     x_um, y_um = (finite_number(n, v, -MAX_AIM_UM, MAX_AIM_UM) for n, v in (("x_um", x_um), ("y_um", y_um)))
     if z_um is None:
         z_um = _surface_height(sample, x_um, y_um)

@@ -95,12 +95,12 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
     variant is active again on return (:func:`calidea_mi.variants.use_variant`).
     """
-    from ..validate import boolean, ray_count, whole_number
+    from ..validate import MAX_SPP, boolean, whole_number
     from ..variants import use_variant
     check_spectral_variant(variant)
     seed = whole_number("seed", seed, 0, MAX_SEED)
     components = boolean("components", components)
-    batches, spp = whole_number("batches", batches, 1), ray_count("spp", spp)
+    batches, spp = whole_number("batches", batches, 1), whole_number("spp", spp, 1, MAX_SPP)
     check_spp(variant, spp)
     t0 = time.perf_counter()
     bins = detector.bins
