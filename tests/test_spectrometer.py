@@ -252,10 +252,20 @@ def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
      r"bin_width_nm=1.0 contradicts the detector given \(bins \[5.0\] nm wide\)"),
     (lambda: measure(15.0, engine="reciprocal", on_batch=print), "on_batch=.*the reciprocal engine reports neither"),
     (lambda: measure(15.0, engine="reciprocal", progress=True), "progress=True.*the reciprocal engine reports neither"),
+    (lambda: measure(15.0, cells=0), r"cells must be positive, got \(0, 0\)"),     # 'int' object is not iterable
+    (lambda: measure(15.0, cells=3, flat=True), "cells=3: a flat sample has no cells"),  # was ignored
 ])
 def test_bad_settings_are_refused(make, match, jit):
     with pytest.raises((ValueError, TypeError), match=match):
         make()
+
+
+def test_measure_reads_cells_as_the_lattice_does(jit):
+    """cells="2x2" (refused before) and 2 are the patch (2, 2), as DimpleLattice reads them."""
+    kw = dict(rays=1024, batches=2, preset="paper", bin_width_nm=20.0, seed=3)
+    ref = measure(15.0, cells=(2, 2), **kw).values
+    for cells in ("2x2", 2):
+        np.testing.assert_array_equal(measure(15.0, cells=cells, **kw).values, ref)
 
 
 def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):

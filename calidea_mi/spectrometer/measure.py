@@ -62,6 +62,11 @@ def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
+    if cells is not None:
+        from ..geometry.dimples import parse_cells    # the lattice's own reading: 3, (3, 3), "3x3"
+        if flat:
+            raise ValueError(f"cells={cells!r}: a flat sample has no cells (drop cells or flat=True)")
+        cells = parse_cells(cells)
     if engine == "reciprocal" and (progress or on_batch is not None):
         raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports neither "
                          f"(it renders all batches in Mitsuba); use engine='forward' or drop them")
@@ -109,7 +114,7 @@ def _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, 
     if flat:
         sample = ForwardSample.flat(stack)
     else:
-        s = surface if cells is None else surface.replace(cells=tuple(cells))
+        s = surface if cells is None else surface.replace(cells=cells)
         sample = ForwardSample.from_lattice(s, stack, triangles_per_cell=triangles_per_cell, preset=preset,
                                             periodic=cells is None, smooth_normals=preset is None)
     eng = ForwardEngine(sample, source, detector, polarization=polarization, progress=progress, **engine_options)
@@ -126,7 +131,7 @@ def _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cel
     if flat:
         shapes = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(5e3), "bsdf": bsdf}}
     else:
-        s = surface.replace(cells=tuple(cells) if cells is not None else (7, 7))
+        s = surface.replace(cells=(7, 7) if cells is None else cells)
         kw = {"preset": preset} if preset else {"triangles_per_cell": triangles_per_cell}
         mesh = build_mesh(s, smooth_normals=preset is None, **kw)
         shapes = {"sample": to_mitsuba(mesh, bsdf=bsdf, name="sample")}
