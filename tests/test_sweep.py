@@ -548,3 +548,25 @@ def test_a_sweep_of_a_given_stack_reads_its_stack_back():
 def test_sweep_run_options_are_checked(kwargs, error, message):
     with pytest.raises(error, match=message):
         sweep({"incidence_deg": [15.0]}, **SETTINGS, **kwargs)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(rays=0), "rays must be >= 4, got 0"),
+    (dict(rays=1e15), "rays 1e\\+15 is too many"),
+    (dict(engine="fwd"), "engine must be one of 'forward', 'reciprocal', got 'fwd'"),
+    (dict(polarization="x"), "polarization must be one of .*got 'x'"),
+])
+def test_bad_measure_settings_are_refused_before_the_store(tmp_path, bad, message):
+    """They were refused by the first point, after the store was made: the corrected rerun was
+    then refused as another sweep."""
+    store = tmp_path / "sw.zarr"
+    with pytest.raises(ValueError, match=r"sweep point \{'incidence_deg': 15.0\}: " + message):
+        sweep({"incidence_deg": [15.0]}, store=store, **{**SETTINGS, **bad})
+    assert not store.exists()
+
+
+def test_measure_and_its_checks_take_the_same_arguments():
+    import inspect
+    from calidea_mi.spectrometer.measure import check_inputs
+    a, b = inspect.signature(cm.measure), inspect.signature(check_inputs)
+    assert list(a.parameters.values()) == list(b.parameters.values())

@@ -12,7 +12,7 @@ from ..validate import boolean, one_of, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
-__all__ = ["measure", "ENGINES"]
+__all__ = ["measure", "check_inputs", "ENGINES"]
 
 ENGINES = ("forward", "reciprocal")
 
@@ -52,42 +52,66 @@ def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays
         s/p average (the paper's "polarization effects discarded"); the reciprocal engine runs
         in the variant that models it (:func:`~calidea_mi.variants.spectral_variant`).
     """
+    c = check_inputs(incidence_deg, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat,
+                     surface=surface, stack=stack, triangles_per_cell=triangles_per_cell, preset=preset,
+                     cells=cells, bin_width_nm=bin_width_nm, polarization=polarization, progress=progress,
+                     source=source, detector=detector, on_batch=on_batch, **engine_options)
+    from ..variants import require_jit_variant, use_variant
+    args = (c["stack"], c["source"], c["detector"], c["surface"], c["flat"], c["cells"], c["triangles_per_cell"],
+            preset)
+    if engine == "forward":
+        # the engine needs a JIT variant for its ray casts: the caller's gets set again afterwards
+        with use_variant(require_jit_variant()):
+            return _forward(*args, c["polarization"], c["rays"], c["batches"], c["seed"], c["progress"], on_batch,
+                            c["engine_options"])
+    with use_variant(c["variant"]):
+        return _reciprocal(*args, c["rays"], c["batches"], c["seed"], c["variant"], c["engine_options"])
+
+
+def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20,
+                 batches: int = 8, seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
+                 triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
+                 bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
+                 source: Source | None = None, detector: Detector | None = None, on_batch=None,
+                 **engine_options) -> dict:
+    """:func:`measure`'s arguments checked and completed, before any work (no mesh, no JIT): a
+    dict of them (``variant`` added for the reciprocal engine); a sweep checks its settings so
+    before it makes a store."""
     from ..geometry import DimpleLattice
-    from ..variants import POLARIZATIONS
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    from ..geometry.mesh import PRESETS
+    from ..validate import MAX_SEED, ray_count
+    from ..variants import POLARIZATIONS, spectral_variant
+    engine = one_of("engine", engine, ENGINES)
     polarization = one_of("polarization", polarization, POLARIZATIONS)
     flat, progress = boolean("flat", flat), boolean("progress", progress)
+    batches = whole_number("batches", batches, 1)
+    rays, seed = ray_count("rays", rays, batches), whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
+    if preset is not None:
+        one_of("preset", preset, sorted(PRESETS))
     if cells is not None:
         from ..geometry.dimples import parse_cells    # the lattice's own reading: 3, (3, 3), "3x3"
         if flat:
             raise ValueError(f"cells={cells!r}: a flat sample has no cells (drop cells or flat=True)")
         cells = parse_cells(cells)
-    if engine == "reciprocal" and (progress or on_batch is not None):
-        raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports neither "
-                         f"(it renders all batches in Mitsuba); use engine='forward' or drop them")
+    engine_options = dict(engine_options)
+    out = {}
+    if engine == "reciprocal":
+        from .reciprocal import check_spp
+        if progress or on_batch is not None:
+            raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports "
+                             f"neither (it renders all batches in Mitsuba); use engine='forward' or drop them")
+        out["variant"] = spectral_variant(polarization, engine_options.pop("variant", None))
+        check_spp(out["variant"], rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
     source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
     surface = DimpleLattice.paper() if surface is None else surface
-    from ..variants import require_jit_variant, use_variant
-    if engine == "forward":
-        # the engine needs a JIT variant for its ray casts: the caller's gets set again afterwards
-        with use_variant(require_jit_variant()):
-            return _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
-                            polarization, rays, batches, seed, progress, on_batch, engine_options)
-    from ..validate import ray_count
-    from ..variants import spectral_variant
-    from .reciprocal import check_spp
-    variant = spectral_variant(polarization, engine_options.pop("variant", None))
-    batches = whole_number("batches", batches, 1)
-    rays = ray_count("rays", rays, batches)
-    check_spp(variant, rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
-    with use_variant(variant):
-        return _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
-                           rays, batches, seed, variant, engine_options)
+    return dict(out, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat, surface=surface, stack=stack,
+                triangles_per_cell=triangles_per_cell, preset=preset, cells=cells, polarization=polarization,
+                progress=progress, source=source, detector=detector, on_batch=on_batch,
+                engine_options=engine_options)
 
 
 def _setup(incidence_deg, bin_width_nm, source, detector):

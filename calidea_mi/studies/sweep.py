@@ -94,9 +94,10 @@ def sweep_definition(grid=None, points=None, seed: int = 0, **settings) -> dict:
     public.update(axes if grid is not None else {"points": plist})
     public = _jsonable(public)
     tasks = [(idx, p, point_seed(seed, p)) for idx, p in tasks]
-    for idx, p, s in tasks:
+    from ..spectrometer.measure import check_inputs
+    for idx, p, s in tasks:             # every point's measure() inputs, before a store is made
         try:
-            measure_inputs(fixed, p, s)
+            check_inputs(**measure_inputs(fixed, p, s))
         except (ValueError, TypeError) as e:
             raise ValueError(f"sweep point {p}: {e}") from None
     wl = paper_setup(15.0, bin_width_nm=fixed["bin_width_nm"])[1].bins.centers_nm
