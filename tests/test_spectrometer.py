@@ -268,6 +268,32 @@ def test_measure_reads_cells_as_the_lattice_does(jit):
         np.testing.assert_array_equal(measure(15.0, cells=cells, **kw).values, ref)
 
 
+_WL, _V, _SE = np.array([400.0, 500.0, 600.0]), np.array([0.1, 0.3, 0.2]), np.full(3, 0.01)
+
+
+@pytest.mark.parametrize("args, kwargs, match", [     # all were accepted, failing later and cryptically
+    ((np.array(500.0), np.array(0.1), np.array(0.01)), {}, r"wavelength_nm must be a 1-d array, got shape \(\)"),
+    ((_WL, _V, -_SE), {}, "stderr must be non-negative"),
+    ((_WL[::-1], _V, _SE), {}, r"wavelength_nm must be finite and increasing, got \[600, 500, 400\]"),
+    ((_WL, np.r_[0.1, np.nan, 0.2], _SE), {}, "values must be finite, got"),
+    ((_WL, _V, _SE), dict(flat=_V[:2]), r"flat must be shape \(3,\)"),
+    ((_WL, _V, _SE), dict(components={"one_bounce": _V[:2]}), r"components\['one_bounce'\] must be shape \(3,\)"),
+])
+def test_measured_spectrum_checks_its_columns(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MeasuredSpectrum(*args, **kwargs)
+
+
+def test_peak_nm_names_the_parts_it_has():
+    m = MeasuredSpectrum(_WL, _V, np.full(3, np.nan), components={"one_bounce": _V})   # NaN stderr: one batch
+    assert m.peak_nm() == m.peak_nm("one_bounce") == 500.0
+    for which in ("two-bounce", "flat"):      # a bare KeyError; a NoneType error
+        with pytest.raises(ValueError, match=f"which='{which}' is not a part of this spectrum; it has: 'one_bounce'"):
+            m.peak_nm(which)
+    with pytest.raises(ValueError, match=r"window_nm=\(700, 800\) holds no bin centre"):
+        m.peak_nm(window_nm=(700, 800))
+
+
 def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):
     from calidea_mi.cli import main
     out = tmp_path / "s.csv"

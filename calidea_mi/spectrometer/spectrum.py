@@ -40,16 +40,17 @@ class MeasuredSpectrum:
     component_stderr: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        self.wavelength_nm = np.asarray(self.wavelength_nm, dtype=np.float64)
-        self.values = np.asarray(self.values, dtype=np.float64)
-        self.stderr = np.asarray(self.stderr, dtype=np.float64)
+        self.wavelength_nm = _column("wavelength_nm", self.wavelength_nm)
         n = self.wavelength_nm.shape
-        if self.values.shape != n or self.stderr.shape != n:
-            raise ValueError(f"values {self.values.shape} and stderr {self.stderr.shape} must match wavelength_nm {n}")
+        if len(self.wavelength_nm) < 1 or not np.all(np.diff(self.wavelength_nm) > 0):
+            raise ValueError(f"wavelength_nm must be finite and increasing, got {_brief(self.wavelength_nm)}")
+        self.values = _column("values", self.values, n)
+        self.stderr = _column("stderr", self.stderr, n, error=True)
         if self.flat is not None:
-            self.flat = np.asarray(self.flat, dtype=np.float64)
-        self.components = {k: np.asarray(v, dtype=np.float64) for k, v in self.components.items()}
-        self.component_stderr = {k: np.asarray(v, dtype=np.float64) for k, v in self.component_stderr.items()}
+            self.flat = _column("flat", self.flat, n)
+        self.components = {k: _column(f"components[{k!r}]", v, n) for k, v in dict(self.components).items()}
+        self.component_stderr = {k: _column(f"component_stderr[{k!r}]", v, n, error=True)
+                                 for k, v in dict(self.component_stderr).items()}
         unknown = set(self.component_stderr) - set(self.components)
         if unknown:
             raise ValueError(f"component_stderr has entries without a component: {sorted(unknown)}")
@@ -68,9 +69,16 @@ class MeasuredSpectrum:
 
     def peak_nm(self, which: str | None = None, window_nm: tuple | None = None) -> float:
         """Wavelength of the maximum of ``values`` (or of a component), optionally in a window."""
+        have = (["flat"] if self.flat is not None else []) + list(self.components)
+        if which is not None and which not in have:
+            raise ValueError(f"peak_nm: which={which!r} is not a part of this spectrum; it has: "
+                             f"{', '.join(map(repr, have)) or 'no parts'} (or None: the values)")
         y = self.values if which is None else (self.flat if which == "flat" else self.components[which])
         wl = self.wavelength_nm
         mask = np.ones_like(wl, dtype=bool) if window_nm is None else (wl >= window_nm[0]) & (wl <= window_nm[1])
+        if not mask.any():
+            raise ValueError(f"peak_nm: window_nm={window_nm!r} holds no bin centre "
+                             f"({wl[0]:g} to {wl[-1]:g} nm)")
         return float(wl[mask][np.argmax(y[mask])])
 
     def to_csv(self, path: str | Path, name: str = "path") -> Path:
@@ -103,12 +111,8 @@ class MeasuredSpectrum:
         cols, meta = read_table_csv(path, required=CSV_COLUMNS[:3])
         meta.pop("rows", None)
         wl, values, stderr = cols["wavelength_nm"], cols["reflectance"], cols["stderr"]
-        if not (np.all(np.isfinite(wl)) and np.all(np.diff(wl) > 0)):
-            raise ValueError(f"{path}: wavelength_nm must be finite and increasing (inconsistent file)")
-        if not np.all(np.isfinite(values)):
+        if not np.all(np.isfinite(values)):    # the constructor's check, named as the file's column
             raise ValueError(f"{path}: reflectance has empty or non-finite entries (inconsistent file)")
-        if np.any(stderr < 0):
-            raise ValueError(f"{path}: stderr has negative entries (inconsistent file)")
         parts = {}
         for key, col in cols.items():
             if key in CSV_COLUMNS[:3] or np.all(np.isnan(col)):
@@ -211,6 +215,31 @@ class MeasuredSpectrum:
                     partial=any(s.partial for s in spectra))
         meta.pop("seed", None)
         return cls(first.wavelength_nm, values, stderr, first.flat, comps, meta, comp_err)
+
+
+def _brief(a: np.ndarray) -> str:
+    """An array on one short line (its first and last entries)."""
+    flat = np.asarray(a, dtype=np.float64).ravel()       # not array2string: print options vary
+    parts = [f"{x:g}" for x in flat] if flat.size <= 8 else \
+        [*(f"{x:g}" for x in flat[:3]), "...", *(f"{x:g}" for x in flat[-3:])]
+    return f"[{', '.join(parts)}]" if np.ndim(a) else parts[0]
+
+
+def _column(name: str, value, shape=None, error: bool = False) -> np.ndarray:
+    """``value`` as a 1-d float64 array (of ``shape``), finite; a standard error (``error``)
+    non-negative, NaN allowed (one batch has none)."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be an array of numbers, got {value!r}") from None
+    if a.ndim != 1 or (shape is not None and a.shape != shape):
+        want = "a 1-d array" if shape is None else f"shape {shape} (that of wavelength_nm)"
+        raise ValueError(f"{name} must be {want}, got shape {a.shape}: {_brief(a)}")
+    bad = (a < 0) | np.isinf(a) if error else ~np.isfinite(a)
+    if np.any(bad):
+        what = "non-negative (NaN: unknown)" if error else "finite"
+        raise ValueError(f"{name} must be {what}, got {_brief(a)}")
+    return a
 
 
 #: how far two copies of one number may differ after a CSV round trip (9 significant digits:
