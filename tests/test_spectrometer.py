@@ -242,10 +242,56 @@ def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
     (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), polarization="jones"), "polarization"),
     (lambda: ForwardEngine(ForwardSample.flat(PAPER), Source(), Detector(), max_bounces=0), "max_bounces"),
     (lambda: measure(15.0, engine="raytrace"), "engine must be one of"),
+    # 1 spp per batch crashed inside Dr.Jit; rays=0 was run as 1 spp per batch
+    (lambda: measure(15.0, engine="reciprocal", rays=8, batches=8), r"spp must be >= 2 .*rays=8, batches=8"),
+    (lambda: measure(15.0, engine="reciprocal", rays=0), "rays must be >= 8, got 0"),
+    # these were ignored: measured at the source's 15 deg, the detector's 5-nm bins, no callback
+    (lambda: measure(45.0, source=_setup(15.0)[0], detector=_setup(15.0)[1]),
+     r"incidence_deg=45.0 contradicts the source given \(incidence_deg=15.0\)"),
+    (lambda: measure(15.0, detector=_setup(15.0)[1], bin_width_nm=1.0),
+     r"bin_width_nm=1.0 contradicts the detector given \(bins \[5.0\] nm wide\)"),
+    (lambda: measure(15.0, engine="reciprocal", on_batch=print), "on_batch=.*the reciprocal engine reports neither"),
+    (lambda: measure(15.0, engine="reciprocal", progress=True), "progress=True.*the reciprocal engine reports neither"),
+    (lambda: measure(15.0, cells=0), r"cells must be positive, got \(0, 0\)"),     # 'int' object is not iterable
+    (lambda: measure(15.0, cells=3, flat=True), "cells=3: a flat sample has no cells"),  # was ignored
 ])
 def test_bad_settings_are_refused(make, match, jit):
     with pytest.raises((ValueError, TypeError), match=match):
         make()
+
+
+def test_measure_reads_cells_as_the_lattice_does(jit):
+    """cells="2x2" (refused before) and 2 are the patch (2, 2), as DimpleLattice reads them."""
+    kw = dict(rays=1024, batches=2, preset="paper", bin_width_nm=20.0, seed=3)
+    ref = measure(15.0, cells=(2, 2), **kw).values
+    for cells in ("2x2", 2):
+        np.testing.assert_array_equal(measure(15.0, cells=cells, **kw).values, ref)
+
+
+_WL, _V, _SE = np.array([400.0, 500.0, 600.0]), np.array([0.1, 0.3, 0.2]), np.full(3, 0.01)
+
+
+@pytest.mark.parametrize("args, kwargs, match", [     # all were accepted, failing later and cryptically
+    ((np.array(500.0), np.array(0.1), np.array(0.01)), {}, r"wavelength_nm must be a 1-d array, got shape \(\)"),
+    ((_WL, _V, -_SE), {}, "stderr must be non-negative"),
+    ((_WL[::-1], _V, _SE), {}, r"wavelength_nm must be finite and increasing, got \[600, 500, 400\]"),
+    ((_WL, np.r_[0.1, np.nan, 0.2], _SE), {}, "values must be finite, got"),
+    ((_WL, _V, _SE), dict(flat=_V[:2]), r"flat must be shape \(3,\)"),
+    ((_WL, _V, _SE), dict(components={"one_bounce": _V[:2]}), r"components\['one_bounce'\] must be shape \(3,\)"),
+])
+def test_measured_spectrum_checks_its_columns(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MeasuredSpectrum(*args, **kwargs)
+
+
+def test_peak_nm_names_the_parts_it_has():
+    m = MeasuredSpectrum(_WL, _V, np.full(3, np.nan), components={"one_bounce": _V})   # NaN stderr: one batch
+    assert m.peak_nm() == m.peak_nm("one_bounce") == 500.0
+    for which in ("two-bounce", "flat"):      # a bare KeyError; a NoneType error
+        with pytest.raises(ValueError, match=f"which='{which}' is not a part of this spectrum; it has: 'one_bounce'"):
+            m.peak_nm(which)
+    with pytest.raises(ValueError, match=r"window_nm=\(700, 800\) holds no bin centre"):
+        m.peak_nm(window_nm=(700, 800))
 
 
 def test_cli_spectrum_writes_csv_and_plot(tmp_path, jit):

@@ -2,6 +2,8 @@
 flat stack), with either engine."""
 from __future__ import annotations
 
+import numpy as np
+
 from ..optics import Stack
 from .forward import ForwardEngine
 from .reciprocal import reciprocal_spectrum
@@ -10,15 +12,15 @@ from ..validate import boolean, one_of, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
-__all__ = ["measure", "ENGINES"]
+__all__ = ["measure", "check_inputs", "ENGINES"]
 
 ENGINES = ("forward", "reciprocal")
 
 
-def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
+def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
             seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
             triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
-            bin_width_nm: float = 1.0, polarization: str = "stokes", progress: bool = False,
+            bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
             source: Source | None = None, detector: Detector | None = None, on_batch=None,
             **engine_options) -> MeasuredSpectrum:
     """The reflection-factor spectrum of the paper's setup (Sec. V).
@@ -26,7 +28,14 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
     Parameters
     ----------
     incidence_deg : float
-        Polar angle of the source [deg]; the detector is specular.
+        Polar angle of the source [deg] (default 15, or ``source``'s); the detector is specular.
+    bin_width_nm : float
+        Width of the detector's bins [nm] (default 1, or ``detector``'s).
+    source, detector : Source, Detector, optional
+        Default those of :func:`~calidea_mi.spectrometer.setup.paper_setup`; ``incidence_deg`` and
+        ``bin_width_nm`` given with them must agree with them.
+    progress, on_batch : forward engine only
+        A progress bar, and ``on_batch(i, partial_result)`` after each batch.
     engine : {"forward", "reciprocal"}
         The paper's forward Monte Carlo, or Mitsuba's path tracer in reciprocal form.
     rays : int
@@ -43,32 +52,85 @@ def measure(incidence_deg: float = 15.0, *, engine: str = "forward", rays: int =
         s/p average (the paper's "polarization effects discarded"); the reciprocal engine runs
         in the variant that models it (:func:`~calidea_mi.variants.spectral_variant`).
     """
+    c = check_inputs(incidence_deg, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat,
+                     surface=surface, stack=stack, triangles_per_cell=triangles_per_cell, preset=preset,
+                     cells=cells, bin_width_nm=bin_width_nm, polarization=polarization, progress=progress,
+                     source=source, detector=detector, on_batch=on_batch, **engine_options)
+    from ..variants import require_jit_variant, use_variant
+    args = (c["stack"], c["source"], c["detector"], c["surface"], c["flat"], c["cells"], c["triangles_per_cell"],
+            preset)
+    if engine == "forward":
+        # the engine needs a JIT variant for its ray casts: the caller's gets set again afterwards
+        with use_variant(require_jit_variant()):
+            return _forward(*args, c["polarization"], c["rays"], c["batches"], c["seed"], c["progress"], on_batch,
+                            c["engine_options"])
+    with use_variant(c["variant"]):
+        return _reciprocal(*args, c["rays"], c["batches"], c["seed"], c["variant"], c["engine_options"])
+
+
+def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20,
+                 batches: int = 8, seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
+                 triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
+                 bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
+                 source: Source | None = None, detector: Detector | None = None, on_batch=None,
+                 **engine_options) -> dict:
+    """:func:`measure`'s arguments checked and completed, before any work (no mesh, no JIT): a
+    dict of them (``variant`` added for the reciprocal engine); a sweep checks its settings so
+    before it makes a store."""
     from ..geometry import DimpleLattice
-    from ..variants import POLARIZATIONS
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    from ..geometry.mesh import PRESETS
+    from ..validate import MAX_SEED, ray_count
+    from ..variants import POLARIZATIONS, spectral_variant
+    engine = one_of("engine", engine, ENGINES)
     polarization = one_of("polarization", polarization, POLARIZATIONS)
     flat, progress = boolean("flat", flat), boolean("progress", progress)
+    batches = whole_number("batches", batches, 1)
+    rays, seed = ray_count("rays", rays, batches), whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
-    if source is None or detector is None:
-        src, det = paper_setup(incidence_deg, bin_width_nm=bin_width_nm)
-        source = src if source is None else source
-        detector = det if detector is None else detector
+    if preset is not None:
+        one_of("preset", preset, sorted(PRESETS))
+    if cells is not None:
+        from ..geometry.dimples import parse_cells    # the lattice's own reading: 3, (3, 3), "3x3"
+        if flat:
+            raise ValueError(f"cells={cells!r}: a flat sample has no cells (drop cells or flat=True)")
+        cells = parse_cells(cells)
+    engine_options = dict(engine_options)
+    out = {}
+    if engine == "reciprocal":
+        from .reciprocal import check_spp
+        if progress or on_batch is not None:
+            raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports "
+                             f"neither (it renders all batches in Mitsuba); use engine='forward' or drop them")
+        out["variant"] = spectral_variant(polarization, engine_options.pop("variant", None))
+        check_spp(out["variant"], rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
+    source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
     surface = DimpleLattice.paper() if surface is None else surface
-    from ..variants import require_jit_variant, use_variant
-    if engine == "forward":
-        # the engine needs a JIT variant for its ray casts: the caller's gets set again afterwards
-        with use_variant(require_jit_variant()):
-            return _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
-                            polarization, rays, batches, seed, progress, on_batch, engine_options)
-    from ..variants import spectral_variant
-    variant = spectral_variant(polarization, engine_options.pop("variant", None))
-    with use_variant(variant):
-        return _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset,
-                           rays, batches, seed, variant, engine_options)
+    return dict(out, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat, surface=surface, stack=stack,
+                triangles_per_cell=triangles_per_cell, preset=preset, cells=cells, polarization=polarization,
+                progress=progress, source=source, detector=detector, on_batch=on_batch,
+                engine_options=engine_options)
+
+
+def _setup(incidence_deg, bin_width_nm, source, detector):
+    """The source and detector: those given, else the paper's at ``incidence_deg`` (15 deg) and
+    ``bin_width_nm`` (1 nm); a value given with a source / detector must agree with it (it was
+    ignored)."""
+    from ..validate import finite_number
+    if source is not None and incidence_deg is not None:
+        if finite_number("incidence_deg", incidence_deg) != source.incidence_deg:
+            raise ValueError(f"incidence_deg={incidence_deg!r} contradicts the source given (incidence_deg="
+                             f"{source.incidence_deg!r}): give one of them")
+    if detector is not None and bin_width_nm is not None:
+        w = finite_number("bin_width_nm", bin_width_nm)
+        if not np.allclose(detector.bins.widths_nm, w, rtol=1e-9, atol=0.0):
+            raise ValueError(f"bin_width_nm={bin_width_nm!r} contradicts the detector given (bins "
+                             f"{np.unique(np.round(detector.bins.widths_nm, 9)).tolist()} nm wide): give one of them")
+    src, det = paper_setup(15.0 if incidence_deg is None else incidence_deg,
+                           bin_width_nm=1.0 if bin_width_nm is None else bin_width_nm)
+    return (src if source is None else source), (det if detector is None else detector)
 
 
 def _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, preset, polarization,
@@ -76,7 +138,7 @@ def _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, 
     if flat:
         sample = ForwardSample.flat(stack)
     else:
-        s = surface if cells is None else surface.replace(cells=tuple(cells))
+        s = surface if cells is None else surface.replace(cells=cells)
         sample = ForwardSample.from_lattice(s, stack, triangles_per_cell=triangles_per_cell, preset=preset,
                                             periodic=cells is None, smooth_normals=preset is None)
     eng = ForwardEngine(sample, source, detector, polarization=polarization, progress=progress, **engine_options)
@@ -93,11 +155,11 @@ def _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cel
     if flat:
         shapes = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(5e3), "bsdf": bsdf}}
     else:
-        s = surface.replace(cells=tuple(cells) if cells is not None else (7, 7))
+        s = surface.replace(cells=(7, 7) if cells is None else cells)
         kw = {"preset": preset} if preset else {"triangles_per_cell": triangles_per_cell}
         mesh = build_mesh(s, smooth_normals=preset is None, **kw)
         shapes = {"sample": to_mitsuba(mesh, bsdf=bsdf, name="sample")}
-    spp = max(1, int(rays) // batches)
+    spp = rays // batches
     return reciprocal_spectrum(shapes, source, detector, spp=spp, batches=batches, variant=variant, seed=seed,
                                components=engine_options.pop("components", True), flat=stack,
                                **engine_options)

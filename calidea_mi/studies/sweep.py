@@ -94,9 +94,10 @@ def sweep_definition(grid=None, points=None, seed: int = 0, **settings) -> dict:
     public.update(axes if grid is not None else {"points": plist})
     public = _jsonable(public)
     tasks = [(idx, p, point_seed(seed, p)) for idx, p in tasks]
-    for idx, p, s in tasks:
+    from ..spectrometer.measure import check_inputs
+    for idx, p, s in tasks:             # every point's measure() inputs, before a store is made
         try:
-            measure_inputs(fixed, p, s)
+            check_inputs(**measure_inputs(fixed, p, s))
         except (ValueError, TypeError) as e:
             raise ValueError(f"sweep point {p}: {e}") from None
     wl = paper_setup(15.0, bin_width_nm=fixed["bin_width_nm"])[1].bins.centers_nm
@@ -201,8 +202,10 @@ def run_points(definition: dict, template, run, *, store=None, workers=None, sch
     into the Zarr ``store`` (resumed where it stopped; another's refused). Tasks of one
     ``together(task)`` key run in one worker, in order (:func:`jobs_of`). Returns the Dataset."""
     from ..files import check_output_folder
+    from ..validate import boolean, whole_number
     from .executors import dask_client
     workers = _check_where(workers, scheduler)
+    progress, jit_threads = boolean("progress", progress), whole_number("jit_threads", jit_threads, 1)
     if store is not None:
         store = check_output_folder(store, name)      # before connecting: no wait to hear it
     with dask_client(scheduler) as client:      # connected before the store is touched
