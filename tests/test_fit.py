@@ -467,6 +467,8 @@ def test_an_incidence_other_than_the_files_is_warned(tmp_path):
     (dict(periods=[0]), ValueError, r"periods must be >= 1, got 0"),
     (dict(periods=[5, 6, 5]), ValueError, r"^periods repeats 5: give each number of periods once"),  # was accepted
     (dict(stack=Stack([], 1.0, 1.56)), ValueError, r"stack: it has no layers to fit"),
+    (dict(bin_width_nm=0), ValueError, r"bin_width_nm must be > 0, got 0"),         # 0 and NaN were taken
+    (dict(bin_width_nm=float("nan")), ValueError, r"bin_width_nm must be a finite number"),
 ])
 def test_fit_refuses_bad_options_before_any_work(kwargs, error, message, monkeypatch):
     import calidea_mi.fitting.solve as solve
@@ -509,3 +511,31 @@ def test_design_refuses_bad_targets_before_any_work(kwargs, error, message, monk
 def test_unknown_model_options_are_refused(model, match):
     with pytest.raises(TypeError, match=match):
         fit((WL, _noisy(TRUE, 15.0, 7)), model, "period_nm", incidence_deg=15, bogus=3)
+
+
+def test_the_models_bin_width_is_used_and_wide_bins_are_averaged_well(monkeypatch):
+    """A tester found fit(..., "dimpled", bin_width_nm=...) ignored (the dimpled model kept its
+    own 5 nm), and the flat model averaged a bin over two nodes: a 50-nm bin 13 % off at a steep
+    edge. The flat model's bin means now match a 2001-point rule; the dimpled model gets the
+    width."""
+    from calidea_mi.fitting.models import FlatModel
+    import calidea_mi.fitting.paths as paths
+    stack = Stack.paper()
+    wl = np.array([405.0, 455.0, 505.0, 555.0, 605.0])
+    model = FlatModel([Measurement(wl, np.full(wl.shape, 0.1), None, 15.0)], bin_width_nm=50.0)
+    params = StackParameters.build(stack, ["period_nm"], None, None)
+    got = model.evaluate(params, params.start, jacobian=False)[0]
+    truth = [np.trapezoid(stack.reflectance(np.linspace(c - 25, c + 25, 2001), 15.0), dx=50 / 2000) / 50 for c in wl]
+    np.testing.assert_allclose(got, truth, atol=2e-5)
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def built(cls, meas, st, **kw):
+        seen.update(kw)
+        raise Built
+    monkeypatch.setattr(paths.DimpledModel, "for_measurements", classmethod(built))
+    with pytest.raises(Built):
+        fit(Measurement(wl, np.full(wl.shape, 0.1), None, 15.0), "dimpled", ["period_nm"], bin_width_nm=20.0)
+    assert seen["bin_width_nm"] == 20.0

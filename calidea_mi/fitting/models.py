@@ -39,14 +39,17 @@ class FlatModel:
     measurements : list of Measurement
     bin_width_nm : float or None
         None: R at the measured wavelengths; a width: the mean over a bin of that width
-        centred there (2 Gauss-Legendre nodes, as the forward engine's bins).
+        centred there (Gauss-Legendre nodes, as many as the forward engine's bins of that width:
+        :func:`~calidea_mi.spectrometer.forward.nodes_per_bin`).
     """
 
     kind = "flat"
 
     def __init__(self, measurements, bin_width_nm: float | None = None):
         wl, cos, self.groups = [], [], []
-        x, w = (np.array([0.0]), np.array([1.0])) if bin_width_nm is None else np.polynomial.legendre.leggauss(2)
+        from ..spectrometer.forward import nodes_for_width
+        x, w = ((np.array([0.0]), np.array([1.0])) if bin_width_nm is None
+                else np.polynomial.legendre.leggauss(nodes_for_width(bin_width_nm)))
         self.node_weights = (w / w.sum()) if bin_width_nm is not None else w
         half = 0.0 if bin_width_nm is None else 0.5 * float(bin_width_nm)
         for m in measurements:

@@ -170,7 +170,9 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     starts : int
         Starts of the multi-start search (the stack's own values, then random nearby points).
     bin_width_nm : float, optional
-        Flat model: average over bins of this width.
+        The model spectra's bins [nm]: the flat model averages R over bins this wide centred
+        at the measured wavelengths (default: R there); the dimpled model's detector bins
+        (default 5). A model object bins its own.
 
     Returns
     -------
@@ -185,6 +187,12 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     t0 = time.perf_counter()
     stack = Stack.paper() if stack is None else stack
     _check_model_options(model, model_options)
+    if bin_width_nm is not None:
+        from ..validate import finite_number
+        bin_width_nm = finite_number("bin_width_nm", bin_width_nm, 0.0, 400.0, strict_min=True)
+        if model not in ("flat", "dimpled"):
+            raise TypeError(f"bin_width_nm={bin_width_nm:g} is for the 'flat' and 'dimpled' models; a model object "
+                            f"bins its own spectra")
     free, starts, periods = _check_options(free, stack, starts, seed, periods, model_options)
     meas = as_measurements(measurement, incidence_deg)
     params = StackParameters.build(stack, free, bounds, start)
@@ -192,7 +200,8 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
         mdl = FlatModel(meas, bin_width_nm)
     elif model == "dimpled":
         from .paths import DimpledModel
-        mdl = DimpledModel.for_measurements(meas, params.stack, **model_options)
+        width = {} if bin_width_nm is None else {"bin_width_nm": bin_width_nm}   # (it had been ignored)
+        mdl = DimpledModel.for_measurements(meas, params.stack, **width, **model_options)
     elif hasattr(model, "evaluate"):
         mdl = model
     else:

@@ -96,7 +96,12 @@ MAX_NODES_PER_BIN = 256
 def nodes_per_bin(bins) -> int:
     """Gauss-Legendre nodes per wavelength bin: 2 (exact for cubic variation), more where the
     widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10)."""
-    return max(2, math.ceil(float(np.max(bins.widths_nm)) / NODE_SPACING_NM - 1e-9))
+    return nodes_for_width(float(np.max(bins.widths_nm)))
+
+
+def nodes_for_width(width_nm: float) -> int:
+    """:func:`nodes_per_bin` of a bin ``width_nm`` wide."""
+    return max(2, math.ceil(float(width_nm) / NODE_SPACING_NM - 1e-9))
 
 
 def gauss_legendre_nodes(bins, per_bin: int):
