@@ -133,6 +133,9 @@ def test_band_grid():
      r"params width=0, height=16: the film is 0 x 16 pixels; width and height must be >= 1"),
     (lambda: render_scene("microscope", spp=4, params={"width": 10 ** 6, "height": 10 ** 6}, progress=False),
      r"params width=1000000, height=1000000: a film of 1000000 x 1000000 pixels .* more than the"),
+    # a one-sample polarized pass crashed in Dr.Jit's loop recording (2 x 1 pixels, or spp 2, render)
+    (lambda: render_scene("microscope", spp=1, params={"width": 1, "height": 1}, polarized=True, progress=False),
+     r"a polarized render of 1 x 1 pixels at spp=1 is one sample a pass"),
 ])
 def test_render_scene_errors_name_the_parameter(call, match):
     with pytest.raises((ValueError, TypeError), match=match):
