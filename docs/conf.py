@@ -66,6 +66,8 @@ def _escape_bars(app, what, name, obj, options, lines) -> None:
     """Docstrings write |x| for an absolute value, which reST reads as a substitution (25
     "Undefined substitution" errors, red text on 14 pages): escape it outside literals."""
     for i, line in enumerate(lines):
+        if line.lstrip().startswith((">>>", "... ")) or "math:" in line:   # doctests, math: as written
+            continue
         lines[i] = "".join(p if p.startswith("``") else p.replace("|", r"\|") for p in _LITERAL.split(line))
 
 

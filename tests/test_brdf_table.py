@@ -167,3 +167,21 @@ def test_a_faceted_table_is_warned_and_files_say_their_normals(jit):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         brdf_table([15.0], [0.0], **{**TINY, "normals": "shading"})
+
+
+def test_a_table_binned_on_its_own_nodes_loads_and_says_how_many(tmp_path):
+    """A reviewer found tables of two nodes a 50-nm bin (the old rule, or wavelengths_per_bin=2)
+    refused on load as holding another stack: the check now uses the file's own node count
+    (``wavelength_nodes_per_bin``; older files: 2), and a table is checked before it is written."""
+    from calidea_mi.multiscale.table import write_brdf
+    coarse = dict(TINY, bin_width_nm=50.0)
+    for per_bin in (1, 2, None):
+        options = {} if per_bin is None else {"wavelengths_per_bin": per_bin}
+        table = brdf_table([0.0, 60.0], [0.0], **coarse, **options)
+        assert table.attrs["wavelength_nodes_per_bin"] == (per_bin or 10)
+        path = write_brdf(table, tmp_path / f"t{per_bin}.nc")
+        assert load_brdf_table(path).attrs["wavelength_nodes_per_bin"] == (per_bin or 10)
+    old = table.copy()
+    old.attrs = {k: v for k, v in table.attrs.items() if k != "wavelength_nodes_per_bin"}   # read as 2
+    with pytest.raises(ValueError, match="is not flat_share x the R of its stack_json .* \\(2 wavelength nodes"):
+        write_brdf(old, tmp_path / "old.nc")

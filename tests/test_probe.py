@@ -308,3 +308,17 @@ def test_shapes_of_another_variant_and_scalar_variants():
         probe(5.0, 0.0, 0.0, sample=shapes, z_um=0.0, bins=BINS, spp=64, batches=2)
     scalar = probe(60.0, 60.0, 15.0, sample="flat", bins=BINS, spp=256, batches=4, variant="scalar_spectral_polarized")
     assert_within_noise(scalar, scalar.flat)             # (it raised an IndexError in the ray check)
+
+
+def test_a_custom_sample_without_a_height_measures_where_the_ray_meets_it():
+    """Without z_um a custom sample's height is unknown: the probe measures where the ray
+    meets it (a reviewer found it refused as hidden; before the check it had worked). The
+    shipped mesh given as custom shapes then equals the named sample, down to the dip's bottom."""
+    import mitsuba as mi
+    from calidea_mi.scenes import SCENES_DIR, multilayer_bsdf
+    named = probe(0.0, 0.0, 0.0, bins=BINS, spp=256, batches=2)
+    mi.set_variant("llvm_ad_spectral_polarized")
+    shapes = {"mesh": {"type": "ply", "filename": str(SCENES_DIR / "dimples_5x5.ply"),
+                       "bsdf": multilayer_bsdf(STACK, transmission=False, method="exact")}}
+    custom = probe(0.0, 0.0, 0.0, sample=shapes, bins=BINS, spp=256, batches=2)
+    np.testing.assert_allclose(custom.values, named.values, rtol=1e-5)

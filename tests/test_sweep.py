@@ -570,3 +570,10 @@ def test_measure_and_its_checks_take_the_same_arguments():
     from calidea_mi.spectrometer.measure import check_inputs
     a, b = inspect.signature(cm.measure), inspect.signature(check_inputs)
     assert list(a.parameters.values()) == list(b.parameters.values())
+
+
+def test_a_bin_width_that_does_not_divide_the_range_sweeps():
+    """A reviewer found every bin_width_nm not dividing 400 nm refused (the last bin is narrower
+    and the check compared every bin with the width)."""
+    ds = sweep({"incidence_deg": [10.0]}, rays=256, batches=2, preset="paper", bin_width_nm=30.0)
+    assert ds.sizes["wavelength_nm"] == 14 and np.all(np.isfinite(ds.reflectance.values))

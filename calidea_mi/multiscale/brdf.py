@@ -189,20 +189,22 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
         from .hybrid import hybrid_brdf
         return hybrid_brdf(theta, phi, rays, batches, seed, setup, components, progress, options)
     _check_engine_options(options)
-    check_memory(setup, batches)
+    check_memory(setup, batches, options.get("wavelengths_per_bin"))
     from ..variants import require_jit_variant, use_variant
     with use_variant(require_jit_variant()):
         return _measure(theta, phi, rays, batches, seed, setup, components, progress, options)
 
 
-def check_memory(setup: BrdfSetup, batches: int) -> None:
+def check_memory(setup: BrdfSetup, batches: int, per_bin: int | None = None) -> None:
     """Refuse, before any work, a measurement whose per-batch spectra (4 components x
     direction bins x wavelength nodes, float64) would not fit in 80 % of this machine's memory.
     Measured peaks (2^14 rays, 8 batches, 5 nm): 0.8 GiB at 2-deg bins, 2.3 GiB at 1 deg; the
     estimate, one copy x (batches / 2 + 2), is above both (0.9 and 4.0 GiB)."""
     from .. import resources
     n_dir = len(setup.directions) + 1                    # + the goniometer's "missed" bin
-    n_nodes = 2 * len(setup.spectral_bins())             # two Gauss-Legendre nodes per bin
+    from ..spectrometer.forward import nodes_per_bin
+    bins = setup.spectral_bins()
+    n_nodes = len(bins) * (per_bin or nodes_per_bin(bins))   # the engine's Gauss-Legendre nodes
     need = 8.0 * 4 * n_dir * n_nodes * (batches / 2 + 2)
     have = resources.physical_memory_bytes()
     if need > 0.8 * have:
@@ -333,6 +335,7 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
     (``engine_options``, JSON: ``transmission=False`` drops the substrate's light from the lobe,
     and a file must say so)."""
     from .. import __version__
+    from ..spectrometer.forward import nodes_per_bin
     from ..studies.parameters import canonical_json
     s = setup.surface
     flat = setup.flat
@@ -344,5 +347,6 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
             "normals": "exact spheres" if setup.method == "analytic" or flat else setup.mesh_normals,
             "error": ERRORS[setup.method],
             "engine_options": canonical_json(dict(options)),
+            "wavelength_nodes_per_bin": int(options.get("wavelengths_per_bin") or nodes_per_bin(setup.spectral_bins())),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

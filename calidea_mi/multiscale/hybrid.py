@@ -66,6 +66,9 @@ def check_hybrid(setup, options: dict, batches: int, incidences_deg=()) -> int:
         raise ValueError(f"method='hybrid' follows the transmitted light itself (the substrate's light is its "
                          f"Monte Carlo part): leave transmission unset, got {options['transmission']!r} (calidea "
                          f"brdf: no --no-transmission); without that light, method='analytic' measures the rest")
+    if "wavelengths_per_bin" in options:
+        raise ValueError(f"method='hybrid' bins its closed-form and Monte Carlo parts alike (nodes_per_bin of the "
+                         f"bins): leave wavelengths_per_bin unset, got {options['wavelengths_per_bin']!r}")
     fixed = [k for k in options if k in _FIXED]
     if fixed:
         raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part), "

@@ -186,7 +186,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         from .hybrid import check_hybrid
         check_hybrid(setup, options, batches, thetas)   # (its options and memory: as one incidence's)
     else:
-        check_memory(setup, batches)            # every point's spectra, before any store is made
+        check_memory(setup, batches, options.get("wavelengths_per_bin"))   # every point's, before any store
         _check_engine_options(options)
     _warn_if_faceted(setup)
     public = json.loads(canonical_json({
@@ -304,6 +304,7 @@ def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
         raise ValueError(f"not a BRDF Dataset (format {ds.attrs.get('format')!r}, expected {FORMAT!r})")
     _validate(ds, f"{name} {str(p)!r}")       # never write a file that load_brdf_table refuses
     _validate_values(ds, f"{name} {str(p)!r}")
+    _validate_physics(ds, f"{name} {str(p)!r}")
     if suffix == ".zarr":
         _write_zarr(ds, p, overwrite, name)
         return p
@@ -416,9 +417,14 @@ def _validate_values(ds, where: str) -> None:
         raise BrdfFileError(f"{where}: has a delta lobe but no stack_json attribute (the stack to evaluate it)")
 
 
-#: how far a file's delta lobe may lie from flat_share x its stack's bin-mean R, relative to the
-#: largest (files made with two wavelength nodes a bin: 7e-3 of R at 50-nm bins)
-DELTA_TOLERANCE = 0.02
+#: how far a file's delta lobe may lie from flat_share x its stack's bin-mean R on the file's own
+#: wavelength nodes (``wavelength_nodes_per_bin``; files before it: 2), relative to the largest:
+#: room for a table averaged by another rule (the shipped 20-nm table, the tests' 201-point
+#: one: ~5e-4 of R), far below another stack's (a tester's 120-nm layers: 0.28 against 0.04)
+DELTA_TOLERANCE = 0.01
+#: the smallest albedo error bar the check "at most 1" allows for (two batches' error bars
+#: ranged from 1.8e-5 to 5.9e-3 at one albedo of 0.954)
+ALBEDO_ERROR_FLOOR = 1e-3
 
 
 def _validate_physics(ds, where: str) -> None:
@@ -446,8 +452,9 @@ def _validate_physics(ds, where: str) -> None:
             fail(f"albedo {albedo[k]:.6g} is not delta_weight + sum(brdf x projected solid angle) "
                  f"{total[k]:.6g} at {_where(ds, k)}")
     err = ds["albedo_stderr"].transpose(*DIMS[:3]).values if "albedo_stderr" in ds.variables else 0.0
+    err = np.maximum(np.broadcast_to(err, total.shape), ALBEDO_ERROR_FLOOR)
     k = np.unravel_index(np.argmax(total - 5 * err), total.shape)
-    if total[k] - 5 * np.broadcast_to(err, total.shape)[k] > 1.0 + 1e-6:
+    if total[k] - 5 * err[k] > 1.0:
         fail(f"sends back more light than it receives: albedo {total[k]:.6g} at {_where(ds, k)}")
     _validate_delta_stack(ds, fail)
 
@@ -468,12 +475,14 @@ def _validate_delta_stack(ds, fail) -> None:
     if not np.any(delta > 0):
         return
     bins = SpectralBins(tuple(ds["wavelength_edge_nm"].values))
-    R = np.array([bin_mean_reflectance(stack, bins, t) for t in ds["theta_i_deg"].values])
+    per_bin = int(ds.attrs.get("wavelength_nodes_per_bin", 2))
+    R = np.array([bin_mean_reflectance(stack, bins, t, per_bin) for t in ds["theta_i_deg"].values])
     want = float(ds["flat_share"]) * R[:, None, :]
     k = np.unravel_index(np.argmax(np.abs(delta - want)), delta.shape)
     if abs(delta[k] - want[k]) > DELTA_TOLERANCE * float(np.max(want)) + 1e-6:
         fail(f"delta_weight {delta[k]:.6g} is not flat_share x the R of its stack_json {want[k]:.6g} at "
-             f"{_where(ds, k)}: stack_json is not the stack it was measured with")
+             f"{_where(ds, k)} ({per_bin} wavelength nodes a bin): stack_json is not the stack it was "
+             f"measured with, or its wavelength_nodes_per_bin not the count it was binned with")
 
 
 def _where(ds, k) -> str:

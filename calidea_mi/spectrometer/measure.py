@@ -124,8 +124,9 @@ def _setup(incidence_deg, bin_width_nm, source, detector):
             raise ValueError(f"incidence_deg={incidence_deg!r} contradicts the source given (incidence_deg="
                              f"{source.incidence_deg!r}): give one of them")
     if detector is not None and bin_width_nm is not None:
-        w = finite_number("bin_width_nm", bin_width_nm)
-        if not np.allclose(detector.bins.widths_nm, w, rtol=1e-9, atol=0.0):
+        w = finite_number("bin_width_nm", bin_width_nm, 0.0, strict_min=True)
+        made = paper_setup(15.0, bin_width_nm=w)[1].bins.edges     # (the last bin may be narrower)
+        if len(made) != len(detector.bins.edges) or not np.allclose(detector.bins.edges, made, rtol=1e-9, atol=0.0):
             raise ValueError(f"bin_width_nm={bin_width_nm!r} contradicts the detector given (bins "
                              f"{np.unique(np.round(detector.bins.widths_nm, 9)).tolist()} nm wide): give one of them")
     src, det = paper_setup(15.0 if incidence_deg is None else incidence_deg,

@@ -151,6 +151,7 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
     if not isinstance(bins, SpectralBins):
         raise TypeError(f"bins must be a SpectralBins (e.g. SpectralBins.uniform(380, 780, 5)), got {bins!r}")
     x_um, y_um = (finite_number(n, v, -MAX_AIM_UM, MAX_AIM_UM) for n, v in (("x_um", x_um), ("y_um", y_um)))
+    aimed = z_um is not None or not isinstance(sample, dict)   # a custom sample's height is not known
     if z_um is None:
         z_um = _surface_height(sample, x_um, y_um)
     origin, direction = probe_ray(x_um, y_um, z_um, incidence_deg, azimuth_deg)
@@ -162,7 +163,8 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
     def run(depth):
         scene = mi.load_dict(probe_scene(mi, shapes, origin, direction, bins, spp, depth))
         if depth == max_depth:
-            _check_the_ray_meets_the_point(mi, scene, origin, direction, np.array([x_um, y_um, z_um]), shift)
+            _check_the_ray_meets_the_point(mi, scene, origin, direction, np.array([x_um, y_um, z_um]), shift,
+                                           aimed)
         return np.array([np.asarray(mi.render(scene, spp=int(spp), seed=batch_seed(seed, b)),
                                     dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
                          for b in range(int(batches))])
@@ -208,8 +210,9 @@ def _check_variant_of(mi, shapes: dict) -> dict:
     """Refuse Mitsuba objects of another variant among the sample's shapes (Mitsuba drops them
     silently: the probe then saw no sample)."""
     import sys
+    own = tuple(getattr(mi, n) for n in ("Shape", "BSDF", "Emitter", "Texture", "Medium", "Sensor"))
     for key, shape in shapes.items():
-        if isinstance(shape, mi.Object) and not isinstance(shape, (mi.Shape, mi.BSDF)):
+        if isinstance(shape, mi.Object) and not isinstance(shape, own):
             made = [v for v in mi.variants() if f"mitsuba.{v}" in sys.modules
                     and isinstance(shape, (sys.modules[f"mitsuba.{v}"].Shape, sys.modules[f"mitsuba.{v}"].BSDF))]
             where = f"Mitsuba variant {made[0]!r}" if made else "another Mitsuba variant"
@@ -225,11 +228,11 @@ def _check_variant_of(mi, shapes: dict) -> dict:
 HIT_TOLERANCE_UM = 2.0
 
 
-def _check_the_ray_meets_the_point(mi, scene, origin, direction, aim, shift):
+def _check_the_ray_meets_the_point(mi, scene, origin, direction, aim, shift, aimed: bool = True):
     """Refuse a probe ray whose first hit is not the aimed point ``aim`` (the ray is traced
-    moved by ``shift``): it misses the sample (it would measure the sky), or meets the surface
-    elsewhere first (the point is hidden from that incidence, or ``z_um`` is not the surface's
-    height there)."""
+    moved by ``shift``): it misses the sample (it would measure the sky), or, where the point's
+    height is known (``aimed``: a named sample, or ``z_um`` given), meets the surface elsewhere
+    first (the point is hidden from that incidence, or ``z_um`` is not the surface's height)."""
     ray = mi.Ray3f(mi.Point3f(*map(float, origin)), mi.Vector3f(*map(float, direction)))
     si = scene.ray_intersect(ray)
     where = tuple(round(float(v), 3) for v in aim)
@@ -237,7 +240,7 @@ def _check_the_ray_meets_the_point(mi, scene, origin, direction, aim, shift):
         raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {where} misses the sample's shapes (it would "
                          f"measure the sky): aim at a point of the sample")
     hit = np.array([float(np.asarray(c).ravel()[0]) for c in (si.p.x, si.p.y, si.p.z)]) + shift
-    if np.linalg.norm(hit - aim) > HIT_TOLERANCE_UM:
+    if aimed and np.linalg.norm(hit - aim) > HIT_TOLERANCE_UM:
         raise ValueError(f"the probe ray aimed at (x_um, y_um, z_um) = {where} meets the sample first at "
                          f"{tuple(round(float(v), 3) for v in hit)}: that point is hidden from this incidence_deg, "
                          f"or z_um is not the surface's height there")
