@@ -454,7 +454,8 @@ def test_files_that_contradict_themselves_are_refused(tmp_path):
              "bright": (ds.assign(brdf=100 * ds.brdf, albedo=ds.delta_weight + 100 * (ds.albedo - ds.delta_weight)),
                         "sends back more light than it receives"),
              "stack": (ds.assign_attrs(stack_json=other), "is not flat_share x the R of its stack_json"),
-             "junk": (ds.assign_attrs(stack_json="{layers"), "stack_json is not a stack")}
+             "junk": (ds.assign_attrs(stack_json="{layers"), "stack_json is not a stack"),
+             "nodes": (ds.assign_attrs(wavelength_nodes_per_bin=0), r"wavelength_nodes_per_bin must be .* got 0$")}
     assert load_brdf_table(_write(ds, tmp_path / "good.nc")).attrs["format"] == "calidea_mi.brdf/1"
     for name, (bad, match) in cases.items():
         with pytest.raises(ValueError, match=match) as e:

@@ -475,7 +475,12 @@ def _validate_delta_stack(ds, fail) -> None:
     if not np.any(delta > 0):
         return
     bins = SpectralBins(tuple(ds["wavelength_edge_nm"].values))
-    per_bin = int(ds.attrs.get("wavelength_nodes_per_bin", 2))
+    from ..spectrometer.forward import MAX_NODES_PER_BIN
+    per_bin = ds.attrs.get("wavelength_nodes_per_bin", 2)
+    if isinstance(per_bin, (bool, np.bool_)) or not (isinstance(per_bin, (int, np.integer))
+                                                       and 1 <= per_bin <= MAX_NODES_PER_BIN):
+        shown = per_bin.item() if isinstance(per_bin, np.generic) else per_bin
+        fail(f"wavelength_nodes_per_bin must be a whole number in [1, {MAX_NODES_PER_BIN}], got {shown!r}")
     R = np.array([bin_mean_reflectance(stack, bins, t, per_bin) for t in ds["theta_i_deg"].values])
     want = float(ds["flat_share"]) * R[:, None, :]
     k = np.unravel_index(np.argmax(np.abs(delta - want)), delta.shape)
