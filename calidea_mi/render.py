@@ -501,7 +501,7 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     given = [f"{k}={loaded_params[k]}" for k in ("width", "height") if k in loaded_params]
     check_film_size(W, H, n_bands, f"scene {path.name}" + (f" with params {', '.join(given)}" if given else ""))
     plan = _pass_plan(total_spp, W * H)
-    from .spectrometer.reciprocal import MIN_POLARIZED_SPP
+    from .variants import MIN_POLARIZED_SPP
     if mi.is_polarized and min(n * W * H for n in plan) < MIN_POLARIZED_SPP:
         raise ValueError(f"scene {path.name}: a polarized render of {W} x {H} pixels at spp={min(plan)} is one "
                          f"sample a pass, which crashes inside Dr.Jit: give spp >= {MIN_POLARIZED_SPP} or a larger film")

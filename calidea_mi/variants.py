@@ -20,12 +20,16 @@ from contextlib import contextmanager
 from typing import Iterator
 
 __all__ = ["use_variant", "require_jit_variant", "check_variant", "check_spectral_variant", "spectral_variant",
-           "is_jit", "DEFAULT_JIT_VARIANT", "POLARIZATIONS"]
+           "check_spp", "is_jit", "DEFAULT_JIT_VARIANT", "POLARIZATIONS", "MIN_POLARIZED_SPP"]
 
 #: The JIT variant :func:`require_jit_variant` picks when the active one is scalar (or none).
 DEFAULT_JIT_VARIANT = "llvm_ad_rgb"
 #: How a measurement models the polarization of unpolarized light (:func:`spectral_variant`)
 POLARIZATIONS = ("stokes", "average")
+#: the fewest samples of one render pass in a polarized variant (pixels x spp: the probe's and
+#: the reciprocal engine's one-pixel films, a 1 x 1 render): a one-lane wavefront there makes
+#: Dr.Jit 1.5 abort its loop recording ("loop state variable ... presumed to be constant")
+MIN_POLARIZED_SPP = 2
 
 
 def is_jit(variant: str | None) -> bool:
@@ -114,3 +118,11 @@ def spectral_variant(polarization: str = "stokes", variant: str | None = None) -
         raise ValueError(f"variant {variant!r} does not model polarization={polarization!r}: use variant={fix!r}, "
                          f"or polarization={POLARIZATIONS[stokes]!r}")
     return variant
+
+
+def check_spp(variant: str, spp: int, what: str = "") -> None:
+    """Refuse fewer than :data:`MIN_POLARIZED_SPP` samples per render of a one-pixel film in a
+    polarized ``variant`` (``what``: how the caller's own parameters gave ``spp``)."""
+    if "polarized" in variant and spp < MIN_POLARIZED_SPP:
+        raise ValueError(f"spp must be >= {MIN_POLARIZED_SPP} in the polarized variant {variant!r}{what}, got "
+                         f"spp={spp} (a one-sample render crashes inside Dr.Jit; polarization='average' takes 1)")

@@ -15,7 +15,7 @@ sRGB image is computed from the spectra through :mod:`calidea_mi.color` (see
 """
 from __future__ import annotations
 
-from ..validate import MAX_SPP  # noqa: F401  (one owner; the CLI's --spp, -D spp)
+from ..validate import MAX_SPP      # (the one owner of the limit: the CLI's --spp, -D spp)
 from . import _common
 
 HELP = "render an XML scene (bundled name or file) to a linear sRGB EXR, spectral EXR and PNG"

@@ -14,7 +14,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PeriodicCell"]
+__all__ = ["PeriodicCell", "signed_area_um2", "counter_clockwise"]
+
+
+def signed_area_um2(polygon_um) -> float:
+    """The shoelace area of a polygon (N, 2): positive when counter-clockwise."""
+    x, y = np.asarray(polygon_um, dtype=np.float64).T
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def counter_clockwise(polygon_um) -> tuple[np.ndarray, float]:
+    """(the polygon (N, 2) in counter-clockwise order, its area)."""
+    p = np.asarray(polygon_um, dtype=np.float64)
+    area = signed_area_um2(p)
+    return (p, area) if area >= 0 else (p[::-1], -area)
 
 
 @dataclass(frozen=True)
@@ -76,8 +89,7 @@ class PeriodicCell:
 
     @property
     def area_um2(self) -> float:
-        x, y = self.polygon_um.T
-        return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        return signed_area_um2(self.polygon_um)
 
     def translates_within(self, point_um, reach_um: float) -> np.ndarray:
         """Every lattice translation t (M, 2) that brings the cell's centre within ``reach_um``
@@ -100,10 +112,7 @@ class PeriodicCell:
         margin), row by row of the lattice (the paper's beam at 89.99 deg: a footprint 17 000
         cells long, 44 000 of them, where the disk around it holds 2.3e8); None when there
         would be more than ``limit``."""
-        p = np.asarray(polygon_um, dtype=np.float64)
-        x, y = p.T
-        if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
-            p = p[::-1]
+        p, _ = counter_clockwise(polygon_um)
         e = np.roll(p, -1, axis=0) - p
         n = np.column_stack([e[:, 1], -e[:, 0]]) / np.hypot(e[:, 0], e[:, 1])[:, None]   # outward
         h = np.einsum("ij,ij->i", n, p) + float(margin_um) - n @ self.center_um

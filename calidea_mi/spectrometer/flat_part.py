@@ -70,11 +70,8 @@ def flat_share(dips, cell, footprint=None) -> float | None:
     dips = np.asarray(dips, dtype=np.float64).reshape(-1, 3)
     if footprint is None:
         return _share(1.0 - float(np.sum(math.pi * dips[:, 2] ** 2)) / cell.area_um2)
-    fp = np.asarray(footprint, dtype=np.float64)
-    x, y = fp.T
-    area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-    if area < 0:
-        fp, area = fp[::-1], -area
+    from ..geometry.periodic import counter_clockwise
+    fp, area = counter_clockwise(footprint)
     # a translated disk meets the footprint only if its centre is within r of it
     translates = cell.translates_near_polygon(fp, _disk_reach(dips, cell), MAX_FOOTPRINT_CELLS)
     if translates is None:

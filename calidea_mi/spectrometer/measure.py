@@ -100,7 +100,7 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     engine_options = dict(engine_options)
     out = {}
     if engine == "reciprocal":
-        from .reciprocal import check_spp
+        from ..variants import check_spp
         if progress or on_batch is not None:
             raise ValueError(f"progress={progress!r} / on_batch={on_batch!r}: the reciprocal engine reports "
                              f"neither (it renders all batches in Mitsuba); use engine='forward' or drop them")

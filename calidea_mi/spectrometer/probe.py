@@ -138,7 +138,8 @@ def probe(x_um: float, y_um: float, incidence_deg: float = 0.0, azimuth_deg: flo
 def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins, spp, batches, seed,
            max_depth, components, variant) -> MeasuredSpectrum:
     """:func:`probe` in its (active) spectral variant."""
-    from .reciprocal import batch_seed, check_spp
+    from ..variants import check_spp
+    from .reciprocal import batch_seed
     spp, batches = whole_number("spp", spp, 1, MAX_SPP), whole_number("batches", batches, 1)
     max_depth = whole_number("max_depth", max_depth, 2)     # 1 sees the sky only: the ray meets the sample
     check_spp(variant, spp)

@@ -258,10 +258,8 @@ class _CellStrata:
     drawing over the footprint leaves the cell's structure poorly stratified."""
 
     def __init__(self, footprint, cell):
-        x, y = footprint.T
-        self.area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-        fp = footprint if self.area > 0 else footprint[::-1]
-        self.area = abs(self.area)
+        from ..geometry.periodic import counter_clockwise
+        fp, self.area = counter_clockwise(footprint)
         edge = np.roll(fp, -1, axis=0) - fp
         self.normals = np.column_stack([edge[:, 1], -edge[:, 0]])
         self.offsets = np.einsum("ij,ij->i", self.normals, fp)
@@ -282,8 +280,8 @@ class _CellStrata:
         d = source.beam_direction
         corners = source.outline_um()
         footprint = (corners + ((sample.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
-        x, y = footprint.T
-        if abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2 > MAX_TRANSLATES * sample.cell.area_um2:
+        from ..geometry.periodic import signed_area_um2
+        if abs(signed_area_um2(footprint)) > MAX_TRANSLATES * sample.cell.area_um2:
             return None        # more cells than translates allowed (89.9 deg: ~900; their search took 1 s)
         strata = cls(footprint, sample.cell)
         if not sample.cell.area_um2 <= strata.area or len(strata.translates) > MAX_TRANSLATES:

@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 
 from ..validate import MAX_SEED
-from ..variants import check_spectral_variant
+from ..variants import check_spectral_variant, check_spp
 from .setup import Detector, SpectralBins, Source
 from .spectrum import MeasuredSpectrum, merge_batches
 
@@ -54,20 +54,6 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
             raise ValueError(f"sample shape key {key!r} clashes with the scene's own keys")
         scene[key] = shape
     return scene
-
-
-#: the fewest samples per render of a one-pixel film (probe, reciprocal engine) in a polarized
-#: variant: a one-lane wavefront there makes Dr.Jit 1.5 abort its loop recording ("loop state
-#: variable ... presumed to be constant"); render_scene's 1 x 1 film at spp=1 fails alike
-MIN_POLARIZED_SPP = 2
-
-
-def check_spp(variant: str, spp: int, what: str = "") -> None:
-    """Refuse fewer than :data:`MIN_POLARIZED_SPP` samples per render in a polarized ``variant``
-    (``what``: how the caller's own parameters gave ``spp``)."""
-    if "polarized" in variant and spp < MIN_POLARIZED_SPP:
-        raise ValueError(f"spp must be >= {MIN_POLARIZED_SPP} in the polarized variant {variant!r}{what}, got "
-                         f"spp={spp} (a one-sample render crashes inside Dr.Jit; polarization='average' takes 1)")
 
 
 def batch_seed(seed: int, batch: int) -> int:
