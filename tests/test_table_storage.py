@@ -47,6 +47,27 @@ def test_packed_drjit_lookup_equals_the_numpy_lookup(channels):
     np.testing.assert_allclose(got, ref, atol=5e-6)
 
 
+@pytest.mark.parametrize("channel_offset", [0, 4])
+def test_node_drjit_lookup_equals_the_numpy_lookup(channel_offset):
+    """The lookup at wavelength nodes (the optics phase's; the table uploaded cos-major) gets
+    NumPy's interpolation in cos of the same node, table and channels: from either table of a
+    joined pair, at the last cos cell too, with the transmission channels by offset."""
+    tables = [ResponseTable(s, mode="polarized", **SMALL) for s in (PAPER, PAPER.reversed())]
+    joined = ResponseTable.joined(tables)
+    rng = np.random.default_rng(5)
+    n = 700
+    node = rng.integers(0, len(joined.wavelength_nm), n)
+    cos = np.concatenate([rng.uniform(0.0, 1.0, n - 2), [0.0, 1.0]])
+    side = rng.integers(0, 2, n)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        got = joined.lookup_node_drjit(mi.UInt32(node), mi.Float(cos), mi.UInt32(side), range(4), channel_offset)
+        got = np.stack([np.array(g) for g in got], axis=-1)
+    ref = np.where(side[:, None] == 0, joined.lookup_node(node, cos, 0), joined.lookup_node(node, cos, 1))
+    np.testing.assert_allclose(got, ref[:, channel_offset:channel_offset + 4], atol=5e-6)
+    # not a copy of one row: the nodes and the two tables differ
+    assert np.ptp(ref[:, 0]) > 0.1
+
+
 def test_wavenumber_grid_meets_the_bound_with_fewer_nodes():
     """Fringes are periodic in 1 / lambda: nodes uniform in wavenumber, with the 0.25 nm step
     at 360 nm, keep the paper's stack (16-bit values, polarized) within 1e-4 over Mitsuba's

@@ -568,15 +568,29 @@ class ResponseTable:
             dr.eval(flat)
             self._drjit[Float] = flat
 
-    def _gather_row(self, Float, row, j, w, channels, channel_offset=0):
-        """lerp over cos of the channels (plus ``channel_offset``, an int or array) at flat row
-        index ``row`` = table * n_wl + wavelength."""
+    def _cos_major(self, Float):
+        """The table uploaded cos-major, (tables, n_cos, n_wl, channels) flat, for the lookups
+        at wavelength nodes (once per type): a kernel's neighbouring lanes are one path's
+        neighbouring nodes at one cos (:meth:`PathOptics._multi_bounce`), so their gathers
+        share cache lines (measured: the hybrid BRDF at 15 deg ~1.2x faster than wavelength-major)."""
+        key = (Float, "cos-major")
+        if key not in self._drjit:
+            import drjit as dr
+            flat = to_jit(Float, np.ascontiguousarray(self.values.transpose(0, 2, 1, 3)),
+                          np.float64 if "64" in Float.__name__ else np.float32)
+            dr.eval(flat)
+            self._drjit[key] = flat
+        return self._drjit[key]
+
+    def _gather_row(self, Float, table, node, j, w, channels, channel_offset=0):
+        """lerp over cos of the channels (plus ``channel_offset``, an int or array) at wavelength
+        node ``node`` of table ``table`` (the cos-major copy: :meth:`_cos_major`)."""
         import drjit as dr
-        self.prepare_drjit(Float)
-        data = self._drjit[Float]
-        n_ch = self.values.shape[-1]
-        base = (row * self.n_cos + j) * n_ch + channel_offset
-        return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + n_ch + c), w)
+        data = self._cos_major(Float)
+        n_ch, n_wl = self.values.shape[-1], self.values.shape[1]
+        base = ((table * self.n_cos + j) * n_wl + node) * n_ch + channel_offset
+        step = n_wl * n_ch
+        return [lerp(dr.gather(Float, data, base + c), dr.gather(Float, data, base + step + c), w)
                 for c in channels]
 
     def lookup_drjit(self, wavelength_nm, cos_theta, table=0, channels=None, *, samples=None):
@@ -690,6 +704,5 @@ class ResponseTable:
         ``UInt32`` array) as arrays of ``cos_theta``'s type."""
         Float = type(cos_theta)
         j, w = self.cell(cos_theta, table)
-        row = table * self.values.shape[1] + node
         chans = range(self.values.shape[-1]) if channels is None else channels
-        return self._gather_row(Float, row, j, w, chans, channel_offset)
+        return self._gather_row(Float, table, node, j, w, chans, channel_offset)

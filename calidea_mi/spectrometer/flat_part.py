@@ -164,8 +164,11 @@ class FlatControl:
         if p_flat > 0 and (p_dip > 0 or s >= 1.0):
             # share (v + mean_flat(f - v)) = share mean_flat(f): written so, no cancellation
             # (the difference form gave -1e-16 where f = 0)
-            dips = totals[:, :, 0] / p_dip if p_dip > 0 else 0.0
-            return (1.0 - s) * dips + s * (totals[:, :, 1] / p_flat)
+            # (two passes over the (4, bins, nodes) arrays: a goniometer's are ~40 MB)
+            out = totals[:, :, 1] * (s / p_flat)
+            if p_dip > 0:
+                out += totals[:, :, 0] * ((1.0 - s) / p_dip)
+            return out
         one = np.zeros_like(totals[:, :, 0])
         one[0], one[1] = self.v, self.v
         return (totals.sum(axis=2) - (p_flat - n * s) * one) / n

@@ -296,7 +296,14 @@ class PathOptics:
         chunk = max(1, min(n_slots, self.chunk_elems // M))
         for start in range(0, n_slots, chunk):
             C = min(chunk, n_slots - start)
-            slot, leaf = split_lanes(mi, dr.arange(U, C * M), M)
+            # the lanes: path-major where the sums per node are blocks (one direction bin), else
+            # node-major, one path's neighbouring nodes side by side: their record gathers are one
+            # address and their table gathers share cache lines (the cos-major table); measured
+            # on the hybrid BRDF at 15 deg, 2^20 rays: 13.2 -> 10.3 s with the table
+            if n_dir == 1:
+                slot, leaf = split_lanes(mi, dr.arange(U, C * M), M)
+            else:
+                leaf, slot = split_lanes(mi, dr.arange(U, C * M), C)
             # which node of the bin: counted from the first slot of all (not of this chunk), as
             # the exact records' nodes are (_ExactRecords.values)
             side = (dr.gather(U, parity, leaf) + dr.opaque(U, start) + slot) & 1 if P > 1 else None
