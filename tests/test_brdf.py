@@ -454,3 +454,73 @@ def test_cli_brdf_refuses_a_store_that_is_the_output(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--store and --out are the same path" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_paths_count_every_detected_path_bin_by_bin(jit):
+    """The engine's paths per direction bin add up to the ledger's detected rays (the delta bin
+    included), and a Monte Carlo file's ``paths`` is nonzero exactly where its lobe is: a bin
+    with light saw paths, one without saw none (0 +- 0 there is 'nothing seen')."""
+    from calidea_mi.multiscale.brdf import engine_for
+    from calidea_mi.variants import require_jit_variant, use_variant
+    setup = BrdfSetup(**COARSE)
+    with use_variant(require_jit_variant()):
+        engine, _, _ = engine_for(15.0, 0.0, setup, {})
+        run = engine.run_binned(2 ** 12, 4, 3)
+    assert run.paths.shape == (4, len(setup.directions) + 1)
+    assert int(run.paths.sum()) == run.ledger.counts["detected"] > 0
+    ds = brdf(15.0, 0.0, rays=2 ** 12, batches=4, seed=3, **COARSE)
+    paths = ds.paths.values[0, 0]
+    assert ds.paths.dims == ("theta_i_deg", "phi_i_deg", "theta_o_deg", "phi_o_deg")
+    lit = (ds.brdf.values[0, 0] > 0).any(axis=0)
+    assert lit.any() and (~lit).any()
+    np.testing.assert_array_equal(paths > 0, lit)
+    np.testing.assert_array_equal(paths, run.paths.sum(axis=0)[:-1].reshape(paths.shape))
+
+
+def test_hybrid_paths_are_its_substrate_paths(jit):
+    """A hybrid file counts its Monte Carlo part's paths, those through the substrate: a bin
+    without any holds the closed form's lobe alone."""
+    kw = dict(theta_step_deg=5.0, phi_step_deg=10.0, bin_width_nm=100.0, triangles_per_cell=2000)
+    hyb = brdf(15.0, 0.0, method="hybrid", rays=2 ** 13, batches=4, seed=2, **kw)
+    paths = hyb.paths.values[0, 0]
+    closed = brdf(15.0, 0.0, method="analytic", transmission=False, **kw)
+    assert "paths" not in closed
+    substrate = hyb.brdf.values[0, 0] - closed.brdf.values[0, 0]
+    assert paths.sum() > 0
+    assert (paths == 0).any()
+    np.testing.assert_allclose(substrate[:, paths == 0], 0.0, atol=1e-6)
+    assert np.abs(substrate[:, paths > 0]).max() > 1e-3
+
+
+def test_few_paths_warn_where_one_path_matters():
+    """The rule for unreliable error bars, bin by bin: above 1 % of the peak, fewer than 10
+    paths, and one path (the bin's own mean, or with none the run's mean path) moving f by more
+    than 1 %."""
+    from calidea_mi.multiscale.brdf import check_paths
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    psa = np.full((1, 5), 0.1)
+    f = np.array([[[1.0, 1.0, 1.0, 1.0, 0.005]]])             # the last bin: below 1 % of the peak
+    paths = np.array([[3, 12, 0, 3, 1]])
+    mc = np.array([[[1.0, 1.0, 0.0, 0.001, 0.005]]])           # bin 3: its 3 paths make 1e-3 of f
+    # the run's mean path: (sum mc x psa) / paths = 0.3005 / 19 -> f of 0.16 in a 0.1-sr bin
+    with pytest.warns(AccuracyWarning, match="2 .wavelength, direction. bins above 1% of the peak"):
+        assert check_paths(f, mc, paths, psa, 15.0, 0.0, 100) == 2      # bins 0 (3 paths) and 2 (none)
+    many = paths + 10
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert check_paths(f, mc, many, psa, 15.0, 0.0, 100) == 0
+        # a path that moves the empty bin by under 1 %: a closed form's bin the Monte Carlo barely reaches
+        assert check_paths(f, np.array([[[0.0, 0.0, 0.0, 0.0, 0.0]]]) + [[[1e-4, 0, 0, 0, 0]]],
+                           np.array([[12, 12, 0, 12, 12]]), psa, 15.0, 0.0, 100) == 0
+
+
+def test_a_file_with_bad_paths_is_refused(dimpled15, tmp_path):
+    """``paths`` round-trips through the file; negative or fractional counts are refused."""
+    back = load_brdf_table(write_brdf(dimpled15, tmp_path / "b.nc"))
+    np.testing.assert_array_equal(back.paths.values, dimpled15.paths.values)
+    for bad_values, name in ((dimpled15.paths.values - 10 ** 6, "neg"), (dimpled15.paths.values + 0.5, "frac")):
+        bad = dimpled15.copy()
+        bad["paths"] = (dimpled15.paths.dims, bad_values)
+        with pytest.raises(ValueError, match="paths must be whole numbers >= 0"):
+            write_brdf(bad, tmp_path / f"{name}.nc")

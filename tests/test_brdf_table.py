@@ -164,8 +164,11 @@ def test_a_faceted_table_is_warned_and_files_say_their_normals(jit):
                   phi_step_deg=90.0, bin_width_nm=200.0)
     assert smooth.attrs["normals"] == "shading"
     import warnings
+
+    from calidea_mi.spectrometer.forward import AccuracyWarning
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        warnings.simplefilter("ignore", AccuracyWarning)     # (a tiny table's bins rest on few paths)
         brdf_table([15.0], [0.0], **{**TINY, "normals": "shading"})
 
 

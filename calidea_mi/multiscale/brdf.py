@@ -44,6 +44,19 @@ ERRORS = {"monte_carlo": "standard error over the independent batches", "analyti
                     "light's standard error over the independent batches of the Monte Carlo"}
 
 
+#: the dims of a file's ``paths`` (detected paths per outgoing bin: Monte Carlo and hybrid files)
+PATHS_DIMS = ("theta_i_deg", "phi_i_deg", "theta_o_deg", "phi_o_deg")
+#: a Monte Carlo bin's error bar from fewer detected paths than this is unreliable (the batches'
+#: spread of a few hits: it can be far too small, or zero); :func:`check_paths` warns of strong
+#: bins that rest on fewer
+MIN_PATHS = 10
+#: the bins :func:`check_paths` looks at: above this share of the lobe's peak (the issue's
+#: accuracy target is set on them)
+STRONG_SHARE = 0.01
+#: ... where one Monte Carlo path moves the bin's f by more than this share of it
+ONE_PATH_SHARE = 0.01
+
+
 @dataclass(frozen=True)
 class BrdfSetup:
     """What a BRDF measurement depends on besides the incidence (checked; see :func:`brdf`).
@@ -257,9 +270,12 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     run = engine.run_binned(rays, batches, seed, progress=progress)
     R = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta, engine.per_bin)
     lobes, albedo_stderr = lobes_of_run(run, setup, components)
+    paths = paths_of_run(run, setup)
+    check_paths(lobes["brdf"][0], lobes["brdf"][0], paths, setup.directions.projected_solid_angle(), theta, phi,
+                rays)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
-                       {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]})
+                       {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}, paths)
     ds.attrs.update(triangles_per_cell=triangles, rays_per_incidence=int(run.rays), seed=int(seed),
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
     return ds
@@ -293,13 +309,48 @@ def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
             merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
 
 
+def paths_of_run(run, setup: BrdfSetup) -> np.ndarray:
+    """(n_t, n_p): the detected paths of each outgoing bin of a run, over all its batches (the
+    delta bin left out)."""
+    dirs = setup.directions
+    return np.asarray(run.paths, dtype=np.int64).sum(axis=0)[:-1].reshape(dirs.n_theta, dirs.n_phi)
+
+
+def check_paths(f, mc_f, paths, psa, theta, phi, rays) -> int:
+    """Warn (AccuracyWarning) of the (wavelength, direction) bins above ``STRONG_SHARE`` of the
+    lobe's peak whose Monte Carlo part rests on fewer than ``MIN_PATHS`` paths while one such
+    path moves the bin's f by more than ``ONE_PATH_SHARE``: their error bars are unreliable (a
+    few hits' spread, or none: 0 +- 0 where no path was seen). ``f`` the lobe, ``mc_f`` its
+    Monte Carlo part (n_wl, n_t, n_p), ``paths`` (n_t, n_p), ``psa`` the bins' projected solid
+    angles. One path's f is the bin's own mean, or where it saw none the run's mean path
+    spread over the bin. Returns how many bins."""
+    f, mc_f, paths = (np.asarray(a, dtype=np.float64) for a in (f, mc_f, paths))
+    peak = np.nanmax(f) if f.size else 0.0
+    total = paths.sum()
+    if not peak > 0 or total == 0:
+        return 0
+    mean_path = (mc_f * psa).sum(axis=(1, 2)) / total                     # (n_wl) power of a mean path
+    one = np.where(paths > 0, mc_f / np.maximum(paths, 1), mean_path[:, None, None] / psa)
+    few = (f > STRONG_SHARE * peak) & (paths < MIN_PATHS) & (one > ONE_PATH_SHARE * f)
+    n = int(np.count_nonzero(few))
+    if n:
+        import warnings
+        from ..spectrometer.forward import AccuracyWarning
+        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: {n} (wavelength, direction) bins above "
+                      f"{STRONG_SHARE:.0%} of the peak rest on fewer than {MIN_PATHS} Monte Carlo paths, one of "
+                      f"which moves them by more than {ONE_PATH_SHARE:.0%}: their error bars are unreliable (the "
+                      f"file's 'paths' says which bins); use more rays than {rays}", AccuracyWarning, stacklevel=4)
+    return n
+
+
 def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, options: dict,
-                  extra=None):
+                  extra=None, paths=None):
     """The BRDF file's Dataset of one incidence, whatever measured it: ``lobes`` name -> (mean,
     error) arrays (n_wl, n_t, n_p) (``brdf`` and optionally its components), ``delta`` the
     mirror lobe's weight (n_wl), ``albedo = delta + sum(brdf x projected solid angle)`` with
     ``albedo_stderr``; ``options`` the engine options it was measured with; ``extra``
-    per-wavelength variables (n_wl) of the method."""
+    per-wavelength variables (n_wl) of the method; ``paths`` (n_t, n_p) a Monte Carlo's
+    detected paths per outgoing bin (:func:`paths_of_run`)."""
     import xarray as xr
     dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     dims3 = dims5[:3]
@@ -314,6 +365,8 @@ def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albed
     data["albedo_stderr"] = (dims3, np.asarray(albedo_stderr)[None, None])
     for name, values in (extra or {}).items():
         data[name] = (dims3, np.asarray(values)[None, None])
+    if paths is not None:
+        data["paths"] = (PATHS_DIMS, np.asarray(paths, dtype=np.int32)[None, None])
     data["flat_share"] = ((), float(share))
     ds = xr.Dataset(data, coords=file_coords(setup, [theta], [phi]))
     ds.attrs.update(file_attrs(setup, options))

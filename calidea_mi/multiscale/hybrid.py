@@ -140,7 +140,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     from ..spectrometer.rays import EntryDensity
     from ..variants import require_jit_variant, use_variant
     from .analytic import _lobe, nominal_flat_share
-    from .brdf import COMPONENTS, _ledger_attrs, engine_for, lobes_of_run, one_incidence
+    from .brdf import COMPONENTS, _ledger_attrs, check_paths, engine_for, lobes_of_run, one_incidence, paths_of_run
     t0 = time.perf_counter()
     max_bounces = check_hybrid(setup, options, batches, (theta_i_deg,))
     pilot = min(PILOT_RAYS, rays // batches * batches)
@@ -160,6 +160,8 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
     f = parts.sum(axis=0) + mc["brdf"][0]
     f_err = np.hypot(err.sum(axis=0), mc["brdf"][1])
+    paths = paths_of_run(run, setup)
+    check_paths(f, mc["brdf"][0], paths, psa, theta_i_deg, phi_i_deg, rays)
     lobes = {"brdf": (f, f_err)}
     if components:
         lobes.update({f"brdf_{name}": (parts[c] + mc[f"brdf_{name}"][0], np.hypot(err[c], mc[f"brdf_{name}"][1]))
@@ -168,7 +170,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     R_bins = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta_i_deg)
     closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
-                       np.hypot(closed_err, mc_albedo_stderr), options)
+                       np.hypot(closed_err, mc_albedo_stderr), options, paths=paths)
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
                     rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed),
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))

@@ -15,7 +15,10 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   ``flat_share x R_stack(theta_i, lambda)``; ``albedo`` (+ ``albedo_stderr``) = delta_weight +
   sum(brdf x projected solid angle), the escaping power per unit incident power;
   ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
-  Monte Carlo files only); ``point_seed`` (theta_i, phi_i): each incidence's seed;
+  Monte Carlo files only); ``paths`` (theta_i, phi_i, theta_o, phi_o) int32: the Monte Carlo's
+  detected paths per outgoing bin (Monte Carlo and hybrid files; a hybrid's are its substrate
+  paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 because nothing
+  was seen there, not because it is dark; ``point_seed`` (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
@@ -53,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import COMPONENTS, FORMAT, BrdfSetup, brdf, setup_with
+from .brdf import COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with
 
 __all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
            "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
@@ -194,7 +197,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         "table": "calidea_mi.brdf", "setup": {f: getattr(setup, f) for f in setup.__dataclass_fields__
                                               if not (f == "method" and setup.method == "monte_carlo")},
         "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
-        "seed": seed, "components": bool(components), "options": options}))
+        "seed": seed, "components": bool(components), "options": options,
+        # (a store begun before the files had 'paths' lacks it: refused as another table)
+        **({} if setup.method == "analytic" else {"paths": True})}))
     tasks = []
     for i, j in itertools.product(range(len(thetas)), range(len(phis))):
         point = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
@@ -207,12 +212,13 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
 
 
 def _variables(components: bool, method: str) -> tuple:
-    """(lobe variables over DIMS, per-wavelength variables over DIMS[:3]) of a table's point (the
-    closed form has no Monte Carlo estimate of the mirror lobe)."""
+    """(lobe variables over DIMS, per-wavelength variables over DIMS[:3], per-direction ones
+    over PATHS_DIMS) of a table's point (the closed form has no Monte Carlo estimate of the
+    mirror lobe, and no paths)."""
     lobe = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
     lobe = tuple(v for name in lobe for v in (name, name + "_stderr"))
     mc = ("delta_weight_mc", "delta_weight_mc_stderr") if method == "monte_carlo" else ()
-    return lobe, ("delta_weight", "albedo", "albedo_stderr") + mc
+    return lobe, ("delta_weight", "albedo", "albedo_stderr") + mc, () if method == "analytic" else ("paths",)
 
 
 #: per-point scalars a table's store keeps (the file makes them its scalar and attributes)
@@ -229,8 +235,7 @@ def run_brdf_point(settings: dict, task: tuple):
               seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
     if ds.attrs.get("partial"):                 # the forward engine returns what it has on Ctrl-C
         raise KeyboardInterrupt
-    lobe, per_wl = _variables(settings["components"], settings["setup"].method)
-    arrays = {v: ds[v].values[0, 0] for v in lobe + per_wl}
+    arrays = {v: ds[v].values[0, 0] for v in sum(_variables(settings["components"], settings["setup"].method), ())}
     arrays["flat_share"] = float(ds["flat_share"])
     arrays.update({k: ds.attrs[k] for k in ("triangles_per_cell", "rays_per_incidence", "wall_s")})
     return index, arrays, seed
@@ -256,9 +261,10 @@ def _template(definition: dict, setup: BrdfSetup):
     coords = file_coords(setup, thetas, phis)
     n = (len(thetas), len(phis))
     shape = n + tuple(len(coords[d][1]) for d in DIMS[2:])
-    lobe, per_wl = _variables(definition["settings"]["components"], setup.method)
+    lobe, per_wl, per_dir = _variables(definition["settings"]["components"], setup.method)
     data = {v: (DIMS, np.full(shape, np.nan, dtype=np.float32)) for v in lobe}
     data.update({v: (DIMS[:3], np.full(shape[:3], np.nan)) for v in per_wl})
+    data.update({v: (PATHS_DIMS, np.zeros(n + shape[3:], dtype=np.int32)) for v in per_dir})
     data.update({k: (DIMS[:2], np.zeros(n, dtype=t)) for k, t in POINT_SCALARS.items()})
     data["seed"] = (DIMS[:2], np.zeros(n, dtype=np.int64))
     data["done"] = (DIMS[:2], np.zeros(n, dtype=bool))
@@ -410,6 +416,11 @@ def _validate_values(ds, where: str) -> None:
         if v.size and float(v.min()) < 0:
             raise BrdfFileError(f"{where}: {var} must be finite and >= 0: it has negative values "
                                 f"(min {float(v.min()):g})")
+    if "paths" in ds.variables:
+        p = ds["paths"]
+        if tuple(p.dims) != PATHS_DIMS or not np.issubdtype(p.dtype, np.integer) or (p.size and int(p.min()) < 0):
+            raise BrdfFileError(f"{where}: paths must be whole numbers >= 0 over {PATHS_DIMS}, got {p.dtype} over "
+                                f"{tuple(p.dims)}")
     share = float(ds["flat_share"])
     if not 0 <= share <= 1:
         raise BrdfFileError(f"{where}: flat_share must be in [0, 1], got {share!r}")

@@ -81,6 +81,10 @@ class BinnedRun:
     rays: int
     partial: bool
     meta: dict
+    #: ``paths[batch, direction bin]``: how many detected paths each bin's totals sum (of the
+    #: run's ``paths``: all, air or substrate); a bin's batch error from a few is unreliable,
+    #: and from none (0 +- 0) it says nothing was seen, not that the bin is dark
+    paths: np.ndarray | None = None
 
 
 #: the widest spacing [nm] of a bin's wavelength nodes: the paper's stack's bin means are within
@@ -404,14 +408,15 @@ class ForwardEngine:
         t0 = time.perf_counter()
         import drjit as dr
         dr.eval()          # the caller's pending work must not merge into (and re-key) the engine's kernels
-        results, ledger, partial = [], PowerLedger(), False
+        results, paths, ledger, partial = [], [], PowerLedger(), False
         bar = _progress_bar(progress, per_batch * batches)
         n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
         try:
             for group in self._batch_groups(batches, per_batch):
-                outs, led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
+                outs, counts, led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
                 ledger.add(led)
-                for b, totals in zip(group, outs):
+                for b, totals, count in zip(group, outs, counts):
+                    paths.append(count)
                     results.append((totals / per_batch * self.node_weights).reshape(
                         4, n_dir, n_bins, self.per_bin).sum(axis=3))
                     if on_batch is not None:
@@ -426,7 +431,7 @@ class ForwardEngine:
         n_rays = len(results) * per_batch
         self._check_power(ledger, n_rays, np.maximum(merge_batches(np.array(results)[:, 0])[1], error_floor))
         return BinnedRun(np.array(results), ledger, n_rays, partial,
-                         self._meta(len(results), n_rays, seed, t0, ledger, partial))
+                         self._meta(len(results), n_rays, seed, t0, ledger, partial), np.array(paths[:len(results)]))
 
     def _batch_groups(self, batches: int, per_batch: int, max_bins: int = 64) -> list:
         """Batches traced together: as many as fit in one chunk (a wavefront's ~40 events of
@@ -446,13 +451,15 @@ class ForwardEngine:
 
     def _batches(self, n: int, seeds: list, bar):
         """Batches of ``n`` rays (one per seed): per batch the per-node totals (4, direction
-        bins, n_nodes), and their power ledger, traced in bounded chunks."""
+        bins, n_nodes), per batch the detected paths per direction bin, and their power ledger,
+        traced in bounded chunks."""
         samplers = [SourceSampler(self.source, self.sample, self.illumination, s, stratify=self.stratify,
                                   entry=self.entry_density) for s in seeds]
         n_dir, fc, G = self.directions.direction_bins, self.flat_control, len(seeds)
         S = 1 if fc is None else 2     # per stratum (0: dips, 1: flat part) where the flat part is exact
         totals = np.zeros((G, 4, n_dir, S, len(self.nodes)))
         power = np.zeros((G, 2))
+        paths = np.zeros((G, n_dir), dtype=np.int64)
         offsets = [int(np.random.default_rng(s).integers(self.flat_thinning)) for s in seeds]
         ledger = PowerLedger()
         for chunk in self._chunks(n, G):
@@ -475,14 +482,17 @@ class ForwardEngine:
                 U = self.mi.UInt32
                 tree.leaves.bin = tree.leaves.bin * (L * S) + dr.gather(U, U(np.concatenate(labels)), tree.leaves.root)
             part = self.optics.binned_spectra(tree, n_dir * L * S).reshape(4, n_dir, L, S, len(self.nodes))
+            seen = (np.bincount(np.asarray(tree.leaves.bin, dtype=np.int64), minlength=n_dir * L * S)
+                    .reshape(n_dir, L, S).sum(axis=2) if len(tree.leaves) else np.zeros((n_dir, L), dtype=np.int64))
             for i, (g, count) in enumerate(chunk):
                 totals[g] += part[:, :, i]
+                paths[g] += seen[:, i]
                 if bar is not None:
                     bar.update(count)
             ledger.add(tree.ledger)
         if fc is None:
-            return [t[:, :, 0] for t in totals], ledger
-        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], ledger
+            return [t[:, :, 0] for t in totals], paths, ledger
+        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], paths, ledger
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
         """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already
