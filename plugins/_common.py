@@ -424,7 +424,7 @@ class LayerResponse:
             for i, s in enumerate(sides):
                 base = ResponseTable(s, cos_samples=self.table_cos_samples, wavelength_nodes_nm=wl)
                 self.tables[i] = base.weighted(w)                  # nodes: R, G, B (or Y)
-                self.tables[i].prepare_drjit(self.mi.Float)
+                self.tables[i].prepare_drjit(self.mi.Float, nodes=True)   # (read by lookup_node_drjit)
                 bar.update()
 
     # ------------------------------------------------------------ evaluation

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale.table import brdf_table, fold_azimuth, load_brdf_table, write_brdf
 
@@ -304,7 +305,9 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     (dict(wavelength_max_nm=300.0), "wavelength_max_nm must be > 380, got 300"),
     (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
     (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
-    (dict(illumination="source"), "unknown or fixed option 'illumination'")])
+    (dict(illumination="source"), "unknown or fixed option 'illumination'"),
+    (dict(surface=DimpleLattice(100.0, 44.0, lattice="hexagonal")), "hexagonal lattice has another"),
+    (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep are too shallow")])
 def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
     """cm.brdf checks its arguments up front, one line naming the parameter and the value:
     before, rays / batches / seed were checked only by the engine after the mesh was built
@@ -456,25 +459,42 @@ def test_cli_brdf_refuses_a_store_that_is_the_output(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_paths_count_every_detected_path_bin_by_bin(jit):
-    """The engine's paths per direction bin add up to the ledger's detected rays (the delta bin
-    included), and a Monte Carlo file's ``paths`` is nonzero exactly where its lobe is: a bin
-    with light saw paths, one without saw none (0 +- 0 there is 'nothing seen')."""
+def test_paths_count_every_detected_path_in_its_batch_and_bin(jit):
+    """Batches traced together in one chunk (their bins carry the batch and the flat stratum)
+    count their paths as each batch traced alone does, bin by bin; a Monte Carlo file's
+    ``paths`` is nonzero exactly where its lobe is: a bin with light saw paths, one without saw
+    none (0 +- 0 there is 'nothing seen')."""
     from calidea_mi.multiscale.brdf import engine_for
     from calidea_mi.variants import require_jit_variant, use_variant
     setup = BrdfSetup(**COARSE)
     with use_variant(require_jit_variant()):
         engine, _, _ = engine_for(15.0, 0.0, setup, {})
-        run = engine.run_binned(2 ** 12, 4, 3)
-    assert run.paths.shape == (4, len(setup.directions) + 1)
-    assert int(run.paths.sum()) == run.ledger.counts["detected"] > 0
+        assert engine.flat_control is not None             # two strata ride along in the bins
+        together = engine.run_binned(2 ** 12, 4, 3)
+        alone = [engine._batches(2 ** 10, [3 * 1000003 + b + 1], None)[1] for b in range(4)]
+    assert together.paths.shape == (4, len(setup.directions) + 1)
+    np.testing.assert_array_equal(together.paths, np.concatenate([a[0] for a in alone]))
+    np.testing.assert_allclose(together.path_weights, np.concatenate([a[1] for a in alone]), rtol=1e-12)
+    assert len(np.unique(together.paths.sum(axis=1))) > 1       # the batches differ
     ds = brdf(15.0, 0.0, rays=2 ** 12, batches=4, seed=3, **COARSE)
     paths = ds.paths.values[0, 0]
     assert ds.paths.dims == ("theta_i_deg", "phi_i_deg", "theta_o_deg", "phi_o_deg")
     lit = (ds.brdf.values[0, 0] > 0).any(axis=0)
     assert lit.any() and (~lit).any()
     np.testing.assert_array_equal(paths > 0, lit)
-    np.testing.assert_array_equal(paths, run.paths.sum(axis=0)[:-1].reshape(paths.shape))
+
+
+def test_effective_paths_count_by_weight():
+    """Equal weights count as many as they are; one heavy path among light ones counts ~one."""
+    from calidea_mi.spectrometer.forward import effective_paths
+
+    class Run:       # (batch, sum w / sum w^2, bin): bins 0 and 1 ten paths of weight 1 over two
+        # batches (5 + 5); bin 2 one of weight 10 and nine of 0.01 (5 + 4); bin 3 none
+        path_weights = np.array([[[5.0, 5.0, 10.05, 0.0], [5.0, 5.0, 100.0005, 0.0]],
+                                 [[5.0, 5.0, 0.04, 0.0], [5.0, 5.0, 0.0004, 0.0]]])
+    eff = effective_paths(Run)
+    np.testing.assert_allclose(eff[:2], 10.0)
+    assert 1.0 < eff[2] < 1.02 and eff[3] == 0.0
 
 
 def test_hybrid_paths_are_its_substrate_paths(jit):
@@ -502,7 +522,7 @@ def test_few_paths_warn_where_one_path_matters():
     f = np.array([[[1.0, 1.0, 1.0, 1.0, 0.005]]])             # the last bin: below 1 % of the peak
     paths = np.array([[3, 12, 0, 3, 1]])
     mc = np.array([[[1.0, 1.0, 0.0, 0.001, 0.005]]])           # bin 3: its 3 paths make 1e-3 of f
-    # the run's mean path: (sum mc x psa) / paths = 0.3005 / 19 -> f of 0.16 in a 0.1-sr bin
+    # the run's mean path: (sum mc x psa) / paths = 0.2006 / 19 -> f of 0.106 in a 0.1-sr bin
     with pytest.warns(AccuracyWarning, match="2 .wavelength, direction. bins above 1% of the peak"):
         assert check_paths(f, mc, paths, psa, 15.0, 0.0, 100) == 2      # bins 0 (3 paths) and 2 (none)
     many = paths + 10
@@ -524,3 +544,41 @@ def test_a_file_with_bad_paths_is_refused(dimpled15, tmp_path):
         bad["paths"] = (dimpled15.paths.dims, bad_values)
         with pytest.raises(ValueError, match="paths must be whole numbers >= 0"):
             write_brdf(bad, tmp_path / f"{name}.nc")
+
+
+def test_a_table_warns_once_for_all_its_points_and_an_old_store_is_named(tmp_path, jit):
+    """A table's points do not each warn of bins on too few paths: the table warns once, with
+    their count; a store begun before tables counted paths is refused as an older version's,
+    not as 'another sweep' (the same call would have been told to rerun the same sweep)."""
+    import json
+    import warnings
+
+    import zarr
+
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    kw = dict(rays=2 ** 10, batches=2, theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=200.0,
+              preset="paper", store=tmp_path / "st")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        brdf_table([0.0, 30.0, 60.0], [0.0], **kw)
+    few = [str(w.message) for w in caught if issubclass(w.category, AccuracyWarning) and "rest on fewer" in str(w.message)]
+    assert len(few) == 1 and few[0].startswith("BRDF table: at ") and "of 3 incidences" in few[0]
+    group = zarr.open_group(str(tmp_path / "st"), mode="r+")
+    old = json.loads(group.attrs["sweep_definition"])
+    del old["paths"]
+    group.attrs["sweep_definition"] = json.dumps(old, sort_keys=True)
+    group.attrs["sweep_id"] = "0" * 32
+    with pytest.raises(ValueError, match="begun by an older calidea_mi, before BRDF tables counted"):
+        brdf_table([0.0, 30.0, 60.0], [0.0], **kw)
+
+
+def test_error_bars_are_never_below_one_paths_share():
+    """A tester's find: 3 paths in each of 8 quasi-random batches gave a bin 0.00254 +- 4.5e-6
+    (truth 0.00279): the floor raises such a bar to one path's share of the mean, leaves bars
+    already above it, and bins without paths (nothing to floor) alone."""
+    from calidea_mi.multiscale.brdf import floor_by_paths
+    mean = np.array([[[0.00254, 1.0, 0.0, 2.0]]])
+    err = np.array([[[4.5e-6, 0.2, 0.0, 1e-9]]], dtype=np.float32)
+    out = floor_by_paths({"brdf": (mean, err)}, np.array([[24.0, 24.0, 0.0, 0.0]]))["brdf"]
+    np.testing.assert_allclose(out[1][0, 0], [0.00254 / 24, 0.2, 0.0, 1e-9], rtol=1e-6)
+    assert out[1].dtype == np.float32 and out[0] is mean

@@ -156,7 +156,7 @@ def test_a_perfect_mirror_sends_back_all_the_light_entering_the_dips(surface):
     the lobe's integral is the dips' share of the cell, pi r^2 / a_cell (0.344 square, 0.397
     hexagonal), within its error bars plus the grazing paths of more than 64 bounces (< 0.1 %).
     A wrong cross-section, visibility or cell area would show here."""
-    setup = BrdfSetup(surface=surface, theta_step_deg=5.0, phi_step_deg=10.0, bin_width_nm=50.0)
+    setup = BrdfSetup(surface=surface, theta_step_deg=5.0, phi_step_deg=10.0, bin_width_nm=50.0, method="analytic")
     powers = np.ones((64, analytic.THETA_NODES, 1))
     dirs = setup.directions
     psa = dirs.projected_solid_angle()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from calidea_mi.optics import Stack
+from calidea_mi.spectrometer.forward import AccuracyWarning
 from calidea_mi.fitting import BoundWarning, CorrelationWarning, Measurement, StackParameters, as_measurements, fit
 from calidea_mi.fitting.ad import response_and_jacobian
 
@@ -238,12 +239,14 @@ def test_recorded_paths_interpolate_only_within_the_table_bound_else_evaluate_ex
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         run = _engine_with(eng, paper.stack_at(paper.start)).run(DIMPLED_RAYS, batches=BATCHES, seed=3)
-        exact = _engine_with(eng, thick.stack_at([20000.0]), table_bound=1e-12)
+        # (on the model's own nodes: the engine alone gives a 20-um layer's fringes more)
+        exact = _engine_with(eng, thick.stack_at([20000.0]), table_bound=1e-12, wavelengths_per_bin=eng.per_bin)
         run_thick = exact.run(DIMPLED_RAYS, batches=BATCHES, seed=3)
     assert exact.exact_tables == {0, 1}
     np.testing.assert_allclose(smooth.bin_spectra(paper, paper.start, jacobian=False)[0][0], run.values,
                                rtol=1e-4, atol=1e-7)
-    got = smooth.bin_spectra(thick, [20000.0], jacobian=False)[0][0]
+    with pytest.warns(AccuracyWarning, match="fringes .* more wavelength nodes"):
+        got = smooth.bin_spectra(thick, [20000.0], jacobian=False)[0][0]
     np.testing.assert_allclose(got, run_thick.values, rtol=1e-6, atol=1e-12)   # the same exact arithmetic
     interpolated = smooth.bin_spectra(thick, [20000.0], jacobian=False, modes=("grid", "exact"))[0][0]
     # the interpolated table misses the engine by several times the tolerance of the paper stack

@@ -21,8 +21,9 @@ BINS = SpectralBins.uniform(400, 700, 10)
 
 
 def _flat_truth(stack, theta, bins=BINS):
-    nodes, w = gauss_legendre_nodes(bins, nodes_per_bin(bins))
-    return (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(bins)).sum(1)
+    """The stack's bin-mean R on the engine's nodes (for the bins and the stack's fringes)."""
+    nodes, w = gauss_legendre_nodes(bins, nodes_per_bin(bins, [stack]))
+    return (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(bins, [stack])).sum(1)
 
 
 def test_an_empty_stack_is_the_bare_substrate_not_the_paper(jit):
@@ -185,8 +186,7 @@ def test_power_balance_and_flat_truth_hold_for_random_setups(jit, stack, theta, 
     assert abs(res.meta["unaccounted_flux"]) < 1e-4
     assert np.all(res.values >= 0) and np.all(res.values <= 1 + 1e-5)
     if flat:
-        nodes, w = gauss_legendre_nodes(det.bins, nodes_per_bin(det.bins))
-        truth = (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(det.bins)).sum(1)
+        truth = _flat_truth(stack, theta, det.bins)
         # the engine's response table errs by up to its measured max (meta), within its bound
         np.testing.assert_allclose(res.values, truth, atol=5e-6 + res.meta["table_error"] + 3 * res.stderr.max())
 
@@ -206,3 +206,58 @@ def test_wide_bins_get_enough_wavelength_nodes(width_nm):
     if width_nm == 50.0:                  # two nodes a bin, as before: off by far more
         nodes, w = gauss_legendre_nodes(bins, 2)
         assert np.max(np.abs((stack.reflectance(nodes, 15.0) * w).reshape(-1, 2).sum(1) - truth)) > 5e-3
+
+
+def test_a_lossless_dispersive_substrate_is_refused_not_dropped(jit):
+    """A tester's find: Leertouwer's chitin (k = 0, dispersive) under the dips lost all the
+    light that comes back out of the cuticle without a word: the forward engine booked it as
+    lost (it follows one refraction direction per path) and the closed form took it as
+    absorbed, ~2 % of the lobe, all of it beyond 70 deg at 15 deg. Now both refuse, naming
+    transmission and the constant index that would follow it; transmission=False leaves that
+    light out on purpose; a flat sample (no light comes back) measures as before."""
+    chitin = cm.Stack.paper(substrate="chitin_leertouwer")
+    kw = dict(theta_step_deg=30.0, phi_step_deg=90.0, bin_width_nm=100.0, stack=chitin)
+    for method in ("monte_carlo", "analytic"):
+        with pytest.raises(ValueError, match="chitin_leertouwer is lossless but dispersive.*transmission=False") as e:
+            cm.brdf(15.0, 0.0, method=method, rays=2 ** 10, batches=2, **kw)
+        assert "\n" not in str(e.value) and "constant index (at" in str(e.value)
+    with pytest.raises(ValueError, match="method='hybrid' follows .* dispersive"):
+        cm.brdf(15.0, 0.0, method="hybrid", rays=2 ** 10, batches=2, **kw)
+    with pytest.raises(ValueError, match="lossless but dispersive"):
+        measure(15.0, stack=chitin, rays=2 ** 10, batches=2, preset="paper")
+    with pytest.raises(ValueError, match="transmission=True needs a substrate of constant index"):
+        ForwardEngine(ForwardSample.flat(chitin), Source(incidence_deg=15.0), Detector(bins=BINS), transmission=True)
+    melanin = cm.Stack.paper(substrate="melanin_stavenga")
+    with pytest.raises(ValueError, match="transmission=True needs a non-absorbing substrate, melanin_stavenga"):
+        ForwardEngine(ForwardSample.flat(melanin), Source(incidence_deg=15.0), Detector(bins=BINS), transmission=True)
+    left_out = cm.brdf(15.0, 0.0, method="analytic", transmission=False, **kw)
+    assert float(left_out.albedo.max()) > 0
+    flat = measure(15.0, flat=True, stack=chitin, rays=2 ** 10, batches=2, bin_width_nm=10.0)
+    np.testing.assert_allclose(flat.values, flat.flat, atol=2e-4)
+
+
+def test_thick_layers_fringes_are_averaged_not_aliased(jit):
+    """A tester's find: a 20-um layer (n = 2) has fringes ~3 nm apart, which the 5-nm node rule
+    aliased: the flat BRDF's albedo came out 39 % off with a zero error bar. The nodes now
+    follow the stack's optical thickness: the bin means match a 4001-point rule per bin (the
+    incoherent ~0.13), for the engine and the mirror lobe alike; a layer whose fringes would
+    need more than 256 nodes a bin is refused in one line."""
+    from calidea_mi.spectrometer.forward import fringes_per_bin
+    thick = cm.Stack([(2.0, 20000.0)], 1.0, 1.5)
+    bins = SpectralBins.uniform(400.0, 700.0, 50.0)
+    assert fringes_per_bin(thick, bins) > 20 and fringes_per_bin(cm.Stack.paper(), bins) < 2
+    assert nodes_per_bin(bins, [thick]) > 40 and nodes_per_bin(bins, [cm.Stack.paper()]) == nodes_per_bin(bins)
+    fine = np.array([thick.reflectance(np.linspace(lo, hi, 4001), 0.0).mean() for lo, hi in
+                     zip(bins.edges[:-1], bins.edges[1:])])
+    assert np.ptp(fine) < 0.02                               # fringes averaged out: ~flat
+    ds = cm.brdf(0.0, 0.0, rays=2 ** 10, batches=2, flat=True, stack=thick, theta_step_deg=30.0,
+                 phi_step_deg=90.0, bin_width_nm=50.0, wavelength_min_nm=400.0, wavelength_max_nm=700.0)
+    np.testing.assert_allclose(ds.albedo.values[0, 0], fine, atol=2e-3)
+    assert ds.attrs["wavelength_nodes_per_bin"] == nodes_per_bin(bins, [thick])
+    res = measure(5.0, flat=True, stack=thick, rays=2 ** 10, batches=2, detector=Detector(bins=bins))
+    fine5 = np.array([thick.reflectance(np.linspace(lo, hi, 4001), 5.0).mean() for lo, hi in
+                      zip(bins.edges[:-1], bins.edges[1:])])
+    np.testing.assert_allclose(res.values, fine5, atol=2e-3)
+    with pytest.raises(ValueError, match="spans .* interference fringes .* narrower bins") as e:
+        nodes_per_bin(bins, [cm.Stack([(2.0, 2e5)], 1.0, 1.5)])
+    assert "\n" not in str(e.value)

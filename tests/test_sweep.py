@@ -151,6 +151,29 @@ def test_a_jobs_tasks_run_in_one_worker_in_order():
     assert len(set(pid.values())) == 2                   # both workers took jobs
 
 
+def _warning_point(settings, task):
+    """A run that warns (imported by name in a spawned worker)."""
+    import warnings
+    warnings.warn(f"point {task[0][0]} is odd", UserWarning)
+    return task[0], os.getpid(), task[2]
+
+
+def test_a_workers_warnings_are_raised_again_in_the_driver():
+    """A worker's warnings come back with its results and are raised in the driver, where the
+    caller's filters and format apply (the CLI's one line): none is lost in the worker's stderr."""
+    import warnings
+
+    from calidea_mi.studies.executors import process_pool
+    jobs = [(((i,), {}, 0),) for i in range(3)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ran = list(process_pool({}, jobs, 2, run=_warning_point))
+    assert sorted(index for index, _, _ in ran) == [(0,), (1,), (2,)]
+    assert sorted(str(w.message) for w in caught if w.category is UserWarning) == [
+        "point 0 is odd", "point 1 is odd", "point 2 is odd"]
+    assert all(pid != os.getpid() for _, pid, _ in ran)
+
+
 def test_interrupted_sweep_resumes_with_only_the_missing_points(reference, tmp_path):
     """Two of the reference's points (point seeds depend on the point only): stopped after the
     first, the rerun measures only the second, and the result is the uninterrupted one."""

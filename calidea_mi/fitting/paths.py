@@ -487,6 +487,7 @@ class DimpledModel:
         of each source batch (batches, 4, bins). ``modes`` (per table, "exact" or "grid")
         overrides :meth:`modes`."""
         eng, paths = self.engines[incidence_index], self.paths[incidence_index]
+        self._check_nodes(params.stack_at(x), eng)
         layout = paths.layout(self.modes(params, x, incidence_index) if modes is None else modes)
         V, dV = self._response(params, x, eng, layout, jacobian)
         nodes, dnodes, batch_nodes = paths.spectra(V, layout, dV)
@@ -498,6 +499,25 @@ class DimpledModel:
 
         out = binned(nodes), (binned(dnodes) if jacobian else None)
         return out + (binned(batch_nodes),) if per_batch else out
+
+    def _check_nodes(self, stack, eng) -> None:
+        """Warn (once per model) where the stack at the fit's point has fringes finer than the
+        model's wavelength nodes resolve (:func:`~calidea_mi.spectrometer.forward.nodes_per_bin`:
+        its bin means would alias them); the nodes are the engine's, chosen for the start."""
+        from ..spectrometer.forward import AccuracyWarning, fringes_per_bin, nodes_per_bin
+        if getattr(self, "_warned_nodes", False):
+            return
+        try:
+            need = nodes_per_bin(self.bins, [stack])
+        except ValueError:
+            need = float("inf")
+        if need > eng.per_bin:
+            import warnings
+            self._warned_nodes = True
+            warnings.warn(f"the stack at this fit point spans {fringes_per_bin(stack, self.bins):.1f} interference "
+                          f"fringes per bin: its bin means need {need} or more wavelength nodes, the model has "
+                          f"{eng.per_bin} (chosen for the starting stack); they alias here: use narrower bins or "
+                          f"bounds that keep the layers thinner", AccuracyWarning, stacklevel=3)
 
     def modes(self, params, x, incidence_index: int = 0) -> tuple:
         """Per table, how the paths get the response of the stack at ``x``: "exact" at the

@@ -109,12 +109,15 @@ def check_analytic(setup, options: dict, method: str = "analytic", incidences_de
     if bad:
         raise TypeError(f"method='analytic' takes no option {bad[0]!r} (it has no rays; options: "
                         f"{', '.join(OPTIONS)})")
+    from ..spectrometer.forward import substrate_light_followed
     transmission = options.get("transmission")
     if transmission is not None:
         boolean("transmission", transmission)
     sub = setup.stack.substrate
-    followed = sub.is_constant() and sub.k == 0 if transmission is None else bool(transmission)
-    if followed and not setup.flat:                 # (light refracted into a flat sample never returns)
+    # (as the engine decides, refusing a lossless dispersive substrate's light unless left out;
+    # light refracted into a flat sample never returns)
+    followed = substrate_light_followed([setup.stack], setup.spectral_bins(), transmission, setup.flat)
+    if followed and not setup.flat:
         raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
                          "substrate or the transmitted light switched off (transmission=False; calidea brdf "
                          f"--no-transmission); this stack's substrate {sub.name} is lossless, and "
@@ -512,9 +515,9 @@ def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int
     """``evaluate(o, weight, n_sub)``: the lobe of ``setup``'s dips at one incidence, averaged
     over runs of ``n_sub`` directions ``o`` with ``weight`` (:func:`_means`), its spectral
     powers computed once."""
-    from ..spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
+    from ..spectrometer.forward import gauss_legendre_nodes
     surface, bins = setup.surface, setup.spectral_bins()
-    nodes, weights = gauss_legendre_nodes(bins, nodes_per_bin(bins))
+    nodes, weights = gauss_legendre_nodes(bins, setup.nodes_per_bin())
     R = surface.sphere_radius_um
     geo = (R, R - surface.dip_depth_um, surface.periodic_cell().area_um2, math.cos(math.radians(theta_i_deg)))
     powers = spectral_powers(setup.stack, nodes, weights, len(bins), max_bounces, setup.polarization)

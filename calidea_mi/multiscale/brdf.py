@@ -25,7 +25,7 @@ import numpy as np
 
 from ..validate import boolean, finite_number, one_of, whole_number
 from ..variants import POLARIZATIONS
-from .goniometer import Goniometer, HemisphereBins
+from .goniometer import FLAT_TOLERANCE_UM, Goniometer, HemisphereBins
 
 __all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "METHODS"]
 
@@ -44,6 +44,10 @@ ERRORS = {"monte_carlo": "standard error over the independent batches", "analyti
                     "light's standard error over the independent batches of the Monte Carlo"}
 
 
+#: shallower dips are refused (10 x the goniometer's FLAT_TOLERANCE_UM; a tester: dips 0.03 um
+#: deep lost their light into the delta bin, and the closed form gave their lobe 0 +- 0 at
+#: normal incidence)
+MIN_DIP_DEPTH_UM = 0.5
 #: the dims of a file's ``paths`` (detected paths per outgoing bin: Monte Carlo and hybrid files)
 PATHS_DIMS = ("theta_i_deg", "phi_i_deg", "theta_o_deg", "phi_o_deg")
 #: a Monte Carlo bin's error bar from fewer detected paths than this is unreliable (the batches'
@@ -111,6 +115,17 @@ class BrdfSetup:
             one_of("preset", self.preset, sorted(PRESETS))
         if self.surface.corrugation is not None or self.surface.n_cells != 1:
             raise ValueError("the BRDF needs one periodic cell with a flat ground (no corrugation_um, cells=(1, 1))")
+        if not self.flat and self.surface.dip_depth_um < MIN_DIP_DEPTH_UM:
+            raise ValueError(f"dips {self.surface.dip_depth_um:g} um deep are too shallow for the BRDF (at least "
+                             f"{MIN_DIP_DEPTH_UM:g} um): the goniometer takes rays leaving within "
+                             f"{FLAT_TOLERANCE_UM:g} um of the ground along the mirror direction for the flat ground's, "
+                             f"and the closed form's grid misses so narrow a lobe; measure flat=True")
+        if self.surface.lattice.lower() != "square" and self.method != "analytic" and not self.flat:
+            # (the closed form's lobe does not see the lattice, only the cell's area)
+            raise ValueError(f"BRDF files and the dimpled_multilayer plugin fold incidences by the square lattice's "
+                             f"C4v symmetry; a {self.surface.lattice} lattice has another (a tester: its azimuths 0 "
+                             f"and 90 deg differ by 2x): use lattice='square', or method='analytic' (its lobe does "
+                             f"not depend on the lattice)")
         put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
@@ -128,6 +143,12 @@ class BrdfSetup:
     def spectral_bins(self):
         from ..spectral import SpectralBins
         return SpectralBins.uniform(self.wavelength_min_nm, self.wavelength_max_nm, self.bin_width_nm)
+
+    def nodes_per_bin(self) -> int:
+        """The wavelength nodes each bin is averaged on (the forward engine's rule for the
+        bins and the stack: :func:`~calidea_mi.spectrometer.forward.nodes_per_bin`)."""
+        from ..spectrometer.forward import nodes_per_bin
+        return nodes_per_bin(self.spectral_bins(), [self.stack])
 
     @property
     def mesh_normals(self) -> str:
@@ -186,7 +207,9 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     xarray.Dataset
         The BRDF file's variables (/BRDF_FORMAT.md) with length-1 ``theta_i_deg`` and
         ``phi_i_deg``; by Monte Carlo also ``delta_weight_mc`` (+ stderr), its estimate of the
-        flat specular share, and the forward engine's ledger in the attributes.
+        flat specular share, and the forward engine's ledger in the attributes; by Monte Carlo
+        and hybrid ``paths``, the detected paths per outgoing bin, and the attribute
+        ``few_path_bins``, how many bins :func:`check_paths` warned of.
     """
     setup = setup_with(setup, options)
     theta = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
@@ -215,9 +238,7 @@ def check_memory(setup: BrdfSetup, batches: int, per_bin: int | None = None) -> 
     estimate, one copy x (batches / 2 + 2), is above both (0.9 and 4.0 GiB)."""
     from .. import resources
     n_dir = len(setup.directions) + 1                    # + the goniometer's "missed" bin
-    from ..spectrometer.forward import nodes_per_bin
-    bins = setup.spectral_bins()
-    n_nodes = len(bins) * (per_bin or nodes_per_bin(bins))   # the engine's Gauss-Legendre nodes
+    n_nodes = len(setup.spectral_bins()) * (per_bin or setup.nodes_per_bin())   # the engine's Gauss-Legendre nodes
     need = 8.0 * 4 * n_dir * n_nodes * (batches / 2 + 2)
     have = resources.physical_memory_bytes()
     if need > 0.8 * have:
@@ -270,14 +291,15 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     run = engine.run_binned(rays, batches, seed, progress=progress)
     R = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta, engine.per_bin)
     lobes, albedo_stderr = lobes_of_run(run, setup, components)
-    paths = paths_of_run(run, setup)
-    check_paths(lobes["brdf"][0], lobes["brdf"][0], paths, setup.directions.projected_solid_angle(), theta, phi,
-                rays)
+    paths, effective = paths_of_run(run, setup)
+    lobes = floor_by_paths(lobes, effective)
+    few = check_paths(lobes["brdf"][0], lobes["brdf"][0], effective, setup.directions.projected_solid_angle(),
+                      theta, phi, run.rays)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
                        {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}, paths)
     ds.attrs.update(triangles_per_cell=triangles, rays_per_incidence=int(run.rays), seed=int(seed),
-                    wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
+                    few_path_bins=few, wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
     return ds
 
 
@@ -309,22 +331,42 @@ def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
             merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
 
 
-def paths_of_run(run, setup: BrdfSetup) -> np.ndarray:
-    """(n_t, n_p): the detected paths of each outgoing bin of a run, over all its batches (the
-    delta bin left out)."""
-    dirs = setup.directions
-    return np.asarray(run.paths, dtype=np.int64).sum(axis=0)[:-1].reshape(dirs.n_theta, dirs.n_phi)
+def paths_of_run(run, setup: BrdfSetup) -> tuple:
+    """(the detected paths of each outgoing bin of a run over all its batches, their effective
+    number by weight: :func:`~calidea_mi.spectrometer.forward.effective_paths`), each
+    (n_t, n_p), the delta bin left out."""
+    from ..spectrometer.forward import effective_paths
+    shape = (setup.directions.n_theta, setup.directions.n_phi)
+    return (np.asarray(run.paths, dtype=np.int64).sum(axis=0)[:-1].reshape(shape),
+            effective_paths(run)[:-1].reshape(shape))
+
+
+def floor_by_paths(lobes: dict, effective) -> dict:
+    """``lobes`` (name -> (mean, stderr), (n_wl, n_t, n_p)) with every bin's error bar at least
+    one of its paths' share of its mean, |mean| / n (``effective`` (n_t, n_p) paths by weight;
+    none: unchanged). A few paths spread over quasi-random batches can land alike in each (a
+    tester: 3 in each of 8 batches gave 0.00254 +- 4.5e-6 where the truth is 0.00279, z = 55):
+    the batches' spread then says nothing, and no estimate from n paths is known better than
+    one of them. The floor is below the spread where that is honest (1/n against ~1/sqrt(n))."""
+    n = np.asarray(effective, dtype=np.float64)[None]
+    share = np.where(n > 0, 1.0 / np.maximum(n, 1e-300), 0.0)
+    return {name: (mean, np.maximum(err, np.abs(mean) * share).astype(np.asarray(err).dtype))
+            for name, (mean, err) in lobes.items()}
 
 
 def check_paths(f, mc_f, paths, psa, theta, phi, rays) -> int:
     """Warn (AccuracyWarning) of the (wavelength, direction) bins above ``STRONG_SHARE`` of the
     lobe's peak whose Monte Carlo part rests on fewer than ``MIN_PATHS`` paths while one such
     path moves the bin's f by more than ``ONE_PATH_SHARE``: their error bars are unreliable (a
-    few hits' spread, or none: 0 +- 0 where no path was seen). ``f`` the lobe, ``mc_f`` its
-    Monte Carlo part (n_wl, n_t, n_p), ``paths`` (n_t, n_p), ``psa`` the bins' projected solid
-    angles. One path's f is the bin's own mean, or where it saw none the run's mean path
-    spread over the bin. Returns how many bins."""
+    few hits' spread; in a hybrid, also a substrate part 0 +- 0 where no path was seen: a Monte
+    Carlo bin without paths has f = 0 and cannot be judged here). ``f`` the lobe, ``mc_f`` its
+    Monte Carlo part (n_wl, n_t, n_p), ``paths`` (n_t, n_p) the effective numbers of paths (by
+    weight: ten paths of which one outweighs the rest count about one), ``psa`` the bins'
+    projected solid angles. One path's f is the bin's own mean, or where it saw none the run's
+    mean path spread over the bin. A run that saw no path at all is not warned of here (the
+    hybrid's pilot warns of it). Returns how many bins."""
     f, mc_f, paths = (np.asarray(a, dtype=np.float64) for a in (f, mc_f, paths))
+    psa = np.asarray(psa, dtype=np.float64)
     peak = np.nanmax(f) if f.size else 0.0
     total = paths.sum()
     if not peak > 0 or total == 0:
@@ -337,10 +379,15 @@ def check_paths(f, mc_f, paths, psa, theta, phi, rays) -> int:
         import warnings
         from ..spectrometer.forward import AccuracyWarning
         warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: {n} (wavelength, direction) bins above "
-                      f"{STRONG_SHARE:.0%} of the peak rest on fewer than {MIN_PATHS} Monte Carlo paths, one of "
+                      f"{STRONG_SHARE:.0%} of the peak {FEW_PATHS} {MIN_PATHS} Monte Carlo paths, one of "
                       f"which moves them by more than {ONE_PATH_SHARE:.0%}: their error bars are unreliable (the "
                       f"file's 'paths' says which bins); use more rays than {rays}", AccuracyWarning, stacklevel=4)
     return n
+
+
+#: the words of :func:`check_paths`' warning a table filters out of its points (it warns once,
+#: for all of them: :func:`~calidea_mi.multiscale.table.brdf_table`)
+FEW_PATHS = "rest on fewer than"
 
 
 def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, options: dict,
@@ -366,7 +413,10 @@ def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albed
     for name, values in (extra or {}).items():
         data[name] = (dims3, np.asarray(values)[None, None])
     if paths is not None:
-        data["paths"] = (PATHS_DIMS, np.asarray(paths, dtype=np.int32)[None, None])
+        paths = np.asarray(paths, dtype=np.int64)
+        if paths.size and paths.max() > np.iinfo(np.int32).max:
+            raise OverflowError(f"a bin's {int(paths.max())} paths do not fit the file's int32 'paths'")
+        data["paths"] = (PATHS_DIMS, paths.astype(np.int32)[None, None])
     data["flat_share"] = ((), float(share))
     ds = xr.Dataset(data, coords=file_coords(setup, [theta], [phi]))
     ds.attrs.update(file_attrs(setup, options))
@@ -388,7 +438,6 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
     (``engine_options``, JSON: ``transmission=False`` drops the substrate's light from the lobe,
     and a file must say so)."""
     from .. import __version__
-    from ..spectrometer.forward import nodes_per_bin
     from ..studies.parameters import canonical_json
     s = setup.surface
     flat = setup.flat
@@ -400,6 +449,6 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
             "normals": "exact spheres" if setup.method == "analytic" or flat else setup.mesh_normals,
             "error": ERRORS[setup.method],
             "engine_options": canonical_json(dict(options)),
-            "wavelength_nodes_per_bin": int(options.get("wavelengths_per_bin") or nodes_per_bin(setup.spectral_bins())),
+            "wavelength_nodes_per_bin": int(options.get("wavelengths_per_bin") or setup.nodes_per_bin()),
             "calidea_mi_version": __version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -108,6 +108,11 @@ class HemisphereBins:
         return it, ip
 
 
+#: how far below the ground a ray may leave and still count as the flat ground's mirror light
+#: (float rounding of the hit point; dips must be deeper: brdf.MIN_DIP_DEPTH_UM)
+FLAT_TOLERANCE_UM = 0.05
+
+
 class Goniometer:
     """The forward engine's detector protocol (``direction_bins``, ``detect``) for a hemisphere
     of :class:`HemisphereBins`, plus one last bin for the flat ground's specular paths.
@@ -126,7 +131,7 @@ class Goniometer:
     """
 
     def __init__(self, bins: HemisphereBins, specular, flat_z_um: float | None = 0.0,
-                 z_tolerance_um: float = 0.05):
+                 z_tolerance_um: float = FLAT_TOLERANCE_UM):
         self.bins = bins
         self.specular = tuple(float(x) for x in np.asarray(specular, dtype=np.float64) / np.linalg.norm(specular))
         self.flat_z_um = None if flat_z_um is None else float(flat_z_um)

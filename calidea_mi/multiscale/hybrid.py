@@ -74,12 +74,14 @@ def check_hybrid(setup, options: dict, batches: int, incidences_deg=()) -> int:
         raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part), "
                         f"got {fixed[0]}={options[fixed[0]]!r}")
     sub = setup.stack.substrate
-    if setup.flat or not (sub.is_constant() and np.imag(sub.nk(500.0)) == 0):
-        what = ("the flat stack sends none back" if setup.flat else
-                f"this stack's substrate {sub.name} absorbs it" if np.any(np.imag(sub.nk(
-                    setup.spectral_bins().centers_nm)) > 0) else
-                f"this stack's substrate {sub.name} is dispersive (the engine follows one refraction direction "
-                f"per path, into a non-dispersive substrate only, and books the rest as lost)")
+    absorbs = np.any(np.imag(sub.nk(setup.spectral_bins().centers_nm)) > 0)
+    if not (setup.flat or absorbs) and not sub.is_constant():
+        raise ValueError(f"method='hybrid' follows the light that comes back out of a lossless substrate of constant "
+                         f"index (one refraction direction per path); this stack's substrate {sub.name} is "
+                         f"dispersive: give it a constant index (at 550 nm it is {np.real(sub.nk(550.0)):.4f}), or "
+                         f"leave that light out with method='analytic' and transmission=False")
+    if setup.flat or absorbs:
+        what = "the flat stack sends none back" if setup.flat else f"this stack's substrate {sub.name} absorbs it"
         raise ValueError(f"method='hybrid' adds the light that comes back out of a lossless substrate; {what}: "
                          f"use method='analytic'")
     if setup.preset is None and setup.triangles_per_cell < MIN_TRIANGLES:
@@ -140,7 +142,8 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     from ..spectrometer.rays import EntryDensity
     from ..variants import require_jit_variant, use_variant
     from .analytic import _lobe, nominal_flat_share
-    from .brdf import COMPONENTS, _ledger_attrs, check_paths, engine_for, lobes_of_run, one_incidence, paths_of_run
+    from .brdf import (COMPONENTS, _ledger_attrs, check_paths, engine_for, floor_by_paths, lobes_of_run, one_incidence,
+                       paths_of_run)
     t0 = time.perf_counter()
     max_bounces = check_hybrid(setup, options, batches, (theta_i_deg,))
     pilot = min(PILOT_RAYS, rays // batches * batches)
@@ -158,10 +161,11 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
         engine.entry_density = EntryDensity(density)
         run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor)
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
+    paths, effective = paths_of_run(run, setup)
+    mc = floor_by_paths(mc, effective)
     f = parts.sum(axis=0) + mc["brdf"][0]
     f_err = np.hypot(err.sum(axis=0), mc["brdf"][1])
-    paths = paths_of_run(run, setup)
-    check_paths(f, mc["brdf"][0], paths, psa, theta_i_deg, phi_i_deg, rays)
+    few = check_paths(f, mc["brdf"][0], effective, psa, theta_i_deg, phi_i_deg, run.rays)
     lobes = {"brdf": (f, f_err)}
     if components:
         lobes.update({f"brdf_{name}": (parts[c] + mc[f"brdf_{name}"][0], np.hypot(err[c], mc[f"brdf_{name}"][1]))
@@ -172,6 +176,6 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr), options, paths=paths)
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,
-                    rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed),
+                    rays_per_incidence=int(run.rays), pilot_rays=int(pilot), seed=int(seed), few_path_bins=few,
                     wall_s=round(time.perf_counter() - t0, 3), **_ledger_attrs(run))
     return ds

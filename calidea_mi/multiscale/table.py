@@ -17,8 +17,9 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
   Monte Carlo files only); ``paths`` (theta_i, phi_i, theta_o, phi_o) int32: the Monte Carlo's
   detected paths per outgoing bin (Monte Carlo and hybrid files; a hybrid's are its substrate
-  paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 because nothing
-  was seen there, not because it is dark; ``point_seed`` (theta_i, phi_i): each incidence's seed;
+  paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 (a hybrid's:
+  its substrate part) because nothing was seen there, not because it is dark; ``point_seed``
+  (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
@@ -151,7 +152,26 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     ds = run_points(definition, _template(definition, setup), run_brdf_point, store=store, workers=workers,
                     scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick,
                     together=together)
+    _warn_few_paths(ds, rays)
     return _as_file(ds, definition)
+
+
+def _warn_few_paths(ds, rays: int) -> None:
+    """One warning for a table's points whose strong bins rest on too few Monte Carlo paths
+    (:func:`~calidea_mi.multiscale.brdf.check_paths`; each point's own is filtered out)."""
+    if "few_path_bins" not in ds.variables:
+        return
+    few = np.asarray(ds["few_path_bins"].values)
+    if few.any():
+        import warnings
+
+        from ..spectrometer.forward import AccuracyWarning
+        from .brdf import FEW_PATHS, MIN_PATHS, ONE_PATH_SHARE, STRONG_SHARE
+        warnings.warn(f"BRDF table: at {np.count_nonzero(few)} of {few.size} incidences, {int(few.sum())} "
+                      f"(wavelength, direction) bins above {STRONG_SHARE:.0%} of the peak {FEW_PATHS} {MIN_PATHS} "
+                      f"Monte Carlo paths, one of which moves them by more than {ONE_PATH_SHARE:.0%}: their error "
+                      f"bars are unreliable (the file's 'paths' says which bins); use more rays than {rays}",
+                      AccuracyWarning, stacklevel=3)
 
 
 def lobe_of(task: tuple, phi_step_deg: float) -> tuple:
@@ -230,12 +250,20 @@ def run_brdf_point(settings: dict, task: tuple):
     """One point of a table: ``task = ((i, j), {incidence_deg, azimuth_deg}, seed)`` -> ``((i, j),
     arrays, seed)``, the point's slice of each variable of the table's store (an executor's
     ``run``, :mod:`calidea_mi.studies.executors`)."""
+    import warnings
+
+    from .brdf import FEW_PATHS
     index, point, seed = task
-    ds = brdf(point["incidence_deg"], point["azimuth_deg"], rays=settings["rays"], batches=settings["batches"],
-              seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
+    with warnings.catch_warnings():        # (the table warns once for all its points: brdf_table)
+        warnings.filterwarnings("ignore", message=f".*{FEW_PATHS}")
+        ds = brdf(point["incidence_deg"], point["azimuth_deg"], rays=settings["rays"], batches=settings["batches"],
+                  seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
     if ds.attrs.get("partial"):                 # the forward engine returns what it has on Ctrl-C
         raise KeyboardInterrupt
-    arrays = {v: ds[v].values[0, 0] for v in sum(_variables(settings["components"], settings["setup"].method), ())}
+    lobe, per_wl, per_dir = _variables(settings["components"], settings["setup"].method)
+    arrays = {v: ds[v].values[0, 0] for v in lobe + per_wl + per_dir}
+    if per_dir:
+        arrays["few_path_bins"] = int(ds.attrs["few_path_bins"])
     arrays["flat_share"] = float(ds["flat_share"])
     arrays.update({k: ds.attrs[k] for k in ("triangles_per_cell", "rays_per_incidence", "wall_s")})
     return index, arrays, seed
@@ -265,6 +293,8 @@ def _template(definition: dict, setup: BrdfSetup):
     data = {v: (DIMS, np.full(shape, np.nan, dtype=np.float32)) for v in lobe}
     data.update({v: (DIMS[:3], np.full(shape[:3], np.nan)) for v in per_wl})
     data.update({v: (PATHS_DIMS, np.zeros(n + shape[3:], dtype=np.int32)) for v in per_dir})
+    if per_dir:            # per point, the bins check_paths found resting on too few paths
+        data["few_path_bins"] = (DIMS[:2], np.zeros(n, dtype=np.int64))
     data.update({k: (DIMS[:2], np.zeros(n, dtype=t)) for k, t in POINT_SCALARS.items()})
     data["seed"] = (DIMS[:2], np.zeros(n, dtype=np.int64))
     data["done"] = (DIMS[:2], np.zeros(n, dtype=bool))
@@ -288,7 +318,8 @@ def _as_file(ds, definition: dict):
                  rays_per_incidence=int(first["rays_per_incidence"]),
                  wall_s=round(float(ds["wall_s"].sum()), 3),
                  created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    out = ds.drop_vars(["done", *POINT_SCALARS]).rename({"seed": "point_seed"})
+    out = ds.drop_vars(["done", *POINT_SCALARS, *(["few_path_bins"] if "few_path_bins" in ds else [])]).rename(
+        {"seed": "point_seed"})
     out["flat_share"] = ((), float(first["flat_share"]))
     out.attrs = attrs
     for v in out.variables.values():

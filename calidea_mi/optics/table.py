@@ -555,9 +555,14 @@ class ResponseTable:
         return dict(zip(self.channels, err.tolist()))
 
     # ---------------------------------------------------------------- Dr.Jit lookup
-    def prepare_drjit(self, Float, channels=None) -> None:
+    def prepare_drjit(self, Float, channels=None, nodes: bool = False) -> None:
         """Upload the table as a flat ``Float`` array (once per type), ahead of tracing; a
-        quantized table with ``channels`` (indices): its packed words of those channels."""
+        quantized table with ``channels`` (indices): its packed words of those channels;
+        ``nodes``: the cos-major copy that lookups at wavelength nodes read instead
+        (:meth:`lookup_node_drjit`)."""
+        if nodes:
+            self._cos_major(Float)
+            return
         if self.quantized and channels is not None:
             import sys
             self._packed(sys.modules[Float.__module__].UInt32, tuple(channels))
@@ -576,7 +581,7 @@ class ResponseTable:
         key = (Float, "cos-major")
         if key not in self._drjit:
             import drjit as dr
-            flat = to_jit(Float, np.ascontiguousarray(self.values.transpose(0, 2, 1, 3)),
+            flat = to_jit(Float, self.values.transpose(0, 2, 1, 3),      # (to_jit copies it C-contiguous)
                           np.float64 if "64" in Float.__name__ else np.float32)
             dr.eval(flat)
             self._drjit[key] = flat

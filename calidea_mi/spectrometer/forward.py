@@ -85,6 +85,18 @@ class BinnedRun:
     #: run's ``paths``: all, air or substrate); a bin's batch error from a few is unreliable,
     #: and from none (0 +- 0) it says nothing was seen, not that the bin is dark
     paths: np.ndarray | None = None
+    #: ``path_weights[batch, k, direction bin]``: the sum of those paths' source-ray weights
+    #: (k = 0) and of their squares (k = 1): importance sampling's weights make a bin's
+    #: effective number of paths (sum w)^2 / sum w^2 (:func:`effective_paths`)
+    path_weights: np.ndarray | None = None
+
+
+def effective_paths(run: "BinnedRun") -> np.ndarray:
+    """Per direction bin, the run's effective number of detected paths over all its batches,
+    (sum w)^2 / sum w^2 with w the paths' source-ray weights: the count itself where every
+    ray weighs the same; ten paths of which one outweighs the rest count about one."""
+    sw = np.asarray(run.path_weights, dtype=np.float64).sum(axis=0)
+    return np.where(sw[1] > 0, sw[0] ** 2 / np.where(sw[1] > 0, sw[1], 1.0), 0.0)
 
 
 #: the widest spacing [nm] of a bin's wavelength nodes: the paper's stack's bin means are within
@@ -97,10 +109,36 @@ NODE_SPACING_NM = 5.0
 MAX_NODES_PER_BIN = 256
 
 
-def nodes_per_bin(bins) -> int:
+#: a bin spanning this many of a stack's interference fringes (or more) gets
+#: ceil(2 fringes + 4) nodes: the mean of a unit sinusoid then within ~1e-3 (5 fringes: 14
+#: nodes, 2e-6); fewer fringes are resolved by the spacing rule (the paper's stack: 0.13 in a
+#: 5-nm bin, 1.3 in a 50-nm one)
+FRINGES_RESOLVED = 0.5
+
+
+def nodes_per_bin(bins, stacks=()) -> int:
     """Gauss-Legendre nodes per wavelength bin: 2 (exact for cubic variation), more where the
-    widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10)."""
-    return nodes_for_width(float(np.max(bins.widths_nm)))
+    widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10), and more
+    where a bin spans ``FRINGES_RESOLVED`` or more of a stack's fringes (:func:`fringes_per_bin`:
+    a tester's 20-um layer aliased on 5-nm nodes, 63 % off with a zero error bar). ValueError
+    beyond ``MAX_NODES_PER_BIN``."""
+    n = nodes_for_width(float(np.max(bins.widths_nm)))
+    fringes = max([fringes_per_bin(s, bins) for s in stacks] or [0.0])
+    if fringes >= FRINGES_RESOLVED:
+        n = max(n, math.ceil(2.0 * fringes + 4.0))
+    if n > MAX_NODES_PER_BIN:
+        raise ValueError(f"a wavelength bin spans {fringes:.0f} interference fringes of the stack (its layers' "
+                         f"optical thickness): {n} nodes per bin, more than {MAX_NODES_PER_BIN}; use narrower bins")
+    return n
+
+
+def fringes_per_bin(stack, bins) -> float:
+    """The most interference fringes a wavelength bin spans: width x 2 sum(n d) / lambda^2 at
+    the bin's short edge (normal incidence, where the fringes are densest; n the largest real
+    index of each layer over the bins)."""
+    edges = np.asarray(bins.edges, dtype=np.float64)
+    optical_nm = sum(float(np.max(np.real(l.material.nk(edges)))) * l.thickness_nm for l in stack.layers)
+    return float(np.max(np.diff(edges) * 2.0 * optical_nm / edges[:-1] ** 2))
 
 
 def nodes_for_width(width_nm: float) -> int:
@@ -124,7 +162,7 @@ def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None 
     """The stack's unpolarized R at ``incidence_deg`` averaged over each wavelength bin
     (``per_bin`` Gauss-Legendre nodes, the engine's; default :func:`nodes_per_bin`): the flat
     stack's spectrum, the weight of a BRDF's mirror lobe per unit flat share."""
-    per_bin = nodes_per_bin(bins) if per_bin is None else per_bin
+    per_bin = nodes_per_bin(bins, [stack]) if per_bin is None else per_bin
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
     return (stack.reflectance(nodes, incidence_deg) * weights).reshape(len(bins), per_bin).sum(axis=1)
 
@@ -212,7 +250,7 @@ class ForwardEngine:
             raise ValueError("illumination='cell' needs a periodic sample (ForwardSample.cell)")
         self.max_bounces = whole_number("max_bounces", max_bounces, 1, 64)
         self.collapse = finite_number("collapse", collapse, 0.0, 1.0, strict_max=True)
-        self.per_bin = (nodes_per_bin(detector.bins) if wavelengths_per_bin is None
+        self.per_bin = (nodes_per_bin(detector.bins, sample.stacks) if wavelengths_per_bin is None
                         else whole_number("wavelengths_per_bin", wavelengths_per_bin, 1, MAX_NODES_PER_BIN))
         self.max_events = whole_number("max_events", max_events, 1)
         self.chunk_rays = whole_number("chunk_rays", chunk_rays, 1)
@@ -224,10 +262,7 @@ class ForwardEngine:
         split_nodes, progress = boolean("split_nodes", split_nodes), boolean("progress", progress)
         self.mi = mi
         self.sample, self.source, self.detector = sample, source, detector
-        lossless = all(s.substrate.is_constant() and s.substrate.k == 0 for s in sample.stacks)
-        if transmission and not lossless:
-            raise ValueError("transmission=True needs a non-absorbing substrate (refraction into an absorber)")
-        self.transmission = lossless if transmission is None else bool(transmission)
+        self.transmission = substrate_light_followed(sample.stacks, detector.bins, transmission, sample.is_flat)
         if len(sample.stacks) not in (1, len(sample.scene.shapes())):
             raise ValueError(f"{len(sample.stacks)} stacks for {len(sample.scene.shapes())} shapes: give one, "
                              f"or one per shape")
@@ -408,15 +443,16 @@ class ForwardEngine:
         t0 = time.perf_counter()
         import drjit as dr
         dr.eval()          # the caller's pending work must not merge into (and re-key) the engine's kernels
-        results, paths, ledger, partial = [], [], PowerLedger(), False
+        results, paths, weights, ledger, partial = [], [], [], PowerLedger(), False
         bar = _progress_bar(progress, per_batch * batches)
         n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
         try:
             for group in self._batch_groups(batches, per_batch):
-                outs, counts, led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
+                outs, (counts, sums), led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
                 ledger.add(led)
-                for b, totals, count in zip(group, outs, counts):
+                for b, totals, count, w in zip(group, outs, counts, sums):
                     paths.append(count)
+                    weights.append(w)
                     results.append((totals / per_batch * self.node_weights).reshape(
                         4, n_dir, n_bins, self.per_bin).sum(axis=3))
                     if on_batch is not None:
@@ -431,7 +467,8 @@ class ForwardEngine:
         n_rays = len(results) * per_batch
         self._check_power(ledger, n_rays, np.maximum(merge_batches(np.array(results)[:, 0])[1], error_floor))
         return BinnedRun(np.array(results), ledger, n_rays, partial,
-                         self._meta(len(results), n_rays, seed, t0, ledger, partial), np.array(paths[:len(results)]))
+                         self._meta(len(results), n_rays, seed, t0, ledger, partial), np.array(paths[:len(results)]),
+                         np.array(weights[:len(results)]))
 
     def _batch_groups(self, batches: int, per_batch: int, max_bins: int = 64) -> list:
         """Batches traced together: as many as fit in one chunk (a wavefront's ~40 events of
@@ -451,8 +488,9 @@ class ForwardEngine:
 
     def _batches(self, n: int, seeds: list, bar):
         """Batches of ``n`` rays (one per seed): per batch the per-node totals (4, direction
-        bins, n_nodes), per batch the detected paths per direction bin, and their power ledger,
-        traced in bounded chunks."""
+        bins, n_nodes), per batch the detected paths per direction bin and the sums of their
+        weights and squared weights (2, direction bins), and their power ledger, traced in
+        bounded chunks."""
         samplers = [SourceSampler(self.source, self.sample, self.illumination, s, stratify=self.stratify,
                                   entry=self.entry_density) for s in seeds]
         n_dir, fc, G = self.directions.direction_bins, self.flat_control, len(seeds)
@@ -460,6 +498,7 @@ class ForwardEngine:
         totals = np.zeros((G, 4, n_dir, S, len(self.nodes)))
         power = np.zeros((G, 2))
         paths = np.zeros((G, n_dir), dtype=np.int64)
+        path_w = np.zeros((G, 2, n_dir))
         offsets = [int(np.random.default_rng(s).integers(self.flat_thinning)) for s in seeds]
         ledger = PowerLedger()
         for chunk in self._chunks(n, G):
@@ -482,17 +521,35 @@ class ForwardEngine:
                 U = self.mi.UInt32
                 tree.leaves.bin = tree.leaves.bin * (L * S) + dr.gather(U, U(np.concatenate(labels)), tree.leaves.root)
             part = self.optics.binned_spectra(tree, n_dir * L * S).reshape(4, n_dir, L, S, len(self.nodes))
-            seen = (np.bincount(np.asarray(tree.leaves.bin, dtype=np.int64), minlength=n_dir * L * S)
-                    .reshape(n_dir, L, S).sum(axis=2) if len(tree.leaves) else np.zeros((n_dir, L), dtype=np.int64))
+            seen, w_sums = self._paths_per_bin(tree, n_dir, L, S)
             for i, (g, count) in enumerate(chunk):
                 totals[g] += part[:, :, i]
                 paths[g] += seen[:, i]
+                path_w[g] += w_sums[:, :, i]
                 if bar is not None:
                     bar.update(count)
             ledger.add(tree.ledger)
         if fc is None:
-            return [t[:, :, 0] for t in totals], paths, ledger
-        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], paths, ledger
+            return [t[:, :, 0] for t in totals], (paths, path_w), ledger
+        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], (paths, path_w), ledger
+
+    @staticmethod
+    def _paths_per_bin(tree, n_dir: int, L: int, S: int) -> tuple:
+        """A chunk's detected paths per (direction bin, batch of the chunk), (n_dir, L), and the
+        sums of their source rays' weights and squared weights, (2, n_dir, L); the leaves' bins
+        carry the batch and stratum (``bin * L * S + batch * S + stratum``)."""
+        if not len(tree.leaves):
+            return np.zeros((n_dir, L), dtype=np.int64), np.zeros((2, n_dir, L))
+        b = np.asarray(tree.leaves.bin, dtype=np.int64)
+        size = n_dir * L * S
+        count = np.bincount(b, minlength=size)
+        if tree.weight is None:
+            w_sums = np.stack([count, count]).astype(np.float64)
+        else:
+            w = np.asarray(tree.weight, dtype=np.float64)[np.asarray(tree.leaves.root, dtype=np.int64)]
+            w_sums = np.stack([np.bincount(b, w, minlength=size), np.bincount(b, w * w, minlength=size)])
+        return (count.reshape(n_dir, L, S).sum(axis=2),
+                w_sums.reshape(2, n_dir, L, S).sum(axis=3))
 
     def _assemble(self, results, per_batch, t0, ledger: PowerLedger, seed, partial):
         """The :class:`MeasuredSpectrum` of per-batch (4, n_bins) results (power already
@@ -547,6 +604,43 @@ class ForwardEngine:
             what = ", ".join(f"{k} {v:.2g}" for k, v in truncated.items())
             warnings.warn(f"forward engine: truncation dropped more power than the error bars ({noise:.2g}): "
                           f"{what}; lower collapse, raise max_bounces or max_events", AccuracyWarning, stacklevel=3)
+
+
+def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool) -> bool:
+    """Whether the light refracted into the stacks' substrates is followed (the engine's
+    transmitted successors), or refuse what would be silently wrong (one owner, for the
+    forward engine and the closed form). ``transmission`` None (the default): followed into a
+    lossless substrate of constant index. Refracted into an absorbing one, it is lost there.
+    A lossless but dispersive substrate (a glass, Leertouwer's chitin) sends it back out of a
+    non-flat sample, yet the engine follows one refraction direction per path, so it is
+    refused unless ``transmission=False`` says to leave that light out (booked as lost);
+    ``transmission=True`` needs a lossless constant-index substrate."""
+    nodes = np.asarray(bins.centers_nm, dtype=np.float64)        # (bins: SpectralBins)
+    subs = [s.substrate for s in stacks]
+    absorbing = [m for m in subs if np.any(np.imag(m.nk(nodes)) > 0)]
+    dispersive = [m for m in subs if m not in absorbing and not m.is_constant()]
+    if transmission is not None and not transmission:
+        return False
+    if absorbing:
+        if transmission:
+            raise ValueError(f"transmission=True needs a non-absorbing substrate, {absorbing[0].name} absorbs "
+                             f"(light refracted into an absorber is lost there)")
+        return False
+    if dispersive:
+        m = dispersive[0]
+        mid = float(np.median(nodes))
+        if transmission:
+            raise ValueError(f"transmission=True needs a substrate of constant index (one refraction direction per "
+                             f"path), {m.name} is dispersive: give it a constant index (at {mid:g} nm it is "
+                             f"{np.real(m.nk(mid)):.4f}) or pass transmission=False")
+        if not flat:
+            raise ValueError(f"the substrate {m.name} is lossless but dispersive: the light refracted into it comes "
+                             f"back out of the dips, but the engine follows one refraction direction per path (a "
+                             f"constant-index substrate); give it a constant index (at {mid:g} nm it is "
+                             f"{np.real(m.nk(mid)):.4f}) to follow that light, or pass transmission=False to leave "
+                             f"it out")
+        return False
+    return True
 
 
 def _fringes_need(stack, nodes_nm, bound: float) -> float:

@@ -36,6 +36,9 @@ class ForwardSample:
         Where the sample is flat ground at z = 0 with normal +z: everywhere in the cell outside
         these dip disks (x, y, radius) [um] (an empty array: everywhere); None if unknown.
         Lets the engine treat the flat part exactly (:mod:`.flat_part`).
+    is_flat : bool
+        The sample is one plane (:meth:`flat`): light refracted into its substrate never comes
+        back out.
     """
 
     scene: object
@@ -47,6 +50,7 @@ class ForwardSample:
     description: str = ""
     meta: dict = field(default_factory=dict)
     flat_dips_um: object = None
+    is_flat: bool = False
 
     def __post_init__(self):
         if self.normals not in ("geometric", "shading"):
@@ -71,7 +75,7 @@ class ForwardSample:
         cell = None if size_um is not None else PeriodicCell.rectangle(-0.5 * side, -0.5 * side, 0.5 * side, 0.5 * side)
         return cls(scene, [stack], z_top_um=1.0, z_bottom_um=-1.0, cell=cell,
                    description="flat, infinite" if cell else f"flat {side:g} um square",
-                   flat_dips_um=np.zeros((0, 3)) if cell else None)
+                   flat_dips_um=np.zeros((0, 3)) if cell else None, is_flat=True)
 
     @classmethod
     def from_lattice(cls, surface, stack: Stack, triangles_per_cell: int | None = None, preset: str | None = None,

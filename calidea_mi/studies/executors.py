@@ -29,7 +29,7 @@ import multiprocessing
 import signal
 from typing import Iterator
 
-__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster", "call_job"]
+__all__ = ["run_point", "in_process", "process_pool", "dask_client", "dask_cluster", "call_job", "reraise"]
 
 _WORKER_THREADS = None
 _MALLOC_TUNED = False
@@ -92,12 +92,26 @@ def run_point(settings: dict, task: tuple, jit_threads=None):
     return index, point_arrays(spectrum), seed
 
 
-def call_job(run, settings: dict, job: tuple, jit_threads=None) -> list:
-    """``[run(settings, task) for task in job]`` in a worker set up for ``jit_threads`` (None:
-    as it is)."""
+def call_job(run, settings: dict, job: tuple, jit_threads=None) -> tuple:
+    """(``[run(settings, task) for task in job]``, the warnings they raised as (message,
+    category)) in a worker set up for ``jit_threads`` (None: as it is). The driver raises the
+    warnings again (:func:`reraise`): a worker's own would print in Python's two-line format in
+    its own process, or on another machine."""
+    import warnings
     if jit_threads is not None:
         _setup_worker(jit_threads)
-    return [run(settings, task) for task in job]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        results = [run(settings, task) for task in job]
+    return results, [(str(w.message), w.category) for w in caught]
+
+
+def reraise(caught) -> None:
+    """Raise a worker's warnings (:func:`call_job`) here, where the caller's filters and
+    format apply (the CLI's one line each; a repeated one once)."""
+    import warnings
+    for message, category in caught:
+        warnings.warn(message, category, stacklevel=2)
 
 
 def in_process(settings, jobs, run=run_point) -> Iterator[tuple]:
@@ -113,7 +127,8 @@ def process_pool(settings, jobs, workers: int, jit_threads: int = 1, run=run_poi
     pool = ctx.Pool(workers, initializer=_pool_init, initargs=(jit_threads,))
     ok = False
     try:
-        for results in pool.imap_unordered(_PoolJob(settings, run), jobs):
+        for results, caught in pool.imap_unordered(_PoolJob(settings, run), jobs):
+            reraise(caught)
             yield from results
         ok = True
     finally:
@@ -193,7 +208,9 @@ def dask_cluster(settings, jobs, client, jit_threads: int = 1, key_prefix: str =
         futures = [client.submit(call_job, run, settings_future, job, jit_threads, pure=False,
                                  key=f"{key_prefix}-{i}") for i, job in enumerate(jobs)]
         for future in as_completed(futures, loop=client.loop):   # no default Client needed
-            yield from future.result()
+            results, caught = future.result()
+            reraise(caught)
+            yield from results
         futures = []
     finally:
         if futures:

@@ -35,6 +35,11 @@ _DOC = {"reflectance": "reflection factor (fraction of the source's power at the
         "three_plus": "paths with three or more"}
 
 
+#: keys a sweep's public definition gained (its store holds what they name), and since when: a
+#: store without them is an older version's, which cannot be resumed (not "another sweep")
+ADDED_KEYS = {"paths": "BRDF tables counted their Monte Carlo paths per bin ('paths')"}
+
+
 class SweepStoreError(OutputError):
     """A store that belongs to another sweep, or is not a sweep store."""
 
@@ -116,6 +121,10 @@ def open_store(path: Path, definition: dict, name: str = "store"):
     if stored != definition["id"]:
         old = json.loads(group.attrs.get("sweep_definition", "{}"))
         diff = sorted(k for k in set(old) | set(definition["public"]) if old.get(k) != definition["public"].get(k))
+        added = [k for k in diff if k in ADDED_KEYS and k not in old]
+        if added and added == diff:
+            raise SweepStoreError(f"{name} {str(path)!r} was begun by an older calidea_mi, before "
+                                  f"{ADDED_KEYS[added[0]]}: it cannot be resumed; start again in another folder")
         raise SweepStoreError(f"{name} {str(path)!r} holds another sweep (differs in: {', '.join(diff) or '?'}); "
                               f"rerun the same sweep to resume it, or choose another path")
     return group
