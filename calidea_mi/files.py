@@ -48,6 +48,10 @@ def _destination(path: Any, name: str) -> Path:
     text = os.fspath(path)
     if isinstance(text, str) and (text.endswith(os.sep) or text.endswith("/")):
         raise OutputError(f"{name} {text!r} names a folder; give a file name")
+    try:
+        str(text).encode("utf-8")
+    except UnicodeEncodeError:          # (bytes no codec gave a name: the writers fail after the work)
+        raise OutputError(f"{name} {text!r} is not a valid UTF-8 file name; choose another") from None
     return Path(path)
 
 
@@ -95,6 +99,9 @@ def _not_an_input(outputs: Mapping[str, Path], inputs: Mapping[str, Any]) -> Non
                 if same_file(p, Path(given)):
                     raise OutputError(f"{name} {str(p)!r} is the input {in_name} {str(given)!r}; an output "
                                       f"never replaces an input: choose another name")
+                if Path(given).is_dir() and Path(given).resolve() in p.resolve().parents:
+                    raise OutputError(f"{name} {str(p)!r} is inside the input {in_name} {str(given)!r} (a folder the "
+                                      f"command reads, e.g. a store): put it elsewhere")
 
 
 def same_file(a: Any, b: Any) -> bool:

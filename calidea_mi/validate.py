@@ -10,7 +10,8 @@ import numbers
 
 import numpy as np
 
-__all__ = ["finite_number", "whole_number", "whole_text", "one_of", "ray_count", "boolean", "MAX_RAYS", "MAX_SEED", "MAX_SPP"]
+__all__ = ["finite_number", "whole_number", "whole_text", "one_of", "ray_count", "boolean", "reworded", "MAX_RAYS",
+           "MAX_SEED", "MAX_SPP"]
 
 #: most source rays (or samples) one run may ask for: 2**36 = 6.9e10, about a week of a 2-core
 #: machine at 1.2e5 rays/s. A larger job is several runs with different seeds.
@@ -76,6 +77,17 @@ def one_of(name: str, value, allowed) -> object:
     if value not in tuple(allowed):
         raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
     return value
+
+
+def reworded(error: Exception, text: str) -> Exception:
+    """``error``'s kind with the message ``text`` (naming the flag or parameter it came from),
+    or a ValueError where that kind cannot be built from one message (a UnicodeDecodeError of
+    a binary file given for a JSON one: its 5-argument constructor had turned the message into
+    "function takes exactly 5 arguments")."""
+    try:
+        return type(error)(text)
+    except TypeError:
+        return ValueError(text)
 
 
 def boolean(name: str, value) -> bool:

@@ -330,6 +330,21 @@ BAD = [  # (argv, words the one-line error must contain)
     (["fit", "{nan_csv}", "--out", "{dir}/f.json"], ["nan.csv: reflectance at line 4 is nan"]),
     # said "could not convert string to float: 'x'"
     (["fit", "{text_csv}", "--out", "{dir}/f.json"], ["text.csv line 5, column reflectance: 'x' is not a number"]),
+    # a binary file given as a stack: said "function takes exactly 5 arguments (1 given)"
+    (["stack", "--stack", "{binary}"], ["--stack", "bin.json", "utf-8"]),
+    (["fit", "{binary}", "--out", "{dir}/f.json"], ["FILE.csv", "bin.json", "is not a text (UTF-8) CSV file"]),
+    (["fit", "{dir}", "--out", "{dir}/f.json"], ["FILE.csv", "is a folder"]),        # said "does not exist"
+    # a file name no codec can write: failed after the work, naming no flag
+    (["stack", "--csv", "{dir}/x\udcff.csv"], ["--csv", "is not a valid UTF-8 file name"]),
+    # the picture was made into the store it reads
+    (["plot", "{store}", "--out", "{store}/x.png"], ["--out", "is inside the input store"]),
+    # measured, then the plot failed on the one wavelength bin (the measurement lost)
+    (["brdf", "--incidence", "15", "--bin-nm", "400", "--theta-step", "90", "--phi-step", "360", "--out",
+      "{dir}/b.nc"], ["--bin-nm 400 leaves 1 wavelength bin", "--no-plot"]),
+    # the store's folder was made by the check of --out, then refused as not a store
+    (["brdf", "--incidence", "10", "20", "--store", "{dir}/t.zarr", "--out", "{dir}/t.zarr/x.nc"],
+     ["--out", "is inside --store"]),
+    (["demo", "--out", "{dir}/d", "--rays", "0"], ["--rays must be >= 1"]),            # d/ was left behind
 ]
 
 
@@ -353,11 +368,13 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
         (tmp_path / name).write_text('{"incident": 1.0, "substrate": 1.56, "layers": [{"index": 1.5, '
                                      '"thickness_nm": 100}]}')
     (tmp_path / "st.zarr").mkdir()  # a store's name: the checks of --out come before it is read
+    (tmp_path / "bin.json").write_bytes(bytes(range(128, 256)) * 4)
     subs = {"{dir}": str(tmp_path), "{file}": str(tmp_path / "afile"),
             "{truncated}": str(tmp_path / "cut.exr"), "{csv}": str(tmp_path / "m.csv"),
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
             "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr"),
-            "{stack}": str(tmp_path / "stack.json"), "{dirname}": tmp_path.name}
+            "{stack}": str(tmp_path / "stack.json"), "{dirname}": tmp_path.name,
+            "{binary}": str(tmp_path / "bin.json")}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]
@@ -506,3 +523,28 @@ def test_fit_without_an_incidence_names_the_flag_once(tmp_path, capsys):
     err = one_error_line(capsys, "fit")
     assert "no '# incidence_deg=' line" in err and err.count("(--incidence)") == 1, err  # was twice
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv"]
+
+
+def test_a_run_that_detects_almost_nothing_says_so(tmp_path, capsys):
+    """Two rays, one a batch: the beam's cell strata can drop both, and the run stopped on "a
+    bug; please report it" (its power balance had nothing to balance); now it measures, and
+    warns that the detector saw too few paths for its error bars."""
+    out = tmp_path / "q.csv"
+    assert main(["spectrum", "--rays", "2", "--batches", "2", "--preset", "paper", "--bin-nm", "50", "--out",
+                 str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "a bug" not in err and "warning: forward engine: the detector saw" in err, err
+    assert out.exists() and not (tmp_path / "q.partial.csv").exists()
+
+
+def test_demo_stops_when_a_measurement_is_interrupted(tmp_path, capsys, monkeypatch):
+    """Ctrl-C inside the demo's first spectrum: the measurement returns what it had (partial),
+    and the demo stops there with the interrupt's status (it went on and exited 0)."""
+    from calidea_mi.commands import spectrum
+
+    class Partial:
+        partial = True
+    calls = []
+    monkeypatch.setattr(spectrum, "measure_and_write", lambda *a, **k: calls.append(a) or Partial())
+    assert main(["demo", "--out", str(tmp_path / "d"), "--rays", "64", "--no-image"]) == 130
+    assert len(calls) == 1 and not (tmp_path / "d" / "sweep.zarr").exists()

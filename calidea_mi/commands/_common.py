@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import resources
-from ..validate import MAX_SEED, finite_number, ray_count, whole_number, whole_text
+from ..validate import MAX_SEED, finite_number, ray_count, reworded, whole_number, whole_text
 
 #: most points of a printed grid (--wavelength-range, --incidence-range)
 MAX_GRID_POINTS = 100_000
@@ -216,7 +216,7 @@ def flag_names(mapping: dict, leading: dict | None = None):
             text = re.sub(rf"(?<![\w-]){re.escape(name)}(?!\w)", flag, text)
         if text == str(e):
             raise
-        raise type(e)(text) from e
+        raise reworded(e, text) from e
 
 
 # ----------------------------------------------------------------------------------- outputs

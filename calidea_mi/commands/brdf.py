@@ -98,11 +98,16 @@ def _outputs(args, table: bool):
     png = None if args.no_plot or table else out.with_suffix(".png")
     if png is not None and png.exists():
         raise ValueError(f"the plot {str(png)!r} beside --out exists; choose another --out or --no-plot")
-    files.check_outputs({"--out": out, "the plot": png})
-    if args.store is not None:
-        if Path(args.store).resolve() == out.resolve():
+    if args.store is not None:          # (before check_outputs, which makes --out's folder)
+        store = Path(args.store).resolve()
+        if store == out.resolve():
             raise ValueError(f"--store and --out are the same path {str(out)!r}; the store is a folder of "
                              f"points, --out the assembled file: give two names")
+        if store in out.resolve().parents:
+            raise ValueError(f"--out {str(out)!r} is inside --store {str(args.store)!r}; the store holds only its "
+                             f"points: put --out beside it")
+    files.check_outputs({"--out": out, "the plot": png})
+    if args.store is not None:
         files.check_output_folder(args.store, "--store")
     return out, png
 
@@ -132,6 +137,11 @@ def run(args) -> int:
         if given is not None and not table:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
+    with _common.flag_names(FLAGS):
+        n_wl = len(setup.spectral_bins())
+    if png is not None and n_wl < 2:
+        raise ValueError(f"--bin-nm {setup.bin_width_nm:g} leaves {n_wl} wavelength bin: the picture's colours need two or "
+                         f"more; use narrower bins or --no-plot")
     engine = {"transmission": False} if args.no_transmission else {}
     with files.output_lock(out, "--out"), _common.flag_names(FLAGS, leading={"store": "--store"}):
         measured = []

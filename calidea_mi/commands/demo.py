@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from .. import _cli_interrupt
 from . import _common
 
 HELP = ("the main job: the paper's stack, spectra at 15 and 45 deg, a sweep over incidence and its "
@@ -46,9 +47,9 @@ def run(args) -> int:
     from . import spectrum, stack
     from .. import files
 
-    out = _common.output_folder("--out", args.out)
-    rays = _common.rays(args.rays)
+    rays = _common.rays(args.rays)                      # (the numbers first: a refused one leaves no folder)
     spp = _common.count("--spp", args.spp, 1, 2 ** 20)
+    out = _common.output_folder("--out", args.out)
     paths = _outputs(out, image=not args.no_image)
     meta = _common.settings_meta(args)
     t0 = time.perf_counter()
@@ -61,8 +62,10 @@ def run(args) -> int:
                                  bin_nm=1.0, polarization="stokes")
     for theta in ANGLES_DEG:
         print(f"\n== 2. the dimpled shield at {theta} deg (forward engine, paper's source and detector)")
-        spectrum.measure_and_write(theta, paths[f"spectrum_{theta}"], paths[f"plot_{theta}"],
-                                   settings, meta=meta, quiet=True)
+        result = spectrum.measure_and_write(theta, paths[f"spectrum_{theta}"], paths[f"plot_{theta}"],
+                                            settings, meta=meta, quiet=True)
+        if result.partial:           # Ctrl-C inside the measurement: it returned what it had; stop here
+            return _cli_interrupt.exit_status()
     _small_sweep(paths)
     if not args.no_image:
         _image(paths, spp)

@@ -70,13 +70,18 @@ def run(args) -> int:
     """Run ``calidea fit`` on the parsed ``args``; returns the exit status."""
     from ..fitting import fit
     from ..fitting.measurement import as_measurements
-    paths = _outputs(args)
-    opts = _options(args)
     for f in args.measured:
+        if Path(f).is_dir():
+            raise ValueError(f"FILE.csv {f!r} is a folder; give a measured spectrum's CSV file")
         if not Path(f).is_file():
             raise ValueError(f"FILE.csv {f!r} does not exist")
+    paths = _outputs(args)
+    opts = _options(args)
     try:
         meas = as_measurements([str(f) for f in args.measured], opts.pop("incidence_deg"), name="FILE.csv")
+    except UnicodeDecodeError:
+        raise ValueError(f"FILE.csv: {', '.join(repr(str(f)) for f in args.measured)} is not a text (UTF-8) CSV "
+                         f"file") from None
     except ValueError as e:
         raise ValueError(f"{e}" + ("" if "incidence" not in str(e) or "--incidence" in str(e)
                                    else " (--incidence)")) from None

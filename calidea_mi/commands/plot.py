@@ -36,6 +36,9 @@ def run(args) -> int:
         selection[key.strip()] = _value(value.strip())
     ds = open_sweep(args.store, "store")
     missing = int((~ds["done"].values).sum())
+    if missing == ds["done"].size:
+        raise ValueError(f"store {args.store!r} has no measured point yet (its sweep was stopped before the first): "
+                         f"rerun the sweep to fill it")
     ds = select_map(ds, selection, "--sel")
     fig = angle_wavelength_map(ds, title=Path(args.store).name)
     with atomic_path(out, "--out") as tmp:

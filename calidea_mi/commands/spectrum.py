@@ -129,7 +129,11 @@ def measure_and_write(angle_deg: float, csv: Path, png: Path | None, settings: S
     if s.engine == "forward":
         kwargs.update(progress=not quiet, on_batch=save_partial)
     with files.output_lock(csv, "--out"), _common.flag_names(FLAGS):
-        result = measure(float(angle_deg), **kwargs)
+        try:
+            result = measure(float(angle_deg), **kwargs)
+        except Exception:
+            partial.unlink(missing_ok=True)     # (a checkpoint of a run that failed: nothing to resume)
+            raise
         result.meta.update(extra)
         _write_csv(result, csv)
         partial.unlink(missing_ok=True)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..validate import reworded
 from . import _common
 
 HELP = "print R(lambda) of a stack (JSON file, default: the paper's 12-layer mirror) and its peaks"
@@ -63,7 +64,7 @@ def load_stack(path):
     try:
         return Stack.load(path)
     except (ValueError, TypeError) as e:
-        raise type(e)(f"--stack {str(path)!r}: {e}") from e
+        raise reworded(e, f"--stack {str(path)!r}: {e}") from e
 
 
 def check_table_size(stack, wavelengths_nm, angles_deg) -> None:

@@ -20,6 +20,7 @@ import re
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from ..validate import reworded
 from .materials import ConstantIndex, as_material, builtin_names, mitsuba_ior
 from .stack import Stack, layer_from_dict
 
@@ -140,7 +141,7 @@ def _source_stack(props, resolve) -> Stack | None:
         try:
             return Stack.from_json(text)
         except (ValueError, TypeError) as e:
-            raise type(e)(f"parameter 'stack_json': {e}") from None
+            raise reworded(e, f"parameter 'stack_json': {e}") from None
     if "stack" in props:
         path = props["stack"]
         if not isinstance(path, str):
@@ -148,7 +149,7 @@ def _source_stack(props, resolve) -> Stack | None:
         try:
             return Stack.load(resolve(path) if resolve else Path(path))
         except (ValueError, TypeError) as e:
-            raise type(e)(f"parameter 'stack' ({path}): {e}") from None
+            raise reworded(e, f"parameter 'stack' ({path}): {e}") from None
     return None
 
 
@@ -182,11 +183,11 @@ def _medium(props, key: str, default):
     try:
         return as_material(value, key)
     except (ValueError, TypeError) as e:
-        raise type(e)(f"parameter '{key}': {e}") from None
+        raise reworded(e, f"parameter '{key}': {e}") from None
 
 
 def _constant(n, k, key: str) -> ConstantIndex:
     try:
         return ConstantIndex(n, k)
     except (ValueError, TypeError) as e:
-        raise type(e)(f"parameter '{key}': {e}") from None
+        raise reworded(e, f"parameter '{key}': {e}") from None

@@ -17,6 +17,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..validate import reworded
 from .materials import Material, as_material, check_wavelengths
 from .solver import POLARIZATIONS, Response, numpy_response
 
@@ -317,9 +318,9 @@ def layer_from_dict(d: Any, where: str, base_dir=None, key: Callable[[str], str]
     try:
         mat = as_material(d[field_name], f"{where} {field_name}", base_dir)
     except (ValueError, TypeError) as e:
-        raise type(e)(f"{where}: parameter {key(field_name)!r}: {e}") from None
+        raise reworded(e, f"{where}: parameter {key(field_name)!r}: {e}") from None
     try:
         thickness = _thickness(d["thickness_nm"])
     except (ValueError, TypeError) as e:
-        raise type(e)(f"{where}: parameter {key('thickness_nm')!r}: {e}") from None
+        raise reworded(e, f"{where}: parameter {key('thickness_nm')!r}: {e}") from None
     return Layer(mat, thickness)

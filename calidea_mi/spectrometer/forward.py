@@ -66,6 +66,10 @@ _TABLE_CACHE: OrderedDict = OrderedDict()
 PLAIN_SAMPLING = {"flat_control": False, "flat_thinning": 1, "stratify": False, "split_nodes": False}
 
 
+#: a spectrometer run whose detector saw fewer paths warns (its batches' spread says little)
+MIN_DETECTED_PATHS = 10
+
+
 class AccuracyWarning(UserWarning):
     """A result whose truncations or losses may exceed its error bars."""
 
@@ -423,6 +427,11 @@ class ForwardEngine:
             on_batch(b, self._assemble([r[:, 0] for r in results], per_batch, t0, ledger, seed, partial=True))
 
         run = self.run_binned(rays, batches, seed, progress, report if on_batch is not None else None)
+        detected = int(np.asarray(run.paths).sum())
+        if detected < MIN_DETECTED_PATHS:
+            warnings.warn(f"forward engine: the detector saw {detected} paths of {run.rays} source rays: the error "
+                          f"bars of so few are unreliable (0 +- 0 where none came); use more rays",
+                          AccuracyWarning, stacklevel=2)
         return self._assemble([r[:, 0] for r in run.totals], run.rays // len(run.totals), t0, run.ledger, seed,
                               run.partial)
 

@@ -65,8 +65,13 @@ class PowerLedger:
         return self.source if self.source > 0 else float(max(source_rays, 1))
 
     def unaccounted(self, source_rays: int) -> float:
-        """1 - (detected + every loss) / source power: zero up to float rounding."""
-        return 1.0 - sum(self.flux.values()) / self.source_power(source_rays)
+        """1 - (detected + every loss) / source power: zero up to float rounding; zero where no
+        ray was traced at all (a beam drawn cell by cell drops the rays no translate covers:
+        a batch of one ray can have none, with nothing to balance)."""
+        total = sum(self.flux.values())
+        if self.source == 0 and total == 0 and self.counts["events"] == 0:
+            return 0.0
+        return 1.0 - total / self.source_power(source_rays)
 
 
 def _take(mi, v, idx):
