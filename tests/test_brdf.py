@@ -582,3 +582,41 @@ def test_error_bars_are_never_below_one_paths_share():
     out = floor_by_paths({"brdf": (mean, err)}, np.array([[24.0, 24.0, 0.0, 0.0]]))["brdf"]
     np.testing.assert_allclose(out[1][0, 0], [0.00254 / 24, 0.2, 0.0, 1e-9], rtol=1e-6)
     assert out[1].dtype == np.float32 and out[0] is mean
+
+
+def test_light_cut_at_max_bounces_is_checked_per_wavelength(jit):
+    """A tester's find: a mirror of R > 0.99998 in its stop band lost 2e-3 of the power at
+    470 nm to max_bounces=16 (the albedo 4-12 errors low) while the ledger's band means
+    booked 1.3e-4, below the error bars: no warning. The goniometer now weighs the cut rays
+    per wavelength: 16 warns, naming the wavelength, and 64 (which moves the albedo up by
+    more than its error bars) does not."""
+    import warnings
+
+    from calidea_mi.optics import Stack
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    mirror = Stack.periodic([(2.4, 55.0), (1.46, 90.0)], 15, 1.0, 1.5)
+    kw = dict(rays=2 ** 14, batches=4, theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=20.0,
+              wavelength_min_nm=460.0, wavelength_max_nm=580.0, stack=mirror)
+    with pytest.warns(AccuracyWarning, match=r"cut at max_bounces=16 carried .* at 4[67]\d"):
+        short = brdf(0.0, 0.0, max_bounces=16, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        long = brdf(0.0, 0.0, max_bounces=64, **kw)
+    assert not [w for w in caught if "cut at max_bounces" in str(w.message)]
+    gain = long.albedo.values[0, 0] - short.albedo.values[0, 0]
+    assert np.max(gain / np.hypot(long.albedo_stderr.values[0, 0], short.albedo_stderr.values[0, 0])) > 3
+
+
+def test_a_monte_carlo_brdf_follows_paths_to_its_own_default_length(jit):
+    """The BRDF's default max_bounces (24: the engine's 16 cut 1.3e-4 of the paper's power near
+    395 nm, 3.7 albedo errors) is what runs and what the file records, by every method."""
+    import json
+
+    from calidea_mi.multiscale.brdf import MAX_BOUNCES
+    ds = brdf(15.0, 0.0, rays=2 ** 10, batches=2, **COARSE)
+    assert MAX_BOUNCES == 24 and json.loads(ds.attrs["engine_options"]) == {"max_bounces": 24}
+    given = brdf(15.0, 0.0, rays=2 ** 10, batches=2, max_bounces=16, **COARSE)
+    assert json.loads(given.attrs["engine_options"]) == {"max_bounces": 16}
+    closed = brdf(15.0, 0.0, method="analytic", transmission=False, theta_step_deg=10.0, phi_step_deg=30.0,
+                  bin_width_nm=100.0)
+    assert closed.attrs["max_bounces"] == 24 and json.loads(closed.attrs["engine_options"])["max_bounces"] == 24

@@ -136,7 +136,8 @@ def check_analytic(setup, options: dict, method: str = "analytic", incidences_de
         raise ValueError(f"theta_step_deg {setup.theta_step_deg:g} and phi_step_deg {setup.phi_step_deg:g} with "
                          f"bin_width_nm {setup.bin_width_nm:g} need ~{need / 2 ** 30:.1f} GiB for the closed form's "
                          f"sums: use coarser steps or wider bins")
-    max_bounces = whole_number("max_bounces", options.get("max_bounces", 16), 1, 64)
+    from .brdf import MAX_BOUNCES
+    max_bounces = whole_number("max_bounces", options.get("max_bounces", MAX_BOUNCES), 1, 64)
     for theta in () if setup.flat else incidences_deg:
         grazing_cells(float(theta), setup.theta_step_deg)
     return max_bounces

@@ -171,6 +171,22 @@ class BrdfSetup:
         return sample, share, int(len(mesh.faces))
 
 
+#: the longest path a BRDF follows unless told, by every method (the engine's own default, 16,
+#: cut 1.3e-4 of the power at 390-400 nm on the paper's dips, 3.7 errors of the albedo at 2^18
+#: rays, 15 deg, and the closed form's 16 missed 3 % of the three-bounce-and-more lobe at normal
+#: incidence, 3 of its errors; 24 cuts 2.1e-5, for no measurable time at 2^20 rays and 0-20 %
+#: more for the closed form at 15 and 60 deg)
+MAX_BOUNCES = 24
+
+
+def with_defaults(setup, options: dict) -> dict:
+    """``options`` with the BRDF's own defaults for the engine and the closed form
+    (``max_bounces``: MAX_BOUNCES) where they are not given."""
+    if "max_bounces" in options:
+        return dict(options)
+    return dict(options, max_bounces=MAX_BOUNCES)
+
+
 def setup_with(setup, options: dict) -> BrdfSetup:
     """``setup`` (a :class:`BrdfSetup`, or None: the default) with the BrdfSetup fields found in
     ``options`` applied; those are removed from ``options`` (the rest go to the engine)."""
@@ -212,6 +228,7 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
         ``few_path_bins``, how many bins :func:`check_paths` warned of.
     """
     setup = setup_with(setup, options)
+    options = with_defaults(setup, options)
     theta = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
     phi = finite_number("azimuth_deg", azimuth_deg)
     batches = whole_number("batches", batches, 2)          # the error bars need two batches

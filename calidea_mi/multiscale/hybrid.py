@@ -24,10 +24,10 @@ The error bar of a bin is the closed form's (an estimate of its quadrature error
 Monte Carlo's standard error added in quadrature. The air part is measured on exact spherical
 caps, the substrate part on the engine's mesh (20 000 triangles, interpolated normals: its
 r* t T paths' albedo 3.687e-4 against 3.688e-4 traced on exact spheres). Both parts stop at
-``max_bounces`` (default 16; a refraction counts as one). The air paths beyond it carry ~1e-7
-of the power, the substrate paths ~1.6e-6 at 45 deg, which the engine may report as more than
-the error bars: ``max_bounces=24`` cuts that 30x for ~30 % more time (measured at 45 deg, 2^20
-rays).
+``max_bounces`` (default :data:`~calidea_mi.multiscale.brdf.MAX_BOUNCES`, 24; a refraction
+counts as one). At 16 the paths cut carried 1.3e-4 of the power at 380-400 nm, more than the
+albedo's error bars (the forward engine checks the cut rays against them); 24 cuts
+2.1e-5.
 """
 from __future__ import annotations
 
@@ -159,7 +159,8 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
                           f"light: the substrate part's error bars are unreliable with rays {rays} (a bin's few "
                           f"hits can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
         engine.entry_density = EntryDensity(density)
-        run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor)
+        run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor,
+                                albedo_floor=(err.sum(axis=0) * psa).sum(axis=(1, 2)))
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
     paths, effective = paths_of_run(run, setup)
     mc = floor_by_paths(mc, effective)

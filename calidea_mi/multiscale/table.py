@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with
+from .brdf import COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with, with_defaults
 
 __all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
            "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
@@ -194,6 +194,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     from .brdf import _check_engine_options, check_memory
     options = dict(options)
     setup = setup_with(setup, options)
+    options = with_defaults(setup, options)
     if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
         raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
                          f"got {setup.phi_step_deg!r}")

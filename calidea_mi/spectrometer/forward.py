@@ -89,6 +89,9 @@ class BinnedRun:
     #: run's ``paths``: all, air or substrate); a bin's batch error from a few is unreliable,
     #: and from none (0 +- 0) it says nothing was seen, not that the bin is dark
     paths: np.ndarray | None = None
+    #: ``truncated[batch, wavelength bin]``: the power per source ray of the rays cut at
+    #: ``max_bounces``, per wavelength (the ledger books band means)
+    truncated: np.ndarray | None = None
     #: ``path_weights[batch, k, direction bin]``: the sum of those paths' source-ray weights
     #: (k = 0) and of their squares (k = 1): importance sampling's weights make a bin's
     #: effective number of paths (sum w)^2 / sum w^2 (:func:`effective_paths`)
@@ -436,14 +439,17 @@ class ForwardEngine:
                               run.partial)
 
     def run_binned(self, rays: int = 2 ** 20, batches: int = 8, seed: int = 0, progress: bool = False,
-                   on_batch=None, error_floor: float = 0.0) -> "BinnedRun":
+                   on_batch=None, error_floor: float = 0.0, albedo_floor=None) -> "BinnedRun":
         """Trace ``rays`` rays in ``batches`` independent batches and keep the detected
         intensity per batch, component and direction bin (see :class:`BinnedRun`): the raw
         material of :meth:`run` (one bin) and of a goniometer (many). The power balance is
         checked. ``on_batch(i, results, per_batch, ledger)`` is called after each batch.
         ``error_floor``: a bin's error bar (power per source ray) the result will carry at
         least, where this run is one part of it (a hybrid BRDF's closed form has its own):
-        truncations are reported above 3 x the larger of it and this run's standard errors."""
+        truncations are reported above 3 x the larger of it and this run's standard errors;
+        ``albedo_floor`` (per wavelength bin) likewise the escaping power's error bar of the
+        whole result where this run is a part (the goniometer's check of the rays cut at
+        max_bounces, :meth:`_check_cut`)."""
         batches = whole_number("batches", batches, 1)
         rays = ray_count("rays", rays, batches)
         seed = whole_number("seed", seed, 0)
@@ -452,16 +458,18 @@ class ForwardEngine:
         t0 = time.perf_counter()
         import drjit as dr
         dr.eval()          # the caller's pending work must not merge into (and re-key) the engine's kernels
-        results, paths, weights, ledger, partial = [], [], [], PowerLedger(), False
+        results, paths, weights, cut, ledger, partial = [], [], [], [], PowerLedger(), False
         bar = _progress_bar(progress, per_batch * batches)
         n_dir, n_bins = self.directions.direction_bins, len(self.detector.bins)
         try:
             for group in self._batch_groups(batches, per_batch):
-                outs, (counts, sums), led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group], bar)
+                outs, (counts, sums, cuts), led = self._batches(per_batch, [seed * 1000003 + b + 1 for b in group],
+                                                                bar)
                 ledger.add(led)
-                for b, totals, count, w in zip(group, outs, counts, sums):
+                for b, totals, count, w, c in zip(group, outs, counts, sums, cuts):
                     paths.append(count)
                     weights.append(w)
+                    cut.append((c / per_batch * self.node_weights).reshape(n_bins, self.per_bin).sum(axis=1))
                     results.append((totals / per_batch * self.node_weights).reshape(
                         4, n_dir, n_bins, self.per_bin).sum(axis=3))
                     if on_batch is not None:
@@ -474,10 +482,14 @@ class ForwardEngine:
             if bar is not None:
                 bar.close()
         n_rays = len(results) * per_batch
+        truncated = np.array(cut[:len(results)])
         self._check_power(ledger, n_rays, np.maximum(merge_batches(np.array(results)[:, 0])[1], error_floor))
+        if n_dir > 1 and truncated.size:
+            self._check_cut(truncated, np.array(results)[:, 0].sum(axis=1), albedo_floor)
         return BinnedRun(np.array(results), ledger, n_rays, partial,
-                         self._meta(len(results), n_rays, seed, t0, ledger, partial), np.array(paths[:len(results)]),
-                         np.array(weights[:len(results)]))
+                         self._meta(len(results), n_rays, seed, t0, ledger, partial),
+                         paths=np.array(paths[:len(results)]), path_weights=np.array(weights[:len(results)]),
+                         truncated=truncated)
 
     def _batch_groups(self, batches: int, per_batch: int, max_bins: int = 64) -> list:
         """Batches traced together: as many as fit in one chunk (a wavefront's ~40 events of
@@ -508,6 +520,7 @@ class ForwardEngine:
         power = np.zeros((G, 2))
         paths = np.zeros((G, n_dir), dtype=np.int64)
         path_w = np.zeros((G, 2, n_dir))
+        cut = np.zeros((G, len(self.nodes)))
         offsets = [int(np.random.default_rng(s).integers(self.flat_thinning)) for s in seeds]
         ledger = PowerLedger()
         for chunk in self._chunks(n, G):
@@ -531,16 +544,34 @@ class ForwardEngine:
                 tree.leaves.bin = tree.leaves.bin * (L * S) + dr.gather(U, U(np.concatenate(labels)), tree.leaves.root)
             part = self.optics.binned_spectra(tree, n_dir * L * S).reshape(4, n_dir, L, S, len(self.nodes))
             seen, w_sums = self._paths_per_bin(tree, n_dir, L, S)
+            cut_part = (self._truncated_spectra(tree, np.concatenate(labels), L, S) if n_dir > 1
+                        else np.zeros((L, len(self.nodes))))          # (an aperture's check is the ledger's)
             for i, (g, count) in enumerate(chunk):
                 totals[g] += part[:, :, i]
                 paths[g] += seen[:, i]
                 path_w[g] += w_sums[:, :, i]
+                cut[g] += cut_part[i]
                 if bar is not None:
                     bar.update(count)
             ledger.add(tree.ledger)
         if fc is None:
-            return [t[:, :, 0] for t in totals], (paths, path_w), ledger
-        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], (paths, path_w), ledger
+            return [t[:, :, 0] for t in totals], (paths, path_w, cut), ledger
+        return [n * fc.combine(t, p, n) for t, p in zip(totals, power)], (paths, path_w, cut), ledger
+
+    def _truncated_spectra(self, tree, labels, L: int, S: int) -> np.ndarray:
+        """(L, nodes): the power per node of a chunk's rays cut at ``max_bounces``, per batch of
+        the chunk (the optics phase on the cut rays as leaves; ``labels`` each source ray's
+        batch * S + stratum)."""
+        import dataclasses
+
+        import drjit as dr
+        cut = tree.truncated
+        if cut is None or not len(cut):
+            return np.zeros((L, len(self.nodes)))
+        U = self.mi.UInt32
+        cut.bin = dr.gather(U, U(np.asarray(labels, dtype=np.uint32)), cut.root)
+        part = self.optics.binned_spectra(dataclasses.replace(tree, leaves=cut), L * S)[0]
+        return part.reshape(L, S, len(self.nodes)).sum(axis=1)
 
     @staticmethod
     def _paths_per_bin(tree, n_dir: int, L: int, S: int) -> tuple:
@@ -591,6 +622,26 @@ class ForwardEngine:
         meta.update({f"{k}_flux": v / ledger.source_power(n_rays) for k, v in ledger.flux.items()})
         meta["unaccounted_flux"] = ledger.unaccounted(n_rays)
         return meta
+
+    def _check_cut(self, truncated, escaping, albedo_floor=None) -> None:
+        """A goniometer (every escaping ray detected): warn where the rays cut at max_bounces
+        carried more power at a wavelength bin than the error bar of the escaping power there
+        (``truncated``, ``escaping``: per batch and bin, per source ray). The ledger's band
+        means hide it where a high-reflectance band meets many bounces (a tester's mirror of
+        R > 0.99998 at normal incidence: 1.3e-4 booked, 2e-3 cut at 470 nm, the albedo 4-12
+        errors low). An aperture's check stays the ledger's: most cut light, bouncing at
+        grazing angles, never reaches it (the paper's setup: 1.4e-4 cut at the peak, the
+        spectrum 1.5e-8 from max_bounces=32's)."""
+        cut = truncated.mean(axis=0)
+        bar = np.maximum(3 * merge_batches(escaping)[1], 1e-6)
+        if albedo_floor is not None:
+            bar = np.maximum(bar, 3 * np.asarray(albedo_floor, dtype=np.float64))
+        worst = int(np.argmax(cut - bar))
+        if cut[worst] > bar[worst]:
+            centre = float(self.detector.bins.centers_nm[worst])
+            warnings.warn(f"forward engine: the rays cut at max_bounces={self.max_bounces} carried {cut[worst]:.2g} of "
+                          f"the power at {centre:g} nm, more than 3 error bars of the escaping power there "
+                          f"({bar[worst]:.2g}): raise max_bounces", AccuracyWarning, stacklevel=3)
 
     def _check_power(self, ledger: PowerLedger, n_rays: int, stderr) -> None:
         """Refuse a run whose power does not balance; warn when the truncations (collapse,

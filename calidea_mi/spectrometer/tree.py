@@ -157,6 +157,10 @@ class RayTree:
     weight: np.ndarray | None = None
     #: each source ray's number in its batch (NumPy, ``SourceRays.index``), None: unknown
     index: np.ndarray | None = None
+    #: the rays cut at ``max_bounces`` (hitting the sample with no bounce left), as leaves
+    #: (bin 0): the optics phase gives the power they carried per wavelength (the ledger's
+    #: band means understate it where a high-reflectance band meets many bounces)
+    truncated: Leaves | None = None
 
 
 def only_paths(mi, tree: RayTree, which: str, depth: int) -> RayTree:
@@ -241,6 +245,7 @@ class TreeTracer:
         self._level = None if weight is None else mi.Float(aligned(self.collapse * weight, np.float32))
         records = {f.name: [] for f in fields(BounceRecords)}
         leaves = {f.name: [] for f in fields(Leaves)}
+        self._cut = {f.name: [] for f in fields(Leaves)}
         ledger = PowerLedger()
         self._n_records = 0
         while dr.width(front.root) and ledger.counts["events"] < self.max_events:
@@ -255,8 +260,10 @@ class TreeTracer:
             ledger.flux["unfinished"] += float(dr.sum(mi.Float64(front.intensity))[0])
         self._level = None
         ledger.source = float(np.sum(weight, dtype=np.float64)) if weight is not None else float(len(rays))
+        cut, self._cut = self._cut, None
         return RayTree(_collect(mi, BounceRecords, records), _collect(mi, Leaves, leaves),
-                       rays.S1, rays.S2, len(rays), ledger, weight, getattr(rays, "index", None))
+                       rays.S1, rays.S2, len(rays), ledger, weight, getattr(rays, "index", None),
+                       _collect(mi, Leaves, cut))
 
     def _front(self, rays) -> RayFront:
         import drjit as dr
@@ -299,6 +306,7 @@ class TreeTracer:
         dr.eval(code, powers, got, leaf_c2, leaf_s2, leaf_bin, wrap, o_wrap, T_wrap, hit_info, branches)
         n_wrap = self._book(np.asarray(code), np.asarray(f.intensity), [np.asarray(p) for p in powers], ledger)
         self._leaves(f, got, (leaf_c2, leaf_s2, leaf_bin), leaves)
+        self._leaves(f, (code & 7) == 5, (leaf_c2, leaf_s2, dr.zeros(mi.UInt32, dr.width(f.root))), self._cut)
         return self._next_front(f, hit_info, branches, (wrap, o_wrap, T_wrap), n_wrap, records)
 
     def _fates(self, f: RayFront, hit, escape, got, down, h: dict, branches: list):
