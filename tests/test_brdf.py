@@ -608,15 +608,15 @@ def test_light_cut_at_max_bounces_is_checked_per_wavelength(jit):
 
 
 def test_a_monte_carlo_brdf_follows_paths_to_its_own_default_length(jit):
-    """The BRDF's default max_bounces (24: the engine's 16 cut 1.3e-4 of the paper's power near
+    """The BRDF's default max_bounces (32: the engine's 16 cut 1.3e-4 of the paper's power near
     395 nm, 3.7 albedo errors) is what runs and what the file records, by every method."""
     import json
 
     from calidea_mi.multiscale.brdf import MAX_BOUNCES
     ds = brdf(15.0, 0.0, rays=2 ** 10, batches=2, **COARSE)
-    assert MAX_BOUNCES == 24 and json.loads(ds.attrs["engine_options"]) == {"max_bounces": 24}
+    assert MAX_BOUNCES == 32 and json.loads(ds.attrs["engine_options"]) == {"max_bounces": 32}
     given = brdf(15.0, 0.0, rays=2 ** 10, batches=2, max_bounces=16, **COARSE)
     assert json.loads(given.attrs["engine_options"]) == {"max_bounces": 16}
     closed = brdf(15.0, 0.0, method="analytic", transmission=False, theta_step_deg=10.0, phi_step_deg=30.0,
                   bin_width_nm=100.0)
-    assert closed.attrs["max_bounces"] == 24 and json.loads(closed.attrs["engine_options"])["max_bounces"] == 24
+    assert closed.attrs["max_bounces"] == 32 and json.loads(closed.attrs["engine_options"])["max_bounces"] == 32

@@ -143,14 +143,14 @@ def test_files_say_which_engine_options_made_them(reference):
     no trace in the file: the engine options are now the ``engine_options`` attribute, of a
     table and of one incidence, by every method."""
     import json
-    assert json.loads(reference.attrs["engine_options"]) == {"max_bounces": 24}     # (the BRDF's default)
+    assert json.loads(reference.attrs["engine_options"]) == {"max_bounces": 32}     # (the BRDF's default)
     one = brdf(15.0, 0.0, **TINY, transmission=False, max_bounces=8)
     assert json.loads(one.attrs["engine_options"]) == {"transmission": False, "max_bounces": 8}
     closed = brdf(15.0, 0.0, method="analytic", theta_step_deg=30.0, phi_step_deg=90.0, bin_width_nm=200.0,
                   transmission=False)
-    assert json.loads(closed.attrs["engine_options"]) == {"transmission": False, "max_bounces": 24}
+    assert json.loads(closed.attrs["engine_options"]) == {"transmission": False, "max_bounces": 32}
     table = brdf_table([15.0], [0.0], **TINY, transmission=False)
-    assert json.loads(table.attrs["engine_options"]) == {"transmission": False, "max_bounces": 24}
+    assert json.loads(table.attrs["engine_options"]) == {"transmission": False, "max_bounces": 32}
 
 
 def test_a_faceted_table_is_warned_and_files_say_their_normals(jit):

@@ -174,9 +174,10 @@ class BrdfSetup:
 #: the longest path a BRDF follows unless told, by every method (the engine's own default, 16,
 #: cut 1.3e-4 of the power at 390-400 nm on the paper's dips, 3.7 errors of the albedo at 2^18
 #: rays, 15 deg, and the closed form's 16 missed 3 % of the three-bounce-and-more lobe at normal
-#: incidence, 3 of its errors; 24 cuts 2.1e-5, for no measurable time at 2^20 rays and 0-20 %
-#: more for the closed form at 15 and 60 deg)
-MAX_BOUNCES = 24
+#: incidence, 3 of its errors; 24 still cut 1.9e-5 at 382.5 nm with the transmitted light off,
+#: at 3 errors; 32 cuts 3e-6, for no measurable time at 2^20 rays, the closed form's table 4.4
+#: min as at 16)
+MAX_BOUNCES = 32
 
 
 def with_defaults(setup, options: dict) -> dict:

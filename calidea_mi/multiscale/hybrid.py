@@ -24,10 +24,10 @@ The error bar of a bin is the closed form's (an estimate of its quadrature error
 Monte Carlo's standard error added in quadrature. The air part is measured on exact spherical
 caps, the substrate part on the engine's mesh (20 000 triangles, interpolated normals: its
 r* t T paths' albedo 3.687e-4 against 3.688e-4 traced on exact spheres). Both parts stop at
-``max_bounces`` (default :data:`~calidea_mi.multiscale.brdf.MAX_BOUNCES`, 24; a refraction
+``max_bounces`` (default :data:`~calidea_mi.multiscale.brdf.MAX_BOUNCES`, 32; a refraction
 counts as one). At 16 the paths cut carried 1.3e-4 of the power at 380-400 nm, more than the
 albedo's error bars (the forward engine checks the cut rays against them); 24 cuts
-2.1e-5.
+2.1e-5, 32 3e-6.
 """
 from __future__ import annotations
 
