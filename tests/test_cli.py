@@ -345,6 +345,10 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--incidence", "10", "20", "--store", "{dir}/t.zarr", "--out", "{dir}/t.zarr/x.nc"],
      ["--out", "is inside --store"]),
     (["demo", "--out", "{dir}/d", "--rays", "0"], ["--rays must be >= 1"]),            # d/ was left behind
+    # said "array is too big; ..." (1e-9) or grew past 13 GB (0.01), after NumPy warnings
+    (["mesh", "--out", "{dir}/m.ply", "--corrugation-um", "1", "--corrugation-length-um", "0.01"],
+     ["--corrugation-length-um 0.01 over a 133-um patch needs", "knots; at most"]),
+    (["mesh", "--out", "{dir}/m.ply", "--period-um", "1e300"], ["--period-um must be <= 1e+06"]),  # said NaN
 ]
 
 

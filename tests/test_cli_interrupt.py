@@ -116,3 +116,23 @@ def test_sigterm_while_working_cleans_up_and_says_terminated(monkeypatch, capsys
         signal.signal(signal.SIGTERM, before)
     assert capsys.readouterr().err.splitlines()[-1] == "calidea stack: terminated"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_during_a_sweep_says_terminated_and_where_its_points_are(monkeypatch, capsys, tmp_path):
+    """A tester's find: ``timeout`` (SIGTERM) on ``calidea sweep`` said "interrupted" and exited
+    130, as after Ctrl-C; now "terminated", 143, and still how many points are in the store."""
+    import calidea_mi.studies
+
+    def killed(*args, **kwargs):
+        signal.raise_signal(signal.SIGTERM)
+        time.sleep(5)  # not reached: the handler raises
+
+    monkeypatch.setattr(calidea_mi.studies, "sweep", killed)      # (the command imports it when it runs)
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        assert main(["sweep", "--incidence", "0", "10", "--rays", "64", "--batches", "2", "--preset", "paper",
+                     "--out", str(tmp_path / "s.zarr"), "--quiet"]) == 143
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    err = capsys.readouterr().err
+    assert "calidea sweep: terminated: 0 of 2 points are in" in err, err

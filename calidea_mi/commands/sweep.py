@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _cli_interrupt
 from . import _common
 
 HELP = "measure spectra over a grid (incidence x parameters) into a resumable Zarr store"
@@ -222,9 +223,9 @@ def run(args) -> int:
             done = int(open_sweep(args.out, "--out")["done"].sum())
         except (OSError, ValueError):      # interrupted before the store was made (or it is another's)
             done = 0
-        print(f"calidea sweep: interrupted: {done} of {n_points} points are in {args.out}; "
+        print(f"calidea sweep: {_cli_interrupt.what()}: {done} of {n_points} points are in {args.out}; "
               f"rerun the same command to measure the rest", file=sys.stderr)
-        return 130
+        return _cli_interrupt.exit_status()         # (130 after Ctrl-C, 143 after SIGTERM)
     except ValueError as e:
         raise _flag_error(e, {"store": "--out", "workers": "--workers", "scheduler": "--scheduler",
                               "seed": "--seed", "bin_width_nm": "--bin-nm"}) from None

@@ -17,6 +17,8 @@ is the degree-7 B-spline ``M7(s / Delta) / M7(0)``; it falls to 1/e at ``s = 1.1
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: 1/e point of the normalised autocorrelation ``M7(s)/M7(0)`` of a cubic B-spline field with
@@ -26,6 +28,10 @@ CORRELATION_PER_KNOT = 1.1846958711967908
 # Autocorrelation of the cubic B-spline at integer lags (= degree-7 B-spline M7(k)): the
 # Gram matrix of the periodic spline basis, lags 0..3 (they sum to 1 with both signs).
 _GRAM = np.array([2416.0, 1191.0, 120.0, 1.0]) / 5040.0
+
+
+#: the most knots a random corrugation may have (a 1000 x 1000 grid: 8 MB of coefficients)
+MAX_KNOTS = 10 ** 6
 
 
 def _bspline_weights(t):
@@ -84,7 +90,14 @@ class PeriodicCorrugation:
         """
         basis = np.array(basis_um, dtype=float).reshape(2, 2)
         spacing = correlation_length_um / CORRELATION_PER_KNOT
-        shape = tuple(max(4, int(round(np.linalg.norm(b) / spacing))) for b in basis)
+        knots = [np.linalg.norm(b) / spacing for b in basis]
+        if not all(np.isfinite(knots)) or np.prod([max(4.0, k) for k in knots]) > MAX_KNOTS:
+            # (before any allocation: a tester's 1e-9-um correlation length asked for more than
+            # the address space; 0.01 um grew past 13 GB)
+            raise ValueError(f"corrugation_length_um {correlation_length_um:g} over a {np.linalg.norm(basis[0]):g}-um "
+                             f"patch needs {np.prod([max(4.0, k) for k in knots]):.3g} knots; at most {MAX_KNOTS:.3g} "
+                             f"(corrugation_length_um >= {correlation_length_um * math.sqrt(np.prod(knots) / MAX_KNOTS):.3g})")
+        shape = tuple(max(4, int(round(k))) for k in knots)
         c = rng.standard_normal(shape)
         c -= c.mean()
         rms = cls._rms_of(c)

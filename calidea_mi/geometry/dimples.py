@@ -67,6 +67,8 @@ def _integer(name: str, value) -> int:
 
 #: most cells of one finite patch (1000 x 1000): more are refused before any per-cell array exists
 MAX_CELLS = 10 ** 6
+#: the largest lattice period [um] (1 m): beyond it the mesher's arithmetic overflows
+MAX_PERIOD_UM = 1e6
 
 
 def parse_cells(cells) -> tuple[int, int]:
@@ -176,6 +178,8 @@ class DimpleLattice:
         a = _real("period_um", self.period_um)
         if a <= 0:
             raise ValueError(f"period_um must be > 0, got {a:g}")
+        if a > MAX_PERIOD_UM:       # (a tester's 1e300 overflowed to NaN inside the mesher)
+            raise ValueError(f"period_um must be <= {MAX_PERIOD_UM:g} (1 m), got {a:g}")
         r = _real("radius_um", self.radius_um)
         if r <= 0:
             raise ValueError(f"radius_um must be > 0, got {r:g}")
