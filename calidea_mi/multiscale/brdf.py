@@ -396,16 +396,22 @@ def check_paths(f, mc_f, paths, psa, theta, phi, rays) -> int:
     if n:
         import warnings
         from ..spectrometer.forward import AccuracyWarning
-        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: {n} (wavelength, direction) bins above "
-                      f"{STRONG_SHARE:.0%} of the peak {FEW_PATHS} {MIN_PATHS} Monte Carlo paths, one of "
-                      f"which moves them by more than {ONE_PATH_SHARE:.0%}: their error bars are unreliable (the "
-                      f"file's 'paths' says which bins); use more rays than {rays}", AccuracyWarning, stacklevel=4)
+        warnings.warn(few_paths_message(f"BRDF at incidence ({theta:g}, {phi:g}) deg: {n}", rays), AccuracyWarning,
+                      stacklevel=4)
     return n
 
 
 #: the words of :func:`check_paths`' warning a table filters out of its points (it warns once,
 #: for all of them: :func:`~calidea_mi.multiscale.table.brdf_table`)
 FEW_PATHS = "rest on fewer than"
+
+
+def few_paths_message(what: str, rays: int) -> str:
+    """The warning of bins on too few paths, of one incidence or a table (``what``: where, and
+    how many bins)."""
+    return (f"{what} (wavelength, direction) bins above {STRONG_SHARE:.0%} of the peak {FEW_PATHS} {MIN_PATHS} "
+            f"Monte Carlo paths, one of which moves them by more than {ONE_PATH_SHARE:.0%}: their error bars "
+            f"are unreliable (the file's 'paths' says which bins); use more rays than {rays}")
 
 
 def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albedo_stderr, options: dict,

@@ -73,14 +73,15 @@ def check_hybrid(setup, options: dict, batches: int, incidences_deg=()) -> int:
     if fixed:
         raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part), "
                         f"got {fixed[0]}={options[fixed[0]]!r}")
+    from ..spectrometer.forward import substrate_kind
     sub = setup.stack.substrate
-    absorbs = np.any(np.imag(sub.nk(setup.spectral_bins().centers_nm)) > 0)
-    if not (setup.flat or absorbs) and not sub.is_constant():
+    kind = substrate_kind(sub, setup.spectral_bins())
+    if not setup.flat and kind == "dispersive":
         raise ValueError(f"method='hybrid' follows the light that comes back out of a lossless substrate of constant "
                          f"index (one refraction direction per path); this stack's substrate {sub.name} is "
                          f"dispersive: give it a constant index (at 550 nm it is {np.real(sub.nk(550.0)):.4f}), or "
                          f"leave that light out with method='analytic' and transmission=False")
-    if setup.flat or absorbs:
+    if setup.flat or kind == "absorbing":
         what = "the flat stack sends none back" if setup.flat else f"this stack's substrate {sub.name} absorbs it"
         raise ValueError(f"method='hybrid' adds the light that comes back out of a lossless substrate; {what}: "
                          f"use method='analytic'")
@@ -150,6 +151,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     parts, err, per_axis = _lobe(setup, float(theta_i_deg), float(phi_i_deg), max_bounces)
     psa = setup.directions.projected_solid_angle()
     closed_floor = float(np.max(err.sum(axis=0) * psa))         # the closed form's largest error bar [power]
+    closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))        # ... and its albedo's, per wavelength
     with use_variant(require_jit_variant()):
         engine, _, triangles = engine_for(theta_i_deg, phi_i_deg, setup, dict(options, paths="substrate"), progress)
         density, seen = substrate_entry_density(engine, seed=seed * 1000003 + 999_983, rays=pilot,
@@ -160,7 +162,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
                           f"hits can all fall in one batch or none); use more rays", AccuracyWarning, stacklevel=3)
         engine.entry_density = EntryDensity(density)
         run = engine.run_binned(rays, batches, seed, progress=progress, error_floor=closed_floor,
-                                albedo_floor=(err.sum(axis=0) * psa).sum(axis=(1, 2)))
+                                albedo_floor=closed_err)
     mc, mc_albedo_stderr = lobes_of_run(run, setup, components)
     paths, effective = paths_of_run(run, setup)
     mc = floor_by_paths(mc, effective)
@@ -173,7 +175,6 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
                       for c, name in enumerate(COMPONENTS)})
     share = nominal_flat_share(setup)
     R_bins = bin_mean_reflectance(setup.stack, setup.spectral_bins(), theta_i_deg)
-    closed_err = (err.sum(axis=0) * psa).sum(axis=(1, 2))
     ds = one_incidence(setup, theta_i_deg, phi_i_deg, lobes, share * R_bins, share,
                        np.hypot(closed_err, mc_albedo_stderr), options, paths=paths)
     ds.attrs.update(max_per_axis=int(per_axis), max_bounces=int(max_bounces), triangles_per_cell=triangles,

@@ -166,12 +166,9 @@ def _warn_few_paths(ds, rays: int) -> None:
         import warnings
 
         from ..spectrometer.forward import AccuracyWarning
-        from .brdf import FEW_PATHS, MIN_PATHS, ONE_PATH_SHARE, STRONG_SHARE
-        warnings.warn(f"BRDF table: at {np.count_nonzero(few)} of {few.size} incidences, {int(few.sum())} "
-                      f"(wavelength, direction) bins above {STRONG_SHARE:.0%} of the peak {FEW_PATHS} {MIN_PATHS} "
-                      f"Monte Carlo paths, one of which moves them by more than {ONE_PATH_SHARE:.0%}: their error "
-                      f"bars are unreliable (the file's 'paths' says which bins); use more rays than {rays}",
-                      AccuracyWarning, stacklevel=3)
+        from .brdf import few_paths_message
+        warnings.warn(few_paths_message(f"BRDF table: at {np.count_nonzero(few)} of {few.size} incidences, "
+                                        f"{int(few.sum())}", rays), AccuracyWarning, stacklevel=3)
 
 
 def lobe_of(task: tuple, phi_step_deg: float) -> tuple:

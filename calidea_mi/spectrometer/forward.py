@@ -289,6 +289,7 @@ class ForwardEngine:
         self.tracer = TreeTracer(mi, sample, self.directions, self._band_mean, eta,
                                  transmission=self.transmission, max_bounces=self.max_bounces,
                                  collapse=self.collapse, max_events=self.max_events)
+        self.tracer.keep_truncated = self.directions.direction_bins > 1     # (:meth:`_check_cut`)
         self.split_nodes = (bool(split_nodes) and self.per_bin == 2
                             and float(np.max(np.diff(detector.bins.edges))) <= SPLIT_MAX_BIN_NM)
         self.optics = PathOptics(mi, self.table, self.exact_tables, self.sides, self.polarization,
@@ -544,8 +545,7 @@ class ForwardEngine:
                 tree.leaves.bin = tree.leaves.bin * (L * S) + dr.gather(U, U(np.concatenate(labels)), tree.leaves.root)
             part = self.optics.binned_spectra(tree, n_dir * L * S).reshape(4, n_dir, L, S, len(self.nodes))
             seen, w_sums = self._paths_per_bin(tree, n_dir, L, S)
-            cut_part = (self._truncated_spectra(tree, np.concatenate(labels), L, S) if n_dir > 1
-                        else np.zeros((L, len(self.nodes))))          # (an aperture's check is the ledger's)
+            cut_part = self._truncated_spectra(tree, np.concatenate(labels), L, S)
             for i, (g, count) in enumerate(chunk):
                 totals[g] += part[:, :, i]
                 paths[g] += seen[:, i]
@@ -666,6 +666,16 @@ class ForwardEngine:
                           f"{what}; lower collapse, raise max_bounces or max_events", AccuracyWarning, stacklevel=3)
 
 
+def substrate_kind(material, bins) -> str:
+    """What a substrate does with the light refracted into it over ``bins`` (SpectralBins):
+    ``"absorbing"`` (k > 0 at a bin centre: lost there), ``"dispersive"`` (lossless, its index
+    varying: the engine follows one refraction direction per path, so not this) or
+    ``"lossless"`` (a constant real index: followed)."""
+    if np.any(np.imag(material.nk(np.asarray(bins.centers_nm, dtype=np.float64))) > 0):
+        return "absorbing"
+    return "lossless" if material.is_constant() else "dispersive"
+
+
 def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool) -> bool:
     """Whether the light refracted into the stacks' substrates is followed (the engine's
     transmitted successors), or refuse what would be silently wrong (one owner, for the
@@ -677,8 +687,8 @@ def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool
     ``transmission=True`` needs a lossless constant-index substrate."""
     nodes = np.asarray(bins.centers_nm, dtype=np.float64)        # (bins: SpectralBins)
     subs = [s.substrate for s in stacks]
-    absorbing = [m for m in subs if np.any(np.imag(m.nk(nodes)) > 0)]
-    dispersive = [m for m in subs if m not in absorbing and not m.is_constant()]
+    absorbing = [m for m in subs if substrate_kind(m, bins) == "absorbing"]
+    dispersive = [m for m in subs if substrate_kind(m, bins) == "dispersive"]
     if transmission is not None and not transmission:
         return False
     if absorbing:

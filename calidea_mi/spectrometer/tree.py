@@ -232,6 +232,10 @@ class TreeTracer:
         self.collapse = max(float(collapse), 1e-30)
         self._level = None           # per source ray of the chunk being traced (weighted rays)
         self.max_events = max_events
+        #: whether the rays cut at max_bounces are kept as ``RayTree.truncated`` (a goniometer's
+        #: check of their power per wavelength; an aperture's is the ledger's)
+        self.keep_truncated = False
+        self._cut = None             # (the cut rays' leaves of the chunk being traced)
         shapes = sample.scene.shapes()
         self._shape_ptrs = [mi.ShapePtr(s) for s in shapes] if len(sample.stacks) > 1 else None
 
@@ -245,7 +249,7 @@ class TreeTracer:
         self._level = None if weight is None else mi.Float(aligned(self.collapse * weight, np.float32))
         records = {f.name: [] for f in fields(BounceRecords)}
         leaves = {f.name: [] for f in fields(Leaves)}
-        self._cut = {f.name: [] for f in fields(Leaves)}
+        self._cut = {f.name: [] for f in fields(Leaves)} if self.keep_truncated else None
         ledger = PowerLedger()
         self._n_records = 0
         while dr.width(front.root) and ledger.counts["events"] < self.max_events:
@@ -261,9 +265,10 @@ class TreeTracer:
         self._level = None
         ledger.source = float(np.sum(weight, dtype=np.float64)) if weight is not None else float(len(rays))
         cut, self._cut = self._cut, None
+        cut = None if cut is None else _collect(mi, Leaves, cut)
         return RayTree(_collect(mi, BounceRecords, records), _collect(mi, Leaves, leaves),
                        rays.S1, rays.S2, len(rays), ledger, weight, getattr(rays, "index", None),
-                       _collect(mi, Leaves, cut))
+                       cut)
 
     def _front(self, rays) -> RayFront:
         import drjit as dr
@@ -306,7 +311,8 @@ class TreeTracer:
         dr.eval(code, powers, got, leaf_c2, leaf_s2, leaf_bin, wrap, o_wrap, T_wrap, hit_info, branches)
         n_wrap = self._book(np.asarray(code), np.asarray(f.intensity), [np.asarray(p) for p in powers], ledger)
         self._leaves(f, got, (leaf_c2, leaf_s2, leaf_bin), leaves)
-        self._leaves(f, (code & 7) == 5, (leaf_c2, leaf_s2, dr.zeros(mi.UInt32, dr.width(f.root))), self._cut)
+        if self._cut is not None:
+            self._leaves(f, (code & 7) == 5, (leaf_c2, leaf_s2, dr.zeros(mi.UInt32, dr.width(f.root))), self._cut)
         return self._next_front(f, hit_info, branches, (wrap, o_wrap, T_wrap), n_wrap, records)
 
     def _fates(self, f: RayFront, hit, escape, got, down, h: dict, branches: list):
