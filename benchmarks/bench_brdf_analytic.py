@@ -22,6 +22,7 @@ it would need for 2 % (error ~ 1 / sqrt(rays)).
 """
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -54,25 +55,30 @@ def worst_errors(ds, share: float = 0.01):
 def error_bar_check(ds, theta_i_deg, phi_i_deg, n_bins=20, seed=0):
     """Are the error bars honest? ``n_bins`` random bins above 1 % of the peak of the table's
     incidence (theta_i, phi_i), not touching the retro-reflection, against the midpoint rule
-    on cells twice finer than the closed form's finest (2 x MAX_PER_AXIS a side): how many are
-    off by more than 3 error bars (of both) and 0.1 %, and the largest distance / f."""
+    on cells twice finer than the closed form's finest (2 x MAX_PER_AXIS a side), averaged over
+    the bin's cell as the file's value is: how many are off by more than 3 error bars (of
+    both) and 0.1 %, and the largest distance / f."""
     from calidea_mi.multiscale import BrdfSetup, analytic
     setup = BrdfSetup()
+    max_bounces = int(json.loads(ds.attrs["engine_options"])["max_bounces"])   # the table's paths
     it = int(np.argmin(np.abs(ds.theta_i_deg.values - theta_i_deg)))
     ip = int(np.argmin(np.abs(ds.phi_i_deg.values - phi_i_deg)))
     f, e = ds.brdf.values[it, ip], ds.brdf_stderr.values[it, ip]
     peak = np.nanmax(f)
-    evaluate = analytic.lobe_evaluator(setup, theta_i_deg, phi_i_deg)
+    evaluate = analytic.lobe_evaluator(setup, theta_i_deg, phi_i_deg, max_bounces)
     te, pe = analytic.bin_edges_rad(setup.directions.theta_edges_deg, setup.directions.phi_edges_deg)
     n_p = setup.directions.n_phi
     retro = set(analytic.retro_touching(te, pe, np.radians([theta_i_deg, phi_i_deg])).tolist())
     strong = [k for k in np.nonzero(np.any(f > 0.01 * peak, axis=0).ravel())[0] if k not in retro]
     pick = np.random.default_rng(seed).choice(strong, min(n_bins, len(strong)), replace=False)
+    cells = setup.directions.phi_cells()
     off, farthest = 0, 0.0
     for k in pick:
-        mid, corner = analytic._bin_rules(te, pe, np.array([k]), 2 * analytic.MAX_PER_AXIS, evaluate)
-        ref, ref_err = mid.sum(axis=0)[0], np.abs(mid - corner).sum(axis=0)[0]
         a, b = divmod(int(k), n_p)
+        start = b // cells[a] * cells[a]              # a bin holds its cell's mean: so does the reference
+        cell = a * n_p + np.arange(start, start + cells[a])
+        mid, corner = analytic._bin_rules(te, pe, cell, 2 * analytic.MAX_PER_AXIS, evaluate)
+        ref, ref_err = mid.sum(axis=0).mean(axis=0), np.abs(mid - corner).sum(axis=0).mean(axis=0)
         sel = f[:, a, b] > 0.01 * peak
         dev = np.abs(f[:, a, b] - ref)[sel]
         off += bool(np.any((dev > 3 * (e[:, a, b][sel] + ref_err[sel])) & (dev > 1e-3 * f[:, a, b][sel])))

@@ -419,6 +419,68 @@ def test_projected_solid_angle_is_the_integral_of_cos_theta(theta_step, phi_step
     assert abs(psa.sum() - math.pi) < 1e-12
 
 
+def _divisors(n):
+    return [k for k in range(1, n + 1) if n % k == 0]
+
+
+@pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (5.0, 10.0), (1.0, 3.0), (2.0, 2.4)])
+def test_phi_cells_are_no_wider_than_the_theta_step_and_the_mirrors_map_them_onto_cells(theta_step, phi_step):
+    """Each row's cell is the most azimuth bins whose arc at the row's middle fits in the theta
+    step (or one bin, wider or not), among those that tile a quadrant; the square lattice's mirrors (phi -> -phi, phi ->
+    90 - phi) and its quarter turn map every cell onto one cell (so C4v-equivalent entries of a
+    table stay equal). A step that does not divide 90 deg gets no cells."""
+    from calidea_mi.multiscale import HemisphereBins
+    bins = HemisphereBins(theta_step, phi_step)
+    cells = bins.phi_cells()
+    per_quadrant = 90.0 / phi_step
+    if abs(per_quadrant - round(per_quadrant)) > 1e-9:
+        assert np.all(cells == 1)
+        return
+    q, n = int(round(per_quadrant)), bins.n_phi
+    arc = lambda k, t: k * math.radians(phi_step) * math.sin(math.radians(t))  # noqa: E731
+    for k, t in zip(cells, bins.theta_deg):
+        assert q % k == 0 and (k == 1 or arc(k, t) <= math.radians(theta_step) * (1 + 1e-9))
+        bigger = [d for d in _divisors(q) if d > k]
+        assert not bigger or arc(bigger[0], t) > math.radians(theta_step)
+        label = np.arange(n) // k
+        for image in (n - 1 - np.arange(n), (q - 1 - np.arange(n)) % n, (np.arange(n) + q) % n):
+            for c in range(n // k):
+                assert len(set(label[image[label == c]])) == 1
+    assert cells[0] > 1 and cells[-1] == 1                  # the polar row pools, the horizon does not
+    if (theta_step, phi_step) == (2.0, 2.0):
+        assert list(cells[:11]) == [45, 15, 9, 5, 5, 5, 3, 3, 3, 3, 1] and np.all(cells[10:] == 1)
+
+
+def test_pooled_bins_hold_their_cells_mean_and_keep_each_rows_power():
+    from calidea_mi.multiscale import HemisphereBins
+    bins = HemisphereBins(10.0, 30.0)
+    x = np.random.default_rng(1).random((3, bins.n_theta, bins.n_phi))
+    mean, total = bins.pooled(x), bins.pooled(x, total=True)
+    np.testing.assert_allclose(mean.sum(axis=-1), x.sum(axis=-1), rtol=1e-12)
+    for i, k in enumerate(bins.phi_cells()):
+        cells = x[:, i].reshape(3, -1, k)
+        np.testing.assert_allclose(mean[:, i].reshape(3, -1, k), np.broadcast_to(cells.mean(-1, keepdims=True),
+                                                                                   cells.shape), rtol=1e-12)
+        np.testing.assert_allclose(total[:, i], k * mean[:, i], rtol=1e-12)
+    assert bins.phi_cells()[0] == 3          # (10 x 30 deg: the polar row's 12 bins make 4 cells)
+
+
+def test_polar_bins_rest_on_their_cells_paths(jit):
+    """At 2 x 2 deg a polar bin spans 0.03 deg of arc. A Monte Carlo bin holds its cell's mean,
+    so in the polar row every bin is lit and its relative error bar is no worse than at 25
+    deg, where each bin is its own cell and f is alike (a polar bin alone would be 6.7x worse,
+    and mostly 0 +- 0); the file's ``paths`` count the cell's paths. (The closed form pools
+    alike: test_brdf_analytic compares the two per bin, cells included.)"""
+    kw = dict(theta_step_deg=2.0, phi_step_deg=2.0, bin_width_nm=100.0, transmission=False)
+    mc = brdf(15.0, 0.0, rays=2 ** 16, batches=8, seed=5, **kw)
+    assert list(mc.phi_o_cell_bins.values[:3]) == [45, 15, 9]
+    f, e = mc.brdf.values[0, 0], mc.brdf_stderr.values[0, 0]
+    rel = lambda row: np.median(e[:, row] / f[:, row])  # noqa: E731
+    assert (f[:, 0] > 0).all() and rel(0) < rel(12), (rel(0), rel(12))     # (25 deg: single bins)
+    polar = mc.paths.values[0, 0, 0].reshape(4, 45)
+    assert np.all(polar == polar[:, :1]) and polar.min() > 0         # one count per cell, all seen
+
+
 def test_a_repeated_incidence_is_refused_not_dropped(tmp_path, capsys):
     """``--incidence 10 10`` (or brdf_table([10, 10])) used to be merged silently into one
     point, and the table then had no PNG: a repeated value is refused, naming it and the flag."""
@@ -492,7 +554,7 @@ def test_effective_paths_count_by_weight():
         # batches (5 + 5); bin 2 one of weight 10 and nine of 0.01 (5 + 4); bin 3 none
         path_weights = np.array([[[5.0, 5.0, 10.05, 0.0], [5.0, 5.0, 100.0005, 0.0]],
                                  [[5.0, 5.0, 0.04, 0.0], [5.0, 5.0, 0.0004, 0.0]]])
-    eff = effective_paths(Run)
+    eff = effective_paths(Run.path_weights.sum(axis=0))
     np.testing.assert_allclose(eff[:2], 10.0)
     assert 1.0 < eff[2] < 1.02 and eff[3] == 0.0
 
@@ -517,12 +579,13 @@ def test_few_paths_warn_where_one_path_matters():
     paths, and one path (the bin's own mean, or with none the run's mean path) moving f by more
     than 1 %."""
     from calidea_mi.multiscale.brdf import check_paths
+    from calidea_mi.multiscale.goniometer import HemisphereBins
     from calidea_mi.spectrometer.forward import AccuracyWarning
-    psa = np.full((1, 5), 0.1)
+    psa = HemisphereBins(90.0, 72.0)            # one row of 5 bins, each its own cell (72 does not divide 90)
     f = np.array([[[1.0, 1.0, 1.0, 1.0, 0.005]]])             # the last bin: below 1 % of the peak
     paths = np.array([[3, 12, 0, 3, 1]])
     mc = np.array([[[1.0, 1.0, 0.0, 0.001, 0.005]]])           # bin 3: its 3 paths make 1e-3 of f
-    # the run's mean path: (sum mc x psa) / paths = 0.2006 / 19 -> f of 0.106 in a 0.1-sr bin
+    # the run's mean path: (sum mc x psa) / paths -> f of 2.006 / 19 = 0.106 in a bin (equal bins)
     with pytest.warns(AccuracyWarning, match="2 .wavelength, direction. bins above 1% of the peak"):
         assert check_paths(f, mc, paths, psa, 15.0, 0.0, 100) == 2      # bins 0 (3 paths) and 2 (none)
     many = paths + 10
@@ -546,6 +609,18 @@ def test_a_file_with_bad_paths_is_refused(dimpled15, tmp_path):
             write_brdf(bad, tmp_path / f"{name}.nc")
 
 
+def test_a_file_with_bad_cells_is_refused(dimpled15, tmp_path):
+    """``phi_o_cell_bins`` round-trips; cells that do not divide a row's azimuth bins, or are
+    below 1, are refused (a reader could not tell which bins share a value)."""
+    back = load_brdf_table(write_brdf(dimpled15, tmp_path / "b.nc"))
+    np.testing.assert_array_equal(back.phi_o_cell_bins.values, dimpled15.phi_o_cell_bins.values)
+    assert dimpled15.phi_o_cell_bins.values[0] == 3
+    for bad_values, name in (([5] + [1] * 8, "five"), ([0] * 9, "zero")):
+        bad = dimpled15.assign_coords(phi_o_cell_bins=("theta_o_deg", np.array(bad_values, dtype=np.int32)))
+        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 dividing the 12"):
+            write_brdf(bad, tmp_path / f"{name}.nc")
+
+
 def test_a_table_warns_once_for_all_its_points_and_an_old_store_is_named(tmp_path, jit):
     """A table's points do not each warn of bins on too few paths: the table warns once, with
     their count; a store begun before tables counted paths is refused as an older version's,
@@ -565,11 +640,12 @@ def test_a_table_warns_once_for_all_its_points_and_an_old_store_is_named(tmp_pat
     assert len(few) == 1 and few[0].startswith("BRDF table: at ") and "of 3 incidences" in few[0]
     group = zarr.open_group(str(tmp_path / "st"), mode="r+")
     old = json.loads(group.attrs["sweep_definition"])
-    del old["paths"]
-    group.attrs["sweep_definition"] = json.dumps(old, sort_keys=True)
-    group.attrs["sweep_id"] = "0" * 32
-    with pytest.raises(ValueError, match="begun by an older calidea_mi, before BRDF tables counted"):
-        brdf_table([0.0, 30.0, 60.0], [0.0], **kw)
+    for key, says in (("phi_cells", "pooled the azimuth bins near the pole"), ("paths", "counted")):
+        del old[key]          # (a store begun before its points were pooled holds single bins)
+        group.attrs["sweep_definition"] = json.dumps(old, sort_keys=True)
+        group.attrs["sweep_id"] = "0" * 32
+        with pytest.raises(ValueError, match=f"begun by an older calidea_mi, before BRDF tables {says}"):
+            brdf_table([0.0, 30.0, 60.0], [0.0], **kw)
 
 
 def test_error_bars_are_never_below_one_paths_share():

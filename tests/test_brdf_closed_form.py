@@ -41,7 +41,7 @@ def runs(jit):
 
 def closed_form(theta, phi, bounces, model):
     """(bin-averaged f (n_wl, n_t, n_p), every sub-direction of a bin has its path, none has
-    (both (n_t, n_p)))."""
+    (both (n_t, n_p))), each bin its cell's."""
     setup = BrdfSetup(**BINS)
     dirs = setup.directions
     nodes, w = gauss_legendre_nodes(setup.spectral_bins(), nodes_per_bin(setup.spectral_bins()))
@@ -52,7 +52,9 @@ def closed_form(theta, phi, bounces, model):
                         surface.period_um, bounces, model, nodes_per_bin(setup.spectral_bins()))
     f = f.reshape(-1, n_t, n_p, k).mean(axis=-1)
     exists = exists.reshape(n_t, n_p, k)
-    return f, exists.all(axis=-1), ~exists.any(axis=-1)
+    # a file's bin holds its cell's mean (HemisphereBins.phi_cells: here the polar row's bins in 3s)
+    full, none = (dirs.pooled(m.astype(float)) == 1.0 for m in (exists.all(axis=-1), ~exists.any(axis=-1)))
+    return dirs.pooled(f), full, none
 
 
 def _z(ds, name, f, full):

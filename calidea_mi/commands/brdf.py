@@ -1,5 +1,5 @@
 """``calidea brdf``: the spectral BRDF of the dimpled surface (issue 14), measured by the forward
-engine with a goniometer on the infinite lattice, written as the BRDF file (/BRDF_FORMAT.md).
+engine with a goniometer on the infinite lattice, written as the BRDF file (docs/brdf.rst).
 
 One incidence (``--incidence 15``, ``--azimuth 0``) writes ``--out`` (``.nc`` or ``.zarr``) and a
 PNG of the outgoing hemisphere in colour beside it; several (``--incidence 0 10 20`` and/or

@@ -512,10 +512,11 @@ _LOBES: dict = {}
 LOBE_CACHE_SIZE = 4
 
 
-def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int = 16):
+def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
     """``evaluate(o, weight, n_sub)``: the lobe of ``setup``'s dips at one incidence, averaged
     over runs of ``n_sub`` directions ``o`` with ``weight`` (:func:`_means`), its spectral
-    powers computed once."""
+    powers computed once; paths of up to ``max_bounces`` reflections (no default: a check
+    against a file must follow its paths as far, and the BRDF's default has changed before)."""
     from ..spectrometer.forward import gauss_legendre_nodes
     surface, bins = setup.surface, setup.spectral_bins()
     nodes, weights = gauss_legendre_nodes(bins, setup.nodes_per_bin())
@@ -527,7 +528,9 @@ def lobe_evaluator(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int
 
 
 def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
-    """(parts, error bars (3, n_wl, n_t, n_p), finest n) of the lobe at one incidence. A dip is
+    """(parts, error bars (3, n_wl, n_t, n_p), finest n) of the lobe at one incidence, each bin
+    its cell's mean (:meth:`~.goniometer.HemisphereBins.pooled`; an error bar the mean of its
+    cell's: the mean's quadrature error is at most that). A dip is
     a body of revolution, so turning the incidence by whole outgoing azimuth steps turns the
     lobe with it: the lobe at phi_i = q step + r is the one at r rolled by q bins, computed once
     per (theta_i, r) and kept (``LOBE_CACHE_SIZE`` per process); at normal incidence one column
@@ -539,7 +542,8 @@ def _lobe(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):
            surface.periodic_cell().area_um2, surface.dip_depth_um, setup.theta_step_deg, step, setup.wavelength_min_nm,
            setup.wavelength_max_nm, setup.bin_width_nm, setup.polarization, float(theta_i_deg), r, max_bounces)
     parts, err, per_axis = _kept(_LOBES, key, lambda: _lobe_at(setup, theta_i_deg, r, max_bounces))
-    return np.roll(parts, q, axis=-1), np.roll(err, q, axis=-1), per_axis
+    dirs = setup.directions
+    return dirs.pooled(np.roll(parts, q, axis=-1)), dirs.pooled(np.roll(err, q, axis=-1)), per_axis
 
 
 def _lobe_at(setup, theta_i_deg: float, phi_i_deg: float, max_bounces: int):

@@ -12,7 +12,7 @@ ground is lit and seen (the dips lie below it, so nothing shadows it), and the s
 mesh's own (the flat triangles' area over the cell's). The Monte Carlo's estimate of the same
 lobe (the goniometer's delta bin) is kept as ``delta_weight_mc``: it checks the bookkeeping.
 
-The result is one incidence of the BRDF file (/BRDF_FORMAT.md): see
+The result is one incidence of the BRDF file (docs/brdf.rst): see
 :mod:`calidea_mi.multiscale.table` for the file and the table over incidence.
 """
 from __future__ import annotations
@@ -48,7 +48,11 @@ ERRORS = {"monte_carlo": "standard error over the independent batches", "analyti
 #: deep lost their light into the delta bin, and the closed form gave their lobe 0 +- 0 at
 #: normal incidence)
 MIN_DIP_DEPTH_UM = 0.5
-#: the dims of a file's ``paths`` (detected paths per outgoing bin: Monte Carlo and hybrid files)
+#: a file's coordinate along ``theta_o_deg``: how many azimuth bins make one cell of each row
+#: (:meth:`~.goniometer.HemisphereBins.phi_cells`; a bin's value is its cell's mean); files
+#: before it: 1 everywhere
+CELLS = "phi_o_cell_bins"
+#: the dims of a file's ``paths`` (detected paths of each outgoing bin's cell: Monte Carlo and hybrid files)
 PATHS_DIMS = ("theta_i_deg", "phi_i_deg", "theta_o_deg", "phi_o_deg")
 #: a Monte Carlo bin's error bar from fewer detected paths than this is unreliable (the batches'
 #: spread of a few hits: it can be far too small, or zero); :func:`check_paths` warns of strong
@@ -222,10 +226,11 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     Returns
     -------
     xarray.Dataset
-        The BRDF file's variables (/BRDF_FORMAT.md) with length-1 ``theta_i_deg`` and
+        The BRDF file's variables (docs/brdf.rst) with length-1 ``theta_i_deg`` and
         ``phi_i_deg``; by Monte Carlo also ``delta_weight_mc`` (+ stderr), its estimate of the
         flat specular share, and the forward engine's ledger in the attributes; by Monte Carlo
-        and hybrid ``paths``, the detected paths per outgoing bin, and the attribute
+        and hybrid ``paths``, the detected paths behind each outgoing bin's value (its cell's:
+        every bin holds its cell's mean, ``phi_o_cell_bins``), and the attribute
         ``few_path_bins``, how many bins :func:`check_paths` warned of.
     """
     setup = setup_with(setup, options)
@@ -311,8 +316,7 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     lobes, albedo_stderr = lobes_of_run(run, setup, components)
     paths, effective = paths_of_run(run, setup)
     lobes = floor_by_paths(lobes, effective)
-    few = check_paths(lobes["brdf"][0], lobes["brdf"][0], effective, setup.directions.projected_solid_angle(),
-                      theta, phi, run.rays)
+    few = check_paths(lobes["brdf"][0], lobes["brdf"][0], effective, setup.directions, theta, phi, run.rays)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
                        {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}, paths)
@@ -336,27 +340,31 @@ def _ledger_attrs(run) -> dict:
 
 def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
     """(``{"brdf": (mean, stderr), "brdf_<component>": ...}`` (n_wl, n_t, n_p), the albedo's
-    standard error (n_wl)) of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`: its
-    batches merged (:func:`~calidea_mi.spectrometer.spectrum.merge_batches`)."""
+    standard error (n_wl)) of a :class:`~calidea_mi.spectrometer.forward.BinnedRun`: each
+    batch's bins pooled into their cells (:meth:`~.goniometer.HemisphereBins.pooled`), then
+    the batches merged (:func:`~calidea_mi.spectrometer.spectrum.merge_batches`)."""
     from ..spectrometer.spectrum import merge_batches
     dirs = setup.directions
     tot = np.asarray(run.totals, dtype=np.float64)                        # (B, 4, n_dir + 1, n_wl)
     B, n_wl = tot.shape[0], tot.shape[-1]
     lobe = tot[:, :, :-1].reshape(B, 4, dirs.n_theta, dirs.n_phi, n_wl).transpose(0, 1, 4, 2, 3)
-    f = lobe / dirs.projected_solid_angle()                               # (B, 4, n_wl, n_t, n_p)
+    f = dirs.pooled(lobe / dirs.projected_solid_angle())                  # (B, 4, n_wl, n_t, n_p)
     names = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
     return ({name: merge_batches(f[:, c]) for c, name in enumerate(names)},
             merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
 
 
 def paths_of_run(run, setup: BrdfSetup) -> tuple:
-    """(the detected paths of each outgoing bin of a run over all its batches, their effective
-    number by weight: :func:`~calidea_mi.spectrometer.forward.effective_paths`), each
-    (n_t, n_p), the delta bin left out."""
+    """(the detected paths behind each outgoing bin's estimate over all the run's batches:
+    those of its cell (:meth:`~.goniometer.HemisphereBins.phi_cells`), their effective number
+    by weight (:func:`~calidea_mi.spectrometer.forward.effective_paths`)), each (n_t, n_p), the
+    delta bin left out."""
     from ..spectrometer.forward import effective_paths
-    shape = (setup.directions.n_theta, setup.directions.n_phi)
-    return (np.asarray(run.paths, dtype=np.int64).sum(axis=0)[:-1].reshape(shape),
-            effective_paths(run)[:-1].reshape(shape))
+    dirs = setup.directions
+    shape = (dirs.n_theta, dirs.n_phi)
+    paths = np.asarray(run.paths, dtype=np.int64).sum(axis=0)[:-1].reshape(shape)
+    weights = np.asarray(run.path_weights, dtype=np.float64).sum(axis=0)[:, :-1].reshape((2,) + shape)
+    return dirs.pooled(paths, total=True), effective_paths(dirs.pooled(weights, total=True))
 
 
 def floor_by_paths(lobes: dict, effective) -> dict:
@@ -372,25 +380,27 @@ def floor_by_paths(lobes: dict, effective) -> dict:
             for name, (mean, err) in lobes.items()}
 
 
-def check_paths(f, mc_f, paths, psa, theta, phi, rays) -> int:
+def check_paths(f, mc_f, paths, dirs, theta, phi, rays) -> int:
     """Warn (AccuracyWarning) of the (wavelength, direction) bins above ``STRONG_SHARE`` of the
     lobe's peak whose Monte Carlo part rests on fewer than ``MIN_PATHS`` paths while one such
     path moves the bin's f by more than ``ONE_PATH_SHARE``: their error bars are unreliable (a
     few hits' spread; in a hybrid, also a substrate part 0 +- 0 where no path was seen: a Monte
     Carlo bin without paths has f = 0 and cannot be judged here). ``f`` the lobe, ``mc_f`` its
-    Monte Carlo part (n_wl, n_t, n_p), ``paths`` (n_t, n_p) the effective numbers of paths (by
-    weight: ten paths of which one outweighs the rest count about one), ``psa`` the bins'
-    projected solid angles. One path's f is the bin's own mean, or where it saw none the run's
-    mean path spread over the bin. A run that saw no path at all is not warned of here (the
-    hybrid's pilot warns of it). Returns how many bins."""
+    Monte Carlo part (n_wl, n_t, n_p), ``paths`` (n_t, n_p) the effective numbers of paths of
+    each bin's cell (by weight: ten paths of which one outweighs the rest count about one),
+    ``dirs`` the :class:`~.goniometer.HemisphereBins`. One path's f is the bin's own mean over
+    its paths, or where its cell saw none the run's mean path spread over the cell. A run that
+    saw no path at all is not warned of here (the hybrid's pilot warns of it). Returns how
+    many bins."""
     f, mc_f, paths = (np.asarray(a, dtype=np.float64) for a in (f, mc_f, paths))
-    psa = np.asarray(psa, dtype=np.float64)
+    cells = dirs.phi_cells()[:, None]
+    cell_psa = dirs.projected_solid_angle() * cells
     peak = np.nanmax(f) if f.size else 0.0
-    total = paths.sum()
+    total = (paths / cells).sum()                                          # each cell once
     if not peak > 0 or total == 0:
         return 0
-    mean_path = (mc_f * psa).sum(axis=(1, 2)) / total                     # (n_wl) power of a mean path
-    one = np.where(paths > 0, mc_f / np.maximum(paths, 1), mean_path[:, None, None] / psa)
+    mean_path = (mc_f * cell_psa / cells).sum(axis=(1, 2)) / total         # (n_wl) power of a mean path
+    one = np.where(paths > 0, mc_f / np.maximum(paths, 1), mean_path[:, None, None] / cell_psa)
     few = (f > STRONG_SHARE * peak) & (paths < MIN_PATHS) & (one > ONE_PATH_SHARE * f)
     n = int(np.count_nonzero(few))
     if n:
@@ -449,12 +459,14 @@ def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albed
 
 def file_coords(setup: BrdfSetup, theta_i_deg, phi_i_deg) -> dict:
     """The BRDF file's coordinates (incidences, wavelength and outgoing bins with their edges),
-    each on its own dimension, float64."""
+    each on its own dimension, float64; and :data:`CELLS` along ``theta_o_deg``."""
     bins, dirs = setup.spectral_bins(), setup.directions
     coords = {"theta_i_deg": theta_i_deg, "phi_i_deg": phi_i_deg, "wavelength_nm": bins.centers_nm,
               "wavelength_edge_nm": bins.edges, "theta_o_deg": dirs.theta_deg, "phi_o_deg": dirs.phi_deg,
               "theta_o_edge_deg": dirs.theta_edges_deg, "phi_o_edge_deg": dirs.phi_edges_deg}
-    return {k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()}
+    coords = {k: (k, np.asarray(v, dtype=np.float64)) for k, v in coords.items()}
+    coords[CELLS] = ("theta_o_deg", dirs.phi_cells().astype(np.int32))
+    return coords
 
 
 def file_attrs(setup: BrdfSetup, options: dict) -> dict:

@@ -3,7 +3,7 @@ bins, every escaping ray detected (Appendix: "the full bidirectional reflectance
 function of the multiscale surface").
 
 The bins are uniform in the polar angle theta_o (edges 0..90 deg) and the azimuth phi_o (edges
-0..360 deg), as the BRDF file fixes them (/BRDF_FORMAT.md, :mod:`calidea_mi.multiscale.brdf`).
+0..360 deg), as the BRDF file fixes them (docs/brdf.rst, :mod:`calidea_mi.multiscale.brdf`).
 One extra bin, the last, receives the flat ground's specular paths (one reflection on the flat
 part of the cell, escaping): they form the exact delta lobe, which the BRDF keeps apart, so the
 Monte Carlo must not smear them into a tabulated bin. They are told by what only they have: a
@@ -100,6 +100,40 @@ class HemisphereBins:
     def projected_solid_angle(self) -> np.ndarray:
         """(n_theta, n_phi) projected solid angle of each bin [sr]; they sum to pi."""
         return projected_solid_angle(self.theta_edges_deg, self.phi_edges_deg)
+
+    def phi_cells(self) -> np.ndarray:
+        """(n_theta,) how many neighbouring azimuth bins make one cell of each theta row: the
+        most whose arc at the row's middle, k phi_step sin(theta), is no wider than the theta
+        step, among the k that tile a quadrant (k phi_step divides 90 deg: the square lattice's
+        mirrors map cells onto cells). At 2 x 2 deg: 45 bins in the polar row, 15, 9, 5, 5, 5,
+        3 x 4, then 1 from 20 deg on.
+
+        A bin's value in a BRDF file is its cell's mean. The grid is uniform in (theta, phi), so
+        near the pole its azimuth bins are far narrower than the stated resolution (2 deg of
+        theta: the polar row's bins span 0.03 deg of arc, 2e-5 sr); pooling them resolves every
+        direction to about the theta step, and puts 45x the Monte Carlo's paths behind a polar
+        bin (the paper's lossless dips at 15 deg, 2^20 rays: worst error bar 5.7 % -> 1.4 %)."""
+        per_quadrant = 90.0 / self.phi_step_deg
+        if abs(per_quadrant - round(per_quadrant)) > 1e-6:
+            return np.ones(self.n_theta, dtype=np.int64)
+        n = int(round(per_quadrant))
+        ks = np.array([k for k in range(1, n + 1) if n % k == 0])
+        arc = np.radians(self.phi_step_deg) * np.sin(np.radians(self.theta_deg))
+        fits = ks[None, :] * arc[:, None] <= np.radians(self.theta_step_deg) * (1.0 + 1e-9)
+        return np.max(np.where(fits, ks[None, :], 1), axis=1).astype(np.int64)
+
+    def pooled(self, values, total: bool = False) -> np.ndarray:
+        """``values`` (..., n_theta, n_phi) with every bin replaced by the mean of its cell
+        (:meth:`phi_cells`), or with ``total`` by the cell's sum. A bin's projected solid angle
+        is its row's, so the cell's mean BRDF is the mean of its bins' and the power of each
+        row is kept."""
+        values = np.asarray(values)
+        out = np.empty(values.shape, dtype=np.result_type(values.dtype, np.float64) if not total else values.dtype)
+        for i, k in enumerate(self.phi_cells()):
+            row = values[..., i, :]
+            cell = row.reshape(row.shape[:-1] + (-1, int(k))).sum(axis=-1)
+            out[..., i, :] = np.repeat(cell if total else cell / k, k, axis=-1)
+        return out
 
     def index(self, theta_deg, phi_deg) -> tuple[np.ndarray, np.ndarray]:
         """(i_theta, i_phi) of directions (NumPy): phi taken modulo 360, theta clipped to [0, 90]."""

@@ -168,7 +168,7 @@ def hybrid_brdf(theta_i_deg, phi_i_deg, rays, batches, seed, setup, components: 
     mc = floor_by_paths(mc, effective)
     f = parts.sum(axis=0) + mc["brdf"][0]
     f_err = np.hypot(err.sum(axis=0), mc["brdf"][1])
-    few = check_paths(f, mc["brdf"][0], effective, psa, theta_i_deg, phi_i_deg, run.rays)
+    few = check_paths(f, mc["brdf"][0], effective, setup.directions, theta_i_deg, phi_i_deg, run.rays)
     lobes = {"brdf": (f, f_err)}
     if components:
         lobes.update({f"brdf_{name}": (parts[c] + mc[f"brdf_{name}"][0], np.hypot(err[c], mc[f"brdf_{name}"][1]))

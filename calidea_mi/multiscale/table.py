@@ -1,4 +1,4 @@
-"""The BRDF table over incidence, its resumable store and its file (/BRDF_FORMAT.md).
+"""The BRDF table over incidence, its resumable store and its file (docs/brdf.rst).
 
 The file
 --------
@@ -8,6 +8,9 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   in the square lattice's fundamental domain [0, 45]: C4v symmetry), ``wavelength_nm`` (bin
   centres; ``wavelength_edge_nm`` the edges), ``theta_o_deg`` / ``phi_o_deg`` (outgoing bin
   centres; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
+  ``phi_o_cell_bins`` (theta_o) int32: how many neighbouring azimuth bins make one cell of each
+  row; a bin holds its cell's mean (cells near the pole, so that no cell is wider than the
+  theta step; files without it: 1);
 * ``brdf`` and ``brdf_stderr`` (theta_i, phi_i, wavelength, theta_o, phi_o) float32 [1/sr]: the
   tabulated lobe averaged over each outgoing bin, without the flat ground's mirror lobe;
   optional ``brdf_one_bounce`` / ``brdf_two_bounce`` / ``brdf_three_plus`` (+ ``_stderr``);
@@ -16,7 +19,7 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   sum(brdf x projected solid angle), the escaping power per unit incident power;
   ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
   Monte Carlo files only); ``paths`` (theta_i, phi_i, theta_o, phi_o) int32: the Monte Carlo's
-  detected paths per outgoing bin (Monte Carlo and hybrid files; a hybrid's are its substrate
+  detected paths behind each outgoing bin's value, those of its cell (Monte Carlo and hybrid files; a hybrid's are its substrate
   paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 (a hybrid's:
   its substrate part) because nothing was seen there, not because it is dark; ``point_seed``
   (theta_i, phi_i): each incidence's seed;
@@ -57,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf import COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with, with_defaults
+from .brdf import CELLS, COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with, with_defaults
 
 __all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
            "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
@@ -216,8 +219,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
                                               if not (f == "method" and setup.method == "monte_carlo")},
         "theta_i_deg": thetas.tolist(), "phi_i_deg": phis.tolist(), "rays": rays, "batches": batches,
         "seed": seed, "components": bool(components), "options": options,
-        # (a store begun before the files had 'paths' lacks it: refused as another table)
-        **({} if setup.method == "analytic" else {"paths": True})}))
+        # (a store begun before the files had 'paths' or pooled cells lacks them: refused as an
+        # older version's, store.ADDED_KEYS)
+        "phi_cells": True, **({} if setup.method == "analytic" else {"paths": True})}))
     tasks = []
     for i, j in itertools.product(range(len(thetas)), range(len(phis))):
         point = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
@@ -429,6 +433,13 @@ def _validate(ds, where: str) -> None:
         e = np.asarray(ds[edge].values, dtype=np.float64)
         if abs(e[0]) > 1e-6 or abs(e[-1] - hi) > 1e-6 or (uniform and np.ptp(np.diff(e)) > 1e-6 * hi):
             fail(f"{edge} must run {'uniformly ' if uniform else ''}from 0 to {hi:g}, got {_shown(e)}")
+    if CELLS in ds.variables:
+        k = ds[CELLS]
+        n_phi = ds.sizes["phi_o_deg"]
+        if (tuple(k.dims) != ("theta_o_deg",) or not np.issubdtype(k.dtype, np.integer) or int(k.min()) < 1
+                or np.any(n_phi % k.values)):
+            fail(f"{CELLS} must be whole numbers >= 1 dividing the {n_phi} azimuth bins, one per theta_o_deg, got "
+                 f"{_shown(k.values)}")
 
 
 def _validate_values(ds, where: str) -> None:

@@ -98,11 +98,12 @@ class BinnedRun:
     path_weights: np.ndarray | None = None
 
 
-def effective_paths(run: "BinnedRun") -> np.ndarray:
-    """Per direction bin, the run's effective number of detected paths over all its batches,
-    (sum w)^2 / sum w^2 with w the paths' source-ray weights: the count itself where every
-    ray weighs the same; ten paths of which one outweighs the rest count about one."""
-    sw = np.asarray(run.path_weights, dtype=np.float64).sum(axis=0)
+def effective_paths(weights) -> np.ndarray:
+    """The effective number of paths (sum w)^2 / sum w^2 of ``weights`` (2, ...): the sums of
+    the paths' source-ray weights (k = 0) and of their squares (k = 1) per bin, e.g. a run's
+    ``path_weights`` summed over its batches: the count itself where every ray weighs the same;
+    ten paths of which one outweighs the rest count about one."""
+    sw = np.asarray(weights, dtype=np.float64)
     return np.where(sw[1] > 0, sw[0] ** 2 / np.where(sw[1] > 0, sw[1], 1.0), 0.0)
 
 
