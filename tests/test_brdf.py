@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from brdf_cells import one_per_cell
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale.table import brdf_table, fold_azimuth, load_brdf_table, write_brdf
@@ -176,7 +177,7 @@ def test_c4v_unfolded_incidences_agree(smooth_runs):
         f, e = f.sum(axis=0), e.sum(axis=0)
         # bins reached by few rays per batch have skewed, unreliable error bars: compare the
         # well-resolved ones (relative error below 20 %)
-        ok = (ref > 5 * ref_err) & (f > 5 * e)
+        ok = (ref > 5 * ref_err) & (f > 5 * e) & one_per_cell(ref_ds.phi_o_cell_bins.values, f.shape[-1])
         z = (f - ref)[ok] / np.hypot(ref_err, e)[ok]
         assert ok.sum() >= 20
         assert np.max(np.abs(z)) < 5, (q, np.max(np.abs(z)))
@@ -423,12 +424,15 @@ def _divisors(n):
     return [k for k in range(1, n + 1) if n % k == 0]
 
 
-@pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (5.0, 10.0), (1.0, 3.0), (2.0, 2.4)])
-def test_phi_cells_are_no_wider_than_the_theta_step_and_the_mirrors_map_them_onto_cells(theta_step, phi_step):
-    """Each row's cell is the most azimuth bins whose arc at the row's middle fits in the theta
-    step (or one bin, wider or not), among those that tile a quadrant; the square lattice's mirrors (phi -> -phi, phi ->
-    90 - phi) and its quarter turn map every cell onto one cell (so C4v-equivalent entries of a
-    table stay equal). A step that does not divide 90 deg gets no cells."""
+@pytest.mark.parametrize("theta_step, phi_step", [(2.0, 2.0), (10.0, 30.0), (5.0, 10.0), (1.0, 3.0), (2.0, 2.4),
+                                                  (2.0, 1.0), (10.0, 1.0), (90.0, 30.0)])
+def test_phi_cells_are_no_wider_than_the_finer_step_and_the_mirrors_map_them_onto_cells(theta_step, phi_step):
+    """Each row's cell is the most azimuth bins whose arc at the row's middle fits in the finer
+    of the theta step and the azimuth step (or one bin, wider or not), among those that tile a
+    quadrant; the square lattice's mirrors (phi -> -phi, phi -> 90 - phi) and its quarter turn
+    map every cell onto one cell (so C4v-equivalent entries of a table stay equal). A step that
+    does not divide 90 deg gets no cells; an azimuth grid finer than the theta grid keeps its
+    bins near the horizon (a reviewer: 2 x 1 deg had pooled 2 bins even there)."""
     from calidea_mi.multiscale import HemisphereBins
     bins = HemisphereBins(theta_step, phi_step)
     cells = bins.phi_cells()
@@ -439,14 +443,16 @@ def test_phi_cells_are_no_wider_than_the_theta_step_and_the_mirrors_map_them_ont
     q, n = int(round(per_quadrant)), bins.n_phi
     arc = lambda k, t: k * math.radians(phi_step) * math.sin(math.radians(t))  # noqa: E731
     for k, t in zip(cells, bins.theta_deg):
-        assert q % k == 0 and (k == 1 or arc(k, t) <= math.radians(theta_step) * (1 + 1e-9))
+        widest = math.radians(min(theta_step, phi_step))
+        assert q % k == 0 and (k == 1 or arc(k, t) <= widest * (1 + 1e-9))
         bigger = [d for d in _divisors(q) if d > k]
-        assert not bigger or arc(bigger[0], t) > math.radians(theta_step)
+        assert not bigger or arc(bigger[0], t) > widest
         label = np.arange(n) // k
         for image in (n - 1 - np.arange(n), (q - 1 - np.arange(n)) % n, (np.arange(n) + q) % n):
             for c in range(n // k):
                 assert len(set(label[image[label == c]])) == 1
-    assert cells[0] > 1 and cells[-1] == 1                  # the polar row pools, the horizon does not
+    assert cells[-1] == 1                                   # the horizon does not pool
+    assert cells[0] > 1 or bins.n_theta == 1                # the polar row does (unless it is the hemisphere)
     if (theta_step, phi_step) == (2.0, 2.0):
         assert list(cells[:11]) == [45, 15, 9, 5, 5, 5, 3, 3, 3, 3, 1] and np.all(cells[10:] == 1)
 
@@ -610,14 +616,15 @@ def test_a_file_with_bad_paths_is_refused(dimpled15, tmp_path):
 
 
 def test_a_file_with_bad_cells_is_refused(dimpled15, tmp_path):
-    """``phi_o_cell_bins`` round-trips; cells that do not divide a row's azimuth bins, or are
-    below 1, are refused (a reader could not tell which bins share a value)."""
+    """``phi_o_cell_bins`` round-trips; cells that do not tile a quadrant, or are below 1, are
+    refused (a reader could not tell which bins share a value, or the C4v fold would mix cells)."""
     back = load_brdf_table(write_brdf(dimpled15, tmp_path / "b.nc"))
     np.testing.assert_array_equal(back.phi_o_cell_bins.values, dimpled15.phi_o_cell_bins.values)
     assert dimpled15.phi_o_cell_bins.values[0] == 3
-    for bad_values, name in (([5] + [1] * 8, "five"), ([0] * 9, "zero")):
+    for bad_values, name in (([5] + [1] * 8, "five"), ([0] * 9, "zero"), ([4] + [1] * 8, "four")):
+        # (4 divides the 12 azimuth bins, but cells of 4 are not mapped onto cells by phi -> 90 - phi)
         bad = dimpled15.assign_coords(phi_o_cell_bins=("theta_o_deg", np.array(bad_values, dtype=np.int32)))
-        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 dividing the 12"):
+        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 that tile a quadrant's 3"):
             write_brdf(bad, tmp_path / f"{name}.nc")
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import dip_closed_form as cf
+from brdf_cells import one_per_cell, summed_error
 from student_t import mean_t_squared_bound
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
@@ -56,10 +57,12 @@ def test_each_bounce_count_agrees_with_the_forward_engine(pair):
     an, mc = pair
     psa = BrdfSetup(**BINS).directions.projected_solid_angle()
     assert an.attrs["method"] == "analytic" and mc.attrs["method"] == "monte_carlo"
+    cells = mc.phi_o_cell_bins.values
+    np.testing.assert_array_equal(an.phi_o_cell_bins.values, cells)
     for part in ("one_bounce", "two_bounce", "three_plus"):
         a, ea = an[f"brdf_{part}"].values[0, 0], an[f"brdf_{part}_stderr"].values[0, 0]
         m, em = mc[f"brdf_{part}"].values[0, 0], mc[f"brdf_{part}_stderr"].values[0, 0]
-        sel = a > 0.05 * a.max()
+        sel = (a > 0.05 * a.max()) & one_per_cell(cells, a.shape[-1])[None]      # each cell once
         z = np.where(sel, (m - a) / np.where(sel, np.hypot(em, ea), 1.0), 0.0)
         counted = sel.sum(axis=0)
         bins = counted > 0
@@ -67,7 +70,7 @@ def test_each_bounce_count_agrees_with_the_forward_engine(pair):
             z_bin = z.sum(axis=0)[bins] / counted[bins]
             assert np.mean(z_bin ** 2) < _bound(bins.sum()), (part, np.mean(z_bin ** 2), bins.sum())
         alb_a, alb_m = (a * psa).sum(axis=(1, 2)), (m * psa).sum(axis=(1, 2))
-        err = np.hypot(np.sqrt(((em * psa) ** 2).sum(axis=(1, 2))), (ea * psa).sum(axis=(1, 2)))
+        err = np.hypot(summed_error(em * psa, cells), (ea * psa).sum(axis=(1, 2)))
         assert np.all(np.abs(alb_a - alb_m) < 3 * err + 1e-6), (part, alb_a, alb_m, err)
 
 
@@ -187,6 +190,21 @@ def test_a_turned_incidence_is_the_turned_lobe():
     direct, direct_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
                                                evaluate, (math.radians(30.0), math.radians(62.5)))
     np.testing.assert_allclose(reused, direct, rtol=1e-6, atol=1e-9 * direct.max())
+
+
+def test_a_turned_incidence_is_pooled_after_its_turn():
+    """On a grid whose rows pool (10 x 2 deg: the first two, in 9s and 3s), the reused lobe is pooled after the
+    roll: it equals the lobe computed at 62.5 deg itself, then pooled (pooling before the roll
+    would shift the cells by 31 bins, off their quadrant-tiling places)."""
+    setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=2.0, bin_width_nm=100.0)
+    dirs = setup.directions
+    assert list(dirs.phi_cells()[:3]) == [9, 3, 1]
+    analytic._LOBES.clear()
+    reused, _, _ = analytic._lobe(setup, 30.0, 62.5, 16)
+    direct, _, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
+                                      _evaluator(setup, 30.0, 62.5), (math.radians(30.0), math.radians(62.5)))
+    np.testing.assert_allclose(reused, dirs.pooled(direct), rtol=1e-6, atol=1e-9 * direct.max())
+    assert np.abs(dirs.pooled(direct) - direct).max() > 1e-3 * direct.max()     # (the pooling shows)
 
 
 def test_normal_incidence_repeats_one_column_of_azimuth_bins():

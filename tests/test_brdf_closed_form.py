@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import dip_closed_form as cf
+from brdf_cells import one_per_cell, summed_error
 from student_t import mean_t_squared_bound
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.spectrometer.forward import gauss_legendre_nodes, nodes_per_bin
@@ -62,7 +63,8 @@ def _z(ds, name, f, full):
     of its peak: averaged over the bin's wavelengths (they share the engine's geometric noise,
     so the wavelengths of one bin are not independent draws)."""
     mc, err = ds[name].values[0, 0], ds[name + "_stderr"].values[0, 0]
-    sel = np.broadcast_to(full, f.shape) & (f > 0.05 * f.max())
+    cells = one_per_cell(ds.phi_o_cell_bins.values, ds.sizes["phi_o_deg"])      # each cell once
+    sel = np.broadcast_to(full & cells, f.shape) & (f > 0.05 * f.max())
     assert np.all(err[sel] > 0)
     counted = sel.sum(axis=0)
     bins = counted > 0
@@ -89,7 +91,7 @@ def test_one_bounce_lobe_is_the_mirror_spheres(runs, theta, phi):
     psa = BrdfSetup(**BINS).directions.projected_solid_angle()
     mc = ds.brdf_one_bounce.values[0, 0]
     err = ds.brdf_one_bounce_stderr.values[0, 0]
-    albedo, albedo_err = (mc * psa).sum(axis=(1, 2)), np.sqrt(((err * psa) ** 2).sum(axis=(1, 2)))
+    albedo, albedo_err = (mc * psa).sum(axis=(1, 2)), summed_error(err * psa, ds.phi_o_cell_bins.values)
     assert np.all(np.abs(albedo - (f * psa).sum(axis=(1, 2))) < 3 * albedo_err)
     assert none.sum() >= 10                                 # the rim hides part of the hemisphere
     assert np.all(mc[:, none] < 0.02 * f.max(axis=(1, 2))[:, None])

@@ -7,6 +7,7 @@ substrate light (near the horizon), and its refusals."""
 import numpy as np
 import pytest
 
+from brdf_cells import one_per_cell
 from student_t import mean_t_squared_bound
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale.brdf import engine_for
@@ -159,7 +160,7 @@ def test_hybrid_agrees_with_the_forward_engine_alone(pair):
     assert hybrid.attrs["method"] == "hybrid" and hybrid.attrs["rays_per_incidence"] == 2 ** 16
     h, eh = hybrid.brdf.values[0, 0], hybrid.brdf_stderr.values[0, 0]
     m, em = mc.brdf.values[0, 0], mc.brdf_stderr.values[0, 0]
-    sel = h > 0.01 * h.max()
+    sel = (h > 0.01 * h.max()) & one_per_cell(hybrid.phi_o_cell_bins.values, h.shape[-1])[None]   # each cell once
     z = np.where(sel, (m - h) / np.where(sel, np.hypot(em, eh), 1.0), 0.0)
     counted = sel.sum(axis=0)
     bins = counted > 0

@@ -431,7 +431,7 @@ def one_incidence(setup: BrdfSetup, theta, phi, lobes: dict, delta, share, albed
     mirror lobe's weight (n_wl), ``albedo = delta + sum(brdf x projected solid angle)`` with
     ``albedo_stderr``; ``options`` the engine options it was measured with; ``extra``
     per-wavelength variables (n_wl) of the method; ``paths`` (n_t, n_p) a Monte Carlo's
-    detected paths per outgoing bin (:func:`paths_of_run`)."""
+    detected paths of each outgoing bin's cell (:func:`paths_of_run`)."""
     import xarray as xr
     dims5 = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     dims3 = dims5[:3]

@@ -103,10 +103,12 @@ class HemisphereBins:
 
     def phi_cells(self) -> np.ndarray:
         """(n_theta,) how many neighbouring azimuth bins make one cell of each theta row: the
-        most whose arc at the row's middle, k phi_step sin(theta), is no wider than the theta
-        step, among the k that tile a quadrant (k phi_step divides 90 deg: the square lattice's
-        mirrors map cells onto cells). At 2 x 2 deg: 45 bins in the polar row, 15, 9, 5, 5, 5,
-        3 x 4, then 1 from 20 deg on.
+        most whose arc at the row's middle, k phi_step sin(theta), is no wider than the finer
+        of the two steps (the theta step, and the azimuth bin's arc at the horizon: a finer
+        azimuth grid than theta grid is kept where its bins are not narrower than asked), among
+        the k that tile a quadrant (k phi_step divides 90 deg: the square lattice's mirrors map
+        cells onto cells). At 2 x 2 deg: 45 bins in the polar row, 15, 9, 5, 5, 5, 3 x 4, then
+        1 from 20 deg on.
 
         A bin's value in a BRDF file is its cell's mean. The grid is uniform in (theta, phi), so
         near the pole its azimuth bins are far narrower than the stated resolution (2 deg of
@@ -119,7 +121,8 @@ class HemisphereBins:
         n = int(round(per_quadrant))
         ks = np.array([k for k in range(1, n + 1) if n % k == 0])
         arc = np.radians(self.phi_step_deg) * np.sin(np.radians(self.theta_deg))
-        fits = ks[None, :] * arc[:, None] <= np.radians(self.theta_step_deg) * (1.0 + 1e-9)
+        widest = np.radians(min(self.theta_step_deg, self.phi_step_deg))
+        fits = ks[None, :] * arc[:, None] <= widest * (1.0 + 1e-9)
         return np.max(np.where(fits, ks[None, :], 1), axis=1).astype(np.int64)
 
     def pooled(self, values, total: bool = False) -> np.ndarray:

@@ -10,9 +10,10 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   centres; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
   ``phi_o_cell_bins`` (theta_o) int32: how many neighbouring azimuth bins make one cell of each
   row; a bin holds its cell's mean (cells near the pole, so that no cell is wider than the
-  theta step; files without it: 1);
+  finer step; files without it: 1);
 * ``brdf`` and ``brdf_stderr`` (theta_i, phi_i, wavelength, theta_o, phi_o) float32 [1/sr]: the
-  tabulated lobe averaged over each outgoing bin, without the flat ground's mirror lobe;
+  tabulated lobe averaged over each outgoing bin's cell (its bins share one value and one error
+  bar: fully correlated), without the flat ground's mirror lobe;
   optional ``brdf_one_bounce`` / ``brdf_two_bounce`` / ``brdf_three_plus`` (+ ``_stderr``);
 * ``delta_weight`` (theta_i, phi_i, wavelength): the exact mirror lobe's reflectance
   ``flat_share x R_stack(theta_i, lambda)``; ``albedo`` (+ ``albedo_stderr``) = delta_weight +
@@ -436,10 +437,11 @@ def _validate(ds, where: str) -> None:
     if CELLS in ds.variables:
         k = ds[CELLS]
         n_phi = ds.sizes["phi_o_deg"]
+        quadrant = n_phi // 4 if n_phi % 4 == 0 else 1       # (a cell of more bins must tile a quadrant)
         if (tuple(k.dims) != ("theta_o_deg",) or not np.issubdtype(k.dtype, np.integer) or int(k.min()) < 1
-                or np.any(n_phi % k.values)):
-            fail(f"{CELLS} must be whole numbers >= 1 dividing the {n_phi} azimuth bins, one per theta_o_deg, got "
-                 f"{_shown(k.values)}")
+                or np.any(quadrant % k.values)):
+            fail(f"{CELLS} must be whole numbers >= 1 that tile a quadrant's {quadrant} azimuth bins (the C4v "
+                 f"mirrors then map cells onto cells), one per theta_o_deg, got {_shown(k.values)}")
 
 
 def _validate_values(ds, where: str) -> None:
