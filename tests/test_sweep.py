@@ -354,6 +354,8 @@ def test_reciprocal_runs_merge_by_their_samples():
     (dict(grid={"layer_thickness_nm": [90.0]}, stack=cm.Stack.paper()), "cannot be combined with a given stack"),
     (dict(grid={"incidence_deg": [10.0]}, workers=2, scheduler="tcp://127.0.0.1:1"), "not both"),
     (dict(grid={"incidence_deg": [10.0]}, workers=0), "workers must be >= 1"),
+    # a tester's 100000 would have spawned as many processes (a JIT each)
+    (dict(grid={"incidence_deg": [10.0]}, workers=4 * (os.cpu_count() or 1) + 1), "workers must be at most"),
     (dict(grid={"incidence_deg": [10.0]}, frobnicate=1), "unknown sweep setting 'frobnicate'"),
     (dict(grid={"flat": [True, False]}), "grid: flat cannot be swept: every point already holds"),  # xarray crashed
     (dict(points=[{"flat": True}]), "points.*flat cannot be swept"),
@@ -391,6 +393,9 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
      "--preset paper fixes the mesh (352 triangles per cell); drop --triangles"),
     (["--incidence", "10", "--set", "preset=paper", "--set", "triangles_per_cell=5000"],
      "--set preset paper fixes the mesh (352 triangles per cell); drop --set triangles_per_cell"),
+    (["--incidence", "10", "--workers", "100000"], "--workers must be at most"),
+    (["--incidence", "10,95"], "--incidence must be < 90, got 95"),
+    (["--incidence", "10,x"], "--incidence must be a number, got 'x'"),
     (["--incidence-range", "0", "90", "30"], "--incidence-range: angles must be in [0, 90), got 0 to 90"),
     (["--incidence-range", "-10", "20", "10"], "--incidence-range: angles must be in [0, 90), got -10 to 20"),
 ])
@@ -400,6 +405,19 @@ def test_cli_sweep_errors_name_the_flag(argv, flag, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("calidea sweep: error: ") and flag in err and "\n" not in err, err
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_cli_lists_take_commas_or_spaces(tmp_path, capsys):
+    """``--incidence 10,20`` is ``--incidence 10 20`` for every command (brdf took only commas,
+    sweep only spaces: a newcomer's 'invalid float value: 10,20')."""
+    from calidea_mi.cli import main
+    for name, angles in (("commas", ["10,20"]), ("spaces", ["10", "20"])):
+        assert main(["sweep", "--incidence", *angles, "--rays", "64", "--batches", "2", "--quiet",
+                     "--out", str(tmp_path / f"{name}.zarr")]) == 0
+    a, b = (xr.open_zarr(tmp_path / f"{n}.zarr") for n in ("commas", "spaces"))
+    np.testing.assert_array_equal(a.incidence_deg.values, [10.0, 20.0])
+    np.testing.assert_array_equal(a.incidence_deg.values, b.incidence_deg.values)
+    xr.testing.assert_identical(a.reflectance.load(), b.reflectance.load())
 
 
 @pytest.mark.parametrize("out, message", [

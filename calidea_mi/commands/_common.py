@@ -118,7 +118,7 @@ def add_incidence(p, default: list, range_default: list | None = None, what: str
     shown = " ".join(f"{a:g}" for a in default) if range_default is None else \
         "--incidence-range " + " ".join(f"{a:g}" for a in range_default)
     g.add_argument("--incidence", nargs="+", metavar="DEG",
-                   help=f"incidence angle(s) [deg]{what} (default {shown})")
+                   help=f"incidence angle(s) [deg], space- or comma-separated{what} (default {shown})")
     g.add_argument("--incidence-range", nargs=3, metavar=("START", "STOP", "STEP"),
                    help="incidence angles START..STOP (included when on the grid) by STEP [deg]")
     p.set_defaults(_incidence_default=default, _incidence_range_default=range_default)
@@ -132,11 +132,19 @@ def incidence_flag(args) -> str:
     return "--incidence"
 
 
+def split_commas(values):
+    """``["0,15", "30"]`` -> ``["0", "15", "30"]``: a list flag takes its values space- or
+    comma-separated (None stays None)."""
+    if values is None:
+        return None
+    return [part.strip() for v in values for part in str(v).split(",") if part.strip()] or list(values)
+
+
 def incidence_angles(args) -> np.ndarray:
-    """The angles [deg] of ``--incidence`` or ``--incidence-range``, each in [0, 90), none
-    given twice."""
+    """The angles [deg] of ``--incidence`` (space- or comma-separated) or ``--incidence-range``,
+    each in [0, 90), none given twice."""
     if args.incidence is not None:
-        flag, angles = "--incidence", [number("--incidence", a) for a in args.incidence]
+        flag, angles = "--incidence", [number("--incidence", a) for a in split_commas(args.incidence)]
     elif args.incidence_range is not None:
         flag, angles = "--incidence-range", grid("--incidence-range", args.incidence_range)
     elif args._incidence_range_default is not None:

@@ -112,19 +112,13 @@ def _outputs(args, table: bool):
     return out, png
 
 
-def _split_commas(values):
-    """``["0,15", "30"]`` -> ``["0", "15", "30"]`` (None stays None)."""
-    if values is None:
-        return None
-    return [part.strip() for v in values for part in str(v).split(",") if part.strip()] or list(values)
-
-
 def run(args) -> int:
     """Run ``calidea brdf`` on the parsed ``args``; returns the exit status."""
     from .. import files
     from ..multiscale import brdf
     from ..multiscale.table import brdf_table
-    args.incidence, args.azimuth = _split_commas(args.incidence), _split_commas(args.azimuth)
+    from ..studies.executors import check_workers
+    args.azimuth = _common.split_commas(args.azimuth)
     thetas = _common.incidence_angles(args)
     phis = _azimuths(args.azimuth)
     table = len(thetas) > 1 or len(phis) > 1
@@ -132,7 +126,8 @@ def run(args) -> int:
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
-    workers = None if args.workers is None else _common.count("--workers", args.workers, 1, 1024)
+    workers = None if args.workers is None else check_workers(_common.count("--workers", args.workers, 1),
+                                                              "--workers")
     for flag, given in (("--store", args.store), ("--workers", args.workers), ("--scheduler", args.scheduler)):
         if given is not None and not table:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")

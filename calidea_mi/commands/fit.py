@@ -19,7 +19,8 @@ def add_arguments(p) -> None:
     p.add_argument("--free", default="period_nm", metavar="A,B",
                    help="free parameters, e.g. period_nm,n_low,scale,background (default period_nm)")
     p.add_argument("--incidence", nargs="+", metavar="DEG",
-                   help="incidence of each file [deg] (default: the file's '# incidence_deg=' line)")
+                   help="incidence of each file [deg], space- or comma-separated (default: the file's "
+                        "'# incidence_deg=' line)")
     p.add_argument("--stack", metavar="FILE.json", help="start stack (default: the paper's 12-layer mirror)")
     p.add_argument("--periods", metavar="N[,M..]", help="numbers of periods to scan, e.g. 5,6,7")
     p.add_argument("--starts", default="1", metavar="N", help="multi-start: number of starts (default 1)")
@@ -46,7 +47,8 @@ def _options(args) -> dict:
     from .stack import load_stack
     incidence = None
     if args.incidence:
-        incidence = [_common.number("--incidence", a, 0, 90, strict_max=True) for a in args.incidence]
+        incidence = [_common.number("--incidence", a, 0, 90, strict_max=True)
+                     for a in _common.split_commas(args.incidence)]
         if len(incidence) != len(args.measured):
             raise ValueError(f"--incidence: {len(incidence)} angles for {len(args.measured)} files")
     periods = None

@@ -17,7 +17,8 @@ HELP = "measure spectra over a grid (incidence x parameters) into a resumable Za
 def add_arguments(p) -> None:
     """The flags of ``calidea sweep`` (``calidea sweep -h`` lists them)."""
     angles = p.add_mutually_exclusive_group(required=True)
-    angles.add_argument("--incidence", type=float, nargs="+", metavar="DEG", help="incidence angles [deg]")
+    angles.add_argument("--incidence", nargs="+", metavar="DEG",
+                        help="incidence angles [deg], space- or comma-separated")
     angles.add_argument("--incidence-range", type=float, nargs=3, metavar=("START", "STOP", "STEP"),
                         help="incidence angles START..STOP (inclusive) every STEP [deg]")
     p.add_argument("--param", action="append", default=[], metavar="NAME=START:STOP:STEP|NAME=V1,V2",
@@ -93,9 +94,9 @@ def parse_param(flag: str, text: str) -> tuple[str, list]:
 
 
 def _grid(args) -> dict:
-    from ..validate import finite_number
     if args.incidence is not None:
-        angles = [finite_number("--incidence", a, 0.0, 90.0, strict_max=True) for a in args.incidence]
+        angles = [_common.number("--incidence", a, 0.0, 90.0, strict_max=True)
+                  for a in _common.split_commas(args.incidence)]
         if len(set(angles)) != len(angles):
             raise ValueError(f"--incidence {' '.join(f'{a:g}' for a in angles)}: an angle is given twice")
     else:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import signal
 from typing import Iterator
 
@@ -121,10 +122,29 @@ def in_process(settings, jobs, run=run_point) -> Iterator[tuple]:
             yield run(settings, task)
 
 
+#: the most local worker processes per core: each is a process with its own JIT (~0.3 GB), and
+#: the work is CPU-bound (a tester's --workers 100000 would have spawned as many)
+MAX_WORKERS_PER_CORE = 4
+
+
+def check_workers(workers, name: str = "workers") -> int:
+    """``workers`` as a whole number from 1 to MAX_WORKERS_PER_CORE x this machine's cores."""
+    from ..validate import whole_number
+    workers = whole_number(name, workers, 1)
+    cores = os.cpu_count() or 1
+    if workers > MAX_WORKERS_PER_CORE * cores:
+        raise ValueError(f"{name} must be at most {MAX_WORKERS_PER_CORE * cores} (local worker processes on this "
+                         f"machine's {cores} cores, each with its own JIT), got {workers}; for more machines use a "
+                         f"Dask scheduler")
+    return workers
+
+
 def process_pool(settings, jobs, workers: int, jit_threads: int = 1, run=run_point) -> Iterator[tuple]:
-    """Jobs on ``workers`` spawned processes, each job's results as it finishes."""
+    """Jobs on ``workers`` spawned processes (no more than there are jobs), each job's results
+    as it finishes."""
+    jobs = list(jobs)
     ctx = multiprocessing.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_pool_init, initargs=(jit_threads,))
+    pool = ctx.Pool(max(1, min(workers, len(jobs))), initializer=_pool_init, initargs=(jit_threads,))
     ok = False
     try:
         for results, caught in pool.imap_unordered(_PoolJob(settings, run), jobs):

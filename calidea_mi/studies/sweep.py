@@ -184,11 +184,12 @@ def sweep(grid: dict | None = None, *, points=None, seed: int = 0, store=None, w
 
 
 def _check_where(workers, scheduler):
-    """``workers`` as a whole number >= 1 (or None); refuses both given."""
-    from ..validate import whole_number
+    """``workers`` as a whole number in [1, MAX_WORKERS_PER_CORE x cores] (or None); refuses
+    both given."""
+    from .executors import check_workers
     if workers is not None and scheduler is not None:
         raise ValueError("give workers (a local pool) or scheduler (Dask), not both")
-    return None if workers is None else whole_number("workers", workers, 1)
+    return None if workers is None else check_workers(workers)
 
 
 def run_points(definition: dict, template, run, *, store=None, workers=None, scheduler=None,
