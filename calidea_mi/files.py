@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import io as _io
 import math
 import os
@@ -194,9 +195,17 @@ def atomic_path(path: Any, name: str = "path") -> Iterator[Path]:
         os.chmod(tmp, _new_mode(dest))
         os.replace(tmp, dest)
         _fsync(dest.parent)
+    except OSError as e:
+        if e.errno in _NO_ROOM:          # the OS's words alone did not say which output
+            raise OutputError(f"{name} {str(dest)!r} could not be written: {e.strerror}") from None
+        raise
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+#: write errors that mean no room for an output (a full disk, a quota, ``ulimit -f``)
+_NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 @contextlib.contextmanager

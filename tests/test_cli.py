@@ -97,16 +97,18 @@ def test_spectrum_writes_csv_plot_and_settings(tmp_path, capsys):
 
 
 def test_a_failed_write_leaves_the_old_csv(tmp_path, capsys, monkeypatch):
+    """The disk fills once the new CSV's data are in its temporary file (its flush fails): the
+    old CSV is left whole, no temporary file stays, and the one line names --out and the file."""
     out = tmp_path / "s.csv"
     out.write_text("old result\n")
 
-    def half_then_fail(self, path):
-        Path(path).write_text("wavelength_nm,refl")
+    def full(path):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(MeasuredSpectrum, "to_csv", half_then_fail)
+    monkeypatch.setattr(files, "_fsync", full)
     assert main(["spectrum", *FAST, "--no-plot", "--out", str(out)]) == 2
-    assert "No space left on device" in one_error_line(capsys, "spectrum")
+    line = one_error_line(capsys, "spectrum")        # (the checkpoint of the first batches is written first)
+    assert f"--out {str(tmp_path / 's.partial.csv')!r} could not be written: No space left on device" in line, line
     assert out.read_text() == "old result\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv"]
 
@@ -552,3 +554,22 @@ def test_demo_stops_when_a_measurement_is_interrupted(tmp_path, capsys, monkeypa
     monkeypatch.setattr(spectrum, "measure_and_write", lambda *a, **k: calls.append(a) or Partial())
     assert main(["demo", "--out", str(tmp_path / "d"), "--rays", "64", "--no-image"]) == 130
     assert len(calls) == 1 and not (tmp_path / "d" / "sweep.zarr").exists()
+
+
+def test_no_room_for_an_output_names_its_flag(tmp_path):
+    """A file size limit (as a full disk) midway through ``spectrum``: one line naming --out and
+    the file, exit 2, no traceback and nothing left behind (the OS's "File too large" alone
+    named neither, and the checkpoint's nested write showed a temporary file's name)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+    out = tmp_path / "s.csv"
+    proc = subprocess.run([sys.executable, "-m", "calidea_mi.cli", "spectrum", "--rays", "4096", "--quiet",
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          preexec_fn=limit)
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, err
+    assert err.startswith("calidea spectrum: error: --out ") and "could not be written: File too large" in err, err
+    assert "\n" not in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -110,7 +110,8 @@ def test_atomic_folder_never_merges_into_a_folder_made_meanwhile(tmp_path):
 
 def test_file_size_limit_midway_leaves_the_old_file_and_no_temp(tmp_path):
     """``ulimit -f`` in a child: the write fails with EFBIG after 64 KiB (Python ignores
-    SIGXFSZ), the old file is intact and the temporary file is removed."""
+    SIGXFSZ), the old file is intact and the temporary file is removed; the error names the
+    output (the OS's words alone, "File too large", did not say which)."""
     out = tmp_path / "spectrum.csv"
     write_table_csv(out, {"wavelength_nm": [500.0], "reflectance": [0.25]}, {"run": "old"})
     before = out.read_bytes()
@@ -122,14 +123,14 @@ def test_file_size_limit_midway_leaves_the_old_file_and_no_temp(tmp_path):
         n = 100000
         try:
             write_table_csv({str(out)!r}, {{"wavelength_nm": np.linspace(380, 780, n),
-                                             "reflectance": np.random.rand(n)}}, {{"run": "new"}})
-        except OSError as e:
-            print("refused", e.errno)
+                                             "reflectance": np.random.rand(n)}}, {{"run": "new"}}, name="--out")
+        except ValueError as e:
+            print("refused", e)
             sys.exit(3)
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr
-    assert "refused 27" in proc.stdout  # EFBIG
+    assert f"refused --out {str(out)!r} could not be written: File too large" in proc.stdout, proc.stdout  # EFBIG
     assert out.read_bytes() == before
     assert read_table_csv(out)[1]["run"] == "old"
     assert _leftovers(tmp_path) == []

@@ -103,9 +103,7 @@ def partial_path(csv: Path) -> Path:
 
 
 def _write_csv(result, path: Path) -> None:
-    from .. import files
-    with files.atomic_path(path, "--out") as tmp:
-        result.to_csv(tmp)
+    result.to_csv(path, name="--out")          # (atomically: write_table_csv)
 
 
 def measure_and_write(angle_deg: float, csv: Path, png: Path | None, settings: Settings,
