@@ -374,16 +374,46 @@ class _Progress:
         self.logger.log_progress(100.0 * fraction, self.label, line, eta_s, None)
 
 
-def _pass_plan(spp: int, pixels: int) -> list[int]:
-    """spp per pass: equal passes of at most PASS_PATHS paths (a divisor of spp if one fits)."""
+def _pass_plan(spp: int, pixels: int, takes=None) -> list[int]:
+    """spp per pass: equal passes of at most PASS_PATHS paths (a divisor of spp if one fits).
+    ``takes(n)``: the count the scene's sampler takes for n (None: any); a sampler that rounds
+    (ldsampler: powers of 4) gets only passes it takes as they are, or one pass."""
     cap = max(1, PASS_PATHS // max(pixels, 1))
     if spp <= cap:
         return [spp]
+    if takes is not None:
+        fits = [d for d in range(1, cap + 1) if spp % d == 0 and takes(d) == d]
+        return [fits[-1]] * (spp // fits[-1]) if fits else [spp]
     per = max(d for d in range(1, cap + 1) if spp % d == 0)
     if per < cap // 2:  # no good divisor: equal passes and a shorter last one
         per = cap
     n, rest = divmod(spp, per)
     return [per] * n + ([rest] if rest else [])
+
+
+def _sampler_rounding(mi, root: ET.Element):
+    """``takes(n)``: the samples per pixel the scene's sampler takes when asked for n (Mitsuba's
+    ldsampler, stratified, multijitter and orthogonal round to their patterns, and said so in
+    coloured log lines, twice, while the render reported the count asked for), asked of the
+    sampler itself with Mitsuba's log quiet; None for the independent sampler (any count)."""
+    sampler = root.find(".//sensor/sampler")
+    kind = "independent" if sampler is None else sampler.get("type", "independent")
+    if kind == "independent":
+        return None
+    cache: dict = {}
+
+    def takes(n: int) -> int:
+        if n not in cache:
+            logger = mi.logger()
+            level = logger.log_level()
+            logger.set_log_level(mi.LogLevel.Error)
+            try:
+                cache[n] = int(mi.load_dict({"type": kind, "sample_count": int(n)}).sample_count())
+            finally:
+                logger.set_log_level(level)
+        return cache[n]
+    takes.kind = kind
+    return takes
 
 
 def _pass_seed(seed: int, i: int) -> int:
@@ -486,6 +516,14 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     image (H, W, C) float64 and (load_s, render_s, spp, width, height, pass plan)."""
     from . import register_plugins
     register_plugins(mi.variant())
+    takes = _sampler_rounding(mi, root)
+    if spp is not None and takes is not None and takes(int(spp)) != int(spp):
+        import warnings
+        warnings.warn(f"the scene's sampler ({takes.kind}) takes {takes(int(spp))} samples per pixel, not the "
+                      f"{int(spp)} asked for (its pattern's count): rendering {takes(int(spp))}", stacklevel=4)
+        spp = takes(int(spp))
+        if "spp" in loaded_params:
+            loaded_params = dict(loaded_params, spp=str(spp))
     text = ET.tostring(root, encoding="unicode")
     t_load = time.perf_counter()
     with _search_path(mi, path.parent):
@@ -500,7 +538,7 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     W, H = int(size[0]), int(size[1])
     given = [f"{k}={loaded_params[k]}" for k in ("width", "height") if k in loaded_params]
     check_film_size(W, H, n_bands, f"scene {path.name}" + (f" with params {', '.join(given)}" if given else ""))
-    plan = _pass_plan(total_spp, W * H)
+    plan = _pass_plan(total_spp, W * H, takes)
     from .variants import MIN_POLARIZED_SPP
     if mi.is_polarized and min(n * W * H for n in plan) < MIN_POLARIZED_SPP:
         raise ValueError(f"scene {path.name}: a polarized render of {W} x {H} pixels at spp={min(plan)} is one "

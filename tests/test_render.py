@@ -169,6 +169,27 @@ def test_passes_merge_and_progress_shows(monkeypatch, capfd):
     assert abs(float(one.rgb[..., 1].mean()) - float(four.rgb[..., 1].mean())) < 0.05
 
 
+def test_a_rounding_sampler_says_so_once_and_the_render_reports_what_it_took(monkeypatch, capfd):
+    """flat_multilayer.xml's ldsampler takes square powers of two: asked for 10 spp it takes 16.
+    Mitsuba said so in two coloured log lines while the render reported 10; now one warning,
+    the metadata's spp is the 16 rendered, and every pass is a count the sampler takes (4 passes
+    of 4 when a pass holds at most 5)."""
+    import calidea_mi.render as cr
+    with pytest.warns(UserWarning, match=r"sampler \(ldsampler\) takes 16 samples per pixel, not the 10 asked"):
+        r = render_scene("flat_multilayer", spp=10, progress=False)
+    assert r.metadata["spp"] == 16 and r.metadata["passes"] == 1
+    assert "LowDiscrepancySampler" not in capfd.readouterr().err
+    monkeypatch.setattr(cr, "PASS_PATHS", 5)
+    with pytest.warns(UserWarning, match="takes 16"):
+        split = render_scene("flat_multilayer", spp=10, progress=False)
+    assert split.metadata["spp"] == 16 and split.metadata["passes"] == 4
+    assert "LowDiscrepancySampler" not in capfd.readouterr().err
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert render_scene("flat_multilayer", spp=64, progress=False).metadata["spp"] == 64
+
+
 def test_polarized_variant_renders():
     r = render_scene("microscope", spp=8, polarized=True, params=dict(width=32, height=32,
                                                                       half_width_um=100),
