@@ -703,3 +703,33 @@ def test_a_monte_carlo_brdf_follows_paths_to_its_own_default_length(jit):
     closed = brdf(15.0, 0.0, method="analytic", transmission=False, theta_step_deg=10.0, phi_step_deg=30.0,
                   bin_width_nm=100.0)
     assert closed.attrs["max_bounces"] == 32 and json.loads(closed.attrs["engine_options"])["max_bounces"] == 32
+
+
+def test_cli_info_describes_a_brdf_file(dimpled15, tmp_path, capsys):
+    """``calidea info`` on a BRDF file: its grids and cells, what it was measured from, its
+    albedo range, and its error bars against the 2 % target (computed here from the file's own
+    variables); the shipped table, made before cells, says so; a damaged file is one line."""
+    from pathlib import Path
+
+    from calidea_mi.cli import main
+    path = write_brdf(dimpled15, tmp_path / "b.nc")
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{path}: BRDF file (calidea_mi.brdf/1), method monte_carlo, 1 incidence"), out
+    assert "outgoing: 9 x 12 bins (10 x 30 deg); each bin its cell's mean: 3 azimuth bins a cell in the polar row" in out
+    a = dimpled15.albedo.values
+    assert f"albedo {a.min():.4g} .. {a.max():.4g}" in out
+    f, e = dimpled15.brdf.values[0, 0], dimpled15.brdf_stderr.values[0, 0]
+    strong = f > 0.01 * f.max()
+    rel = e[strong] / f[strong]
+    assert f"worst {rel.max():.2%}" in out and f"{int((rel > 0.02).sum())} above 2 %" in out
+    few = int((strong & (dimpled15.paths.values[0, 0][None] < 10)).sum())
+    assert f"Monte Carlo paths: {few} of those bin values have fewer than 10" in out
+    shipped = Path(__file__).resolve().parents[1] / "scenes" / "shield_brdf.nc"
+    assert main(["info", str(shipped)]) == 0
+    assert "single bins (made before cells)" in capsys.readouterr().out
+    bad = tmp_path / "bad.nc"
+    bad.write_text("not a table")
+    assert main(["info", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"calidea info: error: BRDF file '{bad}': is not a readable BRDF file") and "\n" not in err

@@ -1,4 +1,7 @@
-"""``calidea info``: what an EXR file holds: size, channels, header attributes, statistics."""
+"""``calidea info``: what a file holds. An EXR image: size, channels, header attributes,
+statistics. A BRDF file (``.nc``, ``.zarr``): its grids, what it was measured from and how, its
+albedo and how good its error bars are (the issue's 2 % target where f is above 1 % of an
+incidence's peak), and where they rest on few Monte Carlo paths."""
 from __future__ import annotations
 
 import contextlib
@@ -9,12 +12,13 @@ import tempfile
 
 import numpy as np
 
-HELP = "describe EXR images: channels (name, type, size), header attributes, min/max/mean"
+HELP = ("describe EXR images (channels, header attributes, min/max/mean) and BRDF files (grids, source, "
+        "albedo, error bars)")
 
 
 def add_arguments(p) -> None:
     """The flags of ``calidea info`` (``calidea info -h`` lists them)."""
-    p.add_argument("paths", nargs="+", metavar="IMAGE.exr", help="EXR file(s) to describe")
+    p.add_argument("paths", nargs="+", metavar="FILE", help="EXR image(s) or BRDF file(s) (.nc, .zarr) to describe")
     p.add_argument("--part", type=int, default=0, help="part of a multi-part file (default 0)")
     p.add_argument("--no-stats", action="store_true",
                    help="skip the per-channel min/max/mean columns")
@@ -133,10 +137,99 @@ def read_description(path, part: int = 0, stats: bool = True) -> str:
     raise error
 
 
+def _grid_text(values, unit: str) -> str:
+    """``0 .. 87.5 deg (36, step 2.5)``, or the one value."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 1:
+        return f"{v[0]:g} {unit}"
+    steps = np.diff(v)
+    step = f", step {steps[0]:g}" if np.allclose(steps, steps[0]) else ", uneven"
+    return f"{v[0]:g} .. {v[-1]:g} {unit} ({len(v)}{step})"
+
+
+def _error_text(ds) -> list[str]:
+    """The error bars against the issue's target: the worst and 99th-percentile error bar / f
+    over the (wavelength, direction) bins above 1 % of their incidence's peak, how many are
+    above 2 %, and (Monte Carlo and hybrid files) how many rest on fewer than 10 paths."""
+    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE
+    dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+    f = ds["brdf"].transpose(*dims).values.astype(np.float64)
+    e = ds["brdf_stderr"].transpose(*dims).values.astype(np.float64)
+    strong = f > STRONG_SHARE * np.max(f, axis=(2, 3, 4), keepdims=True)
+    if not strong.any():
+        return ["  error bars: the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"]
+    rel = e[strong] / f[strong]
+    lines = [f"  error bar / f where f > {STRONG_SHARE:.0%} of its incidence's peak ({int(strong.sum())} bin values): "
+             f"worst {rel.max():.2%}, 99th percentile {np.quantile(rel, 0.99):.2%}, "
+             f"{int(np.count_nonzero(rel > 0.02))} above 2 %"]
+    if "paths" in ds.variables:
+        paths = ds["paths"].transpose(*dims[:2], *dims[3:]).values[:, :, None]
+        few = int(np.count_nonzero(strong & (paths < MIN_PATHS)))
+        which = "substrate paths (the hybrid's Monte Carlo part)" if ds.attrs.get("method") == "hybrid" else "paths"
+        lines.append(f"  Monte Carlo {which}: {few} of those bin values have fewer than {MIN_PATHS} behind them"
+                     + (" (where they decide, their error bars are unreliable)" if few else ""))
+    return lines
+
+
+def describe_brdf(path) -> str:
+    """The text ``calidea info`` prints for a BRDF file (read and checked by
+    :func:`~calidea_mi.multiscale.table.load_brdf_table`)."""
+    import json
+
+    from ..multiscale.table import load_brdf_table
+    ds = load_brdf_table(path)
+    a = ds.attrs
+    n_i = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
+    lines = [f"{path}: BRDF file ({a.get('format')}), method {a.get('method', 'monte_carlo')}, {n_i} incidence"
+             f"{'s' if n_i != 1 else ''}, symmetry {a.get('symmetry', 'C4v')}"]
+    lines.append(f"  theta_i {_grid_text(ds.theta_i_deg.values, 'deg')}; phi_i {_grid_text(ds.phi_i_deg.values, 'deg')}")
+    wl = ds["wavelength_edge_nm"].values
+    nodes = a.get("wavelength_nodes_per_bin")
+    lines.append(f"  wavelength: {ds.sizes['wavelength_nm']} bins, {wl[0]:g} .. {wl[-1]:g} nm"
+                 + (f" ({nodes} nodes per bin)" if nodes is not None else ""))
+    te, pe = ds["theta_o_edge_deg"].values, ds["phi_o_edge_deg"].values
+    cells = ds["phi_o_cell_bins"].values if "phi_o_cell_bins" in ds.variables else None
+    rows = 0 if cells is None else int(np.count_nonzero(cells > 1))
+    pooled = "" if cells is None else (
+        "; each bin its cell's mean: " + ", ".join(str(int(k)) for k in cells[cells > 1]) + " azimuth bins a cell in "
+        + ("the polar row" if rows == 1 else f"the first {rows} rows") if rows else "; no cells")
+    lines.append(f"  outgoing: {len(te) - 1} x {len(pe) - 1} bins ({np.diff(te)[0]:g} x {np.diff(pe)[0]:g} deg)"
+                 + (pooled or "; single bins (made before cells)"))
+    sample = a.get("sample", "?")
+    if sample == "flat":
+        lines.append("  sample: the flat stack")
+    else:
+        lines.append(f"  sample: {sample}, dips r = {float(a.get('radius_um', 0)):g} um, period "
+                     f"{float(a.get('period_um', 0)):g} um, depth {float(a.get('depth_um', 0)):g} um; flat share "
+                     f"{float(ds['flat_share']):.4f}; {a.get('triangles_per_cell', '?')} triangles"
+                     + (f", normals {a['normals']}" if a.get("normals") else ""))
+    with contextlib.suppress(ValueError, KeyError, TypeError):
+        stack = json.loads(a["stack_json"])
+        lines.append(f"  stack: {len(stack.get('layers', []))} layers, incident {stack.get('incident')}, substrate "
+                     f"{stack.get('substrate')}")
+    how = ("the closed form, no rays" if a.get("method") == "analytic" else
+           f"{a.get('rays_per_incidence', '?')} rays per incidence, seed {a.get('seed', '?')}")
+    lines.append(f"  measured: {how}, engine options {a.get('engine_options', '{}')}, "
+                 f"{a.get('polarization_model', '?')} model; calidea_mi {a.get('calidea_mi_version', '?')}, "
+                 f"{a.get('created_utc', '?')}")
+    albedo, delta = ds["albedo"].values, ds["delta_weight"].values
+    lines.append(f"  albedo {np.min(albedo):.4g} .. {np.max(albedo):.4g} (of it the flat ground's delta lobe "
+                 f"{np.min(delta):.4g} .. {np.max(delta):.4g})")
+    lines += _error_text(ds)
+    if a.get("error"):
+        lines.append(f"  error bars are: {a['error']}")
+    return "\n".join(lines)
+
+
+def _is_brdf(path) -> bool:
+    from pathlib import Path
+    return Path(str(path)).suffix.lower() in (".nc", ".zarr")
+
+
 def run(args) -> int:
     """Run ``calidea info`` on the parsed ``args``; returns the exit status."""
     for i, path in enumerate(args.paths):
         if i:
             print()
-        print(read_description(path, args.part, stats=not args.no_stats))
+        print(describe_brdf(path) if _is_brdf(path) else read_description(path, args.part, stats=not args.no_stats))
     return 0
