@@ -517,6 +517,8 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     from . import register_plugins
     register_plugins(mi.variant())
     takes = _sampler_rounding(mi, root)
+    if spp is None and str(loaded_params.get("spp", "")).isdigit():          # (-D spp=N)
+        spp = int(loaded_params["spp"])
     if spp is not None and takes is not None and takes(int(spp)) != int(spp):
         import warnings
         warnings.warn(f"the scene's sampler ({takes.kind}) takes {takes(int(spp))} samples per pixel, not the "

@@ -469,6 +469,9 @@ def test_pooled_bins_hold_their_cells_mean_and_keep_each_rows_power():
                                                                                    cells.shape), rtol=1e-12)
         np.testing.assert_allclose(total[:, i], k * mean[:, i], rtol=1e-12)
     assert bins.phi_cells()[0] == 3          # (10 x 30 deg: the polar row's 12 bins make 4 cells)
+    inplace = x.copy()
+    assert bins.pooled(inplace, out=inplace) is inplace
+    np.testing.assert_array_equal(inplace, mean)
 
 
 def test_polar_bins_rest_on_their_cells_paths(jit):
@@ -716,7 +719,8 @@ def test_cli_info_describes_a_brdf_file(dimpled15, tmp_path, capsys):
     assert main(["info", str(path)]) == 0
     out = capsys.readouterr().out
     assert out.startswith(f"{path}: BRDF file (calidea_mi.brdf/1), method monte_carlo, 1 incidence"), out
-    assert "outgoing: 9 x 12 bins (10 x 30 deg); each bin its cell's mean: 3 azimuth bins a cell in the polar row" in out
+    assert ("outgoing: 9 x 12 bins (10 x 30 deg); each bin its cell's mean: 3 azimuth bins a cell in the polar "
+            "row") in out
     a = dimpled15.albedo.values
     assert f"albedo {a.min():.4g} .. {a.max():.4g}" in out
     f, e = dimpled15.brdf.values[0, 0], dimpled15.brdf_stderr.values[0, 0]

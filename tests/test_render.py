@@ -184,6 +184,9 @@ def test_a_rounding_sampler_says_so_once_and_the_render_reports_what_it_took(mon
         split = render_scene("flat_multilayer", spp=10, progress=False)
     assert split.metadata["spp"] == 16 and split.metadata["passes"] == 4
     assert "LowDiscrepancySampler" not in capfd.readouterr().err
+    with pytest.warns(UserWarning, match="takes 64 samples per pixel, not the 17"):     # -D spp=17 alike
+        assert render_scene("flat_multilayer", params={"spp": "17"}, progress=False).metadata["spp"] == 64
+    assert "LowDiscrepancySampler" not in capfd.readouterr().err
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("error")

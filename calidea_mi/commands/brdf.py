@@ -174,10 +174,10 @@ def _write(ds, out, png) -> None:
 def _report(ds, out, png, measured_now=None, partial: bool = False) -> None:
     """Summary lines: the grid (for a table: how many points were measured now, the rest came
     from the store), albedo and delta share, the worst error bar, files."""
-    f, e = ds.brdf.values, ds.brdf_stderr.values
-    peak = float(np.nanmax(f)) if f.size else 0.0
-    strong = f > 0.01 * peak
-    rel = float(np.nanmax(e[strong] / f[strong])) if strong.any() else float("nan")
+    from ..multiscale.brdf import STRONG_SHARE, relative_errors
+    rel = relative_errors(ds)
+    worst = (f"max rel. {{}} where f > {STRONG_SHARE:.0%} of its incidence's peak: {rel.max():.1%}" if rel.size
+             else "no tabulated lobe (the delta lobe only)")
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
     kind = {"analytic": "quadrature error", "hybrid": "error"}.get(ds.attrs.get("method"), "stderr")
@@ -185,7 +185,7 @@ def _report(ds, out, png, measured_now=None, partial: bool = False) -> None:
     print(f"wrote {out}{status}: {ds.sizes['theta_i_deg']} x {ds.sizes['phi_i_deg']} incidences{now}, "
           f"{ds.sizes['wavelength_nm']} wavelengths, {ds.sizes['theta_o_deg']} x {ds.sizes['phi_o_deg']} "
           f"outgoing bins; albedo {float(ds.albedo.mean()):.4f} (delta {float(ds.delta_weight.mean()):.4f}, "
-          f"flat share {float(ds.flat_share):.4f}); max rel. {kind} where f > 1% of peak: {rel:.1%}",
+          f"flat share {float(ds.flat_share):.4f}); " + worst.format(kind),
           file=sys.stderr)
     if png is not None:
         print(f"wrote {png}", file=sys.stderr)

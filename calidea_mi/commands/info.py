@@ -151,14 +151,11 @@ def _error_text(ds) -> list[str]:
     """The error bars against the issue's target: the worst and 99th-percentile error bar / f
     over the (wavelength, direction) bins above 1 % of their incidence's peak, how many are
     above 2 %, and (Monte Carlo and hybrid files) how many rest on fewer than 10 paths."""
-    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE
+    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE, relative_errors, strong_bins
     dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
-    f = ds["brdf"].transpose(*dims).values.astype(np.float64)
-    e = ds["brdf_stderr"].transpose(*dims).values.astype(np.float64)
-    strong = f > STRONG_SHARE * np.max(f, axis=(2, 3, 4), keepdims=True)
-    if not strong.any():
-        return ["  error bars: the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"]
-    rel = e[strong] / f[strong]
+    strong, rel = strong_bins(ds), relative_errors(ds)
+    if not rel.size:
+        return ["  the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"]
     lines = [f"  error bar / f where f > {STRONG_SHARE:.0%} of its incidence's peak ({int(strong.sum())} bin values): "
              f"worst {rel.max():.2%}, 99th percentile {np.quantile(rel, 0.99):.2%}, "
              f"{int(np.count_nonzero(rel > 0.02))} above 2 %"]
@@ -176,13 +173,15 @@ def describe_brdf(path) -> str:
     :func:`~calidea_mi.multiscale.table.load_brdf_table`)."""
     import json
 
+    from ..multiscale.brdf import relative_errors
     from ..multiscale.table import load_brdf_table
     ds = load_brdf_table(path)
     a = ds.attrs
     n_i = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     lines = [f"{path}: BRDF file ({a.get('format')}), method {a.get('method', 'monte_carlo')}, {n_i} incidence"
              f"{'s' if n_i != 1 else ''}, symmetry {a.get('symmetry', 'C4v')}"]
-    lines.append(f"  theta_i {_grid_text(ds.theta_i_deg.values, 'deg')}; phi_i {_grid_text(ds.phi_i_deg.values, 'deg')}")
+    lines.append(f"  theta_i {_grid_text(ds.theta_i_deg.values, 'deg')}; "
+                 f"phi_i {_grid_text(ds.phi_i_deg.values, 'deg')}")
     wl = ds["wavelength_edge_nm"].values
     nodes = a.get("wavelength_nodes_per_bin")
     lines.append(f"  wavelength: {ds.sizes['wavelength_nm']} bins, {wl[0]:g} .. {wl[-1]:g} nm"
@@ -201,8 +200,10 @@ def describe_brdf(path) -> str:
     else:
         lines.append(f"  sample: {sample}, dips r = {float(a.get('radius_um', 0)):g} um, period "
                      f"{float(a.get('period_um', 0)):g} um, depth {float(a.get('depth_um', 0)):g} um; flat share "
-                     f"{float(ds['flat_share']):.4f}; {a.get('triangles_per_cell', '?')} triangles"
-                     + (f", normals {a['normals']}" if a.get("normals") else ""))
+                     f"{float(ds['flat_share']):.4f}; "
+                     + ("exact spheres" if a.get("method") == "analytic" else
+                        f"{a.get('triangles_per_cell', '?')} triangles" + (f", normals {a['normals']}"
+                                                                             if a.get("normals") else "")))
     with contextlib.suppress(ValueError, KeyError, TypeError):
         stack = json.loads(a["stack_json"])
         lines.append(f"  stack: {len(stack.get('layers', []))} layers, incident {stack.get('incident')}, substrate "
@@ -216,14 +217,16 @@ def describe_brdf(path) -> str:
     lines.append(f"  albedo {np.min(albedo):.4g} .. {np.max(albedo):.4g} (of it the flat ground's delta lobe "
                  f"{np.min(delta):.4g} .. {np.max(delta):.4g})")
     lines += _error_text(ds)
-    if a.get("error"):
+    if a.get("error") and relative_errors(ds).size:
         lines.append(f"  error bars are: {a['error']}")
     return "\n".join(lines)
 
 
 def _is_brdf(path) -> bool:
+    """A NetCDF file or a Zarr folder (whatever its name) is read as a BRDF file."""
     from pathlib import Path
-    return Path(str(path)).suffix.lower() in (".nc", ".zarr")
+    p = Path(str(path))
+    return p.suffix.lower() in (".nc", ".zarr") or p.is_dir()
 
 
 def run(args) -> int:

@@ -91,8 +91,8 @@ def run(args) -> int:
                                 center_jitter_um=args.jitter_um,
                                 radius_jitter_um=args.radius_jitter_um, seed=args.seed)
         mesh = build_mesh(surface, triangles_per_cell=triangles, smooth_normals=args.smooth_normals)
-    with files.output_lock(out, "--out"), files.atomic_path(out, "--out") as tmp:
-        export_mesh(mesh, tmp)
+    with files.output_lock(out, "--out"):
+        export_mesh(mesh, out, name="--out")          # (atomically)
     _report(surface, mesh, out, args.smooth_normals)
     return 0
 

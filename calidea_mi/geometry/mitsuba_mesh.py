@@ -97,8 +97,9 @@ def to_mitsuba(mesh: trimesh.Trimesh, bsdf=None, name: str = "dimples",
     return m
 
 
-def export_mesh(mesh: trimesh.Trimesh, path, smooth_normals: bool | None = None) -> Path:
-    """Write ``mesh`` to ``path`` as binary PLY or OBJ (by extension) for Mitsuba XML scenes.
+def export_mesh(mesh: trimesh.Trimesh, path, smooth_normals: bool | None = None, name: str = "path") -> Path:
+    """Write ``mesh`` to ``path`` as binary PLY or OBJ (by extension) for Mitsuba XML scenes,
+    atomically (``name``: the flag or parameter an error names).
 
     Vertex normals are written only with ``smooth_normals`` (default: as the mesh was built);
     see :func:`shape_dict` for loading the file with the right shading. Positions are
@@ -113,13 +114,13 @@ def export_mesh(mesh: trimesh.Trimesh, path, smooth_normals: bool | None = None)
     f = np.asarray(mesh.faces, dtype=np.int32)
     n = np.asarray(mesh.vertex_normals, dtype=np.float32) if smooth else None
     if ext == ".ply":
-        _write_ply(path, v, f, n)
+        _write_ply(path, v, f, n, name)
     else:
-        _write_obj(path, v, f, n)
+        _write_obj(path, v, f, n, name)
     return path
 
 
-def _write_ply(path: Path, v, f, n):
+def _write_ply(path: Path, v, f, n, name: str):
     props = ["x", "y", "z"] + (["nx", "ny", "nz"] if n is not None else [])
     header = ["ply", "format binary_little_endian 1.0", "comment calidea_mi dimple mesh (um)",
               f"element vertex {len(v)}", *[f"property float {p}" for p in props],
@@ -128,14 +129,14 @@ def _write_ply(path: Path, v, f, n):
     face = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     face["n"] = 3
     face["i"] = f
-    with atomic_write(path, "wb") as fh:
+    with atomic_write(path, "wb", name=name) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(np.ascontiguousarray(vert, dtype="<f4").tobytes())
         fh.write(face.tobytes())
 
 
-def _write_obj(path: Path, v, f, n):
-    with atomic_write(path, "w") as fh:
+def _write_obj(path: Path, v, f, n, name: str):
+    with atomic_write(path, "w", name=name) as fh:
         fh.write("# calidea_mi dimple mesh (um)\n")
         np.savetxt(fh, v, fmt="v %.9g %.9g %.9g")
         if n is not None:

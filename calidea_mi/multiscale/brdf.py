@@ -348,7 +348,8 @@ def lobes_of_run(run, setup: BrdfSetup, components: bool) -> tuple:
     tot = np.asarray(run.totals, dtype=np.float64)                        # (B, 4, n_dir + 1, n_wl)
     B, n_wl = tot.shape[0], tot.shape[-1]
     lobe = tot[:, :, :-1].reshape(B, 4, dirs.n_theta, dirs.n_phi, n_wl).transpose(0, 1, 4, 2, 3)
-    f = dirs.pooled(lobe / dirs.projected_solid_angle())                  # (B, 4, n_wl, n_t, n_p)
+    f = lobe / dirs.projected_solid_angle()                               # (B, 4, n_wl, n_t, n_p)
+    dirs.pooled(f, out=f)
     names = ["brdf"] + [f"brdf_{c}" for c in COMPONENTS] * bool(components)
     return ({name: merge_batches(f[:, c]) for c, name in enumerate(names)},
             merge_batches(lobe[:, 0].sum(axis=(2, 3)))[1])
@@ -409,6 +410,24 @@ def check_paths(f, mc_f, paths, dirs, theta, phi, rays) -> int:
         warnings.warn(few_paths_message(f"BRDF at incidence ({theta:g}, {phi:g}) deg: {n}", rays), AccuracyWarning,
                       stacklevel=4)
     return n
+
+
+def relative_errors(ds) -> np.ndarray:
+    """The error bar / f of a BRDF file's (wavelength, direction) bins above ``STRONG_SHARE`` of
+    their own incidence's peak, the bins the issue's accuracy target is set on (1-D; empty for
+    a lobe that is 0 everywhere, a flat sample's)."""
+    dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
+    f = ds["brdf"].transpose(*dims).values.astype(np.float64)
+    e = ds["brdf_stderr"].transpose(*dims).values.astype(np.float64)
+    strong = strong_bins(ds)
+    return e[strong] / f[strong]
+
+
+def strong_bins(ds) -> np.ndarray:
+    """(theta_i, phi_i, wavelength, theta_o, phi_o) bool: f above ``STRONG_SHARE`` of its
+    incidence's peak."""
+    f = ds["brdf"].transpose("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg").values
+    return f > STRONG_SHARE * np.max(f, axis=(2, 3, 4), keepdims=True)
 
 
 #: the words of :func:`check_paths`' warning a table filters out of its points (it warns once,

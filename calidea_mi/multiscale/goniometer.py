@@ -125,13 +125,15 @@ class HemisphereBins:
         fits = ks[None, :] * arc[:, None] <= widest * (1.0 + 1e-9)
         return np.max(np.where(fits, ks[None, :], 1), axis=1).astype(np.int64)
 
-    def pooled(self, values, total: bool = False) -> np.ndarray:
+    def pooled(self, values, total: bool = False, out=None) -> np.ndarray:
         """``values`` (..., n_theta, n_phi) with every bin replaced by the mean of its cell
-        (:meth:`phi_cells`), or with ``total`` by the cell's sum. A bin's projected solid angle
-        is its row's, so the cell's mean BRDF is the mean of its bins' and the power of each
-        row is kept."""
+        (:meth:`phi_cells`), or with ``total`` by the cell's sum; into ``out`` if given (it may
+        be ``values`` itself: a Monte Carlo's batches of a 2-deg grid are ~0.3 GB). A bin's
+        projected solid angle is its row's, so the cell's mean BRDF is the mean of its bins'
+        and the power of each row is kept."""
         values = np.asarray(values)
-        out = np.empty(values.shape, dtype=np.result_type(values.dtype, np.float64) if not total else values.dtype)
+        if out is None:
+            out = np.empty(values.shape, dtype=values.dtype if total else np.result_type(values.dtype, np.float64))
         for i, k in enumerate(self.phi_cells()):
             row = values[..., i, :]
             cell = row.reshape(row.shape[:-1] + (-1, int(k))).sum(axis=-1)

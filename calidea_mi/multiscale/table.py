@@ -20,8 +20,8 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   sum(brdf x projected solid angle), the escaping power per unit incident power;
   ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
   Monte Carlo files only); ``paths`` (theta_i, phi_i, theta_o, phi_o) int32: the Monte Carlo's
-  detected paths behind each outgoing bin's value, those of its cell (Monte Carlo and hybrid files; a hybrid's are its substrate
-  paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 (a hybrid's:
+  detected paths behind each outgoing bin's value, those of its cell (Monte Carlo and hybrid
+  files; a hybrid's are its substrate paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 (a hybrid's:
   its substrate part) because nothing was seen there, not because it is dark; ``point_seed``
   (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
@@ -333,7 +333,7 @@ def _as_file(ds, definition: dict):
 def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
     """Write a BRDF Dataset as NetCDF-4 (``.nc``, h5netcdf, zlib-compressed) or Zarr (``.zarr``),
     atomically; an existing file is refused unless ``overwrite``. Returns the path."""
-    from ..files import OutputError, atomic_path
+    from ..files import OutputError, atomic_write
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in (".nc", ".zarr"):
@@ -348,9 +348,14 @@ def write_brdf(ds, path, overwrite: bool = False, name: str = "path") -> Path:
     if suffix == ".zarr":
         _write_zarr(ds, p, overwrite, name)
         return p
+    import io
     enc = {v: {"zlib": True, "complevel": 4} for v in ds.data_vars if ds[v].ndim >= 3}
-    with atomic_path(p, name) as tmp:
-        ds.to_netcdf(tmp, engine="h5netcdf", encoding=enc, invalid_netcdf=False)
+    # built in memory, then written as plain bytes: HDF5 writing into a full disk (or past
+    # ulimit -f) left its handles broken, and the process crashed at exit (a tester: exit 139)
+    buf = io.BytesIO()
+    ds.to_netcdf(buf, engine="h5netcdf", encoding=enc, invalid_netcdf=False)
+    with atomic_write(p, "wb", name=name) as fh:
+        fh.write(buf.getbuffer())
     return p
 
 
