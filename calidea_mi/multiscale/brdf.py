@@ -417,10 +417,9 @@ def relative_errors(ds) -> np.ndarray:
     their own incidence's peak, the bins the issue's accuracy target is set on (1-D; empty for
     a lobe that is 0 everywhere, a flat sample's)."""
     dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
-    f = ds["brdf"].transpose(*dims).values.astype(np.float64)
-    e = ds["brdf_stderr"].transpose(*dims).values.astype(np.float64)
+    f, e = (ds[v].transpose(*dims).values for v in ("brdf", "brdf_stderr"))   # (as stored: a 2-deg table is GBs)
     strong = strong_bins(ds)
-    return e[strong] / f[strong]
+    return e[strong].astype(np.float64) / f[strong]
 
 
 def strong_bins(ds) -> np.ndarray:
