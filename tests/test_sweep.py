@@ -411,13 +411,18 @@ def test_cli_lists_take_commas_or_spaces(tmp_path, capsys):
     """``--incidence 10,20`` is ``--incidence 10 20`` for every command (brdf took only commas,
     sweep only spaces: a newcomer's 'invalid float value: 10,20')."""
     from calidea_mi.cli import main
-    for name, angles in (("commas", ["10,20"]), ("spaces", ["10", "20"])):
+    for name, angles in (("commas", ["10,20"]), ("spaces", ["10", "20"]), ("quoted", ["10 20"])):
         assert main(["sweep", "--incidence", *angles, "--rays", "64", "--batches", "2", "--quiet",
                      "--out", str(tmp_path / f"{name}.zarr")]) == 0
-    a, b = (xr.open_zarr(tmp_path / f"{n}.zarr") for n in ("commas", "spaces"))
+    a, b, c = (xr.open_zarr(tmp_path / f"{n}.zarr") for n in ("commas", "spaces", "quoted"))
     np.testing.assert_array_equal(a.incidence_deg.values, [10.0, 20.0])
-    np.testing.assert_array_equal(a.incidence_deg.values, b.incidence_deg.values)
-    xr.testing.assert_identical(a.reflectance.load(), b.reflectance.load())
+    for other in (b, c):
+        np.testing.assert_array_equal(a.incidence_deg.values, other.incidence_deg.values)
+        xr.testing.assert_identical(a.reflectance.load(), other.reflectance.load())
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "commas.zarr")]) == 2     # (a tester: "format None")
+    assert "is a sweep store of spectra, not a calidea_mi.brdf/1 table (calidea plot draws it)" in \
+        capsys.readouterr().err
 
 
 @pytest.mark.parametrize("out, message", [

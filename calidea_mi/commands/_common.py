@@ -133,11 +133,11 @@ def incidence_flag(args) -> str:
 
 
 def split_commas(values):
-    """``["0,15", "30"]`` -> ``["0", "15", "30"]``: a list flag takes its values space- or
-    comma-separated (None stays None)."""
+    """``["0,15", "30", "45 60"]`` -> ``["0", "15", "30", "45", "60"]``: a list flag takes its
+    values space- or comma-separated, a quoted ``"45 60"`` too (None stays None)."""
     if values is None:
         return None
-    return [part.strip() for v in values for part in str(v).split(",") if part.strip()] or list(values)
+    return [part for v in values for part in re.split(r"[,\s]+", str(v)) if part] or list(values)
 
 
 def incidence_angles(args) -> np.ndarray:

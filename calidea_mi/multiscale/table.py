@@ -415,6 +415,8 @@ def _validate(ds, where: str) -> None:
         raise BrdfFileError(f"{where}: {what}")
     fmt = ds.attrs.get("format")
     if fmt != FORMAT:
+        if ds.attrs.get("title") == "calidea_mi sweep":          # (a tester gave info a sweep store)
+            fail(f"is a sweep store of spectra, not a {FORMAT} table (calidea plot draws it)")
         fail(f"is not a {FORMAT} table (format {fmt!r})")
     edges = {"wavelength_nm": "wavelength_edge_nm", "theta_o_deg": "theta_o_edge_deg", "phi_o_deg": "phi_o_edge_deg"}
     missing = [v for v in list(REQUIRED) + list(edges.values()) if v not in ds.variables]
