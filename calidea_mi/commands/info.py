@@ -147,13 +147,13 @@ def _grid_text(values, unit: str) -> str:
     return f"{v[0]:g} .. {v[-1]:g} {unit} ({len(v)}{step})"
 
 
-def _error_text(ds) -> list[str]:
+def _error_text(ds, strong, rel) -> list[str]:
     """The error bars against the issue's target: the worst and 99th-percentile error bar / f
-    over the (wavelength, direction) bins above 1 % of their incidence's peak, how many are
-    above 2 %, and (Monte Carlo and hybrid files) how many rest on fewer than 10 paths."""
-    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE, relative_errors, strong_bins
+    over the (wavelength, direction) bins above 1 % of their incidence's peak (``strong``, with
+    their error bars / f ``rel``), how many are above 2 %, and (Monte Carlo and hybrid files)
+    how many rest on fewer than 10 paths."""
+    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE
     dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
-    strong, rel = strong_bins(ds), relative_errors(ds)
     if not rel.size:
         return ["  the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"]
     lines = [f"  error bar / f where f > {STRONG_SHARE:.0%} of its incidence's peak ({int(strong.sum())} bin values): "
@@ -173,7 +173,7 @@ def describe_brdf(path) -> str:
     :func:`~calidea_mi.multiscale.table.load_brdf_table`)."""
     import json
 
-    from ..multiscale.brdf import relative_errors
+    from ..multiscale.brdf import relative_errors, strong_bins
     from ..multiscale.table import load_brdf_table
     ds = load_brdf_table(path)
     a = ds.attrs
@@ -216,8 +216,10 @@ def describe_brdf(path) -> str:
     albedo, delta = ds["albedo"].values, ds["delta_weight"].values
     lines.append(f"  albedo {np.min(albedo):.4g} .. {np.max(albedo):.4g} (of it the flat ground's delta lobe "
                  f"{np.min(delta):.4g} .. {np.max(delta):.4g})")
-    lines += _error_text(ds)
-    if a.get("error") and relative_errors(ds).size:
+    strong = strong_bins(ds)
+    rel = relative_errors(ds, strong)
+    lines += _error_text(ds, strong, rel)
+    if a.get("error") and rel.size:
         lines.append(f"  error bars are: {a['error']}")
     return "\n".join(lines)
 

@@ -412,13 +412,14 @@ def check_paths(f, mc_f, paths, dirs, theta, phi, rays) -> int:
     return n
 
 
-def relative_errors(ds) -> np.ndarray:
+def relative_errors(ds, strong=None) -> np.ndarray:
     """The error bar / f of a BRDF file's (wavelength, direction) bins above ``STRONG_SHARE`` of
-    their own incidence's peak, the bins the issue's accuracy target is set on (1-D; empty for
-    a lobe that is 0 everywhere, a flat sample's)."""
+    their own incidence's peak (``strong``: :func:`strong_bins`, if the caller has it), the bins
+    the issue's accuracy target is set on (1-D; empty for a lobe that is 0 everywhere, a flat
+    sample's)."""
     dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     f, e = (ds[v].transpose(*dims).values for v in ("brdf", "brdf_stderr"))   # (as stored: a 2-deg table is GBs)
-    strong = strong_bins(ds)
+    strong = strong_bins(ds) if strong is None else strong
     return e[strong].astype(np.float64) / f[strong]
 
 

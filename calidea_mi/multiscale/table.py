@@ -21,9 +21,9 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   ``delta_weight_mc`` (+ stderr): the Monte Carlo's own estimate of the mirror lobe (a check;
   Monte Carlo files only); ``paths`` (theta_i, phi_i, theta_o, phi_o) int32: the Monte Carlo's
   detected paths behind each outgoing bin's value, those of its cell (Monte Carlo and hybrid
-  files; a hybrid's are its substrate paths): an error bar from a few is unreliable, and a bin with none is 0 +- 0 (a hybrid's:
-  its substrate part) because nothing was seen there, not because it is dark; ``point_seed``
-  (theta_i, phi_i): each incidence's seed;
+  files; a hybrid's are its substrate paths): an error bar from a few is unreliable, and a
+  bin with none is 0 +- 0 (a hybrid's: its substrate part) because nothing was seen there, not
+  because it is dark; ``point_seed`` (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,

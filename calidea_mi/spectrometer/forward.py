@@ -687,9 +687,9 @@ def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool
     refused unless ``transmission=False`` says to leave that light out (booked as lost);
     ``transmission=True`` needs a lossless constant-index substrate."""
     nodes = np.asarray(bins.centers_nm, dtype=np.float64)        # (bins: SpectralBins)
-    subs = [s.substrate for s in stacks]
-    absorbing = [m for m in subs if substrate_kind(m, bins) == "absorbing"]
-    dispersive = [m for m in subs if substrate_kind(m, bins) == "dispersive"]
+    kinds = [(s.substrate, substrate_kind(s.substrate, bins)) for s in stacks]
+    absorbing = [m for m, kind in kinds if kind == "absorbing"]
+    dispersive = [m for m, kind in kinds if kind == "dispersive"]
     if transmission is not None and not transmission:
         return False
     if absorbing:
