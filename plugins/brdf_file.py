@@ -2,8 +2,8 @@
 arrays it needs, as float64 NumPy, and the per-node sampling weights.
 
 Reading and validating the file is :func:`calidea_mi.multiscale.table.load_brdf_table`'s (one
-owner, one set of one-line errors); the C4v fold is
-:func:`calidea_mi.multiscale.table.fold_azimuth` (NumPy and Dr.Jit). Nothing here does optics:
+owner, one set of one-line errors); the lattice symmetry's fold is
+:func:`calidea_mi.multiscale.symmetry.fold_azimuth` (NumPy and Dr.Jit). Nothing here does optics:
 the delta lobe's R_stack comes from :mod:`calidea_mi.optics` (through the plugin's response table).
 """
 from __future__ import annotations
@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from calidea_mi.multiscale.goniometer import projected_solid_angle
+from calidea_mi.multiscale.symmetry import sector_of
 from calidea_mi.multiscale.table import DIMS, BrdfFileError, load_brdf_table
 from calidea_mi.optics import Stack
 
@@ -35,6 +36,9 @@ class BrdfTable:
     flat_share : float
     stack : Stack or None
         The stack the table was made with (``stack_json``), for the exact delta lobe.
+    symmetry : str
+        The lattice's point group its incidences are folded by (``"C4v"``, ``"C6v"``), and
+        ``sector_deg`` its rotation's angle (90, 60).
     psa : numpy.ndarray
         (n_to, n_po) projected solid angle of each outgoing bin [sr].
     """
@@ -53,6 +57,8 @@ class BrdfTable:
         text = ds.attrs.get("stack_json")
         self.stack = Stack.from_json(text) if text else None
         self.psa = projected_solid_angle(self.theta_o_edge_deg, self.phi_o_edge_deg)
+        self.symmetry = str(ds.attrs.get("symmetry", "C4v"))
+        self.sector_deg = sector_of(self.symmetry)
 
     @property
     def shape(self) -> tuple:

@@ -17,8 +17,9 @@ goniometric measurement of the forward engine; see the BRDF table format). Two l
   constant over each outgoing bin, linearly interpolated between incidence nodes (theta_i,
   phi_i) as a mixture, and between wavelength bin centres (clamped outside the table's range).
 
-The square lattice's C4v symmetry: the incidence azimuth is folded into the table's [0, 45]
-deg, and the outgoing direction mapped by the same rotation / mirror. Sampling chooses the delta
+The lattice's symmetry (the file's ``symmetry``): the incidence azimuth is folded into the
+table's [0, 45] deg (square lattice, C4v) or [0, 30] deg (hexagonal, C6v), and the outgoing
+direction mapped by the same rotation / mirror. Sampling chooses the delta
 lobe with probability a_d / (a_d + a_t) (the lobes' albedos averaged over wavelength and
 interpolated in incidence), else an incidence node with probability proportional to its
 interpolation weight times its tabulated albedo, then an outgoing bin from that node's discrete
@@ -68,7 +69,7 @@ import math
 import numpy as np
 
 from calidea_mi.jit_arrays import to_jit
-from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+from calidea_mi.multiscale.symmetry import apply_fold, fold_azimuth, unapply_fold
 
 from .brdf_file import BrdfFileError, BrdfTable
 from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
@@ -422,13 +423,14 @@ class _Lobes:
 
     # ------------------------------------------------------------ geometry
     def nodes(self, wi):
-        """The C4v fold of ``wi`` and its incidence nodes: (fold, [(node index, weight), ...],
-        cell) with cell = (theta node, its weight, phi nodes, weight) and fold = (sign, shift), the operation phi -> sign phi + shift of
-        :func:`calidea_mi.multiscale.table.fold_azimuth` (the same code as the table's NumPy)."""
+        """The lattice symmetry's fold of ``wi`` and its incidence nodes: (fold, [(node index,
+        weight), ...], cell) with cell = (theta node, its weight, phi nodes, weight) and fold =
+        (sign, shift), the operation phi -> sign phi + shift of
+        :func:`calidea_mi.multiscale.symmetry.fold_azimuth` (the same code as the table's NumPy)."""
         import drjit as dr
         mi = self.mi
         theta = dr.acos(dr.clip(mi.Frame3f.cos_theta(wi), -1.0, 1.0)) * (180.0 / math.pi)
-        folded, sign, shift = fold_azimuth(dr.atan2(wi.y, wi.x) * (180.0 / math.pi), dr)
+        folded, sign, shift = fold_azimuth(dr.atan2(wi.y, wi.x) * (180.0 / math.pi), dr, self.table.sector_deg)
         t0, t1, wt = self.theta_i.cell(theta)
         p0, p1, wp = self.phi_i.cell(folded)
         pairs = [(t0, p0, (1 - wt) * (1 - wp))]

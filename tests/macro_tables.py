@@ -1,10 +1,11 @@
 """Synthetic BRDF tables in the ``calidea_mi.brdf/1`` format, with closed-form bin averages, for
 the macro-scale plugin's tests.
 
-The lobe: f = a(lambda, theta_i) / pi x G(theta_o) x (1 + c4 cos 4 phi_o + c2 cos 2 (phi_o - phi_i)),
+The lobe: f = a(lambda, theta_i) / pi x G(theta_o) x (1 + c4 cos k phi_o + c2 cos 2 (phi_o - phi_i)),
 G = (m + 2) / 2 cos^m theta_o, so that its albedo is exactly a(lambda, theta_i) (G is normalized
 in projected solid angle, the cosines integrate to zero over phi_o), and it is invariant under the
-square lattice's C4v operations applied to both directions. The delta lobe: flat_share x R_stack.
+square lattice's C4v operations (k = 4) or the hexagonal one's C6v (``order=6``: k = 6) applied to
+both directions. The delta lobe: flat_share x R_stack.
 """
 from __future__ import annotations
 
@@ -33,12 +34,12 @@ def _cos_mean(k, shift, p0, p1):
     return (np.sin(k * p1 + shift) - np.sin(k * p0 + shift)) / (k * (p1 - p0))
 
 
-def analytic_brdf(theta_i_deg, phi_i_deg, wavelength_nm, theta_edge_deg, phi_edge_deg):
+def analytic_brdf(theta_i_deg, phi_i_deg, wavelength_nm, theta_edge_deg, phi_edge_deg, order: int = 4):
     """The lobe averaged over each outgoing bin: (n_ti, n_pi, n_wl, n_to, n_po)."""
     te, pe = np.radians(theta_edge_deg), np.radians(phi_edge_deg)
     g = _theta_mean(te[:-1], te[1:])                                    # (n_to,)
     pi_ = np.radians(np.asarray(phi_i_deg, float))
-    az = (1 + C4 * _cos_mean(4, 0.0, pe[None, :-1], pe[None, 1:])
+    az = (1 + C4 * _cos_mean(order, 0.0, pe[None, :-1], pe[None, 1:])
           + C2 * _cos_mean(2, -2 * pi_[:, None], pe[None, :-1], pe[None, 1:]))      # (n_pi, n_po)
     a = lobe_albedo(np.asarray(wavelength_nm)[None, :], np.asarray(theta_i_deg)[:, None])   # (n_ti, n_wl)
     return (a[:, None, :, None, None] / np.pi * g[None, None, None, :, None] * az[None, :, None, None, :])
@@ -77,9 +78,10 @@ def reciprocal_brdf(theta_i_deg, phi_i_deg, wavelength_nm, theta_edge_deg, phi_e
 def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0, 30.0, 45.0),
                       wl_edges_nm=np.arange(380.0, 781.0, 20.0), n_theta_o=9, n_phi_o=24,
                       flat_share=0.6, stack: Stack | None = None, theta_o_edge_deg=None,
-                      reciprocal: bool = False):
+                      reciprocal: bool = False, order: int = 4):
     """An xarray Dataset in the BRDF table format (see the format document); ``reciprocal``:
-    the lobe of :func:`reciprocal_brdf` instead of :func:`analytic_brdf`."""
+    the lobe of :func:`reciprocal_brdf` instead of :func:`analytic_brdf`; ``order`` 6: a C6v
+    table (its incidence azimuths must then lie in [0, 30])."""
     import xarray as xr
     stack = Stack.paper() if stack is None else stack
     ti, pi_ = np.asarray(theta_i_deg, float), np.asarray(phi_i_deg, float)
@@ -87,7 +89,7 @@ def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0,
     wl = 0.5 * (we[1:] + we[:-1])
     te = np.linspace(0, 90, n_theta_o + 1) if theta_o_edge_deg is None else np.asarray(theta_o_edge_deg, float)
     pe = np.linspace(0, 360, n_phi_o + 1)
-    brdf = (reciprocal_brdf if reciprocal else analytic_brdf)(ti, pi_, wl, te, pe)
+    brdf = reciprocal_brdf(ti, pi_, wl, te, pe) if reciprocal else analytic_brdf(ti, pi_, wl, te, pe, order)
     # the format's delta lobe: flat_share x R averaged over each wavelength bin (201 points)
     fine = we[:-1, None] + (we[1:] - we[:-1])[:, None] * np.linspace(0.0, 1.0, 201)[None, :]   # (n_wl, 201)
     R = np.trapezoid(stack.reflectance(fine[None], ti[:, None, None]), fine[None], axis=-1) / np.diff(we)[None, :]
@@ -103,7 +105,8 @@ def synthetic_dataset(theta_i_deg=(0.0, 20.0, 40.0, 60.0), phi_i_deg=(0.0, 15.0,
          "phi_o_edge_deg": (("phi_o_edge",), pe)},
         coords={"theta_i_deg": ti, "phi_i_deg": pi_, "wavelength_nm": wl,
                 "theta_o_deg": 0.5 * (te[1:] + te[:-1]), "phi_o_deg": 0.5 * (pe[1:] + pe[:-1])},
-        attrs={"format": "calidea_mi.brdf/1", "symmetry": "C4v", "stack_json": stack.to_json(None),
+        attrs={"format": "calidea_mi.brdf/1", "symmetry": {4: "C4v", 6: "C6v"}[order],
+               "stack_json": stack.to_json(None),
                "illumination": "cell", "polarization": "unpolarized"})
     return ds
 

@@ -307,7 +307,6 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
     (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
     (dict(illumination="source"), "unknown or fixed option 'illumination'"),
-    (dict(surface=DimpleLattice(100.0, 44.0, lattice="hexagonal")), "hexagonal lattice has another"),
     (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep are too shallow")])
 def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
     """cm.brdf checks its arguments up front, one line naming the parameter and the value:
@@ -627,7 +626,7 @@ def test_a_file_with_bad_cells_is_refused(dimpled15, tmp_path):
     for bad_values, name in (([5] + [1] * 8, "five"), ([0] * 9, "zero"), ([4] + [1] * 8, "four")):
         # (4 divides the 12 azimuth bins, but cells of 4 are not mapped onto cells by phi -> 90 - phi)
         bad = dimpled15.assign_coords(phi_o_cell_bins=("theta_o_deg", np.array(bad_values, dtype=np.int32)))
-        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 that tile a quadrant's 3"):
+        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 that tile a 90-deg sector's 3"):
             write_brdf(bad, tmp_path / f"{name}.nc")
 
 

@@ -142,6 +142,53 @@ def test_eval_is_the_tables_bin_average_under_c4v_folding(table_file, phi_i_deg)
         np.testing.assert_allclose(f, expected, rtol=2e-5, atol=1e-7)
 
 
+@pytest.fixture(scope="module")
+def c6v_table_file(tmp_path_factory):
+    """A hexagonal lattice's table: a C6v lobe (cos 6 phi_o), incidence azimuths in [0, 30]."""
+    return write_synthetic(tmp_path_factory.mktemp("brdf") / "c6v.nc", flat_share=FLAT_SHARE, order=6,
+                           phi_i_deg=(0.0, 10.0, 20.0, 30.0))
+
+
+@pytest.mark.parametrize("phi_i_deg", [20.0, 80.0, 40.0, 340.0, 160.0])
+def test_eval_is_the_tables_bin_average_under_c6v_folding(c6v_table_file, phi_i_deg):
+    """A C6v file (symmetry "C6v"): at incidence node (40 deg, 20 deg) reached directly, by a
+    60-degree rotation (80), by the mirror at 30 deg (40), by the x mirror (340 = -20) or by
+    a rotation and a mirror (160 = 120 + 40), f cos(theta_o) at bin centres equals the closed-form
+    bin average of the C6v lobe at (40, 20). The square lattice's fold would take 80 to 10 and
+    40 to 40, between other nodes."""
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = _bsdf(mi, c6v_table_file)
+        te, pe = np.linspace(0, 90, 10), np.linspace(0, 360, 25)
+        tc, pc = 0.5 * (te[1:] + te[:-1]), 0.5 * (pe[1:] + pe[:-1])
+        T, P = np.meshgrid(tc, pc, indexing="ij")
+        # the world outgoing direction whose folded azimuth is the bin centre pc: rotate by the
+        # whole sectors, and mirror where the incidence lies in a sector's upper half
+        k = np.floor(np.mod(phi_i_deg, 360.0) / 60.0)
+        upper = np.mod(phi_i_deg, 360.0) - 60 * k > 30
+        world = np.where(upper, 60.0 - P, P) + 60 * k
+        wo = np.stack([_direction(t, p) for t, p in zip(T.ravel(), world.ravel())])
+        f = _spec(bsdf.eval(_ctx(mi), _si(mi, _direction(40.0, phi_i_deg), len(wo)), _vec(mi, wo)))
+        expected = analytic_brdf([40.0], [20.0], np.array(LANES), te, pe, order=6)[0, 0]
+        expected = expected.reshape(len(LANES), -1) * np.cos(np.radians(T.ravel()))[None, :]
+        np.testing.assert_allclose(f, expected, rtol=2e-5, atol=1e-7)
+
+
+def test_c6v_tabulated_lobe_passes_chi2(tmp_path):
+    """sample() draws a C6v table's lobe with the density pdf() reports (mitsuba.chi2), between
+    nodes after a rotation and the mirror at 30 deg (phi_i 100 -> 20)."""
+    edges = np.degrees(np.arccos(np.linspace(1.0, 0.0, 7)))
+    path = write_synthetic(tmp_path / "c6v_chi2.nc", flat_share=FLAT_SHARE, theta_o_edge_deg=edges, order=6,
+                           phi_i_deg=(0.0, 15.0, 30.0))
+    with mitsuba_variant("llvm_ad_rgb") as mi:
+        from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+        wi = [float(x) for x in _direction(33.0, 100.0)]
+        sample_func, pdf_func = BSDFAdapter("dimpled_multilayer", {"type": "dimpled_multilayer",
+                                                                   "filename": str(path)}, wi=wi, ctx=_ctx(mi, 1))
+        chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample_func, pdf_func=pdf_func,
+                             sample_dim=3, seed=5, res=96)
+        assert chi2.run(), chi2.messages
+
+
 def test_delta_lobe_is_the_flat_share_times_the_stacks_reflectance(table_file):
     """Sampling only the delta lobe (component 0) returns the mirror direction with weight
     flat_share x R_stack(theta_i, lambda), also between incidence nodes (27 deg), from the
@@ -245,22 +292,24 @@ def test_plugin_pages_document_every_parameter_and_their_xml_loads(table_file):
         assert "numerical_aperture = 0.25" in str(sensor)
 
 
-def test_c4v_fold_is_one_definition_for_numpy_and_drjit():
+@pytest.mark.parametrize("sector", [90.0, 60.0], ids=["C4v", "C6v"])
+def test_fold_is_one_definition_for_numpy_and_drjit(sector):
     """fold_azimuth / apply_fold / unapply_fold give the same operation on NumPy and Dr.Jit
-    arrays (the plugin's fold is the table's), land in [0, 45], map a C4v-related pair of
-    incidences to the same folded azimuth, and unapply_fold inverts apply_fold."""
-    from calidea_mi.multiscale.table import apply_fold, fold_azimuth, unapply_fold
+    arrays (the plugin's fold is the table's), land in [0, sector / 2], map a pair of incidences
+    related by the group (C4v: 90-deg sectors, C6v: 60) to the same folded azimuth, and
+    unapply_fold inverts apply_fold."""
+    from calidea_mi.multiscale.symmetry import apply_fold, fold_azimuth, unapply_fold
     rng = np.random.default_rng(5)
-    phi_i = np.concatenate([rng.uniform(-400, 400, 2000), np.arange(-360.0, 361.0, 45.0)])
+    phi_i = np.concatenate([rng.uniform(-400, 400, 2000), np.arange(-360.0, 361.0, sector / 2)])
     phi_o = rng.uniform(0, 360, phi_i.size)
-    f_np, s_np, t_np = fold_azimuth(phi_i)
-    assert np.all((f_np >= 0) & (f_np <= 45 + 1e-9))
-    # a C4v image of the incidence (rotation by 90 deg, then the x mirror) folds alike
-    g = -(phi_i + 90.0)
-    np.testing.assert_allclose(fold_azimuth(g)[0], f_np, atol=1e-9)
+    f_np, s_np, t_np = fold_azimuth(phi_i, sector_deg=sector)
+    assert np.all((f_np >= 0) & (f_np <= sector / 2 + 1e-9))
+    # an image of the incidence (rotation by one sector, then the x mirror) folds alike
+    g = -(phi_i + sector)
+    np.testing.assert_allclose(fold_azimuth(g, sector_deg=sector)[0], f_np, atol=1e-9)
     with mitsuba_variant("llvm_ad_spectral") as mi:
         import drjit as dr
-        f_dr, s_dr, t_dr = fold_azimuth(mi.Float(phi_i), dr)
+        f_dr, s_dr, t_dr = fold_azimuth(mi.Float(phi_i), dr, sector)
         o_dr = apply_fold(mi.Float(phi_o), s_dr, t_dr, dr)
         back = unapply_fold(o_dr, s_dr, t_dr, dr)
         np.testing.assert_allclose(np.array(f_dr), f_np, atol=2e-4)
@@ -448,15 +497,23 @@ def test_files_that_contradict_themselves_are_refused(tmp_path):
     from calidea_mi.multiscale.table import load_brdf_table
     ds = synthetic_dataset()
     other = Stack.paper(thickness_nm=120.0).to_json(indent=None)
-    cases = {"C2v": (ds.assign_attrs(symmetry="C2v"), "symmetry must be 'C4v'"),
+    cells = np.array([3] + [1] * (ds.sizes["theta_o_deg"] - 1), dtype=np.int32)
+    cases = {"C2v": (ds.assign_attrs(symmetry="C2v"), "symmetry must be one of C4v, C6v"),
              "magic": (ds.assign_attrs(method="magic"), "method must be one of monte_carlo"),
              "albedo": (ds.assign(albedo=2 * ds.albedo), "albedo .* is not delta_weight \\+ sum"),
              "bright": (ds.assign(brdf=100 * ds.brdf, albedo=ds.delta_weight + 100 * (ds.albedo - ds.delta_weight)),
                         "sends back more light than it receives"),
              "stack": (ds.assign_attrs(stack_json=other), "is not flat_share x the R of its stack_json"),
              "junk": (ds.assign_attrs(stack_json="{layers"), "stack_json is not a stack"),
-             "nodes": (ds.assign_attrs(wavelength_nodes_per_bin=0), r"wavelength_nodes_per_bin must be .* got 0$")}
+             "nodes": (ds.assign_attrs(wavelength_nodes_per_bin=0), r"wavelength_nodes_per_bin must be .* got 0$"),
+             # a C6v file folds into [0, 30], and its cells must tile a 60-deg sector (4 of its 24
+             # bins): the polar row's 3-bin cells tile a C4v quadrant (6 bins), not that
+             "C6v_phi": (ds.assign_attrs(symmetry="C6v"), r"phi_i_deg must lie in \[0, 30\], got \[0, 15, 30, 45\]"),
+             "C6v_cells": (ds.sel(phi_i_deg=[0.0, 15.0, 30.0]).assign_attrs(symmetry="C6v").assign_coords(
+                 phi_o_cell_bins=("theta_o_deg", cells)), "tile a 60-deg sector's 4 azimuth bins")}
     assert load_brdf_table(_write(ds, tmp_path / "good.nc")).attrs["format"] == "calidea_mi.brdf/1"
+    three = ds.assign_coords(phi_o_cell_bins=("theta_o_deg", cells))       # (valid for C4v)
+    assert load_brdf_table(_write(three, tmp_path / "three.nc")).attrs["symmetry"] == "C4v"
     for name, (bad, match) in cases.items():
         with pytest.raises(ValueError, match=match) as e:
             load_brdf_table(_write(bad, tmp_path / f"{name}.nc"))

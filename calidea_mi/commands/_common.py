@@ -90,6 +90,27 @@ def triangles(value, cells: int = 1, lattice: str = "square", flag: str = "--tri
     return n
 
 
+#: DimpleLattice parameter -> the flag of :func:`add_dip_geometry` that sets it
+GEOMETRY_FLAGS = {"period_um": "--period-um", "radius_um": "--radius-um", "depth_um": "--depth-um",
+                  "lattice": "--lattice"}
+
+
+def add_dip_geometry(p) -> None:
+    """The dimple lattice's flags (``calidea mesh``, ``calidea brdf``); defaults: the paper's."""
+    p.add_argument("--period-um", metavar="UM", help="lattice period a [um] (default 133)")
+    p.add_argument("--radius-um", metavar="UM", help="dip radius r [um] (default 44)")
+    p.add_argument("--depth-um", metavar="UM", help="dip depth [um], <= radius (default: radius, a hemisphere)")
+    p.add_argument("--lattice", choices=["square", "hexagonal"], help="default: square")
+
+
+def dip_geometry(args) -> dict:
+    """The geometry flags given (:func:`add_dip_geometry`) as DimpleLattice keywords, numbers
+    checked and named by their flags (the lattice's own limits are its, named by
+    :data:`GEOMETRY_FLAGS`)."""
+    given = {k: getattr(args, k) for k in GEOMETRY_FLAGS if getattr(args, k, None) is not None}
+    return {k: v if k == "lattice" else number(GEOMETRY_FLAGS[k], v, 0.0, strict_min=True) for k, v in given.items()}
+
+
 def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--preset") -> None:
     """Refuse a mesh ``preset`` together with a triangle count (``triangles_flag``: the flag that
     gave one, or None): the preset fixes the mesh, so the count would be ignored."""

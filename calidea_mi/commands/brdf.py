@@ -3,7 +3,8 @@ engine with a goniometer on the infinite lattice, written as the BRDF file (docs
 
 One incidence (``--incidence 15``, ``--azimuth 0``) writes ``--out`` (``.nc`` or ``.zarr``) and a
 PNG of the outgoing hemisphere in colour beside it; several (``--incidence 0 10 20`` and/or
-``--azimuth 0 22.5 45``; every azimuth within [0, 45]: the lattice's C4v symmetry) write the table
+``--azimuth 0 22.5 45``; every azimuth within [0, 45]: the square lattice's C4v symmetry; [0, 30]
+for ``--lattice hexagonal``, C6v) write the table
 over incidence in one file (values may also be given comma-separated: ``--incidence 0,15,30``): a
 sweep of points run here, on ``--workers N`` local processes or on a Dask ``--scheduler ADDR``,
 written point by point into the Zarr ``--store`` if given (rerun to resume).
@@ -21,7 +22,7 @@ from ..variants import POLARIZATIONS
 HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
 
 #: library parameter -> CLI flag, for errors raised by the measurement
-FLAGS = {"incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
+FLAGS = {**_common.GEOMETRY_FLAGS, "incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
          "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
          "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm", "method": "--method",
@@ -32,12 +33,14 @@ def add_arguments(p) -> None:
     """The flags of ``calidea brdf`` (``calidea brdf -h`` lists them)."""
     _common.add_incidence(p, default=[15.0], what="; several make a table")
     p.add_argument("--azimuth", nargs="+", default=["0"], metavar="DEG",
-                   help="incidence azimuth(s) [deg] from +x in [0, 45] (C4v; default 0)")
+                   help="incidence azimuth(s) [deg] from +x in [0, 45] (square lattice, C4v) or [0, 30] "
+                        "(hexagonal, C6v); default 0")
     p.add_argument("--rays", default="1e6", metavar="N", help="source rays per incidence (default 1e6)")
     p.add_argument("--batches", default="8", metavar="N", help="independent batches for the error bars (default 8)")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
     p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000, smooth normals)")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle faceted cell")
+    _common.add_dip_geometry(p)
     p.add_argument("--flat", action="store_true", help="the flat multilayer (a pure delta lobe)")
     p.add_argument("--theta-step", default="2", metavar="DEG", help="outgoing polar bin width [deg] (default 2)")
     p.add_argument("--phi-step", default="2", metavar="DEG", help="outgoing azimuth bin width [deg] (default 2)")
@@ -60,29 +63,39 @@ def add_arguments(p) -> None:
 
 
 def _setup(args):
+    from ..geometry import DimpleLattice
     from ..multiscale import BrdfSetup
     from .stack import load_stack
     _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
+    geometry = _common.dip_geometry(args)
+    if args.preset and geometry:
+        flags = ", ".join(_common.GEOMETRY_FLAGS[k] for k in geometry)
+        raise ValueError(f"--preset {args.preset} is the paper's cell (its geometry and mesh); drop {flags}")
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
     with _common.flag_names(FLAGS):
-        return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, flat=args.flat,
+        surface = DimpleLattice.paper(**geometry) if geometry else None
+        return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, surface=surface, flat=args.flat,
                          triangles_per_cell=tri, preset=args.preset, theta_step_deg=theta, phi_step_deg=phi,
                          bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
                          polarization=args.polarization, method=args.method)
 
 
-def _azimuths(values) -> np.ndarray:
-    """``--azimuth`` values [deg], each in the file's domain [0, 45] (the lattice's C4v
-    symmetry: the error names the folded azimuth that gives the same BRDF)."""
-    from ..multiscale.table import fold_azimuth
+def _azimuths(values, lattice: str | None) -> np.ndarray:
+    """``--azimuth`` values [deg], each in the file's domain: [0, 45] for the square lattice's
+    C4v symmetry, [0, 30] for the hexagonal one's C6v (the error names the folded azimuth that
+    gives the same BRDF)."""
+    from ..multiscale.symmetry import fold_azimuth, lattice_symmetry, sector_of
+    symmetry = lattice_symmetry(lattice or "square")
+    sector = sector_of(symmetry)
     phis = np.array([_common.number("--azimuth", a) for a in values])
     for phi in phis:
-        if not 0.0 <= phi <= 45.0:
-            folded = float(fold_azimuth(phi)[0])
-            raise ValueError(f"--azimuth must lie in [0, 45] deg (the square lattice's C4v domain), got "
-                             f"{phi:g}: measure {folded:g} instead (the same BRDF, outgoing directions mapped)")
+        if not 0.0 <= phi <= sector / 2:
+            folded = float(fold_azimuth(phi, sector_deg=sector)[0])
+            raise ValueError(f"--azimuth must lie in [0, {sector / 2:g}] deg (the {lattice or 'square'} lattice's "
+                             f"{symmetry} domain), got {phi:g}: measure {folded:g} instead (the same BRDF, outgoing "
+                             f"directions mapped)")
     return phis
 
 
@@ -120,7 +133,7 @@ def run(args) -> int:
     from ..studies.executors import check_workers
     args.azimuth = _common.split_commas(args.azimuth)
     thetas = _common.incidence_angles(args)
-    phis = _azimuths(args.azimuth)
+    phis = _azimuths(args.azimuth, args.lattice)
     table = len(thetas) > 1 or len(phis) > 1
     setup = _setup(args)
     batches = _common.count("--batches", args.batches, 2)

@@ -198,7 +198,8 @@ def describe_brdf(path) -> str:
     if sample == "flat":
         lines.append("  sample: the flat stack")
     else:
-        lines.append(f"  sample: {sample}, dips r = {float(a.get('radius_um', 0)):g} um, period "
+        lines.append(f"  sample: {sample}{', ' + a['lattice'] if a.get('lattice') else ''}, dips r = "
+                     f"{float(a.get('radius_um', 0)):g} um, period "
                      f"{float(a.get('period_um', 0)):g} um, depth {float(a.get('depth_um', 0)):g} um; flat share "
                      f"{float(ds['flat_share']):.4f}; "
                      + ("exact spheres" if a.get("method") == "analytic" else

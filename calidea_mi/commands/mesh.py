@@ -22,11 +22,7 @@ def add_arguments(p) -> None:
     p.add_argument("--preset", choices=["paper"],
                    help="the paper's cell (Sec. V): square lattice, a = 133 um, hemispheres "
                         "r = 44 um, 352 triangles per cell")
-    p.add_argument("--period-um", type=float, help="lattice period a [um] (default 133)")
-    p.add_argument("--radius-um", type=float, help="dip radius r [um] (default 44)")
-    p.add_argument("--depth-um", type=float,
-                   help="dip depth [um], <= radius (default: radius, a hemisphere)")
-    p.add_argument("--lattice", choices=["square", "hexagonal"], help="default: square")
+    _common.add_dip_geometry(p)
     p.add_argument("--triangles", metavar="N",
                    help="target triangles per cell (exact when even; default 352)")
     p.add_argument("--cells", default="1x1", metavar="NxM",
@@ -47,8 +43,7 @@ def add_arguments(p) -> None:
 
 
 #: DimpleLattice / build_mesh parameter -> the flag that sets it (for the library's errors)
-FLAGS = {"period_um": "--period-um", "radius_um": "--radius-um", "depth_um": "--depth-um",
-         "lattice": "--lattice", "triangles_per_cell": "--triangles", "cells": "--cells",
+FLAGS = {**_common.GEOMETRY_FLAGS, "triangles_per_cell": "--triangles", "cells": "--cells",
          "corrugation_um": "--corrugation-um", "corrugation_length_um": "--corrugation-length-um",
          "center_jitter_um": "--jitter-um", "radius_jitter_um": "--radius-jitter-um",
          "seed": "--seed"}
@@ -61,8 +56,9 @@ def _cell_count(text: str) -> int:
 
 
 def _geometry(args) -> tuple[dict, int]:
-    given = {k: getattr(args, k) for k in ("period_um", "radius_um", "depth_um", "lattice",
-                                           "triangles") if getattr(args, k) is not None}
+    given = _common.dip_geometry(args)
+    if args.triangles is not None:
+        given["triangles"] = args.triangles
     if args.preset == "paper":
         if given:
             flags = ", ".join("--" + k.replace("_", "-") for k in given)

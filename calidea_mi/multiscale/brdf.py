@@ -26,6 +26,7 @@ import numpy as np
 from ..validate import boolean, finite_number, one_of, whole_number
 from ..variants import POLARIZATIONS
 from .goniometer import FLAT_TOLERANCE_UM, Goniometer, HemisphereBins
+from .symmetry import lattice_symmetry, sector_of
 
 __all__ = ["brdf", "BrdfSetup", "FORMAT", "COMPONENTS", "METHODS"]
 
@@ -124,12 +125,6 @@ class BrdfSetup:
                              f"{MIN_DIP_DEPTH_UM:g} um): the goniometer takes rays leaving within "
                              f"{FLAT_TOLERANCE_UM:g} um of the ground along the mirror direction for the flat ground's, "
                              f"and the closed form's grid misses so narrow a lobe; measure flat=True")
-        if self.surface.lattice.lower() != "square" and self.method != "analytic" and not self.flat:
-            # (the closed form's lobe does not see the lattice, only the cell's area)
-            raise ValueError(f"BRDF files and the dimpled_multilayer plugin fold incidences by the square lattice's "
-                             f"C4v symmetry; a {self.surface.lattice} lattice has another (a tester: its azimuths 0 "
-                             f"and 90 deg differ by 2x): use lattice='square', or method='analytic' (its lobe does "
-                             f"not depend on the lattice)")
         put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
@@ -141,8 +136,14 @@ class BrdfSetup:
             one_of("normals", self.normals, ("geometric", "shading"))
 
     @property
+    def symmetry(self) -> str:
+        """The lattice's point group, which a table folds its incidences by (C4v, C6v)."""
+        return lattice_symmetry(self.surface.lattice)
+
+    @property
     def directions(self) -> HemisphereBins:
-        return HemisphereBins(self.theta_step_deg, self.phi_step_deg)
+        """The outgoing bins, their cells tiling the symmetry's sector."""
+        return HemisphereBins(self.theta_step_deg, self.phi_step_deg, sector_of(self.symmetry))
 
     def spectral_bins(self):
         from ..spectral import SpectralBins
@@ -496,7 +497,8 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
     from ..studies.parameters import canonical_json
     s = setup.surface
     flat = setup.flat
-    return {"format": FORMAT, "symmetry": "C4v", "stack_json": setup.stack.to_json(indent=None),
+    return {"format": FORMAT, "symmetry": setup.symmetry, "lattice": str(s.lattice),
+            "stack_json": setup.stack.to_json(indent=None),
             "radius_um": 0.0 if flat else float(s.radius_um), "period_um": 100.0 if flat else float(s.period_um),
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",
             "illumination": "cell", "polarization": "unpolarized", "polarization_model": setup.polarization,

@@ -55,10 +55,13 @@ class HemisphereBins:
 
     theta_step_deg: float = 2.0
     phi_step_deg: float = 2.0
+    #: the lattice symmetry's sector [deg] that cells near the pole tile (90: C4v, 60: C6v)
+    sector_deg: float = 90.0
 
     def __post_init__(self):
         for name in ("theta_step_deg", "phi_step_deg"):
             finite_number(name, getattr(self, name), 0.0, 90.0 if name[0] == "t" else 360.0, strict_min=True)
+        finite_number("sector_deg", self.sector_deg, 0.0, 360.0, strict_min=True)
         for name, span in (("theta_step_deg", 90.0), ("phi_step_deg", 360.0)):
             n = span / getattr(self, name)
             if abs(n - round(n)) > 1e-6:
@@ -106,19 +109,20 @@ class HemisphereBins:
         most whose arc at the row's middle, k phi_step sin(theta), is no wider than the finer
         of the two steps (the theta step, and the azimuth bin's arc at the horizon: a finer
         azimuth grid than theta grid is kept where its bins are not narrower than asked), among
-        the k that tile a quadrant (k phi_step divides 90 deg: the square lattice's mirrors map
-        cells onto cells). At 2 x 2 deg: 45 bins in the polar row, 15, 9, 5, 5, 5, 3 x 4, then
-        1 from 20 deg on.
+        the k that tile the lattice symmetry's sector (k phi_step divides ``sector_deg``: its
+        mirrors map cells onto cells). At 2 x 2 deg, C4v (90 deg): 45 bins in the polar row, 15,
+        9, 5, 5, 5, 3 x 4, then 1 from 20 deg on; C6v (60 deg): 30, 15, 10, 6, 6, 5, 3 x 4, 2 x 5,
+        then 1 from 30 deg on.
 
         A bin's value in a BRDF file is its cell's mean. The grid is uniform in (theta, phi), so
         near the pole its azimuth bins are far narrower than the stated resolution (2 deg of
         theta: the polar row's bins span 0.03 deg of arc, 2e-5 sr); pooling them resolves every
         direction to about the theta step, and puts 45x the Monte Carlo's paths behind a polar
         bin (the paper's lossless dips at 15 deg, 2^20 rays: worst error bar 5.7 % -> 1.4 %)."""
-        per_quadrant = 90.0 / self.phi_step_deg
-        if abs(per_quadrant - round(per_quadrant)) > 1e-6:
+        per_sector = self.sector_deg / self.phi_step_deg
+        if abs(per_sector - round(per_sector)) > 1e-6:
             return np.ones(self.n_theta, dtype=np.int64)
-        n = int(round(per_quadrant))
+        n = int(round(per_sector))
         ks = np.array([k for k in range(1, n + 1) if n % k == 0])
         arc = np.radians(self.phi_step_deg) * np.sin(np.radians(self.theta_deg))
         widest = np.radians(min(self.theta_step_deg, self.phi_step_deg))

@@ -5,12 +5,13 @@ The file
 One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.zarr``):
 
 * dims ``theta_i_deg`` (incidence polar angles, in [0, 90)), ``phi_i_deg`` (incidence azimuths
-  in the square lattice's fundamental domain [0, 45]: C4v symmetry), ``wavelength_nm`` (bin
+  in the lattice's fundamental domain: [0, 45] for the square lattice's C4v symmetry, [0, 30]
+  for the hexagonal one's C6v), ``wavelength_nm`` (bin
   centres; ``wavelength_edge_nm`` the edges), ``theta_o_deg`` / ``phi_o_deg`` (outgoing bin
   centres; ``theta_o_edge_deg`` from 0 to 90, ``phi_o_edge_deg`` from 0 to 360);
   ``phi_o_cell_bins`` (theta_o) int32: how many neighbouring azimuth bins make one cell of each
   row; a bin holds its cell's mean (cells near the pole, so that no cell is wider than the
-  finer step; files without it: 1);
+  finer step, tiling the symmetry's sector; files without it: 1);
 * ``brdf`` and ``brdf_stderr`` (theta_i, phi_i, wavelength, theta_o, phi_o) float32 [1/sr]: the
   tabulated lobe averaged over each outgoing bin's cell (its bins share one value and one error
   bar: fully correlated), without the flat ground's mirror lobe;
@@ -25,7 +26,8 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   bin with none is 0 +- 0 (a hybrid's: its substrate part) because nothing was seen there, not
   because it is dark; ``point_seed`` (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
-* attributes ``format = "calidea_mi.brdf/1"``, ``symmetry = "C4v"``, ``stack_json``,
+* attributes ``format = "calidea_mi.brdf/1"``, ``symmetry`` (``"C4v"``, or ``"C6v"`` for a
+  hexagonal lattice; files without it: C4v), ``lattice``, ``stack_json``,
   ``radius_um``, ``period_um``, ``depth_um``, ``triangles_per_cell``, ``rays_per_incidence``,
   ``seed``, ``illumination = "cell"``, ``polarization = "unpolarized"``, ``method``
   (``"monte_carlo"``; ``"analytic"``: :mod:`~calidea_mi.multiscale.analytic`, no rays, no
@@ -41,9 +43,12 @@ direction of (theta_i, phi_i) is (theta_i, phi_i + 180).
 
 Symmetry
 --------
-The square lattice is invariant under C4v (rotations by 90 deg, mirrors x, y, x = y), and so
-is its BRDF: f(g i, g o) = f(i, o). :func:`fold_azimuth` gives the operation that brings an
-incidence azimuth into [0, 45] (phi -> sign * phi + shift); apply the same to phi_o.
+The square lattice is invariant under C4v (rotations by 90 deg, mirrors x, y, x = y), the
+hexagonal one under C6v (rotations by 60 deg, mirrors every 30 deg), and so is the BRDF:
+f(g i, g o) = f(i, o) (:mod:`~calidea_mi.multiscale.symmetry`). :func:`fold_azimuth` gives the
+operation that brings an incidence azimuth into [0, 45] (``sector_deg=60``: [0, 30]),
+phi -> sign * phi + shift; apply the same to phi_o. The outgoing azimuth step must divide the
+sector (90 or 60 deg), so that the group maps bins onto bins.
 
 The table is a sweep (:func:`brdf_table`): each incidence is one point, one
 :func:`~calidea_mi.multiscale.brdf.brdf` measurement with its seed from
@@ -62,6 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from .brdf import CELLS, COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with, with_defaults
+from .symmetry import SYMMETRIES, apply_fold, domain_of, fold_azimuth, sector_of, unapply_fold
 
 __all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
            "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
@@ -70,36 +76,6 @@ DIMS = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
 #: variables every BRDF file has, with their dims
 REQUIRED = {"brdf": DIMS, "brdf_stderr": DIMS, "delta_weight": DIMS[:3], "albedo": DIMS[:3],
             "albedo_stderr": DIMS[:3], "flat_share": ()}
-
-
-def fold_azimuth(phi_deg, dr=None):
-    """(folded, sign, shift): the C4v operation ``phi -> sign * phi + shift`` (mod 360) that
-    brings the azimuth ``phi_deg`` into [0, 45] [deg]; the outgoing azimuth maps the same way
-    (:func:`apply_fold`). NumPy arrays, or with ``dr`` (the ``drjit`` module) Dr.Jit arrays: one
-    definition for the table's NumPy code and the plugin's Dr.Jit code."""
-    floor, select = (np.floor, np.where) if dr is None else (dr.floor, dr.select)
-    phi = np.asarray(phi_deg, dtype=np.float64) if dr is None else phi_deg
-    phi = phi - 360.0 * floor(phi / 360.0)
-    k = floor(phi / 90.0)
-    lower = phi - 90.0 * k <= 45.0
-    sign = select(lower, 1.0, -1.0)
-    shift = select(lower, 360.0 - 90.0 * k, 90.0 * (k + 1))
-    shift = shift - 360.0 * floor(shift / 360.0)
-    return apply_fold(phi, sign, shift, dr), sign, shift
-
-
-def apply_fold(phi_deg, sign, shift, dr=None):
-    """``sign * phi + shift`` wrapped into [0, 360) [deg] (NumPy, or Dr.Jit with ``dr``)."""
-    floor = np.floor if dr is None else dr.floor
-    x = sign * phi_deg + shift
-    return x - 360.0 * floor(x / 360.0)
-
-
-def unapply_fold(phi_folded_deg, sign, shift, dr=None):
-    """The inverse of :func:`apply_fold` (sign is +-1): ``sign * (phi - shift)`` in [0, 360)."""
-    floor = np.floor if dr is None else dr.floor
-    x = sign * (phi_folded_deg - shift)
-    return x - 360.0 * floor(x / 360.0)
 
 
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
@@ -128,8 +104,8 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     theta_i_deg : sequence of float
         Incidence polar angles [deg] in [0, 90).
     phi_i_deg : sequence of float
-        Incidence azimuths [deg] in C4v's fundamental domain [0, 45] (fold others with
-        :func:`fold_azimuth`).
+        Incidence azimuths [deg] in the lattice's fundamental domain: [0, 45] (square, C4v) or
+        [0, 30] (hexagonal, C6v); fold others with :func:`fold_azimuth`.
     rays, batches, seed : per incidence (each point's seed is derived from ``seed``).
     setup : BrdfSetup, optional (or its fields as keywords, e.g. ``preset="paper"``)
     store : path, optional
@@ -196,11 +172,12 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     options = dict(options)
     setup = setup_with(setup, options)
     options = with_defaults(setup, options)
-    if abs(90.0 / setup.phi_step_deg - round(90.0 / setup.phi_step_deg)) > 1e-6:
-        raise ValueError(f"phi_step_deg must divide 90 deg (C4v maps the outgoing bins onto each other), "
-                         f"got {setup.phi_step_deg!r}")
+    sector = sector_of(setup.symmetry)
+    if abs(sector / setup.phi_step_deg - round(sector / setup.phi_step_deg)) > 1e-6:
+        raise ValueError(f"phi_step_deg must divide {sector:g} deg ({setup.symmetry} maps the outgoing bins onto "
+                         f"each other), got {setup.phi_step_deg!r}")
     thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
-    phis = _grid("phi_i_deg", phi_i_deg, 0.0, 45.0, False)
+    phis = _grid("phi_i_deg", phi_i_deg, 0.0, sector / 2, False)
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
@@ -222,7 +199,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         "seed": seed, "components": bool(components), "options": options,
         # (a store begun before the files had 'paths' or pooled cells lacks them: refused as an
         # older version's, store.ADDED_KEYS)
-        "phi_cells": True, **({} if setup.method == "analytic" else {"paths": True})}))
+        "phi_cells": True, **({} if setup.method == "analytic" else {"paths": True}),
+        # (C6v's cells differ from the C4v ones a hexagonal table had before: another table)
+        **({} if setup.symmetry == "C4v" else {"symmetry": setup.symmetry})}))
     tasks = []
     for i, j in itertools.product(range(len(thetas)), range(len(phis))):
         point = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
@@ -273,15 +252,15 @@ def run_brdf_point(settings: dict, task: tuple):
 
 
 def _warn_if_faceted(setup: BrdfSetup) -> None:
-    """Warn that a table measured on a mesh with geometric (facet) normals is not C4v-symmetric,
+    """Warn that a table measured on a mesh with geometric (facet) normals is not symmetric,
     whereas its file says so and the plugin folds its incidences by it: the triangulation is
     not, and its flat facets are mirrors (a tester: mirror images of the paper preset's lobe
     at 30 deg differ by mean z^2 836, 20 000 triangles 3.0, shading normals 0.6-1.3)."""
     if setup.method != "analytic" and not setup.flat and setup.mesh_normals == "geometric":
         import warnings
         warnings.warn(f"a BRDF table on {'the ' + setup.preset + ' preset' if setup.preset else 'a mesh'} with "
-                      f"geometric normals is not C4v-symmetric, but the plugin folds its incidences as if it were: "
-                      f"for a macro material use shading normals (the default mesh)", stacklevel=3)
+                      f"geometric normals is not {setup.symmetry}-symmetric, but the plugin folds its incidences as "
+                      f"if it were: for a macro material use shading normals (the default mesh)", stacklevel=3)
 
 
 def _template(definition: dict, setup: BrdfSetup):
@@ -418,6 +397,10 @@ def _validate(ds, where: str) -> None:
         if ds.attrs.get("title") == "calidea_mi sweep":          # (a tester gave info a sweep store)
             fail(f"is a sweep store of spectra, not a {FORMAT} table (calidea plot draws it)")
         fail(f"is not a {FORMAT} table (format {fmt!r})")
+    symmetry = ds.attrs.get("symmetry", "C4v")
+    if symmetry not in SYMMETRIES:       # (folded by it: the plugin, and the checks below)
+        fail(f"symmetry must be one of {', '.join(SYMMETRIES)} (the square or hexagonal lattice's, which its "
+             f"incidences are folded by), got {symmetry!r}")
     edges = {"wavelength_nm": "wavelength_edge_nm", "theta_o_deg": "theta_o_edge_deg", "phi_o_deg": "phi_o_edge_deg"}
     missing = [v for v in list(REQUIRED) + list(edges.values()) if v not in ds.variables]
     if missing:
@@ -433,7 +416,7 @@ def _validate(ds, where: str) -> None:
             e = np.asarray(ds[edges[dim]].values, dtype=np.float64)
             if len(e) != len(c) + 1 or not np.all((e[:-1] < c) & (c < e[1:])):
                 fail(f"{edges[dim]} must be the {len(c) + 1} edges around {dim}, got {_shown(e)}")
-    for dim, lo, hi in (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, 45.0)):
+    for dim, lo, hi in (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, domain_of(symmetry))):
         c = ds[dim].values
         if c.min() < lo or c.max() > hi or (dim == "theta_i_deg" and c.max() >= hi):
             fail(f"{dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}, got {_shown(c)}")
@@ -444,11 +427,12 @@ def _validate(ds, where: str) -> None:
     if CELLS in ds.variables:
         k = ds[CELLS]
         n_phi = ds.sizes["phi_o_deg"]
-        quadrant = n_phi // 4 if n_phi % 4 == 0 else 1       # (a cell of more bins must tile a quadrant)
+        order = int(round(360.0 / sector_of(symmetry)))
+        sector = n_phi // order if n_phi % order == 0 else 1       # (a cell of more bins must tile a sector)
         if (tuple(k.dims) != ("theta_o_deg",) or not np.issubdtype(k.dtype, np.integer) or int(k.min()) < 1
-                or np.any(quadrant % k.values)):
-            fail(f"{CELLS} must be whole numbers >= 1 that tile a quadrant's {quadrant} azimuth bins (the C4v "
-                 f"mirrors then map cells onto cells), one per theta_o_deg, got {_shown(k.values)}")
+                or np.any(sector % k.values)):
+            fail(f"{CELLS} must be whole numbers >= 1 that tile a {360 // order}-deg sector's {sector} azimuth bins "
+                 f"(the {symmetry} mirrors then map cells onto cells), one per theta_o_deg, got {_shown(k.values)}")
 
 
 def _validate_values(ds, where: str) -> None:
@@ -488,8 +472,8 @@ ALBEDO_ERROR_FLOOR = 1e-3
 
 
 def _validate_physics(ds, where: str) -> None:
-    """What the plugin relies on and a file could get wrong (a tester's edits all loaded): the
-    C4v symmetry it folds by, a known method, an albedo that is the delta lobe plus the lobe's
+    """What the plugin relies on and a file could get wrong (a tester's edits all loaded): a
+    known method, an albedo that is the delta lobe plus the lobe's
     integral and at most 1 (within its error bar), and a stack_json that is the stack whose
     reflectance the delta lobe holds (the plugin evaluates it at every path's wavelength)."""
     from .brdf import METHODS
@@ -497,9 +481,6 @@ def _validate_physics(ds, where: str) -> None:
 
     def fail(what):
         raise BrdfFileError(f"{where}: {what}")
-    if ds.attrs.get("symmetry", "C4v") != "C4v":
-        fail(f"symmetry must be 'C4v' (its incidences are folded by the square lattice's), got "
-             f"{ds.attrs['symmetry']!r}")
     if ds.attrs.get("method", METHODS[0]) not in METHODS:
         fail(f"method must be one of {', '.join(METHODS)}, got {ds.attrs['method']!r}")
     psa = projected_solid_angle(ds["theta_o_edge_deg"].values, ds["phi_o_edge_deg"].values)

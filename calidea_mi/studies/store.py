@@ -38,7 +38,8 @@ _DOC = {"reflectance": "reflection factor (fraction of the source's power at the
 #: keys a sweep's public definition gained (its store holds what they name), and since when: a
 #: store without them is an older version's, which cannot be resumed (not "another sweep")
 ADDED_KEYS = {"paths": "BRDF tables counted their Monte Carlo paths per bin ('paths')",
-              "phi_cells": "BRDF tables pooled the azimuth bins near the pole into cells ('phi_o_cell_bins')"}
+              "phi_cells": "BRDF tables pooled the azimuth bins near the pole into cells ('phi_o_cell_bins')",
+              "symmetry": "hexagonal BRDF tables were folded by C6v (their cells tile 60 deg)"}
 
 
 class SweepStoreError(OutputError):
