@@ -13,6 +13,7 @@ import argparse
 import importlib
 import contextlib
 import os
+import re
 import sys
 import warnings
 
@@ -69,12 +70,28 @@ def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
     --bogus 1``, exit status 2), not by the top level's (which named no command), unless they
     come before the command."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    args, unknown = parser.parse_known_args(argv)
+    args, unknown = parser.parse_known_args([_as_value(a) for a in argv])
     if unknown:
         before = argv[:argv.index(args.command)] if args.command in argv else []
         owner = parser if any(u in before for u in unknown) else parser.commands[args.command]
         owner.error(f"unrecognized arguments: {' '.join(unknown)}")
     return args
+
+
+#: what argparse reads as a negative number (a value): "-5", "-.5"
+_ARGPARSE_NEGATIVE = re.compile(r"^-\d+$|^-\d*\.\d+$")
+#: numbers argparse would take for a flag: "-1,20", "-1e3", "-0.5,3" (not a name like "-1.nc")
+_NEGATIVE_LIKE = re.compile(r"^-\.?\d[\d.eE+\-,\s]*$")
+
+
+def _as_value(token: str) -> str:
+    """``token``, or with a space before it where it starts like a negative number that argparse
+    would take for a flag (``--incidence -1,20`` said "expected one argument"): no flag of
+    calidea starts with a digit, and a leading space keeps it a value, which the command then
+    checks and names (numbers are read with their spaces stripped)."""
+    if isinstance(token, str) and _NEGATIVE_LIKE.match(token) and not _ARGPARSE_NEGATIVE.match(token):
+        return " " + token
+    return token
 
 
 def one_line(error: BaseException) -> str:

@@ -229,6 +229,9 @@ def test_table_store_resumes_and_refuses_another_table(tmp_path, jit, monkeypatc
         brdf_table([0.0, 30.0], [0.0], **kw)
     with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\]"):
         brdf_table([10.0], [60.0], **{**kw, "store": None})
+    # the store is not the file (a tester's info on it said "flat_share has dims ...")
+    with pytest.raises(ValueError, match="/st': is a BRDF table's store of points .*its --out is the file"):
+        load_brdf_table(tmp_path / "st")
 
 
 @pytest.mark.parametrize("phi, folded, sign, shift", [
@@ -307,7 +310,7 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
     (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
     (dict(illumination="source"), "unknown or fixed option 'illumination'"),
-    (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep are too shallow")])
+    (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep .* are too shallow")])
 def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
     """cm.brdf checks its arguments up front, one line naming the parameter and the value:
     before, rays / batches / seed were checked only by the engine after the mesh was built
@@ -728,6 +731,8 @@ def test_cli_info_describes_a_brdf_file(dimpled15, tmp_path, capsys):
     assert f"worst {rel.max():.2%}" in out and f"{int((rel > 0.02).sum())} above 2 %" in out
     few = int((strong & (dimpled15.paths.values[0, 0][None] < 10)).sum())
     assert f"Monte Carlo paths: {few} of those bin values have fewer than 10" in out
+    # and the measurement's own count, by the paths' weights (a tester: warned of 5, info said 0)
+    assert f"the measurement warned of {dimpled15.attrs['few_path_bins']} bin values" in out
     shipped = Path(__file__).resolve().parents[1] / "scenes" / "shield_brdf.nc"
     assert main(["info", str(shipped)]) == 0
     assert "single bins (made before cells)" in capsys.readouterr().out

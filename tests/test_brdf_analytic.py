@@ -177,18 +177,19 @@ def test_a_perfect_mirror_sends_back_all_the_light_entering_the_dips(surface):
 
 
 def test_a_turned_incidence_is_the_turned_lobe():
-    """phi_i = 62.5 deg is 26 outgoing steps of 2.4 deg plus 0.1: the lobe reused from phi_i =
-    0.1 (rolled by 26 bins) equals the lobe computed at 62.5 itself (2.4 does not divide a
-    quadrant: every bin is its own cell, so a roll off by one bin would show)."""
-    setup = BrdfSetup(theta_step_deg=10.0, phi_step_deg=2.4, bin_width_nm=50.0)
+    """phi_i = 62.6 deg is 25 outgoing steps of 2.5 deg plus 0.1: the lobe reused from phi_i =
+    0.1 (rolled by 25 bins) equals the lobe computed at 62.6 itself (one 90-deg row, whose
+    2.5-deg bins span 1.8 deg of arc at its middle: every bin is its own cell, so a roll off by
+    one bin would show)."""
+    setup = BrdfSetup(theta_step_deg=90.0, phi_step_deg=2.5, bin_width_nm=50.0)
     assert np.all(setup.directions.phi_cells() == 1)
     analytic._LOBES.clear()
-    reused, err, _ = analytic._lobe(setup, 30.0, 62.5, 16)
+    reused, err, _ = analytic._lobe(setup, 30.0, 62.6, 16)
     key = next(iter(analytic._LOBES))
     assert key[-2] == pytest.approx(0.1)                                # computed once, at r
-    dirs, evaluate = setup.directions, _evaluator(setup, 30.0, 62.5)
+    dirs, evaluate = setup.directions, _evaluator(setup, 30.0, 62.6)
     direct, direct_err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg),
-                                               evaluate, (math.radians(30.0), math.radians(62.5)))
+                                               evaluate, (math.radians(30.0), math.radians(62.6)))
     np.testing.assert_allclose(reused, direct, rtol=1e-6, atol=1e-9 * direct.max())
 
 

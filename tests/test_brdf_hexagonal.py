@@ -101,19 +101,29 @@ def test_hexagonal_table_is_folded_by_c6v(tmp_path, jit):
     """A hexagonal lattice's table takes incidence azimuths in [0, 30] and says C6v; its file
     reads back with its cells; an azimuth beyond 30 deg or an outgoing step that does not divide
     60 deg is refused before any work, naming the value."""
-    kw = dict(rays=2 ** 10, batches=2, theta_step_deg=30.0, phi_step_deg=60.0, bin_width_nm=200.0,
+    kw = dict(rays=2 ** 10, batches=2, theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=200.0,
               surface=HEX, triangles_per_cell=2000)
     ds = brdf_table([45.0], [0.0, 30.0], **kw)
     assert ds.attrs["symmetry"] == "C6v" and ds.attrs["lattice"] == "hexagonal"
     back = load_brdf_table(write_brdf(ds, tmp_path / "hex.nc"))
     np.testing.assert_array_equal(back.brdf.values, ds.brdf.values)
-    assert back.phi_o_cell_bins.values.tolist() == [1, 1, 1]          # (6 bins of 60 deg: a cell each)
+    # the polar row (0-10 deg; a 30-deg bin spans 2.6 deg of arc there): 2 bins make a cell, a
+    # C6v sector's 60 deg (C4v's rule would pool 3, a quadrant's 90); single bins from 10 deg on
+    assert back.phi_o_cell_bins.values.tolist() == [2] + [1] * 8
     with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 30\], got 0, 45"):
         brdf_table([45.0], [0.0, 45.0], **kw)
     with pytest.raises(ValueError, match="phi_step_deg must divide 60 deg .* got 45"):
         brdf_table([45.0], [0.0], **{**kw, "phi_step_deg": 45.0})
+    with pytest.raises(ValueError, match="phi_step_deg must divide 60 deg .* got 45"):     # (one incidence too)
+        brdf(20.0, 10.0, **{**kw, "phi_step_deg": 45.0})
     square = brdf_table([45.0], [0.0, 30.0], **{**kw, "surface": DimpleLattice(), "phi_step_deg": 90.0})
     assert square.attrs["symmetry"] == "C4v" and square.attrs["lattice"] == "square"
+    # a file that says hexagonal but C4v, or C6v with 8 azimuth bins, is refused
+    for bad, words in ((ds.assign_attrs(symmetry="C4v"), "says lattice 'hexagonal' but symmetry 'C4v'"),
+                       (square.assign_attrs(symmetry="C6v", lattice="hexagonal").sel(phi_i_deg=[0.0]),
+                        "has 4 azimuth bins: a C6v file needs a multiple of 6")):
+        with pytest.raises(ValueError, match=words):
+            write_brdf(bad, tmp_path / "bad.nc")
 
 
 def test_cli_brdf_measures_another_lattice_and_refuses_bad_geometry(tmp_path, jit, capsys):
@@ -123,7 +133,7 @@ def test_cli_brdf_measures_another_lattice_and_refuses_bad_geometry(tmp_path, ji
     naming the flag, before any work."""
     from calidea_mi.cli import main
     out = tmp_path / "h.nc"
-    fast = ["--theta-step", "15", "--phi-step", "60", "--bin-nm", "100", "--rays", "4096", "--batches", "2",
+    fast = ["--theta-step", "15", "--phi-step", "30", "--bin-nm", "100", "--rays", "4096", "--batches", "2",
             "--triangles", "2000", "--quiet", "--no-plot"]
     geometry = ["--lattice", "hexagonal", "--period-um", "120", "--radius-um", "40"]
     assert main(["brdf", "--incidence", "20", "--azimuth", "25", "--out", str(out)] + fast + geometry) == 0
@@ -137,11 +147,14 @@ def test_cli_brdf_measures_another_lattice_and_refuses_bad_geometry(tmp_path, ji
              (["--azimuth", "40"], None, None, None),                   # (square: within [0, 45])
              (["--period-um", "abc"], "--period-um", "must be a number", None),
              (["--radius-um", "70", "--period-um", "120"], "--radius-um", "70", None),
-             (["--preset", "paper", "--lattice", "hexagonal"], "--preset paper", "--lattice", None))
+             (["--preset", "paper", "--lattice", "hexagonal"], "--preset paper", "--lattice", None),
+             (["--flat", "--lattice", "hexagonal"], "--flat", "drop --lattice", None),
+             (geometry + ["--phi-step", "45"], "--phi-step", "must divide 60 deg", None),
+             (["--depth-um", "50"], "--depth-um", "(0, --radius-um = 44]", None))
     for k, (argv, flag, words, folded) in enumerate(cases):
         target = tmp_path / f"x{k}.nc"
-        rc = main(["brdf", "--incidence", "20", "--out", str(target)] + [a for a in fast if a != "2000"
-                                                                            and a != "--triangles"] + argv)
+        rc = main(["brdf", "--incidence", "20", "--out", str(target)]
+                  + (fast if "--preset" not in argv else fast[:-4] + fast[-2:]) + argv)
         err = capsys.readouterr().err.strip()
         if flag is None:
             assert rc == 0 and target.exists(), err

@@ -352,6 +352,13 @@ BAD = [  # (argv, words the one-line error must contain)
     (["mesh", "--out", "{dir}/m.ply", "--corrugation-um", "1", "--corrugation-length-um", "0.01"],
      ["--corrugation-length-um 0.01 over a 133-um patch needs", "knots; at most"]),
     (["mesh", "--out", "{dir}/m.ply", "--period-um", "1e300"], ["--period-um must be <= 1e+06"]),  # said NaN
+    # argparse took a negative number list or exponent for a flag: "expected at least one argument"
+    (["brdf", "--incidence", "-1,20", "--out", "{dir}/b.nc"], ["--incidence angles must be in [0, 90)", "got -1"]),
+    (["sweep", "--incidence", "-1e1", "--out", "{dir}/s.zarr"], ["--incidence", "got -10"]),
+    (["brdf", "--rays", "-1e3", "--out", "{dir}/b.nc"], ["--rays must be >= 1, got -1000"]),
+    (["brdf", "--lattice", "hexagonal", "--azimuth", "-1e1", "--out", "{dir}/b.nc"],
+     ["--azimuth must lie in [0, 30] deg", "got -10: measure 10 instead"]),
+    (["mesh", "--out", "{dir}/m.ply", "--radius-um", "-4e1"], ["--radius-um must be > 0, got -40"]),
 ]
 
 

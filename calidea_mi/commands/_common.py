@@ -104,11 +104,11 @@ def add_dip_geometry(p) -> None:
 
 
 def dip_geometry(args) -> dict:
-    """The geometry flags given (:func:`add_dip_geometry`) as DimpleLattice keywords, numbers
-    checked and named by their flags (the lattice's own limits are its, named by
-    :data:`GEOMETRY_FLAGS`)."""
+    """The geometry flags given (:func:`add_dip_geometry`) as DimpleLattice keywords, each a
+    finite number named by its flag (the ranges are DimpleLattice's to check: its messages say
+    why, e.g. depth in (0, radius], and :data:`GEOMETRY_FLAGS` names them)."""
     given = {k: getattr(args, k) for k in GEOMETRY_FLAGS if getattr(args, k, None) is not None}
-    return {k: v if k == "lattice" else number(GEOMETRY_FLAGS[k], v, 0.0, strict_min=True) for k, v in given.items()}
+    return {k: v if k == "lattice" else number(GEOMETRY_FLAGS[k], v) for k, v in given.items()}
 
 
 def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--preset") -> None:

@@ -22,7 +22,8 @@ from ..variants import POLARIZATIONS
 HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
 
 #: library parameter -> CLI flag, for errors raised by the measurement
-FLAGS = {**_common.GEOMETRY_FLAGS, "incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
+FLAGS = {**_common.GEOMETRY_FLAGS, "flat=True": "--flat",
+         "incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
          "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
          "workers": "--workers", "scheduler": "--scheduler", "width_nm": "--bin-nm", "method": "--method",
@@ -68,6 +69,10 @@ def _setup(args):
     from .stack import load_stack
     _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     geometry = _common.dip_geometry(args)
+    given = [_common.GEOMETRY_FLAGS[k] for k in geometry] + (["--triangles"] if args.triangles else [])
+    if args.flat and (given or args.preset):
+        raise ValueError(f"--flat measures the flat stack, without dips or a mesh; drop "
+                         f"{', '.join(given + (['--preset'] if args.preset else []))}")
     if args.preset and geometry:
         flags = ", ".join(_common.GEOMETRY_FLAGS[k] for k in geometry)
         raise ValueError(f"--preset {args.preset} is the paper's cell (its geometry and mesh); drop {flags}")
@@ -89,13 +94,13 @@ def _azimuths(values, lattice: str | None) -> np.ndarray:
     from ..multiscale.symmetry import fold_azimuth, lattice_symmetry, sector_of
     symmetry = lattice_symmetry(lattice or "square")
     sector = sector_of(symmetry)
-    phis = np.array([_common.number("--azimuth", a) for a in values])
+    phis = np.array([_common.number("--azimuth", a) for a in values]) + 0.0       # (-0 is 0)
     for phi in phis:
         if not 0.0 <= phi <= sector / 2:
             folded = float(fold_azimuth(phi, sector_deg=sector)[0])
             raise ValueError(f"--azimuth must lie in [0, {sector / 2:g}] deg (the {lattice or 'square'} lattice's "
-                             f"{symmetry} domain), got {phi:g}: measure {folded:g} instead (the same BRDF, outgoing "
-                             f"directions mapped)")
+                             f"{symmetry} domain), got {phi:.12g}: measure {folded:.12g} instead (the same BRDF, "
+                             f"outgoing directions mapped)")
     return phis
 
 
@@ -133,9 +138,9 @@ def run(args) -> int:
     from ..studies.executors import check_workers
     args.azimuth = _common.split_commas(args.azimuth)
     thetas = _common.incidence_angles(args)
-    phis = _azimuths(args.azimuth, args.lattice)
-    table = len(thetas) > 1 or len(phis) > 1
     setup = _setup(args)
+    phis = _azimuths(args.azimuth, None if setup.flat else args.lattice)
+    table = len(thetas) > 1 or len(phis) > 1
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)

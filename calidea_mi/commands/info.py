@@ -163,8 +163,14 @@ def _error_text(ds, strong, rel) -> list[str]:
         paths = ds["paths"].transpose(*dims[:2], *dims[3:]).values[:, :, None]
         few = int(np.count_nonzero(strong & (paths < MIN_PATHS)))
         which = "substrate paths (the hybrid's Monte Carlo part)" if ds.attrs.get("method") == "hybrid" else "paths"
-        lines.append(f"  Monte Carlo {which}: {few} of those bin values have fewer than {MIN_PATHS} behind them"
-                     + (" (where they decide, their error bars are unreliable)" if few else ""))
+        lines.append(f"  Monte Carlo {which}: {few} of those bin values have fewer than {MIN_PATHS} detected behind "
+                     f"them" + (" (where they decide, their error bars are unreliable)" if few else ""))
+        warned = (ds["few_path_bins"].values if "few_path_bins" in ds.variables
+                  else ds.attrs.get("few_path_bins"))
+        if warned is not None:       # (the measurement's count: paths by their importance weights)
+            lines.append(f"  the measurement warned of {int(np.sum(warned))} bin values on fewer than {MIN_PATHS} "
+                         f"paths counted by their weights ((sum w)^2 / sum w^2) that one path moves by more than "
+                         f"1 %")
     return lines
 
 

@@ -121,12 +121,19 @@ class BrdfSetup:
         if self.surface.corrugation is not None or self.surface.n_cells != 1:
             raise ValueError("the BRDF needs one periodic cell with a flat ground (no corrugation_um, cells=(1, 1))")
         if not self.flat and self.surface.dip_depth_um < MIN_DIP_DEPTH_UM:
-            raise ValueError(f"dips {self.surface.dip_depth_um:g} um deep are too shallow for the BRDF (at least "
-                             f"{MIN_DIP_DEPTH_UM:g} um): the goniometer takes rays leaving within "
-                             f"{FLAT_TOLERANCE_UM:g} um of the ground along the mirror direction for the flat ground's, "
-                             f"and the closed form's grid misses so narrow a lobe; measure flat=True")
+            raise ValueError(f"dips {self.surface.dip_depth_um:g} um deep (depth_um, or radius_um for hemispheres) "
+                             f"are too shallow for the BRDF (at least {MIN_DIP_DEPTH_UM:g} um): the goniometer "
+                             f"takes the light leaving within {FLAT_TOLERANCE_UM:g} um of the ground along the "
+                             f"mirror direction for the flat ground's, and the closed form's grid misses so narrow "
+                             f"a lobe; measure flat=True")
         put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
+        sector = sector_of(self.symmetry)
+        per_sector = sector / self.phi_step_deg
+        if abs(per_sector - round(per_sector)) > 1e-6 and abs(self.phi_step_deg - 360.0) > 1e-9:
+            raise ValueError(f"phi_step_deg must divide {sector:g} deg ({self.symmetry}, which the plugin folds "
+                             f"incidences by, then maps the outgoing bins onto bins) or be 360, got "
+                             f"{self.phi_step_deg!r}")
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)
         lo = finite_number("wavelength_min_nm", self.wavelength_min_nm, 0.0, strict_min=True)
         finite_number("wavelength_max_nm", self.wavelength_max_nm, lo, strict_min=True)
@@ -137,8 +144,9 @@ class BrdfSetup:
 
     @property
     def symmetry(self) -> str:
-        """The lattice's point group, which a table folds its incidences by (C4v, C6v)."""
-        return lattice_symmetry(self.surface.lattice)
+        """The lattice's point group, which a table folds its incidences by (C4v, C6v; a flat
+        sample has no lattice: C4v, the file's default)."""
+        return "C4v" if self.flat else lattice_symmetry(self.surface.lattice)
 
     @property
     def directions(self) -> HemisphereBins:
@@ -497,7 +505,7 @@ def file_attrs(setup: BrdfSetup, options: dict) -> dict:
     from ..studies.parameters import canonical_json
     s = setup.surface
     flat = setup.flat
-    return {"format": FORMAT, "symmetry": setup.symmetry, "lattice": str(s.lattice),
+    return {"format": FORMAT, "symmetry": setup.symmetry, "lattice": "none" if flat else str(s.lattice),
             "stack_json": setup.stack.to_json(indent=None),
             "radius_um": 0.0 if flat else float(s.radius_um), "period_um": 100.0 if flat else float(s.period_um),
             "depth_um": 0.0 if flat else float(s.dip_depth_um), "sample": "flat" if flat else "dimple lattice",

@@ -51,6 +51,9 @@ def fold_azimuth(phi_deg, dr=None, sector_deg: float = 90.0):
     by a whole number of sectors, then the mirror at sector_deg / 2 where the rest lies above it.
     The outgoing azimuth maps the same way (:func:`apply_fold`). NumPy arrays, or Dr.Jit ones
     with ``dr``."""
+    if sector_deg not in SYMMETRIES.values():
+        raise ValueError(f"sector_deg must be one of {', '.join(f'{v:g}' for v in SYMMETRIES.values())} (the C4v "
+                         f"and C6v lattices' rotations), got {sector_deg!r}")
     floor, select = (np.floor, np.where) if dr is None else (dr.floor, dr.select)
     phi = np.asarray(phi_deg, dtype=np.float64) if dr is None else phi_deg
     phi = phi - 360.0 * floor(phi / 360.0)

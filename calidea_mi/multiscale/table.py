@@ -67,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from .brdf import CELLS, COMPONENTS, FORMAT, PATHS_DIMS, BrdfSetup, brdf, setup_with, with_defaults
-from .symmetry import SYMMETRIES, apply_fold, domain_of, fold_azimuth, sector_of, unapply_fold
+from .symmetry import LATTICE_SYMMETRY, SYMMETRIES, apply_fold, domain_of, fold_azimuth, sector_of, unapply_fold
 
 __all__ = ["brdf_table", "table_definition", "run_brdf_point", "fold_azimuth", "apply_fold", "unapply_fold",
            "write_brdf", "load_brdf_table", "BrdfFileError", "DIMS"]
@@ -172,12 +172,8 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     options = dict(options)
     setup = setup_with(setup, options)
     options = with_defaults(setup, options)
-    sector = sector_of(setup.symmetry)
-    if abs(sector / setup.phi_step_deg - round(sector / setup.phi_step_deg)) > 1e-6:
-        raise ValueError(f"phi_step_deg must divide {sector:g} deg ({setup.symmetry} maps the outgoing bins onto "
-                         f"each other), got {setup.phi_step_deg!r}")
     thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
-    phis = _grid("phi_i_deg", phi_i_deg, 0.0, sector / 2, False)
+    phis = _grid("phi_i_deg", phi_i_deg, 0.0, domain_of(setup.symmetry), False)   # (the step: BrdfSetup's)
     batches = whole_number("batches", batches, 2)
     rays = whole_number("rays", rays, batches)
     seed = whole_number("seed", seed, 0)
@@ -300,8 +296,9 @@ def _as_file(ds, definition: dict):
                  rays_per_incidence=int(first["rays_per_incidence"]),
                  wall_s=round(float(ds["wall_s"].sum()), 3),
                  created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    out = ds.drop_vars(["done", *POINT_SCALARS, *(["few_path_bins"] if "few_path_bins" in ds else [])]).rename(
-        {"seed": "point_seed"})
+    # (few_path_bins stays: per incidence, the bins the measurement found on too few paths by
+    # their weights, which the file's raw 'paths' cannot tell; calidea info reports it)
+    out = ds.drop_vars(["done", *POINT_SCALARS]).rename({"seed": "point_seed"})
     out["flat_share"] = ((), float(first["flat_share"]))
     out.attrs = attrs
     for v in out.variables.values():
@@ -370,7 +367,8 @@ def load_brdf_table(path, name: str = "BRDF file"):
     where = f"{name} {str(p)!r}"
     if not p.exists():
         raise BrdfFileError(f"{where}: no such file")
-    if p.is_dir() != (p.suffix.lower() == ".zarr"):
+    zarr_folder = p.is_dir() and (p.suffix.lower() == ".zarr" or any((p / f).exists() for f in ZARR_MARKERS))
+    if p.is_dir() != zarr_folder or (p.suffix.lower() == ".zarr" and not p.is_dir()):
         raise BrdfFileError(f"{where}: is not a BRDF file (a .zarr one is a folder, a .nc one a file)")
     try:
         if p.suffix.lower() == ".zarr" or p.is_dir():
@@ -388,6 +386,10 @@ def load_brdf_table(path, name: str = "BRDF file"):
     return ds
 
 
+#: files that make a folder a Zarr store, whatever its name (a table's --store is one)
+ZARR_MARKERS = ("zarr.json", ".zgroup", ".zattrs")
+
+
 def _validate(ds, where: str) -> None:
     """Format, variables, dims and grids, or a one-line BrdfFileError."""
     def fail(what):
@@ -397,6 +399,9 @@ def _validate(ds, where: str) -> None:
         if ds.attrs.get("title") == "calidea_mi sweep":          # (a tester gave info a sweep store)
             fail(f"is a sweep store of spectra, not a {FORMAT} table (calidea plot draws it)")
         fail(f"is not a {FORMAT} table (format {fmt!r})")
+    if "done" in ds.variables and "sweep_id" in ds.attrs:       # (a tester gave info a table's --store)
+        fail("is a BRDF table's store of points (calidea brdf --store), not its file: rerun the same command "
+             "to finish it, and its --out is the file")
     symmetry = ds.attrs.get("symmetry", "C4v")
     if symmetry not in SYMMETRIES:       # (folded by it: the plugin, and the checks below)
         fail(f"symmetry must be one of {', '.join(SYMMETRIES)} (the square or hexagonal lattice's, which its "
@@ -424,10 +429,17 @@ def _validate(ds, where: str) -> None:
         e = np.asarray(ds[edge].values, dtype=np.float64)
         if abs(e[0]) > 1e-6 or abs(e[-1] - hi) > 1e-6 or (uniform and np.ptp(np.diff(e)) > 1e-6 * hi):
             fail(f"{edge} must run {'uniformly ' if uniform else ''}from 0 to {hi:g}, got {_shown(e)}")
+    order = int(round(360.0 / sector_of(symmetry)))
+    n_phi = ds.sizes["phi_o_deg"]
+    if n_phi % order and n_phi != 1:
+        fail(f"has {n_phi} azimuth bins: a {symmetry} file needs a multiple of {order} (its step dividing "
+             f"{360 // order} deg, so that the fold maps bins onto bins) or one bin")
+    lattice = ds.attrs.get("lattice")
+    if lattice is not None and ds.attrs.get("sample") != "flat" and LATTICE_SYMMETRY.get(lattice) != symmetry:
+        fail(f"says lattice {lattice!r} but symmetry {symmetry!r}: a {lattice} lattice's is "
+             f"{LATTICE_SYMMETRY.get(lattice, 'unknown')}")
     if CELLS in ds.variables:
         k = ds[CELLS]
-        n_phi = ds.sizes["phi_o_deg"]
-        order = int(round(360.0 / sector_of(symmetry)))
         sector = n_phi // order if n_phi % order == 0 else 1       # (a cell of more bins must tile a sector)
         if (tuple(k.dims) != ("theta_o_deg",) or not np.issubdtype(k.dtype, np.integer) or int(k.min()) < 1
                 or np.any(sector % k.values)):
