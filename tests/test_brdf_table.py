@@ -66,6 +66,15 @@ def test_a_pool_into_a_store_gives_the_in_process_table(reference, tmp_path):
     assert_same_table(again, reference)
     with pytest.raises(ValueError, match=r"store .*t\.zarr.* holds another sweep \(differs in: theta_i_deg\)"):
         brdf_table([0.0, 30.0], PHIS, **TINY, store=store)
+    # a hemisphere given by its depth is the same lattice (a tester's --depth-um 44 was "another
+    # sweep"); another radius is named down to the field
+    from calidea_mi.geometry import DimpleLattice
+    ticks = []
+    brdf_table(THETAS, PHIS, **TINY, store=store, surface=DimpleLattice(depth_um=44.0),
+               on_point=lambda *a: ticks.append(a))
+    assert ticks == []
+    with pytest.raises(ValueError, match=r"differs in: setup\.surface\.radius_um\)"):
+        brdf_table(THETAS, PHIS, **TINY, store=store, surface=DimpleLattice(radius_um=40.0))
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "brdf_table.json").write_text("{not json")
     with pytest.raises(ValueError, match="exists and is not a calidea_mi sweep store"):

@@ -359,6 +359,12 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--lattice", "hexagonal", "--azimuth", "-1e1", "--out", "{dir}/b.nc"],
      ["--azimuth must lie in [0, 30] deg", "got -10: measure 10 instead"]),
     (["mesh", "--out", "{dir}/m.ply", "--radius-um", "-4e1"], ["--radius-um must be > 0, got -40"]),
+    # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
+    (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
+     ["--method hybrid measures the light that comes back", "drop --no-transmission"]),
+    # said "(transmission=False; calidea brdf --no-transmission) ... or 'monte_carlo' follows"
+    (["brdf", "--method", "analytic", "--out", "{dir}/b.nc"],
+     ["switched off (--no-transmission); this stack", "or --method monte_carlo follows"]),
 ]
 
 

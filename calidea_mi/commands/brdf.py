@@ -23,6 +23,8 @@ HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a tab
 
 #: library parameter -> CLI flag, for errors raised by the measurement
 FLAGS = {**_common.GEOMETRY_FLAGS, "flat=True": "--flat",
+         "transmission=False; calidea brdf --no-transmission": "--no-transmission",
+         "or 'monte_carlo' follows": "or --method monte_carlo follows",
          "incidence_deg": "--incidence", "azimuth_deg": "--azimuth", "theta_step_deg": "--theta-step",
          "phi_step_deg": "--phi-step", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
          "phi_i_deg": "--azimuth", "theta_i_deg": "--incidence", "rays": "--rays", "batches": "--batches",
@@ -155,6 +157,9 @@ def run(args) -> int:
     if png is not None and n_wl < 2:
         raise ValueError(f"--bin-nm {setup.bin_width_nm:g} leaves {n_wl} wavelength bin: the picture's colours need two or "
                          f"more; use narrower bins or --no-plot")
+    if args.no_transmission and setup.method == "hybrid":
+        raise ValueError("--method hybrid measures the light that comes back out of the substrate: drop "
+                         "--no-transmission, or use --method analytic with it")
     engine = {"transmission": False} if args.no_transmission else {}
     with files.output_lock(out, "--out"), _common.flag_names(FLAGS, leading={"store": "--store"}):
         measured = []

@@ -127,9 +127,20 @@ def open_store(path: Path, definition: dict, name: str = "store"):
         if added and added == diff:
             raise SweepStoreError(f"{name} {str(path)!r} was begun by an older calidea_mi, before "
                                   f"{ADDED_KEYS[added[0]]}: it cannot be resumed; start again in another folder")
-        raise SweepStoreError(f"{name} {str(path)!r} holds another sweep (differs in: {', '.join(diff) or '?'}); "
+        detail = [p for k in diff for p in _differences(old.get(k), definition["public"].get(k), k)]
+        shown = ", ".join(detail[:6]) + (", ..." if len(detail) > 6 else "")
+        raise SweepStoreError(f"{name} {str(path)!r} holds another sweep (differs in: {shown or '?'}); "
                               f"rerun the same sweep to resume it, or choose another path")
     return group
+
+
+def _differences(old, new, where: str) -> list:
+    """The dotted paths at which two sweep definitions' values differ (``setup.surface.depth_um``):
+    into dictionaries on both sides, else ``where`` itself."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [p for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
+                for p in _differences(old.get(k), new.get(k), f"{where}.{k}")]
+    return [where]
 
 
 def finished_mask(group) -> np.ndarray:
