@@ -1,7 +1,7 @@
 """Regenerate the shield meshes of ``shield.xml`` (run from anywhere).
 
     .venv/bin/python scenes/make_shield.py            # the meshes, next to this file
-    .venv/bin/python scenes/make_shield.py --table    # also the BRDF table (~12 min on 2 cores)
+    .venv/bin/python scenes/make_shield.py --table    # also the BRDF table (~15 s on 2 cores)
 
 The insect's shield (scutellum) at the macro scale: an elongated dome, a half ellipsoid of
 semi-axes 4 x 2.5 mm and height 1.5 mm (units: mm), with smooth vertex normals, cut into two
@@ -76,7 +76,7 @@ def rebin_wavelengths(ds, factor: int = 2):
 def build_table(path):
     """The scene's BRDF table (see the module docstring) written to ``path``."""
     from calidea_mi.multiscale.table import brdf_table, write_brdf
-    ds = brdf_table(np.arange(0.0, 81.0, 10.0), (0.0, 22.5, 45.0), rays=2 ** 16, batches=4, seed=0,
+    ds = brdf_table(np.arange(0.0, 81.0, 10.0), (0.0, 22.5, 45.0), rays=2 ** 16, batches=4, seed=0, workers=2,
                     theta_step_deg=5.0, phi_step_deg=10.0, bin_width_nm=10.0, triangles_per_cell=2000)
     drop = [v for v in ds.data_vars if v not in ("brdf", "brdf_stderr", "delta_weight", "albedo",
                                                  "albedo_stderr", "flat_share")]

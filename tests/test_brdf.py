@@ -629,7 +629,8 @@ def test_a_file_with_bad_cells_is_refused(dimpled15, tmp_path):
     for bad_values, name in (([5] + [1] * 8, "five"), ([0] * 9, "zero"), ([4] + [1] * 8, "four")):
         # (4 divides the 12 azimuth bins, but cells of 4 are not mapped onto cells by phi -> 90 - phi)
         bad = dimpled15.assign_coords(phi_o_cell_bins=("theta_o_deg", np.array(bad_values, dtype=np.int32)))
-        with pytest.raises(ValueError, match="phi_o_cell_bins must be whole numbers >= 1 that tile a 90-deg sector's 3"):
+        with pytest.raises(ValueError,
+                           match="phi_o_cell_bins must be whole numbers >= 1 that tile a 90-deg sector's 3"):
             write_brdf(bad, tmp_path / f"{name}.nc")
 
 
@@ -735,6 +736,9 @@ def test_cli_info_describes_a_brdf_file(dimpled15, tmp_path, capsys):
     assert f"the measurement warned of {dimpled15.attrs['few_path_bins']} bin values" in out
     shipped = Path(__file__).resolve().parents[1] / "scenes" / "shield_brdf.nc"
     assert main(["info", str(shipped)]) == 0
+    assert "each bin its cell's mean: 9, 3 azimuth bins a cell in the first 2 rows" in capsys.readouterr().out
+    old = write_brdf(dimpled15.drop_vars("phi_o_cell_bins"), tmp_path / "old.nc")    # (a file before cells)
+    assert main(["info", str(old)]) == 0
     assert "single bins (made before cells)" in capsys.readouterr().out
     bad = tmp_path / "bad.nc"
     bad.write_text("not a table")

@@ -78,7 +78,8 @@ class BrdfSetup:
     normals : {"geometric", "shading"} or None
         Facet normals (exact mirrors: reciprocal, but a faceted cell's lobe is a set of spikes)
         or interpolated exact normals (a smooth lobe); default shading, geometric for a preset.
-    theta_step_deg, phi_step_deg : outgoing bin widths [deg] (must divide 90 and 360).
+    theta_step_deg, phi_step_deg : outgoing bin widths [deg] (theta's must divide 90; phi's the
+        lattice symmetry's sector, 90 or 60 deg, or be 360).
     wavelength_min_nm, wavelength_max_nm, bin_width_nm : wavelength bins [nm].
     polarization : {"stokes", "average"} the engine's model (the light is unpolarized).
     method : {"monte_carlo", "analytic", "hybrid"}

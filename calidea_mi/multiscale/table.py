@@ -48,7 +48,7 @@ hexagonal one under C6v (rotations by 60 deg, mirrors every 30 deg), and so is t
 f(g i, g o) = f(i, o) (:mod:`~calidea_mi.multiscale.symmetry`). :func:`fold_azimuth` gives the
 operation that brings an incidence azimuth into [0, 45] (``sector_deg=60``: [0, 30]),
 phi -> sign * phi + shift; apply the same to phi_o. The outgoing azimuth step must divide the
-sector (90 or 60 deg), so that the group maps bins onto bins.
+sector (90 or 60 deg) or be 360, so that the group maps bins onto bins.
 
 The table is a sweep (:func:`brdf_table`): each incidence is one point, one
 :func:`~calidea_mi.multiscale.brdf.brdf` measurement with its seed from
