@@ -42,6 +42,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one line (and name the ``-h`` that shows the usage)."""
 
     def error(self, message):
+        message = message.replace("' -", "'-")          # (a value as typed: _as_value's space taken back)
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
 
 
@@ -70,7 +71,10 @@ def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
     --bogus 1``, exit status 2), not by the top level's (which named no command), unless they
     come before the command."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    args, unknown = parser.parse_known_args([_as_value(a) for a in argv])
+    ends = argv.index("--") if "--" in argv else len(argv)          # (after "--" every token is a value)
+    args, unknown = parser.parse_known_args([_as_value(a) for a in argv[:ends]] + argv[ends:])
+    _strip_values(args)
+    unknown = [u.lstrip(" ") if isinstance(u, str) else u for u in unknown]
     if unknown:
         before = argv[:argv.index(args.command)] if args.command in argv else []
         owner = parser if any(u in before for u in unknown) else parser.commands[args.command]
@@ -92,6 +96,16 @@ def _as_value(token: str) -> str:
     if isinstance(token, str) and _NEGATIVE_LIKE.match(token) and not _ARGPARSE_NEGATIVE.match(token):
         return " " + token
     return token
+
+
+def _strip_values(args: argparse.Namespace) -> None:
+    """Take back the space :func:`_as_value` put before a value (a name such as ``--store
+    -1e3`` is that folder, an error shows what was typed)."""
+    for name, value in vars(args).items():
+        if isinstance(value, str) and value.startswith(" -"):
+            setattr(args, name, value[1:])
+        elif isinstance(value, list):
+            setattr(args, name, [v[1:] if isinstance(v, str) and v.startswith(" -") else v for v in value])
 
 
 def one_line(error: BaseException) -> str:

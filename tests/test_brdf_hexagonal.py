@@ -116,6 +116,10 @@ def test_hexagonal_table_is_folded_by_c6v(tmp_path, jit):
         brdf_table([45.0], [0.0], **{**kw, "phi_step_deg": 45.0})
     with pytest.raises(ValueError, match="phi_step_deg must divide 60 deg .* got 45"):     # (one incidence too)
         brdf(20.0, 10.0, **{**kw, "phi_step_deg": 45.0})
+    flat = brdf(20.0, 10.0, rays=2 ** 8, batches=2, flat=True, theta_step_deg=30.0, phi_step_deg=20.0,
+                bin_width_nm=200.0)                          # (a flat sample has no lobe to fold)
+    assert flat.attrs["lattice"] == "none"
+    load_brdf_table(write_brdf(flat, tmp_path / "flat.nc"))
     square = brdf_table([45.0], [0.0, 30.0], **{**kw, "surface": DimpleLattice(), "phi_step_deg": 90.0})
     assert square.attrs["symmetry"] == "C4v" and square.attrs["lattice"] == "square"
     # a file that says hexagonal but C4v, or C6v with 8 azimuth bins, is refused

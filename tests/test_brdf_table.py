@@ -75,6 +75,9 @@ def test_a_pool_into_a_store_gives_the_in_process_table(reference, tmp_path):
     assert ticks == []
     with pytest.raises(ValueError, match=r"differs in: setup\.surface\.radius_um\)"):
         brdf_table(THETAS, PHIS, **TINY, store=store, surface=DimpleLattice(radius_um=40.0))
+    # (only the table's id reads d = r as a hemisphere: the lattice keeps its depth when its
+    # radius changes)
+    assert DimpleLattice(radius_um=40.0, depth_um=40.0).replace(radius_um=42.0).dip_depth_um == 40.0
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "brdf_table.json").write_text("{not json")
     with pytest.raises(ValueError, match="exists and is not a calidea_mi sweep store"):

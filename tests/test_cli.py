@@ -359,6 +359,9 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--lattice", "hexagonal", "--azimuth", "-1e1", "--out", "{dir}/b.nc"],
      ["--azimuth must lie in [0, 30] deg", "got -10: measure 10 instead"]),
     (["mesh", "--out", "{dir}/m.ply", "--radius-um", "-4e1"], ["--radius-um must be > 0, got -40"]),
+    # after "--" a token is a file name as typed (a reviewer: it got a space before it)
+    (["info", "--", "-1e3"], ["no such EXR file: '-1e3'"]),
+    (["info", "--part", "-1e0", "{file}"], ["--part: invalid int value: '-1e0'"]),
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),

@@ -126,8 +126,7 @@ class DimpleLattice:
     radius_um : float
         Dip opening radius r [um] (paper: 44). Must satisfy ``0 < r < a/2`` (both lattices).
     depth_um : float or None
-        Dip depth d [um], ``0 < d <= r``; ``None`` means ``d = r`` (a hemisphere, the paper;
-        ``d = r`` given is kept as ``None``: one lattice, one record).
+        Dip depth d [um], ``0 < d <= r``; ``None`` means ``d = r`` (a hemisphere, the paper).
     lattice : {"square", "hexagonal"}
         Lattice of the dip centres.
     cells : (int, int) or str
@@ -218,8 +217,6 @@ class DimpleLattice:
         seed = _integer("seed", self.seed)
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        if d == r:          # a hemisphere, however given: one lattice, one record (a sweep store's id)
-            d = None
         for k, v in dict(period_um=a, radius_um=r, depth_um=d, lattice=lattice, cells=cells,
                          corrugation_um=corr, corrugation_length_um=length,
                          center_jitter_um=cj, radius_jitter_um=rj, seed=seed).items():

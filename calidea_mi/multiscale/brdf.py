@@ -129,10 +129,11 @@ class BrdfSetup:
                              f"a lobe; measure flat=True")
         put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
-        sector = sector_of(self.symmetry)
-        per_sector = sector / self.phi_step_deg
-        if abs(per_sector - round(per_sector)) > 1e-6 and abs(self.phi_step_deg - 360.0) > 1e-9:
-            raise ValueError(f"phi_step_deg must divide {sector:g} deg ({self.symmetry}, which the plugin folds "
+        sector_deg = sector_of(self.symmetry)
+        bins_per_sector = sector_deg / self.phi_step_deg
+        if (not self.flat and abs(bins_per_sector - round(bins_per_sector)) > 1e-6      # (flat: no lobe to fold)
+                and abs(self.phi_step_deg - 360.0) > 1e-9):
+            raise ValueError(f"phi_step_deg must divide {sector_deg:g} deg ({self.symmetry}, which the plugin folds "
                              f"incidences by, then maps the outgoing bins onto bins) or be 360, got "
                              f"{self.phi_step_deg!r}")
         finite_number("bin_width_nm", self.bin_width_nm, 0.0, strict_min=True)

@@ -24,7 +24,9 @@ One ``xarray.Dataset`` saved as NetCDF-4 (``.nc``, engine h5netcdf) or Zarr (``.
   detected paths behind each outgoing bin's value, those of its cell (Monte Carlo and hybrid
   files; a hybrid's are its substrate paths): an error bar from a few is unreliable, and a
   bin with none is 0 +- 0 (a hybrid's: its substrate part) because nothing was seen there, not
-  because it is dark; ``point_seed`` (theta_i, phi_i): each incidence's seed;
+  because it is dark; ``few_path_bins`` (theta_i, phi_i; a single incidence's: an attribute):
+  how many bins above 1 % of the peak the measurement found on fewer than 10 paths counted by
+  their weights; ``point_seed`` (theta_i, phi_i): each incidence's seed;
   ``flat_share`` (scalar);
 * attributes ``format = "calidea_mi.brdf/1"``, ``symmetry`` (``"C4v"``, or ``"C6v"`` for a
   hexagonal lattice; files without it: C4v), ``lattice``, ``stack_json``,
@@ -198,6 +200,9 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         "phi_cells": True, **({} if setup.method == "analytic" else {"paths": True}),
         # (C6v's cells differ from the C4v ones a hexagonal table had before: another table)
         **({} if setup.symmetry == "C4v" else {"symmetry": setup.symmetry})}))
+    surface = public["setup"].get("surface")
+    if isinstance(surface, dict) and surface.get("depth_um") == surface.get("radius_um"):
+        surface["depth_um"] = None       # (a hemisphere given by its depth is the same table: one id)
     tasks = []
     for i, j in itertools.product(range(len(thetas)), range(len(phis))):
         point = {"incidence_deg": float(thetas[i]), "azimuth_deg": float(phis[j])}
@@ -349,9 +354,10 @@ class BrdfFileError(ValueError):
 
 
 def load_brdf_table(path, name: str = "BRDF file"):
-    """Read a BRDF file (``.nc`` or ``.zarr``) into memory, refusing with a one-line
-    :class:`BrdfFileError` (``"{name} '{path}': ..."``) one whose ``format``, variables, dims,
-    grids or values are not those of the file format (see the module doc).
+    """Read a BRDF file (``.nc``, or a Zarr folder: ``.zarr`` or whatever its name) into memory,
+    refusing with a one-line :class:`BrdfFileError` (``"{name} '{path}': ..."``) one whose
+    ``format``, variables, dims, grids or values are not those of the file format (see the
+    module doc).
 
     Parameters
     ----------
@@ -431,7 +437,7 @@ def _validate(ds, where: str) -> None:
             fail(f"{edge} must run {'uniformly ' if uniform else ''}from 0 to {hi:g}, got {_shown(e)}")
     order = int(round(360.0 / sector_of(symmetry)))
     n_phi = ds.sizes["phi_o_deg"]
-    if n_phi % order and n_phi != 1:
+    if n_phi % order and n_phi != 1 and ds.attrs.get("sample") != "flat":
         fail(f"has {n_phi} azimuth bins: a {symmetry} file needs a multiple of {order} (its step dividing "
              f"{360 // order} deg, so that the fold maps bins onto bins) or one bin")
     lattice = ds.attrs.get("lattice")
