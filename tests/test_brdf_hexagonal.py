@@ -122,7 +122,7 @@ def test_hexagonal_table_is_folded_by_c6v(tmp_path, jit):
     load_brdf_table(write_brdf(flat, tmp_path / "flat.nc"))
     square = brdf_table([45.0], [0.0, 30.0], **{**kw, "surface": DimpleLattice(), "phi_step_deg": 90.0})
     assert square.attrs["symmetry"] == "C4v" and square.attrs["lattice"] == "square"
-    # a file that says hexagonal but C4v, or C6v with 8 azimuth bins, is refused
+    # a file that says hexagonal but C4v, or C6v with 4 azimuth bins (90 deg each), is refused
     for bad, words in ((ds.assign_attrs(symmetry="C4v"), "says lattice 'hexagonal' but symmetry 'C4v'"),
                        (square.assign_attrs(symmetry="C6v", lattice="hexagonal").sel(phi_i_deg=[0.0]),
                         "has 4 azimuth bins: a C6v file needs a multiple of 6")):

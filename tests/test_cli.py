@@ -216,6 +216,13 @@ def test_mesh_and_info(tmp_path, capsys):
     capsys.readouterr()
     assert main(["info", str(exr)]) == 0
     assert "5 x 4 pixels, 2 channels" in capsys.readouterr().out
+    # several files: a bad one is one line on stderr, the others are still described, status 2
+    bad = tmp_path / "bad.exr"
+    bad.write_bytes(b"not an exr")
+    assert main(["info", str(bad), str(exr), str(tmp_path / "none.exr")]) == 2
+    out, err = capsys.readouterr()
+    assert out.startswith(str(exr)) and "5 x 4 pixels, 2 channels" in out
+    assert len(err.splitlines()) == 2 and "bad.exr" in err and "none.exr" in err, err
 
 
 def test_render_takes_mitsubas_flags(tmp_path, capsys):

@@ -239,9 +239,24 @@ def _is_brdf(path) -> bool:
 
 
 def run(args) -> int:
-    """Run ``calidea info`` on the parsed ``args``; returns the exit status."""
-    for i, path in enumerate(args.paths):
-        if i:
-            print()
+    """Run ``calidea info`` on the parsed ``args``; returns the exit status: 2 if a file could
+    not be described (its one-line error on stderr; the files after it are still described)."""
+    import sys
+
+    from ..cli import EXPECTED, one_line
+    if len(args.paths) == 1:             # (one file: its error is the command's, as for any command)
+        path = args.paths[0]
         print(describe_brdf(path) if _is_brdf(path) else read_description(path, args.part, stats=not args.no_stats))
-    return 0
+        return 0
+    failed, shown = 0, 0
+    for path in args.paths:
+        try:
+            text = describe_brdf(path) if _is_brdf(path) else read_description(path, args.part,
+                                                                                stats=not args.no_stats)
+        except EXPECTED as e:
+            failed += 1
+            print(f"calidea info: error: {one_line(e)}", file=sys.stderr)
+            continue
+        print(("\n" if shown else "") + text)
+        shown += 1
+    return 2 if failed else 0
