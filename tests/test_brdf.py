@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from brdf_cells import one_per_cell
+from brdf_cells import one_per_cell, remapped
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale.table import brdf_table, fold_azimuth, load_brdf_table, write_brdf
@@ -147,18 +147,6 @@ def test_helmholtz_reciprocity_bin_to_bin(smooth_runs):
     assert np.any(np.abs(f_aa - f_ab) > 5 * np.hypot(e_aa, e_ab))
 
 
-def _remapped(ds_ref, ds, phi_i):
-    """``ds``'s brdf (incidence azimuth phi_i) on the outgoing grid of the folded incidence."""
-    _, sign, shift = fold_azimuth(phi_i)
-    target = np.mod(sign * ds.phi_o_deg.values + shift, 360.0)      # g(phi_o) for each bin of ds
-    order = np.searchsorted(ds_ref.phi_o_edge_deg.values, target, side="right") - 1
-    out = np.empty_like(ds.brdf.values[0, 0])
-    err = np.empty_like(out)
-    out[..., order] = ds.brdf.values[0, 0]
-    err[..., order] = ds.brdf_stderr.values[0, 0]
-    return out, err
-
-
 @pytest.mark.slow
 def test_c4v_unfolded_incidences_agree(smooth_runs):
     """The square lattice's C4v symmetry: incidences at phi_i = 82.5 (mirror x = y) and 97.5
@@ -173,7 +161,7 @@ def test_c4v_unfolded_incidences_agree(smooth_runs):
     ref_err = ref_ds.brdf_stderr.values[0, 0].sum(axis=0)
     for q in (90.0 - p, 90.0 + p):
         assert float(fold_azimuth(q)[0]) == p
-        f, e = _remapped(ref_ds, smooth_runs[t, q], q)
+        f, e = remapped(ref_ds, smooth_runs[t, q], q)
         f, e = f.sum(axis=0), e.sum(axis=0)
         # bins reached by few rays per batch have skewed, unreliable error bars: compare the
         # well-resolved ones (relative error below 20 %)

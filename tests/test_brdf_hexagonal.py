@@ -4,7 +4,7 @@ the measurement shows it (tests/test_macro_plugin.py checks the plugin's C6v fol
 import numpy as np
 import pytest
 
-from brdf_cells import one_per_cell
+from brdf_cells import one_per_cell, remapped
 from calidea_mi.geometry import DimpleLattice
 from calidea_mi.multiscale import BrdfSetup, brdf
 from calidea_mi.multiscale.symmetry import apply_fold, fold_azimuth, lattice_symmetry, sector_of
@@ -69,12 +69,7 @@ def _z(runs, q: float, sector: float):
     """z per well-resolved outgoing cell between phi_i = 10 and phi_i = q mapped onto its grid by
     the fold of ``sector``: band-integrated (the noise is geometric: errors add linearly)."""
     ref = runs[10.0]
-    _, sign, shift = fold_azimuth(q, sector_deg=sector)
-    ds = runs[q]
-    order = np.searchsorted(ref.phi_o_edge_deg.values, apply_fold(ds.phi_o_deg.values, sign, shift),
-                            side="right") - 1
-    f, e = np.empty_like(ds.brdf.values[0, 0]), np.empty_like(ds.brdf.values[0, 0])
-    f[..., order], e[..., order] = ds.brdf.values[0, 0], ds.brdf_stderr.values[0, 0]
+    f, e = remapped(ref, runs[q], q, sector)
     f, e = f.sum(axis=0), e.sum(axis=0)
     r, re = ref.brdf.values[0, 0].sum(axis=0), ref.brdf_stderr.values[0, 0].sum(axis=0)
     ok = (r > 5 * re) & (f > 5 * e) & one_per_cell(ref.phi_o_cell_bins.values, f.shape[-1])

@@ -71,13 +71,14 @@ def _setup(args):
     from .stack import load_stack
     _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
     geometry = _common.dip_geometry(args)
-    given = [_common.GEOMETRY_FLAGS[k] for k in geometry] + (["--triangles"] if args.triangles else [])
+    geometry_flags = [_common.GEOMETRY_FLAGS[k] for k in geometry]
+    given = geometry_flags + (["--triangles"] if args.triangles else [])
     if args.flat and (given or args.preset):
         raise ValueError(f"--flat measures the flat stack, without dips or a mesh; drop "
                          f"{', '.join(given + (['--preset'] if args.preset else []))}")
     if args.preset and geometry:
-        flags = ", ".join(_common.GEOMETRY_FLAGS[k] for k in geometry)
-        raise ValueError(f"--preset {args.preset} is the paper's cell (its geometry and mesh); drop {flags}")
+        raise ValueError(f"--preset {args.preset} is the paper's cell (its geometry and mesh); drop "
+                         f"{', '.join(geometry_flags)}")
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
@@ -89,18 +90,18 @@ def _setup(args):
                          polarization=args.polarization, method=args.method)
 
 
-def _azimuths(values, lattice: str | None) -> np.ndarray:
-    """``--azimuth`` values [deg], each in the file's domain: [0, 45] for the square lattice's
-    C4v symmetry, [0, 30] for the hexagonal one's C6v (the error names the folded azimuth that
-    gives the same BRDF)."""
-    from ..multiscale.symmetry import fold_azimuth, lattice_symmetry, sector_of
-    symmetry = lattice_symmetry(lattice or "square")
+def _azimuths(values, setup) -> np.ndarray:
+    """``--azimuth`` values [deg], each in the domain of ``setup``'s symmetry: [0, 45] for the
+    square lattice's C4v, [0, 30] for the hexagonal one's C6v (the error names the folded
+    azimuth that gives the same BRDF)."""
+    from ..multiscale.symmetry import fold_azimuth, sector_of
+    symmetry = setup.symmetry
     sector = sector_of(symmetry)
     phis = np.array([_common.number("--azimuth", a) for a in values]) + 0.0       # (-0 is 0)
     for phi in phis:
         if not 0.0 <= phi <= sector / 2:
             folded = float(fold_azimuth(phi, sector_deg=sector)[0])
-            raise ValueError(f"--azimuth must lie in [0, {sector / 2:g}] deg (the {lattice or 'square'} lattice's "
+            raise ValueError(f"--azimuth must lie in [0, {sector / 2:g}] deg (the {setup.surface.lattice} lattice's "
                              f"{symmetry} domain), got {phi:.12g}: measure {folded:.12g} instead (the same BRDF, "
                              f"outgoing directions mapped)")
     return phis
@@ -141,7 +142,7 @@ def run(args) -> int:
     args.azimuth = _common.split_commas(args.azimuth)
     thetas = _common.incidence_angles(args)
     setup = _setup(args)
-    phis = _azimuths(args.azimuth, None if setup.flat else args.lattice)
+    phis = _azimuths(args.azimuth, setup)
     table = len(thetas) > 1 or len(phis) > 1
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches)

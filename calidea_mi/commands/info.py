@@ -243,17 +243,16 @@ def run(args) -> int:
     not be described (its one-line error on stderr; the files after it are still described)."""
     import sys
 
+    from .. import _cli_interrupt
     from ..cli import EXPECTED, one_line
-    if len(args.paths) == 1:             # (one file: its error is the command's, as for any command)
-        path = args.paths[0]
-        print(describe_brdf(path) if _is_brdf(path) else read_description(path, args.part, stats=not args.no_stats))
-        return 0
     failed, shown = 0, 0
     for path in args.paths:
         try:
             text = describe_brdf(path) if _is_brdf(path) else read_description(path, args.part,
                                                                                 stats=not args.no_stats)
         except EXPECTED as e:
+            if len(args.paths) == 1 or getattr(args, "debug", False) or _cli_interrupt.was_interrupted():
+                raise            # (the command's own handling: one file's error, --debug, Ctrl-C)
             failed += 1
             print(f"calidea info: error: {one_line(e)}", file=sys.stderr)
             continue
