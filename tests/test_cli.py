@@ -369,6 +369,11 @@ BAD = [  # (argv, words the one-line error must contain)
     # after "--" a token is a file name as typed (a reviewer: it got a space before it)
     (["info", "--", "-1e3"], ["no such EXR file: '-1e3'"]),
     (["info", "--part", "-1e0", "{file}"], ["--part: invalid int value: '-1e0'"]),
+    # an empty entry was dropped: 10,,20 measured 10 and 20, a value left out unnoticed
+    (["brdf", "--azimuth", "10,,20", "--out", "{dir}/b.nc"], ["--azimuth '10,,20' has an empty entry"]),
+    (["spectrum", "--incidence", "15,", "--out", "{dir}/s.csv"], ["--incidence '15,' has an empty entry"]),
+    (["fit", "{csv}", "--periods", "5,,6", "--out", "{dir}/f.json"], ["--periods '5,,6' has an empty entry"]),
+    (["mesh", "--cells", "0x2", "--out", "{dir}/m.ply"], ["--cells must be positive, got '0x2'"]),  # said (0, 2)
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),
@@ -603,3 +608,13 @@ def test_no_room_for_an_output_names_its_flag(argv, tmp_path):
     assert err.startswith(f"calidea {argv[0]}: error: --out ") and "could not be written: File too large" in err, err
     assert "Traceback" not in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_list_flag_takes_commas_and_spaces_but_no_empty_entry():
+    """``10, 20`` typed unquoted (two words) and ``"0,15 30"`` are lists; ``10,,20`` is refused."""
+    assert _common.split_commas(["10,", "20"], "--x") == ["10", "20"]
+    assert _common.split_commas(["0,15 30", "45"], "--x") == ["0", "15", "30", "45"]
+    assert _common.split_commas(["10", ",20"], "--x") == ["10", "20"]
+    for bad in (["10,,20"], [",10"], ["10", ","]):
+        with pytest.raises(ValueError, match="--x .* has an empty entry"):
+            _common.split_commas(bad, "--x")

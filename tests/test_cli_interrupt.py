@@ -31,10 +31,20 @@ def _wait_for_library(pid: int, name: str, timeout_s: float = 60.0) -> bool:
     return False
 
 
+def _signal_state(pid: int) -> str:
+    """The process's state and signal masks from /proc (SigCgt bit 1: SIGINT caught)."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError as e:
+        return f"no /proc status: {e}"
+    keep = ("State", "Threads", "SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt")
+    return ", ".join(line.replace("\t", " ") for line in lines if line.split(":")[0] in keep)
+
+
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs Linux /proc")
 def test_ctrl_c_while_importing_is_one_line(tmp_path):
     out = tmp_path / "s.csv"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONFAULTHANDLER="1")   # (SIGABRT: stacks)
     proc = subprocess.Popen([sys.executable, "-m", "calidea_mi.cli", "spectrum", "--rays", "1e9",
                              "--quiet", "--out", str(out)], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -44,7 +54,14 @@ def test_ctrl_c_while_importing_is_one_line(tmp_path):
         # swallowed by a library (the 1e9-ray run went on), or broke SciPy's import
         assert _wait_for_library(proc.pid, "libdrjit-core"), "Dr.Jit never loaded"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            # a fresh-clone CI run once timed out here (never reproduced): say where it was
+            state = _signal_state(proc.pid)
+            proc.send_signal(signal.SIGABRT)              # faulthandler prints every thread's stack
+            _, err = proc.communicate(timeout=30)
+            pytest.fail(f"SIGINT did not stop the CLI in 30 s ({state}); its stderr:\n{err.decode()[-4000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -83,25 +83,61 @@ def test_a_paths_node_does_not_follow_where_its_source_ray_started():
             assert abs(np.corrcoef(bit, parity)[0, 1]) < 4 / np.sqrt(n), (d, k)
 
 
-def test_event_and_optics_kernels_compile_once_whatever_the_chunk(paper_cell):
+#: run in a fresh process (below): the kernel history of the suite's long-lived workers also
+#: depends on what earlier tests left (a CI run once saw two extra hashes that no run alone
+#: reproduced); the claim is about the engine's code, so it is measured where nothing else ran
+_KERNEL_HASHES = """
+import difflib, json, sys
+import drjit as dr
+import mitsuba as mi
+mi.set_variant(sys.argv[1])
+import calidea_mi as cm
+from calidea_mi.geometry import DimpleLattice
+from calidea_mi.spectrometer import Detector, ForwardEngine, ForwardSample, Source, SpectralBins
+cell = ForwardSample.from_lattice(DimpleLattice.paper(), cm.Stack.paper(), preset="paper")
+eng = ForwardEngine(cell, Source(incidence_deg=15.0), Detector(bins=SpectralBins.uniform(500, 540, 1)))
+
+def _text(ir):
+    return ir.getvalue() if hasattr(ir, "getvalue") else str(ir or "")
+
+def kernels(rays, seed):
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    try:
+        eng.run(rays=rays, batches=2, seed=seed)
+        return {k["hash"]: _text(k.get("ir")) for k in dr.kernel_history()
+                if k.get("size", 0) >= 16 and 300 < (k.get("operation_count") or 0) < 700}
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+
+kernels(2 ** 15, 1)       # warm-up: builds the table
+first = kernels(2 ** 15, 3)
+second = kernels(2 ** 14 + 77, 2)
+diffs = []
+for h in sorted(set(second) - set(first)):      # each new kernel against the closest old one
+    ir = second[h].splitlines()
+    near = max(first.values(), key=lambda old: difflib.SequenceMatcher(None, old.splitlines(), ir).ratio())
+    lines = [d for d in difflib.unified_diff(near.splitlines(), ir, lineterm="", n=0) if "@drjit_" not in d]
+    diffs.append("\\n".join(lines[:40]))          # (the kernel's name is its hash: always differs)
+print(json.dumps({"first": len(first), "new": len(set(second) - set(first)), "diffs": diffs}))
+"""
+
+
+def test_event_and_optics_kernels_compile_once_whatever_the_chunk(jit):
     """Every size, offset and count enters the kernels as an opaque value and the source rays
     are uploaded aligned: a run of another size and seed launches no event or two-bounce
     kernel whose code (hash) the first run had not compiled (before: the first event and every
-    multi-bounce group recompiled per chunk, ~1 s each)."""
-    import drjit as dr
-    eng = ForwardEngine(paper_cell, Source(incidence_deg=15.0), Detector(bins=NARROW))
-
-    def hashes(rays, seed):
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        try:
-            eng.run(rays=rays, batches=2, seed=seed)
-            return {k["hash"] for k in dr.kernel_history()
-                    if k.get("size", 0) >= 16 and 300 < (k.get("operation_count") or 0) < 700}
-        finally:
-            dr.set_flag(dr.JitFlag.KernelHistory, False)
-
-    hashes(2 ** 15, 1)        # warm-up: builds and caches the table, whatever earlier tests left
-    first = hashes(2 ** 15, 3)
-    assert len(first) >= 3                        # the event kernels, the two-bounce group
-    assert hashes(2 ** 14 + 77, 2) <= first
+    multi-bounce group recompiled per chunk, ~1 s each). On failure the message shows how the
+    new kernels' code differs from the nearest compiled one."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, "-c", _KERNEL_HASHES, jit.variant()], cwd=root, text=True,
+                          capture_output=True, timeout=600, env=dict(os.environ, PYTHONPATH=str(root)))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["first"] >= 3                         # the event kernels, the two-bounce group
+    assert got["new"] == 0, "\n\n".join(got["diffs"])

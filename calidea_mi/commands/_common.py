@@ -153,19 +153,24 @@ def incidence_flag(args) -> str:
     return "--incidence"
 
 
-def split_commas(values):
+def split_commas(values, flag: str):
     """``["0,15", "30", "45 60"]`` -> ``["0", "15", "30", "45", "60"]``: a list flag takes its
-    values space- or comma-separated, a quoted ``"45 60"`` too (None stays None)."""
+    values space- or comma-separated, a quoted ``"45 60"`` too (None stays None). An empty
+    entry (``10,,20``, ``10,``) is refused, naming ``flag``: it is a value left out, not a gap."""
     if values is None:
         return None
-    return [part for v in values for part in re.split(r"[,\s]+", str(v)) if part] or list(values)
+    joined = " ".join(map(str, values)).strip()
+    parts = re.split(r"\s*,\s*|\s+", joined) if joined else []
+    if "" in parts:
+        raise ValueError(f"{flag} {joined!r} has an empty entry (a comma with no value on one side); give each value")
+    return parts or list(values)
 
 
 def incidence_angles(args) -> np.ndarray:
     """The angles [deg] of ``--incidence`` (space- or comma-separated) or ``--incidence-range``,
     each in [0, 90), none given twice."""
     if args.incidence is not None:
-        flag, angles = "--incidence", [number("--incidence", a) for a in split_commas(args.incidence)]
+        flag, angles = "--incidence", [number("--incidence", a) for a in split_commas(args.incidence, "--incidence")]
     elif args.incidence_range is not None:
         flag, angles = "--incidence-range", grid("--incidence-range", args.incidence_range)
     elif args._incidence_range_default is not None:

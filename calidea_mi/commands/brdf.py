@@ -139,7 +139,7 @@ def run(args) -> int:
     from ..multiscale import brdf
     from ..multiscale.table import brdf_table
     from ..studies.executors import check_workers
-    args.azimuth = _common.split_commas(args.azimuth)
+    args.azimuth = _common.split_commas(args.azimuth, "--azimuth")
     thetas = _common.incidence_angles(args)
     setup = _setup(args)
     phis = _azimuths(args.azimuth, setup)

@@ -48,12 +48,13 @@ def _options(args) -> dict:
     incidence = None
     if args.incidence:
         incidence = [_common.number("--incidence", a, 0, 90, strict_max=True)
-                     for a in _common.split_commas(args.incidence)]
+                     for a in _common.split_commas(args.incidence, "--incidence")]
         if len(incidence) != len(args.measured):
             raise ValueError(f"--incidence: {len(incidence)} angles for {len(args.measured)} files")
     periods = None
     if args.periods:
-        periods = [_common.count("--periods", v.strip(), 1, MAX_PERIODS) for v in args.periods.split(",") if v.strip()]
+        periods = [_common.count("--periods", v, 1, MAX_PERIODS)
+                   for v in _common.split_commas([args.periods], "--periods")]
         if not periods:
             raise ValueError(f"--periods {args.periods!r}: give numbers of periods such as 5,6,7")
     stack = load_stack(args.stack)

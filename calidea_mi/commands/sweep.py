@@ -96,7 +96,7 @@ def parse_param(flag: str, text: str) -> tuple[str, list]:
 def _grid(args) -> dict:
     if args.incidence is not None:
         angles = [_common.number("--incidence", a, 0.0, 90.0, strict_max=True)
-                  for a in _common.split_commas(args.incidence)]
+                  for a in _common.split_commas(args.incidence, "--incidence")]
         if len(set(angles)) != len(angles):
             raise ValueError(f"--incidence {' '.join(f'{a:g}' for a in angles)}: an angle is given twice")
     else:

@@ -73,6 +73,7 @@ MAX_PERIOD_UM = 1e6
 
 def parse_cells(cells) -> tuple[int, int]:
     """``(n, m)`` from an int, a pair or an ``"NxM"`` string; TypeError / ValueError otherwise."""
+    given = cells
     if isinstance(cells, str):
         parts = cells.lower().replace("*", "x").split("x")
         if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
@@ -87,7 +88,8 @@ def parse_cells(cells) -> tuple[int, int]:
             from None
     n, m = _integer("cells[0]", n), _integer("cells[1]", m)
     if n < 1 or m < 1:
-        raise ValueError(f"cells must be positive, got ({n}, {m})")
+        raise ValueError(f"cells must be positive, got {given!r}" if isinstance(given, str)
+                         else f"cells must be positive, got ({n}, {m})")
     if n * m > MAX_CELLS:  # before the per-cell arrays are allocated (1e5 x 1e5 asked for 149 GiB)
         raise ValueError(f"cells ({n}, {m}) is {n * m:.3g} cells; at most {MAX_CELLS:.3g} (a 1000 x 1000 "
                          f"patch of the paper's 133-um cells is 13 cm wide)")
