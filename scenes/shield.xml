@@ -7,7 +7,7 @@
   the 12-layer chitin mirror), with three black bands across it as the dark markings across the
   insect's iridescent areas, under a small lamp (a sphere of radius 1.5 mm at 60 mm: 1.4 deg),
   against a black background. scenes/make_shield.py builds the meshes; shield_brdf.nc is a coarse table
-  (see its attributes: incidence every 10 deg, 3 azimuths, 5 x 10 deg outgoing bins, 10-nm bins).
+  (see its attributes: incidence every 10 deg, 3 azimuths, 5 x 10 deg outgoing bins, 20-nm bins).
 
   Viewpoints (scene parameters, polar angle from the vertical and azimuth, 0: +x, the long axis):
     top      view_polar_deg=0  view_azimuth_deg=0    light_polar_deg=30 light_azimuth_deg=90

@@ -218,7 +218,9 @@ def test_table_store_resumes_and_refuses_another_table(tmp_path, jit, monkeypatc
     with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\]"):
         brdf_table([10.0], [60.0], **{**kw, "store": None})
     # the store is not the file (a tester's info on it said "flat_share has dims ...")
-    with pytest.raises(ValueError, match="/st': is a BRDF table's store of points .*its --out is the file"):
+    # (complete: "rerun the same command to finish it" read as if points were missing)
+    with pytest.raises(ValueError, match="/st': is a BRDF table's store of points .*command \\(all its points are "
+                                         "done\\) to write it, and its --out is the file"):
         load_brdf_table(tmp_path / "st")
 
 

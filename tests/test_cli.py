@@ -239,8 +239,10 @@ def test_render_takes_mitsubas_flags(tmp_path, capsys):
 # ---------------------------------------------------------------------------------- errors
 @pytest.fixture
 def small_memory(monkeypatch):
-    """8 GiB available, whatever the machine has (memory refusals must not depend on it)."""
+    """8 GiB available and installed, whatever the machine has (memory refusals must not depend
+    on it)."""
     monkeypatch.setattr(resources, "available_memory_bytes", lambda: 8 * 2 ** 30)
+    monkeypatch.setattr(resources, "physical_memory_bytes", lambda: 8 * 2 ** 30)
 
 
 BAD = [  # (argv, words the one-line error must contain)
@@ -374,6 +376,31 @@ BAD = [  # (argv, words the one-line error must contain)
     (["spectrum", "--incidence", "15,", "--out", "{dir}/s.csv"], ["--incidence '15,' has an empty entry"]),
     (["fit", "{csv}", "--periods", "5,,6", "--out", "{dir}/f.json"], ["--periods '5,,6' has an empty entry"]),
     (["mesh", "--cells", "0x2", "--out", "{dir}/m.ply"], ["--cells must be positive, got '0x2'"]),  # said (0, 2)
+    # --rays 65 with 2 batches measured 64, unsaid
+    (["spectrum", "--rays", "65", "--batches", "2"], ["--rays 65 is not a multiple of --batches 2", "give 64 or 66"]),
+    # the closed form ignored these, and a store then refused to resume over another value
+    (["brdf", "--method", "analytic", "--no-transmission", "--rays", "64", "--seed", "3", "--out", "{dir}/a.nc"],
+     ["--method analytic is the dips' closed form", "drop --rays, --seed"]),
+    # written, and the plugin's 1 / step rendered NaN inside Dr.Jit
+    (["brdf", "--incidence", "0", "1e-300", "--out", "{dir}/b.nc"],
+     ["--incidence 0 and 1e-300 are 1e-300 deg apart", "at least 0.001 deg apart"]),
+    # the whole table was measured, then --out (made a folder by the store) was found to exist
+    (["brdf", "--incidence", "0,30", "--store", "{dir}/o.zarr/in", "--out", "{dir}/o.zarr"],
+     ["--store '{dir}/o.zarr/in' is inside --out '{dir}/o.zarr'"]),
+    (["brdf", "--incidence", "0,30", "--store", "", "--out", "{dir}/o.zarr"], ["--store must be a folder path, got ''"]),
+    # started, and grew until the system killed it (one point's memory was checked, not the table's)
+    (["brdf", "--theta-step", "0.5", "--phi-step", "0.5", "--bin-nm", "100", "--incidence-range", "0", "89", "1",
+      "--azimuth", "0,5,10,15,20,25,30,35,40,45", "--out", "{dir}/big.nc"],
+     ["--incidence x --azimuth (900 incidences)", "give a table of ~10.4 GiB", "machine's 8 GiB", "fewer incidences"]),
+    # said "spectral_exr='...': this render has no spectral image", after the render
+    (["render", "microscope", "-m", "llvm_ad_rgb", "--spectral-exr", "{dir}/s.exr"],
+     ["--spectral-exr needs a spectral variant", "-m llvm_ad_rgb"]),
+    # said "got 44" (the value refused, rounded to the limit)
+    (["mesh", "--depth-um", "44.0000001", "--out", "{dir}/m.ply"], ["--depth-um must be in (0, --radius-um = 44]",
+                                                                   "got 44.0000001"]),
+    # said "part must be in [0, 1) ..." (no flag); on a BRDF file --part was ignored
+    (["info", "--part", "1", "{full}"], ["--part must be in [0, 1)", "got 1"]),
+    (["info", "--part", "1", "{dir}/b.nc"], ["--part 1 is for a multi-part EXR file", "is a BRDF file"]),
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),
@@ -409,7 +436,7 @@ def test_bad_input_is_one_line_naming_the_flag(argv, words, tmp_path, capsys, sm
             "{nan_csv}": str(tmp_path / "nan.csv"), "{text_csv}": str(tmp_path / "text.csv"),
             "{empty_stack}": str(tmp_path / "empty.json"), "{store}": str(tmp_path / "st.zarr"),
             "{stack}": str(tmp_path / "stack.json"), "{dirname}": tmp_path.name,
-            "{binary}": str(tmp_path / "bin.json")}
+            "{binary}": str(tmp_path / "bin.json"), "{full}": str(full)}
     for key, value in subs.items():
         argv = [a.replace(key, value) for a in argv]
         words = [w.replace(key, value) for w in words]
@@ -618,3 +645,36 @@ def test_a_list_flag_takes_commas_and_spaces_but_no_empty_entry():
     for bad in (["10,,20"], [",10"], ["10", ","]):
         with pytest.raises(ValueError, match="--x .* has an empty entry"):
             _common.split_commas(bad, "--x")
+
+
+def test_a_range_is_the_grid_as_typed():
+    """START STOP STEP values to 12 significant digits: 0.1 0.3 0.1 stored 0.30000000000000004,
+    and a store of --incidence 0.3 refused to resume over it."""
+    assert _common.grid("--x", ("0.1", "0.3", "0.1")).tolist() == [0.1, 0.2, 0.3]
+    assert _common.grid("--x", ("15", "15.0000002", "1e-7")).tolist() == [15.0, 15.0000001, 15.0000002]
+
+
+def test_a_lobe_no_path_reached_is_not_called_flat(tmp_path, capsys):
+    """Two rays on the dimpled cell see no path: the command warns, and it and ``info`` say the
+    lobe is 0 for want of rays (they said "the delta lobe only" / "a flat sample's")."""
+    out = tmp_path / "b.nc"
+    assert main(["brdf", "--rays", "2", "--batches", "2", "--theta-step", "30", "--phi-step", "30", "--bin-nm", "100",
+                 "--triangles", "2000", "--no-plot", "--quiet", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "none of the 2 rays left the dips" in err and "no Monte Carlo path was seen in 2 rays" in err
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "no Monte Carlo path was seen" in text and "flat sample" not in text
+
+
+def test_brdf_given_a_sweep_store_says_what_it_holds(tmp_path, capsys):
+    """A `calidea sweep` store given to brdf --store: "holds a sweep of spectra" (it listed every
+    field as differing, --bin-nm and --incidence among them though given alike)."""
+    store = tmp_path / "s.zarr"
+    assert main(["sweep", "--incidence", "0", "--rays", "64", "--batches", "2", "--triangles", "2000",
+                 "--quiet", "--out", str(store)]) == 0
+    capsys.readouterr()
+    assert main(["brdf", "--incidence", "0", "10", "--triangles", "2000", "--rays", "64", "--batches", "2",
+                 "--store", str(store), "--out", str(tmp_path / "t.nc"), "--quiet"]) == 2
+    err = one_error_line(capsys, "brdf")
+    assert "holds a sweep of spectra (calidea sweep), not a BRDF table" in err and "differs" not in err

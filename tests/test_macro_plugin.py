@@ -509,6 +509,9 @@ def test_files_that_contradict_themselves_are_refused(tmp_path):
              # a C6v file folds into [0, 30], and its cells must tile a 60-deg sector (4 of its 24
              # bins): the polar row's 3-bin cells tile a C4v quadrant (6 bins), not that
              "C6v_phi": (ds.assign_attrs(symmetry="C6v"), r"phi_i_deg must lie in \[0, 30\], got \[0, 15, 30, 45\]"),
+             # 0 and 1e-300 deg were written, and the plugin's 1 / step rendered NaN
+             "close": (ds.assign_coords(phi_i_deg=[0.0, 1e-5, 30.0, 45.0]),
+                       r"phi_i_deg has neighbours closer than 0.001 deg"),
              "C6v_cells": (ds.sel(phi_i_deg=[0.0, 15.0, 30.0]).assign_attrs(symmetry="C6v").assign_coords(
                  phi_o_cell_bins=("theta_o_deg", cells)), "tile a 60-deg sector's 4 azimuth bins")}
     assert load_brdf_table(_write(ds, tmp_path / "good.nc")).attrs["format"] == "calidea_mi.brdf/1"

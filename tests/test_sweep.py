@@ -367,9 +367,10 @@ def test_bad_sweeps_are_refused_in_one_line(kwargs, message):
 
 
 @pytest.mark.parametrize("argv, flag", [
-    (["--incidence-range", "0", "80", "0"], "--incidence-range: STEP must be > 0"),
+    (["--incidence-range", "0", "80", "0"], "--incidence-range START STOP STEP needs STEP > 0, got 0"),
     (["--incidence", "10", "--param", "thick=1:2:1"], "--param 'thick=1:2:1': unknown parameter 'thick'"),
-    (["--incidence", "10", "--param", "radius_um=40:30:1"], "--param radius_um: STOP must be >= START"),
+    (["--incidence", "10", "--param", "radius_um=40:30:1"],
+     "--param radius_um START STOP STEP needs START <= STOP, got 40 > 30"),
     (["--incidence", "10", "--rays", "many"], "--rays must be a whole number"),
     (["--incidence", "10", "--workers", "0"], "--workers must be >= 1"),
     (["--incidence", "10", "--bin-nm", "-1"], "--bin-nm must be > 0"),

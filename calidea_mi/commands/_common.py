@@ -53,8 +53,9 @@ def seed(value, flag: str = "--seed") -> int:
 
 
 def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches") -> int:
-    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and at
-    least one per batch where ``batches`` (the checked count of ``batches_flag``) is given."""
+    """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and where
+    ``batches`` (the checked count of ``batches_flag``) is given, at least one per batch and a
+    multiple of it (--rays 65 with 2 batches measured 64, unsaid)."""
     try:
         n = ray_count(flag, value, 1)
     except ValueError as e:
@@ -62,6 +63,10 @@ def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: 
     if batches is not None and n < batches:
         raise ValueError(f"{flag} {whole_text(n)} is fewer than {batches_flag} {whole_text(batches)}: every batch "
                          f"needs at least one ray (give more {flag} or fewer {batches_flag})")
+    if batches is not None and n % batches:     # (the engine traces rays // batches per batch)
+        lo = n - n % batches
+        raise ValueError(f"{flag} {whole_text(n)} is not a multiple of {batches_flag} {whole_text(batches)}: every "
+                         f"batch traces as many rays; give {whole_text(lo)} or {whole_text(lo + batches)}")
     return n
 
 
@@ -120,7 +125,8 @@ def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--prese
 
 def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
     """``(start, stop, step)`` -> START, START + STEP, ... <= STOP (STOP included when it falls
-    on the grid within 1e-9 of a step)."""
+    on the grid within 1e-9 of a step), each to 12 significant digits: 0.1 0.3 0.1 is 0.1, 0.2,
+    0.3 as typed (0.30000000000000004 was stored, and a store of --incidence 0.3 refused)."""
     start, stop, step = (number(flag, v) for v in values)
     if not step > 0:
         raise ValueError(f"{flag} START STOP STEP needs STEP > 0, got {step:g}")
@@ -130,7 +136,7 @@ def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
     if n > max_points:
         raise ValueError(f"{flag} {start:g} {stop:g} {step:g} gives {n:.3g} points (the grid alone needs "
                          f"{_gib(8.0 * n)}); at most {max_points}")
-    return start + step * np.arange(n)
+    return np.array([float(f"{x:.12g}") for x in start + step * np.arange(n)])
 
 
 def add_incidence(p, default: list, range_default: list | None = None, what: str = "") -> None:

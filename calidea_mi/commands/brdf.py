@@ -38,9 +38,9 @@ def add_arguments(p) -> None:
     p.add_argument("--azimuth", nargs="+", default=["0"], metavar="DEG",
                    help="incidence azimuth(s) [deg] from +x in [0, 45] (square lattice, C4v) or [0, 30] "
                         "(hexagonal, C6v); default 0")
-    p.add_argument("--rays", default="1e6", metavar="N", help="source rays per incidence (default 1e6)")
-    p.add_argument("--batches", default="8", metavar="N", help="independent batches for the error bars (default 8)")
-    p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
+    p.add_argument("--rays", metavar="N", help="source rays per incidence (default 1e6)")
+    p.add_argument("--batches", metavar="N", help="independent batches for the error bars (default 8)")
+    p.add_argument("--seed", metavar="N", help="random seed (default 0)")
     p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000, smooth normals)")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle faceted cell")
     _common.add_dip_geometry(p)
@@ -90,6 +90,24 @@ def _setup(args):
                          polarization=args.polarization, method=args.method)
 
 
+#: --rays, --batches and --seed when not given (the closed form takes them so, whatever it ignores:
+#: a table's store resumes)
+RAY_DEFAULTS = {"rays": "1e6", "batches": "8", "seed": "0"}
+
+
+def _no_rays_for_analytic(args, setup) -> None:
+    """Refuse --rays, --batches, --seed or --triangles with --method analytic: the closed form
+    traces no rays on no mesh, so the value would be ignored (and a store made with another
+    value refused to resume over it)."""
+    if setup.method != "analytic":
+        return
+    given = [f for f, v in (("--rays", args.rays), ("--batches", args.batches), ("--seed", args.seed),
+                            ("--triangles", args.triangles)) if v is not None]
+    if given:
+        raise ValueError(f"--method analytic is the dips' closed form: it traces no rays on no mesh; drop "
+                         f"{', '.join(given)}")
+
+
 def _azimuths(values, setup) -> np.ndarray:
     """``--azimuth`` values [deg], each in the domain of ``setup``'s symmetry: [0, 45] for the
     square lattice's C4v, [0, 30] for the hexagonal one's C6v (the error names the folded
@@ -120,6 +138,8 @@ def _outputs(args, table: bool):
     if png is not None and png.exists():
         raise ValueError(f"the plot {str(png)!r} beside --out exists; choose another --out or --no-plot")
     if args.store is not None:          # (before check_outputs, which makes --out's folder)
+        if not str(args.store).strip():
+            raise ValueError(f"--store must be a folder path, got {args.store!r}")
         store = Path(args.store).resolve()
         if store == out.resolve():
             raise ValueError(f"--store and --out are the same path {str(out)!r}; the store is a folder of "
@@ -127,6 +147,9 @@ def _outputs(args, table: bool):
         if store in out.resolve().parents:
             raise ValueError(f"--out {str(out)!r} is inside --store {str(args.store)!r}; the store holds only its "
                              f"points: put --out beside it")
+        if out.resolve() in store.parents:       # (the .zarr file --out would be made a folder of points)
+            raise ValueError(f"--store {str(args.store)!r} is inside --out {str(out)!r}; --out is the assembled "
+                             f"file: put the store beside it")
     files.check_outputs({"--out": out, "the plot": png})
     if args.store is not None:
         files.check_output_folder(args.store, "--store")
@@ -144,6 +167,10 @@ def run(args) -> int:
     setup = _setup(args)
     phis = _azimuths(args.azimuth, setup)
     table = len(thetas) > 1 or len(phis) > 1
+    _no_rays_for_analytic(args, setup)
+    for key, default in RAY_DEFAULTS.items():          # (as recorded in the file's cli.* attributes)
+        if getattr(args, key) is None:
+            setattr(args, key, default)
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
@@ -198,10 +225,10 @@ def _write(ds, out, png) -> None:
 def _report(ds, out, png, measured_now=None, partial: bool = False) -> None:
     """Summary lines: the grid (for a table: how many points were measured now, the rest came
     from the store), albedo and delta share, the worst error bar, files."""
-    from ..multiscale.brdf import STRONG_SHARE, relative_errors
+    from ..multiscale.brdf import STRONG_SHARE, empty_lobe_text, relative_errors
     rel = relative_errors(ds)
     worst = (f"max rel. {{}} where f > {STRONG_SHARE:.0%} of its incidence's peak: {rel.max():.1%}" if rel.size
-             else "no tabulated lobe (the delta lobe only)")
+             else empty_lobe_text(ds))
     points = ds.sizes["theta_i_deg"] * ds.sizes["phi_i_deg"]
     now = "" if measured_now is None else f" ({measured_now} measured now, {points - measured_now} already there)"
     kind = {"analytic": "quadrature error", "hybrid": "error"}.get(ds.attrs.get("method"), "stderr")

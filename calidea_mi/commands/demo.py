@@ -47,7 +47,7 @@ def run(args) -> int:
     from . import spectrum, stack
     from .. import files
 
-    rays = _common.rays(args.rays)                      # (the numbers first: a refused one leaves no folder)
+    rays = _common.rays(args.rays, batches=8, batches_flag="the demo's batches")  # (first: no folder left)
     spp = _common.count("--spp", args.spp, 1, 2 ** 20)
     out = _common.output_folder("--out", args.out)
     paths = _outputs(out, image=not args.no_image)

@@ -152,10 +152,10 @@ def _error_text(ds, strong, rel) -> list[str]:
     over the (wavelength, direction) bins above 1 % of their incidence's peak (``strong``, with
     their error bars / f ``rel``), how many are above 2 %, and (Monte Carlo and hybrid files)
     how many rest on fewer than 10 paths."""
-    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE
+    from ..multiscale.brdf import MIN_PATHS, STRONG_SHARE, empty_lobe_text
     dims = ("theta_i_deg", "phi_i_deg", "wavelength_nm", "theta_o_deg", "phi_o_deg")
     if not rel.size:
-        return ["  the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"]
+        return ["  " + empty_lobe_text(ds)]
     lines = [f"  error bar / f where f > {STRONG_SHARE:.0%} of its incidence's peak ({int(strong.sum())} bin values): "
              f"worst {rel.max():.2%}, 99th percentile {np.quantile(rel, 0.99):.2%}, "
              f"{int(np.count_nonzero(rel > 0.02))} above 2 %"]
@@ -245,11 +245,15 @@ def run(args) -> int:
 
     from .. import _cli_interrupt
     from ..cli import EXPECTED, one_line
+    from . import _common
     failed, shown = 0, 0
     for path in args.paths:
         try:
-            text = describe_brdf(path) if _is_brdf(path) else read_description(path, args.part,
-                                                                                stats=not args.no_stats)
+            if _is_brdf(path) and args.part:
+                raise ValueError(f"--part {args.part} is for a multi-part EXR file; {str(path)!r} is a BRDF file")
+            with _common.flag_names({}, leading={"part": "--part"}):
+                text = describe_brdf(path) if _is_brdf(path) else read_description(path, args.part,
+                                                                                    stats=not args.no_stats)
         except EXPECTED as e:
             if len(args.paths) == 1 or getattr(args, "debug", False) or _cli_interrupt.was_interrupted():
                 raise            # (the command's own handling: one file's error, --debug, Ctrl-C)

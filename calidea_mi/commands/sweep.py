@@ -40,20 +40,6 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def inclusive_range(flag: str, start: float, stop: float, step: float) -> list[float]:
-    """START..STOP every STEP, STOP included when it is on the grid (one-line errors name ``flag``)."""
-    if not all(np.isfinite([start, stop, step])):
-        raise ValueError(f"{flag}: START, STOP and STEP must be finite numbers, got {start:g} {stop:g} {step:g}")
-    if step <= 0:
-        raise ValueError(f"{flag}: STEP must be > 0, got {step:g}")
-    if stop < start:
-        raise ValueError(f"{flag}: STOP must be >= START, got {start:g} {stop:g}")
-    n = int(np.floor((stop - start) / step + 1e-9)) + 1
-    if n > 100000:
-        raise ValueError(f"{flag}: {n} values; at most 100000")
-    return [float(round(start + i * step, 12)) for i in range(n)]
-
-
 def _value(text: str):
     for cast in (int, float):
         try:
@@ -80,7 +66,7 @@ def parse_param(flag: str, text: str) -> tuple[str, list]:
             start, stop, step = (float(x) for x in parts)
         except ValueError:
             raise ValueError(f"{flag} {text!r}: START:STOP:STEP must be three numbers") from None
-        values = inclusive_range(f"{flag} {name}", start, stop, step)
+        values = _common.grid(f"{flag} {name}", (start, stop, step)).tolist()
     else:
         keep_text = PARAMETERS[name].kind is str          # lattice=square, engine=forward
         values = [v.strip() if keep_text else _value(v.strip()) for v in spec.split(",")]
@@ -100,7 +86,7 @@ def _grid(args) -> dict:
         if len(set(angles)) != len(angles):
             raise ValueError(f"--incidence {' '.join(f'{a:g}' for a in angles)}: an angle is given twice")
     else:
-        angles = inclusive_range("--incidence-range", *args.incidence_range)
+        angles = _common.grid("--incidence-range", args.incidence_range).tolist()
         if angles[0] < 0.0 or angles[-1] >= 90.0:
             raise ValueError(f"--incidence-range: angles must be in [0, 90), got {angles[0]:g} to {angles[-1]:g}")
     grid = {"incidence_deg": angles}

@@ -193,8 +193,8 @@ class DimpleLattice:
                              f"lattice (neighbouring dips would touch), got {r:g}")
         d = _real("depth_um", self.depth_um, allow_none=True)
         if d is not None and not 0 < d <= r:
-            raise ValueError(f"depth_um must be in (0, radius_um = {r:g}] (a spherical cap "
-                             f"no deeper than a hemisphere), got {d:g}")
+            raise ValueError(f"depth_um must be in (0, radius_um = {r:.12g}] (a spherical cap "
+                             f"no deeper than a hemisphere), got {d:.12g}")
         cells = parse_cells(self.cells)
         corr = _real("corrugation_um", self.corrugation_um)
         if corr < 0:

@@ -328,6 +328,12 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     paths, effective = paths_of_run(run, setup)
     lobes = floor_by_paths(lobes, effective)
     few = check_paths(lobes["brdf"][0], lobes["brdf"][0], effective, setup.directions, theta, phi, run.rays)
+    if not setup.flat and not np.any(np.asarray(effective) > 0):
+        import warnings
+        from ..spectrometer.forward import AccuracyWarning
+        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: none of the {run.rays} rays left the dips into a "
+                      f"direction bin, so the tabulated lobe is 0 for want of rays, not because it is dark; use more "
+                      f"rays", AccuracyWarning, stacklevel=3)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
                        {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}, paths)
@@ -432,6 +438,18 @@ def relative_errors(ds, strong=None) -> np.ndarray:
     f, e = (ds[v].transpose(*dims).values for v in ("brdf", "brdf_stderr"))   # (as stored: a 2-deg table is GBs)
     strong = strong_bins(ds) if strong is None else strong
     return e[strong].astype(np.float64) / f[strong]
+
+
+def empty_lobe_text(ds) -> str:
+    """Why a BRDF file's tabulated lobe is 0 everywhere: a flat sample's (the delta lobe only),
+    a Monte Carlo that saw no path (too few rays: said so, not passed off as flat), or a lobe
+    that is dark."""
+    if ds.attrs.get("sample") == "flat":
+        return "the tabulated lobe is 0 everywhere (a flat sample's delta lobe only)"
+    if "paths" in ds.variables and not int(ds["paths"].sum()):
+        return (f"the tabulated lobe is 0 everywhere: no Monte Carlo path was seen in "
+                f"{ds.attrs.get('rays_per_incidence')} rays per incidence (too few rays, not a dark lobe)")
+    return "the tabulated lobe is 0 everywhere"
 
 
 def strong_bins(ds) -> np.ndarray:

@@ -80,8 +80,14 @@ REQUIRED = {"brdf": DIMS, "brdf_stderr": DIMS, "delta_weight": DIMS[:3], "albedo
             "albedo_stderr": DIMS[:3], "flat_share": ()}
 
 
+#: the closest two incidences of a table may be [deg]: the plugin interpolates between them in
+#: float32 (0 and 1e-300 deg were accepted, and their 1 / step rendered NaN)
+MIN_INCIDENCE_STEP_DEG = 1e-3
+
+
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
-    """The sorted grid of ``values`` [deg], each finite, in [lo, hi] (or [lo, hi)), none repeated."""
+    """The sorted grid of ``values`` [deg], each finite, in [lo, hi] (or [lo, hi)), none repeated,
+    neighbours at least :data:`MIN_INCIDENCE_STEP_DEG` apart."""
     given = np.asarray(values, dtype=np.float64).ravel()
     v = np.unique(given)
     if v.size < given.size:
@@ -90,6 +96,11 @@ def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
         shown = ", ".join(f"{x:g}" for x in given) if given.size else "[] (no values)"
         raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
+    close = np.flatnonzero(np.diff(v) < MIN_INCIDENCE_STEP_DEG)
+    if close.size:
+        a, b = v[close[0]], v[close[0] + 1]
+        raise ValueError(f"{name} {a:.12g} and {b:.12g} are {b - a:.3g} deg apart; a table's incidences must be "
+                         f"at least {MIN_INCIDENCE_STEP_DEG:g} deg apart (its plugin interpolates between them)")
     return v
 
 
@@ -188,6 +199,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     else:
         check_memory(setup, batches, options.get("wavelengths_per_bin"))   # every point's, before any store
         _check_engine_options(options)
+    check_table_memory(setup, len(thetas) * len(phis), components)
     _warn_if_faceted(setup)
     public = json.loads(canonical_json({
         # (method left out for the Monte Carlo: a store begun before it existed still resumes)
@@ -212,6 +224,24 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     definition = {"id": hashlib.sha256(canonical_json(public).encode()).hexdigest()[:32], "public": public,
                   "settings": settings, "tasks": tasks, "theta_i_deg": thetas, "phi_i_deg": phis, "seed": seed}
     return definition, setup
+
+
+def check_table_memory(setup: BrdfSetup, incidences: int, components: bool) -> None:
+    """Refuse, before any work, a table whose lobe arrays (float32 over incidences x wavelengths
+    x outgoing bins, each with its error bar) would not fit three times (the store's template,
+    the assembled file, its writer) in 80 % of this machine's memory: a 90 x 46-incidence table
+    of 0.5-deg bins started, and grew until the system killed it."""
+    from .. import resources
+    lobe = _variables(components, setup.method)[0]
+    n_wl, n_dir = len(setup.spectral_bins()), len(setup.directions)
+    need = 4.0 * len(lobe) * incidences * n_wl * n_dir * 3
+    have = resources.physical_memory_bytes()
+    if need > 0.8 * have:
+        raise ValueError(f"theta_i_deg x phi_i_deg ({incidences} incidences) with theta_step_deg "
+                         f"{setup.theta_step_deg:g}, phi_step_deg {setup.phi_step_deg:g} and bin_width_nm "
+                         f"{setup.bin_width_nm:g} ({n_dir} outgoing bins x {n_wl} wavelengths) give a table of "
+                         f"~{need / 2 ** 30:.1f} GiB in memory, more than this machine's {have / 2 ** 30:.0f} GiB "
+                         f"allows; use fewer incidences, coarser steps or wider bins")
 
 
 def _variables(components: bool, method: str) -> tuple:
@@ -406,8 +436,9 @@ def _validate(ds, where: str) -> None:
             fail(f"is a sweep store of spectra, not a {FORMAT} table (calidea plot draws it)")
         fail(f"is not a {FORMAT} table (format {fmt!r})")
     if "done" in ds.variables and "sweep_id" in ds.attrs:       # (a tester gave info a table's --store)
-        fail("is a BRDF table's store of points (calidea brdf --store), not its file: rerun the same command "
-             "to finish it, and its --out is the file")
+        todo = "to finish it" if not bool(np.all(ds["done"].values)) else "(all its points are done) to write it"
+        fail(f"is a BRDF table's store of points (calidea brdf --store), not its file: rerun the same command "
+             f"{todo}, and its --out is the file")
     symmetry = ds.attrs.get("symmetry", "C4v")
     if symmetry not in SYMMETRIES:       # (folded by it: the plugin, and the checks below)
         fail(f"symmetry must be one of {', '.join(SYMMETRIES)} (the square or hexagonal lattice's, which its "
@@ -431,6 +462,8 @@ def _validate(ds, where: str) -> None:
         c = ds[dim].values
         if c.min() < lo or c.max() > hi or (dim == "theta_i_deg" and c.max() >= hi):
             fail(f"{dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}, got {_shown(c)}")
+        if np.any(np.diff(c) < MIN_INCIDENCE_STEP_DEG):
+            fail(f"{dim} has neighbours closer than {MIN_INCIDENCE_STEP_DEG:g} deg, got {_shown(c)}")
     for edge, hi, uniform in (("theta_o_edge_deg", 90.0, False), ("phi_o_edge_deg", 360.0, True)):
         e = np.asarray(ds[edge].values, dtype=np.float64)
         if abs(e[0]) > 1e-6 or abs(e[-1] - hi) > 1e-6 or (uniform and np.ptp(np.diff(e)) > 1e-6 * hi):

@@ -122,6 +122,9 @@ def open_store(path: Path, definition: dict, name: str = "store"):
                               f"choose another path")
     if stored != definition["id"]:
         old = json.loads(group.attrs.get("sweep_definition", "{}"))
+        kinds = [_kind(d) for d in (old, definition["public"])]
+        if None not in kinds and kinds[0] != kinds[1]:    # (every field then "differs", even those alike)
+            raise SweepStoreError(f"{name} {str(path)!r} holds a {kinds[0]}, not a {kinds[1]}; choose another path")
         diff = sorted(k for k in set(old) | set(definition["public"]) if old.get(k) != definition["public"].get(k))
         added = [k for k in diff if k in ADDED_KEYS and k not in old]
         if added and added == diff:
@@ -132,6 +135,14 @@ def open_store(path: Path, definition: dict, name: str = "store"):
         raise SweepStoreError(f"{name} {str(path)!r} holds another sweep (differs in: {shown or '?'}); "
                               f"rerun the same sweep to resume it, or choose another path")
     return group
+
+
+def _kind(public: dict) -> str | None:
+    """What a sweep definition sweeps: a BRDF table (calidea brdf), spectra (calidea sweep, which
+    names its swept parameters) or, unrecognised, None."""
+    if public.get("table") == "calidea_mi.brdf":
+        return "BRDF table (calidea brdf --store)"
+    return "sweep of spectra (calidea sweep)" if "sweep" in public else None
 
 
 def _differences(old, new, where: str) -> list:
