@@ -66,6 +66,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .spectral import MITSUBA_RANGE_NM, band_grid
+from .variants import is_spectral
 
 __all__ = ["DEFAULT_BANDS_NM", "DEFAULT_VARIANT", "PASS_PATHS", "RenderResult", "band_grid",
            "bands_to_srgb", "render_scene", "scene_defaults", "resolve_variant"]
@@ -227,10 +228,6 @@ def resolve_variant(variant: str = DEFAULT_VARIANT, polarized: bool = False) -> 
         raise ValueError(f"variant {variant!r} is not available; Mitsuba has: "
                          f"{', '.join(mi.variants())}")
     return variant
-
-
-def _is_spectral(variant: str) -> bool:
-    return "_spectral" in variant
 
 
 def _scene_file(path_or_name) -> Path:
@@ -617,7 +614,7 @@ def render_scene(path_or_name, spp: int | None = None, variant: str = DEFAULT_VA
     loaded_params = _check_params(path, root, params or {})
     if spp is not None and "spp" in scene_defaults(path):
         loaded_params["spp"] = str(int(spp))
-    spectral = _is_spectral(variant)
+    spectral = is_spectral(variant)
     if spectral_bands is not None and not spectral:
         raise ValueError(f"spectral_bands={spectral_bands!r} needs a spectral variant, got "
                          f"variant {variant!r}")

@@ -62,13 +62,20 @@ def whole_text(n: int) -> str:
     return str(n) if abs(n) < 10 ** 12 else f"{n:.6g}"
 
 
-def ray_count(name: str, value, minimum: int = 1) -> int:
+def ray_count(name: str, value, minimum: int = 1, batches: int | None = None, batches_name: str = "batches") -> int:
     """Source rays (or samples) of one run: a whole number in ``[minimum, MAX_RAYS]`` (1e20
-    rays would run for millennia; the error says so at once)."""
+    rays would run for millennia; the error says so at once) and, split into ``batches`` (named
+    ``batches_name``), a multiple of it: every batch traces as many rays (rays=65 in 2 batches
+    measured 64, and a sweep of rays 64, 65 labelled two identical runs differently)."""
     n = whole_number(name, value, minimum)
     if n > MAX_RAYS:
         raise ValueError(f"{name} {n:.3g} is too many for one run: at most 2**36 = {MAX_RAYS:.3g} "
                          f"(run several with different seeds)")
+    if batches is not None and n % batches:
+        lo = n - n % batches
+        near = " or ".join(whole_text(k) for k in (lo, lo + batches) if 0 < k <= MAX_RAYS)
+        raise ValueError(f"{name} {whole_text(n)} is not a multiple of {batches_name} {whole_text(batches)}: every "
+                         f"batch traces as many rays; give {near}")
     return n
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 from typing import Iterator
 
-__all__ = ["use_variant", "require_jit_variant", "check_variant", "check_spectral_variant", "spectral_variant",
+__all__ = ["use_variant", "require_jit_variant", "check_variant", "check_spectral_variant", "is_spectral", "spectral_variant",
            "check_spp", "is_jit", "DEFAULT_JIT_VARIANT", "POLARIZATIONS", "MIN_POLARIZED_SPP"]
 
 #: The JIT variant :func:`require_jit_variant` picks when the active one is scalar (or none).
@@ -88,9 +88,14 @@ def require_jit_variant(default: str = DEFAULT_JIT_VARIANT) -> str:
     return check_variant(active if is_jit(active) else default)
 
 
+def is_spectral(variant: str) -> bool:
+    """Whether the Mitsuba ``variant`` renders spectra (``*_spectral``, ``*_spectral_polarized``)."""
+    return isinstance(variant, str) and variant.endswith(("_spectral", "_spectral_polarized"))
+
+
 def check_spectral_variant(variant: str) -> str:
     """``variant`` if it is a spectral Mitsuba variant (the detector bins need wavelengths)."""
-    if not isinstance(variant, str) or not variant.endswith(("_spectral", "_spectral_polarized")):
+    if not is_spectral(variant):
         raise ValueError(f"variant must be a spectral Mitsuba variant (spectra need wavelengths), got {variant!r}")
     return variant
 

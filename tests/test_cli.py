@@ -357,6 +357,7 @@ BAD = [  # (argv, words the one-line error must contain)
     (["brdf", "--incidence", "10", "20", "--store", "{dir}/t.zarr", "--out", "{dir}/t.zarr/x.nc"],
      ["--out", "is inside --store"]),
     (["demo", "--out", "{dir}/d", "--rays", "0"], ["--rays must be >= 1"]),            # d/ was left behind
+    (["demo", "--out", "{dir}/d", "--rays", "4097"], ["--rays 4097 is not a multiple of the demo's batches 8"]),
     # said "array is too big; ..." (1e-9) or grew past 13 GB (0.01), after NumPy warnings
     (["mesh", "--out", "{dir}/m.ply", "--corrugation-um", "1", "--corrugation-length-um", "0.01"],
      ["--corrugation-length-um 0.01 over a 133-um patch needs", "knots; at most"]),
@@ -391,7 +392,8 @@ BAD = [  # (argv, words the one-line error must contain)
     # started, and grew until the system killed it (one point's memory was checked, not the table's)
     (["brdf", "--theta-step", "0.5", "--phi-step", "0.5", "--bin-nm", "100", "--incidence-range", "0", "89", "1",
       "--azimuth", "0,5,10,15,20,25,30,35,40,45", "--out", "{dir}/big.nc"],
-     ["--incidence x --azimuth (900 incidences)", "give a table of ~10.4 GiB", "machine's 8 GiB", "fewer incidences"]),
+     ["--incidence-range x --azimuth (900 incidences)", "give a table of ~10.4 GiB", "machine's 8 GiB",
+      "fewer incidences"]),
     # said "spectral_exr='...': this render has no spectral image", after the render
     (["render", "microscope", "-m", "llvm_ad_rgb", "--spectral-exr", "{dir}/s.exr"],
      ["--spectral-exr needs a spectral variant", "-m llvm_ad_rgb"]),
@@ -400,7 +402,16 @@ BAD = [  # (argv, words the one-line error must contain)
                                                                    "got 44.0000001"]),
     # said "part must be in [0, 1) ..." (no flag); on a BRDF file --part was ignored
     (["info", "--part", "1", "{full}"], ["--part must be in [0, 1)", "got 1"]),
-    (["info", "--part", "1", "{dir}/b.nc"], ["--part 1 is for a multi-part EXR file", "is a BRDF file"]),
+    (["info", "--part", "1", "{dir}/b.nc"], ["--part 1 is for multi-part EXR files", "b.nc' names BRDF files"]),
+    # a sweep of rays 64, 65 in 2 batches stored two identical runs under two labels
+    (["sweep", "--incidence", "0", "--param", "rays=64,65", "--batches", "2", "--out", "{dir}/s.zarr"],
+     ["--param 'rays=64,65': rays 65 is not a multiple of batches 2", "give 64 or 66"]),
+    # an unset shell variable ("$B") measured 15 alone, unsaid
+    (["spectrum", "--incidence", "15", "", "--out", "{dir}/s.csv"], ["--incidence '15' has an empty entry"]),
+    (["fit", "{csv}", "--periods", "", "--out", "{dir}/f.json"], ["--periods '' has an empty entry"]),  # was ignored
+    # said "needs a spectral variant" for a variant Mitsuba does not have
+    (["render", "microscope", "-m", "bogus_variant", "--spectral-exr", "{dir}/s.exr"],
+     ["-m/--variant 'bogus_variant' is not available"]),
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),
@@ -678,3 +689,40 @@ def test_brdf_given_a_sweep_store_says_what_it_holds(tmp_path, capsys):
                  "--store", str(store), "--out", str(tmp_path / "t.nc"), "--quiet"]) == 2
     err = one_error_line(capsys, "brdf")
     assert "holds a sweep of spectra (calidea sweep), not a BRDF table" in err and "differs" not in err
+
+
+def test_the_default_rays_are_rounded_to_the_batches_a_typed_count_is_not():
+    """Left out, --rays is the command's default rounded down to a multiple of --batches (the
+    user asked for no exact count: --batches 3 was refused over the 1e6 it never typed); typed,
+    a count that does not divide is refused (and no suggestion is over the 2**36 limit)."""
+    assert _common.rays(None, batches=3, default="1e6") == 999999
+    assert _common.rays(None, batches=8, default="1e6") == 1000000
+    with pytest.raises(ValueError, match="--rays 1000000 is not a multiple of --batches 3.*give 999999 or 1000002"):
+        _common.rays("1e6", batches=3)
+    with pytest.raises(ValueError, match=r"--rays 68719476736 is not a multiple of --batches 3.*give 68719476735$"):
+        _common.rays(str(2 ** 36), batches=3)
+
+
+def test_the_library_refuses_rays_that_batches_do_not_divide():
+    """The owner of the rule is the library's ray count: measure() and brdf() refuse before any
+    work (rays=65 in 2 batches measured 64)."""
+    from calidea_mi.multiscale import brdf
+    from calidea_mi.spectrometer.measure import check_inputs
+    with pytest.raises(ValueError, match="rays 65 is not a multiple of batches 2"):
+        check_inputs(15.0, rays=65, batches=2)
+    with pytest.raises(ValueError, match="rays 65 is not a multiple of batches 2"):
+        brdf(15.0, rays=65, batches=2)
+
+
+def test_info_part_is_the_exrs_in_a_mixed_list(tmp_path, capsys):
+    """--part with EXR and BRDF files applies to the EXRs (the README's mixed usage failed on the
+    BRDF file)."""
+    from calidea_mi import io as cio
+    exr = tmp_path / "a.exr"
+    cio.write_spectral_exr(exr, [450.0, 550.0], np.ones((4, 4, 2), dtype=np.float32))
+    shipped = Path(__file__).resolve().parent.parent / "scenes" / "shield_brdf.nc"
+    assert main(["info", "--part", "0", str(exr), str(shipped)]) == 0
+    capsys.readouterr()
+    assert main(["info", "--part", "1", str(exr), str(shipped)]) == 2       # the EXR has one part
+    err = capsys.readouterr().err
+    assert "--part must be in [0, 1)" in err and "BRDF" not in err

@@ -112,7 +112,7 @@ def kernels(rays, seed):
 
 kernels(2 ** 15, 1)       # warm-up: builds the table
 first = kernels(2 ** 15, 3)
-second = kernels(2 ** 14 + 77, 2)
+second = kernels(2 ** 14 + 78, 2)
 diffs = []
 for h in sorted(set(second) - set(first)):      # each new kernel against the closest old one
     ir = second[h].splitlines()

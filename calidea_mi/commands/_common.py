@@ -52,21 +52,27 @@ def seed(value, flag: str = "--seed") -> int:
     return whole_number(flag, value, 0, MAX_SEED)
 
 
-def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches") -> int:
+def rays(value, flag: str = "--rays", batches: int | None = None, batches_flag: str = "--batches",
+         default=None) -> int:
     """Source rays (or samples) of one run: 1 .. :data:`calidea_mi.validate.MAX_RAYS`, and where
     ``batches`` (the checked count of ``batches_flag``) is given, at least one per batch and a
-    multiple of it (--rays 65 with 2 batches measured 64, unsaid)."""
+    multiple of it (:func:`~calidea_mi.validate.ray_count`). ``value`` None (not typed) is
+    ``default``, rounded down to a multiple of ``batches``: the user asked for no exact count."""
+    if value is None:
+        n = ray_count(flag, default, 1)
+        if batches is not None and n >= batches:
+            n -= n % batches
+        return n
     try:
         n = ray_count(flag, value, 1)
     except ValueError as e:
         raise ValueError(str(e).replace("different seeds", "different --seed")) from None
     if batches is not None and n < batches:
+        fewer = f" or fewer {batches_flag}" if batches_flag.startswith("-") else ""
         raise ValueError(f"{flag} {whole_text(n)} is fewer than {batches_flag} {whole_text(batches)}: every batch "
-                         f"needs at least one ray (give more {flag} or fewer {batches_flag})")
-    if batches is not None and n % batches:     # (the engine traces rays // batches per batch)
-        lo = n - n % batches
-        raise ValueError(f"{flag} {whole_text(n)} is not a multiple of {batches_flag} {whole_text(batches)}: every "
-                         f"batch traces as many rays; give {whole_text(lo)} or {whole_text(lo + batches)}")
+                         f"needs at least one ray (give more {flag}{fewer})")
+    if batches is not None:
+        ray_count(flag, n, 1, batches, batches_flag)
     return n
 
 
@@ -125,7 +131,7 @@ def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--prese
 
 def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
     """``(start, stop, step)`` -> START, START + STEP, ... <= STOP (STOP included when it falls
-    on the grid within 1e-9 of a step), each to 12 significant digits: 0.1 0.3 0.1 is 0.1, 0.2,
+    on the grid within 1e-9 of a step), each to 15 significant digits: 0.1 0.3 0.1 is 0.1, 0.2,
     0.3 as typed (0.30000000000000004 was stored, and a store of --incidence 0.3 refused)."""
     start, stop, step = (number(flag, v) for v in values)
     if not step > 0:
@@ -136,7 +142,7 @@ def grid(flag: str, values, max_points: int = MAX_GRID_POINTS) -> np.ndarray:
     if n > max_points:
         raise ValueError(f"{flag} {start:g} {stop:g} {step:g} gives {n:.3g} points (the grid alone needs "
                          f"{_gib(8.0 * n)}); at most {max_points}")
-    return np.array([float(f"{x:.12g}") for x in start + step * np.arange(n)])
+    return np.array([float(f"{x:.15g}") for x in start + step * np.arange(n)])
 
 
 def add_incidence(p, default: list, range_default: list | None = None, what: str = "") -> None:
@@ -162,14 +168,14 @@ def incidence_flag(args) -> str:
 def split_commas(values, flag: str):
     """``["0,15", "30", "45 60"]`` -> ``["0", "15", "30", "45", "60"]``: a list flag takes its
     values space- or comma-separated, a quoted ``"45 60"`` too (None stays None). An empty
-    entry (``10,,20``, ``10,``) is refused, naming ``flag``: it is a value left out, not a gap."""
+    entry (``10,,20``, ``10,``, ``""``) is refused, naming ``flag``: it is a value left out, not a gap."""
     if values is None:
         return None
     joined = " ".join(map(str, values)).strip()
     parts = re.split(r"\s*,\s*|\s+", joined) if joined else []
-    if "" in parts:
+    if "" in parts or any(not str(v).strip() for v in values):      # (an unset "$VAR": 15 "")
         raise ValueError(f"{flag} {joined!r} has an empty entry (a comma with no value on one side); give each value")
-    return parts or list(values)
+    return parts
 
 
 def incidence_angles(args) -> np.ndarray:

@@ -91,7 +91,7 @@ def _setup(args):
 
 
 #: --rays, --batches and --seed when not given (the closed form takes them so, whatever it ignores:
-#: a table's store resumes)
+#: a table's store resumes; --rays rounded down to a multiple of --batches)
 RAY_DEFAULTS = {"rays": "1e6", "batches": "8", "seed": "0"}
 
 
@@ -168,11 +168,12 @@ def run(args) -> int:
     phis = _azimuths(args.azimuth, setup)
     table = len(thetas) > 1 or len(phis) > 1
     _no_rays_for_analytic(args, setup)
-    for key, default in RAY_DEFAULTS.items():          # (as recorded in the file's cli.* attributes)
+    for key in ("batches", "seed"):                    # (as recorded in the file's cli.* attributes)
         if getattr(args, key) is None:
-            setattr(args, key, default)
+            setattr(args, key, RAY_DEFAULTS[key])
     batches = _common.count("--batches", args.batches, 2)
-    rays = _common.rays(args.rays, batches=batches)
+    rays = _common.rays(args.rays, batches=batches, default=RAY_DEFAULTS["rays"])
+    args.rays = args.rays or str(rays)
     seed = _common.count("--seed", args.seed, 0, 2 ** 31 - 1)
     workers = None if args.workers is None else check_workers(_common.count("--workers", args.workers, 1),
                                                               "--workers")
@@ -180,7 +181,8 @@ def run(args) -> int:
         if given is not None and not table:
             raise ValueError(f"{flag} is for a table (several --incidence or --azimuth values)")
     out, png = _outputs(args, table)
-    with _common.flag_names(FLAGS):
+    flags = {**FLAGS, "theta_i_deg": _common.incidence_flag(args)}     # (--incidence-range if given so)
+    with _common.flag_names(flags):
         n_wl = len(setup.spectral_bins())
     if png is not None and n_wl < 2:
         raise ValueError(f"--bin-nm {setup.bin_width_nm:g} leaves {n_wl} wavelength bin: the picture's colours need two or "
@@ -189,7 +191,7 @@ def run(args) -> int:
         raise ValueError("--method hybrid measures the light that comes back out of the substrate: drop "
                          "--no-transmission, or use --method analytic with it")
     engine = {"transmission": False} if args.no_transmission else {}
-    with files.output_lock(out, "--out"), _common.flag_names(FLAGS, leading={"store": "--store"}):
+    with files.output_lock(out, "--out"), _common.flag_names(flags, leading={"store": "--store"}):
         measured = []
         if table:
             def tick(t, p, done, total):

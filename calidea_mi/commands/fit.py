@@ -52,11 +52,9 @@ def _options(args) -> dict:
         if len(incidence) != len(args.measured):
             raise ValueError(f"--incidence: {len(incidence)} angles for {len(args.measured)} files")
     periods = None
-    if args.periods:
+    if args.periods is not None:
         periods = [_common.count("--periods", v, 1, MAX_PERIODS)
                    for v in _common.split_commas([args.periods], "--periods")]
-        if not periods:
-            raise ValueError(f"--periods {args.periods!r}: give numbers of periods such as 5,6,7")
     stack = load_stack(args.stack)
     if not stack.layers:
         raise ValueError(f"--stack {args.stack!r}: the stack has no layers to fit")

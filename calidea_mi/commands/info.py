@@ -247,10 +247,11 @@ def run(args) -> int:
     from ..cli import EXPECTED, one_line
     from . import _common
     failed, shown = 0, 0
+    if args.part and all(_is_brdf(p) for p in args.paths):     # (mixed: --part is the EXRs')
+        raise ValueError(f"--part {args.part} is for multi-part EXR files; {', '.join(map(repr, args.paths))} "
+                         f"name{'s' if len(args.paths) == 1 else ''} BRDF files (.nc, .zarr)")
     for path in args.paths:
         try:
-            if _is_brdf(path) and args.part:
-                raise ValueError(f"--part {args.part} is for a multi-part EXR file; {str(path)!r} is a BRDF file")
             with _common.flag_names({}, leading={"part": "--part"}):
                 text = describe_brdf(path) if _is_brdf(path) else read_description(path, args.part,
                                                                                     stats=not args.no_stats)

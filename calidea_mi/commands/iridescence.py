@@ -21,7 +21,7 @@ COLUMNS = ("incidence_deg", "flat_peak_nm", "main_peak_nm", "sideband_peak_nm", 
 def add_arguments(p) -> None:
     """The flags of ``calidea iridescence`` (``calidea iridescence -h`` lists them)."""
     _common.add_incidence(p, default=[], range_default=[0.0, 70.0, 10.0])
-    p.add_argument("--rays", default="2e5", metavar="N", help="source rays per angle (default 2e5)")
+    p.add_argument("--rays", metavar="N", help="source rays per angle (default 2e5)")
     p.add_argument("--batches", default="4", metavar="N", help="independent batches per angle (default 4)")
     p.add_argument("--triangles", default="20000", metavar="N", help="triangles per cell (default 20000)")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
@@ -75,7 +75,8 @@ def run(args) -> int:
 
     angles = _common.incidence_angles(args)
     batches = _common.count("--batches", args.batches, 2)
-    rays = _common.rays(args.rays, batches=batches)
+    rays = _common.rays(args.rays, batches=batches, default="2e5")
+    args.rays = args.rays or str(rays)
     triangles = _common.triangles(args.triangles)
     seed = _common.seed(args.seed)
     csv, png = _common.csv_with_plot("--out", args.out)

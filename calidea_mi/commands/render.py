@@ -122,8 +122,13 @@ def run(args) -> int:
     _common.with_suffix("--out", args.out, (".exr",), " (a linear sRGB OpenEXR image)")
     _common.with_suffix("--spectral-exr", args.spectral_exr, (".exr",), " (a spectral OpenEXR image)")
     _common.with_suffix("--png", args.png, (".png",))
-    if args.spectral_exr and "spectral" not in str(args.variant):   # (found only after the render)
-        raise ValueError(f"--spectral-exr needs a spectral variant (e.g. -m llvm_ad_spectral), got -m {args.variant}")
+    if args.spectral_exr:                                # (found only after the render)
+        from ..render import resolve_variant
+        from ..variants import is_spectral
+        with _common.flag_names({"variant": "-m/--variant"}):
+            variant = resolve_variant(args.variant, args.polarized)
+        if not is_spectral(variant):
+            raise ValueError(f"--spectral-exr needs a spectral variant (e.g. -m llvm_ad_spectral), got -m {variant}")
     exposure = _common.number("--exposure", args.exposure, -MAX_EXPOSURE_STOPS, MAX_EXPOSURE_STOPS)
     outputs = files.check_outputs({"--out": args.out, "--spectral-exr": args.spectral_exr,
                                    "--png": args.png}, inputs={"the scene": args.scene})

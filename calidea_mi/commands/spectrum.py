@@ -23,7 +23,7 @@ FLAGS = {"width_nm": "--bin-nm", "bin_width_nm": "--bin-nm", "triangles_per_cell
 def add_arguments(p) -> None:
     """The flags of ``calidea spectrum`` (``calidea spectrum -h`` lists them)."""
     _common.add_incidence(p, default=[15.0], what="; several write one CSV per angle")
-    p.add_argument("--rays", default="1e6", metavar="N", help="source rays (forward) or samples (reciprocal) per "
+    p.add_argument("--rays", metavar="N", help="source rays (forward) or samples (reciprocal) per "
                                                  "angle, e.g. 1e7 (default 1e6)")
     p.add_argument("--engine", choices=["forward", "reciprocal"], default="forward")
     p.add_argument("--flat", action="store_true", help="the flat multilayer instead of the dimpled surface")
@@ -66,7 +66,9 @@ def settings_from_args(args) -> Settings:
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
     batches = _common.count("--batches", args.batches, 2)
-    return Settings(rays=_common.rays(args.rays, batches=batches), engine=args.engine, flat=args.flat,
+    rays = _common.rays(args.rays, batches=batches, default="1e6")
+    args.rays = args.rays or str(rays)             # (the CSV's cli.rays: what was measured)
+    return Settings(rays=rays, engine=args.engine, flat=args.flat,
                     batches=batches,
                     seed=_common.seed(args.seed), triangles=tri,
                     preset=args.preset,

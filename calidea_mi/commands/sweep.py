@@ -144,7 +144,9 @@ def _settings(args, grid: dict) -> dict:
     if isinstance(fixed.get("rays"), int) and isinstance(fixed.get("batches"), int):
         by = {name: f"--set {name}" if any(t.partition("=")[0].strip() == name for t in args.set) else _FLAGS[name][0]
               for name in ("rays", "batches")}
-        _common.rays(fixed["rays"], by["rays"], fixed["batches"], by["batches"])
+        typed = given["rays"] is not None or by["rays"].startswith("--set")
+        fixed["rays"] = _common.rays(fixed["rays"] if typed else None, by["rays"], fixed["batches"], by["batches"],
+                                     default=fixed["rays"])   # (the default: rounded to a multiple)
     return {**fixed, "bin_width_nm": args.bin_nm}
 
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..validate import boolean, finite_number, one_of, whole_number
+from ..validate import boolean, finite_number, one_of, ray_count, whole_number
 from ..variants import POLARIZATIONS
 from .goniometer import FLAT_TOLERANCE_UM, Goniometer, HemisphereBins
 from .symmetry import lattice_symmetry, sector_of
@@ -249,7 +249,7 @@ def brdf(incidence_deg: float = 15.0, azimuth_deg: float = 0.0, *, rays: int = 2
     theta = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
     phi = finite_number("azimuth_deg", azimuth_deg)
     batches = whole_number("batches", batches, 2)          # the error bars need two batches
-    rays = whole_number("rays", rays, batches)
+    rays = ray_count("rays", rays, batches, batches=batches)
     seed = whole_number("seed", seed, 0)
     components = boolean("components", components)
     if setup.method == "analytic":
@@ -331,9 +331,9 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     if not setup.flat and not np.any(np.asarray(effective) > 0):
         import warnings
         from ..spectrometer.forward import AccuracyWarning
-        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: none of the {run.rays} rays left the dips into a "
-                      f"direction bin, so the tabulated lobe is 0 for want of rays, not because it is dark; use more "
-                      f"rays", AccuracyWarning, stacklevel=3)
+        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: none of the {run.rays} rays {NO_PATHS}, so the "
+                      f"tabulated lobe is 0 for want of rays, not because it is dark; use more rays", AccuracyWarning,
+                      stacklevel=3)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
                        {"delta_weight_mc": delta_mc[0], "delta_weight_mc_stderr": delta_mc[1]}, paths)
@@ -462,6 +462,8 @@ def strong_bins(ds) -> np.ndarray:
 #: the words of :func:`check_paths`' warning a table filters out of its points (it warns once,
 #: for all of them: :func:`~calidea_mi.multiscale.table.brdf_table`)
 FEW_PATHS = "rest on fewer than"
+#: the words of the warning that a dimpled sample's run saw no path at all (a table says it once)
+NO_PATHS = "left the dips into a direction bin"
 
 
 def few_paths_message(what: str, rays: int) -> str:

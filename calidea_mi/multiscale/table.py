@@ -145,23 +145,29 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
     ds = run_points(definition, _template(definition, setup), run_brdf_point, store=store, workers=workers,
                     scheduler=scheduler, jit_threads=jit_threads, progress=progress, on_point=tick,
                     together=together)
-    _warn_few_paths(ds, rays)
+    _warn_few_paths(ds, rays, setup.method == "monte_carlo" and not setup.flat)
     return _as_file(ds, definition)
 
 
-def _warn_few_paths(ds, rays: int) -> None:
+def _warn_few_paths(ds, rays: int, pathless_is_empty: bool) -> None:
     """One warning for a table's points whose strong bins rest on too few Monte Carlo paths
-    (:func:`~calidea_mi.multiscale.brdf.check_paths`; each point's own is filtered out)."""
+    (:func:`~calidea_mi.multiscale.brdf.check_paths`; each point's own is filtered out), and,
+    where ``pathless_is_empty`` (a Monte Carlo of the dips), one for the points that saw none."""
     if "few_path_bins" not in ds.variables:
         return
+    import warnings
+
+    from ..spectrometer.forward import AccuracyWarning
+    from .brdf import NO_PATHS, few_paths_message
     few = np.asarray(ds["few_path_bins"].values)
     if few.any():
-        import warnings
-
-        from ..spectrometer.forward import AccuracyWarning
-        from .brdf import few_paths_message
         warnings.warn(few_paths_message(f"BRDF table: at {np.count_nonzero(few)} of {few.size} incidences, "
                                         f"{int(few.sum())}", rays), AccuracyWarning, stacklevel=3)
+    none = ds["paths"].sum(("theta_o_deg", "phi_o_deg")).values == 0
+    if none.any() and pathless_is_empty:
+        warnings.warn(f"BRDF table: at {np.count_nonzero(none)} of {none.size} incidences none of the {rays} rays "
+                      f"{NO_PATHS}, so their tabulated lobe is 0 for want of rays, not because it is dark; use more "
+                      f"rays", AccuracyWarning, stacklevel=3)
 
 
 def lobe_of(task: tuple, phi_step_deg: float) -> tuple:
@@ -180,7 +186,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     (what a worker needs), ``tasks`` ``((i, j), {incidence_deg, azimuth_deg}, seed)``."""
     from ..studies import point_seed
     from ..studies.parameters import canonical_json
-    from ..validate import whole_number
+    from ..validate import ray_count, whole_number
     from .brdf import _check_engine_options, check_memory
     options = dict(options)
     setup = setup_with(setup, options)
@@ -188,7 +194,7 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
     thetas = _grid("theta_i_deg", theta_i_deg, 0.0, 90.0, True)
     phis = _grid("phi_i_deg", phi_i_deg, 0.0, domain_of(setup.symmetry), False)   # (the step: BrdfSetup's)
     batches = whole_number("batches", batches, 2)
-    rays = whole_number("rays", rays, batches)
+    rays = ray_count("rays", rays, batches, batches=batches)
     seed = whole_number("seed", seed, 0)
     if setup.method == "analytic":
         from .analytic import check_analytic
@@ -265,10 +271,11 @@ def run_brdf_point(settings: dict, task: tuple):
     ``run``, :mod:`calidea_mi.studies.executors`)."""
     import warnings
 
-    from .brdf import FEW_PATHS
+    from .brdf import FEW_PATHS, NO_PATHS
     index, point, seed = task
     with warnings.catch_warnings():        # (the table warns once for all its points: brdf_table)
         warnings.filterwarnings("ignore", message=f".*{FEW_PATHS}")
+        warnings.filterwarnings("ignore", message=f".*{NO_PATHS}")
         ds = brdf(point["incidence_deg"], point["azimuth_deg"], rays=settings["rays"], batches=settings["batches"],
                   seed=seed, setup=settings["setup"], components=settings["components"], **settings["options"])
     if ds.attrs.get("partial"):                 # the forward engine returns what it has on Ctrl-C

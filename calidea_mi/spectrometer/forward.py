@@ -453,7 +453,7 @@ class ForwardEngine:
         whole result where this run is a part (the goniometer's check of the rays cut at
         max_bounces, :meth:`_check_cut`)."""
         batches = whole_number("batches", batches, 1)
-        rays = ray_count("rays", rays, batches)
+        rays = ray_count("rays", rays, batches, batches=batches)
         seed = whole_number("seed", seed, 0)
         progress = boolean("progress", progress)
         per_batch = rays // batches

@@ -85,7 +85,7 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     polarization = one_of("polarization", polarization, POLARIZATIONS)
     flat, progress = boolean("flat", flat), boolean("progress", progress)
     batches = whole_number("batches", batches, 1)
-    rays, seed = ray_count("rays", rays, batches), whole_number("seed", seed, 0, MAX_SEED)
+    rays, seed = ray_count("rays", rays, batches, batches=batches), whole_number("seed", seed, 0, MAX_SEED)
     stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
