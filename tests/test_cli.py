@@ -412,6 +412,9 @@ BAD = [  # (argv, words the one-line error must contain)
     # said "needs a spectral variant" for a variant Mitsuba does not have
     (["render", "microscope", "-m", "bogus_variant", "--spectral-exr", "{dir}/s.exr"],
      ["-m/--variant 'bogus_variant' is not available"]),
+    # drew the last value only, the title saying neither
+    (["plot", "{store}", "--sel", "radius_um=40", "--sel", "radius_um=44", "--out", "{dir}/p.png"],
+     ["--sel 'radius_um=44': radius_um is selected twice"]),
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),
@@ -726,3 +729,51 @@ def test_info_part_is_the_exrs_in_a_mixed_list(tmp_path, capsys):
     assert main(["info", "--part", "1", str(exr), str(shipped)]) == 2       # the EXR has one part
     err = capsys.readouterr().err
     assert "--part must be in [0, 1)" in err and "BRDF" not in err
+
+
+def test_fit_flat_takes_the_measurements_bin_width(tmp_path, capsys):
+    """A flat spectrum of 50-nm bins (``spectrum --flat --bin-nm 50``) fitted with ``--bin-nm 50``
+    recovers the paper's 180-nm period (the flat model ignored the flag: 181.0 +- 0.66 nm, the
+    bins fitted as points); --rays with the flat model is refused (it was ignored)."""
+    csv = tmp_path / "flat.csv"
+    assert main(["spectrum", "--flat", "--bin-nm", "50", "--incidence", "15", "--rays", "4096", "--batches", "2",
+                 "--quiet", "--out", str(csv)]) == 0
+    for name, extra in (("given.json", ["--bin-nm", "50"]), ("recorded.json", [])):   # (the file's cli.bin_nm)
+        out = tmp_path / name
+        assert main(["fit", str(csv), *extra, "--no-plot", "--out", str(out)]) == 0
+        report = json.loads(out.read_text())
+        period = report["parameters"]["period_nm"]["value"] if "parameters" in report else None
+        assert period is not None, json.dumps(report)[:500]
+        assert abs(period - 180.0) < 0.01, (name, period)
+    assert "the model's bins are 50 nm, as the files record" in capsys.readouterr().err
+    assert main(["fit", str(csv), "--rays", "1000", "--no-plot", "--out", str(tmp_path / "g.json")]) == 2
+    assert "--model flat traces no rays: drop --rays" in one_error_line(capsys, "fit")
+
+
+def test_fit_refuses_a_cut_csv_and_a_doubled_column(tmp_path):
+    """A calidea CSV cut short (its rows= line says more) and a header naming a column twice (the
+    last 'reflectance' was fitted) are refused, as the spectrum reader refuses them."""
+    from calidea_mi.fitting.measurement import Measurement
+    cut = tmp_path / "cut.csv"
+    cut.write_text("wavelength_nm,reflectance\n400,0.1\n410,0.2\n# incidence_deg=15\n# rows=3\n")
+    with pytest.raises(ValueError, match="2 table rows, the file says rows=3"):
+        Measurement.from_csv(cut)
+    twice = tmp_path / "twice.csv"
+    twice.write_text("# incidence_deg=15\nwavelength_nm,reflectance,reflectance\n400,0.1,0.9\n410,0.2,0.9\n")
+    with pytest.raises(ValueError, match="duplicate column names"):
+        Measurement.from_csv(twice)
+
+
+def test_a_period_scan_refuses_a_stack_that_is_no_repeat(tmp_path, capsys):
+    """``fit --periods`` repeats the stack's first two layers: a stack with a third kind of
+    layer is refused (its other layers were dropped, unsaid)."""
+    stack = tmp_path / "odd.json"
+    stack.write_text(json.dumps({"incident": 1.0, "substrate": 1.56, "layers": [
+        {"index": 1.56, "thickness_nm": 90}, {"index": 1.4, "thickness_nm": 90}, {"index": 1.56, "thickness_nm": 90},
+        {"index": 1.4, "thickness_nm": 90}, {"index": 1.7, "thickness_nm": 50}]}))
+    csv = tmp_path / "m.csv"
+    csv.write_text("# incidence_deg=0\nwavelength_nm,reflectance\n" +
+                   "".join(f"{w},{0.1 + 0.001 * i}\n" for i, w in enumerate(range(400, 700, 10))))
+    assert main(["fit", str(csv), "--stack", str(stack), "--periods", "5,6", "--no-plot",
+                 "--out", str(tmp_path / "f.json")]) == 2
+    assert "--periods: the stack is not a repeat of its first 2 layers (layer 5" in one_error_line(capsys, "fit")

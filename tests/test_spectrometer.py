@@ -34,6 +34,26 @@ def test_flat_sample_gives_R_flat_exactly(jit):
         assert res.meta["n_detected"] == 4096
 
 
+def test_the_flat_reference_is_the_sources_polarization(jit):
+    """With an s- or p-polarized source the flat sample measures R_s or R_p (the engine's Stokes
+    vectors), and the spectrum's ``flat`` reference is that R, not the unpolarized mean (a
+    sweep's flat had read 0.40 beside a measured 0.60 = R_s at 45 deg); with an analyzer the
+    reference is not given (None) rather than wrong."""
+    theta = 45.0
+    nodes, w = _gauss_legendre_nodes(BINS5, nodes_per_bin(BINS5))
+    for pol in ("s", "p"):
+        src = Source(incidence_deg=theta, polarization=pol)
+        res = ForwardEngine(ForwardSample.flat(PAPER), src, Detector(bins=BINS5)).run(rays=4096, batches=4)
+        exact = (PAPER.reflectance(nodes, theta, pol) * w).reshape(-1, nodes_per_bin(BINS5)).sum(1)
+        # the engine, independently: within its response table's measured interpolation error
+        np.testing.assert_allclose(res.values, exact, atol=res.meta["table_error"] + 1e-6)
+        np.testing.assert_allclose(res.flat, exact, rtol=1e-12)
+    assert np.abs(exact - PAPER.reflectance(nodes, theta).reshape(-1, nodes_per_bin(BINS5)).mean(1)).max() > 0.05
+    analyzed = ForwardEngine(ForwardSample.flat(PAPER), Source(incidence_deg=theta, polarization="s"),
+                             Detector(bins=BINS5, analyzer_deg=30.0)).run(rays=4096, batches=4)
+    assert analyzed.flat is None
+
+
 def test_perfect_mirror_dimples_conserve_energy_over_the_hemisphere(jit):
     """A lossless plasma substrate (n = 0, k > 0) reflects everything: a detector covering the
     hemisphere collects all the power, through any number of bounces."""

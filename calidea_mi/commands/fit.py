@@ -24,9 +24,10 @@ def add_arguments(p) -> None:
     p.add_argument("--stack", metavar="FILE.json", help="start stack (default: the paper's 12-layer mirror)")
     p.add_argument("--periods", metavar="N[,M..]", help="numbers of periods to scan, e.g. 5,6,7")
     p.add_argument("--starts", default="1", metavar="N", help="multi-start: number of starts (default 1)")
-    p.add_argument("--rays", default="65536", metavar="N", help="dimpled: rays traced once per angle (default 2^16)")
-    p.add_argument("--seed", default="0", metavar="N", help="dimpled: seed of the one trace (default 0)")
-    p.add_argument("--bin-nm", default="5", metavar="NM", help="dimpled: model bin width [nm] (default 5)")
+    p.add_argument("--rays", metavar="N", help="dimpled: rays traced once per angle (default 2^16)")
+    p.add_argument("--seed", metavar="N", help="dimpled: seed of the one trace (default 0)")
+    p.add_argument("--bin-nm", metavar="NM", help="model bin width [nm], the measurement's (dimpled: default 5; "
+                                                  "flat: default none, R at the file's wavelengths)")
     p.add_argument("--out", default="fit.json", metavar="FILE.json",
                    help="JSON report (a PNG of the fit and residuals is written beside it)")
     p.add_argument("--no-plot", action="store_true")
@@ -40,6 +41,35 @@ def _outputs(args):
         raise ValueError(f"--out must end in .json (a PNG plot is written beside it), got {out!r}")
     return files.check_outputs({"--out": out, "--out (plot)": Path(out).with_suffix(".png")},
                                inputs={"FILE.csv": list(args.measured), "--stack": args.stack})
+
+
+def _recorded_bin_nm(paths) -> float | None:
+    """The bin width [nm] the measured files record (``# cli.bin_nm=``, a calidea spectrum's),
+    said on stderr; None if none records one; refused if they differ: a spectrum of 50-nm bins
+    fitted as points gave a period of 181.0 +- 0.66 nm for 180."""
+    import sys
+    found = {}
+    for path in paths:
+        try:
+            with open(path, encoding="utf-8") as f:
+                for line in f:                     # (the comments follow the header, or precede it)
+                    if not line.startswith("#"):
+                        continue
+                    key, _, value = line[1:].strip().partition("=")
+                    if key.strip() == "cli.bin_nm":
+                        found[path] = float(value)
+        except (OSError, UnicodeDecodeError, ValueError):
+            continue          # (the measurement's own reader names what is wrong with the file)
+    widths = set(found.values())
+    if len(widths) > 1:
+        raise ValueError(f"the measured files record different bins ({', '.join(f'{p}: {w:g} nm' for p, w in found.items())}"
+                         f"); fit them separately or give --bin-nm")
+    if not widths:
+        return None
+    width = widths.pop()
+    print(f"calidea fit: the model's bins are {width:g} nm, as the files record (cli.bin_nm; --bin-nm sets "
+          f"another)", file=sys.stderr)
+    return width
 
 
 def _options(args) -> dict:
@@ -61,9 +91,17 @@ def _options(args) -> dict:
     opts = dict(free=args.free, stack=stack, periods=periods,
                 starts=_common.count("--starts", args.starts, 1, MAX_STARTS),
                 incidence_deg=incidence if incidence is None or len(incidence) > 1 else incidence[0])
+    given = [f for f, v in (("--rays", args.rays), ("--seed", args.seed)) if v is not None]
+    if given and args.model == "flat":    # (they were ignored: the flat model is a transfer matrix, no rays)
+        raise ValueError(f"--model flat traces no rays: drop {', '.join(given)}")
+    bin_nm = (_recorded_bin_nm(args.measured) if args.bin_nm is None
+              else _common.number("--bin-nm", args.bin_nm, 0, 100, strict_min=True))
     if args.model == "dimpled":
-        opts.update(rays=_common.rays(args.rays), seed=_common.seed(args.seed),
-                    bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 100, strict_min=True))
+        opts.update(rays=_common.rays(args.rays or "65536"), seed=_common.seed(args.seed or "0"),
+                    bin_width_nm=5.0 if bin_nm is None else bin_nm)
+        return opts
+    if bin_nm is not None:  # (ignored before: a spectrum of 50-nm bins fitted as points, 181 nm for 180)
+        opts["bin_width_nm"] = bin_nm
     return opts
 
 
@@ -92,7 +130,7 @@ def run(args) -> int:
         msg = str(e)
         if msg.startswith("free:") or "not in free" in msg or "start value" in msg:
             raise ValueError(f"--free {args.free!r}: {msg}") from None
-        if msg.startswith("periods "):                 # the API's check of the list (repeats)
+        if msg.startswith(("periods ", "periods:")):     # the API's checks (repeats, a periodic stack)
             raise ValueError(f"--{msg}") from None
         raise
     with _common.locks({"--out": paths["--out"]}):

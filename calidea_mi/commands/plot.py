@@ -33,6 +33,8 @@ def run(args) -> int:
         key, eq, value = text.partition("=")
         if not eq or not key.strip():
             raise ValueError(f"--sel {text!r}: expected NAME=VALUE")
+        if key.strip() in selection:          # (the last one was drawn, the title saying neither)
+            raise ValueError(f"--sel {text!r}: {key.strip()} is selected twice; give one value per parameter")
         selection[key.strip()] = _value(value.strip())
     ds = open_sweep(args.store, "store")
     missing = int((~ds["done"].values).sum())

@@ -144,12 +144,17 @@ def _read_columns(path: Path):
     if not lines:
         raise ValueError(f"{path}: no data")
     names = [c.strip() for c in lines[0][1].split(",")]
+    if len(set(names)) != len(names):        # (the last of two 'reflectance' columns was fitted)
+        raise ValueError(f"{path}: duplicate column names in the header {names}")
     rows = []
     for lineno, line in lines[1:]:
         cells = line.split(",")
         if len(cells) != len(names):
             raise ValueError(f"{path} line {lineno}: {len(cells)} cells, but the header has {len(names)} columns")
         rows.append([_cell(path, lineno, name, x) for name, x in zip(names, cells)])
+    count = meta.get("rows")
+    if count is not None and count.isdigit() and int(count) != len(rows):     # (a calidea CSV, cut short)
+        raise ValueError(f"{path}: {len(rows)} table rows, the file says rows={count} (truncated file?)")
     arr = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
     return {n: arr[:, i] for i, n in enumerate(names)}, meta, [n for n, _ in lines[1:]]
 

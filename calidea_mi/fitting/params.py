@@ -176,7 +176,17 @@ class StackParameters:
         return Stack(layers, self.stack.incident, self.stack.substrate)
 
     def with_periods(self, periods: int, unit_layers: int = 2) -> "StackParameters":
-        """The same parameters on a stack of ``periods`` repeats of the first ``unit_layers``."""
-        unit = list(self.stack.layers[:unit_layers])
+        """The same parameters on a stack of ``periods`` repeats of the first ``unit_layers``;
+        refused for a stack that is not such a repeat (the layers after the unit were dropped,
+        unsaid: a 5-layer stack came back as 12 layers of its first two)."""
+        layers = list(self.stack.layers)
+        unit = layers[:unit_layers]
+        odd = next((k for k, layer in enumerate(layers) if len(unit) < unit_layers or layer != unit[k % unit_layers]),
+                   None)
+        if odd is not None or len(layers) % unit_layers:
+            where = f"layer {odd + 1} is not layer {odd % unit_layers + 1}'s repeat" if odd is not None else \
+                f"{len(layers)} layers are no whole number of {unit_layers}-layer periods"
+            raise ValueError(f"periods: the stack is not a repeat of its first {unit_layers} layers ({where}); a "
+                             f"period scan repeats that unit: give a periodic stack, or drop periods")
         stack = Stack.periodic(unit, periods, self.stack.incident, self.stack.substrate)
         return StackParameters.build(stack, self.free, dict(zip(self.free, self.bounds)), dict(zip(self.free, self.start)))

@@ -166,13 +166,16 @@ def gauss_legendre_nodes(bins, per_bin: int):
 _gauss_legendre_nodes = gauss_legendre_nodes  # the name the tests have used
 
 
-def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None = None) -> np.ndarray:
-    """The stack's unpolarized R at ``incidence_deg`` averaged over each wavelength bin
-    (``per_bin`` Gauss-Legendre nodes, the engine's; default :func:`nodes_per_bin`): the flat
-    stack's spectrum, the weight of a BRDF's mirror lobe per unit flat share."""
+def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None = None,
+                         polarization: str = "unpolarized") -> np.ndarray:
+    """The stack's R (unpolarized, or of s or p light) at ``incidence_deg`` averaged over each
+    wavelength bin (``per_bin`` Gauss-Legendre nodes, the engine's; default
+    :func:`nodes_per_bin`): the flat stack's spectrum, the weight of a BRDF's mirror lobe per
+    unit flat share."""
     per_bin = nodes_per_bin(bins, [stack]) if per_bin is None else per_bin
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
-    return (stack.reflectance(nodes, incidence_deg) * weights).reshape(len(bins), per_bin).sum(axis=1)
+    R = stack.reflectance(nodes, incidence_deg, polarization)
+    return (R * weights).reshape(len(bins), per_bin).sum(axis=1)
 
 
 class ForwardEngine:
@@ -602,9 +605,18 @@ class ForwardEngine:
         parts = [merge_batches(arr[:, i + 1]) for i in range(3)]
         n_rays = len(results) * per_batch
         meta = self._meta(len(results), n_rays, seed, t0, ledger, partial)
-        flat = bin_mean_reflectance(self.sample.stacks[0], bins, self.source.incidence_deg, self.per_bin)
+        flat = self._flat_reference(bins)
         return MeasuredSpectrum(bins.centers_nm, values, stderr, flat, {k: p[0] for k, p in zip(names, parts)},
                                 meta, {k: p[1] for k, p in zip(names, parts)})
+
+    def _flat_reference(self, bins):
+        """The flat stack's R in this source's polarization (unpolarized, s or p), bin means; None
+        where the source is given by two vectors or the detector has an analyzer (a sweep's
+        ``flat`` had been the unpolarized R whatever the source: 0.40 against R_s 0.60)."""
+        pol = self.source.polarization
+        if self.detector.analyzer_deg is not None or not isinstance(pol, str):
+            return None
+        return bin_mean_reflectance(self.sample.stacks[0], bins, self.source.incidence_deg, self.per_bin, pol)
 
     def _meta(self, n_batches, n_rays, seed, t0, ledger: PowerLedger, partial) -> dict:
         meta = {"engine": "forward", "rays": n_rays, "batches": n_batches, "seed": seed,
