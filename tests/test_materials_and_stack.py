@@ -94,6 +94,15 @@ def test_json_repeat_and_dispersive_materials(tmp_path):
     np.testing.assert_array_equal(back.reflectance(wl, 30.0), st.reflectance(wl, 30.0))
 
 
+def test_json_repeat_is_refused_before_it_exhausts_memory():
+    """repeat 1e8 of two layers grew past 4 GB until killed; refused before the list is built."""
+    from calidea_mi.optics.stack import MAX_JSON_LAYERS
+    d = {"layers": [{"index": 1.56, "thickness_nm": 90}, {"index": 1.4, "thickness_nm": 90}]}
+    with pytest.raises(ValueError, match=r"'repeat' 100000000 x 2 layers makes 2e\+08 layers; at most 1,000,000"):
+        Stack.from_dict({**d, "repeat": 10 ** 8})
+    assert len(Stack.from_dict({**d, "repeat": MAX_JSON_LAYERS // 2})) == MAX_JSON_LAYERS
+
+
 def test_periodic_and_paper_helpers():
     st = Stack.periodic([Layer(1.56, 90), Layer(1.40, 90)], 6, 1.0, 1.56)
     assert st == Stack.paper()

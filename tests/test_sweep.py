@@ -624,3 +624,18 @@ def test_a_bin_width_that_does_not_divide_the_range_sweeps():
     and the check compared every bin with the width)."""
     ds = sweep({"incidence_deg": [10.0]}, rays=256, batches=2, preset="paper", bin_width_nm=30.0)
     assert ds.sizes["wavelength_nm"] == 14 and np.all(np.isfinite(ds.reflectance.values))
+
+
+def test_an_option_the_engine_does_not_take_is_refused_before_the_store(tmp_path):
+    """A reciprocal sweep with max_bounces failed at its first point ("unexpected keyword
+    argument"), after its store was made: the corrected command was then refused by it."""
+    from calidea_mi.spectrometer.measure import check_inputs
+    with pytest.raises(ValueError, match="engine='reciprocal' takes no option 'max_bounces'; its options: max_depth"):
+        check_inputs(15.0, engine="reciprocal", rays=64, batches=2, max_bounces=3)
+    with pytest.raises(ValueError, match="engine='forward' takes no option 'max_depth'"):
+        check_inputs(15.0, rays=64, batches=2, max_depth=3)
+    check_inputs(15.0, rays=64, batches=2, max_bounces=3, collapse=1e-4)          # the forward engine's own
+    store = tmp_path / "s.zarr"
+    with pytest.raises(ValueError, match="takes no option 'max_bounces'"):
+        sweep(grid={"incidence_deg": [0.0]}, engine="reciprocal", rays=64, batches=2, max_bounces=3, store=store)
+    assert not store.exists()

@@ -86,6 +86,11 @@ def _medium_json(m: Material):
     return m.name if _is_builtin(m) else m.to_json()
 
 
+#: the most layers a stack's JSON form may make (layers x repeat): far beyond any structural
+#: colour's multilayer, and refused before the layer list is built
+MAX_JSON_LAYERS = 1_000_000
+
+
 @dataclass(frozen=True, init=False)
 class Stack:
     """A planar multilayer: ``incident | layers[0] | ... | layers[-1] | substrate``.
@@ -170,6 +175,9 @@ class Stack:
         repeat = d.get("repeat", 1)
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 0:
             raise ValueError(f"stack: 'repeat' must be an integer >= 0, got {repeat!r}")
+        if len(built) * repeat > MAX_JSON_LAYERS:   # (repeat 1e8 grew past 4 GB until it was killed)
+            raise ValueError(f"stack: 'repeat' {repeat} x {len(built)} layers makes {len(built) * repeat:.3g} layers; "
+                             f"at most {MAX_JSON_LAYERS:,}")
         return cls(built * repeat,
                    as_material(d.get("incident", 1.0), "incident", base_dir),
                    as_material(d.get("substrate", 1.0), "substrate", base_dir))

@@ -106,12 +106,31 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
                              f"neither (it renders all batches in Mitsuba); use engine='forward' or drop them")
         out["variant"] = spectral_variant(polarization, engine_options.pop("variant", None))
         check_spp(out["variant"], rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
+    _check_option_names(engine, engine_options)
     source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
     surface = DimpleLattice.paper() if surface is None else surface
     return dict(out, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat, surface=surface, stack=stack,
                 triangles_per_cell=triangles_per_cell, preset=preset, cells=cells, polarization=polarization,
                 progress=progress, source=source, detector=detector, on_batch=on_batch,
                 engine_options=engine_options)
+
+
+def _check_option_names(engine: str, options: dict) -> None:
+    """Refuse, before any work (a sweep: before its store), an option the engine does not take
+    (a reciprocal sweep with max_bounces failed at its first point, leaving a store that then
+    refused the corrected command)."""
+    import inspect
+    if engine == "forward":
+        from .forward import ForwardEngine
+        taken = [k for k in inspect.signature(ForwardEngine).parameters
+                 if k not in ("sample", "source", "detector", "polarization", "progress")]
+    else:
+        from .reciprocal import reciprocal_spectrum
+        taken = [k for k in inspect.signature(reciprocal_spectrum).parameters
+                 if k not in ("sample", "source", "detector", "spp", "batches", "variant", "seed", "flat")]
+    bad = [k for k in options if k not in taken]
+    if bad:
+        raise ValueError(f"engine={engine!r} takes no option {bad[0]!r}; its options: {', '.join(taken)}")
 
 
 def _setup(incidence_deg, bin_width_nm, source, detector):
