@@ -291,9 +291,9 @@ def _check_engine_options(options: dict) -> None:
     """Refuse, before any work, keywords that are neither BrdfSetup fields nor options of the
     forward engine (or that the measurement fixes itself), naming them and what is allowed."""
     import dataclasses
-    import inspect
-    from ..spectrometer.forward import ForwardEngine
-    allowed = [k for k in inspect.signature(ForwardEngine).parameters if k not in _FIXED_OPTIONS]
+
+    from ..spectrometer.forward import engine_options
+    allowed = engine_options(fixed=_FIXED_OPTIONS)
     bad = [k for k in options if k not in allowed]
     if bad:
         fields = ", ".join(f.name for f in dataclasses.fields(BrdfSetup))

@@ -178,6 +178,15 @@ def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None 
     return (R * weights).reshape(len(bins), per_bin).sum(axis=1)
 
 
+def engine_options(fixed=()) -> list[str]:
+    """The keyword options of :class:`ForwardEngine` a caller may pass through, less ``fixed``
+    (those the caller sets itself; the sample, source and detector always): one list for the
+    measurement's and the BRDF's checks of unknown options."""
+    import inspect
+    return [k for k in inspect.signature(ForwardEngine).parameters
+            if k not in ("sample", "source", "detector", *fixed)]
+
+
 class ForwardEngine:
     """The paper's forward Monte Carlo, source -> sample -> detector.
 

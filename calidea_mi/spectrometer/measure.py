@@ -121,9 +121,8 @@ def _check_option_names(engine: str, options: dict) -> None:
     refused the corrected command)."""
     import inspect
     if engine == "forward":
-        from .forward import ForwardEngine
-        taken = [k for k in inspect.signature(ForwardEngine).parameters
-                 if k not in ("sample", "source", "detector", "polarization", "progress")]
+        from .forward import engine_options
+        taken = engine_options(fixed=("polarization", "progress"))
     else:
         from .reciprocal import reciprocal_spectrum
         taken = [k for k in inspect.signature(reciprocal_spectrum).parameters
