@@ -415,6 +415,8 @@ BAD = [  # (argv, words the one-line error must contain)
     # drew the last value only, the title saying neither
     (["plot", "{store}", "--sel", "radius_um=40", "--sel", "radius_um=44", "--out", "{dir}/p.png"],
      ["--sel 'radius_um=44': radius_um is selected twice"]),
+    (["fit", "{csv}", "--free", "period_nm,,scale", "--out", "{dir}/f.json"],      # was accepted
+     ["--free 'period_nm,,scale': free: 'period_nm,,scale' has an empty entry"]),
     # said "leave transmission unset, got False (calidea brdf: no --no-transmission)"
     (["brdf", "--method", "hybrid", "--no-transmission", "--out", "{dir}/b.nc"],
      ["--method hybrid measures the light that comes back", "drop --no-transmission"]),

@@ -71,7 +71,10 @@ class StackParameters:
     @classmethod
     def build(cls, stack: Stack, free, bounds=None, start=None) -> "StackParameters":
         if isinstance(free, str):
-            free = [f.strip() for f in free.split(",") if f.strip()]
+            names = [f.strip() for f in free.split(",")]
+            if "" in names and free.strip():      # (a,,b: a name left out, as the CLI's lists refuse)
+                raise ValueError(f"free: {free!r} has an empty entry (a comma with no name on one side)")
+            free = [f for f in names if f]
         free = tuple(free)
         if not free:
             raise ValueError("free: name at least one parameter to fit")
