@@ -48,17 +48,15 @@ def _recorded_bin_nm(paths) -> float | None:
     said on stderr; None if none records one; refused if they differ: a spectrum of 50-nm bins
     fitted as points gave a period of 181.0 +- 0.66 nm for 180."""
     import sys
+
+    from ..files import _read_lines
     found = {}
     for path in paths:
         try:
-            with open(path, encoding="utf-8") as f:
-                for line in f:                     # (the comments follow the header, or precede it)
-                    if not line.startswith("#"):
-                        continue
-                    key, _, value = line[1:].strip().partition("=")
-                    if key.strip() == "cli.bin_nm":
-                        found[path] = float(value)
-        except (OSError, UnicodeDecodeError, ValueError):
+            meta = _read_lines(Path(path))[1]
+            if "cli.bin_nm" in meta:
+                found[path] = float(meta["cli.bin_nm"])
+        except (OSError, ValueError):
             continue          # (the measurement's own reader names what is wrong with the file)
     widths = set(found.values())
     if len(widths) > 1:

@@ -331,8 +331,7 @@ def _measure(theta, phi, rays, batches, seed, setup: BrdfSetup, components, prog
     if not setup.flat and not np.any(np.asarray(effective) > 0):
         import warnings
         from ..spectrometer.forward import AccuracyWarning
-        warnings.warn(f"BRDF at incidence ({theta:g}, {phi:g}) deg: none of the {run.rays} rays {NO_PATHS}, so the "
-                      f"tabulated lobe is 0 for want of rays, not because it is dark; use more rays", AccuracyWarning,
+        warnings.warn(no_paths_message(f"BRDF at incidence ({theta:g}, {phi:g}) deg:", run.rays), AccuracyWarning,
                       stacklevel=3)
     delta_mc = merge_batches(np.asarray(run.totals, dtype=np.float64)[:, 0, -1])
     ds = one_incidence(setup, theta, phi, lobes, share * R, share, albedo_stderr, options,
@@ -464,6 +463,13 @@ def strong_bins(ds) -> np.ndarray:
 FEW_PATHS = "rest on fewer than"
 #: the words of the warning that a dimpled sample's run saw no path at all (a table says it once)
 NO_PATHS = "left the dips into a direction bin"
+
+
+def no_paths_message(what: str, rays: int) -> str:
+    """The warning of a Monte Carlo lobe that saw no path, of one incidence or a table's
+    (``what``: where)."""
+    return (f"{what} none of the {rays} rays {NO_PATHS}, so the tabulated lobe is 0 for want of rays, not "
+            f"because it is dark; use more rays")
 
 
 def few_paths_message(what: str, rays: int) -> str:

@@ -158,16 +158,15 @@ def _warn_few_paths(ds, rays: int, pathless_is_empty: bool) -> None:
     import warnings
 
     from ..spectrometer.forward import AccuracyWarning
-    from .brdf import NO_PATHS, few_paths_message
+    from .brdf import few_paths_message, no_paths_message
     few = np.asarray(ds["few_path_bins"].values)
     if few.any():
         warnings.warn(few_paths_message(f"BRDF table: at {np.count_nonzero(few)} of {few.size} incidences, "
                                         f"{int(few.sum())}", rays), AccuracyWarning, stacklevel=3)
     none = ds["paths"].sum(("theta_o_deg", "phi_o_deg")).values == 0
     if none.any() and pathless_is_empty:
-        warnings.warn(f"BRDF table: at {np.count_nonzero(none)} of {none.size} incidences none of the {rays} rays "
-                      f"{NO_PATHS}, so their tabulated lobe is 0 for want of rays, not because it is dark; use more "
-                      f"rays", AccuracyWarning, stacklevel=3)
+        warnings.warn(no_paths_message(f"BRDF table: at {np.count_nonzero(none)} of {none.size} incidences", rays),
+                      AccuracyWarning, stacklevel=3)
 
 
 def lobe_of(task: tuple, phi_step_deg: float) -> tuple:
