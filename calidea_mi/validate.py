@@ -103,3 +103,17 @@ def boolean(name: str, value) -> bool:
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     raise TypeError(f"{name} must be True or False, got {value!r}")
+
+
+def number_array(name: str, value) -> np.ndarray:
+    """``value`` (a number or an array of numbers) as a float64 array, or a TypeError naming
+    ``name``: None (NumPy reads NaN), strings ("500") and booleans (True: 1) are not numbers."""
+    numeric = isinstance(value, np.ndarray) and value.dtype.kind in "fiu"            # (the fast path)
+    try:
+        if not numeric and (value is None or any(isinstance(x, (bool, np.bool_, str, bytes)) or x is None
+                                                 for x in np.ravel(np.asarray(value, dtype=object))[:1000])):
+            raise ValueError
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r}") from None
+

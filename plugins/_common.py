@@ -6,6 +6,7 @@ Nothing here does optics: the numbers come from :mod:`calidea_mi.optics`.
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import numpy as np
 from calidea_mi.optics import ConstantIndex, Layer, Stack
 from calidea_mi.optics.schema import PLUGIN_PROPERTIES, is_stack_property
 from calidea_mi.optics.cmath import DrComplex
+from calidea_mi.optics.solver import Response
 from calidea_mi.optics.drjit_backend import LOOP_LAYERS, polarized_channels, stack_response, stack_response_loop
 from calidea_mi.optics.table import CHANNELS, ResponseTable, critical_ratio, snell_cos_squared
 from calidea_mi.spectral import MITSUBA_RANGE_NM, mitsuba_wavelengths
@@ -27,8 +29,13 @@ PLUGIN_OPTIONS = {
     "table_step_nm": ("float", "wavelength step of the table at its shortest wavelength [nm] (default 0.25; "
                                "nodes uniform in 1 / wavelength)"),
     "table_cos_samples": ("integer", "cos(theta) nodes of the table (default 512)"),
-    "rgb_wavelengths": ("integer", "RGB/mono with 'exact': quadrature wavelengths per evaluation (default 16)"),
+    "rgb_wavelengths": ("integer", "RGB/mono with 'exact': quadrature wavelengths per evaluation (default 64)"),
 }
+#: RGB / mono with the exact recursion: wavelengths per evaluation (default of ``rgb_wavelengths``).
+#: Against the 1-nm table's channels (0.5-nm reference): 16 were 6.8e-3 off on the paper's stack
+#: and 1.3e-2 on a 1-um film (a colour that changed when gradients switched the exact recursion
+#: on), 32 5.8e-5 / 2.2e-4, 64 2.5e-5 / 2.0e-5.
+RGB_WAVELENGTHS = 64
 #: Every parameter of the multilayer plugins: name -> (type, description).
 COMMON_PARAMETERS = {**PLUGIN_PROPERTIES, **PLUGIN_OPTIONS}
 
@@ -98,11 +105,12 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
         try:
             m.check_range(lo, hi, who=plugin)
         except ValueError as e:
-            raise PluginError(f"{plugin}: {e} (Mitsuba samples {lo:g}-{hi:g} nm)") from None
+            text = str(e).removeprefix(f"{plugin}: ")      # (its message may name the plugin already)
+            raise PluginError(f"{plugin}: {text} (Mitsuba samples {lo:g}-{hi:g} nm)") from None
     cfg = dict(stack=stack, transmission=transmission, method=method, table_wavelength_axis="wavenumber",
                table_step_nm=_number(plugin, props, "table_step_nm", 0.25, 1e-3),
                table_cos_samples=_number(plugin, props, "table_cos_samples", 512, 2, integer=True),
-               rgb_wavelengths=_number(plugin, props, "rgb_wavelengths", 16, 2, integer=True))
+               rgb_wavelengths=_number(plugin, props, "rgb_wavelengths", RGB_WAVELENGTHS, 2, integer=True))
     cfg.update({key: props[key] for key in allowed_extra if key in keys})
     return cfg
 
@@ -122,6 +130,33 @@ def _unique_materials(stack: Stack, media: bool = True) -> list:
 
 
 
+def optical_thickness_nm(stack: Stack) -> float:
+    """The layers' total optical thickness sum(|n| d) [nm] at Mitsuba's shortest wavelength
+    (where phases grow fastest)."""
+    lam = float(MITSUBA_RANGE_NM[0])
+    index = {id(m): abs(complex(m.nk(lam).flat[0])) for m in _unique_materials(stack, media=False)}
+    return float(sum(index[id(l.material)] * l.thickness_nm for l in stack.layers))
+
+
+#: Above this total optical thickness [nm] the exact recursion runs in float64 (cast in and out,
+#: differentiable): a float32 phase errs in R by ~5e-10 n d (measured on one n = 1.5 layer,
+#: 360-830 nm, against the float64 NumPy solver: 1e4 nm 1e-5 at 60 deg, 1e5 nm 1e-4, 1e6 nm 1.2e-3,
+#: 1e7 nm 1e-2, and NaN from 1e12 nm). Below it (every structural colour stack: the paper's is
+#: 1.8 um) float32 errs by < 1e-5.
+DOUBLE_PHASE_OPTICAL_NM = 1e4
+
+
+def _cast(value, to_double: bool):
+    """A Dr.Jit value, :class:`DrComplex` or Python number in float64 (``to_double``) or float32."""
+    import drjit as dr
+    if isinstance(value, DrComplex):
+        return DrComplex(_cast(value.re, to_double), _cast(value.im, to_double))
+    if value is None or isinstance(value, (int, float)):
+        return value
+    cast = dr.float64_array_t if to_double else dr.float32_array_t
+    return cast(type(value))(value)
+
+
 #: A table is not even built when its predicted error exceeds the bound this many times.
 HOPELESS = 10.0
 
@@ -138,16 +173,16 @@ def predicted_table_error(stack: Stack, step_nm: float, cos_samples: int) -> flo
     if not stack.layers:
         return 0.0
     lam = float(MITSUBA_RANGE_NM[0])
-    index = {id(m): abs(complex(m.nk(lam).flat[0])) for m in _unique_materials(stack, media=False)}
-    n = np.array([index[id(l.material)] for l in stack.layers])
-    d = np.array([l.thickness_nm for l in stack.layers])
-    D, D_opt = float(d.sum()), float((n * d).sum())
+    n_min = min(abs(complex(m.nk(lam).flat[0])) for m in _unique_materials(stack, media=False))
+    D, D_opt = float(sum(l.thickness_nm for l in stack.layers)), optical_thickness_nm(stack)
     if D == 0:
         return 0.0
     period_wl = lam * lam / (2 * D_opt)
-    period_cos = lam * float(n.min()) / (2 * D)
+    period_cos = lam * n_min / (2 * D)
     h_cos = 1.0 / (cos_samples - 1)
-    return max(step_nm ** 2 / 8 * (2 * np.pi / period_wl) ** 2, h_cos ** 2 / 8 * (2 * np.pi / period_cos) ** 2)
+    with np.errstate(over="ignore"):           # (a layer of 1e300 nm: inf, hopeless, not an OverflowError)
+        return float(max(np.float64(step_nm) ** 2 / 8 * (2 * np.pi / np.float64(period_wl)) ** 2,
+                         h_cos ** 2 / 8 * (2 * np.pi / np.float64(period_cos)) ** 2))
 
 
 #: Memory per layer of a loaded multilayer BSDF, measured (Mitsuba 3.9: 200 000 layers):
@@ -264,6 +299,9 @@ class LayerResponse:
         self.spectral = bool(mi.is_spectral)
         self.rgb = bool(mi.is_rgb)
         self.mono = bool(mi.is_monochromatic)
+        if self.polarized and not self.spectral:     # (its first sample crashed inside the Mueller maths)
+            raise PluginError(f"{plugin}: variant {mi.variant()!r} is not supported: a polarized render needs a "
+                              f"spectral variant (llvm_ad_spectral_polarized), or drop the polarization (llvm_ad_mono)")
         self.mode = "polarized" if self.polarized else "unpolarized"
         self.scalar = mi.variant().startswith("scalar")
         if self.scalar and self.method == "table":
@@ -275,8 +313,16 @@ class LayerResponse:
                            self.mode)
         #: the method evaluating now: "exact" while a traversed parameter has gradients enabled
         self.active_method = self.method
+        self._choose_precision()
         self._init_parameters()
         self._build_tables()
+
+    def _choose_precision(self):
+        """Whether the exact recursion runs in float64 (a stack whose phases float32 cannot
+        resolve: :data:`DOUBLE_PHASE_OPTICAL_NM`; nothing to do where Float is float64)."""
+        import drjit as dr
+        single = self.scalar or dr.type_v(self.mi.Float) == dr.VarType.Float32
+        self.double_phase = single and optical_thickness_nm(self.stack) > DOUBLE_PHASE_OPTICAL_NM
 
     # ------------------------------------------------------------ parameters (traverse)
     def _init_parameters(self):
@@ -287,6 +333,19 @@ class LayerResponse:
             if isinstance(layer.material, ConstantIndex):
                 self.index_n[i] = Float(layer.material.n)
                 self.index_k[i] = Float(layer.material.k)
+
+    def _restore_parameters(self):
+        """Put the last accepted stack's values back into the traversed parameters, in place (a
+        refused ``params.update()`` had left the exact recursion reading the refused value)."""
+        if self.scalar:
+            self._init_parameters()
+            return
+        Float = self.mi.Float
+        for i, layer in enumerate(self.stack.layers):
+            self.mi.set_property(self.thickness[i], Float(layer.thickness_nm))
+            if i in self.index_n:
+                self.mi.set_property(self.index_n[i], Float(layer.material.n))
+                self.mi.set_property(self.index_k[i], Float(layer.material.k))
 
     def _traversed(self):
         """(name, value) of every exposed parameter."""
@@ -315,8 +374,10 @@ class LayerResponse:
                     mat = ConstantIndex(scalar(self.index_n[i]), scalar(self.index_k[i]))
                 layers.append(Layer(mat, scalar(self.thickness[i])))
             except ValueError as e:
-                raise PluginError(f"{self.plugin}: layer {i}: {e}") from None
+                self._restore_parameters()
+                raise PluginError(f"{self.plugin}: layer {i}: {e} (the update is undone)") from None
         self.stack = Stack(layers, self.stack.incident, self.stack.substrate)
+        self._choose_precision()
         grads = not self.scalar and any(dr.grad_enabled(v) for _, v in self._traversed())
         self.active_method = "exact" if grads else self.method
         self._build_tables()
@@ -422,26 +483,36 @@ class LayerResponse:
         sides = [self.stack] + ([self._reversed()] if self.transmission else [])
         with _SetupProgress(self.plugin, self.stack, 1.0, self.table_cos_samples, len(sides)) as bar:
             for i, s in enumerate(sides):
-                base = ResponseTable(s, cos_samples=self.table_cos_samples, wavelength_nodes_nm=wl)
+                # the substrate side on a critical axis (nodes crowd the kink where total reflection
+                # begins: on a cos axis the paper's stack was 0.07 off there)
+                axis = "critical" if i == 1 and critical_ratio([s]) is not None else "cos"
+                base = ResponseTable(s, cos_samples=self.table_cos_samples, wavelength_nodes_nm=wl, axis=axis)
                 self.tables[i] = base.weighted(w)                  # nodes: R, G, B (or Y)
                 self.tables[i].prepare_drjit(self.mi.Float, nodes=True)   # (read by lookup_node_drjit)
                 bar.update()
 
     # ------------------------------------------------------------ evaluation
-    def _exact(self, stack_side, reverse: bool, wl, cos_abs, want_t: bool):
+    def _exact(self, stack_side, reverse: bool, wl, cos_abs, want_t: bool, double: bool | None = None):
         """The exact recursion: unrolled on the traversed values (differentiable) for few layers
         or while gradients are enabled, else one symbolic loop over the layers (a kernel whose
-        size does not grow with their number)."""
+        size does not grow with their number). A thick stack (``double_phase``) runs in float64,
+        its result cast back to the variant's float32."""
+        if double is None and self.double_phase:
+            resp = self._exact(stack_side, reverse, _cast(wl, True), _cast(cos_abs, True), want_t, double=True)
+            return Response(*(_cast(getattr(resp, f.name), False) for f in dataclasses.fields(Response)))
+        double = bool(double)
         n_layers = len(self.thickness)
         if not self.scalar and n_layers > LOOP_LAYERS:
             import drjit as dr
             if not any(dr.grad_enabled(v) for _, v in self._traversed()):
-                return stack_response_loop(stack_side, wl, cos_abs, transmission=want_t)
+                return stack_response_loop(stack_side, wl, cos_abs, transmission=want_t, double=double)
         order = list(range(n_layers))[::-1] if reverse else list(range(n_layers))
-        thickness = [self.thickness[i] for i in order]
-        nk = {j: DrComplex(self.index_n[i], self.index_k[i]) for j, i in enumerate(order) if i in self.index_n}
+        as_used = (lambda v: _cast(v, True)) if double else (lambda v: v)
+        thickness = [as_used(self.thickness[i]) for i in order]
+        nk = {j: DrComplex(as_used(self.index_n[i]), as_used(self.index_k[i]))
+              for j, i in enumerate(order) if i in self.index_n}
         return stack_response(stack_side, wl, cos_abs, thickness_nm=thickness, nk=nk, transmission=want_t,
-                              double=False)
+                              double=double)
 
     def _side(self, side: int, wl, cos_abs, mask=None, *, samples=None):
         """Channels for one side (0 front, 1 back) as a list of ``UnpolarizedSpectrum``; the

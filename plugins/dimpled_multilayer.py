@@ -72,7 +72,7 @@ from calidea_mi.jit_arrays import to_jit
 from calidea_mi.multiscale.symmetry import apply_fold, fold_azimuth, unapply_fold
 
 from .brdf_file import BrdfFileError, BrdfTable
-from ._common import LayerResponse, PluginError, _resolve, rgb_channel_weights
+from ._common import RGB_WAVELENGTHS, LayerResponse, PluginError, _resolve, rgb_channel_weights
 
 PLUGIN = "dimpled_multilayer"
 PARAMETERS = {"filename": "string", "delta": "boolean"}
@@ -84,8 +84,11 @@ def _config(props) -> dict:
     for key in keys:
         if key not in PARAMETERS:
             raise PluginError(f"{PLUGIN}: unknown parameter '{key}' (allowed: {', '.join(PARAMETERS)})")
-    if "filename" not in keys or not isinstance(props["filename"], str) or not props["filename"]:
+    if "filename" not in keys:
         raise PluginError(f"{PLUGIN}: parameter 'filename' (the BRDF table file) is required")
+    if not isinstance(props["filename"], str) or not props["filename"]:
+        raise PluginError(f"{PLUGIN}: parameter 'filename' must be the BRDF table file's name (a string), got "
+                          f"{props['filename']!r}")
     delta = props["delta"] if "delta" in keys else True
     if not isinstance(delta, bool):
         raise PluginError(f"{PLUGIN}: parameter 'delta' must be a boolean, got {delta!r}")
@@ -158,7 +161,12 @@ def make(mi):
                 self.table = BrdfTable(cfg["filename"], PLUGIN)
             except BrdfFileError as e:
                 raise PluginError(str(e)) from None
-            self.lobes = _Lobes(mi, self.table, cfg["delta"])
+            try:
+                self.lobes = _Lobes(mi, self.table, cfg["delta"])
+            except ValueError as e:        # (the file's stack, e.g. a material short of Mitsuba's range)
+                text = str(e).removeprefix(f"{PLUGIN}: ")
+                raise PluginError(f"{PLUGIN}: parameter 'filename' {str(cfg['filename'])!r}: its stack_json: {text} "
+                                  f"(or delta=false: the flat share's mirror lobe needs it)") from None
             flags = mi.BSDFFlags
             self.m_components = [flags.DeltaReflection | flags.FrontSide,
                                  flags.GlossyReflection | flags.FrontSide]
@@ -264,7 +272,7 @@ def _stack_response(mi, stack):
     key = (mi.variant(), stack.to_json(None))
     if key not in _RESPONSES:
         cfg = dict(stack=stack, transmission=False, method="table", table_step_nm=0.25,
-                   table_cos_samples=512, rgb_wavelengths=16)
+                   table_cos_samples=512, rgb_wavelengths=RGB_WAVELENGTHS)
         response = LayerResponse(mi, PLUGIN, cfg)
         table = response.tables[0] if mi.is_spectral else None
         _RESPONSES[key] = _Reflectance(mi, table) if table is not None else response

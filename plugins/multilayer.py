@@ -84,7 +84,7 @@ matrices; tested).
      -
    * - ``rgb_wavelengths``
      - integer
-     - RGB/mono with ``exact``: quadrature points (default 16)
+     - RGB/mono with ``exact``: quadrature points (default 64: within 2.5e-5 of the table's 1-nm integral)
      -
    * - ``table_interpolation``
      - string

@@ -78,14 +78,24 @@ def make(mi):
             self.focus = _float(props, "focus_distance", 0.0, 0.0, math.inf)
             self.near = _float(props, "near_clip", 1e-2, 0.0, math.inf)
             self.far = _float(props, "far_clip", 1e4, self.near, math.inf)
+            if not self.far > self.near:        # (equal clips rendered black; orthographic refuses them)
+                raise PluginError(f"{PLUGIN}: parameter 'far_clip' must be > near_clip ({self.near:g}), got {self.far:g}")
             self.m_needs_sample_3 = self.na > 0
-            size = self.film().size()
-            self.aspect = float(size[0]) / float(size[1])
+            film = self.film()
+            size, crop, offset = film.size(), film.crop_size(), film.crop_offset()
+            self.aspect = float(size[0]) / max(float(size[1]), 1.0)
+            # sample2 spans the film's crop window: its share and offset of the whole film (as
+            # Mitsuba's orthographic sensor maps it; the whole field had been squeezed into the window)
+            w, h = max(float(size[0]), 1.0), max(float(size[1]), 1.0)      # (a film of 0 pixels: refused later)
+            self.crop_share = (float(crop[0]) / w, float(crop[1]) / h)
+            self.crop_start = (float(offset[0]) / w, float(offset[1]) / h)
 
         def sample_ray(self, time, sample1, sample2, sample3, active=True):
             wavelengths, weight = self.sample_wavelengths(dr.zeros(mi.SurfaceInteraction3f), sample1, active)
             to_world = self.world_transform()
-            local = mi.Point3f(1.0 - 2.0 * sample2.x, (1.0 - 2.0 * sample2.y) / self.aspect, 0.0)
+            fx = self.crop_start[0] + sample2.x * self.crop_share[0]           # [0, 1] over the whole film
+            fy = self.crop_start[1] + sample2.y * self.crop_share[1]
+            local = mi.Point3f(1.0 - 2.0 * fx, (1.0 - 2.0 * fy) / self.aspect, 0.0)
             origin = to_world @ local
             ex = dr.normalize(to_world @ mi.Vector3f(1, 0, 0))
             ey = dr.normalize(to_world @ mi.Vector3f(0, 1, 0))

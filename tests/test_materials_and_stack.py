@@ -191,3 +191,35 @@ def test_a_material_named_like_a_built_in_keeps_its_own_values_in_json():
     built_in = Stack([Layer(material("chitin_leertouwer"), 90.0)], 1.0, material("melanin_stavenga"))
     assert built_in.to_dict() == {"incident": 1.0, "substrate": "melanin_stavenga",
                                   "layers": [{"material": "chitin_leertouwer", "thickness_nm": 90.0}]}
+
+
+def test_a_cauchy_law_negative_inside_its_range_is_refused():
+    """n = A + B/l^2 + C/l^4 was checked at the range's ends only: A=1, B=-1.2, C=0.3 passed and
+    gave n = -0.2 at 707 nm (the solver uses n^2: silently n = 0.2). Its minimum inside the
+    range (the vertex in 1/l^2) is checked too; a law positive everywhere still loads."""
+    with pytest.raises(ValueError, match=r"n <= 0 in its range \(-0.2 at 707.1 nm\)"):
+        Cauchy(1.0, -1.2, 0.3)
+    assert Cauchy(1.0, -1.2, 0.3, wavelength_range_nm=(1200.0, 2000.0)).nk(1500.0).real > 0
+    assert abs(Cauchy(1.5, 0.004).nk(500.0).real - 1.516) < 1e-12
+
+
+@pytest.mark.parametrize("call, error, match", [
+    # None read as NaN ("got nan"); "500" and True were taken as numbers
+    (lambda: Stack.paper().reflectance(None, 0.0), TypeError, r"^wavelength_nm must be a number .*got None$"),
+    (lambda: Stack.paper().reflectance("500", 0.0), TypeError, r"^wavelength_nm must be a number .*got '500'$"),
+    (lambda: Stack.paper().reflectance(True, 0.0), TypeError, r"^wavelength_nm must be a number .*got True$"),
+    (lambda: Stack.paper().reflectance(500.0, True), TypeError, r"^angle_deg must be a number .*got True$"),
+    (lambda: Stack(None), TypeError, r"^layers must be a sequence of Layer .*got None$"),   # 'NoneType' not iterable
+])
+def test_what_is_not_a_number_is_refused_by_name(call, error, match):
+    with pytest.raises(error, match=match):
+        call()
+    assert Stack.paper().reflectance(np.array([500, 600]), 15) == pytest.approx(
+        Stack.paper().reflectance([500.0, 600.0], 15.0))
+
+
+def test_an_absorbing_incident_medium_is_not_dropped_on_the_way_to_a_plugin():
+    """to_plugin_properties gave ext_ior 1.0 for a 1 + 0.2i incident medium: another stack."""
+    with pytest.raises(ValueError, match=r"incident medium 1\+0.2i absorbs \(k = 0.2\): the plugins' ext_ior"):
+        Stack([(1.56, 90.0)], (1.0, 0.2), 1.5).to_plugin_properties()
+    assert Stack([(1.56, 90.0)], 1.0, 1.5).to_plugin_properties()["ext_ior"] == 1.0

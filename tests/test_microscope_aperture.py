@@ -32,6 +32,26 @@ def test_zero_aperture_is_mitsubas_orthographic_camera():
             np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-6, atol=1e-4)
 
 
+def test_a_cropped_film_sees_its_window_as_the_orthographic_camera_does():
+    """A tester's find: with a crop window the telecentric sensor squeezed the whole field into
+    it (the full image downsampled) where Mitsuba's orthographic sensor shows the window's part
+    of the field. Both now give the same rays for a cropped film."""
+    crop = {"crop_offset_x": 8, "crop_offset_y": 4, "crop_width": 16, "crop_height": 12}
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        s2, s3 = _samples(mi, 64)
+        def cropped(kind):
+            T = mi.ScalarTransform4f
+            return mi.load_dict({"type": kind, "near_clip": 1.0, "film": {"type": "hdrfilm", "width": 64, "height": 48,
+                                                                          **crop},
+                                 "to_world": T().look_at(origin=[0, 0, 500], target=[0, 0, 0], up=[0, 1, 0])
+                                 @ T().scale([200, 200, 1])})
+        r1, _ = cropped("orthographic").sample_ray(0.0, 0.4, s2, s3)
+        r2, _ = cropped("telecentric").sample_ray(0.0, 0.4, s2, s3)
+        np.testing.assert_allclose(np.array(r1.o)[:2], np.array(r2.o)[:2], atol=1e-3)
+        full, _ = _sensor(mi, "telecentric").sample_ray(0.0, 0.4, s2, s3)
+        assert np.max(np.abs(np.array(full.o)[:2] - np.array(r2.o)[:2])) > 10.0       # (not the whole field)
+
+
 def test_rays_cross_the_focal_plane_on_the_chief_ray_and_fill_the_pupil():
     """Every ray of a pixel position passes through that position's focal-plane point; the
     directions lie within asin(NA) and fill the pupil uniformly: E[sin^2 theta] = NA^2 / 2,
@@ -58,6 +78,8 @@ def test_bad_aperture_is_refused_by_name():
     with mitsuba_variant("llvm_ad_spectral") as mi:
         with pytest.raises(Exception, match=r"telecentric: parameter 'numerical_aperture' must be a number in \[0, 1\), got 1.2"):
             _sensor(mi, "telecentric", numerical_aperture=1.2)
+        with pytest.raises(Exception, match=r"telecentric: parameter 'far_clip' must be > near_clip \(1\), got 1"):
+            _sensor(mi, "telecentric", far_clip=1.0)          # (near_clip 1: a black image, loaded)
 
 
 # -------------------------------------------------------------------------------- pictures

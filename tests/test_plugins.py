@@ -285,6 +285,25 @@ def test_all_variant_families_render_the_plugin():
             means[variant] = img.mean()
     # a constant unit environment seen through the mirror + the substrate: everything <= 1
     assert all(0 < m <= 1.0 + 1e-3 for m in means.values()), means
+    # the rough plugin too, in the scalar variants (it crashed there: ~True is -2 in Python), with
+    # the LLVM variant's values; a polarized variant without spectra is refused at load (it loaded,
+    # then crashed inside the Mueller maths at the first sample)
+    rough = {"type": "rough_multilayer", "alpha": 0.3, "layer_0_index": 2.0, "layer_0_thickness_nm": 100.0}
+    values = {}
+    for variant in ("scalar_rgb", "llvm_ad_rgb"):
+        with mitsuba_variant(variant) as mi:
+            si = mi.SurfaceInteraction3f()
+            si.wi = mi.Vector3f(0.6, 0.0, 0.8)
+            si.sh_frame = mi.Frame3f(mi.Vector3f(0.0, 0.0, 1.0))
+            bsdf = mi.load_dict(rough)
+            values[variant] = np.array(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(-0.5, 0.1, 0.86)),
+                                       dtype=np.float64).ravel()
+    assert values["scalar_rgb"].max() > 0.01
+    np.testing.assert_allclose(values["scalar_rgb"], values["llvm_ad_rgb"], rtol=1e-4)
+    with mitsuba_variant("llvm_ad_mono_polarized") as mi:
+        for plugin in ({"type": "multilayer"}, {"type": "rough_multilayer", "alpha": 0.2}):
+            with pytest.raises(Exception, match=r"variant 'llvm_ad_mono_polarized' is not supported: a polarized"):
+                mi.load_dict(plugin)
 
 
 def test_traverse_exposes_layers_and_differentiates():
@@ -335,8 +354,15 @@ def test_traverse_exposes_layers_and_differentiates():
     ({"table_interpolation": "nearest"}, "'table_interpolation' must be 'stochastic' or 'bilinear', got 'nearest'"),
     ({"repeat": -1}, "'repeat' must be an integer >= 0, got -1"),
     ({"stack": "/nonexistent.json"}, "does not exist"),
+    # a tester's finds: named 'layer_0_index'; "does not exist"; "'utf-8' codec can't decode"
+    ({"layer_0_index": 1.5, "layer_0_thickness_nm": 5.0, "layer_0_k": -0.1},
+     r"parameter 'layer_0_k' must be a finite number >= 0, got -0.1"),
+    ({"stack": "/etc"}, r"stack file '/etc' is a folder"),
+    ({"stack": "{scenes}/shield_brdf.nc"}, r"shield_brdf.nc' is not text \(a stack is a JSON file\)"),
 ])
 def test_bad_parameters_are_refused_by_name(params, match):
+    from calidea_mi.scenes import SCENES_DIR
+    params = {k: v.replace("{scenes}", str(SCENES_DIR)) if isinstance(v, str) else v for k, v in params.items()}
     with mitsuba_variant("llvm_ad_spectral") as mi:
         with pytest.raises(Exception, match=match):
             mi.load_dict({"type": "multilayer", **params})
@@ -580,9 +606,12 @@ def test_layer_counts_in_every_variant_family(variant):
                 if mi.is_spectral and not mi.is_polarized and not scalar:
                     side = stack.reversed() if back else stack
                     ref = np.array([side.reflectance(l, np.degrees(theta)) for l in LANES])
-                    # float32 kernels: 1000 layers accumulate ~4000 rad of phase, whose float32
-                    # rounding moves the sharp fringes (measured max 2.2e-3 over these 960 values)
-                    np.testing.assert_allclose(R, ref, atol=5e-3 if n == 1000 else 3e-4, err_msg=f"{n} layers")
+                    # 1000 layers accumulate ~4000 rad of phase: in float32 its rounding moved the
+                    # sharp fringes by up to 2.2e-3 here; such a stack now runs its phases in float64.
+                    # What is left is the float32 direction itself: cos theta rounded by 6e-8 at the
+                    # back side's band edge (theta 0.02 rad, 515 nm: R 0.946 -> 1 within 6 mrad)
+                    # moves R by 6.9e-4 (measured; 1.2e-4 from the front)
+                    np.testing.assert_allclose(R, ref, atol=1e-3 if n == 1000 else 3e-4, err_msg=f"{n} layers")
         # a tiny render with a stack like the one that crashed (17 layers; after the loads above,
         # in the same process): the default grid, whose 20-layer front table is built (predicted
         # 9.6e-4, under the hopeless mark), measured (2.6e-4) and refused (exact)
@@ -709,3 +738,137 @@ def test_reciprocal_components_are_non_negative_estimates_with_errors():
     assert all(np.all(np.isfinite(v)) and v.shape == patch.values.shape for v in e.values())
     # the dips' second reflections are light the flat stack does not have
     assert c["two_bounce"].sum() > 0 and np.all(c["one_bounce"] < flat.values + 3 * flat.stderr + 0.05)
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_spectral", "llvm_ad_spectral_polarized", "scalar_spectral"])
+def test_thick_layers_keep_their_phase(variant):
+    """A 1-mm film (optical thickness 1.5e6 nm, fringes 0.08 nm apart): the plugin's R at normal
+    incidence (exact inputs) equals the float64 optics core at the same float32 wavelengths. In
+    float32 its phase (2e4 rad) rounded to errors of 5.8e-4 (1e-2 at 1 cm); the recursion now runs
+    in float64 above DOUBLE_PHASE_OPTICAL_NM. Also through the default table method (not built
+    for such fringes), and differentiably."""
+    import drjit as dr
+    rng = np.random.default_rng(3)
+    n = 8 if variant.startswith("scalar") else 512
+    wl = rng.uniform(360.0, 830.0, (4, n)).astype(np.float32).astype(np.float64)
+    stack = Stack([(1.5, 1e6)], 1.0, 1.33)
+    ref = stack.reflectance(wl, 0.0)
+    with mitsuba_variant(variant) as mi:
+        for method in ("exact", "table"):
+            bsdf = mi.load_dict(multilayer_bsdf(stack, method=method, transmission=False))
+            assert bsdf.response.double_phase
+            if variant.startswith("scalar"):
+                got = []
+                for k in range(n):
+                    si = _scalar_si(mi, 0.0, False)
+                    si.wavelengths = mi.UnpolarizedSpectrum(*wl[:, k].tolist())
+                    got.append(_lobe_values(mi, bsdf, si, 1e-6).ravel())
+                got = np.array(got).T
+            else:
+                si = _si(mi, np.zeros(n))
+                si.wavelengths = mi.UnpolarizedSpectrum(*(mi.Float(w) for w in wl))
+                got = _lobe_values(mi, bsdf, si, 1e-6)
+            np.testing.assert_allclose(got, ref, atol=1e-6, err_msg=method)
+        if variant == "llvm_ad_spectral":
+            params = mi.traverse(bsdf)
+            key = "layer_0_thickness_nm"
+            dr.enable_grad(params[key])
+            params.update()
+            _, w = bsdf.sample(mi.BSDFContext(), si, 1e-6, mi.Point2f(0.5, 0.5))
+            dr.forward(params[key])
+            h = 1e-3
+            fd = (Stack([(1.5, 1e6 + h)], 1.0, 1.33).reflectance(wl, 0.0)
+                  - Stack([(1.5, 1e6 - h)], 1.0, 1.33).reflectance(wl, 0.0)) / (2 * h)
+            np.testing.assert_allclose(_arr(dr.grad(w)), fd, atol=2e-5 * np.abs(fd).max())
+    # the paper's stack (1.8 um optical) keeps the float32 kernels
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        assert not mi.load_dict(multilayer_bsdf(PAPER)).response.double_phase
+
+
+def test_a_layer_beyond_float64_phase_is_refused():
+    """1e300 nm reached the plugin's table predictor as an OverflowError (a raw traceback in a
+    render), and 1e11 nm rendered R = 25 (Dr.Jit's float64 sin and cos beyond their range); a
+    layer is now at most MAX_THICKNESS_NM (1 m), refused by name everywhere, and the plugin
+    matches the optics core up to it."""
+    with pytest.raises(ValueError, match=r"thickness_nm must be <= 1e\+09 .*got 1e\+300"):
+        Layer(1.5, 1e300)
+    thickest = Stack([(1.5, 1e9)], 1.0, 1.3)
+    wl = np.float32([420.0, 515.0, 560.0, 690.0]).astype(np.float64)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        with pytest.raises(Exception, match=r"multilayer: .*layer_0_thickness_nm.*<= 1e\+09.*got 100000000000.0"):
+            mi.load_dict({"type": "multilayer", "layer_0_index": 1.5, "layer_0_thickness_nm": 1e11})
+        bsdf = mi.load_dict(multilayer_bsdf(thickest, transmission=False))
+        si = _si(mi, np.zeros(1), wavelengths=tuple(wl))
+        np.testing.assert_allclose(_lobe_values(mi, bsdf, si, 1e-6).ravel(), thickest.reflectance(wl, 0.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("substrate, incident", [(1.8, 1.0), (1.5, 1.33), ((0.2, 3.4), 1.0)])
+def test_a_bare_interface_in_stack_json_keeps_its_media(substrate, incident):
+    """A Stack with no layers was falsy (it has __len__): the plugins' stack_json read back air
+    on chitin (a bare 1.8 interface reflected as 1.56's, 0.051 instead of 0.085 at 35 deg). Now
+    the media come back, and the plugin's R equals the optics core's (a Fresnel interface); a
+    dispersive medium, which the plugins do not take, is refused (gold_jc had become chitin:
+    R 0.05 instead of 0.41-0.97)."""
+    with pytest.raises(ValueError, match=r"'int_ior' must be non-dispersive .*got material 'gold_jc'"):
+        Stack.from_plugin_properties({"stack_json": Stack([], 1.0, "gold_jc").to_json()})
+    bare = Stack([], incident, substrate)
+    assert bare
+    back = Stack.from_plugin_properties({"stack_json": bare.to_json()})
+    assert back.incident.name == bare.incident.name and back.substrate.name == bare.substrate.name
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = mi.load_dict({"type": "multilayer", "stack_json": bare.to_json(), "method": "exact",
+                             "transmission": False})
+        theta = np.radians(np.array([10.0, 35.0, 60.0]))
+        R = _lobe_values(mi, bsdf, _si(mi, theta), 1e-6)
+    ref = np.array([bare.reflectance(l, np.degrees(theta)) for l in LANES])
+    np.testing.assert_allclose(R, ref, atol=2e-6)
+
+
+@pytest.mark.parametrize("method", ["exact", "table"])
+def test_a_refused_update_leaves_the_last_accepted_stack(method):
+    """``params["layer_0_thickness_nm"] = -30`` and ``params.update()`` was refused, but the exact
+    recursion went on reading -30 (R 0.122 instead of 0.103 for the 100-nm film): a caller who
+    caught the error rendered the refused stack. The traversed values now go back too."""
+    import drjit as dr
+    film = Stack([(2.0, 100.0)], 1.0, 1.56)
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        bsdf = mi.load_dict(multilayer_bsdf(film, method=method, transmission=False))
+        params = mi.traverse(bsdf)
+        si = _si(mi, np.array([0.0]))
+        key = "layer_0_thickness_nm"
+        if method == "table":
+            dr.enable_grad(params[key])                   # (gradients: the exact recursion, as in a fit)
+            params.update()
+        before = _lobe_values(mi, bsdf, si, 1e-6)
+        params[key] = mi.Float(-30.0)
+        with pytest.raises(Exception, match=r"thickness_nm must be finite and >= 0, got -30.0 \(the update is undone\)"):
+            params.update()
+        np.testing.assert_allclose(_lobe_values(mi, bsdf, si, 1e-6), before, atol=1e-7)
+        np.testing.assert_allclose(before, [[film.reflectance(l, 0.0)] for l in LANES], atol=2e-5)
+        assert float(np.array(params[key]).ravel()[0]) == 100.0
+        params[key] = mi.Float(120.0)       # a later update still takes effect (a value without gradients:
+        params.update()                     # the table again, within its bound between its nodes)
+        np.testing.assert_allclose(_lobe_values(mi, bsdf, si, 1e-6),
+                                   [[Stack([(2.0, 120.0)], 1.0, 1.56).reflectance(l, 0.0)] for l in LANES],
+                                   atol=2e-5 if method == "exact" else 2e-4)
+
+
+def test_rgb_channels_hold_at_the_critical_angle_and_exact_equals_table():
+    """RGB / mono channels against the spectrum integrated on 0.5 nm (the plugin's own channel
+    weights), from both sides, on angles crowding the substrate's critical angle (39.87 deg).
+    A tester found the substrate side's table 0.07 off there (a cos axis across the kink; it is
+    now a critical axis), and the exact recursion (used under gradients) 7e-3 off everywhere
+    (16 wavelengths; now 64): the colour changed when gradients were switched on."""
+    from calidea_mi.plugins._common import rgb_channel_weights
+    wl = np.arange(360.0, 831.0, 0.5)
+    theta = np.radians(np.concatenate([np.linspace(1.0, 89.0, 60), np.linspace(39.0, 39.95, 40)]))
+    for variant in ("llvm_ad_rgb", "llvm_ad_mono"):
+        with mitsuba_variant(variant) as mi:
+            W = rgb_channel_weights(wl, mono=mi.is_monochromatic)
+            for method in ("table", "exact"):
+                bsdf = mi.load_dict(multilayer_bsdf(PAPER, method=method))
+                for back in (False, True):
+                    side = PAPER.reversed() if back else PAPER
+                    ref = np.array([W @ side.reflectance(wl, np.degrees(t)) for t in theta]).T
+                    got = _lobe_values(mi, bsdf, _si(mi, theta, back), 1e-6)
+                    np.testing.assert_allclose(got, ref, atol=1e-4, err_msg=f"{variant} {method} back={back}")

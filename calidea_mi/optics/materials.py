@@ -31,11 +31,10 @@ __all__ = [
 
 
 def check_wavelengths(wavelength_nm: Any, name: str = "wavelength_nm") -> np.ndarray:
-    """Return ``wavelength_nm`` as a float64 array, refusing non-finite or non-positive values."""
-    try:
-        wl = np.asarray(wavelength_nm, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number or an array of numbers, got {wavelength_nm!r}") from None
+    """Return ``wavelength_nm`` as a float64 array, refusing non-finite or non-positive values, and
+    what is not numbers (:func:`~calidea_mi.validate.number_array`)."""
+    from ..validate import number_array
+    wl = number_array(name, wavelength_nm)
     bad = ~np.isfinite(wl) | (wl <= 0)
     if np.any(bad):
         raise ValueError(f"{name} must be finite and > 0 nm, got {float(wl[bad].flat[0])!r}")
@@ -158,9 +157,18 @@ class Cauchy(Material):
         if self.k < 0:
             raise ValueError(f"cauchy k must be >= 0, got {self.k!r}")
         _check_range_param(self)
-        n_test = self._n(np.array(self.wavelength_range_nm or (200.0, 20000.0)))
+        lo, hi = self.wavelength_range_nm or (200.0, 20000.0)
+        # n is quadratic in u = 1 / l^2: its least value in the range is at an end or at the vertex
+        # u = -B / 2C (the ends alone passed A=1, B=-1.2, C=0.3, whose n is -0.2 at 707 nm)
+        u_ends = sorted((1.0 / (hi * 1e-3) ** 2, 1.0 / (lo * 1e-3) ** 2))
+        u_test = list(u_ends)
+        if self.C != 0 and u_ends[0] < -self.B / (2 * self.C) < u_ends[1]:
+            u_test.append(-self.B / (2 * self.C))
+        n_test = np.array([self.A + u * (self.B + u * self.C) for u in u_test])
         if np.any(n_test <= 0):
-            raise ValueError(f"cauchy coefficients give n <= 0 in its range: A={self.A}, B={self.B}, C={self.C}")
+            worst = u_test[int(np.argmin(n_test))]
+            raise ValueError(f"cauchy coefficients give n <= 0 in its range ({float(n_test.min()):.3g} at "
+                             f"{1e3 / math.sqrt(worst):.4g} nm): A={self.A}, B={self.B}, C={self.C}")
 
     def _n(self, wl_nm):
         inv2 = 1.0 / (wl_nm * 1e-3) ** 2

@@ -16,6 +16,8 @@ True
 """
 from __future__ import annotations
 
+import math
+
 import re
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -54,7 +56,11 @@ def is_stack_property(key: str) -> bool:
 def to_plugin_properties(stack: Stack) -> dict:
     """Plugin parameters describing ``stack``: inline ``layer_<i>_*`` parameters where every
     layer is a constant index or a built-in material and both media are constant (so
-    ``mi.traverse`` can expose them), else ``stack_json``. Media go as numbers."""
+    ``mi.traverse`` can expose them), else ``stack_json``. Media go as numbers. An absorbing
+    incident medium is refused (the plugins' ``ext_ior`` has no k: it was dropped)."""
+    if isinstance(stack.incident, ConstantIndex) and stack.incident.k != 0:
+        raise ValueError(f"the stack's incident medium {stack.incident.name} absorbs (k = {stack.incident.k:g}): the "
+                         f"plugins' ext_ior must not; put the absorber in a layer")
     builtins = set(builtin_names())
     inline = all(isinstance(l.material, ConstantIndex) or l.material.name in builtins for l in stack.layers)
     if not (inline and all(isinstance(m, ConstantIndex) for m in (stack.incident, stack.substrate))):
@@ -117,8 +123,8 @@ def from_plugin_properties(props: Mapping[str, Any], resolve: Callable[[str], Pa
             raise ValueError(f"parameter 'repeat'={repeat} makes {len(layers) * repeat} layers, more than the "
                              f"{max_layers} that fit in a quarter of this machine's memory")
         layers = layers * repeat
-    ext = _medium(props, "ext_ior", base.incident if base else ConstantIndex(1.0, name="air"))
-    sub = _medium(props, "int_ior", base.substrate if base else ConstantIndex(1.56, name="chitin"))
+    ext = _medium(props, "ext_ior", base.incident if base is not None else ConstantIndex(1.0, name="air"))
+    sub = _medium(props, "int_ior", base.substrate if base is not None else ConstantIndex(1.56, name="chitin"))
     if "int_k" in props:
         if not sub.is_constant():
             raise ValueError(f"'int_k' needs a constant int_ior, got {sub.name!r}")
@@ -165,7 +171,11 @@ def _inline_layers(props, layer_keys: dict[int, dict[str, str]]) -> list:
             if "material" in spec:
                 raise ValueError(f"'layer_{i}_k' goes with 'layer_{i}_index', not a material name")
             if "index" in spec:
-                spec["index"] = [spec["index"], spec.pop("k")]
+                k = spec.pop("k")          # (checked here: as the index's imaginary part it was named 'layer_i_index')
+                if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) or k < 0:
+                    shown = repr(k) if isinstance(k, (int, float, str)) else f"a {type(k).__name__}"
+                    raise ValueError(f"layer {i}: parameter 'layer_{i}_k' must be a finite number >= 0, got {shown}")
+                spec["index"] = [spec["index"], k]
         layers.append(layer_from_dict(spec, f"layer {i}", key=lambda name, i=i: f"layer_{i}_{name}"))
     return layers
 

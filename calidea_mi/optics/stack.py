@@ -28,15 +28,20 @@ PRECISIONS = ("single", "double")
 
 
 def check_angles(angle_deg: Any, name: str = "angle_deg") -> np.ndarray:
-    """Return ``angle_deg`` as float64, refusing values outside [0, 90] degrees or NaN."""
-    try:
-        ang = np.asarray(angle_deg, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number or an array of numbers, got {angle_deg!r}") from None
+    """Return ``angle_deg`` as float64, refusing values outside [0, 90] degrees or NaN, and what
+    is not numbers (:func:`~calidea_mi.validate.number_array`)."""
+    from ..validate import number_array
+    ang = number_array(name, angle_deg)
     bad = ~((ang >= 0) & (ang <= 90))
     if np.any(bad):
         raise ValueError(f"{name} must be in [0, 90] degrees, got {float(ang[bad].flat[0])!r}")
     return ang
+
+
+#: the thickest layer [nm] (1 m): a coherent layer's phase there (~5e7 rad per unit index) is
+#: resolved by the NumPy float64 recursion and by the plugins' (Dr.Jit's float64 sin and cos keep
+#: it to 3e-8 in R up to 1e10 nm at n = 1.5; at 3e10 nm they are 0.15 off, at 1e11 R reads 25)
+MAX_THICKNESS_NM = 1e9
 
 
 def _thickness(value: Any) -> float:
@@ -45,6 +50,9 @@ def _thickness(value: Any) -> float:
     value = float(value)
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"thickness_nm must be finite and >= 0, got {value!r}")
+    if value > MAX_THICKNESS_NM:
+        raise ValueError(f"thickness_nm must be <= {MAX_THICKNESS_NM:g} (1 m: a thicker coherent layer's phase "
+                         f"is not resolved in float64), got {value!r}")
     return value
 
 
@@ -105,8 +113,8 @@ class Stack:
 
     def __init__(self, layers: Iterable[Layer | Sequence | dict] = (), incident: Any = 1.0,
                  substrate: Any = 1.0):
-        if isinstance(layers, (Layer, str, dict)):
-            raise TypeError("layers must be a sequence of Layer (or [index, thickness_nm] pairs)")
+        if isinstance(layers, (Layer, str, dict)) or not hasattr(layers, "__iter__"):
+            raise TypeError(f"layers must be a sequence of Layer (or [index, thickness_nm] pairs), got {layers!r}")
         built = []
         for i, layer in enumerate(layers):
             if isinstance(layer, Layer):
@@ -148,6 +156,12 @@ class Stack:
 
     def __len__(self) -> int:
         return len(self.layers)
+
+    def __bool__(self) -> bool:
+        """Always true: a bare interface (no layers) is a stack too. With only ``__len__`` it was
+        falsy, and ``stack or default`` swapped a bare gold mirror for the paper's stack (the
+        plugins' stack_json lost its media: R 0.05 instead of 0.41-0.97)."""
+        return True
 
     # ------------------------------------------------------------------ JSON form
     def to_dict(self) -> dict:
@@ -207,14 +221,22 @@ class Stack:
         return cls.from_dict(data, base_dir)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json() + "\n")
+        from ..files import atomic_write
+        with atomic_write(path, name="path") as f:            # (a stopped save leaves no half file)
+            f.write(self.to_json() + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> "Stack":
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"stack file {str(path)!r} is a folder; give a stack's JSON file")
         if not path.is_file():
             raise ValueError(f"stack file {str(path)!r} does not exist")
-        return cls.from_json(path.read_text(), base_dir=path.parent)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"stack file {str(path)!r} is not text (a stack is a JSON file)") from None
+        return cls.from_json(text, base_dir=path.parent)
 
     # ------------------------------------------------------------------ optics
     def amplitudes(self, wavelength_nm: Any, angle_deg: Any, backend: str = "numpy",
