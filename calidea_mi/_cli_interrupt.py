@@ -58,6 +58,15 @@ def raise_interrupt(signum=None, frame=None) -> None:
     raise KeyboardInterrupt
 
 
+def raise_if_interrupted() -> None:
+    """``KeyboardInterrupt`` again if Ctrl-C (or SIGTERM) came while the command worked: a library
+    can swallow the first one (raised inside a Python callback that Dr.Jit or Mitsuba called),
+    and the work then went on (a CI run: a 1e9-ray spectrum still tracing 30 s after Ctrl-C).
+    The engines' loops call it per step; outside the CLI it never raises."""
+    if _interrupted:
+        raise KeyboardInterrupt
+
+
 def was_interrupted() -> bool:
     """Whether Ctrl-C (or SIGTERM) came while the command worked (see :func:`raise_interrupt`)."""
     return bool(_interrupted)
@@ -84,12 +93,16 @@ def install(handler, signum=signal.SIGINT) -> None:
 @contextlib.contextmanager
 def while_working():
     """:func:`raise_interrupt` as the SIGINT and SIGTERM handler while the block runs (the
-    previous ones restored after it); :func:`was_interrupted` answers for this block."""
+    previous ones restored after it); :func:`was_interrupted` answers for this block. A signal
+    the process was started ignoring stays ignored (POSIX: a shell's background job ignores
+    SIGINT; the CLI had ignored it while importing, then caught it: a suite launched so saw a
+    Ctrl-C during the imports lost, and its test hang)."""
     global _interrupted
     _interrupted = 0
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in previous:
-        install(raise_interrupt, sig)
+    for sig, handler in previous.items():
+        if handler is not signal.SIG_IGN:    # (a process started with it ignored, a shell's `cmd &`, keeps it so)
+            install(raise_interrupt, sig)
     try:
         yield
     finally:

@@ -486,7 +486,7 @@ def _load_error(path: Path, loaded_params: dict, error: RuntimeError) -> str:
     text = str(error)
     if "Traceback (most recent call last)" in text:
         last = [line for line in text.strip().splitlines() if line.strip()][-1].strip()
-        return f"{str(path)!r}: {re.sub(r'^[A-Za-z_][A-Za-z0-9_.]*: ', '', last, count=1)}"
+        return f"{str(path)!r}: {re.sub(r'^[A-Za-z_][A-Za-z0-9_.]*: ', '', last, count=1)}{_given(loaded_params)}"
     return f"Mitsuba could not load {str(path)!r} with params {loaded_params}: {text}"
 
 
@@ -505,6 +505,46 @@ def check_film_size(width: int, height: int, n_bands: int, what: str) -> None:
     if nbytes > 0.8 * free:
         raise ValueError(f"{what}: a film of {width} x {height} pixels with {n_bands} bands needs about "
                          f"{nbytes / 2 ** 30:.3g} GiB of memory, more than the {free / 2 ** 30:.3g} GiB available")
+
+
+def _given(loaded_params: dict) -> str:
+    """`` (params: k=v, ...)`` naming what the caller set, for a message about the loaded scene."""
+    return f" (params: {', '.join(f'{k}={v}' for k, v in loaded_params.items())})" if loaded_params else ""
+
+
+def check_loaded_scene(mi, scene, name: str, loaded_params: dict) -> None:
+    """Refuse, before rendering, a loaded scene whose image could only be black: no emitter, an
+    emitter on a shape of no area (a light of radius 0), a sensor whose ``to_world`` collapses a
+    direction (a scale of 0) or is not finite. Mitsuba renders all of these without a word."""
+    emitters = scene.emitters()
+    if not emitters:
+        raise ValueError(f"scene {name} has no emitter: its image would be black{_given(loaded_params)}")
+    for emitter in emitters:
+        shape = emitter.get_shape()
+        if shape is None:
+            continue
+        area = float(np.asarray(shape.surface_area()).ravel()[0])
+        if not (math.isfinite(area) and area > 0):
+            raise ValueError(f"scene {name}: the light on shape {shape.id() or type(shape).__name__!r} has an area of "
+                             f"{area:g}: it emits nothing{_given(loaded_params)}")
+    for sensor in scene.sensors():
+        m = np.asarray(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
+        if not np.all(np.isfinite(m)) or abs(np.linalg.det(m[:3, :3])) <= 1e-300:
+            raise ValueError(f"scene {name}: the sensor's to_world collapses the view (a scale of 0, or not "
+                             f"finite){_given(loaded_params)}")
+
+
+def warn_if_blank(image: np.ndarray, name: str, loaded_params: dict) -> None:
+    """Warn when no light reached the sensor (every pixel exactly 0: a light behind the sample,
+    a camera inside it), or when pixels are not finite."""
+    import warnings
+    bad = int(np.count_nonzero(~np.isfinite(image).all(axis=-1))) if image.ndim == 3 else int(np.count_nonzero(
+        ~np.isfinite(image)))
+    if bad:
+        warnings.warn(f"scene {name}: {bad} pixel(s) are NaN or infinite{_given(loaded_params)}", stacklevel=4)
+    elif not np.any(image):
+        warnings.warn(f"scene {name}: every pixel is black, no light reached the sensor: check where the light and "
+                      f"the camera are{_given(loaded_params)}", stacklevel=4)
 
 
 def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp, seed: int,
@@ -531,6 +571,7 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
         except RuntimeError as e:
             raise ValueError(_load_error(path, loaded_params, e)) from None
     load_s = time.perf_counter() - t_load
+    check_loaded_scene(mi, scene, path.name, loaded_params)
     mi_sensor = scene.sensors()[0]
     total_spp = int(spp) if spp is not None else int(mi_sensor.sampler().sample_count())
     size = mi_sensor.film().crop_size()
@@ -548,7 +589,9 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
     acc = stokes_acc = None
     done = 0
     polarized_spectral = mi.is_spectral and mi.is_polarized
+    from ._cli_interrupt import raise_if_interrupted
     for i, n in enumerate(plan):
+        raise_if_interrupted()                          # (a Ctrl-C that a plugin's callback swallowed)
         pass_seed = _pass_seed(int(seed), i)
         img = np.asarray(mi.render(scene, spp=n, seed=pass_seed), dtype=np.float64)
         acc = img * n if acc is None else acc + img * n
@@ -558,6 +601,7 @@ def _load_and_render(mi, path: Path, root: ET.Element, loaded_params: dict, spp,
         done += n
         bar.update(done / total_spp)
     stokes = None if stokes_acc is None else stokes_acc / total_spp
+    warn_if_blank(acc, path.name, loaded_params)
     return acc / total_spp, stokes, (load_s, time.perf_counter() - t_render, total_spp, W, H, plan)
 
 

@@ -17,6 +17,15 @@ from calidea_mi.cli import main
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.fixture(autouse=True)
+def sigint_as_from_a_terminal():
+    """Python's own SIGINT handler for each test, whatever this suite inherited: run as a shell's
+    background job (``make test &``) the process ignores SIGINT, and so, rightly, would the CLI."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def _wait_for_library(pid: int, name: str, timeout_s: float = 60.0) -> bool:
     """Poll /proc/PID/maps until the shared library ``name`` is mapped (the imports are under
     way); False if the process ended or the time ran out first."""
@@ -45,9 +54,12 @@ def _signal_state(pid: int) -> str:
 def test_ctrl_c_while_importing_is_one_line(tmp_path):
     out = tmp_path / "s.csv"
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONFAULTHANDLER="1")   # (SIGABRT: stacks)
+    # (as from a terminal: SIGINT at its default, whatever this suite inherited; a suite run as a
+    # shell's background job ignores SIGINT, and so did the CLI it started: this test then hung)
     proc = subprocess.Popen([sys.executable, "-m", "calidea_mi.cli", "spectrum", "--rays", "1e9",
                              "--quiet", "--out", str(out)], cwd=tmp_path, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         # Dr.Jit's core library is mapped while `import calidea_mi` runs, seconds before the
         # command starts: before the fix, SIGINT here printed an import traceback, or was
@@ -153,3 +165,35 @@ def test_sigterm_during_a_sweep_says_terminated_and_where_its_points_are(monkeyp
         signal.signal(signal.SIGTERM, before)
     err = capsys.readouterr().err
     assert "calidea sweep: terminated: 0 of 2 points are in" in err, err
+
+
+def test_a_swallowed_interrupt_still_stops_the_work():
+    """A CI run's Ctrl-C did not stop a 1e9-ray spectrum (still tracing 30 s later): the
+    KeyboardInterrupt can be swallowed where a library called back into Python. The engine's
+    trace loop raises it again at its next event; without an interrupt it runs as before."""
+    import calidea_mi as cm
+    with _cli_interrupt.while_working():
+        try:
+            _cli_interrupt.raise_interrupt(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass                                   # (what a library's broad except did)
+        with pytest.raises(KeyboardInterrupt):
+            cm.measure(15.0, rays=256, batches=2, preset="paper", bin_width_nm=50.0)
+    with _cli_interrupt.while_working():              # (a fresh block: not interrupted)
+        r = cm.measure(15.0, rays=256, batches=2, preset="paper", bin_width_nm=50.0)
+    assert r.values.min() > 0
+
+
+def test_a_signal_the_process_ignores_stays_ignored_while_working():
+    """A process started with SIGINT ignored (a shell's ``calidea ... &``) keeps ignoring it: the
+    CLI had caught it once its work began, though it ignored it during the imports."""
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _cli_interrupt.while_working():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is _cli_interrupt.raise_interrupt
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
+    with _cli_interrupt.while_working():
+        assert signal.getsignal(signal.SIGINT) is _cli_interrupt.raise_interrupt

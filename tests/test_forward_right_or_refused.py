@@ -21,9 +21,11 @@ BINS = SpectralBins.uniform(400, 700, 10)
 
 
 def _flat_truth(stack, theta, bins=BINS):
-    """The stack's bin-mean R on the engine's nodes (for the bins and the stack's fringes)."""
-    nodes, w = gauss_legendre_nodes(bins, nodes_per_bin(bins, [stack]))
-    return (stack.reflectance(nodes, theta) * w).reshape(-1, nodes_per_bin(bins, [stack])).sum(1)
+    """The stack's bin-mean R on the engine's nodes for a flat sample at ``theta`` (for the bins,
+    the stack's fringes and its R at that incidence)."""
+    per_bin = nodes_per_bin(bins, [stack], (theta,))
+    nodes, w = gauss_legendre_nodes(bins, per_bin)
+    return (stack.reflectance(nodes, theta) * w).reshape(-1, per_bin).sum(1)
 
 
 def test_an_empty_stack_is_the_bare_substrate_not_the_paper(jit):
@@ -95,12 +97,18 @@ def test_thick_stacks_meet_the_table_bound_or_run_exact(jit, layers):
     the flat spectrum is R_flat."""
     stack = cm.Stack.paper(n_layers=layers)
     bins = SpectralBins.uniform(500, 520, 2)
+    if layers == 1000:       # its band-edge resonances are far narrower than 2-nm bins' nodes resolve
+        with pytest.raises(ValueError, match="changes faster than .* wavelength nodes per bin resolve"):
+            ForwardEngine(ForwardSample.flat(stack), Source(incidence_deg=15.0), Detector(bins=bins),
+                          transmission=False)
+    # (the angular table is the subject here: the nodes given, the truth on the same nodes)
     eng = ForwardEngine(ForwardSample.flat(stack), Source(incidence_deg=15.0), Detector(bins=bins),
-                        transmission=False)
+                        transmission=False, wavelengths_per_bin=2)
     assert all(e <= 1e-4 or t in eng.exact_tables for t, e in enumerate(eng.table_errors))
     assert eng.table_error <= 1e-4 and (eng.exact_tables or eng.table.n_cos > 2048)
     res = eng.run(rays=1024, batches=2)
-    np.testing.assert_allclose(res.values, _flat_truth(stack, 15.0, bins), atol=2e-5)
+    nodes, w = gauss_legendre_nodes(bins, 2)
+    np.testing.assert_allclose(res.values, (stack.reflectance(nodes, 15.0) * w).reshape(-1, 2).sum(1), atol=2e-5)
 
 
 def test_exact_and_tabulated_optics_agree_on_the_dimpled_cell(jit):
@@ -261,3 +269,40 @@ def test_thick_layers_fringes_are_averaged_not_aliased(jit):
     with pytest.raises(ValueError, match="spans .* interference fringes .* narrower bins") as e:
         nodes_per_bin(bins, [cm.Stack([(2.0, 2e5)], 1.0, 1.5)])
     assert "\n" not in str(e.value)
+
+
+def test_a_narrow_resonance_gets_the_nodes_it_needs(jit):
+    """A tester's Fabry-Perot cavity (5-layer quarter-wave mirrors around a half-wave spacer):
+    its ~2-nm resonance at 550 nm fell between the two nodes of the 545-550 nm bin, measured
+    0.785 +- 0 against a bin mean of 0.768. The nodes are now checked against a fine rule and
+    doubled until the flat stack's bin means agree to BIN_MEAN_TOLERANCE; a resonance that even
+    the check's nodes cannot resolve is refused in one line."""
+    from calidea_mi.spectrometer.forward import BIN_MEAN_TOLERANCE
+    n_h, n_l = 2.3, 1.46
+    h, lo = (n_h, 550 / 4 / n_h), (n_l, 550 / 4 / n_l)
+    cavity = cm.Stack([h, lo] * 5 + [(n_l, 550 / 2 / n_l)] + [lo, h] * 5, 1.0, 1.52)
+    bins = SpectralBins.uniform(380.0, 780.0, 5.0)
+    truth = np.array([cavity.reflectance(np.linspace(a, b, 5001), 0.0).mean()
+                      for a, b in zip(bins.edges[:-1], bins.edges[1:])])
+    assert nodes_per_bin(bins, [cavity]) > 2 and nodes_per_bin(bins, [cm.Stack.paper()]) == 2
+    res = measure(0.0, stack=cavity, flat=True, rays=2 ** 10, batches=2, bin_width_nm=5.0)
+    at = int(np.argmin(np.abs(res.wavelength_nm - 547.5)))
+    assert abs(truth[at] - 0.7677) < 1e-3                     # (the resonance's bin)
+    np.testing.assert_allclose(res.values, truth, atol=2 * BIN_MEAN_TOLERANCE)
+    np.testing.assert_allclose(res.flat, truth, atol=2 * BIN_MEAN_TOLERANCE)
+    with pytest.raises(ValueError, match=r"changes faster than \d+ wavelength nodes per bin resolve .*narrower bins")\
+            as e:
+        nodes_per_bin(SpectralBins.uniform(380.0, 780.0, 20.0), [cavity])
+    assert "\n" not in str(e.value)
+
+
+def test_one_batch_still_warns_of_truncation(jit):
+    """With one batch the error bars are NaN, and every "truncation above the error bars" test
+    was False: max_bounces=1 dropped 4.6 % of the power unsaid (and NumPy warned of an all-NaN
+    slice). The floor is then the comparison, as with 8 batches' tiny error bars."""
+    for batches in (1, 8):
+        with pytest.warns(AccuracyWarning, match="truncation dropped more power than the error bars"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", RuntimeWarning)
+                r = measure(15.0, batches=batches, rays=2 ** 12, preset="paper", bin_width_nm=20.0, max_bounces=1)
+        assert np.isnan(r.stderr).all() == (batches == 1)

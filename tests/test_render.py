@@ -136,10 +136,33 @@ def test_band_grid():
     # a one-sample polarized pass crashed in Dr.Jit's loop recording (2 x 1 pixels, or spp 2, render)
     (lambda: render_scene("microscope", spp=1, params={"width": 1, "height": 1}, polarized=True, progress=False),
      r"a polarized render of 1 x 1 pixels at spp=1 is one sample a pass"),
+    # both rendered a black image without a word (a light of no area; a sensor of no width)
+    (lambda: render_scene("microscope", spp=1, params={"width": 4, "height": 4, "light_radius_um": 0},
+                          progress=False), r"the light on shape 'light' has an area of 0: it emits nothing "
+                                           r"\(params: width=4, height=4, light_radius_um=0, spp=1\)"),
+    (lambda: render_scene("microscope", spp=1, params={"width": 4, "height": 4, "half_width_um": 0},
+                          progress=False), r"the sensor's to_world collapses the view .*half_width_um=0"),
+    # a plugin's own refusal names the scene parameter the caller set (the plugin's key is internal)
+    (lambda: render_scene("microscope", spp=1, params={"width": 4, "height": 4, "layer_thickness_nm": -3},
+                          progress=False), r"layer_0_thickness_nm.*got -3.0 \(params: .*layer_thickness_nm=-3, spp=1\)"),
 ])
 def test_render_scene_errors_name_the_parameter(call, match):
     with pytest.raises((ValueError, TypeError), match=match):
         call()
+
+
+def test_a_render_that_no_light_reached_says_so():
+    """A light placed below the sample (facing away): Mitsuba renders zeros; the render warns,
+    naming the parameters, and a lit render does not warn."""
+    import warnings
+    with pytest.warns(UserWarning, match=r"every pixel is black.*light_distance_um=-100000"):
+        dark = render_scene("microscope", spp=1, params={"width": 4, "height": 4, "light_distance_um": -100000},
+                            progress=False)
+    assert not np.any(dark.rgb)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        lit = render_scene("microscope", spp=1, params={"width": 4, "height": 4}, progress=False)
+    assert np.all(np.isfinite(lit.rgb)) and np.any(lit.rgb > 0)
 
 
 def test_spectral_render_matches_mitsuba_rgb_variant_on_single_reflections():

@@ -170,6 +170,31 @@ def test_forward_and_reciprocal_engines_agree(jit):
     assert np.median(rec.stderr) > 2 * np.median(fwd.stderr)   # the forward engine is the quieter one
 
 
+def test_the_reciprocal_engine_measures_through_the_detector_near_normal_incidence(jit):
+    """Below ~7 deg the source's beam passes through the paper's 5-cm detector (at 10 cm): the
+    reciprocal scene's detector emitter blocked the sensor's rays, and the flat stack measured
+    0 +- 0 (its own flat column beside it: 0.04-0.44). The detector is now a null-BSDF emitter
+    those rays cross (a path vertex more, so the depth components stay one / two / three
+    reflections); a beam the detector's rim cuts (7 deg here) is refused."""
+    from calidea_mi.spectrometer.reciprocal import beam_crosses_detector
+    from calidea_mi.spectrometer.setup import paper_setup
+    assert beam_crosses_detector(*paper_setup(0.0)) and not beam_crosses_detector(*paper_setup(15.0))
+    with pytest.raises(ValueError, match=r"incidence_deg=7 the detector's rim cuts the source's beam"):
+        measure(7.0, engine="reciprocal", flat=True, rays=2 ** 10, bin_width_nm=40.0)
+    for theta in (0.0, 4.0, 15.0):
+        r = measure(theta, engine="reciprocal", flat=True, rays=2 ** 14, batches=8, bin_width_nm=40.0,
+                    components=True)
+        z = (r.values - r.flat) / r.stderr
+        assert np.all(r.stderr > 0) and np.mean(z ** 2) < 3.0, (theta, z)
+        np.testing.assert_allclose(r.components["one_bounce"], r.values, rtol=1e-6)   # one reflection, flat
+        assert r.meta["beam_crosses_detector"] == (theta < 7.0)
+    # the dips at normal incidence: the forward engine's spectrum, within the error bars
+    fwd = measure(0.0, rays=2 ** 14, batches=8, preset="paper", bin_width_nm=40.0)
+    rec = measure(0.0, engine="reciprocal", rays=2 ** 16, batches=8, preset="paper", bin_width_nm=40.0)
+    z = (fwd.values - rec.values) / np.hypot(fwd.stderr, np.maximum(rec.stderr, np.median(rec.stderr)))
+    assert rec.values.min() > 0.01 and np.mean(z ** 2) < 4.0, z
+
+
 def test_sideband_moves_the_wrong_way(jit):
     """Eq. 4-5: the double reflection sits on the short side of the main peak at 15 deg and on
     the long side at 45 deg; the main peak follows Eq. 2 (flat Bragg position)."""
@@ -294,8 +319,9 @@ _WL, _V, _SE = np.array([400.0, 500.0, 600.0]), np.array([0.1, 0.3, 0.2]), np.fu
 @pytest.mark.parametrize("args, kwargs, match", [     # all were accepted, failing later and cryptically
     ((np.array(500.0), np.array(0.1), np.array(0.01)), {}, r"wavelength_nm must be a 1-d array, got shape \(\)"),
     ((_WL, _V, -_SE), {}, "stderr must be non-negative"),
-    ((_WL[::-1], _V, _SE), {}, r"wavelength_nm must be finite and increasing, got \[600, 500, 400\]"),
+    ((_WL[::-1], _V, _SE), {}, r"wavelength_nm must be finite, positive and increasing, got \[600, 500, 400\]"),
     ((_WL, np.r_[0.1, np.nan, 0.2], _SE), {}, "values must be finite, got"),
+    ((np.r_[-500.0, 0.0, 0.6], _V, _SE), {}, r"wavelength_nm must be finite, positive and increasing"),  # (accepted)
     ((_WL, _V, _SE), dict(flat=_V[:2]), r"flat must be shape \(3,\)"),
     ((_WL, _V, _SE), dict(components={"one_bounce": _V[:2]}), r"components\['one_bounce'\] must be shape \(3,\)"),
 ])

@@ -639,3 +639,34 @@ def test_an_option_the_engine_does_not_take_is_refused_before_the_store(tmp_path
     with pytest.raises(ValueError, match="takes no option 'max_bounces'"):
         sweep(grid={"incidence_deg": [0.0]}, engine="reciprocal", rays=64, batches=2, max_bounces=3, store=store)
     assert not store.exists()
+
+
+@pytest.mark.parametrize("option, match", [
+    ({"collapse": 2}, r"collapse must be < 1, got 2"),
+    ({"max_bounces": 0}, r"max_bounces must be >= 1, got 0"),
+    ({"wavelengths_per_bin": 0}, r"wavelengths_per_bin must be >= 1, got 0"),
+    ({"illumination": "everywhere"}, r"illumination must be"),
+])
+def test_a_bad_engine_option_value_is_refused_before_the_store(tmp_path, option, match):
+    """``collapse=2`` was checked only by the engine, at a sweep's first point, after its store
+    existed (and the store then refused the corrected command). The forward engine's checks
+    are one function (check_engine_options) that the sweep, the BRDF table and the engine run."""
+    store = tmp_path / "s.zarr"
+    with pytest.raises(ValueError, match=match):
+        sweep(grid={"incidence_deg": [0.0]}, rays=64, batches=2, store=store, **option)
+    assert not store.exists()
+    if "illumination" in option:
+        return                                            # (a BRDF sets it itself)
+    with pytest.raises(ValueError, match=match):
+        cm.brdf_table(theta_i_deg=[0.0], phi_i_deg=[0.0], rays=64, batches=2, store=tmp_path / "t.zarr", **option)
+    assert not (tmp_path / "t.zarr").exists()
+
+
+def test_every_engine_option_has_its_check():
+    """check_engine_options knows every option the engine takes (a new option without a check
+    would reach a store unchecked); ``directions`` is an object the engine checks on use."""
+    from calidea_mi.spectrometer.forward import check_engine_options, engine_options
+    import inspect
+    src = inspect.getsource(check_engine_options)
+    missing = [k for k in engine_options() if k != "directions" and f'"{k}"' not in src]
+    assert not missing, missing

@@ -289,16 +289,18 @@ _FIXED_OPTIONS = ("sample", "source", "detector", "directions", "illumination", 
 
 def _check_engine_options(options: dict) -> None:
     """Refuse, before any work, keywords that are neither BrdfSetup fields nor options of the
-    forward engine (or that the measurement fixes itself), naming them and what is allowed."""
+    forward engine (or that the measurement fixes itself), naming them and what is allowed, and
+    values the engine would refuse."""
     import dataclasses
 
-    from ..spectrometer.forward import engine_options
+    from ..spectrometer.forward import check_engine_options, engine_options
     allowed = engine_options(fixed=_FIXED_OPTIONS)
     bad = [k for k in options if k not in allowed]
     if bad:
         fields = ", ".join(f.name for f in dataclasses.fields(BrdfSetup))
         raise TypeError(f"unknown or fixed option {bad[0]!r}: give BrdfSetup fields ({fields}) or forward-engine "
                         f"options ({', '.join(allowed)})")
+    check_engine_options(options)                        # (their values: before a table's store)
 
 
 def engine_for(theta, phi, setup: BrdfSetup, options: dict, progress: bool = False) -> tuple:

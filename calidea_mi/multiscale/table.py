@@ -202,8 +202,8 @@ def table_definition(theta_i_deg, phi_i_deg, rays, batches, seed, setup, compone
         from .hybrid import check_hybrid
         check_hybrid(setup, options, batches, thetas)   # (its options and memory: as one incidence's)
     else:
-        check_memory(setup, batches, options.get("wavelengths_per_bin"))   # every point's, before any store
         _check_engine_options(options)
+        check_memory(setup, batches, options.get("wavelengths_per_bin"))   # every point's, before any store
     check_table_memory(setup, len(thetas) * len(phis), components)
     _warn_if_faceted(setup)
     public = json.loads(canonical_json({

@@ -24,6 +24,7 @@ source power) before it returns; truncations larger than the error bars are repo
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -124,12 +125,31 @@ MAX_NODES_PER_BIN = 256
 FRINGES_RESOLVED = 0.5
 
 
-def nodes_per_bin(bins, stacks=()) -> int:
+#: how far a flat stack's bin mean of R may lie from a fine rule's with the nodes chosen
+#: (:func:`nodes_per_bin`): the forward engine's agreement with its independent reference
+BIN_MEAN_TOLERANCE = 1e-4
+#: incidences [deg] at which the bin means are checked (a dip's walls see every angle; a
+#: cavity's resonance moves to shorter wavelengths with the angle)
+NODE_CHECK_ANGLES_DEG = (0.0, 45.0, 75.0)
+#: the fine rule's node spacing [nm] (and at least 16 nodes a bin): resonances down to ~0.1 nm
+#: wide (a quality factor of ~5000 at 550 nm) are resolved by it
+REFERENCE_SPACING_NM = 0.05
+#: the most layer x node x angle evaluations the check may take (~10 s here: 1.2e-7 s each); a
+#: larger stack's nodes keep the fringe rule, with a warning
+NODE_CHECK_BUDGET = 8e7
+
+
+def nodes_per_bin(bins, stacks=(), also_at_deg=()) -> int:
     """Gauss-Legendre nodes per wavelength bin: 2 (exact for cubic variation), more where the
     widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10), and more
     where a bin spans ``FRINGES_RESOLVED`` or more of a stack's fringes (:func:`fringes_per_bin`:
-    a tester's 20-um layer aliased on 5-nm nodes, 63 % off with a zero error bar). ValueError
-    beyond ``MAX_NODES_PER_BIN``."""
+    a tester's 20-um layer aliased on 5-nm nodes, 63 % off with a zero error bar); then doubled
+    until every flat stack's bin means of R_s and R_p lie within ``BIN_MEAN_TOLERANCE`` of a
+    fine rule's (a tester's Fabry-Perot cavity: a 5-nm bin 0.785 against 0.768, with a zero
+    error bar: its 2-nm wide resonance fell between the two nodes), at ``NODE_CHECK_ANGLES_DEG``
+    and ``also_at_deg`` (a flat sample's incidence; the same nodes at every incidence otherwise,
+    so that the engines of one stack share their response table). ValueError beyond
+    ``MAX_NODES_PER_BIN``."""
     n = nodes_for_width(float(np.max(bins.widths_nm)))
     fringes = max([fringes_per_bin(s, bins) for s in stacks] or [0.0])
     if fringes >= FRINGES_RESOLVED:
@@ -137,7 +157,53 @@ def nodes_per_bin(bins, stacks=()) -> int:
     if n > MAX_NODES_PER_BIN:
         raise ValueError(f"a wavelength bin spans {fringes:.0f} interference fringes of the stack (its layers' "
                          f"optical thickness): {n} nodes per bin, more than {MAX_NODES_PER_BIN}; use narrower bins")
+    edges = tuple(np.asarray(bins.edges, dtype=np.float64).tolist())
+    angles = tuple(sorted({float(a) for a in (*NODE_CHECK_ANGLES_DEG, *also_at_deg)}))
+    for stack in stacks:
+        cost = max(len(stack.layers), 1) * len(bins) * 2 * _fine_nodes(bins) * len(angles)
+        if cost > NODE_CHECK_BUDGET:
+            warnings.warn(f"the bin means of this {len(stack.layers)}-layer stack were not checked against a fine "
+                          f"rule (~{cost / NODE_CHECK_BUDGET * 10:.0f} s): {n} nodes per bin from its fringes; give "
+                          f"wavelengths_per_bin to choose them", AccuracyWarning, stacklevel=2)
+            continue
+        n = max(n, _resolved_nodes(stack.to_json(indent=None), edges, angles, n))
     return n
+
+
+def _fine_nodes(bins) -> int:
+    """Nodes per bin of the fine rule :func:`nodes_per_bin` checks against."""
+    return min(1024, max(16, math.ceil(float(np.max(bins.widths_nm)) / REFERENCE_SPACING_NM)))
+
+
+@functools.lru_cache(maxsize=256)
+def _resolved_nodes(stack_json: str, edges: tuple, angles_deg: tuple, n: int) -> int:
+    """The fewest nodes from ``n`` on (doubling) whose bin means of the stack's R_s and R_p, at
+    ``angles_deg``, lie within ``BIN_MEAN_TOLERANCE`` of a rule of nodes
+    ``REFERENCE_SPACING_NM`` apart (kept per stack and bins: a sweep or a fit asks again)."""
+    from ..optics import Stack
+    from .setup import SpectralBins
+    stack, bins = Stack.from_json(stack_json), SpectralBins(edges)
+    fine = _fine_nodes(bins)
+    reference = _bin_means(stack, bins, fine, angles_deg)
+    while True:
+        worst = float(np.max(np.abs(_bin_means(stack, bins, n, angles_deg) - reference)))
+        if worst <= BIN_MEAN_TOLERANCE:
+            return n
+        if 2 * n > min(fine, MAX_NODES_PER_BIN):        # (the fine rule cannot vouch for itself)
+            raise ValueError(f"the stack's reflectance changes faster than {n} wavelength nodes per bin resolve (its "
+                             f"bin means move by {worst:.2g} against {fine} nodes'): use narrower bins, or give "
+                             f"wavelengths_per_bin")
+        n *= 2
+
+
+def _bin_means(stack, bins, per_bin: int, angles_deg: tuple) -> np.ndarray:
+    """(bins, angles, 2) bin means of R_s and R_p at ``angles_deg`` on ``per_bin``
+    Gauss-Legendre nodes."""
+    nodes, weights = gauss_legendre_nodes(bins, per_bin)
+    angles = np.asarray(angles_deg)
+    resp = stack.amplitudes(nodes[:, None], angles[None, :])
+    R = np.stack([resp.R_s, resp.R_p], axis=-1)
+    return (R * weights[:, None, None]).reshape(len(bins), per_bin, len(angles), 2).sum(axis=1)
 
 
 def fringes_per_bin(stack, bins) -> float:
@@ -172,7 +238,7 @@ def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None 
     wavelength bin (``per_bin`` Gauss-Legendre nodes, the engine's; default
     :func:`nodes_per_bin`): the flat stack's spectrum, the weight of a BRDF's mirror lobe per
     unit flat share."""
-    per_bin = nodes_per_bin(bins, [stack]) if per_bin is None else per_bin
+    per_bin = nodes_per_bin(bins, [stack], (incidence_deg,)) if per_bin is None else per_bin
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
     R = stack.reflectance(nodes, incidence_deg, polarization)
     return (R * weights).reshape(len(bins), per_bin).sum(axis=1)
@@ -185,6 +251,32 @@ def engine_options(fixed=()) -> list[str]:
     import inspect
     return [k for k in inspect.signature(ForwardEngine).parameters
             if k not in ("sample", "source", "detector", *fixed)]
+
+
+def check_engine_options(options: dict) -> dict:
+    """``options`` of :class:`ForwardEngine` (a subset, by name) checked as the engine checks
+    them, with no sample and no JIT: a sweep or a BRDF table refuses ``collapse=2`` before it
+    makes its store (it failed at the first point, and the store it left refused the corrected
+    command). Returns them normalized; the engine's own checks are these."""
+    checks = {
+        "polarization": lambda v: one_of("polarization", v, POLARIZATIONS),
+        "transmission": lambda v: None if v is None else boolean("transmission", v),
+        "max_bounces": lambda v: whole_number("max_bounces", v, 1, 64),
+        "collapse": lambda v: finite_number("collapse", v, 0.0, 1.0, strict_max=True),
+        "wavelengths_per_bin": lambda v: None if v is None else whole_number("wavelengths_per_bin", v, 1,
+                                                                            MAX_NODES_PER_BIN),
+        "cos_samples": lambda v: whole_number("cos_samples", v, 2),
+        "illumination": lambda v: one_of("illumination", v, ILLUMINATIONS),
+        "max_events": lambda v: whole_number("max_events", v, 1),
+        "table_bound": lambda v: finite_number("table_bound", v, 0.0, strict_min=True),
+        "chunk_rays": lambda v: whole_number("chunk_rays", v, 1),
+        "flat_thinning": lambda v: whole_number("flat_thinning", v, 1),
+        "paths": lambda v: one_of("paths", v, PATHS),
+        "entry_density": lambda v: None if v is None else EntryDensity(v),
+        **{k: (lambda name: lambda v: boolean(name, v))(k)
+           for k in ("flat_control", "stratify", "split_nodes", "progress")},
+    }
+    return {k: checks[k](v) if k in checks else v for k, v in options.items()}
 
 
 class ForwardEngine:
@@ -260,26 +352,25 @@ class ForwardEngine:
                  stratify: bool = True, split_nodes: bool = True, paths: str = "all", entry_density=None,
                  progress: bool = False):
         import mitsuba as mi
-        self.polarization = one_of("polarization", polarization, POLARIZATIONS)
-        self.illumination = one_of("illumination", illumination, ILLUMINATIONS)
-        self.paths = one_of("paths", paths, PATHS)
-        self.entry_density = None if entry_density is None else EntryDensity(entry_density)
+        o = check_engine_options(dict(
+            polarization=polarization, transmission=transmission, max_bounces=max_bounces, collapse=collapse,
+            wavelengths_per_bin=wavelengths_per_bin, cos_samples=cos_samples, illumination=illumination,
+            max_events=max_events, table_bound=table_bound, chunk_rays=chunk_rays, flat_control=flat_control,
+            flat_thinning=flat_thinning, stratify=stratify, split_nodes=split_nodes, paths=paths,
+            entry_density=entry_density, progress=progress))
+        self.polarization, self.illumination, self.paths = o["polarization"], o["illumination"], o["paths"]
+        self.entry_density = o["entry_density"]
         if self.entry_density is not None and illumination != "cell":
             raise ValueError("entry_density needs illumination='cell' (entry points over one cell of the lattice)")
         if illumination == "cell" and sample.cell is None:
             raise ValueError("illumination='cell' needs a periodic sample (ForwardSample.cell)")
-        self.max_bounces = whole_number("max_bounces", max_bounces, 1, 64)
-        self.collapse = finite_number("collapse", collapse, 0.0, 1.0, strict_max=True)
-        self.per_bin = (nodes_per_bin(detector.bins, sample.stacks) if wavelengths_per_bin is None
-                        else whole_number("wavelengths_per_bin", wavelengths_per_bin, 1, MAX_NODES_PER_BIN))
-        self.max_events = whole_number("max_events", max_events, 1)
-        self.chunk_rays = whole_number("chunk_rays", chunk_rays, 1)
-        self.table_bound = finite_number("table_bound", table_bound, 0.0, strict_min=True)
-        whole_number("cos_samples", cos_samples, 2)
-        if transmission is not None:
-            transmission = boolean("transmission", transmission)
-        flat_control, stratify = boolean("flat_control", flat_control), boolean("stratify", stratify)
-        split_nodes, progress = boolean("split_nodes", split_nodes), boolean("progress", progress)
+        self.max_bounces, self.collapse = o["max_bounces"], o["collapse"]
+        flat_at = (source.incidence_deg,) if sample.is_flat else ()        # (a flat sample: its angle too)
+        self.per_bin = (nodes_per_bin(detector.bins, sample.stacks, flat_at) if wavelengths_per_bin is None
+                        else o["wavelengths_per_bin"])
+        self.max_events, self.chunk_rays, self.table_bound = o["max_events"], o["chunk_rays"], o["table_bound"]
+        transmission, flat_control, stratify = o["transmission"], o["flat_control"], o["stratify"]
+        split_nodes, progress, flat_thinning = o["split_nodes"], o["progress"], o["flat_thinning"]
         self.mi = mi
         self.sample, self.source, self.detector = sample, source, detector
         self.transmission = substrate_light_followed(sample.stacks, detector.bins, transmission, sample.is_flat)
@@ -311,8 +402,8 @@ class ForwardEngine:
         self.flat_control = FlatControl.build(self) if flat_control else None
         if self.flat_control is not None and self.paths == "substrate":
             self.flat_control.v = np.zeros_like(self.flat_control.v)    # the flat part's mirror light is air light
-        self.flat_thinning = whole_number("flat_thinning", flat_thinning, 1)
-        self.stratify = bool(stratify)
+        self.flat_thinning = flat_thinning
+        self.stratify = stratify
 
     # ------------------------------------------------------------------ response table
     def _build_table(self, cos_samples: int, progress: bool) -> None:
@@ -673,7 +764,9 @@ class ForwardEngine:
             raise RuntimeError(f"forward engine: {unaccounted:.3g} of the source power is unaccounted for "
                                f"(detected + losses != 1): a bug; please report it with the settings")
         flux = {k: ledger.flux[k] / ledger.source_power(n_rays) for k in LOSSES}
-        noise = max(3 * float(np.nanmax(stderr)) if np.size(stderr) else 0.0, 1e-6)
+        known = np.asarray(stderr, dtype=np.float64)
+        known = known[np.isfinite(known)]            # (one batch: no error bars, NaN; then the floor)
+        noise = max(3 * float(known.max()) if known.size else 0.0, 1e-6)
         if flux["missed_sample"] > 1e-3:
             warnings.warn(f"forward engine: {flux['missed_sample']:.1%} of the beam missed the sample (the beam's "
                           f"footprint is larger than the finite sample): use a periodic sample or a larger patch",

@@ -8,7 +8,7 @@ from ..optics import Stack
 from .forward import ForwardEngine
 from .reciprocal import reciprocal_spectrum
 from .sample import ForwardSample
-from ..validate import boolean, one_of, whole_number
+from ..validate import boolean, finite_number, one_of, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
@@ -86,7 +86,7 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     flat, progress = boolean("flat", flat), boolean("progress", progress)
     batches = whole_number("batches", batches, 1)
     rays, seed = ray_count("rays", rays, batches, batches=batches), whole_number("seed", seed, 0, MAX_SEED)
-    stack = Stack.paper() if stack is None else stack      # an empty Stack (a bare substrate) is falsy
+    stack = Stack.paper() if stack is None else stack
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
     triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
@@ -106,7 +106,9 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
                              f"neither (it renders all batches in Mitsuba); use engine='forward' or drop them")
         out["variant"] = spectral_variant(polarization, engine_options.pop("variant", None))
         check_spp(out["variant"], rays // batches, f" (spp = rays // batches: rays={rays}, batches={batches})")
-    _check_option_names(engine, engine_options)
+    _check_options(engine, engine_options)
+    if bin_width_nm is not None:        # (named as the caller gave it; the bins' own check says width_nm)
+        bin_width_nm = finite_number("bin_width_nm", bin_width_nm, 0.0, strict_min=True)
     source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
     surface = DimpleLattice.paper() if surface is None else surface
     return dict(out, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat, surface=surface, stack=stack,
@@ -115,10 +117,10 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
                 engine_options=engine_options)
 
 
-def _check_option_names(engine: str, options: dict) -> None:
+def _check_options(engine: str, options: dict) -> None:
     """Refuse, before any work (a sweep: before its store), an option the engine does not take
     (a reciprocal sweep with max_bounces failed at its first point, leaving a store that then
-    refused the corrected command)."""
+    refused the corrected command), or a forward-engine option's bad value (collapse=2)."""
     import inspect
     if engine == "forward":
         from .forward import engine_options
@@ -130,6 +132,9 @@ def _check_option_names(engine: str, options: dict) -> None:
     bad = [k for k in options if k not in taken]
     if bad:
         raise ValueError(f"engine={engine!r} takes no option {bad[0]!r}; its options: {', '.join(taken)}")
+    if engine == "forward":
+        from .forward import check_engine_options
+        check_engine_options(options)                    # (and their values, as the engine will)
 
 
 def _setup(incidence_deg, bin_width_nm, source, detector):

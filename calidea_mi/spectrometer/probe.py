@@ -145,7 +145,7 @@ def _probe(mi, x_um, y_um, incidence_deg, azimuth_deg, z_um, sample, stack, bins
     check_spp(variant, spp)
     components = boolean("components", components)
     seed = whole_number("seed", seed, 0, MAX_SEED)
-    stack = Stack.paper() if stack is None else stack       # an empty Stack is falsy
+    stack = Stack.paper() if stack is None else stack
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack (e.g. Stack.paper()), got {stack!r}")
     bins = SpectralBins.uniform(380.0, 780.0, 5.0) if bins is None else bins

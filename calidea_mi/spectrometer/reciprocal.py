@@ -40,7 +40,10 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     # the forward engine's hexagon (corners at 0, 60, ... deg from u), wound so that the
     # polygon's normal points back at the sample (-w)
     corners = center + detector.radius_um * (np.cos(phi)[:, None] * u - np.sin(phi)[:, None] * v)
-    emitter = polygon_mesh(mi, corners, name="detector", emitter={"type": "area", "radiance": UNIFORM_ONE})
+    # a null BSDF: the sensor's rays pass through it where the beam crosses the detector
+    # (beam_crosses_detector); one-sided, it emits nothing to them from behind
+    emitter = polygon_mesh(mi, corners, name="detector", emitter={"type": "area", "radiance": UNIFORM_ONE},
+                           bsdf={"type": "null"})
     scene = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": int(max_depth), "rr_depth": 1000},
@@ -54,6 +57,40 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
             raise ValueError(f"sample shape key {key!r} clashes with the scene's own keys")
         scene[key] = shape
     return scene
+
+
+def beam_crosses_detector(source: Source, detector: Detector) -> bool:
+    """Whether the source's beam passes through the detector on its way to the sample (the
+    source's direction within the detector's angular extent: below ~7 deg incidence with the
+    paper's 5-cm detector at 10 cm). The forward engine's detector occludes nothing; the
+    reciprocal scene's is a null-BSDF emitter that the sensor's rays then cross, one more path
+    vertex for Mitsuba's max_depth (it had blocked them: R = 0 +- 0 below 7 deg). A beam that
+    the detector's rim cuts is refused: its rays differ in their vertex counts."""
+    d = np.asarray(source.beam_direction, dtype=np.float64)
+    u, v, w = detector.frame(source)
+    c = detector.center_um(source)
+    n = 6 if detector.shape == "hexagon" else 64
+    phi = 2 * np.pi * np.arange(n) / n
+    corners = detector.radius_um * np.stack([np.cos(phi), -np.sin(phi)], axis=1)      # (u, v), as the scene's
+    points = np.vstack([source.outline_um(), source.center_um])
+    inside = []
+    for p in points:
+        along = float(np.dot(d, w))
+        t_plane = np.dot(c - p, w) / along if abs(along) > 1e-12 else np.inf
+        t_sample = (float(source.target_um[2]) - p[2]) / d[2]
+        q = p + t_plane * d - c if np.isfinite(t_plane) else None
+        if q is None or t_plane >= t_sample:
+            inside.append(False)
+            continue
+        q2 = np.array([np.dot(q, u), np.dot(q, v)])
+        edges = np.roll(corners, -1, axis=0) - corners
+        cross = edges[:, 0] * (q2[1] - corners[:, 1]) - edges[:, 1] * (q2[0] - corners[:, 0])
+        inside.append(bool(np.all(cross <= 0) or np.all(cross >= 0)))
+    if any(inside) and not all(inside):
+        raise ValueError(f"engine='reciprocal': at incidence_deg={source.incidence_deg:g} the detector's rim cuts the "
+                         f"source's beam (the beam reaches the sample through the detector's plane, partly inside "
+                         f"it): use engine='forward', or another incidence")
+    return all(inside)
 
 
 def batch_seed(seed: int, batch: int) -> int:
@@ -90,9 +127,10 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     check_spp(variant, spp)
     t0 = time.perf_counter()
     bins = detector.bins
+    crossing = int(beam_crosses_detector(source, detector))     # (a vertex more on every path)
     with use_variant(variant) as mi:
         def run(depth):
-            scene = mi.load_dict(reciprocal_scene(mi, sample, source, detector, depth, sampler))
+            scene = mi.load_dict(reciprocal_scene(mi, sample, source, detector, depth + crossing, sampler))
             # the same seeds at every depth: a depth-limited pass traces the same path prefixes
             return np.array([np.asarray(mi.render(scene, spp=spp, seed=batch_seed(seed, b)),
                                         dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
@@ -106,7 +144,7 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
         flat_values = bins.average(lambda wl: flat.reflectance(wl, source.incidence_deg))
     meta = {"engine": "reciprocal", "variant": variant, "rays": spp * batches, "spp": spp, "batches": batches,
             "seed": seed,
-            "sampler": sampler, "incidence_deg": source.incidence_deg,
+            "sampler": sampler, "incidence_deg": source.incidence_deg, "beam_crosses_detector": bool(crossing),
             "wall_s": round(time.perf_counter() - t0, 3)}
     return MeasuredSpectrum(bins.centers_nm, values, stderr, flat_values, comps, meta, comp_err)
 

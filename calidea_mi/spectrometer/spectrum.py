@@ -42,8 +42,9 @@ class MeasuredSpectrum:
     def __post_init__(self):
         self.wavelength_nm = _column("wavelength_nm", self.wavelength_nm)
         n = self.wavelength_nm.shape
-        if len(self.wavelength_nm) < 1 or not np.all(np.diff(self.wavelength_nm) > 0):
-            raise ValueError(f"wavelength_nm must be finite and increasing, got {_brief(self.wavelength_nm)}")
+        if (len(self.wavelength_nm) < 1 or not np.all(np.diff(self.wavelength_nm) > 0)
+                or not self.wavelength_nm[0] > 0):
+            raise ValueError(f"wavelength_nm must be finite, positive and increasing, got {_brief(self.wavelength_nm)}")
         self.values = _column("values", self.values, n)
         self.stderr = _column("stderr", self.stderr, n, error=True)
         if self.flat is not None:
@@ -75,6 +76,8 @@ class MeasuredSpectrum:
                              f"{', '.join(map(repr, have)) or 'no parts'} (or None: the values)")
         y = self.values if which is None else (self.flat if which == "flat" else self.components[which])
         wl = self.wavelength_nm
+        if window_nm is not None and not (isinstance(window_nm, (tuple, list, np.ndarray)) and len(window_nm) == 2):
+            raise TypeError(f"peak_nm: window_nm must be (low, high) in nm, got {window_nm!r}")
         mask = np.ones_like(wl, dtype=bool) if window_nm is None else (wl >= window_nm[0]) & (wl <= window_nm[1])
         if not mask.any():
             raise ValueError(f"peak_nm: window_nm={window_nm!r} holds no bin centre "

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from .._cli_interrupt import raise_if_interrupted
 from ..jit_arrays import aligned
 from ..optics.polarization import rotation_cos_sin
 from ..optics.table import snell_cos_squared
@@ -253,6 +254,7 @@ class TreeTracer:
         ledger = PowerLedger()
         self._n_records = 0
         while dr.width(front.root) and ledger.counts["events"] < self.max_events:
+            raise_if_interrupted()                       # (a Ctrl-C a library swallowed)
             ledger.counts["events"] += 1
             ledger.counts["ray_events"] += dr.width(front.root)
             front = self._event(front, records, leaves, ledger)

@@ -121,7 +121,7 @@ def measure_inputs(settings: dict, point: dict, seed: int) -> dict:
     if g["stack"] and settings.get("stack") is not None:
         raise ValueError(f"{', '.join(sorted(g['stack']))}: parameters of Stack.paper cannot be "
                          f"combined with a given stack")
-    stack = Stack.paper(**g["stack"]) if settings.get("stack") is None else settings["stack"]   # Stack([]) is falsy
+    stack = Stack.paper(**g["stack"]) if settings.get("stack") is None else settings["stack"]
     surface = DimpleLattice.paper() if settings.get("surface") is None else settings["surface"]
     if g["surface"]:
         surface = surface.replace(**g["surface"])

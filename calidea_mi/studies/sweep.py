@@ -69,6 +69,21 @@ def _fixed_settings(settings: dict, swept) -> dict:
     return {k: v for k, v in fixed.items() if v is not None}
 
 
+#: what only a dimpled sample has: with flat=True none of it changes a point
+_DIMPLED_ONLY = ("triangles_per_cell", "preset", "cells", "surface")
+
+
+def _refuse_idle_on_flat(fixed: dict, names) -> None:
+    """Refuse, with flat=True, a swept or fixed input of the dimpled surface or its mesh: every
+    point would be the same flat stack's, under different labels."""
+    if fixed.get("flat") is not True:
+        return
+    idle = [n for n in [*names, *fixed] if n in _DIMPLED_ONLY or (n in PARAMETERS and PARAMETERS[n].group == "surface")]
+    if idle:
+        raise ValueError(f"flat=True measures the flat stack: {idle[0]} has no effect on it (drop {idle[0]}, or "
+                         f"drop flat=True to measure the dimpled surface)")
+
+
 def sweep_definition(grid=None, points=None, seed: int = 0, **settings) -> dict:
     """What identifies a sweep: its points, fixed settings and seed (``id``: their SHA-256),
     the tasks ``(index, point, seed)`` and the Dataset's attributes."""
@@ -89,6 +104,7 @@ def sweep_definition(grid=None, points=None, seed: int = 0, **settings) -> dict:
         names, plist = _point_list(points)
         tasks = [((i,), p) for i, p in enumerate(plist)]
     fixed = _fixed_settings(settings, names)
+    _refuse_idle_on_flat(fixed, names)
     public = {"seed": seed, "sweep": names, **{k: canonical_json(v) if k in ("stack", "surface") else v
                                                 for k, v in fixed.items()}}
     public.update(axes if grid is not None else {"points": plist})
