@@ -184,11 +184,19 @@ def _cmfs(observer: str):
     return cmfs
 
 
+#: the illuminant SDs given as objects, by their cache key: rebuilt from values alone, an SD lost
+#: its own interpolator (FL11's linear one became Sprague: Y 0.1 % off colour-science's)
+_ILLUMINANT_SDS: dict = {}
+
+
 def _illuminant_key(illuminant: Any):
     sd = illuminant_sd(illuminant)
     if isinstance(illuminant, str):
         return ("name", sd.name)
-    return ("sd", tuple(sd.wavelengths.tolist()), tuple(sd.values.tolist()))
+    key = ("sd", tuple(sd.wavelengths.tolist()), tuple(sd.values.tolist()),
+           *(repr(x) for x in (sd.interpolator, sd.interpolator_kwargs, sd.extrapolator, sd.extrapolator_kwargs)))
+    _ILLUMINANT_SDS.setdefault(key, sd.copy())
+    return key
 
 
 @functools.lru_cache(maxsize=64)
@@ -197,7 +205,7 @@ def _weighting_matrix_cached(wl: tuple, illum_key: tuple, observer: str, method:
     if illum_key[0] == "name":
         illum = colour.SDS_ILLUMINANTS[illum_key[1]]
     else:
-        illum = colour.SpectralDistribution(np.array(illum_key[2]), np.array(illum_key[1]))
+        illum = _ILLUMINANT_SDS[illum_key]
     cmfs = _cmfs(observer)
     rows = np.empty((len(wavelengths), 3))
     with _quiet(), colour.domain_range_scale("1"):
@@ -255,6 +263,10 @@ def weighting_matrix(wavelength_nm: Any, illuminant: Any = "D65",
     """
     wl = _grid(wavelength_nm)
     observer = _observer(observer)
+    seen = _cmfs(observer).wavelengths
+    if wl[-1] <= seen[0] or wl[0] >= seen[-1]:          # (an IndexError deep in colour-science)
+        raise ValueError(f"wavelength_nm spans {wl[0]:g}-{wl[-1]:g} nm, outside what the observer sees "
+                         f"({seen[0]:g}-{seen[-1]:g} nm): such a spectrum has no colour")
     requested = _method(method)
     resolved = _resolve_method(wl, requested)
     key = _illuminant_key(illuminant)
@@ -487,16 +499,18 @@ class DominantWavelength:
     white_xy: np.ndarray
 
 
-def _dominant_from_xy(xy: np.ndarray, white_xy: np.ndarray, observer: str) -> DominantWavelength:
+def _dominant_from_xy(xy: np.ndarray, white_xy: np.ndarray, observer: str, black=False) -> DominantWavelength:
+    """``black`` (bool or array like xy's leading shape): no light, so no hue: NaN wavelength and
+    purity (colour-science's xy (0, 0) for black gave 477 nm at purity 1.48, above the locus)."""
     cmfs = MSDS_CMFS_STANDARD_OBSERVER[observer]
     with _quiet():
         wl, _, _ = colour.dominant_wavelength(xy, white_xy, cmfs)
         purity = np.asarray(colour.excitation_purity(xy, white_xy, cmfs), dtype=np.float64)
     wl = np.asarray(wl, dtype=np.float64)
     at_white = np.all(np.abs(xy - white_xy) < 1e-12, axis=-1)
-    comp = (wl < 0) & ~at_white
-    wl = np.where(at_white, np.nan, np.abs(wl))
-    purity = np.where(at_white, 0.0, purity)
+    comp = (wl < 0) & ~at_white & ~np.asarray(black)
+    wl = np.where(at_white | black, np.nan, np.abs(wl))
+    purity = np.where(black, np.nan, np.where(at_white, 0.0, purity))
     if xy.ndim == 1:
         return DominantWavelength(float(wl), bool(comp), float(purity), xy, white_xy)
     return DominantWavelength(wl, comp, purity, xy, white_xy)
@@ -509,12 +523,13 @@ def dominant_wavelength(wavelength_nm: Any, values: Any, illuminant: Any = "D65"
 
     ``colour.dominant_wavelength`` and ``colour.excitation_purity`` of the spectra's xy
     (under ``illuminant``) relative to the white of ``illuminant`` on the same grid
-    (CIE 15:2004 definitions). ``values`` of shape (N,) give scalars, (..., N) arrays.
+    (CIE 15:2004 definitions). ``values`` of shape (N,) give scalars, (..., N) arrays. A black
+    spectrum has no dominant wavelength: NaN (and NaN purity).
     """
     observer = _observer(observer)
-    xy = spectrum_to_xy(wavelength_nm, values, illuminant, observer, method)
+    XYZ = spectrum_to_XYZ(wavelength_nm, values, illuminant, observer, method)
     white = white_point(illuminant, observer, wavelength_nm, method)
-    return _dominant_from_xy(xy, white[:2] / white.sum(), observer)
+    return _dominant_from_xy(XYZ_to_xy(XYZ), white[:2] / white.sum(), observer, black=XYZ.sum(axis=-1) <= 0)
 
 
 # --------------------------------------------------------------------------------------------

@@ -126,7 +126,7 @@ def band_grid(bands) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"spectral_bands {bands!r} span {lo:g}-{hi:g} nm, outside Mitsuba's "
                          f"spectral range {MITSUBA_RANGE_NM[0]:g}-{MITSUBA_RANGE_NM[1]:g} nm")
     if n > 1000:
-        raise ValueError(f"spectral_bands {bands!r} give {n} bands; at most 1000")
+        raise ValueError(f"spectral_bands {bands!r} give {float(n):.4g} bands; at most 1000")
     if n < 2:       # the sRGB image integrates the spectrum: refused before rendering, not after
         raise ValueError(f"spectral_bands {bands!r} give one band; at least 2 (the sRGB image integrates over them)")
     centres = start + step * np.arange(n)

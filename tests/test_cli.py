@@ -126,7 +126,8 @@ def test_spectrum_several_angles_one_file_each(tmp_path, capsys):
 def test_flat_sample_never_reports_a_double_reflection_peak(tmp_path, capsys):
     from calidea_mi.commands import spectrum
 
-    assert main(["spectrum", *FAST, "--flat", "--out", str(tmp_path / "f.csv")]) == 0
+    flat_fast = [a for a in FAST if a not in ("--preset", "paper")]      # (a flat sample has no mesh)
+    assert main(["spectrum", *flat_fast, "--flat", "--out", str(tmp_path / "f.csv")]) == 0
     assert "double-reflection" not in capsys.readouterr().err
     # the reciprocal engine's flat components are noise of both signs, without error bars
     wl = np.arange(380.5, 780, 1.0)
@@ -423,6 +424,18 @@ BAD = [  # (argv, words the one-line error must contain)
     # said "(transmission=False; calidea brdf --no-transmission) ... or 'monte_carlo' follows"
     (["brdf", "--method", "analytic", "--out", "{dir}/b.nc"],
      ["switched off (--no-transmission); this stack", "or --method monte_carlo follows"]),
+    # settings with no effect were accepted (identical points under two labels, or recorded and ignored)
+    (["sweep", "--incidence", "0", "--set", "flat=True", "--param", "radius_um=40,44", "--out", "{dir}/s.zarr"],
+     ["flat=True measures the flat stack: radius_um has no effect on it"]),
+    (["sweep", "--incidence", "0", "--set", "flat=True", "--triangles", "500", "--out", "{dir}/s.zarr"],
+     ["--triangles 500: --set flat=True measures the flat stack, which has no mesh"]),
+    (["spectrum", "--flat", "--preset", "paper", "--out", "{dir}/s.csv"],
+     ["--preset paper: --flat measures the flat stack, which has no mesh"]),
+    (["demo", "--no-image", "--spp", "8", "--out", "{dir}/d"], ["--spp 8: --no-image renders no image"]),
+    (["sweep", "--incidence", "0", "--set", "collapse=2", "--out", "{dir}/s.zarr"], ["collapse must be < 1, got 2"]),
+    (["plot", ""], ["the store is empty: give the folder calidea sweep wrote"]),     # said "PosixPath('.') has ..."
+    # printed a 300-digit count
+    (["render", "microscope", "--bands", "400", "700", "1e-300", "--out", "{dir}/x.exr"], ["give 3e+302 bands"]),
 ]
 
 

@@ -361,3 +361,33 @@ def test_srgb_flags_must_be_booleans(kwargs):
         cc.XYZ_to_srgb(np.ones(3), **kwargs)
     with pytest.raises(TypeError, match=f"{name} must be True or False, got 'no'"):
         cc.spectrum_to_srgb(wl, np.full(wl.size, 0.5), **kwargs)
+
+
+@pytest.mark.parametrize("name", ["FL11", "HP1", "A"])
+def test_an_illuminant_given_as_an_sd_is_integrated_as_colour_science_does(name):
+    """An SD object was rebuilt from its values, losing its interpolator (FL11's linear one
+    became Sprague): XYZ up to 7e-4 off colour-science's, while the same illuminant by name
+    matched. Both now match colour.sd_to_XYZ exactly."""
+    illuminant = colour.SDS_ILLUMINANTS[name]
+    wl = np.arange(380.0, 781.0, 10.0)
+    v = 0.1 + 0.6 * np.exp(-0.5 * ((wl - 530.0) / 25.0) ** 2)
+    truth = colour.sd_to_XYZ(colour.SpectralDistribution(v, wl), illuminant=illuminant) / 100.0
+    np.testing.assert_allclose(cc.spectrum_to_XYZ(wl, v, illuminant), truth, atol=1e-12)
+    np.testing.assert_allclose(cc.spectrum_to_XYZ(wl, v, name), truth, atol=1e-12)
+
+
+def test_a_black_spectrum_has_no_dominant_wavelength():
+    """XYZ = 0 has xy (0, 0) in colour-science, which gave 477 nm at excitation purity 1.48
+    (above the spectral locus's 1): no light has no hue, NaN; a lit spectrum beside it keeps its."""
+    wl = np.arange(380.0, 781.0, 5.0)
+    dark = cc.dominant_wavelength(wl, np.zeros_like(wl))
+    assert math.isnan(dark.wavelength_nm) and math.isnan(dark.excitation_purity) and not dark.complementary
+    both = cc.dominant_wavelength(wl, np.stack([np.zeros_like(wl), np.exp(-0.5 * ((wl - 530.0) / 20.0) ** 2)]))
+    assert np.isnan(both.wavelength_nm[0]) and 525.0 < both.wavelength_nm[1] < 540.0
+    assert 0.0 < both.excitation_purity[1] <= 1.0
+
+
+def test_a_spectrum_the_observer_cannot_see_is_refused_in_one_line():
+    """900-1000 nm raised an IndexError 12 frames inside colour-science."""
+    with pytest.raises(ValueError, match=r"spans 900-1000 nm, outside what the observer sees \(360-7[0-9]0 nm\)"):
+        cc.spectrum_to_XYZ(np.arange(900.0, 1001.0, 10.0), np.ones(11))

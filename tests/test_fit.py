@@ -542,3 +542,39 @@ def test_the_models_bin_width_is_used_and_wide_bins_are_averaged_well(monkeypatc
     with pytest.raises(Built):
         fit(Measurement(wl, np.full(wl.shape, 0.1), None, 15.0), "dimpled", ["period_nm"], bin_width_nm=20.0)
     assert seen["bin_width_nm"] == 20.0
+
+
+def test_an_incidence_line_that_is_no_number_is_named(tmp_path):
+    """``# incidence_deg=abc`` said "could not convert string to float: 'abc'"; given at the
+    command line (--incidence) the file's line is not needed."""
+    path = tmp_path / "m.csv"
+    path.write_text("# incidence_deg=abc\nwavelength_nm,reflectance\n400,0.1\n410,0.2\n420,0.3\n")
+    with pytest.raises(ValueError, match=r"m.csv: its '# incidence_deg=' line gives 'abc', not a number; .*--incidence"):
+        Measurement.from_csv(path)
+    assert Measurement.from_csv(path, 20.0).incidence_deg == 20.0
+
+
+def test_more_free_parameters_than_data_points_is_refused():
+    """Two points and three free parameters returned finite error bars (0.03, 0.012, 0.16) with
+    dof 1: the SVD of a 2 x 3 Jacobian drops the direction the data cannot see. Refused now;
+    as many points as parameters still fits."""
+    wl = np.array([500.0, 600.0])
+    y = Stack.paper().reflectance(wl, 15.0) + 0.01
+    with pytest.raises(ValueError, match=r"^free: 3 free parameters \(period_nm, n_low, scale\) for 2 data point"):
+        fit((wl, y, [0.01, 0.01]), "flat", free="period_nm,n_low,scale", incidence_deg=15.0)
+    r = fit((wl, y, [0.01, 0.01]), "flat", free="period_nm,scale", incidence_deg=15.0)
+    assert np.all(np.isfinite(r.values))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(main_nm=np.nan), "main_nm must be a finite number, got nan"),       # scipy: "initial guess ..."
+    (dict(tolerance_nm=0.0), r"tolerance_nm must be > 0, got 0.0"),            # scipy: "residuals not finite"
+    (dict(incidence_deg=-30.0), r"incidence_deg must be >= 0, got -30.0"),     # returned a = 178 nm
+])
+def test_fit_features_refuses_bad_positions_by_name(kwargs, match):
+    from calidea_mi.fitting import fit_features
+    from calidea_mi.fitting.features import bragg_wavelength_nm, double_reflection_wavelength_nm
+    with pytest.raises(ValueError, match=match):
+        fit_features(**kwargs)
+    main, side = bragg_wavelength_nm(180.0, 1.48, 15.0), double_reflection_wavelength_nm(180.0, 1.48, 15.0)
+    assert fit_features(main, side, 15.0).period_nm == pytest.approx(180.0, rel=1e-6)    # (round trip)

@@ -122,6 +122,15 @@ def dip_geometry(args) -> dict:
     return {k: v if k == "lattice" else number(GEOMETRY_FLAGS[k], v) for k, v in given.items()}
 
 
+def refuse_mesh_on_flat(flat_flag: str, mesh_flags: dict) -> None:
+    """Refuse a mesh flag given (``{flag: value or None}``) with a flat measurement (``flat_flag``
+    names how it was asked for): the flat stack has no mesh, the value would be recorded and
+    ignored."""
+    given = [f"{flag} {value}" for flag, value in mesh_flags.items() if value is not None]
+    if given:
+        raise ValueError(f"{given[0]}: {flat_flag} measures the flat stack, which has no mesh (drop one)")
+
+
 def check_preset(preset, triangles_flag: str | None, preset_flag: str = "--preset") -> None:
     """Refuse a mesh ``preset`` together with a triangle count (``triangles_flag``: the flag that
     gave one, or None): the preset fixes the mesh, so the count would be ignored."""

@@ -22,7 +22,7 @@ def add_arguments(p) -> None:
     """The flags of ``calidea demo`` (``calidea demo -h`` lists them)."""
     p.add_argument("--out", default="out", metavar="FOLDER", help="output folder (default: out)")
     p.add_argument("--rays", default="262144", metavar="N", help="source rays per spectrum (default 2^18)")
-    p.add_argument("--spp", default="32", metavar="N", help="samples per pixel of the image (default 32)")
+    p.add_argument("--spp", metavar="N", help="samples per pixel of the images (default 32)")
     p.add_argument("--no-image", action="store_true", help="skip the microscope and shield images")
 
 
@@ -48,7 +48,9 @@ def run(args) -> int:
     from .. import files
 
     rays = _common.rays(args.rays, batches=8, batches_flag="the demo's batches")  # (first: no folder left)
-    spp = _common.count("--spp", args.spp, 1, 2 ** 20)
+    if args.no_image and args.spp is not None:
+        raise ValueError(f"--spp {args.spp}: --no-image renders no image (drop one)")
+    spp = _common.count("--spp", "32" if args.spp is None else args.spp, 1, 2 ** 20)
     out = _common.output_folder("--out", args.out)
     paths = _outputs(out, image=not args.no_image)
     meta = _common.settings_meta(args)

@@ -23,6 +23,8 @@ def run(args) -> int:
     from ..studies.maps import angle_wavelength_map, select_map
     from . import _common
     from .sweep import _value
+    if not args.store.strip():                 # (Path("") is the current folder)
+        raise ValueError("the store is empty: give the folder calidea sweep wrote (e.g. calidea plot sweep.zarr)")
     if not Path(args.store).exists():
         raise ValueError(f"store {args.store!r} does not exist (give the folder calidea sweep wrote)")
     _common.with_suffix("--out", args.out, (".png",), " (the map is a PNG image)")

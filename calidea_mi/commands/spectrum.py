@@ -63,6 +63,8 @@ def settings_from_args(args) -> Settings:
     from .stack import load_stack
 
     _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
+    if args.flat:
+        _common.refuse_mesh_on_flat("--flat", {"--triangles": args.triangles, "--preset": args.preset})
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
     tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
     batches = _common.count("--batches", args.batches, 2)

@@ -122,6 +122,8 @@ def _settings(args, grid: dict) -> dict:
         if given.get(name) is not None:
             raise ValueError(f"--set {text!r}: {name} is also given by {_FLAGS[name][0]}; give it once")
         fixed[name] = values[0]
+    if fixed.get("flat") is True:
+        _common.refuse_mesh_on_flat("--set flat=True", {_FLAGS[n][0]: given[n] for n in ("triangles_per_cell", "preset")})
     preset = given["preset"] or fixed.get("preset")
     if preset:                  # the preset's mesh: a triangle count would be recorded and ignored
         tri = next((f for f, on in (("--triangles", given["triangles_per_cell"] is not None),
@@ -133,8 +135,8 @@ def _settings(args, grid: dict) -> dict:
             raise ValueError(f"{flag} {given[name]}: {name} is also swept by --param; give it once")
         if name in grid or name in fixed or (given[name] or default) is None:
             continue
-        if name == "triangles_per_cell" and preset:
-            continue
+        if name == "triangles_per_cell" and (preset or (fixed.get("flat") is True and given[name] is None)):
+            continue            # (no default mesh: the preset's own, or none for the flat stack)
         value = given[name] or default
         if name == "rays":
             value = _common.rays(value, flag)  # at most 2**36 per point, as every command

@@ -87,6 +87,12 @@ def fit_features(main_nm: float = 560.0, sideband_nm: float = 500.0, incidence_d
     """(a, n) whose main band (Eq. 2) and double-reflection sideband (Eq. 5) fall at the given
     positions [nm], each known to +/- ``tolerance_nm`` (1 sigma); Newton on the 2 x 2 system."""
     from scipy.optimize import least_squares
+
+    from ..validate import finite_number
+    main_nm = finite_number("main_nm", main_nm, 0.0, strict_min=True)       # (scipy's "initial guess is
+    sideband_nm = finite_number("sideband_nm", sideband_nm, 0.0, strict_min=True)   # outside the bounds")
+    incidence_deg = finite_number("incidence_deg", incidence_deg, 0.0, 90.0, strict_max=True)
+    tolerance_nm = finite_number("tolerance_nm", tolerance_nm, 0.0, strict_min=True)
     y = np.array([main_nm, sideband_nm], float)
 
     def residual(p):

@@ -39,8 +39,8 @@ def fit_geometry(measurement, geometry: dict, free=("period_nm",), *, surface=No
 
     def inner(values):
         surf = base.replace(**dict(zip(names, map(float, values))))
-        model = DimpledModel.for_measurements(meas, stack or _paper(), surface=surf, rays=rays, seed=seed,
-                                              bin_width_nm=bin_width_nm, preset=preset)
+        model = DimpledModel.for_measurements(meas, _paper() if stack is None else stack, surface=surf, rays=rays,
+                                              seed=seed, bin_width_nm=bin_width_nm, preset=preset)
         r = fit(meas, model, free, stack=stack, **fit_options)
         key = tuple(float(v) for v in values)
         results[key] = r

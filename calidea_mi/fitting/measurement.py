@@ -70,7 +70,11 @@ class Measurement:
         if incidence_deg is None:
             if "incidence_deg" not in meta:
                 raise ValueError(f"{path}: no '# incidence_deg=' line; give the incidence (--incidence)")
-            incidence_deg = float(meta["incidence_deg"])
+            try:
+                incidence_deg = float(meta["incidence_deg"])
+            except ValueError:
+                raise ValueError(f"{path}: its '# incidence_deg=' line gives {meta['incidence_deg']!r}, not a number; "
+                                 f"fix it or give the incidence (--incidence)") from None
         else:
             _warn_if_other_incidence(str(path), incidence_deg, meta.get("incidence_deg"))
         stderr = cols.get("stderr")

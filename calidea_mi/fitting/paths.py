@@ -514,8 +514,8 @@ class DimpledModel:
         if need > eng.per_bin:
             import warnings
             self._warned_nodes = True
-            warnings.warn(f"the stack at this fit point spans {fringes_per_bin(stack, self.bins):.1f} interference "
-                          f"fringes per bin: its bin means need {need} or more wavelength nodes, the model has "
+            warnings.warn(f"the stack at this fit point ({fringes_per_bin(stack, self.bins):.1f} interference "
+                          f"fringes per bin) has bin means that need {need} or more wavelength nodes, the model has "
                           f"{eng.per_bin} (chosen for the starting stack); they alias here: use narrower bins or "
                           f"bounds that keep the layers thinner", AccuracyWarning, stacklevel=3)
 

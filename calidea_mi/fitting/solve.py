@@ -196,6 +196,10 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     free, starts, periods = _check_options(free, stack, starts, seed, periods, model_options)
     meas = as_measurements(measurement, incidence_deg)
     params = StackParameters.build(stack, free, bounds, start)
+    points = sum(int(np.count_nonzero(np.isfinite(m.values))) for m in meas)
+    if points < len(params.free):       # (an SVD of fewer rows drops the unseen directions: finite error bars)
+        raise ValueError(f"free: {len(params.free)} free parameters ({', '.join(params.free)}) for {points} data "
+                         f"point(s): a fit needs at least as many points as free parameters")
     if model == "flat":
         mdl = FlatModel(meas, bin_width_nm)
     elif model == "dimpled":
