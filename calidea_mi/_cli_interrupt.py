@@ -26,6 +26,8 @@ EXIT_INTERRUPTED = 130
 
 #: the signal that stopped the command's work (0: none)
 _interrupted = 0
+#: how many :func:`while_working` blocks are open (:func:`raise_if_interrupted` raises only in one)
+_working = 0
 
 
 def started_as_cli() -> bool:
@@ -62,8 +64,9 @@ def raise_if_interrupted() -> None:
     """``KeyboardInterrupt`` again if Ctrl-C (or SIGTERM) came while the command worked: a library
     can swallow the first one (raised inside a Python callback that Dr.Jit or Mitsuba called),
     and the work then went on (a CI run: a 1e9-ray spectrum still tracing 30 s after Ctrl-C).
-    The engines' loops call it per step; outside the CLI it never raises."""
-    if _interrupted:
+    The engines' loops call it per step; outside a :func:`while_working` block (a library call,
+    also after an interrupted ``main()`` in the same process) it never raises."""
+    if _interrupted and _working:
         raise KeyboardInterrupt
 
 
@@ -97,15 +100,17 @@ def while_working():
     the process was started ignoring stays ignored (POSIX: a shell's background job ignores
     SIGINT; the CLI had ignored it while importing, then caught it: a suite launched so saw a
     Ctrl-C during the imports lost, and its test hang)."""
-    global _interrupted
+    global _interrupted, _working
     _interrupted = 0
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     for sig, handler in previous.items():
         if handler is not signal.SIG_IGN:    # (a process started with it ignored, a shell's `cmd &`, keeps it so)
             install(raise_interrupt, sig)
+    _working += 1
     try:
         yield
     finally:
+        _working -= 1
         for sig, handler in previous.items():
             if handler is not None:
                 install(handler, sig)

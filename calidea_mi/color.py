@@ -195,7 +195,11 @@ def _illuminant_key(illuminant: Any):
         return ("name", sd.name)
     key = ("sd", tuple(sd.wavelengths.tolist()), tuple(sd.values.tolist()),
            *(repr(x) for x in (sd.interpolator, sd.interpolator_kwargs, sd.extrapolator, sd.extrapolator_kwargs)))
-    _ILLUMINANT_SDS.setdefault(key, sd.copy())
+    if key not in _ILLUMINANT_SDS:
+        if len(_ILLUMINANT_SDS) >= 64:               # (as many as the matrix cache keeps)
+            _ILLUMINANT_SDS.clear()
+            _weighting_matrix_cached.cache_clear()
+        _ILLUMINANT_SDS[key] = sd.copy()
     return key
 
 

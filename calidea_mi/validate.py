@@ -111,7 +111,7 @@ def number_array(name: str, value) -> np.ndarray:
     numeric = isinstance(value, np.ndarray) and value.dtype.kind in "fiu"            # (the fast path)
     try:
         if not numeric and (value is None or any(isinstance(x, (bool, np.bool_, str, bytes)) or x is None
-                                                 for x in np.ravel(np.asarray(value, dtype=object))[:1000])):
+                                                 for x in np.ravel(np.asarray(value, dtype=object)))):
             raise ValueError
         return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):

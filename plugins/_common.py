@@ -139,11 +139,11 @@ def optical_thickness_nm(stack: Stack) -> float:
 
 
 #: Above this total optical thickness [nm] the exact recursion runs in float64 (cast in and out,
-#: differentiable): a float32 phase errs in R by ~5e-10 n d (measured on one n = 1.5 layer,
-#: 360-830 nm, against the float64 NumPy solver: 1e4 nm 1e-5 at 60 deg, 1e5 nm 1e-4, 1e6 nm 1.2e-3,
-#: 1e7 nm 1e-2, and NaN from 1e12 nm). Below it (every structural colour stack: the paper's is
-#: 1.8 um) float32 errs by < 1e-5.
-DOUBLE_PHASE_OPTICAL_NM = 1e4
+#: differentiable; ~3x slower on LLVM): a float32 phase errs in R by ~5e-10 n d (measured on one
+#: n = 1.5 layer, 360-830 nm, against the float64 NumPy solver: 1.5e4 nm optical 1e-5 at 60 deg,
+#: 4.5e4 nm 3.6e-5, 1.5e5 nm 1.1e-4, 1.5e6 nm 1.2e-3, and NaN from 1.5e12 nm). Below it float32
+#: errs by < 3.5e-5, a third of the tables' bound (the paper's stack: 1.8 um optical).
+DOUBLE_PHASE_OPTICAL_NM = 4.5e4
 
 
 def _cast(value, to_double: bool):
@@ -327,6 +327,7 @@ class LayerResponse:
     # ------------------------------------------------------------ parameters (traverse)
     def _init_parameters(self):
         Float = self.mi.Float
+        self._tracked = set()
         self.thickness = [Float(l.thickness_nm) for l in self.stack.layers]
         self.index_n, self.index_k = {}, {}
         for i, layer in enumerate(self.stack.layers):
@@ -340,12 +341,18 @@ class LayerResponse:
         if self.scalar:
             self._init_parameters()
             return
+        import drjit as dr
         Float = self.mi.Float
+
+        def put(variable, value, name):         # (in place, with gradients where the last accepted update had them)
+            self.mi.set_property(variable, Float(value))
+            if name in self._tracked:
+                dr.enable_grad(variable)
         for i, layer in enumerate(self.stack.layers):
-            self.mi.set_property(self.thickness[i], Float(layer.thickness_nm))
+            put(self.thickness[i], layer.thickness_nm, f"layer_{i}_thickness_nm")
             if i in self.index_n:
-                self.mi.set_property(self.index_n[i], Float(layer.material.n))
-                self.mi.set_property(self.index_k[i], Float(layer.material.k))
+                put(self.index_n[i], layer.material.n, f"layer_{i}_index")
+                put(self.index_k[i], layer.material.k, f"layer_{i}_k")
 
     def _traversed(self):
         """(name, value) of every exposed parameter."""
@@ -378,6 +385,8 @@ class LayerResponse:
                 raise PluginError(f"{self.plugin}: layer {i}: {e} (the update is undone)") from None
         self.stack = Stack(layers, self.stack.incident, self.stack.substrate)
         self._choose_precision()
+        #: the parameters with gradients at the last accepted update (a refused one restores them)
+        self._tracked = set() if self.scalar else {name for name, v in self._traversed() if dr.grad_enabled(v)}
         grads = not self.scalar and any(dr.grad_enabled(v) for _, v in self._traversed())
         self.active_method = "exact" if grads else self.method
         self._build_tables()
@@ -483,9 +492,9 @@ class LayerResponse:
         sides = [self.stack] + ([self._reversed()] if self.transmission else [])
         with _SetupProgress(self.plugin, self.stack, 1.0, self.table_cos_samples, len(sides)) as bar:
             for i, s in enumerate(sides):
-                # the substrate side on a critical axis (nodes crowd the kink where total reflection
-                # begins: on a cos axis the paper's stack was 0.07 off there)
-                axis = "critical" if i == 1 and critical_ratio([s]) is not None else "cos"
+                # a side seen from the denser medium on a critical axis (nodes crowd the kink where
+                # total reflection begins: on a cos axis the paper's substrate side was 0.07 off there)
+                axis = "critical" if critical_ratio([s]) is not None else "cos"     # (either side may be denser)
                 base = ResponseTable(s, cos_samples=self.table_cos_samples, wavelength_nodes_nm=wl, axis=axis)
                 self.tables[i] = base.weighted(w)                  # nodes: R, G, B (or Y)
                 self.tables[i].prepare_drjit(self.mi.Float, nodes=True)   # (read by lookup_node_drjit)

@@ -344,7 +344,7 @@ BAD = [  # (argv, words the one-line error must contain)
     # said "could not convert string to float: 'x'"
     (["fit", "{text_csv}", "--out", "{dir}/f.json"], ["text.csv line 5, column reflectance: 'x' is not a number"]),
     # a binary file given as a stack: said "function takes exactly 5 arguments (1 given)"
-    (["stack", "--stack", "{binary}"], ["--stack", "bin.json", "utf-8"]),
+    (["stack", "--stack", "{binary}"], ["--stack", "bin.json", "is not text (a stack is a JSON file)"]),
     (["fit", "{binary}", "--out", "{dir}/f.json"], ["FILE.csv", "bin.json", "is not a text (UTF-8) CSV file"]),
     (["fit", "{dir}", "--out", "{dir}/f.json"], ["FILE.csv", "is a folder"]),        # said "does not exist"
     # a file name no codec can write: failed after the work, naming no flag

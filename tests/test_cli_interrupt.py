@@ -179,7 +179,11 @@ def test_a_swallowed_interrupt_still_stops_the_work():
             pass                                   # (what a library's broad except did)
         with pytest.raises(KeyboardInterrupt):
             cm.measure(15.0, rays=256, batches=2, preset="paper", bin_width_nm=50.0)
-    with _cli_interrupt.while_working():              # (a fresh block: not interrupted)
+    # after the block (a later library call in the same process, e.g. after main() in Jupyter)
+    # the interrupt is the CLI's to report, not the library's to raise; a fresh block is clean
+    assert _cli_interrupt.was_interrupted()
+    r = cm.measure(15.0, rays=256, batches=2, preset="paper", bin_width_nm=50.0)
+    with _cli_interrupt.while_working():
         r = cm.measure(15.0, rays=256, batches=2, preset="paper", bin_width_nm=50.0)
     assert r.values.min() > 0
 

@@ -578,3 +578,14 @@ def test_fit_features_refuses_bad_positions_by_name(kwargs, match):
         fit_features(**kwargs)
     main, side = bragg_wavelength_nm(180.0, 1.48, 15.0), double_reflection_wavelength_nm(180.0, 1.48, 15.0)
     assert fit_features(main, side, 15.0).period_nm == pytest.approx(180.0, rel=1e-6)    # (round trip)
+
+
+def test_a_spectrum_in_micrometres_is_warned():
+    """A tester fitted wavelengths in um as nm: the fit ran, warning only of its chi^2."""
+    wl = np.linspace(0.4, 0.7, 31)
+    with pytest.warns(UserWarning, match=r"wavelength_nm spans 0.4-0.7: micrometres\? .* in nm"):
+        Measurement(wl, np.full(wl.shape, 0.1), None, 15.0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Measurement(wl * 1000.0, np.full(wl.shape, 0.1), None, 15.0)

@@ -21,9 +21,9 @@ BINS = SpectralBins.uniform(400, 700, 10)
 
 
 def _flat_truth(stack, theta, bins=BINS):
-    """The stack's bin-mean R on the engine's nodes for a flat sample at ``theta`` (for the bins,
-    the stack's fringes and its R at that incidence)."""
-    per_bin = nodes_per_bin(bins, [stack], (theta,))
+    """The stack's bin-mean R on the engine's nodes (for the bins, the stack's fringes and its
+    resonances)."""
+    per_bin = nodes_per_bin(bins, [stack])
     nodes, w = gauss_legendre_nodes(bins, per_bin)
     return (stack.reflectance(nodes, theta) * w).reshape(-1, per_bin).sum(1)
 
@@ -306,3 +306,17 @@ def test_one_batch_still_warns_of_truncation(jit):
                 warnings.simplefilter("error", RuntimeWarning)
                 r = measure(15.0, batches=batches, rays=2 ** 12, preset="paper", bin_width_nm=20.0, max_bounces=1)
         assert np.isnan(r.stderr).all() == (batches == 1)
+
+
+def test_the_node_check_takes_a_csv_material_from_any_folder(tmp_path, monkeypatch):
+    """The check rebuilt the stack from its JSON, whose tabulated material names its CSV as given:
+    from another folder it was "no such CSV file" (the engine could not be built)."""
+    csv = tmp_path / "m.csv"
+    wl = np.arange(350.0, 851.0, 10.0)
+    csv.write_text("wavelength_nm,n,k\n" + "".join(f"{w},{1.5 + 1e4 / w ** 2},0\n" for w in wl))
+    monkeypatch.chdir(tmp_path)
+    stack = cm.Stack([(cm.Tabulated.from_csv("m.csv"), 90.0)] * 6, 1.0, 1.56)
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    assert nodes_per_bin(SpectralBins.uniform(400.0, 700.0, 5.0), [stack]) == 2

@@ -210,6 +210,7 @@ def test_a_cauchy_law_negative_inside_its_range_is_refused():
     (lambda: Stack.paper().reflectance(True, 0.0), TypeError, r"^wavelength_nm must be a number .*got True$"),
     (lambda: Stack.paper().reflectance(500.0, True), TypeError, r"^angle_deg must be a number .*got True$"),
     (lambda: Stack(None), TypeError, r"^layers must be a sequence of Layer .*got None$"),   # 'NoneType' not iterable
+    (lambda: Stack.paper().reflectance([500.0] * 1000 + ["600"], 0.0), TypeError, r"^wavelength_nm must be a number"),
 ])
 def test_what_is_not_a_number_is_refused_by_name(call, error, match):
     with pytest.raises(error, match=match):

@@ -843,6 +843,7 @@ def test_a_refused_update_leaves_the_last_accepted_stack(method):
         params[key] = mi.Float(-30.0)
         with pytest.raises(Exception, match=r"thickness_nm must be finite and >= 0, got -30.0 \(the update is undone\)"):
             params.update()
+        assert dr.grad_enabled(params[key]) == (method == "table")   # (gradients kept where they were on)
         np.testing.assert_allclose(_lobe_values(mi, bsdf, si, 1e-6), before, atol=1e-7)
         np.testing.assert_allclose(before, [[film.reflectance(l, 0.0)] for l in LANES], atol=2e-5)
         assert float(np.array(params[key]).ravel()[0]) == 100.0
@@ -861,14 +862,18 @@ def test_rgb_channels_hold_at_the_critical_angle_and_exact_equals_table():
     (16 wavelengths; now 64): the colour changed when gradients were switched on."""
     from calidea_mi.plugins._common import rgb_channel_weights
     wl = np.arange(360.0, 831.0, 0.5)
-    theta = np.radians(np.concatenate([np.linspace(1.0, 89.0, 60), np.linspace(39.0, 39.95, 40)]))
+    denser_outside = Stack([(2.0, 100.0), (1.38, 150.0)], 1.5, 1.0)     # (its front side has the kink)
     for variant in ("llvm_ad_rgb", "llvm_ad_mono"):
         with mitsuba_variant(variant) as mi:
             W = rgb_channel_weights(wl, mono=mi.is_monochromatic)
-            for method in ("table", "exact"):
-                bsdf = mi.load_dict(multilayer_bsdf(PAPER, method=method))
+            for stack, method in ((PAPER, "table"), (PAPER, "exact"), (denser_outside, "table")):
+                bsdf = mi.load_dict(multilayer_bsdf(stack, method=method))
+                crit = np.arcsin(1.0 / 1.5) if stack is denser_outside else np.arcsin(1.0 / 1.56)
+                # (up to 2e-4 rad of the critical angle: at it, R steps to 1 within the float32 rounding of cos)
+                theta = np.concatenate([np.radians(np.linspace(1.0, 89.0, 60)),
+                                        np.linspace(crit - 0.016, crit - 2e-4, 40)])
                 for back in (False, True):
-                    side = PAPER.reversed() if back else PAPER
+                    side = stack.reversed() if back else stack
                     ref = np.array([W @ side.reflectance(wl, np.degrees(t)) for t in theta]).T
                     got = _lobe_values(mi, bsdf, _si(mi, theta, back), 1e-6)
-                    np.testing.assert_allclose(got, ref, atol=1e-4, err_msg=f"{variant} {method} back={back}")
+                    np.testing.assert_allclose(got, ref, atol=1e-4, err_msg=f"{variant} {method} back={back} {stack}")

@@ -2,6 +2,8 @@
 error, incidence angle)."""
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +43,9 @@ class Measurement:
             raise ValueError(f"{where}: wavelength_nm ({wl.size}) and {value_name} ({v.size}) must be two or "
                              "more points of the same length")
         _check_points(wl, v, where, rows, value_name)
+        if wl[-1] < 20.0:                  # (a spectrum in micrometres fitted as nanometres warned only by its chi^2)
+            warnings.warn(f"{where}: wavelength_nm spans {wl[0]:g}-{wl[-1]:g}: micrometres? calidea_mi's wavelengths "
+                          f"are in nm (multiply by 1000)", stacklevel=4)
         object.__setattr__(self, "wavelength_nm", wl)
         object.__setattr__(self, "values", v)
         if self.stderr is not None:

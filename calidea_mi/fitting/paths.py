@@ -507,15 +507,15 @@ class DimpledModel:
         from ..spectrometer.forward import AccuracyWarning, fringes_per_bin, nodes_per_bin
         if getattr(self, "_warned_nodes", False):
             return
-        try:
-            need = nodes_per_bin(self.bins, [stack])
+        try:      # (the fringe rule alone: the fine check, per evaluation, had doubled a fit's time)
+            need = nodes_per_bin(self.bins, [stack], resolve=False)
         except ValueError:
             need = float("inf")
         if need > eng.per_bin:
             import warnings
             self._warned_nodes = True
-            warnings.warn(f"the stack at this fit point ({fringes_per_bin(stack, self.bins):.1f} interference "
-                          f"fringes per bin) has bin means that need {need} or more wavelength nodes, the model has "
+            warnings.warn(f"the stack at this fit point spans {fringes_per_bin(stack, self.bins):.1f} interference "
+                          f"fringes per bin: its bin means need {need} or more wavelength nodes, the model has "
                           f"{eng.per_bin} (chosen for the starting stack); they alias here: use narrower bins or "
                           f"bounds that keep the layers thinner", AccuracyWarning, stacklevel=3)
 

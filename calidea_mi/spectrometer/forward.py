@@ -24,7 +24,6 @@ source power) before it returns; truncations larger than the error bars are repo
 """
 from __future__ import annotations
 
-import functools
 import math
 import sys
 import time
@@ -129,26 +128,27 @@ FRINGES_RESOLVED = 0.5
 #: (:func:`nodes_per_bin`): the forward engine's agreement with its independent reference
 BIN_MEAN_TOLERANCE = 1e-4
 #: incidences [deg] at which the bin means are checked (a dip's walls see every angle; a
-#: cavity's resonance moves to shorter wavelengths with the angle)
+#: cavity's resonance moves to shorter wavelengths with the angle; not beyond 75 deg, where a
+#: cavity's s resonance narrows further and R tends to 1 whatever the stack)
 NODE_CHECK_ANGLES_DEG = (0.0, 45.0, 75.0)
-#: the fine rule's node spacing [nm] (and at least 16 nodes a bin): resonances down to ~0.1 nm
-#: wide (a quality factor of ~5000 at 550 nm) are resolved by it
+#: the fine rule's node spacing [nm] (and at least 16 nodes a bin, and 4x the count it checks):
+#: resonances down to ~0.1 nm wide (a quality factor of ~5000 at 550 nm) are resolved by it
 REFERENCE_SPACING_NM = 0.05
 #: the most layer x node x angle evaluations the check may take (~10 s here: 1.2e-7 s each); a
 #: larger stack's nodes keep the fringe rule, with a warning
 NODE_CHECK_BUDGET = 8e7
 
 
-def nodes_per_bin(bins, stacks=(), also_at_deg=()) -> int:
+def nodes_per_bin(bins, stacks=(), resolve: bool = True) -> int:
     """Gauss-Legendre nodes per wavelength bin: 2 (exact for cubic variation), more where the
     widest bin would space them beyond ``NODE_SPACING_NM`` (20-nm bins: 4, 50 nm: 10), and more
     where a bin spans ``FRINGES_RESOLVED`` or more of a stack's fringes (:func:`fringes_per_bin`:
-    a tester's 20-um layer aliased on 5-nm nodes, 63 % off with a zero error bar); then doubled
-    until every flat stack's bin means of R_s and R_p lie within ``BIN_MEAN_TOLERANCE`` of a
-    fine rule's (a tester's Fabry-Perot cavity: a 5-nm bin 0.785 against 0.768, with a zero
-    error bar: its 2-nm wide resonance fell between the two nodes), at ``NODE_CHECK_ANGLES_DEG``
-    and ``also_at_deg`` (a flat sample's incidence; the same nodes at every incidence otherwise,
-    so that the engines of one stack share their response table). ValueError beyond
+    a tester's 20-um layer aliased on 5-nm nodes, 63 % off with a zero error bar); then, with
+    ``resolve``, doubled until every flat stack's bin means of R_s and R_p at
+    ``NODE_CHECK_ANGLES_DEG`` lie within ``BIN_MEAN_TOLERANCE`` of a fine rule's (a tester's
+    Fabry-Perot cavity: a 5-nm bin 0.785 against 0.768, with a zero error bar: its 2-nm wide
+    resonance fell between the two nodes). One count per stack and bins, whatever the
+    incidence (the engines of one stack share their response table). ValueError beyond
     ``MAX_NODES_PER_BIN``."""
     n = nodes_for_width(float(np.max(bins.widths_nm)))
     fringes = max([fringes_per_bin(s, bins) for s in stacks] or [0.0])
@@ -157,50 +157,66 @@ def nodes_per_bin(bins, stacks=(), also_at_deg=()) -> int:
     if n > MAX_NODES_PER_BIN:
         raise ValueError(f"a wavelength bin spans {fringes:.0f} interference fringes of the stack (its layers' "
                          f"optical thickness): {n} nodes per bin, more than {MAX_NODES_PER_BIN}; use narrower bins")
-    edges = tuple(np.asarray(bins.edges, dtype=np.float64).tolist())
-    angles = tuple(sorted({float(a) for a in (*NODE_CHECK_ANGLES_DEG, *also_at_deg)}))
-    for stack in stacks:
-        cost = max(len(stack.layers), 1) * len(bins) * 2 * _fine_nodes(bins) * len(angles)
+    for stack in stacks if resolve else ():
+        cost = max(len(stack.layers), 1) * len(bins) * 2 * _fine_nodes(bins, n) * len(NODE_CHECK_ANGLES_DEG)
         if cost > NODE_CHECK_BUDGET:
             warnings.warn(f"the bin means of this {len(stack.layers)}-layer stack were not checked against a fine "
                           f"rule (~{cost / NODE_CHECK_BUDGET * 10:.0f} s): {n} nodes per bin from its fringes; give "
                           f"wavelengths_per_bin to choose them", AccuracyWarning, stacklevel=2)
             continue
-        n = max(n, _resolved_nodes(stack.to_json(indent=None), edges, angles, n))
+        n = max(n, _resolved_nodes(stack, bins, n))
     return n
 
 
-def _fine_nodes(bins) -> int:
-    """Nodes per bin of the fine rule :func:`nodes_per_bin` checks against."""
-    return min(1024, max(16, math.ceil(float(np.max(bins.widths_nm)) / REFERENCE_SPACING_NM)))
+def _fine_nodes(bins, n: int) -> int:
+    """Nodes per bin of the fine rule that checks a count ``n``."""
+    return max(16, 4 * n, math.ceil(float(np.max(bins.widths_nm)) / REFERENCE_SPACING_NM))
 
 
-@functools.lru_cache(maxsize=256)
-def _resolved_nodes(stack_json: str, edges: tuple, angles_deg: tuple, n: int) -> int:
+#: (stack JSON, bin edges, first count) -> :func:`_resolved_nodes`'s count: a sweep or a BRDF
+#: table asks again for the same stack (bounded: a fit's stacks are all new)
+_RESOLVED: "OrderedDict[tuple, int]" = OrderedDict()
+
+
+def _resolved_nodes(stack, bins, n: int) -> int:
     """The fewest nodes from ``n`` on (doubling) whose bin means of the stack's R_s and R_p, at
-    ``angles_deg``, lie within ``BIN_MEAN_TOLERANCE`` of a rule of nodes
-    ``REFERENCE_SPACING_NM`` apart (kept per stack and bins: a sweep or a fit asks again)."""
-    from ..optics import Stack
-    from .setup import SpectralBins
-    stack, bins = Stack.from_json(stack_json), SpectralBins(edges)
-    fine = _fine_nodes(bins)
-    reference = _bin_means(stack, bins, fine, angles_deg)
+    ``NODE_CHECK_ANGLES_DEG``, lie within ``BIN_MEAN_TOLERANCE`` of a rule of at least 4x as
+    many nodes, ``REFERENCE_SPACING_NM`` apart or closer."""
+    key = (stack.to_json(indent=None), tuple(np.asarray(bins.edges, dtype=np.float64).tolist()), n)
+    if key in _RESOLVED:
+        _RESOLVED.move_to_end(key)
+        return _RESOLVED[key]
+    fine = _fine_nodes(bins, n)
+    reference = _bin_means(stack, bins, fine)
     while True:
-        worst = float(np.max(np.abs(_bin_means(stack, bins, n, angles_deg) - reference)))
+        worst = float(np.max(np.abs(_bin_means(stack, bins, n) - reference)))
         if worst <= BIN_MEAN_TOLERANCE:
-            return n
-        if 2 * n > min(fine, MAX_NODES_PER_BIN):        # (the fine rule cannot vouch for itself)
+            break
+        if 2 * n > MAX_NODES_PER_BIN:
             raise ValueError(f"the stack's reflectance changes faster than {n} wavelength nodes per bin resolve (its "
                              f"bin means move by {worst:.2g} against {fine} nodes'): use narrower bins, or give "
                              f"wavelengths_per_bin")
         n *= 2
+        if _fine_nodes(bins, n) > fine:
+            fine = _fine_nodes(bins, n)
+            cost = max(len(stack.layers), 1) * len(bins) * 2 * fine * len(NODE_CHECK_ANGLES_DEG)
+            if cost > NODE_CHECK_BUDGET:         # (known off at n / 2; checking n would take too long)
+                raise ValueError(f"the stack's reflectance changes faster than {n // 2} wavelength nodes per bin "
+                                 f"resolve (its bin means move by {worst:.2g}), and checking more would take "
+                                 f"~{cost / NODE_CHECK_BUDGET * 10:.0f} s: use narrower bins, or give "
+                                 f"wavelengths_per_bin")
+            reference = _bin_means(stack, bins, fine)
+    _RESOLVED[key] = n
+    while len(_RESOLVED) > 256:
+        _RESOLVED.popitem(last=False)
+    return n
 
 
-def _bin_means(stack, bins, per_bin: int, angles_deg: tuple) -> np.ndarray:
-    """(bins, angles, 2) bin means of R_s and R_p at ``angles_deg`` on ``per_bin``
+def _bin_means(stack, bins, per_bin: int) -> np.ndarray:
+    """(bins, angles, 2) bin means of R_s and R_p at ``NODE_CHECK_ANGLES_DEG`` on ``per_bin``
     Gauss-Legendre nodes."""
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
-    angles = np.asarray(angles_deg)
+    angles = np.asarray(NODE_CHECK_ANGLES_DEG)
     resp = stack.amplitudes(nodes[:, None], angles[None, :])
     R = np.stack([resp.R_s, resp.R_p], axis=-1)
     return (R * weights[:, None, None]).reshape(len(bins), per_bin, len(angles), 2).sum(axis=1)
@@ -238,7 +254,7 @@ def bin_mean_reflectance(stack, bins, incidence_deg: float, per_bin: int | None 
     wavelength bin (``per_bin`` Gauss-Legendre nodes, the engine's; default
     :func:`nodes_per_bin`): the flat stack's spectrum, the weight of a BRDF's mirror lobe per
     unit flat share."""
-    per_bin = nodes_per_bin(bins, [stack], (incidence_deg,)) if per_bin is None else per_bin
+    per_bin = nodes_per_bin(bins, [stack]) if per_bin is None else per_bin
     nodes, weights = gauss_legendre_nodes(bins, per_bin)
     R = stack.reflectance(nodes, incidence_deg, polarization)
     return (R * weights).reshape(len(bins), per_bin).sum(axis=1)
@@ -365,8 +381,7 @@ class ForwardEngine:
         if illumination == "cell" and sample.cell is None:
             raise ValueError("illumination='cell' needs a periodic sample (ForwardSample.cell)")
         self.max_bounces, self.collapse = o["max_bounces"], o["collapse"]
-        flat_at = (source.incidence_deg,) if sample.is_flat else ()        # (a flat sample: its angle too)
-        self.per_bin = (nodes_per_bin(detector.bins, sample.stacks, flat_at) if wavelengths_per_bin is None
+        self.per_bin = (nodes_per_bin(detector.bins, sample.stacks) if wavelengths_per_bin is None
                         else o["wavelengths_per_bin"])
         self.max_events, self.chunk_rays, self.table_bound = o["max_events"], o["chunk_rays"], o["table_bound"]
         transmission, flat_control, stratify = o["transmission"], o["flat_control"], o["stratify"]
