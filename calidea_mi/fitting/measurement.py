@@ -3,7 +3,6 @@ error, incidence angle)."""
 from __future__ import annotations
 
 import warnings
-
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -113,7 +112,6 @@ def _warn_if_other_incidence(what: str, given, recorded) -> None:
     except (TypeError, ValueError):
         return                                  # the given one is checked (and refused) later
     if differs:
-        import warnings
         warnings.warn(f"{what} records incidence_deg={float(recorded):g}; fitting it at the incidence given, "
                       f"{float(given):g} deg", stacklevel=3)
 

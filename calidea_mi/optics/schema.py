@@ -17,7 +17,6 @@ True
 from __future__ import annotations
 
 import math
-
 import re
 from pathlib import Path
 from typing import Any, Callable, Mapping

@@ -158,7 +158,7 @@ def nodes_per_bin(bins, stacks=(), resolve: bool = True) -> int:
         raise ValueError(f"a wavelength bin spans {fringes:.0f} interference fringes of the stack (its layers' "
                          f"optical thickness): {n} nodes per bin, more than {MAX_NODES_PER_BIN}; use narrower bins")
     for stack in stacks if resolve else ():
-        cost = max(len(stack.layers), 1) * len(bins) * 2 * _fine_nodes(bins, n) * len(NODE_CHECK_ANGLES_DEG)
+        cost = _check_cost(stack, bins, _fine_nodes(bins, n))
         if cost > NODE_CHECK_BUDGET:
             warnings.warn(f"the bin means of this {len(stack.layers)}-layer stack were not checked against a fine "
                           f"rule (~{cost / NODE_CHECK_BUDGET * 10:.0f} s): {n} nodes per bin from its fringes; give "
@@ -166,6 +166,12 @@ def nodes_per_bin(bins, stacks=(), resolve: bool = True) -> int:
             continue
         n = max(n, _resolved_nodes(stack, bins, n))
     return n
+
+
+def _check_cost(stack, bins, fine: int) -> float:
+    """Layer x node x angle evaluations of a check whose fine rule has ``fine`` nodes a bin
+    (the fine rule's and about as many again for the counts it checks)."""
+    return max(len(stack.layers), 1) * len(bins) * 2 * fine * len(NODE_CHECK_ANGLES_DEG)
 
 
 def _fine_nodes(bins, n: int) -> int:
@@ -199,7 +205,7 @@ def _resolved_nodes(stack, bins, n: int) -> int:
         n *= 2
         if _fine_nodes(bins, n) > fine:
             fine = _fine_nodes(bins, n)
-            cost = max(len(stack.layers), 1) * len(bins) * 2 * fine * len(NODE_CHECK_ANGLES_DEG)
+            cost = _check_cost(stack, bins, fine)
             if cost > NODE_CHECK_BUDGET:         # (known off at n / 2; checking n would take too long)
                 raise ValueError(f"the stack's reflectance changes faster than {n // 2} wavelength nodes per bin "
                                  f"resolve (its bin means move by {worst:.2g}), and checking more would take "

@@ -34,12 +34,8 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     from ..scenes import polygon_mesh
     target = polygon_mesh(mi, source.outline_um(), name="source_target")
     u, v, w = detector.frame(source)
-    n = 6 if detector.shape == "hexagon" else 64
-    phi = 2 * np.pi * np.arange(n) / n
-    center = detector.center_um(source)
-    # the forward engine's hexagon (corners at 0, 60, ... deg from u), wound so that the
-    # polygon's normal points back at the sample (-w)
-    corners = center + detector.radius_um * (np.cos(phi)[:, None] * u - np.sin(phi)[:, None] * v)
+    corners_uv = _detector_corners_uv(detector)
+    corners = detector.center_um(source) + corners_uv[:, :1] * u + corners_uv[:, 1:] * v
     # a null BSDF: the sensor's rays pass through it where the beam crosses the detector
     # (beam_crosses_detector); one-sided, it emits nothing to them from behind
     emitter = polygon_mesh(mi, corners, name="detector", emitter={"type": "area", "radiance": UNIFORM_ONE},
@@ -59,6 +55,15 @@ def reciprocal_scene(mi, sample: Mapping, source: Source, detector: Detector, ma
     return scene
 
 
+def _detector_corners_uv(detector: Detector) -> np.ndarray:
+    """(N, 2) corners of the detector's outline in its frame's (u, v) [um]: the forward engine's
+    hexagon (corners at 0, 60, ... deg from u; a disk: 64), wound so that the polygon's normal
+    points back at the sample (-w)."""
+    n = 6 if detector.shape == "hexagon" else 64
+    phi = 2 * np.pi * np.arange(n) / n
+    return detector.radius_um * np.stack([np.cos(phi), -np.sin(phi)], axis=1)
+
+
 def beam_crosses_detector(source: Source, detector: Detector) -> bool:
     """Whether the source's beam passes through the detector on its way to the sample (the
     source's direction within the detector's angular extent: below ~7 deg incidence with the
@@ -69,21 +74,18 @@ def beam_crosses_detector(source: Source, detector: Detector) -> bool:
     d = np.asarray(source.beam_direction, dtype=np.float64)
     u, v, w = detector.frame(source)
     c = detector.center_um(source)
-    n = 6 if detector.shape == "hexagon" else 64
-    phi = 2 * np.pi * np.arange(n) / n
-    corners = detector.radius_um * np.stack([np.cos(phi), -np.sin(phi)], axis=1)      # (u, v), as the scene's
-    points = np.vstack([source.outline_um(), source.center_um])
+    corners = _detector_corners_uv(detector)                  # (the scene's polygon)
+    edges = np.roll(corners, -1, axis=0) - corners
+    along = float(np.dot(d, w))
     inside = []
-    for p in points:
-        along = float(np.dot(d, w))
+    for p in np.vstack([source.outline_um(), source.center_um]):
         t_plane = np.dot(c - p, w) / along if abs(along) > 1e-12 else np.inf
         t_sample = (float(source.target_um[2]) - p[2]) / d[2]
-        q = p + t_plane * d - c if np.isfinite(t_plane) else None
-        if q is None or t_plane >= t_sample:
+        if not np.isfinite(t_plane) or t_plane >= t_sample:
             inside.append(False)
             continue
+        q = p + t_plane * d - c
         q2 = np.array([np.dot(q, u), np.dot(q, v)])
-        edges = np.roll(corners, -1, axis=0) - corners
         cross = edges[:, 0] * (q2[1] - corners[:, 1]) - edges[:, 1] * (q2[0] - corners[:, 0])
         inside.append(bool(np.all(cross <= 0) or np.all(cross >= 0)))
     if any(inside) and not all(inside):
