@@ -52,6 +52,8 @@ import colour
 from colour.colorimetry import MSDS_CMFS_STANDARD_OBSERVER, handle_spectral_arguments
 from colour.notation import munsell as _munsell
 
+from .spectral import interpolation_matrix
+
 __all__ = [
     "DEFAULT_OBSERVER", "ISCC_NBS_SOURCE", "DominantWavelength", "IsccNbsCategory",
     "IsccNbsName", "XYZ_to_srgb", "XYZ_to_xy", "dominant_wavelength", "illuminant_sd",
@@ -81,11 +83,8 @@ _CHUNK = 1 << 18  # spectra per matrix product, bounds the float64 temporaries o
 # --------------------------------------------------------------------------------------------
 
 def _grid(wavelength_nm: Any, name: str = "wavelength_nm") -> np.ndarray:
-    try:
-        wl = np.asarray(wavelength_nm, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a 1-D array of numbers [nm], got "
-                        f"{wavelength_nm!r}") from None
+    from .validate import number_array
+    wl = number_array(name, wavelength_nm)          # (strings and booleans were read as numbers)
     if wl.ndim != 1 or wl.size < 2:
         raise ValueError(f"{name} must be a 1-D array of at least 2 wavelengths [nm], got shape "
                          f"{wl.shape}")
@@ -286,18 +285,17 @@ def weighting_matrix(wavelength_nm: Any, illuminant: Any = "D65",
                              f"({wl[0]:g}..{wl[-1]:g} nm, {wl.size} samples, method {resolved!r}): {e}"
                              ) from e
         fine = _weighting_matrix_cached(tuple(grid.tolist()), key, observer, _resolve_method(grid, requested))
-        return _interpolation_matrix(grid, wl).T @ fine
+        return interpolation_matrix(grid, wl).T @ fine
 
 
-def _interpolation_matrix(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
-    """Matrix M (len(x), len(xp)) with ``M @ f == np.interp(x, xp, f)`` for every f."""
-    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
-    t = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
-    M = np.zeros((len(x), len(xp)))
-    rows = np.arange(len(x))
-    M[rows, j] = 1.0 - t
-    M[rows, j + 1] += t
-    return M
+def _colour_integrates(wl: np.ndarray) -> bool:
+    """Whether colour-science's "Integration" takes this grid (else :func:`weighting_matrix`
+    integrates its linear interpolation on whole nanometres)."""
+    try:
+        _weighting_matrix_cached(tuple(wl.tolist()), _illuminant_key("D65"), DEFAULT_OBSERVER, "Integration")
+    except (ValueError, TypeError, AssertionError):
+        return False
+    return True
 
 
 def integrable_sd(wavelength_nm: Any, values: Any, name: str = "calidea_mi spectrum"
@@ -313,7 +311,8 @@ def integrable_sd(wavelength_nm: Any, values: Any, name: str = "calidea_mi spect
     - Any other grid: interpolated onto those whole nanometres by colour-science's own
       interpolator (Sprague on uniform grids, cubic spline on irregular ones), as its
       ``"Integration"`` method does; the XYZ agree exactly when the grid starts and ends on
-      whole nanometres.
+      whole nanometres. A grid colour-science cannot integrate (the centres of 25-nm bins):
+      linearly, as :func:`weighting_matrix` then does (the two had differed by 6 % in Z).
 
     The illuminant is not part of the SD: colour-science's default is E (equal energy),
     calidea_mi's D65; pass ``illuminant=colour.SDS_ILLUMINANTS["D65"]`` for the same XYZ.
@@ -328,7 +327,7 @@ def integrable_sd(wavelength_nm: Any, values: Any, name: str = "calidea_mi spect
     grid = np.arange(math.ceil(wl[0]), math.floor(wl[-1]) + 1.0, 1.0)
     if grid.size < 2:
         raise ValueError(f"wavelength_nm {wl[0]:g}..{wl[-1]:g} nm spans less than 2 whole nanometres")
-    if not astm:  # weighting_matrix integrates these with colour-science's own interpolator
+    if not astm and _colour_integrates(wl):  # as weighting_matrix: colour-science's own interpolator
         with _quiet():
             sd = colour.SpectralDistribution(v, wl, name=name).interpolate(
                 colour.SpectralShape(grid[0], grid[-1], 1.0))

@@ -33,7 +33,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "check_output_folder", "output_folder", "output_lock", "write_table_csv",
+__all__ = ["atomic_write", "atomic_path", "atomic_folder", "check_outputs", "check_output_folder", "output_folder", "output_lock", "csv_lines", "write_table_csv",
            "read_table_csv", "same_file", "OutputError"]
 
 
@@ -434,24 +434,28 @@ def write_table_csv(path: Any, columns: Mapping[str, Any], meta: Mapping[str, An
     return Path(path)
 
 
-def _read_lines(p: Path) -> tuple[list[str], dict[str, str]]:
-    """(table lines, meta) of a CSV file; refuses a missing, binary or truncated file."""
+def csv_lines(path: Any, complete: bool = True) -> tuple[list[tuple[int, str]], dict[str, str]]:
+    """(table lines with their line numbers, meta) of a CSV text file: ``# key=value`` lines
+    are the meta, blank lines are skipped. Refuses a missing or binary file, and with
+    ``complete`` (a calidea_mi file always ends in a newline) one whose last line is cut off;
+    a CSV from elsewhere (a measurement) may lack the final newline."""
+    p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: no such file") from None
     except (UnicodeDecodeError, IsADirectoryError) as e:
         raise ValueError(f"{p}: not a CSV text file ({type(e).__name__})") from None
-    if text and not text.endswith("\n"):
+    if complete and text and not text.endswith("\n"):
         raise ValueError(f"{p}: the last line is cut off (truncated file)")
     meta: dict[str, str] = {}
     lines = []
-    for line in text.splitlines():
+    for number, line in enumerate(text.splitlines(), 1):
         if line.startswith("#"):
             key, _, value = line[1:].partition("=")
             meta[key.strip()] = value.strip()
         elif line.strip():
-            lines.append(line)
+            lines.append((number, line))
     return lines, meta
 
 
@@ -481,7 +485,8 @@ def read_table_csv(path: Any, required: tuple = ()) -> tuple[dict[str, np.ndarra
     :func:`write_table_csv`).
     """
     p = Path(path)
-    lines, meta = _read_lines(p)
+    numbered, meta = csv_lines(p)
+    lines = [line for _, line in numbered]
     if not lines:
         raise ValueError(f"{p}: no header row (empty, or not a calidea_mi CSV)")
     rows = list(csv.reader(lines))

@@ -12,13 +12,33 @@ import numpy as np
 
 from .validate import finite_number
 
-__all__ = ["MITSUBA_RANGE_NM", "SpectralBins", "band_grid", "mitsuba_wavelengths"]
+__all__ = ["MITSUBA_RANGE_NM", "MEASURE_RANGE_NM", "MAX_BIN_NM", "SpectralBins", "band_grid", "interpolation_matrix",
+           "mitsuba_wavelengths"]
 
 #: Mitsuba's spectral range [nm] (MI_CIE_MIN, MI_CIE_MAX): bands, tables and films lie inside.
 MITSUBA_RANGE_NM = (360.0, 830.0)
+#: the spectrometer's wavelength range [nm] (the paper's; bins, BRDFs and fits default to it)
+MEASURE_RANGE_NM = (380.0, 780.0)
+#: the widest detector bin [nm] a command takes: one over the whole range (the CLI's --bin-nm
+#: and fit's bin_width_nm; fit's CLI had stopped at 100 where cm.fit took 400)
+MAX_BIN_NM = MEASURE_RANGE_NM[1] - MEASURE_RANGE_NM[0]
 #: most bins of :meth:`SpectralBins.uniform` (0.004-nm bins over 380-780 nm): refused before the
 #: edges are allocated (a 1e-6-nm width asked for 4e8 of them and the process was killed)
 MAX_BINS = 100_000
+
+
+def interpolation_matrix(x, xp) -> np.ndarray:
+    """Matrix M (len(x), len(xp)) with ``M @ f == np.interp(x, xp, f)`` for every f: one
+    spectrum's samples on grid ``xp`` carried to grid ``x`` as a linear map (colour weights,
+    a fit's model bins to the measured wavelengths)."""
+    x, xp = np.asarray(x, dtype=np.float64), np.asarray(xp, dtype=np.float64)
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    t = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
+    M = np.zeros((len(x), len(xp)))
+    rows = np.arange(len(x))
+    M[rows, j] = 1.0 - t
+    M[rows, j + 1] += t
+    return M
 
 
 def mitsuba_wavelengths(step_nm: float = 1.0) -> np.ndarray:
@@ -41,7 +61,8 @@ class SpectralBins:
         object.__setattr__(self, "edges_nm", tuple(e.tolist()))
 
     @classmethod
-    def uniform(cls, start_nm: float = 380.0, stop_nm: float = 780.0, width_nm: float = 5.0) -> "SpectralBins":
+    def uniform(cls, start_nm: float = MEASURE_RANGE_NM[0], stop_nm: float = MEASURE_RANGE_NM[1],
+                width_nm: float = 5.0) -> "SpectralBins":
         """Bins of ``width_nm`` from ``start_nm`` to ``stop_nm`` (the last one may be narrower)."""
         width_nm = finite_number("width_nm", width_nm, 0.0, strict_min=True)
         start_nm, stop_nm = finite_number("start_nm", start_nm), finite_number("stop_nm", stop_nm)

@@ -65,6 +65,12 @@ def _number(plugin, props, key, default, minimum, integer=False):
     return int(value) if integer else float(value)
 
 
+def negation(mask):
+    """``~mask`` for a Dr.Jit mask, ``not mask`` for a scalar variant's Python bool (whose
+    ``~True`` is -2, a true value)."""
+    return (not mask) if isinstance(mask, bool) else ~mask
+
+
 def choice(plugin: str, key: str, value, allowed: tuple):
     """``value`` of the string option ``key`` if it is one of ``allowed``, else a PluginError
     naming the plugin, the parameter, the allowed values and the value."""
@@ -109,7 +115,8 @@ def parse_stack(plugin: str, props, allowed_extra: dict) -> dict:
             raise PluginError(f"{plugin}: {text} (Mitsuba samples {lo:g}-{hi:g} nm)") from None
     cfg = dict(stack=stack, transmission=transmission, method=method, table_wavelength_axis="wavenumber",
                table_step_nm=_number(plugin, props, "table_step_nm", 0.25, 1e-3),
-               table_cos_samples=_number(plugin, props, "table_cos_samples", 512, 2, integer=True),
+               # (3: a critical axis, the denser side's, needs a node at the kink and one either side)
+               table_cos_samples=_number(plugin, props, "table_cos_samples", 512, 3, integer=True),
                rgb_wavelengths=_number(plugin, props, "rgb_wavelengths", RGB_WAVELENGTHS, 2, integer=True))
     cfg.update({key: props[key] for key in allowed_extra if key in keys})
     return cfg
@@ -486,7 +493,10 @@ class LayerResponse:
 
     def _build_rgb_tables(self):
         """RGB / mono: the spectrum integrated per channel once, on a 1-nm grid: the response
-        table weighted by the channels' colour-matching weights, a table in cos only."""
+        table weighted by the channels' colour-matching weights, a table in cos only, measured
+        between its nodes; a side beyond :data:`TABLE_TOLERANCE` makes the plugin exact (a
+        coarse ``table_cos_samples`` had been used as it came: 16 nodes erred by 0.009 in R, 3 by
+        0.46, with no word)."""
         wl = mitsuba_wavelengths(1.0)
         w = rgb_channel_weights(wl, mono=self.mono)
         sides = [self.stack] + ([self._reversed()] if self.transmission else [])
@@ -497,8 +507,13 @@ class LayerResponse:
                 axis = "critical" if critical_ratio([s]) is not None else "cos"     # (either side may be denser)
                 base = ResponseTable(s, cos_samples=self.table_cos_samples, wavelength_nodes_nm=wl, axis=axis)
                 self.tables[i] = base.weighted(w)                  # nodes: R, G, B (or Y)
-                self.tables[i].prepare_drjit(self.mi.Float, nodes=True)   # (read by lookup_node_drjit)
+                self.table_errors.append(self.tables[i].weighted_max_error())
                 bar.update()
+        if max(self.table_errors) > TABLE_TOLERANCE:
+            self.tables, self.active_method = [None, None], "exact"
+            return
+        for table in self.tables[:len(sides)]:
+            table.prepare_drjit(self.mi.Float, nodes=True)         # (read by lookup_node_drjit)
 
     # ------------------------------------------------------------ evaluation
     def _exact(self, stack_side, reverse: bool, wl, cos_abs, want_t: bool, double: bool | None = None):
@@ -672,7 +687,7 @@ class LayerResponse:
         if not self.transmission:
             # no transmitted lobe: nothing is ever inside; a back-side hit is absorbed
             return [dr.select(front, v, 0.0) for v in front_vals]
-        back_vals = self._side(1, wl, cos_abs, (not front) if self.scalar else ~front, samples=samples)
+        back_vals = self._side(1, wl, cos_abs, negation(front), samples=samples)
         return [dr.select(front, a, b) for a, b in zip(front_vals, back_vals)]
 
     def _rgb_exact(self, cos_abs, front):

@@ -16,6 +16,9 @@ goniometric measurement of the forward engine; see the BRDF table format). Two l
 * the **tabulated lobe** (everything else: the dips, multiple bounces): the file's ``brdf``,
   constant over each outgoing bin, linearly interpolated between incidence nodes (theta_i,
   phi_i) as a mixture, and between wavelength bin centres (clamped outside the table's range).
+  Beyond the file's incidence nodes a path takes the nearest node's lobe (clamped): the plugin
+  warns at load where they stop short of grazing, or of the folded azimuth domain, by more than
+  2.5 deg or their finest step.
 
 The lattice's symmetry (the file's ``symmetry``): the incidence azimuth is folded into the
 table's [0, 45] deg (square lattice, C4v) or [0, 30] deg (hexagonal, C6v), and the outgoing
@@ -65,11 +68,12 @@ XML::
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
 from calidea_mi.jit_arrays import to_jit
-from calidea_mi.multiscale.symmetry import apply_fold, fold_azimuth, unapply_fold
+from calidea_mi.multiscale.symmetry import apply_fold, domain_of, fold_azimuth, unapply_fold
 
 from .brdf_file import BrdfFileError, BrdfTable
 from ._common import RGB_WAVELENGTHS, LayerResponse, PluginError, _resolve, rgb_channel_weights
@@ -142,6 +146,32 @@ def jit_floats(mi, values) -> "mi.Float":
     return to_jit(mi.Float, values, np.float32)
 
 
+#: a table's incidences may stop this short of grazing, or of the azimuth domain's ends [deg]
+#: (or their finest step), before the plugin says that it clamps beyond them
+CLAMP_SLACK_DEG = 2.5
+
+
+def _warn_if_clamped(table) -> None:
+    """Warn where the file's incidence nodes stop short of what light can arrive at: beyond
+    the last theta_i (or outside the phi_i nodes, in the folded domain) a path takes the end
+    node's lobe (a 0 / 15 / 60-deg table gave the 60-deg lobe at 88 deg, with no word; the
+    delta lobe's R_stack stays exact)."""
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    short = []
+    for name, nodes, lo, hi in (("theta_i", table.theta_i_deg, 0.0, 90.0),
+                                ("phi_i", table.phi_i_deg, 0.0, domain_of(table.symmetry))):
+        nodes = np.asarray(nodes, dtype=np.float64)
+        if name == "phi_i" and np.all(np.asarray(table.theta_i_deg) == 0):
+            continue                                   # (normal incidence has no azimuth)
+        slack = max(CLAMP_SLACK_DEG, float(np.diff(nodes).min()) if nodes.size > 1 else 0.0)
+        if nodes.min() - lo > slack or hi - nodes.max() > slack:
+            short.append(f"{name} {nodes.min():g}-{nodes.max():g} deg of {lo:g}-{hi:g}")
+    if short:
+        warnings.warn(f"{PLUGIN}: the table {str(table.path)!r} has incidences {' and '.join(short)}: light "
+                      f"arriving beyond them takes the nearest node's lobe (clamped); measure the table there",
+                      AccuracyWarning, stacklevel=2)
+
+
 def make(mi):
     """The ``dimpled_multilayer`` BSDF class for variant module ``mi``."""
     import drjit as dr
@@ -161,6 +191,7 @@ def make(mi):
                 self.table = BrdfTable(cfg["filename"], PLUGIN)
             except BrdfFileError as e:
                 raise PluginError(str(e)) from None
+            _warn_if_clamped(self.table)
             try:
                 self.lobes = _Lobes(mi, self.table, cfg["delta"])
             except ValueError as e:        # (the file's stack, e.g. a material short of Mitsuba's range)

@@ -55,7 +55,7 @@ XML::
 """
 from __future__ import annotations
 
-from ._common import LayerResponse, PluginError, choice, lobe_flags, parse_stack
+from ._common import LayerResponse, PluginError, choice, lobe_flags, negation, parse_stack
 
 PLUGIN = "rough_multilayer"
 EXTRA = {"alpha": "roughness", "distribution": "ggx or beckmann"}
@@ -191,7 +191,7 @@ def _eval_pdf(mi, bsdf, ctx, si, wo, active):
     has_r, has_t = bsdf.lobes(ctx)
     cos_i, cos_o, reflect, eta, m = _geometry(mi, bsdf, si, wo)
     active = mi.Bool(active) & (cos_i != 0)
-    refract = (not reflect) if isinstance(reflect, bool) else ~reflect      # (scalar: ~True is -2)
+    refract = negation(reflect)
     active &= (mi.Bool(has_r) & reflect) | (mi.Bool(has_t) & refract)
     dot_im = dr.dot(si.wi, m)
     dot_om = dr.dot(wo, m)

@@ -153,8 +153,12 @@
     </shape>
 
     <!-- the detector as an emitter: a disk facing the origin from the specular direction
-         (-sin t, 0, cos t); rotating about -y by t is rotating about +y by -t -->
+         (-sin t, 0, cos t); rotating about -y by t is rotating about +y by -t. Below ~7 deg the
+         beam passes through it on its way to the sample: a null BSDF lets the sensor's rays
+         cross (one more path vertex, within max_depth 3 on a flat sample; one-sided, it emits
+         nothing to them from behind); an opaque disk had made the image black there -->
     <shape type="disk" id="detector">
+        <bsdf type="null"/>
         <transform name="to_world">
             <scale value="$detector_radius_um"/>
             <rotate x="1" angle="180"/>

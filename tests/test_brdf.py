@@ -300,7 +300,11 @@ def test_cli_brdf_refuses_an_azimuth_outside_the_c4v_domain(tmp_path, capsys, az
     (dict(incidence_deg=90.0), r"incidence_deg must be < 90, got 90"),
     (dict(frobnicate=3), "unknown or fixed option 'frobnicate'"),
     (dict(illumination="source"), "unknown or fixed option 'illumination'"),
-    (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep .* are too shallow")])
+    (dict(surface=DimpleLattice(133.0, 44.0, 0.03)), "dips 0.03 um deep .* are too shallow"),
+    # ignored: the preset's 352 triangles were measured; a flat sample has no mesh
+    (dict(preset="paper", triangles_per_cell=500), "preset='paper' fixes the mesh: drop triangles_per_cell=500"),
+    (dict(flat=True, preset="paper"), "preset='paper': a flat sample has no mesh"),
+    (dict(flat=True, triangles_per_cell=500), "triangles_per_cell=500: a flat sample has no mesh")])
 def test_brdf_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
     """cm.brdf checks its arguments up front, one line naming the parameter and the value:
     before, rays / batches / seed were checked only by the engine after the mesh was built

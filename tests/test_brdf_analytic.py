@@ -405,3 +405,25 @@ def test_spectral_powers_are_kept_per_stack_and_model():
         assert not a.flags.writeable
     assert not np.allclose(got[0], got[1]) and not np.allclose(got[0][1:], got[2][1:])
     assert got[3].shape[0] == 2 and np.array_equal(got[3], got[0][:2])
+
+
+@pytest.mark.parametrize("depth_um, theta", [(1.0, 70.0), (0.5, 60.0)])
+def test_a_bin_whose_midpoints_all_miss_the_light_is_refined(depth_um, theta):
+    """On a shallow cap the lobe is a thin band: with 10 x 30-deg bins every midpoint of a bin
+    could miss it while its corners saw it, and the bin was called settled at 0 (a tester's
+    1-um cap at 70 deg: its two brightest bins 0 +- 1.25 against the engine's 0.85, half the
+    lobe missing; 0.5 um at 60 deg: a lobe of 0). A perfect mirror's lobe must integrate to the
+    openings' share of the cell, pi r^2 / a_cell, within its error bars."""
+    surface = DimpleLattice.paper(depth_um=depth_um)
+    setup = BrdfSetup(surface=surface, theta_step_deg=10.0, phi_step_deg=30.0, bin_width_nm=400.0, method="analytic")
+    dirs = setup.directions
+    powers = np.ones((64, analytic.THETA_NODES, 1))
+    d = cf.propagation(theta, 0.0)
+    geo = _geometry(surface, theta)
+    evaluate = lambda o, w, n: analytic._means(o, w, n, d, geo, powers)  # noqa: E731
+    f, err, _ = analytic._adaptive(np.asarray(dirs.theta_edges_deg), np.asarray(dirs.phi_edges_deg), evaluate,
+                                   (math.radians(theta), 0.0))
+    psa = dirs.projected_solid_angle()
+    total, bar = float((f.sum(axis=0)[0] * psa).sum()), float((err.sum(axis=0)[0] * psa).sum())
+    share = math.pi * float(surface.dip_radii_um.max()) ** 2 / surface.periodic_cell().area_um2
+    assert abs(total - share) <= bar + 1e-3 * share and bar < 0.05 * share, (total, share, bar)

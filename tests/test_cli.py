@@ -326,6 +326,8 @@ BAD = [  # (argv, words the one-line error must contain)
     # said "start value of period_nm = 0 is outside its bounds"
     (["fit", "{csv}", "--stack", "{empty_stack}", "--out", "{dir}/f.json"], ["--stack", "no layers to fit"]),
     (["fit", "{csv}", "--starts", "1e9", "--out", "{dir}/f.json"], ["--starts must be <= 100"]),
+    # the library's bound (one bin over 380-780 nm): the CLI had stopped at 100 where cm.fit took 400
+    (["fit", "{csv}", "--bin-nm", "500", "--out", "{dir}/f.json"], ["--bin-nm must be <= 400, got 500"]),
     (["fit", "{csv}", "--periods", ",", "--out", "{dir}/f.json"], ["--periods ','"]),
     # the fit report replaced the --stack file it started from (outputs were checked only
     # against each other)
@@ -345,7 +347,7 @@ BAD = [  # (argv, words the one-line error must contain)
     (["fit", "{text_csv}", "--out", "{dir}/f.json"], ["text.csv line 5, column reflectance: 'x' is not a number"]),
     # a binary file given as a stack: said "function takes exactly 5 arguments (1 given)"
     (["stack", "--stack", "{binary}"], ["--stack", "bin.json", "is not text (a stack is a JSON file)"]),
-    (["fit", "{binary}", "--out", "{dir}/f.json"], ["FILE.csv", "bin.json", "is not a text (UTF-8) CSV file"]),
+    (["fit", "{binary}", "--out", "{dir}/f.json"], ["FILE.csv ", "bin.json: not a CSV text file (UnicodeDecodeError)"]),
     (["fit", "{dir}", "--out", "{dir}/f.json"], ["FILE.csv", "is a folder"]),        # said "does not exist"
     # a file name no codec can write: failed after the work, naming no flag
     (["stack", "--csv", "{dir}/x\udcff.csv"], ["--csv", "is not a valid UTF-8 file name"]),
@@ -430,7 +432,9 @@ BAD = [  # (argv, words the one-line error must contain)
     (["sweep", "--incidence", "0", "--set", "flat=True", "--triangles", "500", "--out", "{dir}/s.zarr"],
      ["--triangles 500: --set flat=True measures the flat stack, which has no mesh"]),
     (["spectrum", "--flat", "--preset", "paper", "--out", "{dir}/s.csv"],
-     ["--preset paper: --flat measures the flat stack, which has no mesh"]),
+     ["--preset paper: a flat sample has no mesh (drop it, or drop --flat to measure the dips)"]),
+    (["spectrum", "--preset", "paper", "--triangles", "500", "--out", "{dir}/s.csv"],
+     ["--preset paper fixes the mesh (352 triangles per cell): drop --triangles 500"]),
     (["demo", "--no-image", "--spp", "8", "--out", "{dir}/d"], ["--spp 8: --no-image renders no image"]),
     (["sweep", "--incidence", "0", "--set", "collapse=2", "--out", "{dir}/s.zarr"], ["collapse must be < 1, got 2"]),
     (["plot", ""], ["the store is empty: give the folder calidea sweep wrote"]),     # said "PosixPath('.') has ..."

@@ -322,6 +322,10 @@ def test_validation_errors_name_the_parameter():
         cc.spectrum_to_XYZ(wl[::-1], good)
     with pytest.raises(ValueError, match="wavelength_nm"):
         cc.spectrum_to_XYZ(np.r_[wl[:-1], np.nan], good)
+    # strings and booleans were read as numbers (["400", ...] gave an XYZ)
+    for not_numbers in ([str(x) for x in wl], [True] + wl[1:].tolist(), None):
+        with pytest.raises(TypeError, match="wavelength_nm must be a number or an array of numbers"):
+            cc.spectrum_to_XYZ(not_numbers, good)
     with pytest.raises(TypeError, match="values"):
         cc.spectrum_to_XYZ(wl, np.array(["a"] * wl.size))
     with pytest.raises(ValueError, match="XYZ"):

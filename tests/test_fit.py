@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from calidea_mi.optics import Stack
+from calidea_mi.optics import Layer, Stack
 from calidea_mi.spectrometer.forward import AccuracyWarning
 from calidea_mi.fitting import BoundWarning, CorrelationWarning, Measurement, StackParameters, as_measurements, fit
 from calidea_mi.fitting.ad import response_and_jacobian
@@ -396,6 +396,11 @@ def test_design_reaches_reachable_colour_targets():
     r2 = design("period_nm", target_dominant_nm=dom)
     for a in (15.0, 45.0):
         assert abs(r2["achieved"][f"dominant@{a:g}"] - dom[a]) <= 2.0
+    # what design reports is what color reads off its stack (its white had been on colour's 1-nm
+    # grid: a 400-nm goal reported met, 398 nm by color.dominant_wavelength)
+    r3 = design("period_nm", target_dominant_nm={0: 400.0})
+    read = color.dominant_wavelength(r3["wavelength_nm"], r3["stack"].reflectance(r3["wavelength_nm"], 0.0))
+    assert abs(read.wavelength_nm - r3["achieved"]["dominant@0"]) < 0.05, (read, r3["achieved"])
 
 
 # ---------------------------------------------------------------- refusals of bad input
@@ -411,6 +416,18 @@ def test_a_bad_measurement_csv_names_the_file_line_and_column(tmp_path, text, me
     (tmp_path / "bad.csv").write_text("wavelength_nm,reflectance\n" + text)
     with pytest.raises(ValueError, match=message):
         Measurement.from_csv(tmp_path / "bad.csv", 15.0)
+
+
+def test_a_measurement_csv_is_read_as_every_calidea_csv(tmp_path):
+    """One reader of CSV text (files.csv_lines): a binary file is refused in one line (it
+    raised a UnicodeDecodeError), a user's file without a final newline is still read, and the
+    ``# key = value`` lines give the incidence."""
+    (tmp_path / "bin.csv").write_bytes(bytes(range(128, 256)))
+    with pytest.raises(ValueError, match=r"bin\.csv: not a CSV text file \(UnicodeDecodeError\)"):
+        Measurement.from_csv(tmp_path / "bin.csv", 15.0)
+    (tmp_path / "m.csv").write_text("# incidence_deg = 30\nwavelength_nm,reflectance\n400,0.1\n410,0.2")
+    m = Measurement.from_csv(tmp_path / "m.csv")
+    assert m.incidence_deg == 30.0 and m.values.tolist() == [0.1, 0.2]
 
 
 def test_bad_measurement_arrays_name_the_array_and_index():
@@ -564,6 +581,28 @@ def test_more_free_parameters_than_data_points_is_refused():
         fit((wl, y, [0.01, 0.01]), "flat", free="period_nm,n_low,scale", incidence_deg=15.0)
     r = fit((wl, y, [0.01, 0.01]), "flat", free="period_nm,scale", incidence_deg=15.0)
     assert np.all(np.isfinite(r.values))
+
+
+def test_a_free_parameter_must_act_on_the_stack_as_named():
+    """A free index or k on a dispersive layer replaced its material by one constant (n at 550
+    nm): noise-free data made by that very stack fitted to chi^2 31, k on its bound. A parameter
+    that sets no layer (n_low / d_low_nm of a one-layer stack) raised an IndexError; a gradient
+    of one layer failed deep in the solver. Each is refused naming the parameter; the same
+    stack's thicknesses still fit its own data exactly."""
+    wl = np.arange(400.0, 701.0, 10.0)
+    dispersive = Stack.periodic([Layer("chitin_leertouwer", 90.0), Layer(1.40, 90.0)], 6, 1.0, "chitin_leertouwer")
+    data = (wl, dispersive.reflectance(wl, 15.0), np.full(wl.shape, 1e-3))
+    for free in ("k_high", "n_high", "k"):
+        with pytest.raises(ValueError, match=rf"free: {free} sets one constant index for layer 0, whose material "
+                                             rf"chitin_leertouwer is dispersive"):
+            fit(data, "flat", free=free, stack=dispersive, incidence_deg=15.0)
+    exact = fit(data, "flat", free="d_low_nm", stack=dispersive, incidence_deg=15.0, start={"d_low_nm": 92.0})
+    assert abs(exact.best["d_low_nm"] - 90.0) < 1e-3 and exact.reduced_chi2 < 1e-6, exact.best
+    one = Stack([Layer(1.5, 300.0)], 1.0, 1.0)
+    for free, why in (("n_low", "it sets the odd layers"), ("d_low_nm", "it sets the odd layers"),
+                      ("gradient", "a gradient needs two layers")):
+        with pytest.raises(ValueError, match=rf"free: {free} sets no layer of this 1-layer stack \({why}"):
+            fit((wl, one.reflectance(wl, 0.0)), "flat", free=free, stack=one, incidence_deg=0.0)
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -164,9 +164,22 @@ def test_a_table_too_large_for_the_memory_names_the_bin_width(jit, monkeypatch):
     ForwardEngine(ForwardSample.flat(cm.Stack.paper()), Source(), Detector(bins=SpectralBins.uniform(380, 780, 5)))
 
 
-def test_triangles_zero_is_refused(jit):
-    with pytest.raises(ValueError, match="triangles_per_cell"):
+def test_too_few_triangles_are_refused_before_any_work(jit, tmp_path):
+    """The mesh's own minimum (20 a cell on a square lattice, 22 on a hexagonal one) is checked
+    with the other inputs: a sweep of 5 triangles made its store, then failed at its first
+    mesh; the BRDF took 20 on a hexagonal lattice (checked against the square's 20)."""
+    from calidea_mi.geometry import DimpleLattice
+    from calidea_mi.multiscale import BrdfSetup
+    with pytest.raises(ValueError, match="triangles_per_cell must be >= 20, got 0"):
         measure(15.0, triangles_per_cell=0, rays=64, batches=2)
+    hexagonal = DimpleLattice.paper(lattice="hexagonal")
+    with pytest.raises(ValueError, match="triangles_per_cell must be >= 22, got 20"):
+        measure(15.0, surface=hexagonal, triangles_per_cell=20, rays=64, batches=2)
+    with pytest.raises(ValueError, match="triangles_per_cell must be >= 22, got 20"):
+        BrdfSetup(surface=hexagonal, triangles_per_cell=20)
+    with pytest.raises(ValueError, match="triangles_per_cell must be >= 20, got 5"):
+        cm.sweep({"incidence_deg": [15.0]}, triangles_per_cell=5, rays=64, batches=2, store=tmp_path / "s.zarr")
+    assert not (tmp_path / "s.zarr").exists()
 
 
 _stacks = st.builds(

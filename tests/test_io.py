@@ -340,7 +340,9 @@ def test_to_sd_is_integrated_by_colour_science_as_calidea_does():
     D65 = colour.SDS_ILLUMINANTS["D65"]
     for wl in (np.arange(382.5, 780.0, 5.0), np.arange(380.0, 781.0, 10.0),
                np.array([380.0, 400.5, 450.0, 520.25, 600.0, 700.0, 780.0]),
-               np.arange(380.0, 781.0, 2.0)):
+               np.arange(380.0, 781.0, 2.0),
+               np.arange(392.5, 780.0, 25.0), np.arange(387.5, 780.0, 7.0)):   # (colour cannot integrate
+        #   these: calidea_mi's linear interpolation, which to_sd had replaced by Sprague, 6 % off in Z)
         res = _measured(wl)
         sd = res.to_sd()
         ours = cc.spectrum_to_XYZ(res.wavelength_nm, res.values)

@@ -526,3 +526,24 @@ def test_files_that_contradict_themselves_are_refused(tmp_path):
 def _write(ds, path):
     ds.to_netcdf(path, engine="h5netcdf")
     return path
+
+
+def test_a_table_that_stops_short_of_grazing_says_that_it_clamps(tmp_path):
+    """Beyond a file's last incidence node a path takes that node's lobe: a tester's 0 / 15 /
+    60-deg table gave the 60-deg lobe at 88 deg, with no word. The plugin now warns at load
+    where the nodes stop short of grazing (or of the azimuth domain) by more than 2.5 deg or
+    their finest step; a table reaching 87.5 deg in 30-deg steps loads silently."""
+    import warnings
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    short = write_synthetic(tmp_path / "short.nc", theta_i_deg=(0.0, 15.0, 60.0))
+    one_azimuth = write_synthetic(tmp_path / "azimuth.nc", theta_i_deg=(0.0, 30.0, 60.0, 87.5), phi_i_deg=(0.0,))
+    full = write_synthetic(tmp_path / "full.nc", theta_i_deg=(0.0, 30.0, 60.0, 87.5))
+    with mitsuba_variant("llvm_ad_spectral") as mi:
+        with pytest.warns(AccuracyWarning, match=r"short.nc' has incidences theta_i 0-60 deg of 0-90: light "
+                                                 r"arriving beyond them takes the nearest node's lobe \(clamped\)"):
+            _bsdf(mi, short)
+        with pytest.warns(AccuracyWarning, match=r"azimuth.nc' has incidences phi_i 0-0 deg of 0-45"):
+            _bsdf(mi, one_azimuth)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            _bsdf(mi, full)

@@ -101,6 +101,10 @@ def test_json_repeat_is_refused_before_it_exhausts_memory():
     with pytest.raises(ValueError, match=r"'repeat' 100000000 x 2 layers makes 2e\+08 layers; at most 1,000,000"):
         Stack.from_dict({**d, "repeat": 10 ** 8})
     assert len(Stack.from_dict({**d, "repeat": MAX_JSON_LAYERS // 2})) == MAX_JSON_LAYERS
+    # repeat 0 of layers given was a bare interface, with no word (as the plugins' repeat now refuses)
+    with pytest.raises(ValueError, match=r"'repeat' 0 drops the 2 layer\(s\) given"):
+        Stack.from_dict({**d, "repeat": 0})
+    assert len(Stack.from_dict({"layers": [], "repeat": 0})) == 0
 
 
 def test_periodic_and_paper_helpers():

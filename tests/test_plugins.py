@@ -353,6 +353,8 @@ def test_traverse_exposes_layers_and_differentiates():
     ({"method": "magic"}, "'method' must be 'table' or 'exact'"),
     ({"table_interpolation": "nearest"}, "'table_interpolation' must be 'stochastic' or 'bilinear', got 'nearest'"),
     ({"repeat": -1}, "'repeat' must be an integer >= 0, got -1"),
+    ({"layer_0_index": 1.5, "layer_0_thickness_nm": 5.0, "repeat": 0},          # (a bare interface, unsaid)
+     r"'repeat'=0 drops the 1 layer\(s\) given: give repeat >= 1"),
     ({"stack": "/nonexistent.json"}, "does not exist"),
     # a tester's finds: named 'layer_0_index'; "does not exist"; "'utf-8' codec can't decode"
     ({"layer_0_index": 1.5, "layer_0_thickness_nm": 5.0, "layer_0_k": -0.1},
@@ -877,3 +879,28 @@ def test_rgb_channels_hold_at_the_critical_angle_and_exact_equals_table():
                     ref = np.array([W @ side.reflectance(wl, np.degrees(t)) for t in theta]).T
                     got = _lobe_values(mi, bsdf, _si(mi, theta, back), 1e-6)
                     np.testing.assert_allclose(got, ref, atol=1e-4, err_msg=f"{variant} {method} back={back} {stack}")
+
+
+def test_a_coarse_rgb_table_is_measured_and_left_for_the_exact_recursion():
+    """The RGB / mono tables were used as built: a tester's 300-nm film with 16 cos nodes erred
+    by 0.009 in R at 75 deg (3 nodes: 0.46), with no word, where a spectral table is measured
+    and refused. Now the table is measured between its nodes; past 1e-4 the plugin is exact
+    and its channels match the spectrum integrated on 0.5 nm, on both sides. The default 512
+    nodes keep the table. Two nodes (a critical axis needs three) are refused by name."""
+    from calidea_mi.plugins._common import rgb_channel_weights
+    wl = np.arange(360.0, 831.0, 0.5)
+    film = Stack([(2.0, 300.0)], 1.0, 1.5)
+    theta = np.radians(np.linspace(2.0, 88.0, 30))
+    for variant in ("llvm_ad_rgb", "llvm_ad_mono"):
+        with mitsuba_variant(variant) as mi:
+            W = rgb_channel_weights(wl, mono=mi.is_monochromatic)
+            for nodes, method in ((16, "exact"), (512, "table")):
+                bsdf = mi.load_dict({**multilayer_bsdf(film), "table_cos_samples": nodes})
+                assert f"method = {method}" in str(bsdf), (variant, nodes, str(bsdf))
+                for back in (False, True):
+                    side = film.reversed() if back else film
+                    ref = np.array([W @ side.reflectance(wl, np.degrees(t)) for t in theta]).T
+                    got = _lobe_values(mi, bsdf, _si(mi, theta, back), 1e-6)
+                    np.testing.assert_allclose(got, ref, atol=1e-4, err_msg=f"{variant} {nodes} back={back}")
+            with pytest.raises(Exception, match=r"multilayer: parameter 'table_cos_samples' must be >= 3, got 2"):
+                mi.load_dict({**multilayer_bsdf(film), "table_cos_samples": 2})

@@ -226,9 +226,10 @@ def test_polarized_variant_renders():
     assert r.rgb[ground][:, 1].mean() > 0.2     # near-normal: s = p, the bright green-yellow
 
 
-@pytest.mark.parametrize("incidence", [15.0, 45.0])
+@pytest.mark.parametrize("incidence", [3.0, 15.0, 45.0])
 def test_flat_multilayer_scene_gives_the_reciprocal_engine_numbers(incidence):
-    """flat_multilayer.xml is calidea_mi.spectrometer.reciprocal's setup as a file."""
+    """flat_multilayer.xml is calidea_mi.spectrometer.reciprocal's setup as a file (at 3 deg
+    the beam crosses the detector, which had blocked it: a black image)."""
     from calidea_mi.spectrometer import SpectralBins
     spp = 1 << 16
     r = render_scene("flat_multilayer", spp=spp, params={"incidence_deg": incidence},

@@ -181,6 +181,10 @@ def test_the_reciprocal_engine_measures_through_the_detector_near_normal_inciden
     assert beam_crosses_detector(*paper_setup(0.0)) and not beam_crosses_detector(*paper_setup(15.0))
     with pytest.raises(ValueError, match=r"incidence_deg=7 the detector's rim cuts the source's beam"):
         measure(7.0, engine="reciprocal", flat=True, rays=2 ** 10, bin_width_nm=40.0)
+    # without the depth split a cut beam is measured (flat_spectrum, which has none, was refused)
+    wl, values = cm.flat_spectrum(PAPER, 7.0, spp=2 ** 12, bin_width_nm=40.0)
+    exact = [PAPER.reflectance(np.linspace(c - 20, c + 20, 401), 7.0).mean() for c in wl]
+    np.testing.assert_allclose(values, exact, atol=0.02)
     for theta in (0.0, 4.0, 15.0):
         r = measure(theta, engine="reciprocal", flat=True, rays=2 ** 14, batches=8, bin_width_nm=40.0,
                     components=True)
@@ -193,6 +197,63 @@ def test_the_reciprocal_engine_measures_through_the_detector_near_normal_inciden
     rec = measure(0.0, engine="reciprocal", rays=2 ** 16, batches=8, preset="paper", bin_width_nm=40.0)
     z = (fwd.values - rec.values) / np.hypot(fwd.stderr, np.maximum(rec.stderr, np.median(rec.stderr)))
     assert rec.values.min() > 0.01 and np.mean(z ** 2) < 4.0, z
+
+
+def test_the_reciprocal_sample_holds_the_beam_near_grazing_incidence(jit):
+    """The paper's hexagon lights 200 / cos(theta) um on either side of its target. The
+    reciprocal engine's samples were fixed (flat_spectrum's 2-mm square, measure's 10-mm
+    square and 7 x 7 patch), and its rays past the edge were lost: 0.393 for 0.698 at 85 deg,
+    0.556 +- 0.040 for 0.920 at 89 deg, the dips at 75 deg 4 to 11 error bars low. The flat
+    squares and the default patch now hold the footprint; a patch given too small is refused."""
+    from calidea_mi.spectrometer.measure import reciprocal_patch
+    from calidea_mi.spectrometer.setup import paper_setup
+    wl, values = cm.flat_spectrum(PAPER, 85.0, spp=2 ** 12, bin_width_nm=40.0)
+    exact = [PAPER.reflectance(np.linspace(c - 20, c + 20, 401), 85.0).mean() for c in wl]
+    np.testing.assert_allclose(values, exact, atol=0.02)          # (4096 spp: ~0.005 of noise)
+    r = measure(89.0, engine="reciprocal", flat=True, rays=2 ** 14, batches=8, bin_width_nm=40.0)
+    z = (r.values - r.flat) / r.stderr                  # (Student's t, 7 dof: E z^2 = 1.4; was ~100)
+    assert np.mean(z ** 2) < 3.0, z
+    patches = {t: reciprocal_patch(DimpleLattice.paper(), paper_setup(t)[0], 20000).cells for t in (15, 75)}
+    assert patches == {15: (7, 7), 75: (17, 7)}, patches            # (the plane of incidence is xz)
+    with pytest.raises(ValueError, match=r"at incidence_deg=75 the beam lights x -772.7..937, y -173.2..173.2 um, "
+                                         r"beyond the sample's x -465.5..465.5, y -465.5..465.5 um"):
+        measure(75.0, engine="reciprocal", cells=7, preset="paper", rays=2 ** 10, bin_width_nm=40.0)
+    with pytest.raises(ValueError, match=r"the beam needs more than 31 x 7 cells of 20000 triangles"):
+        measure(85.0, engine="reciprocal", rays=2 ** 10, bin_width_nm=40.0)
+    # a flat square about the origin holds a beam aimed off it (its half-side had been taken
+    # about the target: refused, advising cells=, which a flat sample has none of)
+    off = measure(source=Source(incidence_deg=15.0, target_um=(6000.0, 0.0, 0.0)), engine="reciprocal", flat=True,
+                  rays=2 ** 13, batches=8, bin_width_nm=50.0)
+    assert np.mean(((off.values - off.flat) / off.stderr) ** 2) < 3.0
+    # a hexagonal patch's bounds hold half-cell gaps at its rows' ends: a beam there is refused
+    hexagonal = DimpleLattice.paper(lattice="hexagonal")
+    with pytest.raises(ValueError, match=r"beyond the sample's x -399..465.5, y -383.9..383.9 um"):
+        measure(source=Source(incidence_deg=15.0, target_um=(300.0, 0.0, 0.0)), engine="reciprocal", surface=hexagonal,
+                cells=7, preset="paper", rays=2 ** 10, bin_width_nm=40.0)
+
+
+def test_a_source_that_would_start_inside_the_sample_is_refused(jit, tmp_path):
+    """At 89.9 deg the paper's beam (200 um at 10 cm) tilts 26 um below the ground: its rays
+    started inside the sample and the flat stack read 0.982 +- 0 for 0.9917 (1 % lost, booked
+    only as missed_detector_flux). Refused, naming a distance that works; that distance then
+    measures R exactly. A flat specular measurement that loses light past a detector smaller
+    than the beam warns."""
+    for engine in ("forward", "reciprocal"):
+        with pytest.raises(ValueError, match=r"incidence_deg=89.9: the source's beam .* reaches 2\d.\d um below the "
+                                             r"sample's top.*distance_um > 1.1\d+e\+05"):
+            measure(89.9, engine=engine, flat=True, rays=2 ** 10, batches=2, bin_width_nm=50.0)
+    # a sweep refuses it before it makes its store (it had made it, then failed at the point)
+    with pytest.raises(ValueError, match=r"sweep point \{'incidence_deg': 89.9\}: incidence_deg=89.9: the source's"):
+        cm.sweep({"incidence_deg": [89.9]}, flat=True, rays=64, batches=2, bin_width_nm=100.0,
+                 store=tmp_path / "s.zarr")
+    assert not (tmp_path / "s.zarr").exists()
+    _, det = _setup(89.9, SpectralBins.uniform(400, 700, 50), distance_um=1.2e5)
+    r = ForwardEngine(ForwardSample.flat(PAPER), Source(incidence_deg=89.9, distance_um=1.2e5), det).run(2 ** 10, 2)
+    np.testing.assert_allclose(r.values, r.flat, atol=1e-5)
+    small = Detector(bins=SpectralBins.uniform(400, 700, 50), aperture_um=100.0)
+    from calidea_mi.spectrometer.forward import AccuracyWarning
+    with pytest.warns(AccuracyWarning, match="missed the specular detector"):
+        ForwardEngine(ForwardSample.flat(PAPER), Source(incidence_deg=15.0), small).run(2 ** 10, 2)
 
 
 def test_sideband_moves_the_wrong_way(jit):
@@ -299,6 +360,11 @@ def test_spectrum_csv_round_trip_and_colour(tmp_path, jit):
     (lambda: measure(15.0, engine="reciprocal", progress=True), "progress=True.*the reciprocal engine reports neither"),
     (lambda: measure(15.0, cells=0), r"cells must be positive, got \(0, 0\)"),     # 'int' object is not iterable
     (lambda: measure(15.0, cells=3, flat=True), "cells=3: a flat sample has no cells"),  # was ignored
+    # ignored too: the flat stack has no mesh, and a preset fixes it (its 352 triangles were measured)
+    (lambda: measure(15.0, flat=True, preset="paper"), "preset='paper': a flat sample has no mesh"),
+    (lambda: measure(15.0, flat=True, triangles_per_cell=500), "triangles_per_cell=500: a flat sample has no mesh"),
+    (lambda: measure(15.0, preset="paper", triangles_per_cell=500),
+     r"preset='paper' fixes the mesh \(352 triangles per cell\): drop triangles_per_cell=500"),
 ])
 def test_bad_settings_are_refused(make, match, jit):
     with pytest.raises((ValueError, TypeError), match=match):
@@ -462,8 +528,106 @@ def test_ldsampler_leaves_the_stochastic_table_unbiased():
         with use_variant("llvm_ad_spectral") as mi:
             sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(1000.0), "bsdf": bsdf}}
         runs[mode] = reciprocal_spectrum(sample, source, detector, spp=2 ** 14, batches=4, max_depth=3,
-                                         sampler="ldsampler", seed=11 if mode == "stochastic" else 23)
+                                         sampler="ldsampler", seed=11 if mode == "stochastic" else 23,
+                                         variant="llvm_ad_spectral")
     a, b = runs["stochastic"], runs["bilinear"]
     z = (a.values - b.values) / np.hypot(a.stderr, b.stderr)
     assert np.all(np.abs(z) < 5), z
     assert abs(np.mean(z)) * math.sqrt(len(z)) < 4, z
+    # unless told, the engine models polarization as every measurement does (Stokes vectors: it
+    # ran the s/p average's variant, 17 % low on a dip's blue sideband at 45 deg)
+    assert reciprocal_spectrum(sample, source, detector, spp=4, batches=2).meta["variant"] == \
+        "llvm_ad_spectral_polarized"
+
+
+def test_the_legendre_rule_is_one_rule_whatever_its_size():
+    """Beyond 100 nodes the Gauss-Legendre rule comes from SciPy's O(n) solution (NumPy's
+    eigenvalues took 40 s for the 6000 nodes a 300-nm bin's fine rule has): the same nodes and
+    weights as NumPy's where both run, and a 6000-node rule integrates x^2 exactly."""
+    from calidea_mi.spectrometer.forward import _legendre_rule
+    for n in (100, 101, 400):
+        x, w = _legendre_rule(n)
+        x0, w0 = np.polynomial.legendre.leggauss(n)
+        np.testing.assert_allclose(x, x0, atol=1e-14)
+        np.testing.assert_allclose(w, w0, rtol=1e-10, atol=1e-16)
+    x, w = _legendre_rule(6000)
+    # (a sum of 6000 float64 terms rounds by up to ~6000 x 1.1e-16 = 7e-13)
+    assert abs(np.sum(w * x ** 2) - 2.0 / 3.0) < 1e-11 and abs(w.sum() - 2.0) < 1e-11
+
+
+def test_polarization_settings_a_model_would_ignore_are_refused(jit):
+    """The reciprocal engine (an unpolarized sensor, an emitter for the detector) read the
+    unpolarized R for an s beam and under a crossed analyzer alike; the forward engine's s/p
+    average did the same, next to a flat column of R_s. Each is refused by name; Stokes vectors
+    measure them (R_s, and 0 through the crossed analyzer)."""
+    import dataclasses
+    from calidea_mi.spectrometer.setup import paper_setup
+    src, det = paper_setup(30.0, bin_width_nm=50.0)
+    s_beam, crossed = dataclasses.replace(src, polarization="s"), dataclasses.replace(det, analyzer_deg=90.0)
+    for kw, match in ((dict(engine="reciprocal", source=s_beam, detector=det), "source polarization 's'"),
+                      (dict(engine="reciprocal", source=src, detector=crossed), "analyzer_deg=90"),
+                      (dict(polarization="average", source=s_beam, detector=det), "source polarization 's'")):
+        with pytest.raises(ValueError, match=match + " would be ignored"):
+            measure(flat=True, rays=2 ** 10, batches=2, **kw)
+    r = measure(flat=True, source=s_beam, detector=det, rays=2 ** 10, batches=2)
+    edges = det.bins.edges
+    s_exact = [PAPER.reflectance(np.linspace(a, b, 2001), 30.0, "s").mean() for a, b in zip(edges[:-1], edges[1:])]
+    np.testing.assert_allclose(r.values, s_exact, atol=1e-4)          # (the nodes' bound on bin means)
+    assert np.all(measure(flat=True, source=s_beam, detector=crossed, rays=2 ** 10, batches=2).values < 1e-9)
+
+
+def test_the_analyzer_axis_at_normal_incidence_is_the_oblique_frames_limit(jit):
+    """Along the normal the detector's frame fell back to +x while the source's took its
+    azimuth: an s beam from azimuth 90 through an analyzer at 0 read R_s at 0.01 deg and 0 at
+    0 deg. Both now read R_s."""
+    import dataclasses
+    from calidea_mi.spectrometer.setup import paper_setup
+    values = []
+    for theta in (0.0, 0.01):
+        src, det = paper_setup(theta, bin_width_nm=50.0)
+        src, det = dataclasses.replace(src, polarization="s", azimuth_deg=90.0), dataclasses.replace(det, analyzer_deg=0.0)
+        values.append(measure(flat=True, source=src, detector=det, rays=2 ** 10, batches=2).values)
+    np.testing.assert_allclose(values[0], values[1], rtol=1e-6)
+    assert values[0].min() > 0.02             # (R_s >= 0.025 here: it had read 0)
+
+
+def test_a_focused_unpolarized_beam_is_unpolarized_on_every_ray(jit):
+    """A focused cone's rays took the central ray's s and p vectors projected onto their own
+    transverse planes, which shortened p: an "unpolarized" cone on a flat stack at 40 deg read
+    0.12106 against 0.11840 (each ray's unpolarized R, integrated over the disk here), at
+    ~7000 error bars."""
+    import dataclasses
+    from calidea_mi.spectrometer.setup import paper_setup
+    src, det = paper_setup(40.0, bin_width_nm=50.0)
+    src = dataclasses.replace(src, distance_um=400.0, focus_um=400.0, shape="disk")
+    det = dataclasses.replace(det, aperture_um=1.9e5)
+    r = measure(flat=True, source=src, detector=det, rays=2 ** 14, batches=4)
+    # every ray aims at the focus, the target: its incidence is its angle to the normal there
+    rho = np.sqrt((np.arange(200) + 0.5) / 200)[:, None] * src.radius_um          # (equal-area rings)
+    phi = 2 * np.pi * (np.arange(256) + 0.5) / 256
+    u, v, w = src.frame()
+    start = src.center_um + rho[..., None] * (np.cos(phi)[None, :, None] * u + np.sin(phi)[None, :, None] * v)
+    d = -start / np.linalg.norm(start, axis=-1, keepdims=True)
+    theta = np.degrees(np.arccos(-d[..., 2])).ravel()
+    wl = np.linspace(380.0, 430.0, 21)
+    exact = np.mean([PAPER.reflectance(wl, t).mean() for t in theta[::16]])
+    assert abs(r.values[0] - exact) < 1e-3, (r.values[0], exact)
+
+
+def test_a_random_surface_is_measured_as_its_own_realisation(jit):
+    """The reciprocal engine's default patch redrew a jittered surface on 7 x 7 cells (other
+    dips: 9.6 error bars off the forward engine on the surface given). A random surface is now
+    its own cells: refused where they cannot hold the beam, measured as given where they can.
+    The forward engine's illumination="cell" uses no source position: not refused at 89.95 deg."""
+    from calidea_mi.spectrometer.setup import paper_setup
+    src, det = paper_setup(30.0, bin_width_nm=50.0)
+    with pytest.raises(ValueError, match=r"use a surface of more cells than its 3 x 3 \(its realisation is drawn"):
+        measure(engine="reciprocal", source=src, detector=det, rays=2 ** 10, preset="paper",
+                surface=DimpleLattice(radius_jitter_um=10.0, cells=(3, 3)))
+    surface = DimpleLattice(radius_jitter_um=10.0, cells=(7, 7))
+    fwd = measure(source=src, detector=det, rays=2 ** 14, batches=8, preset="paper", surface=surface)
+    rec = measure(engine="reciprocal", source=src, detector=det, rays=2 ** 16, batches=8, preset="paper",
+                  surface=surface, components=False)
+    z = (fwd.values - rec.values) / np.hypot(fwd.stderr, np.maximum(rec.stderr, np.median(rec.stderr)))
+    assert np.mean(z ** 2) < 4.0, z
+    assert measure(89.95, rays=2 ** 10, batches=2, preset="paper", illumination="cell", bin_width_nm=50.0).values[0] > 0

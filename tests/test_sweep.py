@@ -476,6 +476,19 @@ def test_a_selection_on_a_map_without_other_dimensions_says_so():
         select_map(ds, {"x": 1}, "--sel")
 
 
+def test_a_map_of_one_incidence_draws_its_column(reference):
+    """A sweep of one incidence drew four empty panels (matplotlib's "nearest" shading cannot
+    size a single column) and the command said it wrote the map. The column is now 2 deg wide
+    and holds the sweep's values."""
+    from calidea_mi.studies.maps import angle_wavelength_map
+    one = reference.isel(incidence_deg=[0]).sel(layer_thickness_nm=reference["layer_thickness_nm"].values[0])
+    fig = angle_wavelength_map(one)
+    mesh = fig.axes[0].collections[0]
+    theta = float(one["incidence_deg"].values[0])
+    np.testing.assert_allclose(mesh.get_array().reshape(-1), one["reflectance"].values.reshape(-1))
+    np.testing.assert_allclose(mesh.get_coordinates()[0, :, 0], [theta - 1.0, theta + 1.0])
+
+
 def test_cli_plot_draws_the_map(pool_store, tmp_path, capsys):
     from calidea_mi.cli import main
     path, _ = pool_store

@@ -116,7 +116,8 @@ def test_measure_refuses_non_bool_flags_before_any_work(name, kwargs, monkeypatc
 
     monkeypatch.setattr(ForwardEngine, "_build_table", work)
     monkeypatch.setattr(mi, "render", work)
+    mesh = {} if kwargs.get("flat") else {"preset": "paper"}        # (a flat sample has no mesh)
     for bad in ("no", 1):
         with pytest.raises(TypeError) as info:
-            cm.measure(15.0, rays=4096, batches=2, preset="paper", **{**kwargs, name: bad})
+            cm.measure(15.0, rays=4096, batches=2, **mesh, **{**kwargs, name: bad})
         assert str(info.value) == f"{name} must be True or False, got {bad!r}"

@@ -17,6 +17,8 @@ import numpy as np
 
 from .. import _cli_interrupt
 from . import _common
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
+from ..spectral import MAX_BIN_NM
 from ..variants import POLARIZATIONS
 
 HELP = "measure the spectral BRDF of the dimpled surface (one incidence or a table) -> .nc + PNG"
@@ -41,7 +43,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rays", metavar="N", help="source rays per incidence (default 1e6)")
     p.add_argument("--batches", metavar="N", help="independent batches for the error bars (default 8)")
     p.add_argument("--seed", metavar="N", help="random seed (default 0)")
-    p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000, smooth normals)")
+    p.add_argument("--triangles", metavar="N",
+                   help=f"triangles per cell (default {MEASURE_TRIANGLES_PER_CELL}, smooth normals)")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle faceted cell")
     _common.add_dip_geometry(p)
     p.add_argument("--flat", action="store_true", help="the flat multilayer (a pure delta lobe)")
@@ -79,14 +82,14 @@ def _setup(args):
     if args.preset and geometry:
         raise ValueError(f"--preset {args.preset} is the paper's cell (its geometry and mesh); drop "
                          f"{', '.join(geometry_flags)}")
-    tri = 20000 if args.triangles is None else _common.triangles(args.triangles)
+    tri = MEASURE_TRIANGLES_PER_CELL if args.triangles is None else _common.triangles(args.triangles)
     theta = _common.number("--theta-step", args.theta_step, 0, 90, strict_min=True)
     phi = _common.number("--phi-step", args.phi_step, 0, 360, strict_min=True)
     with _common.flag_names(FLAGS):
         surface = DimpleLattice.paper(**geometry) if geometry else None
         return BrdfSetup(stack=load_stack(args.stack) if args.stack else None, surface=surface, flat=args.flat,
                          triangles_per_cell=tri, preset=args.preset, theta_step_deg=theta, phi_step_deg=phi,
-                         bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
+                         bin_width_nm=_common.number("--bin-nm", args.bin_nm, 0, MAX_BIN_NM, strict_min=True),
                          polarization=args.polarization, method=args.method)
 
 

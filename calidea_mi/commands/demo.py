@@ -60,7 +60,7 @@ def run(args) -> int:
     with files.output_lock(paths["stack_csv"], "--out"):
         R, peaks = stack.print_table(paper, wl, angles)
         stack.write_csv(paths["stack_csv"], wl, angles, R, peaks, meta=meta)
-    settings = spectrum.Settings(rays=rays, engine="forward", batches=8, seed=0, triangles=20000,
+    settings = spectrum.Settings(rays=rays, engine="forward", batches=8, seed=0,
                                  bin_nm=1.0, polarization="stokes")
     for theta in ANGLES_DEG:
         print(f"\n== 2. the dimpled shield at {theta} deg (forward engine, paper's source and detector)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from . import _common
+from ..spectral import MAX_BIN_NM
 
 HELP = "fit a structure (flat stack or dimpled surface) to a measured spectrum -> JSON report + PNG"
 
@@ -49,11 +50,11 @@ def _recorded_bin_nm(paths) -> float | None:
     fitted as points gave a period of 181.0 +- 0.66 nm for 180."""
     import sys
 
-    from ..files import _read_lines
+    from ..files import csv_lines
     found = {}
     for path in paths:
         try:
-            meta = _read_lines(Path(path))[1]
+            meta = csv_lines(path, complete=False)[1]
             if "cli.bin_nm" in meta:
                 found[path] = float(meta["cli.bin_nm"])
         except (OSError, ValueError):
@@ -93,7 +94,7 @@ def _options(args) -> dict:
     if given and args.model == "flat":    # (they were ignored: the flat model is a transfer matrix, no rays)
         raise ValueError(f"--model flat traces no rays: drop {', '.join(given)}")
     bin_nm = (_recorded_bin_nm(args.measured) if args.bin_nm is None
-              else _common.number("--bin-nm", args.bin_nm, 0, 100, strict_min=True))
+              else _common.number("--bin-nm", args.bin_nm, 0, MAX_BIN_NM, strict_min=True))
     if args.model == "dimpled":
         opts.update(rays=_common.rays(args.rays or "65536"), seed=_common.seed(args.seed or "0"),
                     bin_width_nm=5.0 if bin_nm is None else bin_nm)
@@ -116,12 +117,10 @@ def run(args) -> int:
     opts = _options(args)
     try:
         meas = as_measurements([str(f) for f in args.measured], opts.pop("incidence_deg"), name="FILE.csv")
-    except UnicodeDecodeError:
-        raise ValueError(f"FILE.csv: {', '.join(repr(str(f)) for f in args.measured)} is not a text (UTF-8) CSV "
-                         f"file") from None
-    except ValueError as e:
-        raise ValueError(f"{e}" + ("" if "incidence" not in str(e) or "--incidence" in str(e)
-                                   else " (--incidence)")) from None
+    except ValueError as e:       # (a file's own error begins with its path: named as the argument)
+        text = f"FILE.csv {e}" if any(str(e).startswith(str(Path(f))) for f in args.measured) else str(e)
+        raise ValueError(text + ("" if "incidence" not in text or "--incidence" in text
+                                 else " (--incidence)")) from None
     try:
         result = fit(meas, args.model, **opts)
     except ValueError as e:

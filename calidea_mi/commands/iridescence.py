@@ -11,6 +11,7 @@ import sys
 import numpy as np
 
 from . import _common
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
 
 HELP = "sweep the specular incidence: main peak moves blue, double-reflection sideband red (Eq. 2, 5)"
 
@@ -23,7 +24,8 @@ def add_arguments(p) -> None:
     _common.add_incidence(p, default=[], range_default=[0.0, 70.0, 10.0])
     p.add_argument("--rays", metavar="N", help="source rays per angle (default 2e5)")
     p.add_argument("--batches", default="4", metavar="N", help="independent batches per angle (default 4)")
-    p.add_argument("--triangles", default="20000", metavar="N", help="triangles per cell (default 20000)")
+    p.add_argument("--triangles", default=str(MEASURE_TRIANGLES_PER_CELL), metavar="N",
+                   help=f"triangles per cell (default {MEASURE_TRIANGLES_PER_CELL})")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
     p.add_argument("--out", default="iridescence.csv", metavar="FILE.csv",
                    help="CSV of peak positions, .csv (a PNG plot beside it; default iridescence.csv)")
@@ -45,6 +47,10 @@ def peak_row(result, angle_deg: float, stack) -> tuple:
             float(double_reflection_wavelength_nm(a, n, angle_deg)), share)
 
 
+#: the detector's bins [nm] of the table's spectra (the CSV records it)
+BIN_WIDTH_NM = 2.0
+
+
 def iridescence_table(angles_deg, rays: int, batches: int, triangles: int, seed: int,
                       progress=None) -> dict:
     """Peak positions against incidence (:data:`COLUMNS` -> arrays) for the paper's shield,
@@ -56,7 +62,7 @@ def iridescence_table(angles_deg, rays: int, batches: int, triangles: int, seed:
     rows = []
     for th in angles_deg:
         res = measure(float(th), rays=rays, batches=batches, triangles_per_cell=triangles, seed=seed,
-                      bin_width_nm=2.0)
+                      bin_width_nm=BIN_WIDTH_NM)
         rows.append(peak_row(res, th, stack))
         if progress:
             progress(rows[-1])
@@ -83,7 +89,7 @@ def run(args) -> int:
     files.check_outputs({"--out": csv, "the plot of --out": png})
     with files.output_lock(csv, "--out"):
         table = iridescence_table(angles, rays, batches, triangles, seed, progress=_show)
-        meta = {**_common.settings_meta(args), "seed": seed, "bin_width_nm": 2.0}
+        meta = {**_common.settings_meta(args), "seed": seed, "bin_width_nm": BIN_WIDTH_NM}
         files.write_table_csv(csv, table, meta=meta, name="--out")
         plots.plot_iridescence(table, png)
     print(f"wrote {csv} and {png}", file=sys.stderr)

@@ -11,13 +11,15 @@ from pathlib import Path
 
 from .. import _cli_interrupt
 from . import _common
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
+from ..spectral import MAX_BIN_NM
 from ..variants import POLARIZATIONS
 
 HELP = "measure the reflection spectrum of the dimpled shield (or the flat stack) -> CSV + PNG"
 
 #: library parameter -> CLI flag, for errors raised by measure() and its parts
-FLAGS = {"width_nm": "--bin-nm", "bin_width_nm": "--bin-nm", "triangles_per_cell": "--triangles",
-         "incidence_deg": "--incidence"}
+FLAGS = {"flat=True": "--flat", "width_nm": "--bin-nm", "bin_width_nm": "--bin-nm",
+         "triangles_per_cell": "--triangles", "preset": "--preset", "incidence_deg": "--incidence"}
 
 
 def add_arguments(p) -> None:
@@ -29,7 +31,7 @@ def add_arguments(p) -> None:
     p.add_argument("--flat", action="store_true", help="the flat multilayer instead of the dimpled surface")
     p.add_argument("--batches", default="8", metavar="N", help="independent batches for the error bars (default 8)")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
-    p.add_argument("--triangles", metavar="N", help="triangles per cell (default 20000)")
+    p.add_argument("--triangles", metavar="N", help=f"triangles per cell (default {MEASURE_TRIANGLES_PER_CELL})")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle cell")
     p.add_argument("--bin-nm", default="1", metavar="NM", help="detector bin width [nm] (default 1)")
     p.add_argument("--polarization", choices=list(POLARIZATIONS), default="stokes")
@@ -51,7 +53,7 @@ class Settings:
     flat: bool = False
     batches: int = 8
     seed: int = 0
-    triangles: int = 20000
+    triangles: int | None = None     # (the measurement's default mesh; none with a preset or flat)
     preset: str | None = None
     bin_nm: float = 1.0
     polarization: str = "stokes"
@@ -62,11 +64,11 @@ def settings_from_args(args) -> Settings:
     """Check the CLI values (each error names its flag)."""
     from .stack import load_stack
 
-    _common.check_preset(args.preset, None if args.triangles is None else "--triangles")
-    if args.flat:
-        _common.refuse_mesh_on_flat("--flat", {"--triangles": args.triangles, "--preset": args.preset})
+    from ..spectrometer.measure import check_mesh
     cells = 1 if args.engine == "forward" else 49  # the reciprocal engine's 7 x 7 patch
-    tri = 20000 if args.triangles is None else _common.triangles(args.triangles, cells=cells)
+    tri = None if args.triangles is None else _common.triangles(args.triangles, cells=cells)
+    with _common.flag_names(FLAGS):
+        check_mesh(args.flat, tri, args.preset)        # (the measurement's rule, before any work)
     batches = _common.count("--batches", args.batches, 2)
     rays = _common.rays(args.rays, batches=batches, default="1e6")
     args.rays = args.rays or str(rays)             # (the CSV's cli.rays: what was measured)
@@ -74,7 +76,7 @@ def settings_from_args(args) -> Settings:
                     batches=batches,
                     seed=_common.seed(args.seed), triangles=tri,
                     preset=args.preset,
-                    bin_nm=_common.number("--bin-nm", args.bin_nm, 0, 400, strict_min=True),
+                    bin_nm=_common.number("--bin-nm", args.bin_nm, 0, MAX_BIN_NM, strict_min=True),
                     polarization=args.polarization,
                     stack=load_stack(args.stack) if args.stack else None)
 

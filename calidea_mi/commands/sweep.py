@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import _cli_interrupt
 from . import _common
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
 
 HELP = "measure spectra over a grid (incidence x parameters) into a resumable Zarr store"
 
@@ -31,7 +32,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", default="0", help="sweep seed (each point's seed derives from it)")
     p.add_argument("--engine", choices=["forward", "reciprocal"], help="default forward")
     p.add_argument("--preset", choices=["paper"], help="the paper's 352-triangle cell")
-    p.add_argument("--triangles", help="triangles per cell (default 20000)")
+    p.add_argument("--triangles", help=f"triangles per cell (default {MEASURE_TRIANGLES_PER_CELL})")
     p.add_argument("--bin-nm", type=float, default=5.0, help="detector bin width [nm] (default 5)")
     p.add_argument("--out", default="sweep.zarr", help="Zarr store (folder); rerun to resume (default sweep.zarr)")
     where = p.add_mutually_exclusive_group()
@@ -101,7 +102,7 @@ def _grid(args) -> dict:
 
 #: parameters with their own flag: (flag, default)
 _FLAGS = {"rays": ("--rays", "1e6"), "batches": ("--batches", "8"), "engine": ("--engine", "forward"),
-          "triangles_per_cell": ("--triangles", "20000"), "preset": ("--preset", None)}
+          "triangles_per_cell": ("--triangles", str(MEASURE_TRIANGLES_PER_CELL)), "preset": ("--preset", None)}
 
 
 def _settings(args, grid: dict) -> dict:

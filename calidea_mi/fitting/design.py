@@ -80,7 +80,9 @@ def design(free, stack: Stack | None = None, *, target_srgb=None, target_dominan
     grid = wl if model is None else model.centers_nm
     from ..color import XYZ_to_xy, weighting_matrix, white_point
     W, A = weighting_matrix(grid), _srgb_matrix()
-    white = np.asarray(XYZ_to_xy(white_point()))
+    # the white on the spectra's grid, as color.dominant_wavelength takes it (on colour's 1-nm
+    # grid a 400-nm goal was met as 398 nm by color's reading of the same spectrum)
+    white = np.asarray(XYZ_to_xy(white_point(wavelength_nm=grid)))
     sb = _SidebandGoal(model, params, keep_main) if sideband else None
 
     def spectra(x, jac):

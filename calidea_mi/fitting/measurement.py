@@ -141,13 +141,8 @@ def _check_points(wl, v, where: str, rows=None, value_name: str = "values") -> N
 def _read_columns(path: Path):
     """Columns, ``# key=value`` lines and each data row's line number of a CSV (header first or
     after the comments); a cell that is no number is refused naming the line and column."""
-    meta, lines = {}, []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if line.startswith("#"):
-            k, _, v = line[1:].strip().partition("=")
-            meta[k.strip()] = v.strip()
-        elif line.strip():
-            lines.append((lineno, line))
+    from ..files import csv_lines
+    lines, meta = csv_lines(path, complete=False)      # (a measurement's CSV may lack the final newline)
     if not lines:
         raise ValueError(f"{path}: no data")
     names = [c.strip() for c in lines[0][1].split(",")]

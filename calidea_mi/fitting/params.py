@@ -46,6 +46,39 @@ def _kind(name: str, n_layers: int) -> str:
     return {"d": "thickness", "n": "index", "k": "k"}[m.group(1)]
 
 
+def _layers_set(name: str, n_layers: int) -> list[int] | None:
+    """The layers parameter ``name`` sets (None: not a layer parameter)."""
+    if name in ("scale", "background"):
+        return None
+    if name in ("period_nm", "k"):
+        return list(range(n_layers))
+    if name == "gradient":
+        return list(range(n_layers)) if n_layers > 1 else []
+    if name in _TIED:
+        return list(range(0 if name.endswith(("high", "high_nm")) else 1, n_layers, 2))
+    return [int(_LAYER.match(name).group(2))]
+
+
+def _check_acts(stack: Stack, name: str, kind: str) -> None:
+    """Refuse a free parameter that sets no layer (``n_low`` of a one-layer stack: an
+    IndexError, or "a parameter that changes no layer" deep in the solver), or a free index
+    that would replace a dispersive material by one constant (its n at 550 nm: a fit of data
+    made by that very stack ended at chi^2 31 with k on its bound)."""
+    layers = _layers_set(name, len(stack.layers))
+    if layers == []:
+        what = ("a gradient needs two layers" if name == "gradient" else
+                "it sets the odd layers (1, 3, ...)" if name.endswith(("low", "low_nm")) else
+                "it sets the even layers (0, 2, ...)" if name.endswith(("high", "high_nm")) else "it sets every layer")
+        raise ValueError(f"free: {name} sets no layer of this {len(stack.layers)}-layer stack ({what})")
+    for i in (layers or []) if kind in ("index", "k") else []:
+        material = stack.layers[i].material
+        if not material.is_constant():
+            z = complex(material.nk(550.0).flat[0])
+            raise ValueError(f"free: {name} sets one constant index for layer {i}, whose material {material.name} is "
+                             f"dispersive: the fit would drop its dispersion; give layer {i} a constant index (e.g. "
+                             f"{z.real:.4g} at 550 nm) to fit it, or leave {name} fixed")
+
+
 @dataclass(frozen=True)
 class StackParameters:
     """The free parameters of ``stack`` and how they set its layers.
@@ -87,6 +120,8 @@ class StackParameters:
             if key not in free:
                 raise ValueError(f"bounds/start name {key!r}, which is not in free={list(free)}")
         kinds = [_kind(f, len(stack.layers)) for f in free]
+        for f, k in zip(free, kinds):
+            _check_acts(stack, f, k)
         b = tuple(tuple(float(v) for v in bounds.get(f, DEFAULT_BOUNDS[k])) for f, k in zip(free, kinds))
         self = cls(stack, free, b, ())
         x0 = [float(start[f]) if f in start else self._stack_value(f) for f in free]

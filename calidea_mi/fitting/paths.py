@@ -42,12 +42,13 @@ import numpy as np
 
 from ..optics.polarization import apply_mueller, mueller_coefficients, rotate_stokes
 from ..optics.table import ResponseTable, grid_cell, lerp
+from ..spectral import interpolation_matrix
+from ..spectrometer.tree import NO_RECORD
 from .ad import STACK_FREE_EXCLUDED, segments_and_jacobian
 from .models import apply_scale_background
 
 __all__ = ["RecordedPaths", "DimpledModel", "MAX_EXACT_POINTS"]
 
-NO_RECORD = 0xFFFFFFFF
 #: multi-bounce paths are summed in groups of bounce counts (kmax[i - 1], kmax[i]]
 BUCKETS = (2, 3, 4, 8, 16, 32, 64)
 #: most solver points (recorded cos values x wavelength nodes) of one exact evaluation
@@ -560,7 +561,7 @@ class DimpledModel:
         for m in self.measurements:
             i = self.incidences.index(m.incidence_deg)
             s, ds, sb = self.bin_spectra(params, x, jacobian, i, per_batch=True)
-            A = _interp_matrix(m.wavelength_nm, self.centers_nm)
+            A = interpolation_matrix(m.wavelength_nm, self.centers_nm)
             ys.append(A @ s[0])
             Js.append(ds[:, 0] @ A.T if ds is not None else np.zeros((len(params.free), len(m.wavelength_nm))))
             bs.append(sb[:, 0] @ A.T)
@@ -572,11 +573,3 @@ class DimpledModel:
         return result + (p.get("scale", 1.0) * np.concatenate(bs, axis=1) + p.get("background", 0.0),)
 
 
-def _interp_matrix(x, xp) -> np.ndarray:
-    """A (len(x), len(xp)) with A @ f = np.interp(x, xp, f)."""
-    A = np.zeros((len(x), len(xp)))
-    j = np.clip(np.searchsorted(xp, x) - 1, 0, len(xp) - 2)
-    w = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
-    A[np.arange(len(x)), j] = 1 - w
-    A[np.arange(len(x)), j + 1] = w
-    return A

@@ -188,8 +188,9 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     stack = Stack.paper() if stack is None else stack
     _check_model_options(model, model_options)
     if bin_width_nm is not None:
+        from ..spectral import MAX_BIN_NM
         from ..validate import finite_number
-        bin_width_nm = finite_number("bin_width_nm", bin_width_nm, 0.0, 400.0, strict_min=True)
+        bin_width_nm = finite_number("bin_width_nm", bin_width_nm, 0.0, MAX_BIN_NM, strict_min=True)
         if model not in ("flat", "dimpled"):
             raise TypeError(f"bin_width_nm={bin_width_nm:g} is for the 'flat' and 'dimpled' models; a model object "
                             f"bins its own spectra")

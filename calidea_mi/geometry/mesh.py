@@ -39,6 +39,9 @@ from .dimples import DimpleLattice, _smootherstep
 
 #: Named resolutions: triangles per cell.
 PRESETS = {"paper": 352}
+#: the measurements' default mesh (spectrometer, BRDF, sweeps): triangles per cell, with smooth
+#: normals (a mesh alone, :func:`build_mesh`, defaults to the paper's 352)
+MEASURE_TRIANGLES_PER_CELL = 20000
 #: Fewest vertices on a rim.
 MIN_RIM_VERTICES = 8
 

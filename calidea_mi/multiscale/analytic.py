@@ -116,7 +116,9 @@ def check_analytic(setup, options: dict, method: str = "analytic", incidences_de
     sub = setup.stack.substrate
     # (as the engine decides, refusing a lossless dispersive substrate's light unless left out;
     # light refracted into a flat sample never returns)
-    followed = substrate_light_followed([setup.stack], setup.spectral_bins(), transmission, setup.flat)
+    from ..spectrometer.sample import substrate_path_um
+    followed = substrate_light_followed([setup.stack], setup.spectral_bins(), transmission, setup.flat,
+                                        None if setup.flat else substrate_path_um(setup.surface))
     if followed and not setup.flat:
         raise ValueError("method='analytic' has no light coming back out of the substrate: it needs an absorbing "
                          "substrate or the transmitted light switched off (transmission=False; calidea brdf "
@@ -416,10 +418,13 @@ def _retro_bin(te, pe, b, retro, evaluate, peak):
 
 def _relative_error(fine, err, bins, peak, floor=REFINE_FLOOR):
     """Per bin of ``bins``, its largest error bar relative to the value over the wavelengths
-    where the value is above ``floor`` of the lobe's peak (0 where none is)."""
+    where the value or its error bar is above ``floor`` of the lobe's peak (0 where none is),
+    relative to at least that floor: a bin whose midpoints all missed the light that its
+    corners saw had been called settled at 0 (0 +- 1.25 where the lobe's brightest bin is 0.85,
+    on a 1-um cap at 70 deg)."""
     total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
-    counted = total > floor * peak
-    return np.where(counted, total_err / np.where(counted, total, 1.0), 0.0).max(axis=1)
+    counted = (total > floor * peak) | (total_err > floor * peak)
+    return np.where(counted, total_err / np.maximum(total, floor * peak), 0.0).max(axis=1)
 
 
 def _unsettled(fine, err, bins, peak):
@@ -466,7 +471,8 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, band=(GR
     coarse = _bin_rules(te, pe, every, per_axis // 2, evaluate)[0]
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
     err = _error_bar(fine, other, coarse)
-    peak = max(float(fine.sum(axis=0).max()), 1e-300)
+    # (the value or its error bar: where every midpoint missed the lobe, the corners saw it)
+    peak = max(float((fine.sum(axis=0) + err.sum(axis=0)).max()), 1e-300)
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
     regular = np.setdiff1d(every, touch)                               # (Duffy's integrated below)
     grazing = regular[te[regular, 1] > math.radians(GRAZING_DEG)]

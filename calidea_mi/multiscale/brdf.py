@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
 from ..validate import boolean, finite_number, one_of, ray_count, whole_number
 from ..variants import POLARIZATIONS
 from .goniometer import FLAT_TOLERANCE_UM, Goniometer, HemisphereBins
@@ -93,7 +94,7 @@ class BrdfSetup:
     stack: object = None
     surface: object = None
     flat: bool = False
-    triangles_per_cell: int = 20000
+    triangles_per_cell: int = MEASURE_TRIANGLES_PER_CELL
     preset: str | None = None
     normals: str | None = None
     theta_step_deg: float = 2.0
@@ -127,7 +128,10 @@ class BrdfSetup:
                              f"takes the light leaving within {FLAT_TOLERANCE_UM:g} um of the ground along the "
                              f"mirror direction for the flat ground's, and the closed form's grid misses so narrow "
                              f"a lobe; measure flat=True")
-        put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell, 20))
+        from ..geometry.mesh import min_triangles_per_cell
+        put("triangles_per_cell", whole_number("triangles_per_cell", self.triangles_per_cell,
+                                               min_triangles_per_cell(self.surface.lattice)))
+        self._check_mesh()
         HemisphereBins(self.theta_step_deg, self.phi_step_deg)          # checks the steps
         sector_deg = sector_of(self.symmetry)
         bins_per_sector = sector_deg / self.phi_step_deg
@@ -143,6 +147,17 @@ class BrdfSetup:
         one_of("method", self.method, METHODS)
         if self.normals is not None:
             one_of("normals", self.normals, ("geometric", "shading"))
+
+    def _check_mesh(self) -> None:
+        """Refuse a mesh setting that would be ignored: a count with a preset (which fixes the
+        mesh), a preset or count with a flat sample (which has none). (A count equal to the
+        default cannot be told from none: the store's id keeps the field either way.)"""
+        count = self.triangles_per_cell != MEASURE_TRIANGLES_PER_CELL
+        if self.flat and (self.preset is not None or count):
+            given = f"preset={self.preset!r}" if self.preset is not None else f"triangles_per_cell={self.triangles_per_cell}"
+            raise ValueError(f"{given}: a flat sample has no mesh (drop it, or drop flat=True to measure the dips)")
+        if self.preset is not None and count:
+            raise ValueError(f"preset={self.preset!r} fixes the mesh: drop triangles_per_cell={self.triangles_per_cell}")
 
     @property
     def symmetry(self) -> str:

@@ -73,9 +73,13 @@ def check_hybrid(setup, options: dict, batches: int, incidences_deg=()) -> int:
     if fixed:
         raise TypeError(f"method='hybrid' sets {fixed[0]} itself (the substrate's light is its Monte Carlo part), "
                         f"got {fixed[0]}={options[fixed[0]]!r}")
-    from ..spectrometer.forward import substrate_kind
+    from ..spectrometer.forward import _refuse_weak, substrate_kind
+    from ..spectrometer.sample import substrate_path_um
     sub = setup.stack.substrate
-    kind = substrate_kind(sub, setup.spectral_bins())
+    path = None if setup.flat else substrate_path_um(setup.surface)
+    kind = substrate_kind(sub, setup.spectral_bins(), path)
+    if not setup.flat and kind == "weak":
+        _refuse_weak(sub, setup.spectral_bins(), path)
     if not setup.flat and kind == "dispersive":
         raise ValueError(f"method='hybrid' follows the light that comes back out of a lossless substrate of constant "
                          f"index (one refraction direction per path); this stack's substrate {sub.name} is "

@@ -118,7 +118,9 @@ def brdf_table(theta_i_deg, phi_i_deg=(0.0,), *, rays: int = 2 ** 20, batches: i
         Incidence polar angles [deg] in [0, 90).
     phi_i_deg : sequence of float
         Incidence azimuths [deg] in the lattice's fundamental domain: [0, 45] (square, C4v) or
-        [0, 30] (hexagonal, C6v); fold others with :func:`fold_azimuth`.
+        [0, 30] (hexagonal, C6v); fold others with :func:`fold_azimuth`. The plugin gives light
+        from every azimuth the nearest node's lobe: one azimuth (the default) serves them all,
+        and ``dimpled_multilayer`` says so when it loads the file.
     rays, batches, seed : per incidence (each point's seed is derived from ``seed``).
     setup : BrdfSetup, optional (or its fields as keywords, e.g. ``preset="paper"``)
     store : path, optional

@@ -118,6 +118,9 @@ def from_plugin_properties(props: Mapping[str, Any], resolve: Callable[[str], Pa
         repeat = props["repeat"]
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 0:
             raise ValueError(f"parameter 'repeat' must be an integer >= 0, got {repeat!r}")
+        if repeat == 0 and layers:          # (it loaded as a bare interface, with no word)
+            raise ValueError(f"parameter 'repeat'=0 drops the {len(layers)} layer(s) given: give repeat >= 1, or no "
+                             f"layer_<i>_* for a bare interface")
         if max_layers is not None and len(layers) * repeat > max_layers:
             raise ValueError(f"parameter 'repeat'={repeat} makes {len(layers) * repeat} layers, more than the "
                              f"{max_layers} that fit in a quarter of this machine's memory")

@@ -189,6 +189,9 @@ class Stack:
         repeat = d.get("repeat", 1)
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 0:
             raise ValueError(f"stack: 'repeat' must be an integer >= 0, got {repeat!r}")
+        if repeat == 0 and built:            # (a bare interface, with no word; as the plugins' repeat)
+            raise ValueError(f"stack: 'repeat' 0 drops the {len(built)} layer(s) given: give repeat >= 1, or "
+                             f"no layers for a bare interface")
         if len(built) * repeat > MAX_JSON_LAYERS:   # (repeat 1e8 grew past 4 GB until it was killed)
             raise ValueError(f"stack: 'repeat' {repeat} x {len(built)} layers makes {len(built) * repeat:.3g} layers; "
                              f"at most {MAX_JSON_LAYERS:,}")

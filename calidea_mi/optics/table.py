@@ -543,6 +543,29 @@ class ResponseTable:
             out.append(float(np.max(np.abs(approx - self.exact(t, wl, c)))))
         return out
 
+    def weighted_max_error(self, cells: int = 128) -> float:
+        """Max |table - exact| of a :meth:`weighted` table (RGB / mono channels) over its tables
+        and channels, at the midpoints of ``cells`` of its cos cells (where a lerp of a smooth
+        function errs most): half of them where the values' second differences (the lerp's
+        error, h^2 f'' / 8) are largest, half spread evenly; the exact values there weight the
+        recursion at the base wavelength nodes. (Every cell: as long as building the table.)"""
+        if self.weights is None:
+            raise ValueError("weighted_max_error() needs a weighted() table; use max_error()")
+        u = np.linspace(0.0, 1.0, self.n_cos)
+        err = 0.0
+        for t, stack in enumerate(self.stacks):
+            curvature = np.abs(np.diff(self.values[t], n=2, axis=1)).max(axis=(0, 2))        # (n_cos - 2,)
+            per_cell = np.maximum(np.r_[curvature, 0.0], np.r_[0.0, curvature])               # (n_cos - 1,)
+            chosen = np.union1d(np.argsort(per_cell)[-(cells // 2):],
+                                np.linspace(0, self.n_cos - 2, min(cells // 2, self.n_cos - 1)).astype(int))
+            mid = 0.5 * (u[chosen] + u[chosen + 1])
+            c = mid if self.axes[t] is None else self.axes[t].cos_theta(mid)
+            exact = exact_channels(stack, self.wavelength_nm[None, :], c[:, None], self.mode)   # (cos, wl, ch)
+            want = np.einsum("nw,cwk->cnk", self.weights, exact)
+            got = self.lookup_node(np.arange(len(self.weights))[None, :], c[:, None], t)
+            err = max(err, float(np.max(np.abs(got - want))))
+        return err
+
     def max_error(self, n_probe: int = 20000, seed: int = 0, cos_range=(0.0, 1.0)) -> dict:
         """Max |table - exact| per channel (over all stacks) at random points, cos theta in
         ``cos_range`` (e.g. either side of a :class:`CriticalAxis`' critical angle)."""

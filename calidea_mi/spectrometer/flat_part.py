@@ -188,9 +188,7 @@ class FlatControl:
         if engine.illumination == "source":
             if src.focus_um is not None or src.shape != "hexagon":
                 return None
-            d = src.beam_direction
-            corners = src.outline_um()
-            footprint = (corners + ((smp.z_top_um - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
+            footprint = src.footprint_um(smp.z_top_um)
             true_xy = np.vstack([footprint, footprint.mean(axis=0)])
         else:
             true_xy = smp.cell.polygon_um

@@ -24,6 +24,7 @@ source power) before it returns; truncations larger than the error bars are repo
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -42,7 +43,7 @@ from .flat_part import FlatControl
 from .path_optics import PathOptics, fast_exact_channels
 from .rays import ILLUMINATIONS, EntryDensity, SourceRays, SourceSampler
 from .sample import ForwardSample
-from .setup import Detector, Source
+from .setup import Detector, Source, check_polarization
 from .spectrum import MeasuredSpectrum, merge_batches
 from .tree import LOSSES, PATHS, PowerLedger, TreeTracer, only_paths
 
@@ -242,9 +243,24 @@ def nodes_for_width(width_nm: float) -> int:
     return max(2, math.ceil(float(width_nm) / NODE_SPACING_NM - 1e-9))
 
 
+@functools.lru_cache(maxsize=32)
+def _legendre_rule(n: int):
+    """Gauss-Legendre nodes and weights on [-1, 1]: NumPy's eigenvalue solution (O(n^3)) for
+    few nodes, SciPy's asymptotic one beyond (the node check's fine rule of a 300-nm bin has
+    6000 nodes: 40 s by NumPy, 1.4 s by SciPy); read-only, kept per count."""
+    if n <= 100:
+        x, w = np.polynomial.legendre.leggauss(n)
+    else:
+        from scipy.special import roots_legendre
+        x, w = roots_legendre(n)
+    x.setflags(write=False)
+    w.setflags(write=False)
+    return x, w
+
+
 def gauss_legendre_nodes(bins, per_bin: int):
     """Wavelength nodes [nm] and weights so that sum_j w_j f(l_j) over a bin = the bin mean."""
-    x, w = np.polynomial.legendre.leggauss(per_bin)
+    x, w = _legendre_rule(int(per_bin))
     e = bins.edges
     lo, hi = e[:-1, None], e[1:, None]
     nodes = 0.5 * (lo + hi) + 0.5 * (hi - lo) * x[None, :]
@@ -394,7 +410,11 @@ class ForwardEngine:
         split_nodes, progress, flat_thinning = o["split_nodes"], o["progress"], o["flat_thinning"]
         self.mi = mi
         self.sample, self.source, self.detector = sample, source, detector
-        self.transmission = substrate_light_followed(sample.stacks, detector.bins, transmission, sample.is_flat)
+        if illumination == "source":
+            source.check_above(sample.z_top_um)
+        check_polarization("forward", source, detector, o["polarization"])
+        self.transmission = substrate_light_followed(sample.stacks, detector.bins, transmission, sample.is_flat,
+                                                     sample.substrate_path_um)
         if len(sample.stacks) not in (1, len(sample.scene.shapes())):
             raise ValueError(f"{len(sample.stacks)} stacks for {len(sample.scene.shapes())} shapes: give one, "
                              f"or one per shape")
@@ -792,6 +812,12 @@ class ForwardEngine:
             warnings.warn(f"forward engine: {flux['missed_sample']:.1%} of the beam missed the sample (the beam's "
                           f"footprint is larger than the finite sample): use a periodic sample or a larger patch",
                           AccuracyWarning, stacklevel=3)
+        specular = self.detector.polar_deg is None and self.detector.azimuth_deg is None
+        if self.sample.is_flat and specular and flux["missed_detector"] > noise:
+            warnings.warn(f"forward engine: {flux['missed_detector']:.2g} of the power, reflected by the flat sample, "
+                          f"missed the specular detector (more than the error bars, {noise:.2g}): the reflected "
+                          f"beam is wider than the detector (aperture_um {self.detector.aperture_um:g}); widen it",
+                          AccuracyWarning, stacklevel=3)
         # truncated light would have reached the detector as often as escaping light does
         escaping = ledger.flux["detected"] + ledger.flux["missed_detector"]
         p_det = ledger.flux["detected"] / escaping if escaping > 0 else 1.0
@@ -802,17 +828,54 @@ class ForwardEngine:
                           f"{what}; lower collapse, raise max_bounces or max_events", AccuracyWarning, stacklevel=3)
 
 
-def substrate_kind(material, bins) -> str:
+#: the most power the light refracted into an absorbing substrate may keep over the shortest
+#: path on which it could come back out (the dips' gap) for the engines to book it as lost
+ABSORBED_KEPT = 1e-4
+
+
+def substrate_kind(material, bins, path_um: float | None = None) -> str:
     """What a substrate does with the light refracted into it over ``bins`` (SpectralBins):
-    ``"absorbing"`` (k > 0 at a bin centre: lost there), ``"dispersive"`` (lossless, its index
-    varying: the engine follows one refraction direction per path, so not this) or
+    ``"absorbing"`` (k > 0 across the bins, keeping at most ABSORBED_KEPT of the power over
+    ``path_um``, the shortest path on which it could return; None: not checked): lost there;
+    ``"weak"`` (k > 0 somewhere, but k = 0 at some wavelength or more power kept over
+    ``path_um``: neither lost nor followed; a tester's k = 1e-9, an absorption length of 40 m,
+    had dropped all the light returning from the substrate); ``"dispersive"`` (lossless, its
+    index varying: the engine follows one refraction direction per path, so not this) or
     ``"lossless"`` (a constant real index: followed)."""
-    if np.any(np.imag(material.nk(np.asarray(bins.centers_nm, dtype=np.float64))) > 0):
-        return "absorbing"
+    wl = np.unique(np.concatenate([bins.centers_nm, bins.edges]).astype(np.float64))
+    k = np.imag(material.nk(wl))
+    if np.any(k > 0):
+        return "weak" if np.any(k <= 0) or np.max(kept_power(material, wl, path_um)) > ABSORBED_KEPT else "absorbing"
     return "lossless" if material.is_constant() else "dispersive"
 
 
-def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool) -> bool:
+def kept_power(material, wavelength_nm, path_um: float | None) -> np.ndarray:
+    """exp(-4 pi k L / lambda): the power a ray keeps over ``path_um`` in ``material`` (zeros
+    where ``path_um`` is None: not checked)."""
+    wl = np.asarray(wavelength_nm, dtype=np.float64)
+    if path_um is None:
+        return np.zeros_like(wl)
+    return np.exp(-4.0 * np.pi * np.imag(material.nk(wl)) * float(path_um) * 1e3 / wl)
+
+
+def _refuse_weak(material, bins, path_um) -> None:
+    """The one-line refusal of a "weak" substrate (:func:`substrate_kind`)."""
+    wl = np.unique(np.concatenate([bins.centers_nm, bins.edges]).astype(np.float64))
+    k = np.imag(material.nk(wl))
+    if np.any(k <= 0):
+        why = f"it absorbs at some wavelengths and not at others (k = 0 at {wl[np.argmax(k <= 0)]:g} nm)"
+    else:
+        kept = kept_power(material, wl, path_um)
+        why = (f"it absorbs too weakly for that light to count as lost: over the {path_um:.3g} um between the dips "
+               f"it keeps {kept.max():.2g} of its power at {wl[np.argmax(kept)]:g} nm")
+    raise ValueError(f"the substrate {material.name}: {why}; the engines follow the light refracted into a "
+                     f"substrate only where it is lossless (k = 0 everywhere) and book it as lost where it absorbs "
+                     f"(keeping < {ABSORBED_KEPT:g}): give it k = 0 or a stronger absorption, or pass "
+                     f"transmission=False to leave that light out")
+
+
+def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool,
+                             path_um: float | None = None) -> bool:
     """Whether the light refracted into the stacks' substrates is followed (the engine's
     transmitted successors), or refuse what would be silently wrong (one owner, for the
     forward engine and the closed form). ``transmission`` None (the default): followed into a
@@ -820,13 +883,18 @@ def substrate_light_followed(stacks, bins, transmission: bool | None, flat: bool
     A lossless but dispersive substrate (a glass, Leertouwer's chitin) sends it back out of a
     non-flat sample, yet the engine follows one refraction direction per path, so it is
     refused unless ``transmission=False`` says to leave that light out (booked as lost);
-    ``transmission=True`` needs a lossless constant-index substrate."""
+    ``transmission=True`` needs a lossless constant-index substrate. A "weak" absorber (see
+    :func:`substrate_kind`; ``path_um`` the shortest path on which light could come back out)
+    is refused on a non-flat sample unless that light is left out."""
     nodes = np.asarray(bins.centers_nm, dtype=np.float64)        # (bins: SpectralBins)
-    kinds = [(s.substrate, substrate_kind(s.substrate, bins)) for s in stacks]
-    absorbing = [m for m, kind in kinds if kind == "absorbing"]
+    kinds = [(s.substrate, substrate_kind(s.substrate, bins, path_um)) for s in stacks]
+    absorbing = [m for m, kind in kinds if kind in ("absorbing", "weak")]
     dispersive = [m for m, kind in kinds if kind == "dispersive"]
     if transmission is not None and not transmission:
         return False
+    weak = [m for m, kind in kinds if kind == "weak"]
+    if weak and not flat:
+        _refuse_weak(weak[0], bins, path_um)
     if absorbing:
         if transmission:
             raise ValueError(f"transmission=True needs a non-absorbing substrate, {absorbing[0].name} absorbs "

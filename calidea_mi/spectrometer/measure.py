@@ -12,14 +12,14 @@ from ..validate import boolean, finite_number, one_of, whole_number
 from .setup import Detector, Source, paper_setup
 from .spectrum import MeasuredSpectrum
 
-__all__ = ["measure", "check_inputs", "ENGINES"]
+__all__ = ["measure", "check_inputs", "check_mesh", "ENGINES"]
 
 ENGINES = ("forward", "reciprocal")
 
 
 def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20, batches: int = 8,
             seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
-            triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
+            triangles_per_cell: int | None = None, preset: str | None = None, cells=None,
             bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
             source: Source | None = None, detector: Detector | None = None, on_batch=None,
             **engine_options) -> MeasuredSpectrum:
@@ -44,9 +44,11 @@ def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays
         Measure the flat stack instead of the dimpled surface.
     surface : DimpleLattice, optional
         Default ``DimpleLattice.paper()``. Forward: one periodic cell (or ``cells=(n, m)``
-        for a finite patch); reciprocal: a finite patch (default 7 x 7 cells, which contains
-        the paper's 200-um beam).
-    triangles_per_cell, preset : mesh resolution (``preset="paper"``: 352 triangles).
+        for a finite patch); reciprocal: a finite patch (default 7 x 7 cells, grown along the
+        plane of incidence to hold the beam's footprint: 17 x 7 at 75 deg for the paper's beam;
+        refused beyond 2^22 triangles).
+    triangles_per_cell, preset : mesh resolution: one of them, or neither (20000 triangles with
+        smooth normals); ``preset="paper"``: the paper's 352 facets. A flat sample has no mesh.
     polarization : {"stokes", "average"}
         Stokes vectors along each path (exact for the unpolarized source) or each reflection's
         s/p average (the paper's "polarization effects discarded"); the reciprocal engine runs
@@ -70,7 +72,7 @@ def measure(incidence_deg: float | None = None, *, engine: str = "forward", rays
 
 def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward", rays: int = 2 ** 20,
                  batches: int = 8, seed: int = 0, flat: bool = False, surface=None, stack: Stack | None = None,
-                 triangles_per_cell: int = 20000, preset: str | None = None, cells=None,
+                 triangles_per_cell: int | None = None, preset: str | None = None, cells=None,
                  bin_width_nm: float | None = None, polarization: str = "stokes", progress: bool = False,
                  source: Source | None = None, detector: Detector | None = None, on_batch=None,
                  **engine_options) -> dict:
@@ -78,7 +80,6 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     dict of them (``variant`` added for the reciprocal engine); a sweep checks its settings so
     before it makes a store."""
     from ..geometry import DimpleLattice
-    from ..geometry.mesh import PRESETS
     from ..validate import MAX_SEED, ray_count
     from ..variants import POLARIZATIONS, spectral_variant
     engine = one_of("engine", engine, ENGINES)
@@ -89,9 +90,10 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     stack = Stack.paper() if stack is None else stack
     if not isinstance(stack, Stack):
         raise TypeError(f"stack must be a Stack, got {type(stack).__name__}")
-    triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, 1)
-    if preset is not None:
-        one_of("preset", preset, sorted(PRESETS))
+    surface = DimpleLattice.paper() if surface is None else surface
+    if not isinstance(surface, DimpleLattice):
+        raise TypeError(f"surface must be a DimpleLattice, got {type(surface).__name__}")
+    triangles_per_cell, preset = check_mesh(flat, triangles_per_cell, preset, surface.lattice)
     if cells is not None:
         from ..geometry.dimples import parse_cells    # the lattice's own reading: 3, (3, 3), "3x3"
         if flat:
@@ -110,11 +112,35 @@ def check_inputs(incidence_deg: float | None = None, *, engine: str = "forward",
     if bin_width_nm is not None:        # (named as the caller gave it; the bins' own check says width_nm)
         bin_width_nm = finite_number("bin_width_nm", bin_width_nm, 0.0, strict_min=True)
     source, detector = _setup(incidence_deg, bin_width_nm, source, detector)
-    surface = DimpleLattice.paper() if surface is None else surface
+    _check_beam(engine, flat, surface, cells, source, detector, triangles_per_cell, preset,
+                dict(engine_options, polarization=polarization))
+    from .forward import substrate_light_followed      # (both engines follow or lose that light alike)
+    from .sample import substrate_path_um
+    substrate_light_followed([stack], detector.bins, engine_options.get("transmission"), flat,
+                             None if flat else substrate_path_um(surface))
     return dict(out, engine=engine, rays=rays, batches=batches, seed=seed, flat=flat, surface=surface, stack=stack,
                 triangles_per_cell=triangles_per_cell, preset=preset, cells=cells, polarization=polarization,
                 progress=progress, source=source, detector=detector, on_batch=on_batch,
                 engine_options=engine_options)
+
+
+def check_mesh(flat: bool, triangles_per_cell, preset, lattice: str = "square"):
+    """(triangles_per_cell, preset) as the sample is built: a preset or a count (at least the
+    lattice's fewest), the default count where neither is given; refused where one would be
+    ignored (both given: the preset fixes the mesh; any with a flat sample, which has none)."""
+    from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL, PRESETS, min_triangles_per_cell
+    if triangles_per_cell is not None:       # (a sweep's store was made before the mesh refused 5)
+        triangles_per_cell = whole_number("triangles_per_cell", triangles_per_cell, min_triangles_per_cell(lattice))
+    if preset is not None:
+        one_of("preset", preset, sorted(PRESETS))
+    given = [f"{n}={v!r}" for n, v in (("triangles_per_cell", triangles_per_cell), ("preset", preset)) if v is not None]
+    if flat and given:
+        raise ValueError(f"{given[0]}: a flat sample has no mesh (drop it, or drop flat=True to measure the dips)")
+    if len(given) == 2:
+        raise ValueError(f"{given[1]} fixes the mesh ({PRESETS[preset]} triangles per cell): drop {given[0]}")
+    if flat or preset is not None:
+        return None, preset
+    return (MEASURE_TRIANGLES_PER_CELL if triangles_per_cell is None else triangles_per_cell), None
 
 
 def _check_options(engine: str, options: dict) -> None:
@@ -169,18 +195,98 @@ def _forward(stack, source, detector, surface, flat, cells, triangles_per_cell, 
     return eng.run(rays, batches, seed, progress=progress, on_batch=on_batch)
 
 
+#: the most triangles of the reciprocal engine's default patch (29 x 7 cells of 20000: the
+#: paper's beam up to 82 deg incidence; the 352-triangle preset much further)
+MAX_PATCH_TRIANGLES = 2 ** 22
+
+
+def reciprocal_patch(surface, source, triangles_per_cell: int):
+    """The reciprocal engine's default finite sample: ``surface`` on 7 x 7 cells, grown by two
+    cells at a time along x or y (the dip at the origin stays central) until it holds the beam's
+    footprint with a period to spare (200 / cos(theta) um on either side of the target, along
+    the plane of incidence); refused beyond MAX_PATCH_TRIANGLES. A random surface (jitter,
+    corrugation) is its own cells, which must hold the beam."""
+    from .reciprocal import beam_fits, check_beam_on_sample
+    source.check_above(float(surface.bounds_um[1][2]))
+    if surface.corrugation_um or surface.center_jitter_um or surface.radius_jitter_um:
+        # one realisation, drawn on the surface's own cells: more cells would draw another
+        # (the forward engine repeats these; a 7 x 7 patch had measured other dips, 9.6 errors off)
+        check_beam_on_sample(source, patch_box_um(surface), through_depth=True,
+                             fix=f"a surface of more cells than its {surface.cells[0]} x {surface.cells[1]} (its "
+                                 f"realisation is drawn on them)")
+        return surface
+    n = [7, 7]
+    while True:
+        patch = surface.replace(cells=tuple(n))
+        box = patch_box_um(patch)
+        fits = beam_fits(source, box, surface.period_um, through_depth=True)
+        if n[0] * n[1] * triangles_per_cell > MAX_PATCH_TRIANGLES:
+            off = np.hypot(*source.target_um[:2])
+            raise ValueError(f"engine='reciprocal': at incidence_deg={source.incidence_deg:g} the beam"
+                             + (f", aimed {off:.4g} um from the patch's centre," if off > 0 else "")
+                             + f" needs more than {n[0]} x {n[1]} cells of {triangles_per_cell} triangles (> "
+                             f"{MAX_PATCH_TRIANGLES} triangles): use engine='forward' (a periodic sample), a coarser "
+                             f"mesh (triangles_per_cell, preset) or a smaller incidence")
+        if fits:
+            return patch
+        lit = np.vstack([source.footprint_um(float(z)) for z in box[:, 2]])
+        for axis in (0, 1):
+            if lit[:, axis].min() - surface.period_um < box[0, axis] or lit[:, axis].max() + surface.period_um > box[1, axis]:
+                n[axis] += 2
+
+
+def patch_box_um(patch) -> np.ndarray:
+    """The (x, y) box a lattice patch covers everywhere, with its z range: its bounds, less the
+    jagged edge of a hexagonal lattice's rows (a/2 in x, a / (2 sqrt 3) in y: the bounds held
+    half-cell gaps, where a beam given there missed the patch)."""
+    box = np.array(patch.bounds_um, dtype=np.float64)
+    if patch.lattice == "hexagonal":
+        inset = np.array([0.5, 0.5 / np.sqrt(3.0)]) * patch.period_um
+        box[0, :2] += inset
+        box[1, :2] -= inset
+    return box
+
+
+def _check_beam(engine: str, flat: bool, surface, cells, source, detector, triangles_per_cell, preset,
+                options: dict) -> None:
+    """What the engine's run would refuse about the beam, before any work (a sweep: before its
+    store): a beam that starts inside the sample (the forward engine's illumination="cell"
+    uses no source position), a reciprocal sample that cannot hold it, a polarization that
+    the chosen model would ignore."""
+    from ..geometry.mesh import PRESETS
+    from .reciprocal import check_beam_on_sample
+    from .sample import sample_top_um
+    from .setup import check_polarization
+    check_polarization(engine, source, detector, options.get("polarization", "stokes"))
+    if engine == "forward":
+        if options.get("illumination", "source") == "source":
+            source.check_above(sample_top_um(surface, flat))
+    elif flat:
+        source.check_above(0.0)                       # (the square grows to hold the beam)
+    elif cells is None:
+        reciprocal_patch(surface, source, PRESETS.get(preset, triangles_per_cell))
+    else:
+        check_beam_on_sample(source, patch_box_um(surface.replace(cells=cells)), through_depth=True,
+                             fix="a larger patch (cells=)")
+
+
 def _reciprocal(stack, source, detector, surface, flat, cells, triangles_per_cell, preset, rays, batches,
                 seed, variant, engine_options):
     import mitsuba as mi
     from ..geometry import build_mesh, to_mitsuba
+    from ..geometry.mesh import PRESETS
     from ..scenes import multilayer_bsdf
+    from .reciprocal import check_beam_on_sample, square_for_beam
     lossless = stack.substrate.is_constant() and stack.substrate.k == 0
     bsdf = multilayer_bsdf(stack, transmission=lossless)
     if flat:
-        shapes = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(5e3), "bsdf": bsdf}}
+        half = square_for_beam(source, 5e3)
+        shapes = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(half), "bsdf": bsdf}}
     else:
-        s = surface.replace(cells=(7, 7) if cells is None else cells)
         kw = {"preset": preset} if preset else {"triangles_per_cell": triangles_per_cell}
+        s = reciprocal_patch(surface, source, PRESETS.get(preset, triangles_per_cell)) if cells is None else \
+            surface.replace(cells=cells)
+        check_beam_on_sample(source, patch_box_um(s), through_depth=True, fix="a larger patch (cells=)")
         mesh = build_mesh(s, smooth_normals=preset is None, **kw)
         shapes = {"sample": to_mitsuba(mesh, bsdf=bsdf, name="sample")}
     spp = rays // batches

@@ -230,7 +230,13 @@ class SourceSampler:
         return e1 / np.linalg.norm(e1, axis=1, keepdims=True)
 
     def _stokes(self, d, e1):
-        """(S1, S2) / S0 of the Appendix's two polarization vectors, averaged (incoherent)."""
+        """(S1, S2) / S0 of the Appendix's two polarization vectors, averaged (incoherent).
+        Unpolarized light is (0, 0) on every ray: the central ray's s and p vectors projected
+        onto a focused ray's transverse plane lose different lengths (an "unpolarized" cone
+        had been partly s-polarized: 2.3 % high on a flat stack at 40 deg)."""
+        if isinstance(self.source.polarization, str) and self.source.polarization == "unpolarized":
+            z = np.zeros(len(d))                               # (d: (n, 3) directions)
+            return z, z.copy()
         a, b = self.source.polarization_vectors()
         e2 = np.cross(d, e1)
         a1, a2 = e1 @ a, e2 @ a

@@ -15,9 +15,10 @@ from typing import Mapping
 
 import numpy as np
 
-from ..validate import MAX_SEED
+from ..spectral import MEASURE_RANGE_NM
+from ..validate import MAX_SEED, finite_number
 from ..variants import check_spectral_variant, check_spp
-from .setup import Detector, SpectralBins, Source
+from .setup import Detector, SpectralBins, Source, check_polarization
 from .spectrum import MeasuredSpectrum, merge_batches
 
 __all__ = ["reciprocal_spectrum", "flat_spectrum", "reciprocal_scene"]
@@ -64,13 +65,63 @@ def _detector_corners_uv(detector: Detector) -> np.ndarray:
     return detector.radius_um * np.stack([np.cos(phi), -np.sin(phi)], axis=1)
 
 
-def beam_crosses_detector(source: Source, detector: Detector) -> bool:
+def check_beam_on_sample(source: Source, box_um, through_depth: bool = False, fix: str = "a larger sample") -> None:
+    """Refuse a beam that lights more than the sample, whose (x, y) extent is the box
+    ``box_um`` ((x, y, z) min, max): the sensor's rays past its edge are lost, not refused (the
+    paper's hexagon lights 200 / cos(theta) um on either side: at 75 deg a 7 x 7 patch read
+    0.24 +- 0.01 for the forward engine's 0.30, at 89 deg the flat 10-mm square 0.56 for 0.92).
+    The footprint is checked on the box's top plane, and with ``through_depth`` (a dimpled
+    patch, whose dips the light reaches below its top) on its bottom plane too; ``fix`` says
+    what makes a sample larger."""
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in box_um)
+    source.check_above(float(hi[2]))
+    if beam_fits(source, box_um, through_depth=through_depth):
+        return
+    lit = _lit_um(source, box_um, through_depth)
+    raise ValueError(f"engine='reciprocal': at incidence_deg={source.incidence_deg:g} the beam lights x "
+                     f"{lit[:, 0].min():.4g}..{lit[:, 0].max():.4g}, y {lit[:, 1].min():.4g}..{lit[:, 1].max():.4g} "
+                     f"um, beyond the sample's x {lo[0]:.4g}..{hi[0]:.4g}, y {lo[1]:.4g}..{hi[1]:.4g} um: the light "
+                     f"past its edge would be lost; use {fix}, engine='forward' or a smaller incidence")
+
+
+def beam_fits(source: Source, box_um, margin_um: float = 0.0, through_depth: bool = False) -> bool:
+    """Whether the beam's footprint lies inside the (x, y) box of ``box_um`` with ``margin_um``
+    to spare (on its top plane; with ``through_depth`` on its bottom plane too)."""
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in box_um)
+    lit = _lit_um(source, box_um, through_depth)
+    return bool(np.all(lit - margin_um >= lo[:2]) and np.all(lit + margin_um <= hi[:2]))
+
+
+def square_for_beam(source: Source, half_side_um: float) -> float:
+    """Half-side [um] of a flat square sample centred on the origin, at least ``half_side_um``,
+    that holds the beam's footprint (about its target, wherever that is) with 10 % to spare."""
+    return max(float(half_side_um), 1.1 * float(np.max(np.abs(source.footprint_um(source.target_um[2])))))
+
+
+def _lit_um(source: Source, box_um, through_depth: bool) -> np.ndarray:
+    """Footprint corners (N, 2) on the box's top plane (and bottom plane)."""
+    (_, _, z_lo), (_, _, z_hi) = box_um
+    planes = (z_hi, z_lo) if through_depth else (z_hi,)
+    return np.vstack([source.footprint_um(float(z)) for z in planes])
+
+
+def _sample_bounds(scene) -> np.ndarray:
+    """((x, y, z) min, max) [um] of the scene's shapes but the detector."""
+    boxes = [s.bbox() for s in scene.shapes() if s.id() != "detector"]
+    lo = np.min([[b.min.x, b.min.y, b.min.z] for b in boxes], axis=0)
+    hi = np.max([[b.max.x, b.max.y, b.max.z] for b in boxes], axis=0)
+    return np.array([lo, hi], dtype=np.float64)
+
+
+def beam_crosses_detector(source: Source, detector: Detector, components: bool = True) -> bool:
     """Whether the source's beam passes through the detector on its way to the sample (the
     source's direction within the detector's angular extent: below ~7 deg incidence with the
     paper's 5-cm detector at 10 cm). The forward engine's detector occludes nothing; the
     reciprocal scene's is a null-BSDF emitter that the sensor's rays then cross, one more path
     vertex for Mitsuba's max_depth (it had blocked them: R = 0 +- 0 below 7 deg). A beam that
-    the detector's rim cuts is refused: its rays differ in their vertex counts."""
+    the detector's rim cuts counts as crossing (some of its paths may then take one bounce
+    more than asked), and is refused for the depth ``components``: its rays differ in their
+    vertex counts, so depth-limited passes would not split them by reflections."""
     d = np.asarray(source.beam_direction, dtype=np.float64)
     u, v, w = detector.frame(source)
     c = detector.center_um(source)
@@ -88,11 +139,12 @@ def beam_crosses_detector(source: Source, detector: Detector) -> bool:
         q2 = np.array([np.dot(q, u), np.dot(q, v)])
         cross = edges[:, 0] * (q2[1] - corners[:, 1]) - edges[:, 1] * (q2[0] - corners[:, 0])
         inside.append(bool(np.all(cross <= 0) or np.all(cross >= 0)))
-    if any(inside) and not all(inside):
+    if any(inside) and not all(inside) and components:
         raise ValueError(f"engine='reciprocal': at incidence_deg={source.incidence_deg:g} the detector's rim cuts the "
                          f"source's beam (the beam reaches the sample through the detector's plane, partly inside "
-                         f"it): use engine='forward', or another incidence")
-    return all(inside)
+                         f"it), so its paths cannot be split by reflections: use components=False, "
+                         f"engine='forward', or another incidence")
+    return any(inside)
 
 
 def batch_seed(seed: int, batch: int) -> int:
@@ -103,7 +155,7 @@ def batch_seed(seed: int, batch: int) -> int:
 
 
 def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, spp: int = 2 ** 16,
-                        batches: int = 8, variant: str = "llvm_ad_spectral", seed: int = 0,
+                        batches: int = 8, variant: str | None = None, seed: int = 0,
                         max_depth: int = 16, sampler: str = "independent",
                         components: bool = False, flat=None) -> MeasuredSpectrum:
     """Measure ``sample`` with Mitsuba's path tracer in reciprocal form.
@@ -117,11 +169,15 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     table).
     ``components`` adds the split into paths with one, two and three or more reflections, each
     with its standard error (``component_stderr``): see :func:`_depth_components`. ``flat`` (a
-    Stack) adds its R at the source's incidence, averaged over each bin. The caller's Mitsuba
-    variant is active again on return (:func:`calidea_mi.variants.use_variant`).
+    Stack) adds its R at the source's incidence, averaged over each bin. ``variant`` defaults to
+    the one that models polarization as every measurement does (Stokes vectors:
+    :func:`~calidea_mi.variants.spectral_variant`; it was the s/p average's, 17 % low on a dip's
+    blue sideband at 45 deg). The caller's Mitsuba variant is active again on return
+    (:func:`calidea_mi.variants.use_variant`).
     """
     from ..validate import MAX_SPP, boolean, whole_number
-    from ..variants import use_variant
+    from ..variants import spectral_variant, use_variant
+    variant = spectral_variant() if variant is None else variant
     check_spectral_variant(variant)
     seed = whole_number("seed", seed, 0, MAX_SEED)
     components = boolean("components", components)
@@ -129,10 +185,13 @@ def reciprocal_spectrum(sample: Mapping, source: Source, detector: Detector, *, 
     check_spp(variant, spp)
     t0 = time.perf_counter()
     bins = detector.bins
-    crossing = int(beam_crosses_detector(source, detector))     # (a vertex more on every path)
+    source.check_above(source.target_um[2])          # (the sample's own top: once its scene is loaded)
+    check_polarization("reciprocal", source, detector, "average")
+    crossing = int(beam_crosses_detector(source, detector, components))     # (a vertex more on its paths)
     with use_variant(variant) as mi:
         def run(depth):
             scene = mi.load_dict(reciprocal_scene(mi, sample, source, detector, depth + crossing, sampler))
+            check_beam_on_sample(source, _sample_bounds(scene))
             # the same seeds at every depth: a depth-limited pass traces the same path prefixes
             return np.array([np.asarray(mi.render(scene, spp=spp, seed=batch_seed(seed, b)),
                                         dtype=np.float64).reshape(-1)[: len(bins)] / bins.widths_nm
@@ -181,12 +240,13 @@ def _depth_components(full: np.ndarray, one: np.ndarray, upto_two: np.ndarray):
 
 
 def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str = "llvm_ad_spectral",
-                  bin_width_nm: float = 5.0, wavelength_range_nm=(380.0, 780.0), batches: int = 1,
-                  seed: int = 0, method: str = "exact", size_um: float = 2000.0):
+                  bin_width_nm: float = 5.0, wavelength_range_nm=MEASURE_RANGE_NM, batches: int = 1,
+                  seed: int = 0, method: str = "exact", size_um: float | None = None):
     """Specular reflection factor of a flat multilayer sample measured through Mitsuba.
 
     Returns ``(wavelength_nm, reflectance)`` NumPy arrays (bin centres, bin means). The sample
-    is a square of ``size_um`` carrying ``multilayer`` with ``transmission`` off: light refracted
+    is a square of ``size_um`` (default 2 mm, or more to hold the beam's footprint: 200 / cos(theta)
+    um on either side) carrying ``multilayer`` with ``transmission`` off: light refracted
     into a semi-infinite substrate never reaches the detector, so that lobe is work the
     measurement does not need (and noise). ``method="exact"`` (default) runs the layer
     recursion per sample: for one flat BSDF that is faster than building a response table
@@ -194,11 +254,15 @@ def flat_spectrum(stack, incidence_deg: float, spp: int = 2 ** 16, variant: str 
     """
     from ..variants import use_variant
     check_spectral_variant(variant)
-    source = Source(incidence_deg=incidence_deg, radius_um=200.0, distance_um=1e5)
-    detector = Detector(distance_um=1e5, aperture_um=5e4,
-                        bins=SpectralBins.uniform(*wavelength_range_nm, bin_width_nm))
+    import dataclasses
+
+    from .setup import paper_setup
+    source, detector = paper_setup(incidence_deg)                 # (the paper's source and detector)
+    detector = dataclasses.replace(detector, bins=SpectralBins.uniform(*wavelength_range_nm, bin_width_nm))
     with use_variant(variant) as mi:
-        sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5 * size_um),
+        half = square_for_beam(source, 1e3) if size_um is None else 0.5 * finite_number("size_um", size_um, 0.0,
+                                                                                         strict_min=True)
+        sample = {"sample": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(half),
                              "bsdf": _flat_bsdf(mi, stack, method)}}
         result = reciprocal_spectrum(sample, source, detector, spp=spp, batches=batches, variant=variant,
                                      seed=seed, max_depth=3, sampler="ldsampler")

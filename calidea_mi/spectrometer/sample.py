@@ -39,6 +39,10 @@ class ForwardSample:
     is_flat : bool
         The sample is one plane (:meth:`flat`): light refracted into its substrate never comes
         back out.
+    substrate_path_um : float or None
+        The shortest path through the substrate on which refracted light could come back out
+        (a lattice's gap between neighbouring dips), which an absorbing substrate must absorb
+        it over to count as losing it; None: unknown (not checked).
     """
 
     scene: object
@@ -51,6 +55,7 @@ class ForwardSample:
     meta: dict = field(default_factory=dict)
     flat_dips_um: object = None
     is_flat: bool = False
+    substrate_path_um: float | None = None
 
     def __post_init__(self):
         if self.normals not in ("geometric", "shading"):
@@ -73,7 +78,7 @@ class ForwardSample:
         scene = mi.load_dict({"type": "scene", "sample": {
             "type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5 * side)}})
         cell = None if size_um is not None else PeriodicCell.rectangle(-0.5 * side, -0.5 * side, 0.5 * side, 0.5 * side)
-        return cls(scene, [stack], z_top_um=1.0, z_bottom_um=-1.0, cell=cell,
+        return cls(scene, [stack], z_top_um=FLAT_TOP_UM, z_bottom_um=-FLAT_TOP_UM, cell=cell,
                    description="flat, infinite" if cell else f"flat {side:g} um square",
                    flat_dips_um=np.zeros((0, 3)) if cell else None, is_flat=True)
 
@@ -90,20 +95,44 @@ class ForwardSample:
         if preset is not None:
             kwargs["preset"] = preset
         else:
-            kwargs["triangles_per_cell"] = triangles_per_cell or 20000
+            from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
+            kwargs["triangles_per_cell"] = triangles_per_cell or MEASURE_TRIANGLES_PER_CELL
         mesh = build_mesh(surface, **kwargs)
         shape = to_mitsuba(mesh, name="sample")
         scene = mi.load_dict({"type": "scene", "sample": shape})
         zmin, zmax = float(mesh.bounds[0][2]), float(mesh.bounds[1][2])
-        margin = 1e-3 * max(1.0, zmax - zmin)
         cell = surface.periodic_cell() if periodic else None
-        return cls(scene, [stack], z_top_um=zmax + margin, z_bottom_um=zmin - margin, cell=cell,
+        return cls(scene, [stack], z_top_um=zmax + _margin(zmin, zmax), z_bottom_um=zmin - _margin(zmin, zmax), cell=cell,
                    normals=normals or ("shading" if smooth_normals else "geometric"),
                    description=f"{len(mesh.faces)} triangles, {surface.n_cells} cell(s)"
                                + (", periodic" if cell else ", finite"),
-                   meta={"triangles": int(len(mesh.faces))},
+                   meta={"triangles": int(len(mesh.faces))}, substrate_path_um=substrate_path_um(surface),
                    flat_dips_um=(np.column_stack([surface.dip_centers_um, surface.dip_radii_um])
                                  if cell is not None and surface.corrugation_um == 0 else None))
+
+
+#: the flat sample's top [um]: rays start above it
+FLAT_TOP_UM = 1.0
+
+
+def _margin(zmin: float, zmax: float) -> float:
+    """How far above a mesh's top (and below its bottom) a sample's rays start and end [um]."""
+    return 1e-3 * max(1.0, zmax - zmin)
+
+
+def substrate_path_um(surface) -> float:
+    """The shortest path [um] through a dip lattice's substrate between two dips: twice the
+    narrowest rim-to-cell-edge clearance (the walls curve apart below the ground)."""
+    return 2.0 * float(np.min(surface.dip_clearances_um))
+
+
+def sample_top_um(surface, flat: bool) -> float:
+    """The z [um] above which a sample's source rays start, before it is built: the flat
+    sample's, or the lattice's rigorous top (its mesh lies below) with the mesh's margin."""
+    if flat:
+        return FLAT_TOP_UM
+    (_, _, zmin), (_, _, zmax) = surface.bounds_um
+    return float(zmax) + _margin(float(zmin), float(zmax))
 
 
 def _require_jit(mi):

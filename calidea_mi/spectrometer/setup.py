@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..spectral import SpectralBins
+from ..spectral import MEASURE_RANGE_NM, SpectralBins
 from ..validate import finite_number as _finite
 
 __all__ = ["SpectralBins", "Source", "Detector", "direction_from_angles", "paper_setup"]
@@ -143,6 +143,29 @@ class Source:
         phi = 2 * np.pi * np.arange(n) / n
         return (self.center_um[None, :] + self.radius_um * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v))
 
+    def footprint_um(self, z_um: float) -> np.ndarray:
+        """Corners (N, 2) of where a collimated beam's outline meets the plane z = ``z_um``
+        (x, y [um]): r / cos(theta) long in the plane of incidence."""
+        d = self.beam_direction
+        corners = self.outline_um()
+        return (corners + ((float(z_um) - corners[:, 2]) / d[2])[:, None] * d)[:, :2]
+
+    def check_above(self, z_top_um: float) -> None:
+        """Refuse a beam that would start at or below ``z_top_um`` (a sample's top): near
+        grazing incidence the cross-section, tilted by theta, reaches down r sin(theta) from a
+        centre only distance cos(theta) high (89.9 deg with the paper's 200 um at 10 cm: 26 um
+        below the ground; its rays started inside the sample and 1 % of the flat stack's light
+        missed the detector, with no error bar)."""
+        lowest = float(np.min(self.outline_um()[:, 2]))
+        if lowest > z_top_um:
+            return
+        t = math.radians(self.incidence_deg)
+        need = (z_top_um - self.target_um[2] + self.radius_um * math.sin(t)) / math.cos(t)
+        raise ValueError(f"incidence_deg={self.incidence_deg:g}: the source's beam (radius_um {self.radius_um:g} at "
+                         f"distance_um {self.distance_um:g}) reaches {z_top_um - lowest:.3g} um below the sample's "
+                         f"top, so its rays would start inside the sample: give distance_um > {need:.4g} or a "
+                         f"smaller incidence")
+
 
 @dataclass(frozen=True)
 class Detector:
@@ -196,14 +219,35 @@ class Detector:
         return math.degrees(math.atan2(r, self.distance_um))
 
     def frame(self, source: Source) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(u, v, w) of the detector plane: w = axis (towards the detector), v = 's' axis."""
+        """(u, v, w) of the detector plane: w = axis (towards the detector), v = 's' axis.
+        Along the normal, u is the limit of the oblique frames, the source's azimuth, as the
+        source's own frame takes it (it had been +x: an analyzer read R_s at 0.01 deg and 0 at
+        0 deg for an s beam from azimuth 90)."""
         w = self.axis(source)
         up = np.array([0.0, 0.0, 1.0])
         u = up - np.dot(up, w) * w
         if np.linalg.norm(u) < 1e-12:
-            u = np.array([1.0, 0.0, 0.0])
+            u = direction_from_angles(90.0, source.azimuth_deg)
         u /= np.linalg.norm(u)
         return u, np.cross(w, u), w
+
+
+def check_polarization(engine: str, source, detector, polarization: str) -> None:
+    """Refuse a polarized source or an analyzer where the model ignores them: the reciprocal
+    engine (an unpolarized distant sensor, an emitter for the detector: an s beam and a crossed
+    analyzer both read the unpolarized R) and the forward engine's s/p average (it carries
+    intensities only: an s beam read the unpolarized R, its own flat column R_s)."""
+    polarized = not (isinstance(source.polarization, str) and source.polarization == "unpolarized")
+    given = [f"source polarization {source.polarization!r}"] * polarized + \
+        ([f"analyzer_deg={detector.analyzer_deg:g}"] if detector.analyzer_deg is not None else [])
+    if not given:
+        return
+    if engine == "reciprocal":
+        raise ValueError(f"engine='reciprocal' measures an unpolarized source without an analyzer; {given[0]} "
+                         f"would be ignored: use engine='forward'")
+    if polarization == "average":
+        raise ValueError(f"polarization='average' carries intensities, not polarization states; {given[0]} "
+                         f"would be ignored: use polarization='stokes'")
 
 
 def paper_setup(incidence_deg: float = 15.0, bin_width_nm: float = 1.0, **source_kwargs):
@@ -211,5 +255,5 @@ def paper_setup(incidence_deg: float = 15.0, bin_width_nm: float = 1.0, **source
     a hexagonal detector of 5 cm aperture at 10 cm in the specular direction."""
     src = Source(incidence_deg=incidence_deg, radius_um=200.0, distance_um=1e5, shape="hexagon", **source_kwargs)
     det = Detector(distance_um=1e5, aperture_um=5e4, shape="hexagon",
-                   bins=SpectralBins.uniform(380.0, 780.0, bin_width_nm))
+                   bins=SpectralBins.uniform(*MEASURE_RANGE_NM, bin_width_nm))
     return src, det

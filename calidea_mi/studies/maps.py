@@ -52,6 +52,20 @@ def select_map(ds, selection: dict, name: str = "selection"):
     return ds
 
 
+def _cell_edges(*centres) -> list[np.ndarray]:
+    """Cell edges about each axis's centres (halfway between them; a single centre: +-1, as
+    matplotlib's "nearest" shading cannot size it and drew nothing, with no word)."""
+    out = []
+    for c in centres:
+        c = np.asarray(c, dtype=np.float64)
+        if c.size == 1:
+            out.append(c[0] + np.array([-1.0, 1.0]))
+            continue
+        mid = 0.5 * (c[1:] + c[:-1])
+        out.append(np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]]))
+    return out
+
+
 def angle_wavelength_map(ds, title: str | None = None):
     """A matplotlib Figure: one panel per variable (reflectance and the components it has),
     incidence on x, wavelength on y, the Eq. 2 and Eq. 5 curves overlaid."""
@@ -69,7 +83,7 @@ def angle_wavelength_map(ds, title: str | None = None):
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (var, label) in zip(axes, panels):
         z = ds[var].transpose("wavelength_nm", "incidence_deg").values
-        mesh = ax.pcolormesh(theta, wl, z, shading="nearest", cmap="magma")
+        mesh = ax.pcolormesh(*_cell_edges(theta, wl), z, shading="flat", cmap="magma")
         fig.colorbar(mesh, ax=ax, shrink=0.85)
         ax.plot(curve_t, eq2, color="cyan", lw=1.2, label="Eq. 2 (flat)")
         ax.plot(curve_t, eq5, color="lime", lw=1.2, ls="--", label="Eq. 5 (double)")
