@@ -215,7 +215,8 @@ def test_table_store_resumes_and_refuses_another_table(tmp_path, jit, monkeypatc
     np.testing.assert_array_equal(again.brdf.values, ds.brdf.values)
     with pytest.raises(ValueError, match="holds another sweep"):
         brdf_table([0.0, 30.0], [0.0], **kw)
-    with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\]"):
+    with pytest.raises(ValueError, match=r"phi_i_deg must be finite values in \[0, 45\], got 60 \(the lattice's "
+                                         r"symmetry folds them to 30: measure those"):   # (the CLI said; the API not)
         brdf_table([10.0], [60.0], **{**kw, "store": None})
     # the store is not the file (a tester's info on it said "flat_share has dims ...")
     # (complete: "rerun the same command to finish it" read as if points were missing)

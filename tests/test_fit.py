@@ -628,3 +628,44 @@ def test_a_spectrum_in_micrometres_is_warned():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Measurement(wl * 1000.0, np.full(wl.shape, 0.1), None, 15.0)
+
+
+def test_the_seed_reaches_the_dimpled_models_trace():
+    """fit(..., "dimpled", seed=s) seeded only the multi-start points: the model's one trace
+    kept seed 0, so fits repeated over seeds (to check their error bars) met one realisation
+    of the model's noise (a tester's five fits: the same scale, 2 sigma off). Each seed now
+    traces its own rays, as the CLI's --seed says."""
+    from calidea_mi.spectrometer import measure
+    m = measure(15.0, rays=2 ** 12, batches=4, preset="paper", bin_width_nm=20.0, seed=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fits = [fit(m, "dimpled", free="scale", rays=2 ** 12, seed=s, bin_width_nm=20.0) for s in (0, 1)]
+    assert [f.meta["model_meta"]["seed"] for f in fits] == [0, 1]
+    assert fits[0].values[0] != fits[1].values[0]
+
+
+def test_a_fits_warnings_reach_its_result():
+    """The data's missing stderr (with the dimpled model, whose own error is then not in the
+    weights) was said on the console but not in the result, its summary or its JSON report:
+    a scale 4 sigma off came with warnings only about trade-offs. Every warning raised while
+    fitting is in FitResult.warnings now, and still raised."""
+    from calidea_mi.spectrometer import measure
+    m = measure(15.0, rays=2 ** 12, batches=4, preset="paper", bin_width_nm=20.0, seed=5)
+    with pytest.warns(UserWarning, match="the data carry no stderr"):
+        r = fit((m.wavelength_nm, m.values), "dimpled", free="scale", incidence_deg=15.0, rays=2 ** 12,
+                bin_width_nm=20.0)
+    assert any("the data carry no stderr" in w for w in r.warnings), r.warnings
+    assert "the data carry no stderr" in r.summary() and "the data carry no stderr" in json.dumps(r.to_dict())
+
+
+def test_design_names_a_target_angle_its_model_has_no_trace_at():
+    """A dimpled model traced at 15 deg with a 45-deg target failed with a bare "45.0 is not in
+    list" from deep inside design."""
+    from calidea_mi.fitting import design
+    from calidea_mi.fitting.paths import DimpledModel
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = DimpledModel([15.0], Stack.paper(), rays=2 ** 10, bin_width_nm=20.0)
+    with pytest.raises(ValueError, match=r"design: a target at 45 deg, where the model has no trace \(its "
+                                         r"incidences: 15\)"):
+        design("period_nm", target_dominant_nm={45: 480.0}, model=model)

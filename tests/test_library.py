@@ -269,3 +269,20 @@ def test_yaml_bad_files_give_one_line_errors_naming_the_file(tmp_path, text, pro
 def test_yaml_missing_file(tmp_path):
     with pytest.raises(ValueError, match="no such refractiveindex.info file"):
         read_refractiveindex_yaml(tmp_path / "none.yml")
+
+
+def test_a_resonance_inside_the_range_is_refused():
+    """A weak pole's band of n^2 < 0 is narrower than the 257-point check's steps (1.8 %): a
+    Sellmeier term B = 0.001 at 500 nm (C = 0.25 um^2) and the same refractiveindex.info formula
+    1 passed, then gave n = nan, inf and R = nan at 499.9 and 500 nm, with no warning. The
+    poles are known exactly, and refused inside the range; formula 2 squares nothing."""
+    from calidea_mi.optics import Sellmeier
+    from calidea_mi.optics.library import RefractiveIndexFormula
+    with pytest.raises(ValueError, match=r"sellmeier coefficients have a resonance at 500 nm, inside 200-20000 nm"):
+        Sellmeier((0.001,), (0.25,))
+    with pytest.raises(ValueError, match=r"formula 1 has a resonance at 500 nm, inside 300-800 nm"):
+        RefractiveIndexFormula(1, (0.0, 0.001, 0.5), wavelength_range_nm=(300.0, 800.0))
+    with pytest.raises(ValueError, match=r"formula 2 has a resonance at 500 nm"):
+        RefractiveIndexFormula(2, (0.0, 0.001, 0.25), wavelength_range_nm=(300.0, 800.0))
+    ok = Sellmeier((0.001,), (0.25,), wavelength_range_nm=(520.0, 800.0))      # (its pole outside the range)
+    assert np.isfinite(ok.nk(np.array([520.0, 800.0]))).all()

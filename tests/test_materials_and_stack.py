@@ -228,3 +228,42 @@ def test_an_absorbing_incident_medium_is_not_dropped_on_the_way_to_a_plugin():
     with pytest.raises(ValueError, match=r"incident medium 1\+0.2i absorbs \(k = 0.2\): the plugins' ext_ior"):
         Stack([(1.56, 90.0)], (1.0, 0.2), 1.5).to_plugin_properties()
     assert Stack([(1.56, 90.0)], 1.0, 1.5).to_plugin_properties()["ext_ior"] == 1.0
+
+
+def test_a_material_named_like_a_built_in_reaches_the_plugins_as_itself(tmp_path):
+    """to_plugin_properties wrote a layer's material by name wherever the name was a built-in's:
+    a user's chitin.csv (named after its file) reached the plugins as the built-in chitin (probe
+    read 0.463 +- 0.004 for the stack's 0.711), Cauchy(1.9, name="bk7") as Schott BK7. Only the
+    built-in material itself goes by name now; the rest go as the stack's JSON."""
+    from calidea_mi.optics import Cauchy, Layer, Tabulated
+    (tmp_path / "chitin.csv").write_text("wavelength_nm,n,k\n300,1.70,0.01\n900,1.65,0.0\n")
+    own = Tabulated.from_csv(tmp_path / "chitin.csv")
+    wl = np.array([450.0, 550.0, 650.0])
+    for stack in (Stack([Layer(own, 90.0), Layer(1.40, 90.0)] * 6, 1.0, 1.56),
+                  Stack([Layer(Cauchy(1.9, name="bk7"), 100.0)], 1.0, 1.5)):
+        back = Stack.from_plugin_properties(stack.to_plugin_properties())
+        np.testing.assert_allclose(back.reflectance(wl, 15.0), stack.reflectance(wl, 15.0), rtol=1e-12)
+    builtin = Stack([Layer("chitin_leertouwer", 90.0)], 1.0, 1.5).to_plugin_properties()
+    assert builtin["layer_0_material"] == "chitin_leertouwer"     # (still inline: mi.traverse exposes it)
+
+
+def test_a_tabulated_material_saves_as_its_table(tmp_path, monkeypatch):
+    """A stack read with a CSV material relative to its JSON saved the CSV's path relative to
+    the working folder, which the saved JSON's folder then prefixed again (no such CSV file
+    'sub/sub/mat.csv'); a table read in um saved no unit and came back as nm (0.4-0.8 nm). The
+    JSON now holds the table itself, in nm; an inline table's wavelength_unit is applied."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "mat.csv").write_text("400,1.5,0\n800,1.6,0.01\n")
+    (tmp_path / "sub" / "stack.json").write_text(
+        '{"layers":[{"material":{"type":"tabulated","csv":"mat.csv"},"thickness_nm":100}]}')
+    stack = Stack.load("sub/stack.json")
+    stack.save("sub/copy.json")
+    np.testing.assert_allclose(Stack.load("sub/copy.json").reflectance(500.0, 10.0), stack.reflectance(500.0, 10.0))
+    from calidea_mi.optics import Layer, Tabulated, as_material
+    (tmp_path / "um.csv").write_text("0.4,1.5,0\n0.8,1.6,0.01\n")
+    um = Stack([Layer(Tabulated.from_csv(tmp_path / "um.csv", wavelength_unit="um"), 100.0)], 1.0, 1.5)
+    np.testing.assert_allclose(Stack.from_json(um.to_json()).reflectance(500.0, 0.0), um.reflectance(500.0, 0.0))
+    inline = as_material({"type": "tabulated", "wavelength_nm": [0.4, 0.8], "n": [1.5, 1.6], "k": [0, 0],
+                          "wavelength_unit": "um"})
+    assert inline.wavelength_range_nm == (400.0, 800.0)

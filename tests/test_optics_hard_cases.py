@@ -136,3 +136,28 @@ def test_empty_inputs_give_empty_answers_on_every_back_end():
         stack.reflectance([], 15.0, backend="numpy", precision="single")
     with pytest.raises(ValueError, match=r"wavelength_nm \(shape \(2,\)\) and angle_deg \(shape \(3,\)\) must broadcast"):
         stack.reflectance([500.0, 600.0], [0.0, 10.0, 20.0])
+
+
+def test_the_layer_loop_runs_in_float64_when_asked():
+    """The symbolic layer loop (stacks of more than 8 layers) took a constant material's
+    permittivity through dr.select as float32: its float64 runs erred by 1.5e-7 in R on a
+    20-layer mirror and by 7.5e-5 with a 1-mm layer on top (the plugins' float64 phases for
+    thick deep stacks ran this loop). Now it agrees with NumPy to rounding, and Dr.Jit's
+    float64 deep stacks take the loop (they had been unrolled: 400 layers compiled for 9 s,
+    1e5 crashed the process)."""
+    from drjit.llvm import Float64
+    from calidea_mi.optics import Layer
+    from calidea_mi.optics.drjit_backend import stack_response_loop
+    wl = np.linspace(400.0, 700.0, 31)
+    cos = np.full(wl.shape, np.cos(np.radians(15.0)))
+    for stack in (Stack.periodic([Layer(1.56, 90.0), Layer(1.40, 90.0)], 10, 1.0, 1.56),
+                  Stack([Layer(1.56, 1e6)] + [Layer(1.56, 90.0), Layer(1.40, 90.0)] * 6, 1.0, 1.56),
+                  Stack([Layer("chitin_leertouwer", 1e5)] + [Layer((1.56, 0.01), 90.0), Layer(1.40, 90.0)] * 6,
+                        1.0, 1.56)):
+        ref = stack.amplitudes(wl, 15.0)
+        got = stack_response_loop(stack, Float64(wl), Float64(cos), double=True)
+        np.testing.assert_allclose(np.asarray(got.R_s), ref.R_s, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(got.T_p), ref.T_p, atol=1e-12)
+    deep = Stack.periodic([Layer(1.56, 90.0), Layer(1.40, 90.0)], 1000, 1.0, 1.56)
+    np.testing.assert_allclose(deep.amplitudes(wl, 15.0, backend="drjit").R_p, deep.amplitudes(wl, 15.0).R_p,
+                               atol=1e-10)

@@ -77,6 +77,10 @@ def design(free, stack: Stack | None = None, *, target_srgb=None, target_dominan
     if sideband and model is None:
         raise ValueError("design: sideband=True needs model=DimpledModel(...)")
     angles = sorted({a for _, a in targets} | (set(model.incidences[:1]) if sideband else set()))
+    missing = [a for a in angles if model is not None and float(a) not in model.incidences]
+    if missing:                  # (a bare "45.0 is not in list" from deep inside)
+        raise ValueError(f"design: a target at {missing[0]:g} deg, where the model has no trace (its incidences: "
+                         f"{', '.join(f'{a:g}' for a in model.incidences)}): trace the model there")
     grid = wl if model is None else model.centers_nm
     from ..color import XYZ_to_xy, weighting_matrix, white_point
     W, A = weighting_matrix(grid), _srgb_matrix()

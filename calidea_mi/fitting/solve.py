@@ -146,6 +146,27 @@ def _curves(model, params, x, measurements, sigma_model=None):
     return curves
 
 
+def _reporting_warnings(func):
+    """``func``'s result (a FitResult) lists every warning raised while it ran, which are also
+    re-raised to the caller as they came: the data's missing stderr and a model's aliasing had
+    reached the console but not the result, its summary or its JSON report."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = func(*args, **kwargs)
+        for w in caught:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+            text = str(w.message)
+            if issubclass(w.category, UserWarning) and text not in result.warnings:
+                result.warnings.append(text)
+        return result
+    return wrapper
+
+
+@_reporting_warnings
 def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None = None, bounds=None,
         start=None, periods=None, starts: int = 1, seed: int = 0, incidence_deg=None,
         bin_width_nm: float | None = None, unit_layers: int = 2, **model_options) -> FitResult:
@@ -169,6 +190,8 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
         one with the lowest chi^2 is returned (all in ``meta['period_scan']``).
     starts : int
         Starts of the multi-start search (the stack's own values, then random nearby points).
+    seed : int
+        The random nearby points' seed, and the dimpled model's trace's (its rays).
     bin_width_nm : float, optional
         The model spectra's bins [nm]: the flat model averages R over bins this wide centred
         at the measured wavelengths (default: R there); the dimpled model's detector bins
@@ -206,7 +229,9 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     elif model == "dimpled":
         from .paths import DimpledModel
         width = {} if bin_width_nm is None else {"bin_width_nm": bin_width_nm}   # (it had been ignored)
-        mdl = DimpledModel.for_measurements(meas, params.stack, **width, **model_options)
+        # (its one trace's seed: it had stayed 0 whatever seed was given, and fits repeated
+        # over seeds to check their error bars met one model realisation)
+        mdl = DimpledModel.for_measurements(meas, params.stack, **width, seed=seed, **model_options)
     elif hasattr(model, "evaluate"):
         mdl = model
     else:

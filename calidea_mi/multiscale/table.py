@@ -85,6 +85,18 @@ REQUIRED = {"brdf": DIMS, "brdf_stderr": DIMS, "delta_weight": DIMS[:3], "albedo
 MIN_INCIDENCE_STEP_DEG = 1e-3
 
 
+def _fold_hint(azimuths_deg, domain_hi_deg: float) -> str:
+    """" (the lattice's symmetry folds them to ...)": what to measure instead of azimuths
+    outside the fundamental domain [0, ``domain_hi_deg``] (the CLI says so; the API had not)."""
+    a = np.asarray(azimuths_deg, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(a)):
+        return ""
+    from .symmetry import fold_azimuth
+    folded = [float(fold_azimuth(float(x), sector_deg=2.0 * domain_hi_deg)[0]) for x in a]
+    return (f" (the lattice's symmetry folds them to {', '.join(f'{x:g}' for x in folded)}: measure those; "
+            f"calidea_mi.multiscale.symmetry.fold_azimuth)")
+
+
 def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
     """The sorted grid of ``values`` [deg], each finite, in [lo, hi] (or [lo, hi)), none repeated,
     neighbours at least :data:`MIN_INCIDENCE_STEP_DEG` apart."""
@@ -95,7 +107,8 @@ def _grid(name: str, values, lo: float, hi: float, hi_open: bool) -> np.ndarray:
         raise ValueError(f"{name} repeats {', '.join(f'{x:g}' for x in twice)}: give each incidence once")
     if v.size == 0 or not np.all(np.isfinite(v)) or v[0] < lo or v[-1] > hi or (hi_open and v[-1] >= hi):
         shown = ", ".join(f"{x:g}" for x in given) if given.size else "[] (no values)"
-        raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}")
+        raise ValueError(f"{name} must be finite values in [{lo:g}, {hi:g}{')' if hi_open else ']'}, got {shown}"
+                         + (_fold_hint(given, hi) if name == "phi_i_deg" else ""))
     close = np.flatnonzero(np.diff(v) < MIN_INCIDENCE_STEP_DEG)
     if close.size:
         a, b = v[close[0]], v[close[0] + 1]
@@ -469,7 +482,8 @@ def _validate(ds, where: str) -> None:
     for dim, lo, hi in (("theta_i_deg", 0.0, 90.0), ("phi_i_deg", 0.0, domain_of(symmetry))):
         c = ds[dim].values
         if c.min() < lo or c.max() > hi or (dim == "theta_i_deg" and c.max() >= hi):
-            fail(f"{dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}, got {_shown(c)}")
+            fail(f"{dim} must lie in [{lo:g}, {hi:g}{')' if dim == 'theta_i_deg' else ']'}, got {_shown(c)}"
+                 + (_fold_hint(c, hi) if dim == "phi_i_deg" else ""))
         if np.any(np.diff(c) < MIN_INCIDENCE_STEP_DEG):
             fail(f"{dim} has neighbours closer than {MIN_INCIDENCE_STEP_DEG:g} deg, got {_shown(c)}")
     for edge, hi, uniform in (("theta_o_edge_deg", 90.0, False), ("phi_o_edge_deg", 360.0, True)):

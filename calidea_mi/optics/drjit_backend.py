@@ -109,9 +109,9 @@ def _frozen_kernel(stack, double: bool, what: str):
 
     fields = OUTPUTS[what]
 
-    # float32 evaluations of deep stacks: the symbolic loop (float64 ones go through NumPy in
-    # calidea_mi.optics.table.exact_channels; the loop there differs from NumPy by ~1e-8)
-    respond = stack_response_loop if len(stack.layers) > LOOP_LAYERS and not double else stack_response
+    # deep stacks: the symbolic loop, one kernel whatever the depth (float64 ones had been
+    # unrolled: 400 layers took 9 s to compile, 2000 over a minute, 1e5 crashed the process)
+    respond = stack_response_loop if len(stack.layers) > LOOP_LAYERS else stack_response
 
     def kernel(wl, cos0):
         resp = respond(stack, wl, cos0, double=double, transmission=(what != "R"))
@@ -192,7 +192,10 @@ def stack_response_loop(stack, wavelength_nm, cos_theta, *, transmission: bool =
     UInt = dr.uint32_array_t(Float)
     width = max(dr.width(k0), dr.width(cos_theta))
     mats = list({id(l.material): l.material for l in stack.layers}.values())
-    eps_m = [_eps(m.nk_drjit(wavelength_nm)) for m in mats]
+    # (as arrays of the loop's float type: a constant material's Python numbers went through
+    # dr.select as float32, and float64 runs erred by 1.5e-7, 7.5e-5 with a 1-mm layer)
+    eps_m = [DrComplex(S(e.re) + dr.zeros(S, width), S(e.im) + dr.zeros(S, width))
+             for e in (_eps(m.nk_drjit(wavelength_nm)) for m in mats)]
     ids = {id(m): j for j, m in enumerate(mats)}
     order = stack.layers[::-1]                    # the recursion runs from the substrate up
     d_arr = Float([l.thickness_nm for l in order])

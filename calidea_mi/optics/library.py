@@ -123,6 +123,23 @@ _FORMULAS = {1: ("n2", 1, True), 2: ("n2", 1, True), 3: ("n2", 1, True), 4: ("n2
 _MAX_COEFFS = {7: 6, 8: 4, 9: 6}
 
 
+def _formula_poles_nm(number: int, c) -> list[float]:
+    """Wavelengths [nm] where formula ``number``'s terms with a non-zero numerator divide by zero."""
+    def at(l2):                                    # (a pole at lambda^2 = l2 [um^2], if real)
+        return [1e3 * math.sqrt(l2)] if l2 > 0 else []
+    tail = list(zip(c[1::2], c[2::2]))
+    if number in (1, 2):
+        return [p for b, r in tail if b != 0 for p in at(r * r if number == 1 else r)]
+    if number == 4:
+        terms = [(c[1], c[3], c[4])] + ([(c[5], c[7], c[8])] if len(c) > 5 else [])
+        return [p for a, base, e in terms if a != 0 and base > 0 for p in at(base ** e)]
+    if number == 6:
+        return [p for a, b in tail if a != 0 and b > 0 for p in at(1.0 / b)]
+    if number == 7:
+        return at(0.028)
+    return []
+
+
 def _formula(number: int, c, lam, power):
     """The refractiveindex.info dispersion formula ``number`` at ``lam`` [um]: n, or n^2 (see
     :data:`_FORMULAS`); ``power(x, y)`` is the array library's x**y. Coefficients ``c`` are
@@ -219,6 +236,11 @@ class RefractiveIndexFormula(Material):
                                  f"overlap the formula's range ({self.wavelength_range_nm}) [nm]")
             object.__setattr__(self, "wavelength_range_nm", (lo, hi))
             object.__setattr__(self, "freezable", False)
+        lo, hi = self.wavelength_range_nm
+        inside = [p for p in _formula_poles_nm(self.formula, self.coefficients) if lo <= p <= hi]
+        if inside:         # (the band of n^2 < 0 below a weak pole is narrower than the grid's steps)
+            raise ValueError(f"{self.name}: formula {self.formula} has a resonance at {inside[0]:g} nm, inside "
+                             f"{lo:g}-{hi:g} nm (n is infinite there)")
         grid = np.geomspace(*self.wavelength_range_nm, 257)
         with np.errstate(all="ignore"):
             v = _formula(self.formula, self.coefficients, grid * 1e-3, np.power)

@@ -211,6 +211,10 @@ class Sellmeier(Material):
             raise ValueError(f"sellmeier k must be >= 0, got {self.k!r}")
         _check_range_param(self)
         lo, hi = self.wavelength_range_nm or (200.0, 20000.0)
+        poles = [1e3 * math.sqrt(c) for b, c in zip(B, C) if b != 0 and c > 0 and lo <= 1e3 * math.sqrt(c) <= hi]
+        if poles:          # (the band of n^2 < 0 below a weak pole is narrower than the grid's steps)
+            raise ValueError(f"sellmeier coefficients have a resonance at {poles[0]:g} nm, inside {lo:g}-{hi:g} nm "
+                             f"(n is infinite there); set range_nm to where the formula holds")
         grid = np.geomspace(lo, hi, 257)
         if np.any(self._n2(grid) <= 0):
             raise ValueError(f"sellmeier coefficients give n^2 <= 0 between {lo:g} and {hi:g} nm "
@@ -336,9 +340,10 @@ class Tabulated(Material):
         return cache[Float]
 
     def to_json(self):
-        if self.source:
-            return {"type": "tabulated", "csv": self.source}
-        return {"type": "tabulated", "wavelength_nm": self.wavelength_nm.tolist(),
+        """The table itself, in nm (not its CSV's path: a path relative to where the stack was
+        read from broke when the JSON was saved elsewhere, and a table read in um came back as
+        nm)."""
+        return {"type": "tabulated", "name": self.name, "wavelength_nm": self.wavelength_nm.tolist(),
                 "n": self.n.tolist(), "k": self.k.tolist()}
 
 
@@ -483,6 +488,10 @@ def _material_from_dict(d: dict, what: str, base_dir) -> Material:
             if base_dir is not None and not path.is_absolute():
                 path = Path(base_dir) / path
             return Tabulated.from_csv(path, name=name, wavelength_unit=d.get("wavelength_unit", "nm"))
-        return Tabulated(d["wavelength_nm"], d["n"], d["k"], name=name or "tabulated")
+        scale = {"nm": 1.0, "um": 1e3}.get(d.get("wavelength_unit", "nm"))
+        if scale is None:
+            raise ValueError(f"{what}: wavelength_unit must be 'nm' or 'um', got {d['wavelength_unit']!r}")
+        return Tabulated(np.asarray(d["wavelength_nm"], dtype=np.float64) * scale, d["n"], d["k"],
+                         name=name or "tabulated")
     except KeyError as e:
         raise ValueError(f"{what}: a {kind} material needs key {e.args[0]!r}") from None

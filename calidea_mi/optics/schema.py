@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from ..validate import reworded
-from .materials import ConstantIndex, as_material, builtin_names, mitsuba_ior
+from .materials import ConstantIndex, as_material, mitsuba_ior
 from .stack import Stack, layer_from_dict
 
 __all__ = ["PLUGIN_PROPERTIES", "is_stack_property", "to_plugin_properties", "from_plugin_properties"]
@@ -60,8 +60,9 @@ def to_plugin_properties(stack: Stack) -> dict:
     if isinstance(stack.incident, ConstantIndex) and stack.incident.k != 0:
         raise ValueError(f"the stack's incident medium {stack.incident.name} absorbs (k = {stack.incident.k:g}): the "
                          f"plugins' ext_ior must not; put the absorber in a layer")
-    builtins = set(builtin_names())
-    inline = all(isinstance(l.material, ConstantIndex) or l.material.name in builtins for l in stack.layers)
+    from .stack import _is_builtin        # (the material itself, not one named like it: a user's
+    #                                        chitin.csv went to the plugins as the built-in chitin)
+    inline = all(isinstance(l.material, ConstantIndex) or _is_builtin(l.material) for l in stack.layers)
     if not (inline and all(isinstance(m, ConstantIndex) for m in (stack.incident, stack.substrate))):
         return {"stack_json": stack.to_json(indent=None)}
     props = {}

@@ -500,6 +500,10 @@ class ResponseTable:
             raise ValueError("lookup() needs a uniform wavelength grid; use lookup_node() for node tables")
         wl, c = np.broadcast_arrays(np.asarray(wavelength_nm, dtype=np.float64),
                                     np.asarray(cos_theta, dtype=np.float64))
+        lo, hi = self.wavelength_nm[0], self.wavelength_nm[-1]
+        outside = ~((wl >= lo) & (wl <= hi))             # (it returned the edge's value, unsaid)
+        if np.any(outside):
+            raise ValueError(f"wavelength_nm {float(wl[outside].flat[0]):g} is outside the table's {lo:g}-{hi:g} nm")
         i, wi = self.wavelength_cell(wl)
         j, wj = self.cell(c, table)
         v = self.values[table]
