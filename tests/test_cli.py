@@ -796,3 +796,27 @@ def test_a_period_scan_refuses_a_stack_that_is_no_repeat(tmp_path, capsys):
     assert main(["fit", str(csv), "--stack", str(stack), "--periods", "5,6", "--no-plot",
                  "--out", str(tmp_path / "f.json")]) == 2
     assert "--periods: the stack is not a repeat of its first 2 layers (layer 5" in one_error_line(capsys, "fit")
+
+
+def test_fit_takes_the_dimpled_models_mesh_from_the_measured_files(tmp_path, capsys):
+    """calidea fit --model dimpled traced the paper's 352 facets whatever mesh the spectrum was
+    measured on: a spectrum of the default 20000-triangle mesh fitted to reduced chi^2 9, a
+    scale 2 sigma off, with a warning blaming the model's rays. The model now takes the mesh
+    the files record (a calidea spectrum's cli.preset / cli.triangles), says so, and refuses
+    files that differ; files that record none keep the model's own."""
+    from calidea_mi.commands.fit import _recorded_mesh
+    from calidea_mi.geometry.mesh import MEASURE_TRIANGLES_PER_CELL
+
+    def csv(name, *meta):
+        path = tmp_path / name
+        path.write_text("".join(f"# {m}\n" for m in meta) + "wavelength_nm,reflectance\n400,0.1\n410,0.2\n")
+        return str(path)
+    default = csv("a.csv", "cli.preset=None", "cli.triangles=None")
+    assert _recorded_mesh([default]) == {"preset": None, "triangles_per_cell": MEASURE_TRIANGLES_PER_CELL}
+    assert "the model's mesh is 20000 triangles a cell, as the files record" in capsys.readouterr().err
+    assert _recorded_mesh([csv("b.csv", "cli.preset=paper", "cli.triangles=None")]) == {"preset": "paper",
+                                                                                     "triangles_per_cell": None}
+    assert _recorded_mesh([csv("c.csv", "cli.preset=None", "cli.triangles=2000")])["triangles_per_cell"] == 2000
+    assert _recorded_mesh([csv("d.csv", "incidence_deg=15")]) == {}
+    with pytest.raises(ValueError, match="the measured files record different meshes"):
+        _recorded_mesh([default, str(tmp_path / "b.csv")])

@@ -284,5 +284,9 @@ def test_a_resonance_inside_the_range_is_refused():
         RefractiveIndexFormula(1, (0.0, 0.001, 0.5), wavelength_range_nm=(300.0, 800.0))
     with pytest.raises(ValueError, match=r"formula 2 has a resonance at 500 nm"):
         RefractiveIndexFormula(2, (0.0, 0.001, 0.25), wavelength_range_nm=(300.0, 800.0))
+    for number, c in ((8, (0.3, 0.0005, 0.25, 0.0)), (9, (2.0, 0.001, 0.25, 0.0, 0.0, 0.0)),
+                      (4, (2.0, 0.001, 2.0, -0.5, 2.0))):         # (formula 4: a negative base squared)
+        with pytest.raises(ValueError, match=rf"formula {number} has a resonance at 500 nm"):
+            RefractiveIndexFormula(number, c, wavelength_range_nm=(300.0, 800.0))
     ok = Sellmeier((0.001,), (0.25,), wavelength_range_nm=(520.0, 800.0))      # (its pole outside the range)
     assert np.isfinite(ok.nk(np.array([520.0, 800.0]))).all()

@@ -245,6 +245,11 @@ def test_a_material_named_like_a_built_in_reaches_the_plugins_as_itself(tmp_path
         np.testing.assert_allclose(back.reflectance(wl, 15.0), stack.reflectance(wl, 15.0), rtol=1e-12)
     builtin = Stack([Layer("chitin_leertouwer", 90.0)], 1.0, 1.5).to_plugin_properties()
     assert builtin["layer_0_material"] == "chitin_leertouwer"     # (still inline: mi.traverse exposes it)
+    from calidea_mi.optics.materials import register_material   # (registered after a stack was saved too)
+    resin = Cauchy(1.6, 0.01, name="test_resin_named_late")
+    register_material(resin)
+    assert Stack([Layer("test_resin_named_late", 90.0)], 1.0, 1.5).to_plugin_properties()["layer_0_material"] == \
+        "test_resin_named_late"
 
 
 def test_a_tabulated_material_saves_as_its_table(tmp_path, monkeypatch):

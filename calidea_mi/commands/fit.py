@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from . import _common
+from ..geometry.mesh import MEASURE_TRIANGLES_PER_CELL
 from ..spectral import MAX_BIN_NM
 
 HELP = "fit a structure (flat stack or dimpled surface) to a measured spectrum -> JSON report + PNG"
@@ -71,6 +72,40 @@ def _recorded_bin_nm(paths) -> float | None:
     return width
 
 
+def _recorded_mesh(paths) -> dict:
+    """The dimpled model's mesh as the measured files record it (a calidea spectrum's
+    ``cli.preset`` and ``cli.triangles``: the preset, a count, or neither, the measurement's
+    default), said on stderr; {} (the model's own, the paper's 352 facets) if none records it;
+    refused if they differ. A spectrum of the 20000-triangle default fitted on the 352 facets
+    gave reduced chi^2 9 and a scale 2 sigma off, blamed on the model's rays."""
+    import sys
+
+    from ..files import csv_lines
+    found = {}
+    for path in paths:
+        try:
+            meta = csv_lines(path, complete=False)[1]
+        except (OSError, ValueError):
+            continue          # (the measurement's own reader names what is wrong with the file)
+        if "cli.preset" not in meta:
+            continue
+        if meta["cli.preset"] not in ("", "None"):
+            found[path] = (meta["cli.preset"], None)
+        else:
+            count = meta.get("cli.triangles", "None")
+            found[path] = (None, MEASURE_TRIANGLES_PER_CELL if count in ("", "None") else int(float(count)))
+    meshes = set(found.values())
+    if len(meshes) > 1:
+        raise ValueError(f"the measured files record different meshes ({', '.join(f'{p}: {m}' for p, m in found.items())}"
+                         f"); fit them separately")
+    if not meshes:
+        return {}
+    preset, count = meshes.pop()
+    print(f"calidea fit: the model's mesh is {'the ' + preset + ' preset' if preset else f'{count} triangles a cell'}, "
+          f"as the files record (cli.preset, cli.triangles)", file=sys.stderr)
+    return {"preset": preset, "triangles_per_cell": count}
+
+
 def _options(args) -> dict:
     from ..fitting.solve import MAX_PERIODS, MAX_STARTS
     from .stack import load_stack
@@ -97,7 +132,7 @@ def _options(args) -> dict:
               else _common.number("--bin-nm", args.bin_nm, 0, MAX_BIN_NM, strict_min=True))
     if args.model == "dimpled":
         opts.update(rays=_common.rays(args.rays or "65536"), seed=_common.seed(args.seed or "0"),
-                    bin_width_nm=5.0 if bin_nm is None else bin_nm)
+                    bin_width_nm=5.0 if bin_nm is None else bin_nm, **_recorded_mesh(args.measured))
         return opts
     if bin_nm is not None:  # (ignored before: a spectrum of 50-nm bins fitted as points, 181 nm for 180)
         opts["bin_width_nm"] = bin_nm

@@ -120,9 +120,9 @@ class FitResult:
         if self.weighted and chi2_improbable(self.chi2, self.dof):
             msgs.append((FitQualityWarning, f"fit: the model misses the data by more than their error bars (reduced "
                                             f"chi2 {self.reduced_chi2:.3g} on {self.dof} degrees of freedom): the "
-                                            f"uncertainties are scaled by sqrt({self.reduced_chi2:.3g}); for a dimpled "
-                                            f"model, more rays in the model (its own Monte Carlo noise) may be the "
-                                            f"cause"))
+                                            f"uncertainties are scaled by sqrt({self.reduced_chi2:.3g}); check that the "
+                                            f"model is the measurement's (its bins, mesh, incidence, stack) and, for a "
+                                            f"dimpled model, give it more rays (its own Monte Carlo noise)"))
         for n in self.on_bound:
             msgs.append((BoundWarning, f"fit: {n} = {self.best[n]:.6g} sits on its bound; the optimum may lie "
                                        f"beyond it (widen bounds={{'{n}': (lo, hi)}}) and its uncertainty is not "

@@ -69,6 +69,13 @@ class _Objective:
         return self._whiten(self._eval(x, True)[1])
 
 
+#: said where data without stderr meet a model with its own Monte Carlo error (and kept in the
+#: fit's result: it had reached the console only, not its summary or JSON report)
+NO_STDERR = ("the data carry no stderr, so the model's own Monte Carlo error (correlated across wavelengths, "
+             "mostly a common scale) is not in the weights: the uncertainties, from the residuals' scatter, may "
+             "be too small; give the data's stderr")
+
+
 def start_points(params: StackParameters, starts: int, spread: float = 0.1, seed: int = 0) -> list:
     """The stack's own start, then ``starts - 1`` points drawn uniformly within +/- ``spread``
     (relative; absolute for values at 0) of it, clipped into the bounds."""
@@ -113,10 +120,7 @@ def least_squares_fit(model, params: StackParameters, measurements, starts: int 
     obj = _Objective(model, params, data, sigma)
     U = model_error_factor(model, params, params.start) if weighted else None
     if not weighted and getattr(model, "has_batches", False):
-        warnings.warn("the data carry no stderr, so the model's own Monte Carlo error (correlated across "
-                      "wavelengths, mostly a common scale) is not in the weights: the uncertainties, from the "
-                      "residuals' scatter, may be too small; give the data's stderr", FitQualityWarning,
-                      stacklevel=3)
+        warnings.warn(NO_STDERR, FitQualityWarning, stacklevel=3)
     points = start_points(params, starts, seed=seed)
     for _ in range(MODEL_ERROR_ROUNDS if U is not None else 1):
         obj.set_model_error(U)
@@ -146,27 +150,6 @@ def _curves(model, params, x, measurements, sigma_model=None):
     return curves
 
 
-def _reporting_warnings(func):
-    """``func``'s result (a FitResult) lists every warning raised while it ran, which are also
-    re-raised to the caller as they came: the data's missing stderr and a model's aliasing had
-    reached the console but not the result, its summary or its JSON report."""
-    import functools
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            result = func(*args, **kwargs)
-        for w in caught:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-            text = str(w.message)
-            if issubclass(w.category, UserWarning) and text not in result.warnings:
-                result.warnings.append(text)
-        return result
-    return wrapper
-
-
-@_reporting_warnings
 def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None = None, bounds=None,
         start=None, periods=None, starts: int = 1, seed: int = 0, incidence_deg=None,
         bin_width_nm: float | None = None, unit_layers: int = 2, **model_options) -> FitResult:
@@ -201,7 +184,8 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     -------
     FitResult
         Values, 1-sigma uncertainties from the Jacobian at the optimum (scaled by the reduced
-        chi^2 when the data carry no stderr), correlations, bound and trade-off warnings. A
+        chi^2 when the data carry no stderr), correlations, warnings (quality, bounds, trade-offs,
+        data without stderr for a model with its own Monte Carlo error). A
         weighted fit to a model with its own Monte Carlo error (the dimpled model) weighs the
         residuals by C = diag(sigma_data^2) + C_model, C_model the covariance of the model's
         spectrum across wavelengths from its source batches, at the optimum
@@ -247,9 +231,12 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
             "model_meta": getattr(mdl, "meta", {}), "model_error_in_weights": obj.sigma_model is not None}
     if periods is not None:
         meta["period_scan"] = {str(r[1]): r[0] for r in results}
-    return FitResult.build(par.free, x, obj.jacobian(x), obj.residuals(x), weighted, par.lower, par.upper,
-                           _curves(mdl, par, x, meas, obj.sigma_model), par.stack_at(x), getattr(mdl, "kind", "custom"),
-                           periods=n_periods, meta=meta)
+    result = FitResult.build(par.free, x, obj.jacobian(x), obj.residuals(x), weighted, par.lower, par.upper,
+                             _curves(mdl, par, x, meas, obj.sigma_model), par.stack_at(x), getattr(mdl, "kind", "custom"),
+                             periods=n_periods, meta=meta)
+    if not weighted and getattr(mdl, "has_batches", False):
+        result.warnings.insert(0, NO_STDERR)                   # (said by least_squares_fit)
+    return result
 
 
 def check_free(free):

@@ -416,14 +416,14 @@ def _retro_bin(te, pe, b, retro, evaluate, peak):
             f, f_u = mean(su, sv), mean(su // 2, sv)
 
 
-def _relative_error(fine, err, bins, peak, floor=REFINE_FLOOR):
+def _relative_error(fine, err, bins, peak, floor=REFINE_FLOOR, errors_count: bool = True):
     """Per bin of ``bins``, its largest error bar relative to the value over the wavelengths
-    where the value or its error bar is above ``floor`` of the lobe's peak (0 where none is),
-    relative to at least that floor: a bin whose midpoints all missed the light that its
-    corners saw had been called settled at 0 (0 +- 1.25 where the lobe's brightest bin is 0.85,
-    on a 1-um cap at 70 deg)."""
+    where the value (or with ``errors_count``, its error bar) is above ``floor`` of the lobe's
+    peak (0 where none is), relative to at least that floor. For refinement the error bar
+    counts: a bin whose midpoints all missed the light that its corners saw had been called
+    settled at 0 (0 +- 1.25 where the lobe's brightest bin is 0.85, on a 1-um cap at 70 deg)."""
     total, total_err = fine[:, bins].sum(axis=0), err[:, bins].sum(axis=0)
-    counted = (total > floor * peak) | (total_err > floor * peak)
+    counted = (total > floor * peak) | ((total_err > floor * peak) if errors_count else False)
     return np.where(counted, total_err / np.maximum(total, floor * peak), 0.0).max(axis=1)
 
 
@@ -451,7 +451,8 @@ def _widest_over_wavelengths(fine, err, peak):
     some wavelength and understate the error there (measured at 30 deg: 3 of 150 strong bins
     off by 5 to 16 error bars, at most 0.6 %)."""
     total, total_err = fine.sum(axis=0), err.sum(axis=0)
-    rel = _relative_error(fine, err, np.arange(fine.shape[1]), peak, WIDEST_FLOOR)[:, None]
+    # (the values' wavelengths only: a faint wavelength's error bar had widened a bright one's)
+    rel = _relative_error(fine, err, np.arange(fine.shape[1]), peak, WIDEST_FLOOR, errors_count=False)[:, None]
     deficit = np.maximum(rel * total - total_err, 0.0)          # shared among the parts by value
     return err + deficit[None] * fine / np.where(total > 0, total, 1.0)[None]
 
@@ -471,8 +472,9 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, band=(GR
     coarse = _bin_rules(te, pe, every, per_axis // 2, evaluate)[0]
     fine, other = _bin_rules(te, pe, every, per_axis, evaluate)
     err = _error_bar(fine, other, coarse)
-    # (the value or its error bar: where every midpoint missed the lobe, the corners saw it)
-    peak = max(float((fine.sum(axis=0) + err.sum(axis=0)).max()), 1e-300)
+    # (the values' peak: with the error bars in it, a grazing bin's first large one had raised
+    # every floor, and bins near 1 % of the peak stayed coarse, 10 % off, at 87.5 deg)
+    peak = max(float(fine.sum(axis=0).max()), 1e-300)
     touch = retro_touching(te, pe, retro) if retro is not None else every[:0]
     regular = np.setdiff1d(every, touch)                               # (Duffy's integrated below)
     grazing = regular[te[regular, 1] > math.radians(GRAZING_DEG)]
@@ -484,15 +486,18 @@ def _adaptive(theta_edges, phi_edges, evaluate, retro=None, per_axis=4, band=(GR
     while per_axis < MAX_PER_AXIS and (len(todo) or len(forced(2 * per_axis))):
         per_axis *= 2
         todo = np.union1d(todo, forced(per_axis))
-        before = _relative_error(fine, err, todo, peak)
+        # (the fall is judged on the values' wavelengths: a bin first seen at this grid had
+        # "fallen" from an error bar over the floor, kept refining, and had its bar raised)
+        before = _relative_error(fine, err, todo, peak, errors_count=False)
         coarse = fine[:, todo]
         fine[:, todo], other = _bin_rules(te, pe, todo, per_axis, evaluate)
         err[:, todo] = _error_bar(fine[:, todo], other, coarse)
-        after = _relative_error(fine, err, todo, peak)
+        after = _relative_error(fine, err, todo, peak, errors_count=False)
+        unsettled = _relative_error(fine, err, todo, peak) > TOLERANCE
         # a bin settles only where its error bar fell plausibly (a halving of the cells divides a
         # smooth bin's error by 4, an edge's by 2): a fall of more than MAX_FALL means that this
         # grid missed what the last one saw (measured: 7e-2 -> 4e-3 at 8 cells, still 1.7 % off)
-        keep = (after > TOLERANCE) | (after * MAX_FALL < before)
+        keep = unsettled | (after * MAX_FALL < before)
         todo, fell_from, fell_to = todo[keep], before[keep], after[keep]
     if len(todo):       # left at MAX_PER_AXIS: an error bar that fell too far keeps a MAX_FALL share
         raise_by = np.maximum(1.0, fell_from / MAX_FALL / np.maximum(fell_to, 1e-300))

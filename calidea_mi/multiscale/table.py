@@ -89,10 +89,10 @@ def _fold_hint(azimuths_deg, domain_hi_deg: float) -> str:
     """" (the lattice's symmetry folds them to ...)": what to measure instead of azimuths
     outside the fundamental domain [0, ``domain_hi_deg``] (the CLI says so; the API had not)."""
     a = np.asarray(azimuths_deg, dtype=np.float64).ravel()
-    if not np.all(np.isfinite(a)):
+    if not a.size or not np.all(np.isfinite(a)):
         return ""
     from .symmetry import fold_azimuth
-    folded = [float(fold_azimuth(float(x), sector_deg=2.0 * domain_hi_deg)[0]) for x in a]
+    folded = sorted({float(fold_azimuth(float(x), sector_deg=2.0 * domain_hi_deg)[0]) for x in a})
     return (f" (the lattice's symmetry folds them to {', '.join(f'{x:g}' for x in folded)}: measure those; "
             f"calidea_mi.multiscale.symmetry.fold_azimuth)")
 

@@ -124,19 +124,32 @@ _MAX_COEFFS = {7: 6, 8: 4, 9: 6}
 
 
 def _formula_poles_nm(number: int, c) -> list[float]:
-    """Wavelengths [nm] where formula ``number``'s terms with a non-zero numerator divide by zero."""
+    """Wavelengths [nm] where formula ``number`` divides by zero (its terms with a non-zero
+    numerator; formula 7's fixed 1 / (lambda^2 - 0.028) always)."""
     def at(l2):                                    # (a pole at lambda^2 = l2 [um^2], if real)
-        return [1e3 * math.sqrt(l2)] if l2 > 0 else []
+        return [1e3 * math.sqrt(l2)] if isinstance(l2, float) and l2 > 0 else []
     tail = list(zip(c[1::2], c[2::2]))
     if number in (1, 2):
-        return [p for b, r in tail if b != 0 for p in at(r * r if number == 1 else r)]
+        return [p for b, r in tail if b != 0 for p in at(float(r * r if number == 1 else r))]
     if number == 4:
-        terms = [(c[1], c[3], c[4])] + ([(c[5], c[7], c[8])] if len(c) > 5 else [])
-        return [p for a, base, e in terms if a != 0 and base > 0 for p in at(base ** e)]
+        poles = []
+        for a, base, e in [(c[1], c[3], c[4])] + ([(c[5], c[7], c[8])] if len(c) > 5 else []):
+            try:
+                v = base ** e                         # (a negative base to an even power is real)
+            except (ZeroDivisionError, OverflowError):
+                continue
+            if a != 0 and not isinstance(v, complex):
+                poles += at(float(v))
+        return poles
     if number == 6:
         return [p for a, b in tail if a != 0 and b > 0 for p in at(1.0 / b)]
     if number == 7:
         return at(0.028)
+    if number in (8, 9):
+        poles = at(float(c[2])) if c[1] != 0 else []
+        if number == 9 and len(c) > 5 and c[3] != 0 and c[5] <= 0:      # (lambda - C5)^2 + C6 = 0
+            poles += [1e3 * (c[4] + s * math.sqrt(-c[5])) for s in (-1.0, 1.0) if c[4] + s * math.sqrt(-c[5]) > 0]
+        return poles
     return []
 
 

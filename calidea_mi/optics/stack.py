@@ -7,7 +7,6 @@
 """
 from __future__ import annotations
 
-import functools
 import json
 import math
 import numbers
@@ -76,17 +75,12 @@ class Layer:
         return {key: _medium_json(mat), "thickness_nm": self.thickness_nm}
 
 
-@functools.lru_cache(maxsize=1)
-def _builtin_set() -> frozenset:
-    from .materials import builtin_names
-    return frozenset(builtin_names())
-
-
 def _is_builtin(m: Material) -> bool:
-    """Whether ``m`` is the built-in material of its name (not merely named like one: a
-    ConstantIndex(1.7, name="chitin") saved as "chitin" came back as n = 1.56)."""
-    from .materials import material
-    return m.name in _builtin_set() and material(m.name) is m
+    """Whether ``m`` is the built-in (or registered) material of its name, not merely named like
+    one: a ConstantIndex(1.7, name="chitin") saved as "chitin" came back as n = 1.56. (The
+    registry as it is now: a cached name set missed materials registered later.)"""
+    from .materials import _BUILTINS
+    return _BUILTINS.get(str(m.name).strip().lower()) is m
 
 
 def _medium_json(m: Material):

@@ -254,9 +254,8 @@ def exact_channels(stack: Stack, wavelength_nm, cos_theta, mode: str) -> np.ndar
                                 np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0))
     angles = np.degrees(np.arccos(c))
     if llvm_problem() is not None or len(stack.layers) > LOOP_LAYERS:
-        # NumPy float64 for deep stacks: an unrolled float64 kernel of hundreds of layers takes
-        # LLVM seconds to minutes to compile (1000 layers: > 10 min); NumPy runs 65536 points x
-        # 1000 layers in ~10 s here
+        # NumPy float64 for deep stacks (NumPy runs 65536 points x 1000 layers in ~10 s here; the
+        # Dr.Jit layer loop would serve too, now that it runs in float64: not measured here)
         return _channels_from_response(stack.amplitudes(wl, angles), mode)
     from .drjit_backend import evaluate_numpy
     names = CHANNELS["polarized"]

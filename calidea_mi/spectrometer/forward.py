@@ -842,7 +842,7 @@ def substrate_kind(material, bins, path_um: float | None = None) -> str:
     had dropped all the light returning from the substrate); ``"dispersive"`` (lossless, its
     index varying: the engine follows one refraction direction per path, so not this) or
     ``"lossless"`` (a constant real index: followed)."""
-    wl = np.unique(np.concatenate([bins.centers_nm, bins.edges]).astype(np.float64))
+    wl = np.asarray(bins.centers_nm, dtype=np.float64)          # (the edges may lie past its range)
     k = np.imag(material.nk(wl))
     if np.any(k > 0):
         return "weak" if np.any(k <= 0) or np.max(kept_power(material, wl, path_um)) > ABSORBED_KEPT else "absorbing"
@@ -860,7 +860,7 @@ def kept_power(material, wavelength_nm, path_um: float | None) -> np.ndarray:
 
 def _refuse_weak(material, bins, path_um) -> None:
     """The one-line refusal of a "weak" substrate (:func:`substrate_kind`)."""
-    wl = np.unique(np.concatenate([bins.centers_nm, bins.edges]).astype(np.float64))
+    wl = np.asarray(bins.centers_nm, dtype=np.float64)          # (the edges may lie past its range)
     k = np.imag(material.nk(wl))
     if np.any(k <= 0):
         why = f"it absorbs at some wavelengths and not at others (k = 0 at {wl[np.argmax(k <= 0)]:g} nm)"

@@ -108,6 +108,8 @@ def _lit_um(source: Source, box_um, through_depth: bool) -> np.ndarray:
 def _sample_bounds(scene) -> np.ndarray:
     """((x, y, z) min, max) [um] of the scene's shapes but the detector."""
     boxes = [s.bbox() for s in scene.shapes() if s.id() != "detector"]
+    if not boxes:
+        raise ValueError("the reciprocal engine's sample has no shape: give it one (a rectangle, a mesh)")
     lo = np.min([[b.min.x, b.min.y, b.min.z] for b in boxes], axis=0)
     hi = np.max([[b.max.x, b.max.y, b.max.z] for b in boxes], axis=0)
     return np.array([lo, hi], dtype=np.float64)
