@@ -208,18 +208,7 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     if points < len(params.free):       # (an SVD of fewer rows drops the unseen directions: finite error bars)
         raise ValueError(f"free: {len(params.free)} free parameters ({', '.join(params.free)}) for {points} data "
                          f"point(s): a fit needs at least as many points as free parameters")
-    if model == "flat":
-        mdl = FlatModel(meas, bin_width_nm)
-    elif model == "dimpled":
-        from .paths import DimpledModel
-        width = {} if bin_width_nm is None else {"bin_width_nm": bin_width_nm}   # (it had been ignored)
-        # (its one trace's seed: it had stayed 0 whatever seed was given, and fits repeated
-        # over seeds to check their error bars met one model realisation)
-        mdl = DimpledModel.for_measurements(meas, params.stack, **width, seed=seed, **model_options)
-    elif hasattr(model, "evaluate"):
-        mdl = model
-    else:
-        raise ValueError(f"model must be 'flat', 'dimpled' or a model object, got {model!r}")
+    mdl = _model_for(model, meas, params.stack, bin_width_nm, seed, model_options)
     scan = [None] if periods is None else periods
     results = []
     for n_periods in scan:
@@ -237,6 +226,22 @@ def fit(measurement, model="flat", free=("period_nm",), *, stack: Stack | None =
     if not weighted and getattr(mdl, "has_batches", False):
         result.warnings.insert(0, NO_STDERR)                   # (said by least_squares_fit)
     return result
+
+
+def _model_for(model, meas, stack, bin_width_nm, seed: int, model_options: dict):
+    """The model ``fit`` evaluates: the flat stack's, the dimpled surface's (traced with
+    ``seed``), or the model object given."""
+    if isinstance(model, str) and model == "flat":
+        return FlatModel(meas, bin_width_nm)
+    if isinstance(model, str) and model == "dimpled":
+        from .paths import DimpledModel
+        width = {} if bin_width_nm is None else {"bin_width_nm": bin_width_nm}   # (it had been ignored)
+        # (its one trace's seed: it had stayed 0 whatever seed was given, and fits repeated
+        # over seeds to check their error bars met one model realisation)
+        return DimpledModel.for_measurements(meas, stack, **width, seed=seed, **model_options)
+    if hasattr(model, "evaluate"):
+        return model
+    raise ValueError(f"model must be 'flat', 'dimpled' or a model object, got {model!r}")
 
 
 def check_free(free):

@@ -206,7 +206,7 @@ def reciprocal_patch(surface, source, triangles_per_cell: int):
     footprint with a period to spare (200 / cos(theta) um on either side of the target, along
     the plane of incidence); refused beyond MAX_PATCH_TRIANGLES. A random surface (jitter,
     corrugation) is its own cells, which must hold the beam."""
-    from .reciprocal import beam_fits, check_beam_on_sample
+    from .reciprocal import _lit_um, beam_fits, check_beam_on_sample
     source.check_above(float(surface.bounds_um[1][2]))
     if surface.corrugation_um or surface.center_jitter_um or surface.radius_jitter_um:
         # one realisation, drawn on the surface's own cells: more cells would draw another
@@ -229,7 +229,7 @@ def reciprocal_patch(surface, source, triangles_per_cell: int):
                              f"mesh (triangles_per_cell, preset) or a smaller incidence")
         if fits:
             return patch
-        lit = np.vstack([source.footprint_um(float(z)) for z in box[:, 2]])
+        lit = _lit_um(source, box, through_depth=True)
         for axis in (0, 1):
             if lit[:, axis].min() - surface.period_um < box[0, axis] or lit[:, axis].max() + surface.period_um > box[1, axis]:
                 n[axis] += 2
